@@ -1,0 +1,134 @@
+"""Built-in meshes: icosphere, uv_sphere, blob (the seed's blob), torus, plane.
+
+Each builder returns `(positions (V, 3) float64, faces (F, 3) int32, normals)`,
+with counter-clockwise (outward-facing) triangles and analytic unit normals
+where the surface has them.
+"""
+
+import numpy as np
+
+
+def _icosphere(subdivisions: int = 3, radius: float = 1.0):
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
+    v = np.asarray(m.vertices, np.float64)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    return v * radius, np.asarray(m.faces, np.int32), v.copy()
+
+
+def _uv_sphere(rings: int = 16, segments: int = 32, radius: float = 1.0):
+    theta = np.linspace(0, np.pi, rings + 1)  # from +y (north) to -y
+    phi = np.linspace(0, 2 * np.pi, segments + 1)
+    th, ph = np.meshgrid(theta, phi, indexing="ij")
+    n = np.stack([np.sin(th) * np.sin(ph), np.cos(th), np.sin(th) * np.cos(ph)], -1)
+    n = n.reshape(-1, 3)
+    idx = np.arange((rings + 1) * (segments + 1)).reshape(rings + 1, segments + 1)
+    a, b = idx[:-1, :-1], idx[:-1, 1:]
+    c, d = idx[1:, :-1], idx[1:, 1:]
+    faces = []
+    for i in range(rings):
+        for j in range(segments):
+            if i != 0:
+                faces.append((a[i, j], c[i, j], b[i, j]))
+            if i != rings - 1:
+                faces.append((b[i, j], c[i, j], d[i, j]))
+    return n * radius, np.asarray(faces, np.int32), n.copy()
+
+
+def _blob(subdivisions: int = 4, seed: int = 0, amplitude: float = 0.2, octaves: int = 3):
+    """A smooth, seeded, noise-displaced unit sphere: r(u) = 1 + amplitude * f(u),
+    with f a sum of random smooth (trigonometric) waves over the unit sphere."""
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
+    u = np.asarray(m.vertices, np.float64)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    rng = np.random.default_rng(seed)
+    f = np.zeros(len(u))
+    for k in range(octaves):
+        freq = 1.5 * 2.0**k
+        for _ in range(4):
+            d = rng.normal(size=3)
+            d /= np.linalg.norm(d)
+            f += np.cos(freq * (u @ d) + rng.uniform(0, 2 * np.pi)) / 2.0**k / 4
+    r = 1.0 + amplitude * f
+    v = u * r[:, None]
+    faces = np.asarray(m.faces, np.int32)
+    return v, faces, None  # normals: area-weighted, from the displaced surface
+
+
+def _torus(
+    major_radius: float = 1.0,
+    minor_radius: float = 0.4,
+    major_segments: int = 48,
+    minor_segments: int = 24,
+):
+    u = np.linspace(0, 2 * np.pi, major_segments, endpoint=False)
+    w = np.linspace(0, 2 * np.pi, minor_segments, endpoint=False)
+    uu, ww = np.meshgrid(u, w, indexing="ij")
+    centre = np.stack([np.cos(uu), np.zeros_like(uu), np.sin(uu)], -1) * major_radius
+    n = np.stack([np.cos(ww) * np.cos(uu), np.sin(ww), np.cos(ww) * np.sin(uu)], -1)
+    v = (centre + minor_radius * n).reshape(-1, 3)
+    n = n.reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(major_segments), np.arange(minor_segments), indexing="ij")
+    i1, j1 = (i + 1) % major_segments, (j + 1) % minor_segments
+    a = i * minor_segments + j
+    b = i1 * minor_segments + j
+    c = i * minor_segments + j1
+    d = i1 * minor_segments + j1
+    faces = np.concatenate(
+        [np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)]
+    )
+    return v, faces.astype(np.int32), n
+
+
+def _plane(size: float = 2.0, subdivisions: int = 1):
+    """A square in the z = 0 plane, facing +z, split into 2 * subdivisions^2 triangles."""
+    t = np.linspace(-size / 2, size / 2, subdivisions + 1)
+    x, y = np.meshgrid(t, t, indexing="xy")
+    v = np.stack([x, y, np.zeros_like(x)], -1).reshape(-1, 3)
+    idx = np.arange((subdivisions + 1) ** 2).reshape(subdivisions + 1, subdivisions + 1)
+    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+    c, d = idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, d], -1), np.stack([a, d, c], -1)])
+    n = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    return v, faces.astype(np.int32), n
+
+
+#: name -> (builder, {parameter: (type, default, lower bound)})
+BUILTINS = {
+    "icosphere": (_icosphere, {"subdivisions": (int, 3, 0), "radius": (float, 1.0, 0.0)}),
+    "uv_sphere": (
+        _uv_sphere,
+        {"rings": (int, 16, 2), "segments": (int, 32, 3), "radius": (float, 1.0, 0.0)},
+    ),
+    "blob": (
+        _blob,
+        {
+            "subdivisions": (int, 4, 0),
+            "seed": (int, 0, None),
+            "amplitude": (float, 0.2, 0.0),
+            "octaves": (int, 3, 1),
+        },
+    ),
+    "torus": (
+        _torus,
+        {
+            "major_radius": (float, 1.0, 0.0),
+            "minor_radius": (float, 0.4, 0.0),
+            "major_segments": (int, 48, 3),
+            "minor_segments": (int, 24, 3),
+        },
+    ),
+    "plane": (_plane, {"size": (float, 2.0, 0.0), "subdivisions": (int, 1, 1)}),
+}
+
+_MAX_SUBDIVISIONS = 8
+
+
+def builtin_mesh(name: str, params: dict):
+    builder, spec = BUILTINS[name]
+    if params.get("subdivisions", 0) > _MAX_SUBDIVISIONS and name in ("icosphere", "blob"):
+        raise ValueError(f"subdivisions must be <= {_MAX_SUBDIVISIONS}")
+    return builder(**params)
