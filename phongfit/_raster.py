@@ -66,53 +66,78 @@ def _before(a, b):
     return (ax < bx) | ((ax == bx) & ((ay < by) | ((ay == by) & (aw < bw))))
 
 
+_SUBPIXEL = 256.0  # llvmpipe's 8 sub-pixel bits
+_SNAP_LIMIT = 32768.0  # window coordinates beyond this take the homogeneous path
+
+
+def _vis_dtype():
+    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+
+
 def _setup(pos_clip, faces, width, height):
-    """Per-triangle edge functions, depth plane and pixel bounding box (no gradient)."""
-    pos_clip = jax.lax.stop_gradient(pos_clip)
-    vh, z = _window_homogeneous(pos_clip, width, height)
-    v = vh[faces]  # (F, 3, 3): vertex k of each face, (X', Y', W')
-    zf = z[faces]  # (F, 3)
+    """Per-triangle edge functions, depth plane and pixel bounding box (no gradient).
+
+    Everything is in sub-pixel units (1/256 pixel), where a pixel centre is the
+    projective point p = (256 i + 128, 256 j + 128, 1). A triangle that needs no
+    clipping (w > 0 and -w <= z <= w at its three vertices) has its window
+    positions snapped to the 1/256 grid, as llvmpipe does, and its edge functions
+    are then exact integers in float64, so that ties (centres on edges and on
+    vertices) are decided exactly by the fill rule. A triangle that needs clipping
+    keeps its homogeneous coordinates (Olano & Greer): its clipping is implicit in
+    the test and exact up to rounding.
+    """
+    dtype = _vis_dtype()
+    pos_clip = jax.lax.stop_gradient(pos_clip).astype(dtype)
+    x, y, z, w = (pos_clip[faces, c] for c in range(4))  # (F, 3) each
+    front = jnp.all(w > 0, 1)
+    safe_w = jnp.where(w > 0, w, 1)
+    xw = (x / safe_w + 1) * (0.5 * width)  # window coordinates (valid where w > 0)
+    yw = (y / safe_w + 1) * (0.5 * height)
+    snap = front & jnp.all(jnp.abs(z) <= w, 1)
+    snap &= jnp.all((jnp.abs(xw) < _SNAP_LIMIT) & (jnp.abs(yw) < _SNAP_LIMIT), 1)
+    snap = snap[:, None]
+    one = jnp.ones_like(x)
+    pts = jnp.where(
+        snap[..., None],
+        jnp.stack([jnp.round(xw * _SUBPIXEL), jnp.round(yw * _SUBPIXEL), one], -1),
+        jnp.stack([(x + w) * (0.5 * width * _SUBPIXEL), (y + w) * (0.5 * height * _SUBPIXEL), w], -1),
+    )  # (F, 3 vertices, 3)
+    zval = jnp.where(snap, z / safe_w, z)
     edges = []
     for k in range(3):
-        a, b = v[:, (k + 1) % 3], v[:, (k + 2) % 3]  # edge opposite vertex k
+        a, b = pts[:, (k + 1) % 3], pts[:, (k + 2) % 3]  # edge opposite vertex k
         # Canonical orientation: the same numbers for both triangles sharing this
         # edge, so that their edge functions are exact negatives of each other.
         ab = _before(a, b)[:, None]
         lo, hi = jnp.where(ab, a, b), jnp.where(ab, b, a)
-        e = jnp.cross(lo, hi)
-        edges.append((e, jnp.where(ab[:, 0], 1.0, -1.0).astype(e.dtype)))
-    det = jnp.sum(v[:, 0] * edges[0][0], -1) * edges[0][1]  # det [V0 V1 V2]
-    s = jnp.sign(det)
-    f = jnp.stack([(sign * s)[:, None] * e for e, sign in edges], 1)  # (F, 3 edges, 3)
-    # z_ndc = (sum_k e_k Z_k) . p / det  (linear in the pixel centre p)
-    e_raw = jnp.stack([e * sign[:, None] for e, sign in edges], 1)
-    zplane = jnp.einsum("fk,fkc->fc", zf, e_raw) / jnp.where(det == 0, 1, det)[:, None]
+        edges.append(jnp.where(ab, 1, -1).astype(dtype) * jnp.cross(lo, hi))
+    e = jnp.stack(edges, 1)  # (F, 3 edges, 3): e_k = P_{k+1} x P_{k+2}
+    det = jnp.sum(pts[:, 0] * e[:, 0], -1)  # det [P0 P1 P2]
+    f = jnp.sign(det)[:, None, None] * e  # inside: f_k . p > 0 (exact sign flip)
+    # z_ndc = (sum_k zval_k e_k) . p / det, affine in the pixel centre
+    zplane = jnp.einsum("fk,fkc->fc", zval, e) / jnp.where(det == 0, 1, det)[:, None]
 
     # Pixel bounding boxes. A triangle with a vertex at or behind the eye plane
     # projects without bound: give it the whole viewport.
-    w = v[..., 2]
-    front = jnp.all(w > 0, axis=1)
-    safe_w = jnp.where(w > 0, w, 1)
-    xs, ys = v[..., 0] / safe_w, v[..., 1] / safe_w
+    px = jnp.where(snap, pts[..., 0] / _SUBPIXEL, xw)
+    py = jnp.where(snap, pts[..., 1] / _SUBPIXEL, yw)
     eps = 1.0 / 512
-    i0 = jnp.where(front, jnp.ceil(jnp.min(xs, 1) - 0.5 - eps), 0)
-    i1 = jnp.where(front, jnp.floor(jnp.max(xs, 1) - 0.5 + eps), width - 1)
-    j0 = jnp.where(front, jnp.ceil(jnp.min(ys, 1) - 0.5 - eps), 0)
-    j1 = jnp.where(front, jnp.floor(jnp.max(ys, 1) - 0.5 + eps), height - 1)
+    i0 = jnp.where(front, jnp.ceil(jnp.min(px, 1) - 0.5 - eps), 0)
+    i1 = jnp.where(front, jnp.floor(jnp.max(px, 1) - 0.5 + eps), width - 1)
+    j0 = jnp.where(front, jnp.ceil(jnp.min(py, 1) - 0.5 - eps), 0)
+    j1 = jnp.where(front, jnp.floor(jnp.max(py, 1) - 0.5 + eps), height - 1)
     i0 = jnp.clip(i0, 0, width).astype(jnp.int32)
     j0 = jnp.clip(j0, 0, height).astype(jnp.int32)
     i1 = jnp.clip(i1, -1, width - 1).astype(jnp.int32)
     j1 = jnp.clip(j1, -1, height - 1).astype(jnp.int32)
     # Frustum culling: all three vertices outside the same clip plane.
-    x, y, zc = pos_clip[faces, 0], pos_clip[faces, 1], pos_clip[faces, 2]
-    wc = pos_clip[faces, 3]
     outside = (
-        jnp.all(x > wc, 1)
-        | jnp.all(x < -wc, 1)
-        | jnp.all(y > wc, 1)
-        | jnp.all(y < -wc, 1)
-        | jnp.all(zc > wc, 1)
-        | jnp.all(zc < -wc, 1)
+        jnp.all(x > w, 1)
+        | jnp.all(x < -w, 1)
+        | jnp.all(y > w, 1)
+        | jnp.all(y < -w, 1)
+        | jnp.all(z > w, 1)
+        | jnp.all(z < -w, 1)
     )
     ok = (det != 0) & ~outside & jnp.all(jnp.isfinite(f.reshape(-1, 9)), 1)
     bw = jnp.where(ok, jnp.maximum(i1 - i0 + 1, 0), 0)
@@ -129,7 +154,8 @@ def _fragment_count(pos_clip, faces, width: int, height: int):
 def fragment_count(pos_clip, faces, resolution: tuple[int, int]) -> int:
     """The number of candidate fragments (bounding-box pixels) `rasterize` tests."""
     height, width = resolution
-    return int(_fragment_count(pos_clip, jnp.asarray(faces), width, height))
+    with jax.enable_x64(True):
+        return int(_fragment_count(pos_clip, jnp.asarray(faces, jnp.int32), width, height))
 
 
 def capacity_for(count: int) -> int:
@@ -156,8 +182,8 @@ def _visibility(pos_clip, faces, width, height, capacity):
         width_t = jnp.maximum(bw[t], 1)
         px = i0[t] + local % width_t
         py = j0[t] + local // width_t
-        cx = px.astype(dtype) + 0.5
-        cy = py.astype(dtype) + 0.5
+        cx = px.astype(dtype) * _SUBPIXEL + _SUBPIXEL / 2
+        cy = py.astype(dtype) * _SUBPIXEL + _SUBPIXEL / 2
         ft = f[t]  # (chunk, 3, 3)
         e = ft[..., 0] * cx[:, None] + ft[..., 1] * cy[:, None] + ft[..., 2]
         tie = (ft[..., 0] > 0) | ((ft[..., 0] == 0) & (ft[..., 1] > 0))
@@ -182,8 +208,7 @@ def _visibility(pos_clip, faces, width, height, capacity):
 
     ids = jax.lax.fori_loop(0, num_chunks, id_pass, jnp.full(npix, num_faces, jnp.int32))
     tri_id = jnp.where(ids < num_faces, ids, -1).reshape(height, width)
-    overflow = total > capacity
-    return tri_id, overflow
+    return tri_id, total
 
 
 def barycentrics(pos_clip, faces, tri_id, width: int, height: int):
@@ -212,6 +237,65 @@ def barycentrics(pos_clip, faces, tri_id, width: int, height: int):
     return bary, depth
 
 
+_visibility_jit = eqx.filter_jit(_visibility)
+_capacity_cache: dict = {}
+
+
+def _is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def visibility(pos_clip, faces, resolution: tuple[int, int], *, capacity: int | None = None):
+    """The visible triangle of every pixel (`-1` for none), bottom row first.
+
+    Not differentiable (coverage is piecewise constant). With concrete positions
+    it runs in float64 (exact edge arithmetic on the snapped grid) whatever JAX's
+    default dtype, and sizes its fragment capacity itself: the capacity last used
+    for this mesh size and resolution, grown (one recompile) when a frame needs
+    more. With traced positions pass `capacity`; it then runs in JAX's dtype.
+    """
+    height, width = resolution
+    faces = jnp.asarray(faces, jnp.int32)
+    if _is_traced(pos_clip) or _is_traced(faces):
+        if capacity is None:
+            raise ValueError(
+                "rasterize: positions are traced, so the fragment count cannot be taken "
+                "here; pass capacity=phongfit.capacity_for(phongfit.fragment_count(...)) "
+                "computed outside the trace"
+            )
+        return _checked_visibility(pos_clip, faces, width, height, capacity_for(capacity))
+    key = (int(faces.shape[0]), height, width)
+    cap = capacity_for(capacity) if capacity is not None else _capacity_cache.get(key, _MIN_CAPACITY)
+    with jax.enable_x64(True):
+        tri_id, total = _visibility_jit(pos_clip, faces, width, height, cap)
+        total = int(total)
+        if total > cap:
+            if capacity is not None:
+                raise ValueError(
+                    f"rasterize: {total} candidate fragments, more than capacity={capacity}"
+                )
+            cap = capacity_for(total)
+            tri_id, _ = _visibility_jit(pos_clip, faces, width, height, cap)
+    if capacity is None:
+        _capacity_cache[key] = cap if capacity_for(total) * 4 > cap else capacity_for(total)
+    return tri_id
+
+
+def _checked_visibility(pos_clip, faces, width, height, capacity):
+    tri_id, total = _visibility(pos_clip, faces, width, height, capacity)
+    return eqx.error_if(
+        tri_id,
+        total > capacity,
+        "rasterize: more candidate fragments than the capacity compiled for; "
+        "pass a larger capacity (see phongfit.fragment_count)",
+    )
+
+
+@eqx.filter_jit
+def _barycentrics_jit(pos_clip, faces, tri_id, width: int, height: int):
+    return barycentrics(pos_clip, faces, tri_id, width, height)
+
+
 def rasterize(
     pos_clip: Float[Array, "V 4"],
     faces: Int[Array, "F 3"],
@@ -226,39 +310,21 @@ def rasterize(
     - `pos_clip`: clip-space vertex positions `(x, y, z, w)`.
     - `faces`: vertex indices, counter-clockwise or not (no culling).
     - `resolution`: `(height, width)` in pixels.
-    - `capacity`: the number of candidate fragments to compile for. `None` counts
-      them first (this needs concrete, untraced positions); pass a value (see
-      `fragment_count` and `capacity_for`) to rasterize traced positions. A
+    - `capacity`: the number of candidate fragments to compile for. `None` sizes
+      it automatically (this needs concrete, untraced positions); pass a value
+      (see `fragment_count` and `capacity_for`) to rasterize traced positions. A
       scene that needs more raises an error rather than dropping fragments.
 
-    **Returns:** `Fragments` (bottom row first).
+    **Returns:** `Fragments` (bottom row first); `bary` and `depth` are
+    differentiable in `pos_clip`.
     """
     height, width = resolution
     faces = jnp.asarray(faces, jnp.int32)
-    if capacity is None:
-        if isinstance(pos_clip, jax.core.Tracer):
-            raise ValueError(
-                "rasterize: positions are traced, so the fragment count cannot be taken "
-                "here; pass capacity=capacity_for(fragment_count(...)) computed outside the trace"
-            )
-        capacity = capacity_for(fragment_count(pos_clip, faces, resolution))
-    return _rasterize(pos_clip, faces, width, height, capacity_for(capacity))
-
-
-@eqx.filter_jit
-def _rasterize(pos_clip, faces, width: int, height: int, capacity: int):
-    return _rasterize_traced(pos_clip, faces, width, height, capacity)
-
-
-def _rasterize_traced(pos_clip, faces, width, height, capacity):
-    tri_id, overflow = _visibility(pos_clip, faces, width, height, capacity)
-    tri_id = eqx.error_if(
-        tri_id,
-        overflow,
-        "rasterize: more candidate fragments than the capacity compiled for; "
-        "pass a larger capacity (see phongfit.fragment_count)",
-    )
-    bary, depth = barycentrics(pos_clip, faces, tri_id, width, height)
+    tri_id = visibility(pos_clip, faces, resolution, capacity=capacity)
+    if _is_traced(pos_clip):
+        bary, depth = barycentrics(pos_clip, faces, tri_id, width, height)
+    else:
+        bary, depth = _barycentrics_jit(pos_clip, faces, tri_id, width, height)
     return Fragments(tri_id, bary, depth)
 
 
@@ -294,4 +360,4 @@ def gather_faces(face_attr: Float[Array, "F C"], frags: Fragments) -> Float[Arra
     return jnp.where(frags.mask[..., None], face_attr[t], 0)
 
 
-__all__ = ["Fragments", "rasterize", "interpolate", "gather_faces", "fragment_count", "capacity_for"]
+__all__ = ["Fragments", "rasterize", "visibility", "barycentrics", "interpolate", "gather_faces", "fragment_count", "capacity_for"]

@@ -21,7 +21,8 @@ from ._raster import (
     fragment_count,
     gather_faces,
     interpolate,
-    _rasterize_traced,
+    barycentrics,
+    visibility,
 )
 from ._scene import COMPONENTS, SHADINGS, PROVOKING, Scene, SceneError
 from ._shading import shade
@@ -129,10 +130,16 @@ def _raster_size(scene: Scene):
 
 
 def scene_capacity(scene: Scene) -> int:
-    """The fragment capacity `render` compiles for at the scene's camera."""
+    """The fragment capacity `render` needs at the scene's camera (pass it as
+    `capacity=` when the camera, model or mesh is traced)."""
     scene = to_jax(scene)
     geom = transform(scene)
     return capacity_for(fragment_count(geom.pos_clip, scene.mesh.faces, _raster_size(scene)))
+
+
+@eqx.filter_jit
+def _clip_jit(scene):
+    return transform(scene).pos_clip
 
 
 def render(
@@ -159,26 +166,35 @@ def render(
     shading = scene.shading if shading is None else shading
     components = _check_options(shading, scene.components if components is None else components)
     scene = to_jax(scene, dtype)
-    if capacity is None:
-        if _is_traced((scene.mesh.positions, scene.model, scene.camera)):
+    if _is_traced((scene.mesh.positions, scene.mesh.faces, scene.model, scene.camera)):
+        if capacity is None:
             raise ValueError(
                 "render: the camera, model matrix or mesh is traced, so the fragment count "
                 "cannot be taken here; pass capacity=phongfit.scene_capacity(scene) (computed "
                 "outside the trace)"
             )
-        capacity = scene_capacity(scene)
-    return _render(scene, shading, components, capacity_for(capacity))
+        tri_id = None  # rasterized inside the trace
+    else:
+        h, w = _raster_size(scene)
+        tri_id = visibility(_clip_jit(_strip(scene)), scene.mesh.faces, (h, w), capacity=capacity)
+        capacity = 0
+    return _render(scene, shading, components, capacity_for(capacity) if capacity else 0, tri_id)
 
 
 @eqx.filter_jit
-def _render_jit(arrays, static, shading, components, capacity):
+def _render_jit(arrays, static, shading, components, capacity, tri_id):
     scene = Scene(**arrays, **static)
-    return _render_impl(scene, shading, components, capacity)
+    return _render_impl(scene, shading, components, capacity, tri_id)
 
 
-def _render(scene, shading, components, capacity):
+def _strip(scene: Scene) -> Scene:
+    """The scene without its source text, so that new values never recompile."""
     arrays = {k: getattr(scene, k) for k in ("mesh", "model", "camera", "lights", "material", "background")}
-    static = dict(
+    return Scene(**arrays, **_static(scene))
+
+
+def _static(scene):
+    return dict(
         shading=scene.shading,
         components=scene.components,
         specular_gate=scene.specular_gate,
@@ -187,13 +203,20 @@ def _render(scene, shading, components, capacity):
         source="",
         base_dir="",
     )
-    return _render_jit(arrays, static, shading, components, capacity)
 
 
-def _render_impl(scene: Scene, shading, components, capacity):
+def _render(scene, shading, components, capacity, tri_id):
+    arrays = {k: getattr(scene, k) for k in ("mesh", "model", "camera", "lights", "material", "background")}
+    return _render_jit(arrays, _static(scene), shading, components, capacity, tri_id)
+
+
+def _render_impl(scene: Scene, shading, components, capacity, tri_id):
     h, w = _raster_size(scene)
     geom = transform(scene)
-    frags = _rasterize_traced(geom.pos_clip, scene.mesh.faces, w, h, capacity)
+    if tri_id is None:
+        tri_id = visibility(geom.pos_clip, scene.mesh.faces, (h, w), capacity=capacity)
+    bary, depth = barycentrics(geom.pos_clip, scene.mesh.faces, tri_id, w, h)
+    frags = Fragments(tri_id, bary, depth)
     rgb = shade_fragments(scene, geom, frags, shading, components)
     alpha = frags.mask.astype(rgb.dtype)
     rgb = jnp.where(frags.mask[..., None], rgb, scene.background)

@@ -262,8 +262,30 @@ def _load_camera(d):
     return Camera(eye, target, up, np.array(fov), np.array(near), np.array(far), width, height)
 
 
+BSDF_TYPES = ("gl_phong", "diffuse", "roughplastic", "plastic", "conductor", "roughconductor")
+
+
+def _check_bsdf(d):
+    """material.bsdf: an optional Mitsuba BSDF for physically based targets (the
+    Mitsuba backend only; the JAX and GLSL backends use the Phong material)."""
+    if isinstance(d, str):
+        d = {"type": d}
+    _keys(d, "material.bsdf", set(d) | {"type"}, ("type",))
+    _enum(d["type"], "material.bsdf.type", BSDF_TYPES)
+    for k, v in d.items():
+        if k == "type" or isinstance(v, str):
+            continue
+        if isinstance(v, (list, tuple)):
+            _vector(v, f"material.bsdf.{k}")
+        else:
+            _number(v, f"material.bsdf.{k}")
+    return d
+
+
 def _load_material(d):
-    _keys(d, "material", set(_MATERIAL_KEYS))
+    _keys(d, "material", set(_MATERIAL_KEYS) | {"bsdf"})
+    if "bsdf" in d:
+        _check_bsdf(d["bsdf"])
     d = {**DEFAULT_SCENE["material"], **d}
     return Material(
         rho_a=_coefficient(d["rho_a"], "material.rho_a"),
@@ -359,6 +381,12 @@ class Scene(eqx.Module):
             source=json.dumps(d, sort_keys=True),
             base_dir=os.path.abspath(base_dir or "."),
         )
+
+    @property
+    def bsdf(self) -> dict | None:
+        """material.bsdf, the Mitsuba BSDF for physically based targets, or None."""
+        b = self.to_dict()["material"].get("bsdf")
+        return {"type": b} if isinstance(b, str) else b
 
     def to_dict(self) -> dict:
         """The scene dict this scene was validated from."""

@@ -1,0 +1,40 @@
+"""Test configuration: float64 on (float32 is tested by passing dtype explicitly),
+and session-wide fixtures for the optional backends."""
+
+import os
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import pytest  # noqa: E402
+
+DATA = os.path.join(os.path.dirname(__file__), "data")
+
+
+@pytest.fixture(scope="session")
+def gl_available():
+    """Skip (not fail) where no OpenGL context can be had; CI installs Mesa's EGL,
+    and sets PHONGFIT_REQUIRE_GL=1 so that a missing context fails there."""
+    try:
+        from phongfit.gl import probe_context
+
+        probe_context()
+    except Exception as err:  # noqa: BLE001
+        if os.environ.get("PHONGFIT_REQUIRE_GL"):
+            raise
+        pytest.skip(f"no OpenGL context: {err}")
+    return True
+
+
+@pytest.fixture(scope="session")
+def mitsuba_available():
+    try:
+        import phongfit.mitsuba as pfm
+
+        pfm.require_mitsuba()
+    except Exception as err:  # noqa: BLE001
+        if os.environ.get("PHONGFIT_REQUIRE_MITSUBA"):
+            raise
+        pytest.skip(f"Mitsuba unavailable: {err}")
+    return True
