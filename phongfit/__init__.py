@@ -34,6 +34,7 @@ from ._scene import (
     load_scene as load_scene,
 )
 from ._shading import light_factors as light_factors, shade as shade
+from .io import ImageError as ImageError, load_image as load_image, save_image as save_image
 
 try:
     __version__ = _version("phongfit")

@@ -270,6 +270,8 @@ def _check_bsdf(d):
     Mitsuba backend only; the JAX and GLSL backends use the Phong material)."""
     if isinstance(d, str):
         d = {"type": d}
+    if not isinstance(d, dict):
+        _fail("material.bsdf", f'expected an object {{"type": ...}} or a type name, got {_show(d)}')
     _keys(d, "material.bsdf", set(d) | {"type"}, ("type",))
     _enum(d["type"], "material.bsdf.type", BSDF_TYPES)
     for k, v in d.items():
@@ -417,6 +419,8 @@ def load_scene(path: str | os.PathLike) -> Scene:
             text = f.read()
     except OSError as err:
         raise SceneError(f"{path}: cannot read the scene file ({err.strerror or err})") from None
+    except UnicodeDecodeError:
+        raise SceneError(f"{path}: not valid JSON (the file is not UTF-8 text)") from None
     try:
         d = json.loads(text)
     except json.JSONDecodeError as err:

@@ -30,7 +30,11 @@ def light_factors(p, n, eye, light, *, specular=True, diffuse=True, specular_gat
         if light.attenuated:
             dist = safe_norm(d)
             k_c, k_l, k_q = light.attenuation[0], light.attenuation[1], light.attenuation[2]
-            att = 1 / (k_c + k_l * dist + k_q * dist * dist)
+            denom = k_c + k_l * dist + k_q * dist * dist
+            # A light exactly on the surface with k_c = 0: no direction, and
+            # neither term; 0 rather than 0 * inf.
+            ok = denom > 0
+            att = jnp.where(ok, 1 / jnp.where(ok, denom, 1), 0)
         else:
             att = None
     elif isinstance(light, DirectionalLight):

@@ -1,2 +1,7 @@
-"""File input and output: images (EXR, PNG, JPEG, NPY) and meshes. The one place
-where images are flipped between OpenGL's bottom-row-first and top-row-first."""
+"""File input and output: images (EXR, PNG, JPEG, NPY) and meshes (OBJ, PLY, OFF,
+STL). Images are top row first here, as in the public API (`phongfit.render`
+returns top row first); the flip from OpenGL's bottom-row-first is done once, in
+the renderer."""
+
+from ._image import ImageError as ImageError, load_image as load_image, save_image as save_image
+from ._mesh import MeshFileError as MeshFileError, load_mesh_file as load_mesh_file

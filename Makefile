@@ -1,0 +1,18 @@
+# The two set-up commands of the README:
+#   make demo   set up (Debian packages, .venv, phongfit[all]) and run `phongfit demo`
+#   make test   the same set-up, then the whole test suite (what CI runs)
+.PHONY: setup demo test bench
+
+setup:
+	@bash scripts/setup.sh
+
+demo: setup
+	.venv/bin/phongfit demo
+
+# The optional backends are installed by the set-up, so here a missing OpenGL
+# context or Mitsuba fails the suite instead of skipping it.
+test: setup
+	PHONGFIT_REQUIRE_GL=1 PHONGFIT_REQUIRE_MITSUBA=1 .venv/bin/python -m pytest -q -n 2 --durations=15
+
+bench: setup
+	.venv/bin/python experiments/bench_render.py

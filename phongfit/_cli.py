@@ -1,0 +1,396 @@
+"""The `phongfit` command line: render, fit, demo.
+
+Exit status: 0 on success; 2 for a bad input (a bad scene, image, option or path:
+one line `phongfit: error: <message>` on stderr, nothing written) and for
+argparse usage errors; 1 for anything unexpected (one line too; set
+PHONGFIT_DEBUG=1 for the traceback).
+"""
+
+import argparse
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+
+from ._scene import COMPONENTS, SHADINGS
+
+PROG = "phongfit"
+BACKENDS = ("jax", "glsl", "mitsuba")
+FREE = ("rho_a", "rho_d", "rho_s", "shininess")
+IMAGE_OUT = (".exr", ".png", ".npy")
+IMAGE_IN = (".exr", ".png", ".jpg", ".jpeg", ".npy")
+PLOT_OUT = (".png", ".pdf", ".svg")
+
+
+class InputError(Exception):
+    """A bad input found by the command line itself (exit status 2)."""
+
+
+class NotBuilt(Exception):
+    """A feature whose module is not there (exit status 1)."""
+
+
+# -- arguments -----------------------------------------------------------------
+
+
+def _parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="Differentiable Phong rendering (Gouraud, Phong, flat) and material fitting.",
+        epilog="Exit status: 0 success, 2 bad input or usage, 1 unexpected error.",
+    )
+    p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    r = sub.add_parser("render", help="render a scene file to an image", description="Render SCENE.json to an image.")
+    r.add_argument("scene", metavar="SCENE.json")
+    r.add_argument("--out", required=True, metavar="IMG", help="output image: .exr (R, G, B, A float32), .png (8-bit sRGB) or .npy")
+    r.add_argument("--backend", choices=BACKENDS, default="jax", help="renderer (default: jax)")
+    r.add_argument("--shading", choices=SHADINGS, help="override the scene's shading")
+    r.add_argument("--components", metavar="LIST", help="comma-separated subset of ambient,diffuse,specular")
+    r.add_argument("--spp", type=_positive_int, metavar="N", help="samples per pixel (mitsuba only)")
+    r.add_argument("--seed", type=_nonneg_int, metavar="N", help="random seed (mitsuba only)")
+    r.add_argument("--supersample", type=_positive_int, metavar="K", help="k x k samples per pixel, box-filtered")
+    r.set_defaults(func=_render)
+
+    f = sub.add_parser("fit", help="fit the material of a scene to a target image", description="Fit the scene's material to a target image.")
+    f.add_argument("scene", metavar="SCENE.json")
+    f.add_argument("--target", required=True, metavar="IMG", help="target image: .exr, .png, .jpg or .npy (linear after decoding)")
+    f.add_argument("--out", required=True, metavar="RESULT.json", help="where to write the fit result (JSON)")
+    f.add_argument("--free", default=",".join(FREE), metavar="LIST", help=f"parameters to fit (default: {','.join(FREE)}; also L_a, L_d, L_s, lights[i].L_d, ...)")
+    f.add_argument("--solver", metavar="NAME", help="solver name (default: the fitter's)")
+    f.add_argument("--mask", metavar="IMG", help="image of the target's size: pixels whose mean RGB is > 0.5 are fitted")
+    f.add_argument("--plot", metavar="REPORT.png", help="also write a report figure (.png, .pdf or .svg)")
+    f.add_argument("--max-steps", type=_positive_int, metavar="N", help="solver step limit")
+    f.set_defaults(func=_fit)
+
+    d = sub.add_parser("demo", help="render and fit the built-in demo", description="Run the built-in demo.")
+    d.add_argument("--out", default="phongfit_demo", metavar="DIR", help="output folder (default: ./phongfit_demo)")
+    d.set_defaults(func=_demo)
+    return p
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
+
+
+def _list(text: str, flag: str, allowed) -> tuple:
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        raise InputError(f"{flag}: expected a comma-separated list of: {', '.join(allowed)}")
+    for t in items:
+        if t not in allowed:
+            raise InputError(f"{flag}: unknown value {t!r} (expected some of: {', '.join(allowed)})")
+    if len(set(items)) != len(items):
+        raise InputError(f"{flag}: a value is repeated in {text!r}")
+    return tuple(t for t in allowed if t in items)
+
+
+_FREE_RE = re.compile(r"^(rho_a|rho_d|rho_s|shininess|L_a|L_d|L_s|lights\[\d+\]\.L_[ads])$")
+
+
+def _free(text: str) -> tuple:
+    """--free: the fitter's names (the material's, and the lights' colours: L_d for
+    every light, lights[i].L_d for one), in the order given; the fitter refuses
+    the sets it cannot identify."""
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        raise InputError(f"--free: expected a comma-separated list of: {', '.join(FREE)}")
+    for t in items:
+        if not _FREE_RE.match(t):
+            raise InputError(
+                f"--free: unknown value {t!r} (expected some of: {', '.join(FREE)}, L_a, L_d, L_s, lights[i].L_d, ...)"
+            )
+    if len(set(items)) != len(items):
+        raise InputError(f"--free: a value is repeated in {text!r}")
+    return tuple(items)
+
+
+# -- checks done before any work -----------------------------------------------
+
+
+def _check_ext(path: str, flag: str, allowed) -> None:
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in allowed:
+        raise InputError(f"{flag}: {path}: unsupported extension {ext or '(none)'!r} (use one of: {', '.join(allowed)})")
+
+
+def _check_writable(path: str, flag: str) -> None:
+    """The folder exists and a file can be created in it (tried, not guessed:
+    os.access says yes to root on a read-only file system)."""
+    if os.path.isdir(path):
+        raise InputError(f"{flag}: {path} is a folder")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise InputError(f"{flag}: {path}: the folder {folder} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".phongfit-probe.", dir=folder)
+    except OSError as err:
+        raise InputError(f"{flag}: {path}: cannot write in {folder} ({err.strerror or err})") from None
+    os.close(fd)
+    os.remove(tmp)
+
+
+def _load_scene(path: str):
+    from ._scene import load_scene
+
+    return load_scene(path)
+
+
+def _check_size(image, scene, flag: str, path: str) -> None:
+    h, w = scene.camera.height, scene.camera.width
+    if image.shape[:2] != (h, w):
+        raise InputError(
+            f"{flag}: {path} is {image.shape[1]}x{image.shape[0]} pixels but the scene renders "
+            f"{w}x{h} (camera.width x camera.height)"
+        )
+
+
+def _write_json(path: str, data) -> None:
+    """Whole or not at all: a temporary file in the same folder, then a rename."""
+    import numpy as np
+
+    def convert(x):
+        if isinstance(x, np.ndarray):
+            return x.tolist()
+        if isinstance(x, np.generic):
+            return x.item()
+        if hasattr(x, "__array__"):
+            return np.asarray(x).tolist()
+        raise TypeError(f"cannot write {type(x).__name__} as JSON")
+
+    text = json.dumps(data, indent=2, default=convert) + "\n"
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.remove(tmp)
+        except OSError:
+            pass
+        raise
+
+
+# -- commands ------------------------------------------------------------------
+
+
+def _render(args) -> int:
+    import numpy as np
+
+    from .io import save_image
+
+    _check_ext(args.out, "--out", IMAGE_OUT)
+    _check_writable(args.out, "--out")
+    if args.backend != "mitsuba" and (args.spp is not None or args.seed is not None):
+        raise InputError("--spp and --seed apply to --backend mitsuba only")
+    components = None if args.components is None else _list(args.components, "--components", COMPONENTS)
+    scene = _load_scene(args.scene)
+    changes = {}
+    if args.shading is not None:
+        changes["shading"] = args.shading
+    if components is not None:
+        changes["components"] = list(components)
+    if args.supersample is not None:
+        changes["supersample"] = args.supersample
+    if changes:
+        scene = scene.replace(**changes)  # validated as the scene file's keys
+
+    if args.backend == "jax":
+        from ._render import render
+
+        image = render(scene, shading=args.shading, components=components)
+    elif args.backend == "glsl":
+        from .gl import render_glsl
+
+        image = render_glsl(scene, shading=args.shading, components=components)
+    else:
+        render_mitsuba = _import("phongfit.mitsuba", "render_mitsuba", "the mitsuba backend")
+        kwargs = {k: getattr(args, k) for k in ("spp", "seed") if getattr(args, k) is not None}
+        image = render_mitsuba(scene, **kwargs)
+    save_image(args.out, np.asarray(image))
+    print(f"{PROG}: wrote {args.out} ({scene.camera.width}x{scene.camera.height}, backend {args.backend})")
+    return 0
+
+
+def _fit(args) -> int:
+    import numpy as np
+
+    from .io import load_image
+
+    if os.path.splitext(args.out)[1].lower() != ".json":
+        raise InputError(f"--out: {args.out}: the fit result is written as JSON (use a .json file name)")
+    _check_writable(args.out, "--out")
+    if args.plot is not None:
+        _check_ext(args.plot, "--plot", PLOT_OUT)
+        _check_writable(args.plot, "--plot")
+    _check_ext(args.target, "--target", IMAGE_IN)
+    if args.mask is not None:
+        _check_ext(args.mask, "--mask", IMAGE_IN)
+    free = _free(args.free)
+    scene = _load_scene(args.scene)
+    target = load_image(args.target)
+    _check_size(target, scene, "--target", args.target)
+    kwargs = {"free": free}
+    if args.mask is not None:
+        mask_image = load_image(args.mask)
+        _check_size(mask_image, scene, "--mask", args.mask)
+        kwargs["mask"] = np.mean(mask_image[:, :, :3], axis=2) > 0.5
+    if args.solver is not None:
+        kwargs["solver"] = args.solver
+    if args.max_steps is not None:
+        kwargs["max_steps"] = args.max_steps
+    fit = _import("phongfit._fit", "fit", "fitting")
+    plot = _import("phongfit._fitplot", "plot_fit_report", "--plot") if args.plot is not None else None
+
+    start = time.perf_counter()
+    result = _fit_with_progress(fit, scene, target, kwargs)
+    data = result.to_dict()
+    _write_json(args.out, data)
+    if plot is not None:
+        plot(scene, target, result, args.plot)
+    summary = ", ".join(f"{k} {data[k]:.6g}" if isinstance(data[k], float) else f"{k} {data[k]}" for k in ("rmse", "iterations", "converged") if k in data)
+    print(f"{PROG}: wrote {args.out} ({summary}; {time.perf_counter() - start:.1f} s)")
+    return 0
+
+
+def _fit_with_progress(fit, scene, target, kwargs):
+    """Run `fit` with a live line on stderr (iteration, rmse, elapsed). The line
+    starts with the first iteration, so that an error raised before (a bad `free`
+    or solver) stays the only line; on a terminal a spinner shows the wait."""
+    from rich.console import Console
+    from rich.progress import Progress, TextColumn, TimeElapsedColumn
+
+    console = Console(stderr=True)
+    spinner = console.status("fit: preparing and compiling") if console.is_terminal else None
+    state = {}
+
+    def progress(info: dict) -> None:
+        if "bar" not in state:
+            if spinner is not None:
+                spinner.stop()
+            bar = Progress(TextColumn("{task.description}"), TimeElapsedColumn(), console=console)
+            bar.start()
+            state["bar"], state["task"] = bar, bar.add_task("fit", total=None)
+        state["bar"].update(
+            state["task"],
+            description=f"fit: iteration {int(info['iteration']):4d}  rmse {float(info['rmse']):.6g}  solve {float(info['t']):.2f} s",
+        )
+
+    if spinner is not None:
+        spinner.start()
+    try:
+        return fit(scene, target, progress=progress, **kwargs)
+    finally:
+        if spinner is not None:
+            spinner.stop()
+        if "bar" in state:
+            state["bar"].stop()
+
+
+def _demo(args) -> int:
+    run_demo = _import("phongfit._demo", "run_demo", "the demo")
+    code = run_demo(args.out)
+    return 0 if code is None else int(code)
+
+
+def _import(module: str, name: str, what: str):
+    """`module.name`, or NotBuilt when that module (not one it imports) is missing."""
+    import importlib
+
+    from ._optional import MissingExtra
+
+    try:
+        mod = importlib.import_module(module)
+    except MissingExtra:
+        raise
+    except ModuleNotFoundError as err:
+        if err.name == module:
+            raise NotBuilt(f"{what} is not built yet ({module} is missing)") from None
+        raise
+    if not hasattr(mod, name):
+        raise NotBuilt(f"{what} is not built yet ({module}.{name} is missing)")
+    return getattr(mod, name)
+
+
+# -- errors --------------------------------------------------------------------
+
+
+def _bad_input_types() -> tuple:
+    """The exception types that mean a bad input (exit status 2). Those of the
+    optional backends count only where their module was imported (it is the
+    only way they could have been raised)."""
+    from ._optional import MissingExtra
+    from ._scene import SceneError
+    from .io import ImageError, MeshFileError
+
+    types = [InputError, SceneError, ImageError, MeshFileError, MissingExtra]
+    for module, name in (
+        ("phongfit.gl", "GLUnavailable"),
+        ("phongfit.mitsuba", "MitsubaUnavailable"),
+        ("phongfit._fit", "FitError"),
+        ("phongfit._fit_model", "FitError"),
+    ):
+        t = getattr(sys.modules.get(module), name, None)
+        if isinstance(t, type) and issubclass(t, BaseException):
+            types.append(t)
+    return tuple(types)
+
+
+def _one_line(err: BaseException) -> str:
+    lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+    return " ".join(lines) if lines else type(err).__name__
+
+
+def _error(message: str) -> None:
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+
+
+def main(argv=None) -> int:
+    """Run the command line; returns the exit status."""
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as stop:  # --help, --version, usage errors (status 2)
+        return stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 2)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        _error("interrupted")
+        return 130
+    except Exception as err:  # noqa: BLE001 -- one line, never a traceback
+        if os.environ.get("PHONGFIT_DEBUG"):
+            raise
+        if isinstance(err, _bad_input_types()):
+            _error(_one_line(err))
+            return 2
+        if isinstance(err, NotBuilt):
+            _error(_one_line(err))
+            return 1
+        _error(f"unexpected {type(err).__name__}: {_one_line(err)}")
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

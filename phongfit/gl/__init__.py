@@ -1,0 +1,21 @@
+"""The GLSL reference renderer (optional: `pip install 'phongfit[glsl]'`).
+
+The shaders in phongfit/shaders/ (the seed's file names) run through moderngl on
+a headless EGL context; the images have the layout of `phongfit.render`. moderngl
+is imported only when a context is made.
+
+    from phongfit.gl import render_glsl
+    image = render_glsl(scene, shading="phong")   # (H, W, 4) float32, top row first
+"""
+
+from ._renderer import (
+    MAX_LIGHTS as MAX_LIGHTS,
+    SHADER_DIR as SHADER_DIR,
+    GLRenderer as GLRenderer,
+    GLUnavailable as GLUnavailable,
+    probe_context as probe_context,
+    read_shader as read_shader,
+    render_glsl as render_glsl,
+)
+
+__all__ = ["GLRenderer", "GLUnavailable", "MAX_LIGHTS", "SHADER_DIR", "probe_context", "read_shader", "render_glsl"]

@@ -1,0 +1,224 @@
+"""Pixel parity between `phongfit.render` and the GLSL reference: the comparison
+and the scenes that tests/test_gl_parity.py and experiments/parity_table.py share.
+
+Comparison (`compare`): coverage is alpha > 0.5; coverage mismatch is over all
+pixels; colour differences are max over RGB of |JAX - GLSL|, taken over the
+common coverage eroded by one pixel in the 8-neighbourhood (a pixel is kept only
+when it and its 8 neighbours are covered in both images; the image border counts
+as uncovered).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+#: Pass thresholds (tests/test_gl_parity.py, docs/validation.md).
+MAX_COVERAGE_MISMATCH = 1e-3  # fraction of all pixels
+MAX_P999 = 1e-3  # gouraud, phong: 99.9th percentile of |difference|
+FLAT_TOL = 1e-3  # flat: a pixel "differs" when |difference| > FLAT_TOL ...
+MAX_FLAT_FRACTION = 1e-2  # ... and at most this fraction of the eroded pixels may
+
+COMPONENT_SETS = (("ambient",), ("diffuse",), ("specular",), ("ambient", "diffuse", "specular"))
+
+
+def erode8(mask: np.ndarray) -> np.ndarray:
+    """Binary erosion by a 3x3 square (8-neighbourhood); outside the image is False."""
+    p = np.pad(mask, 1, constant_values=False)
+    h, w = mask.shape
+    out = np.ones_like(mask)
+    for dy in range(3):
+        for dx in range(3):
+            out &= p[dy : dy + h, dx : dx + w]
+    return out
+
+
+def compare(img_jax, img_gl) -> dict:
+    """Parity numbers of two `(H, W, 4)` images (linear RGB + coverage alpha)."""
+    a = np.asarray(img_jax, np.float64)
+    b = np.asarray(img_gl, np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"compare: shapes differ: {a.shape} vs {b.shape}")
+    cov_a, cov_b = a[..., 3] > 0.5, b[..., 3] > 0.5
+    mismatch = cov_a != cov_b
+    inner = erode8(cov_a & cov_b)
+    diff = np.abs(a[..., :3] - b[..., :3]).max(-1)[inner]
+    stats = {
+        "pixels": int(cov_a.size),
+        "covered_jax": int(cov_a.sum()),
+        "covered_glsl": int(cov_b.sum()),
+        "coverage_mismatch": int(mismatch.sum()),
+        "coverage_mismatch_frac": float(mismatch.mean()),
+        "eroded": int(inner.sum()),
+        "p999": float(np.quantile(diff, 0.999)) if diff.size else 0.0,
+        "max": float(diff.max()) if diff.size else 0.0,
+        "frac_over_tol": float(np.mean(diff > FLAT_TOL)) if diff.size else 0.0,
+    }
+    if mismatch.any():
+        ys, xs = np.nonzero(mismatch)
+        stats["mismatch_pixels"] = [(int(y), int(x)) for y, x in zip(ys[:8], xs[:8])]  # (row from top, col)
+    if diff.size:
+        full = np.zeros(cov_a.shape)
+        full[inner] = diff
+        y, x = np.unravel_index(np.argmax(full), full.shape)
+        stats["argmax"] = (int(y), int(x))
+    return stats
+
+
+def passes(stats: dict, shading: str) -> bool:
+    if stats["coverage_mismatch_frac"] > MAX_COVERAGE_MISMATCH:
+        return False
+    if shading in ("flat", "flat_face"):
+        return stats["frac_over_tol"] <= MAX_FLAT_FRACTION
+    return stats["p999"] <= MAX_P999
+
+
+def describe(stats: dict) -> str:
+    s = (
+        f"coverage mismatch {stats['coverage_mismatch']} px ({stats['coverage_mismatch_frac']:.4%}, "
+        f"JAX {stats['covered_jax']}, GLSL {stats['covered_glsl']} of {stats['pixels']}); "
+        f"eroded {stats['eroded']} px: p99.9 {stats['p999']:.3g}, max {stats['max']:.3g} at "
+        f"{stats.get('argmax')}, over {FLAT_TOL:g}: {stats['frac_over_tol']:.4%}"
+    )
+    if "mismatch_pixels" in stats:
+        s += f"; first mismatches (row, col): {stats['mismatch_pixels']}"
+    return s
+
+
+# -- the scenes ----------------------------------------------------------------
+
+
+def _rot_x(deg):
+    t = np.deg2rad(deg)
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _rot_y(deg):
+    t = np.deg2rad(deg)
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _affine(m3, t=(0, 0, 0)):
+    m = np.eye(4)
+    m[:3, :3] = m3
+    m[:3, 3] = t
+    return m.tolist()
+
+
+def _camera(eye, target=(0, 0, 0), width=128, height=128, **kw):
+    return {"eye": list(eye), "target": list(target), "up": [0, 1, 0], "width": width, "height": height, **kw}
+
+
+_POINT = {"type": "point", "position": [2, 2, 3], "L_a": [0.2, 0.2, 0.3], "L_d": [0.6, 0.6, 0.9], "L_s": [0.6, 0.6, 0.9]}
+
+
+def write_two_spheres_obj(path: str) -> str:
+    """An OBJ (v, vn, f v//vn) of two icospheres, one in front of the other."""
+    from .._meshes import builtin_mesh
+
+    v, f, n = builtin_mesh("icosphere", {"subdivisions": 2, "radius": 1.0})
+    parts = [(v, n, f), (v * 0.5 + [0.7, 0.35, 1.1], n, f)]
+    lines, base = ["# two icospheres (phongfit GL parity)"], 0
+    for pv, pn, pf in parts:
+        lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in pv]
+        lines += [f"vn {x:.9g} {y:.9g} {z:.9g}" for x, y, z in pn]
+        lines += [f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in pf + base + 1]
+        base += len(pv)
+    with open(path, "w", encoding="ascii") as fh:
+        fh.write("\n".join(lines) + "\n")
+    return path
+
+
+def parity_scene_dicts(tmp_dir: str) -> dict:
+    """name -> (scene dict, base_dir, what it exercises). Writes an OBJ into tmp_dir."""
+    obj = write_two_spheres_obj(os.path.join(tmp_dir, "two_spheres.obj"))
+    scale = np.diag([1.4, 0.7, 1.0])
+    return {
+        "blob_rgb": (
+            {
+                "mesh": {"builtin": "blob", "subdivisions": 3, "seed": 0},
+                "camera": _camera([0, 0, 4]),
+                "lights": [_POINT],
+                "material": {"rho_a": [1.0, 0.8, 0.6], "rho_d": [0.9, 0.6, 0.3], "rho_s": [0.5, 0.7, 1.0], "shininess": 10.0},
+            },
+            None,
+            "blob, RGB rho",
+        ),
+        "icosphere_nonuniform": (
+            {
+                "mesh": {"builtin": "icosphere", "subdivisions": 3},
+                "model": _affine(_rot_y(30) @ _rot_x(20) @ scale, (0.1, -0.1, 0)),
+                "camera": _camera([0, 0, 4]),
+                "lights": [_POINT],
+                "material": {"rho_a": 1.0, "rho_d": 1.0, "rho_s": 1.0, "shininess": 25.0},
+            },
+            None,
+            "icosphere, rotated, non-uniform scale (1.4, 0.7, 1)",
+        ),
+        "torus_two_lights": (
+            {
+                "mesh": {"builtin": "torus"},
+                "model": _affine(_rot_x(55)),
+                "camera": _camera([0.3, 0.6, 3.6], width=160, height=96),
+                "lights": [
+                    {
+                        "type": "point",
+                        "position": [1.5, 2.0, 2.0],
+                        "L_a": [0.1, 0.05, 0.05],
+                        "L_d": [1.6, 1.0, 0.6],
+                        "L_s": [1.6, 1.6, 1.6],
+                        "attenuation": [0.5, 0.2, 0.1],
+                    },
+                    {"type": "directional", "direction": [0.6, -0.3, -1.0], "L_a": [0.0, 0.05, 0.1], "L_d": [0.2, 0.4, 0.7], "L_s": [0.3, 0.3, 0.5]},
+                ],
+                "material": {"rho_a": [1.0, 1.0, 1.0], "rho_d": [0.8, 0.7, 0.6], "rho_s": 0.6, "shininess": 15.0},
+            },
+            None,
+            "torus seen at an angle (self-occlusion), 160x96, attenuated point + directional light",
+        ),
+        "plane_near_clip": (
+            {
+                "mesh": {"builtin": "plane", "size": 20.0, "subdivisions": 4},
+                "model": _affine(_rot_x(-90), (0, -0.6, 0)),
+                "camera": _camera([0, 0, 3], [0, -0.4, 0], near=0.5, far=50.0),
+                "lights": [{"type": "point", "position": [0.5, 1.5, 0.0], "L_a": [0.1, 0.1, 0.1], "L_d": [0.7, 0.7, 0.7], "L_s": [0.8, 0.8, 0.6], "attenuation": [1.0, 0.0, 0.05]}],
+                "material": {"rho_a": 1.0, "rho_d": 0.8, "rho_s": 0.8, "shininess": 8.0},
+            },
+            None,
+            "ground plane reaching behind the eye: triangles cross the near plane",
+        ),
+        "obj_two_spheres": (
+            {
+                "mesh": {"path": obj},
+                "camera": _camera([0.5, 0.4, 4.5], [0.2, 0.1, 0]),
+                "lights": [_POINT],
+                "material": {"rho_a": 0.8, "rho_d": [0.3, 0.8, 0.4], "rho_s": 1.0, "shininess": 5.0},
+                "specular_gate": True,
+            },
+            tmp_dir,
+            "OBJ file, two spheres (occlusion), specular gate on",
+        ),
+        "uv_sphere_first_ss2": (
+            {
+                "mesh": {"builtin": "uv_sphere", "rings": 12, "segments": 24},
+                "camera": _camera([0, 1.0, 3.5], width=64, height=64),
+                "lights": [_POINT],
+                "material": {"rho_a": 1.0, "rho_d": [0.7, 0.5, 0.9], "rho_s": 1.0, "shininess": 12.0},
+                "provoking_vertex": "first",
+                "supersample": 2,
+                "background": [0.1, 0.2, 0.3],
+            },
+            None,
+            "uv sphere, provoking vertex first, supersample 2, coloured background",
+        ),
+    }
+
+
+def parity_scenes(tmp_dir: str) -> dict:
+    """name -> (Scene, description)."""
+    from .._scene import Scene
+
+    return {name: (Scene.from_dict(d, base), text) for name, (d, base, text) in parity_scene_dicts(tmp_dir).items()}

@@ -1,0 +1,378 @@
+"""The GLSL reference renderer: phongfit/shaders/*.glsl through moderngl.
+
+One headless EGL context (Mesa's llvmpipe on a CPU box), float32 colour and depth
+renderbuffers, depth test LESS, no culling, the provoking vertex set explicitly,
+one sample per pixel (supersampling renders k times larger and box-filters, as the
+JAX renderer does). The result has the layout of `phongfit.render`: `(H, W, 4)`
+float32, linear RGB and coverage alpha, top row first (flipped once, here).
+
+What the shaders get:
+
+- positions and normals in model space; the model matrix `model` and the normal
+  matrix `normal_matrix` (the inverse transpose of the model's 3x3, computed here
+  in float64) are uniforms, and the vertex shader makes each normal unit, as
+  `phongfit._geometry.world_normals` does. So a new model matrix or camera costs
+  uniforms only, never a buffer upload.
+- `view_projection` = gluPerspective @ gluLookAt, computed here in float64.
+- the material (`rho_a`, `rho_d`, `rho_s` as vec3, `shininess`), up to
+  `MAX_LIGHTS` lights as uniform arrays (`light_type`, `light_position`,
+  `light_direction`, `L_a`, `L_d`, `L_s`, `attenuation`, `attenuated`), the
+  components (`ambient`, `diffuse`, `specular`: 0 or 1) and `specular_gate`.
+
+`flat_face` (the face-normal variant of flat shading) runs vertex_flat_face.glsl
+and geometry_flat_face.glsl, which computes the normal of each triangle from its
+three world positions, cross(p1 - p0, p2 - p0), as `phongfit._geometry.face_normals`
+does; it then shares fragment_flat_phong.glsl.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .._material import DirectionalLight, PointLight
+from .._optional import MissingExtra, require
+
+MAX_LIGHTS = 8
+SHADER_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "shaders")
+
+# shading -> (vertex, geometry or None, fragment)
+_PROGRAMS = {
+    "gouraud": ("vertex_gouraud.glsl", None, "fragment_gouraud.glsl"),
+    "phong": ("vertex_phong.glsl", None, "fragment_phong.glsl"),
+    "flat": ("vertex_flat_phong.glsl", None, "fragment_flat_phong.glsl"),
+    "flat_face": ("vertex_flat_face.glsl", "geometry_flat_face.glsl", "fragment_flat_phong.glsl"),
+}
+
+_EGL_HINT = "install Mesa's EGL and GL drivers, e.g. apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri"
+
+
+class GLUnavailable(RuntimeError):
+    """No OpenGL 3.3 context can be had here (no moderngl, no EGL, no driver)."""
+
+
+def _moderngl():
+    try:
+        return require("moderngl")
+    except MissingExtra as err:
+        raise GLUnavailable(str(err)) from None
+
+
+def _create_context():
+    mgl = _moderngl()
+    try:
+        return mgl.create_standalone_context(backend="egl", require=330)
+    except Exception as err:  # noqa: BLE001 (glcontext raises bare Exceptions)
+        msg = " ".join(str(err).split()) or type(err).__name__
+        raise GLUnavailable(f"no headless OpenGL 3.3 context through EGL ({msg}); {_EGL_HINT}") from None
+
+
+def read_shader(name: str) -> str:
+    """The source of one of phongfit/shaders/*.glsl."""
+    with open(os.path.join(SHADER_DIR, name), encoding="utf-8") as f:
+        return f.read()
+
+
+# -- host-side matrices (float64, the formulas of phongfit._geometry) ----------
+
+
+def _normalize(x):
+    n = np.linalg.norm(x)
+    return x / n if n > 0 else np.zeros_like(x)
+
+
+def look_at_np(eye, target, up) -> np.ndarray:
+    """gluLookAt, as `phongfit.look_at`."""
+    f = _normalize(target - eye)
+    s = _normalize(np.cross(f, up))
+    u = np.cross(s, f)
+    m = np.eye(4)
+    m[0, :3], m[1, :3], m[2, :3] = s, u, -f
+    m[:3, 3] = -m[:3, :3] @ eye
+    return m
+
+
+def perspective_np(fov_y, aspect, near, far) -> np.ndarray:
+    """gluPerspective (fov_y in degrees), as `phongfit.perspective`."""
+    f = 1 / np.tan(np.deg2rad(fov_y) / 2)
+    return np.array(
+        [
+            [f / aspect, 0, 0, 0],
+            [0, f, 0, 0],
+            [0, 0, (far + near) / (near - far), 2 * far * near / (near - far)],
+            [0, 0, -1, 0],
+        ]
+    )
+
+
+def view_projection_np(camera) -> np.ndarray:
+    c = camera
+    vp = perspective_np(float(c.fov_y), c.width / c.height, float(c.near), float(c.far))
+    eye, target, up = (np.asarray(x, np.float64) for x in (c.eye, c.target, c.up))
+    return vp @ look_at_np(eye, target, up)
+
+
+def _mat(m) -> bytes:
+    """A matrix as GLSL wants it: column-major float32."""
+    return np.asarray(m, np.float64).T.astype("f4").tobytes()
+
+
+def _rgb(x) -> tuple:
+    return tuple(float(v) for v in np.broadcast_to(np.asarray(x, np.float64), (3,)))
+
+
+# -- the renderer --------------------------------------------------------------
+
+
+class GLRenderer:
+    """One OpenGL context, the compiled programs, the mesh's buffers and a framebuffer.
+
+    `render` re-uploads the vertex and index buffers only when it is given a
+    different `scene.mesh` object, and re-creates the framebuffer only when the
+    size changes: a repeated frame with a new camera, model matrix, lights or
+    material costs uniforms, one draw and one readback.
+    """
+
+    def __init__(self):
+        self._mgl = _moderngl()
+        self.ctx = _create_context()
+        self._programs = {}
+        self._vaos = {}
+        self._mesh = None
+        self._buffers = ()
+        self._fbo = None
+        self._fbo_size = None
+
+    @property
+    def info(self) -> dict:
+        info = self.ctx.info
+        return {
+            "renderer": info.get("GL_RENDERER"),
+            "vendor": info.get("GL_VENDOR"),
+            "version": info.get("GL_VERSION"),
+            "backend": "egl",
+        }
+
+    # -- resources -------------------------------------------------------------
+
+    def program(self, shading: str):
+        """The compiled program of a shading scheme (compiled once, then cached)."""
+        if shading not in self._programs:
+            if shading not in _PROGRAMS:
+                raise ValueError(f"shading: unknown value {shading!r} (expected one of: {', '.join(_PROGRAMS)})")
+            vs, gs, fs = _PROGRAMS[shading]
+            self._programs[shading] = self.ctx.program(
+                vertex_shader=read_shader(vs),
+                geometry_shader=read_shader(gs) if gs else None,
+                fragment_shader=read_shader(fs),
+            )
+        return self._programs[shading]
+
+    def _set_mesh(self, mesh):
+        if mesh is self._mesh:
+            return
+        self._release_mesh()
+        positions = np.ascontiguousarray(np.asarray(mesh.positions, np.float64).astype("f4"))
+        normals = np.ascontiguousarray(np.asarray(mesh.normals, np.float64).astype("f4"))
+        faces = np.ascontiguousarray(np.asarray(mesh.faces).astype("i4"))
+        if faces.size and (faces.min() < 0 or faces.max() >= len(positions)):
+            raise ValueError("mesh.faces: vertex index out of range")
+        self._buffers = (
+            self.ctx.buffer(positions.tobytes()),
+            self.ctx.buffer(normals.tobytes()),
+            self.ctx.buffer(faces.tobytes()),
+        )
+        self._mesh = mesh
+
+    def _release_mesh(self):
+        for vao in self._vaos.values():
+            vao.release()
+        self._vaos = {}
+        for b in self._buffers:
+            b.release()
+        self._buffers = ()
+        self._mesh = None
+
+    def _vao(self, shading):
+        if shading not in self._vaos:
+            prog = self.program(shading)
+            pos, nrm, idx = self._buffers
+            content = [(pos, "3f", "position")]
+            if "normal" in prog:
+                content.append((nrm, "3f", "normal"))
+            self._vaos[shading] = self.ctx.vertex_array(prog, content, index_buffer=idx, index_element_size=4)
+        return self._vaos[shading]
+
+    def _framebuffer(self, width, height):
+        if self._fbo_size != (width, height):
+            if self._fbo is not None:
+                for a in (*self._fbo.color_attachments, self._fbo.depth_attachment):
+                    a.release()
+                self._fbo.release()
+            colour = self.ctx.renderbuffer((width, height), components=4, dtype="f4")
+            depth = self.ctx.depth_renderbuffer((width, height))
+            self._fbo = self.ctx.framebuffer(color_attachments=[colour], depth_attachment=depth)
+            self._fbo_size = (width, height)
+        return self._fbo
+
+    # -- uniforms --------------------------------------------------------------
+
+    @staticmethod
+    def _set(prog, name, value):
+        if name in prog:  # the compiler drops uniforms a program does not use
+            prog[name].value = value
+
+    @staticmethod
+    def _set_array(prog, name, values, fmt):
+        if name not in prog:
+            return
+        u = prog[name]
+        n = max(u.array_length, 1)
+        values = list(values)[:n]
+        if fmt == "i":
+            arr = np.zeros(n, "i4")
+            arr[: len(values)] = values
+        else:
+            arr = np.zeros((n, 3), "f4")
+            if values:
+                arr[: len(values)] = np.asarray(values, np.float64)
+        u.write(arr.tobytes())
+
+    def _set_uniforms(self, prog, scene, components, shading):
+        model = np.asarray(scene.model, np.float64)
+        prog["model"].write(_mat(model))
+        if "normal_matrix" in prog:
+            prog["normal_matrix"].write(_mat(np.linalg.inv(model[:3, :3]).T))
+        prog["view_projection"].write(_mat(view_projection_np(scene.camera)))
+        self._set(prog, "eye", _rgb(scene.camera.eye))
+        self._set(prog, "provoking_last", int(scene.provoking_vertex == "last"))
+        m = scene.material
+        self._set(prog, "rho_a", _rgb(m.rho_a))
+        self._set(prog, "rho_d", _rgb(m.rho_d))
+        self._set(prog, "rho_s", _rgb(m.rho_s))
+        self._set(prog, "shininess", float(m.shininess))
+        lights = scene.lights
+        if len(lights) > MAX_LIGHTS:
+            raise ValueError(f"lights: the GLSL renderer takes at most {MAX_LIGHTS} lights, got {len(lights)}")
+        types, positions, directions, atts, flags = [], [], [], [], []
+        for light in lights:
+            if isinstance(light, PointLight):
+                types.append(0)
+                positions.append(np.asarray(light.position, np.float64))
+                directions.append(np.zeros(3))
+                atts.append(np.asarray(light.attenuation, np.float64))
+                flags.append(int(light.attenuated))
+            elif isinstance(light, DirectionalLight):
+                types.append(1)
+                positions.append(np.zeros(3))
+                directions.append(np.asarray(light.direction, np.float64))
+                atts.append(np.array([1.0, 0.0, 0.0]))
+                flags.append(0)
+            else:
+                raise TypeError(f"lights: unknown light type {type(light).__name__}")
+        self._set(prog, "num_lights", len(lights))
+        self._set_array(prog, "light_type", types, "i")
+        self._set_array(prog, "attenuated", flags, "i")
+        self._set_array(prog, "light_position", positions, "f")
+        self._set_array(prog, "light_direction", directions, "f")
+        self._set_array(prog, "attenuation", atts, "f")
+        for name in ("L_a", "L_d", "L_s"):
+            self._set_array(prog, name, [np.asarray(getattr(l, name), np.float64) for l in lights], "f")
+        for c in ("ambient", "diffuse", "specular"):
+            self._set(prog, c, int(c in components))
+        self._set(prog, "specular_gate", int(bool(scene.specular_gate)))
+
+    # -- rendering -------------------------------------------------------------
+
+    def render(self, scene, shading: str | None = None, components=None) -> np.ndarray:
+        """Render `scene` with the GLSL shaders: `(H, W, 4)` float32, top row first.
+
+        `shading` and `components` override the scene's, as in `phongfit.render`.
+        """
+        from .._render import _check_options
+
+        shading = scene.shading if shading is None else shading
+        components = _check_options(shading, scene.components if components is None else components)
+        mgl = self._mgl
+        ctx = self.ctx
+        k = scene.supersample
+        w, h = scene.camera.width, scene.camera.height
+        W, H = w * k, h * k
+        self._set_mesh(scene.mesh)
+        prog = self.program(shading)
+        self._set_uniforms(prog, scene, components, shading)
+        vao = self._vao(shading)
+        fbo = self._framebuffer(W, H)
+        fbo.use()
+        fbo.viewport = (0, 0, W, H)
+        ctx.disable(mgl.CULL_FACE | mgl.BLEND)
+        ctx.enable(mgl.DEPTH_TEST)
+        ctx.depth_func = "<"
+        ctx.provoking_vertex = (
+            mgl.LAST_VERTEX_CONVENTION if scene.provoking_vertex == "last" else mgl.FIRST_VERTEX_CONVENTION
+        )
+        bg = _rgb(scene.background)
+        fbo.clear(bg[0], bg[1], bg[2], 0.0, depth=1.0)
+        vao.render(mgl.TRIANGLES)
+        data = fbo.read(components=4, dtype="f4")
+        img = np.frombuffer(data, np.float32).reshape(H, W, 4)  # bottom row first
+        if k > 1:
+            img = img.reshape(h, k, w, k, 4).mean(axis=(1, 3), dtype=np.float32)
+        return np.ascontiguousarray(img[::-1])
+
+    def close(self):
+        """Release every GL object and the context."""
+        if self.ctx is None:
+            return
+        self._release_mesh()
+        for prog in self._programs.values():
+            prog.release()
+        self._programs = {}
+        if self._fbo is not None:
+            for a in (*self._fbo.color_attachments, self._fbo.depth_attachment):
+                a.release()
+            self._fbo.release()
+            self._fbo = None
+            self._fbo_size = None
+        self.ctx.release()
+        self.ctx = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+_DEFAULT: GLRenderer | None = None
+
+
+def _default_renderer() -> GLRenderer:
+    global _DEFAULT
+    if _DEFAULT is None or _DEFAULT.ctx is None:
+        _DEFAULT = GLRenderer()
+    return _DEFAULT
+
+
+def probe_context() -> dict:
+    """Check that an OpenGL 3.3 context can be had and the shaders compile.
+
+    **Returns:** a dict with the `renderer` string (e.g. `llvmpipe (LLVM 15.0.6,
+    256 bits)`), `vendor`, `version` and `backend`. **Raises:** `GLUnavailable`
+    with one line saying what is missing.
+    """
+    r = _default_renderer()
+    try:
+        for shading in _PROGRAMS:
+            r.program(shading)
+    except Exception as err:  # noqa: BLE001
+        msg = " ".join(str(err).split())
+        raise GLUnavailable(f"the GLSL shaders do not compile on {r.info['renderer']}: {msg}") from None
+    return r.info
+
+
+def render_glsl(scene, *, shading: str | None = None, components=None) -> np.ndarray:
+    """Render `scene` with the GLSL reference shaders (a cached `GLRenderer`):
+    `(H, W, 4)` float32, linear RGB and coverage alpha, top row first."""
+    return _default_renderer().render(scene, shading=shading, components=components)

@@ -1,0 +1,21 @@
+#version 330 core
+/* Face-normal flat shading ("flat_face"): world positions and the camera for
+ * geometry_flat_face.glsl, which computes the face normal. */
+
+/* -- Données en entrée -- */
+in vec3 position;                  // model space
+
+uniform mat4 model;                // M
+uniform mat4 view_projection;      // gluPerspective * gluLookAt
+uniform vec3 eye;                  // c: the camera position, world space
+
+/* -- Données en sortie -- */
+out vec4 vertexPosInWorldSpace;
+out vec4 vertexCameraPosInWorldSpace;
+
+void main()
+{
+    vertexPosInWorldSpace = model * vec4(position, 1.0);
+    vertexCameraPosInWorldSpace = vec4(eye, 1.0);
+    gl_Position = view_projection * vertexPosInWorldSpace;
+}

@@ -1,0 +1,459 @@
+"""Image and mesh files: exact round trips, the sRGB curve's known values,
+atomic writes, and meshes read as the file gives them."""
+
+import os
+import struct
+import zlib
+
+import numpy as np
+import pytest
+
+from phongfit.io import ImageError, MeshFileError, load_image, load_mesh_file, save_image
+from phongfit.io import _image
+
+
+def _rng_image(h=6, w=5, c=4, scale=1.0, seed=0):
+    return (np.random.default_rng(seed).random((h, w, c)) * scale).astype(np.float32)
+
+
+# -- images --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("channels", [3, 4])
+def test_exr_round_trip_is_exact_in_float32(tmp_path, channels):
+    image = _rng_image(c=channels, scale=5.0)  # HDR values survive: float32, not half
+    image[0, 0, 0] = 1e-30
+    image[1, 1, 1] = 12345.678
+    path = tmp_path / "x.exr"
+    save_image(path, image)
+    back = load_image(path)
+    assert back.dtype == np.float32
+    assert back.shape == image.shape
+    np.testing.assert_array_equal(back, image)
+
+
+def test_exr_channels_are_R_G_B_A_float32(tmp_path):
+    import OpenEXR
+
+    image = _rng_image(h=3, w=2)
+    save_image(tmp_path / "x.exr", image)
+    with OpenEXR.File(str(tmp_path / "x.exr"), separate_channels=True) as f:
+        channels = f.channels()
+        assert sorted(channels) == ["A", "B", "G", "R"]
+        for i, name in enumerate("RGBA"):
+            px = np.asarray(channels[name].pixels)
+            assert px.dtype == np.float32
+            np.testing.assert_array_equal(px, image[:, :, i])  # row 0 = top row: not flipped
+
+
+def test_png_srgb_known_values(tmp_path):
+    from PIL import Image
+
+    # linear 0.5 -> sRGB 0.7354 -> 187.5 -> 188; the 0.0031308 knee -> 0.04045 -> 10.3 -> 10
+    linear = np.array([[[0.5, 0.0031308, 1.0], [0.0, 0.2140, 2.0]]], np.float32)
+    save_image(tmp_path / "x.png", linear)
+    with Image.open(tmp_path / "x.png") as im:
+        assert im.mode == "RGB"
+        q = np.asarray(im)
+    np.testing.assert_array_equal(q, [[[188, 10, 255], [0, 127, 255]]])  # 0.214 -> 127.47; 2.0 clipped
+
+
+def test_png_encoding_is_the_piecewise_srgb_curve(tmp_path):
+    from PIL import Image
+
+    x = np.linspace(0, 1, 1001)
+    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)  # IEC 61966-2-1
+    save_image(tmp_path / "ramp.png", np.repeat(x[None, :, None], 3, axis=2))
+    with Image.open(tmp_path / "ramp.png") as im:
+        q = np.asarray(im)[0, :, 0]
+    np.testing.assert_array_equal(q, np.round(srgb * 255))
+
+
+def test_png_round_trip_within_one_code_value(tmp_path):
+    colour = _image._colour()
+    image = _rng_image(h=8, w=9, c=4)
+    save_image(tmp_path / "x.png", image)
+    back = load_image(tmp_path / "x.png")
+    assert back.shape == (8, 9, 4) and back.dtype == np.float32
+    enc = lambda x: colour.cctf_encoding(x.astype(np.float64), function="sRGB")  # noqa: E731
+    assert np.max(np.abs(enc(back[..., :3]) - enc(image[..., :3]))) <= 0.5 / 255 + 1e-9
+    assert np.max(np.abs(back[..., 3] - image[..., 3])) <= 0.5 / 255 + 1e-7  # alpha is linear
+    # decoding is colour-science's inverse curve: code 188 -> 0.50289
+    save_image(tmp_path / "half.png", np.full((1, 1, 3), 0.5))
+    assert load_image(tmp_path / "half.png")[0, 0, 0] == pytest.approx(0.502886, abs=1e-6)
+
+
+def test_jpeg_and_grey_png_load_as_rgb(tmp_path):
+    from PIL import Image
+
+    Image.fromarray(np.full((4, 3, 3), 188, np.uint8)).save(tmp_path / "x.jpg", quality=100)
+    jpg = load_image(tmp_path / "x.jpg")
+    assert jpg.shape == (4, 3, 3)
+    assert np.allclose(jpg, 0.502886, atol=0.01)
+    Image.fromarray(np.array([[0, 255]], np.uint8), "L").save(tmp_path / "g.png")
+    np.testing.assert_array_equal(load_image(tmp_path / "g.png"), [[[0, 0, 0], [1, 1, 1]]])
+
+
+def _png16(path, array, filters):
+    """A 16-bit PNG with the given filter type on each row (0..4), written by hand."""
+    h, w, c = array.shape
+    bpp = 2 * c
+    data = array.astype(">u2").reshape(h, w * c).view(np.uint8).reshape(h, w * bpp).astype(np.int64)
+    out, prev = [], np.zeros(w * bpp, np.int64)
+    for y in range(h):
+        cur, ftype = data[y], filters[y % len(filters)]
+        left = np.concatenate([np.zeros(bpp, np.int64), cur[:-bpp]])
+        upleft = np.concatenate([np.zeros(bpp, np.int64), prev[:-bpp]])
+        if ftype == 0:
+            f = cur
+        elif ftype == 1:
+            f = cur - left
+        elif ftype == 2:
+            f = cur - prev
+        elif ftype == 3:
+            f = cur - (left + prev) // 2
+        else:
+            p = left + prev - upleft
+            pa, pb, pc = abs(p - left), abs(p - prev), abs(p - upleft)
+            f = cur - np.where((pa <= pb) & (pa <= pc), left, np.where(pb <= pc, prev, upleft))
+        out.append(bytes([ftype]) + (f & 0xFF).astype(np.uint8).tobytes())
+        prev = cur
+
+    def chunk(kind, body):
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
+
+    ctype = {3: 2, 4: 6}[c]
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, ctype, 0, 0, 0))
+    png += chunk(b"IDAT", zlib.compress(b"".join(out))) + chunk(b"IEND", b"")
+    with open(path, "wb") as f:
+        f.write(png)
+
+
+@pytest.mark.parametrize("channels", [3, 4])
+def test_png_16_bit_keeps_16_bits(tmp_path, channels):
+    codes = np.random.default_rng(1).integers(0, 65536, (5, 4, channels)).astype(np.uint16)
+    _png16(tmp_path / "x.png", codes, filters=[0, 1, 2, 3, 4])
+    back = load_image(tmp_path / "x.png")
+    assert back.shape == (5, 4, channels)
+    x = codes.astype(np.float64) / 65535
+    expected = _image._srgb_decode(x[..., :3])
+    np.testing.assert_allclose(back[..., :3], expected, rtol=0, atol=1e-6)  # 16-bit steps are 1.5e-5
+    if channels == 4:
+        np.testing.assert_allclose(back[..., 3], x[..., 3], atol=1e-7)
+
+
+def test_npy_round_trip(tmp_path):
+    image = _rng_image(c=3, scale=7.0).astype(np.float64)
+    save_image(tmp_path / "x.npy", image)
+    raw = np.load(tmp_path / "x.npy")
+    assert raw.dtype == np.float32
+    np.testing.assert_array_equal(raw, image.astype(np.float32))
+    np.testing.assert_array_equal(load_image(tmp_path / "x.npy"), image.astype(np.float32))
+
+
+@pytest.mark.parametrize("ext", [".exr", ".png", ".npy"])
+def test_failed_write_leaves_no_file_and_keeps_the_old_one(tmp_path, monkeypatch, ext):
+    path = tmp_path / ("x" + ext)
+    old = _rng_image(seed=3)
+    save_image(path, old)
+    before = path.read_bytes()
+
+    def boom(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(_image.os, "replace", boom)
+    with pytest.raises(ImageError, match="No space left on device"):
+        save_image(path, _rng_image(seed=4))
+    assert sorted(os.listdir(tmp_path)) == ["x" + ext]  # no temporary file left behind
+    assert path.read_bytes() == before
+
+
+def test_failed_encode_leaves_nothing(tmp_path, monkeypatch):
+    def boom(path, a):
+        with open(path, "wb") as f:
+            f.write(b"half an image")
+        raise RuntimeError("encoder died")
+
+    monkeypatch.setattr(_image, "_write_png", boom)
+    with pytest.raises(ImageError, match="encoder died"):
+        save_image(tmp_path / "x.png", _rng_image())
+    assert os.listdir(tmp_path) == []
+
+
+def test_unwritable_folder_is_an_image_error(tmp_path):
+    with pytest.raises(ImageError, match="cannot write in"):
+        save_image(tmp_path / "missing" / "x.png", _rng_image())
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(ImageError):
+        save_image(blocker / "x.png", _rng_image())
+
+
+@pytest.mark.parametrize(
+    "name, image, match",
+    [
+        ("x.bmp", np.zeros((2, 2, 3)), "extension '.bmp'"),
+        ("x", np.zeros((2, 2, 3)), r"extension \(none\)"),
+        ("x.png", np.zeros((2, 2)), "shape"),
+        ("x.exr", np.zeros((2, 2, 2)), "shape"),
+        ("x.npy", np.zeros((0, 2, 3)), "shape"),
+    ],
+)
+def test_save_refuses_bad_input(tmp_path, name, image, match):
+    with pytest.raises(ImageError, match=match):
+        save_image(tmp_path / name, image)
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("name, content", [("x.png", b"not a png"), ("x.exr", b"\x76\x2f\x31\x01junk"), ("x.jpg", b""), ("x.npy", b"\x93NUMPY junk")])
+def test_load_refuses_corrupt_files(tmp_path, name, content):
+    (tmp_path / name).write_bytes(content)
+    with pytest.raises(ImageError) as info:
+        load_image(tmp_path / name)
+    assert "\n" not in str(info.value) and name in str(info.value)
+
+
+def test_load_refuses_missing_and_unknown(tmp_path):
+    with pytest.raises(ImageError, match="no such file"):
+        load_image(tmp_path / "nope.exr")
+    (tmp_path / "x.tif").write_bytes(b"II*\x00")
+    with pytest.raises(ImageError, match="extension '.tif'"):
+        load_image(tmp_path / "x.tif")
+    np.save(tmp_path / "bad.npy", np.zeros((3, 3)))
+    with pytest.raises(ImageError, match="shape"):
+        load_image(tmp_path / "bad.npy")
+
+
+def test_io_import_does_not_load_openexr_or_colour():
+    import subprocess
+    import sys
+
+    code = "import sys, phongfit, phongfit.io; print('OpenEXR' in sys.modules, 'colour' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
+
+
+# -- meshes --------------------------------------------------------------------
+
+
+def _write(tmp_path, name, text):
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+CUBE_OBJ = """# a cube with one normal per side: every corner splits into 3 vertices
+v -1 -1 -1
+v 1 -1 -1
+v 1 1 -1
+v -1 1 -1
+v -1 -1 1
+v 1 -1 1
+v 1 1 1
+v -1 1 1
+vn 0 0 -1
+vn 0 0 1
+vn 0 -1 0
+vn 0 1 0
+vn -1 0 0
+vn 1 0 0
+f 1//1 4//1 3//1 2//1
+f 5//2 6//2 7//2 8//2
+f 1//3 2//3 6//3 5//3
+f 4//4 8//4 7//4 3//4
+f 1/1/5 5/1/5 8/1/5 4/1/5
+f -7//6 -6//6 -2//6 -3//6
+"""
+
+
+def test_obj_split_corners_one_vertex_per_v_vn_pair(tmp_path):
+    positions, faces, normals = load_mesh_file(_write(tmp_path, "cube.obj", CUBE_OBJ))
+    assert positions.shape == (24, 3) and normals.shape == (24, 3)  # 8 corners x 3 sides
+    assert faces.shape == (12, 3) and faces.dtype == np.int32  # 6 quads, fanned
+    # the first pair met for a position keeps the file's index
+    np.testing.assert_array_equal(positions[:8], [[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]])
+    # quads are fanned as (0, 1, 2), (0, 2, 3): the first side's are file indices
+    np.testing.assert_array_equal(faces[:2], [[0, 3, 2], [0, 2, 1]])
+    # every vertex carries its side's normal: the normal is where its position is extreme
+    for p, n in zip(positions, normals, strict=True):
+        axis = int(np.argmax(np.abs(n)))
+        assert abs(n[axis]) == 1 and np.sign(n[axis]) == np.sign(p[axis])
+    # each triangle's three vertices share one normal, that of its face
+    tri_n = normals[faces]
+    assert np.all(tri_n == tri_n[:, :1])
+    e1, e2 = positions[faces[:, 1]] - positions[faces[:, 0]], positions[faces[:, 2]] - positions[faces[:, 0]]
+    geometric = np.cross(e1, e2)
+    assert np.all(np.einsum("ij,ij->i", geometric, tri_n[:, 0]) < 0) or np.all(
+        np.einsum("ij,ij->i", geometric, tri_n[:, 0]) > 0
+    )
+    # 24 distinct (position, normal) pairs
+    assert len({(tuple(p), tuple(n)) for p, n in zip(positions, normals, strict=True)}) == 24
+
+
+def test_obj_shared_normals_keep_the_file_vertices(tmp_path):
+    text = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvn 0 0 2\nvn 0 0.6 0.8\nvn 0 0 1\nvn 0 0 1\n"
+    text += "f 1//1 2//2 3//3\nf 2//2 4//4 3//3\n"
+    positions, faces, normals = load_mesh_file(_write(tmp_path, "q.obj", text))
+    assert positions.shape == (4, 3)
+    np.testing.assert_array_equal(faces, [[0, 1, 2], [1, 3, 2]])
+    np.testing.assert_array_equal(normals, [[0, 0, 2], [0, 0.6, 0.8], [0, 0, 1], [0, 0, 1]])  # the scene normalises
+
+
+def test_obj_without_normals_returns_none_and_keeps_unused_vertices(tmp_path):
+    text = "o thing\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 5 5 5\nvt 0 0\ns 1\nf 1/1 2/1 3/1\n"
+    positions, faces, normals = load_mesh_file(_write(tmp_path, "t.obj", text))
+    assert normals is None and positions.shape == (4, 3)
+    np.testing.assert_array_equal(faces, [[0, 1, 2]])
+
+
+def test_obj_pentagon_is_fanned(tmp_path):
+    text = "".join(f"v {np.cos(a)} {np.sin(a)} 0\n" for a in np.linspace(0, 2 * np.pi, 5, endpoint=False))
+    _, faces, _ = load_mesh_file(_write(tmp_path, "p.obj", text + "f 1 2 3 4 5\n"))
+    np.testing.assert_array_equal(faces, [[0, 1, 2], [0, 2, 3], [0, 3, 4]])
+
+
+def test_obj_scene_uses_file_normals(tmp_path):
+    import phongfit as pf
+
+    text = "v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 2\nvn 0 0.6 0.8\nvn 0 0 1\nf 1//1 2//2 3//3\n"
+    _write(tmp_path, "t.obj", text)
+    scene = pf.Scene.from_dict({**pf.default_scene().to_dict(), "mesh": {"path": "t.obj"}}, str(tmp_path))
+    np.testing.assert_allclose(scene.mesh.normals, [[0, 0, 1], [0, 0.6, 0.8], [0, 0, 1]])
+
+
+PLY_NORMALS = """ply
+format ascii 1.0
+comment a quad and a pentagon with their own normals
+element vertex 5
+property float x
+property float y
+property float z
+property float nx
+property float ny
+property float nz
+element face 2
+property list uchar int vertex_indices
+end_header
+0 0 0 0 0 1
+1 0 0 0 0 1
+1 1 0 0 0 1
+0 1 0 0 0 1
+0.5 2 0 0 0.6 0.8
+4 0 1 2 3
+5 0 1 2 4 3
+"""
+
+
+def test_ply_with_normals(tmp_path):
+    positions, faces, normals = load_mesh_file(_write(tmp_path, "n.ply", PLY_NORMALS))
+    assert positions.shape == (5, 3)
+    np.testing.assert_allclose(normals[4], [0, 0.6, 0.8], rtol=1e-7)
+    np.testing.assert_array_equal(normals[:4], np.tile([0, 0, 1], (4, 1)))
+    np.testing.assert_array_equal(faces, [[0, 1, 2], [0, 2, 3], [0, 1, 2], [0, 2, 4], [0, 4, 3]])
+
+
+def test_binary_ply_with_normals(tmp_path):
+    header = (
+        "ply\nformat binary_little_endian 1.0\nelement vertex 3\n"
+        + "".join(f"property float {k}\n" for k in ("x", "y", "z", "nx", "ny", "nz"))
+        + "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    verts = np.array([[0, 0, 0, 0, 0, 1], [1, 0, 0, 0, 1, 0], [0, 1, 0, 1, 0, 0]], "<f4")
+    body = verts.tobytes() + struct.pack("<B3i", 3, 0, 1, 2)
+    (tmp_path / "b.ply").write_bytes(header.encode() + body)
+    positions, faces, normals = load_mesh_file(str(tmp_path / "b.ply"))
+    np.testing.assert_array_equal(positions, verts[:, :3])
+    np.testing.assert_array_equal(normals, verts[:, 3:])
+    np.testing.assert_array_equal(faces, [[0, 1, 2]])
+
+
+@pytest.mark.parametrize("order", ["<", ">"])
+def test_binary_ply_quad_and_triangle(tmp_path, order):
+    """Face lists of mixed lengths (trimesh's binary reader refuses them)."""
+    endian = {"<": "little", ">": "big"}[order]
+    header = (
+        f"ply\nformat binary_{endian}_endian 1.0\nelement vertex 5\n"
+        + "".join(f"property float {k}\n" for k in ("x", "y", "z", "nx", "ny", "nz"))
+        + "element face 2\nproperty list uchar int vertex_indices\nproperty uchar flags\nend_header\n"
+    )
+    verts = np.array([[0, 0, 0, 0, 0, 1], [1, 0, 0, 0, 0, 1], [1, 1, 0, 0, 0, 1], [0, 1, 0, 0, 0, 1], [0.5, 2, 0, 0, 0.6, 0.8]], order + "f4")
+    body = verts.tobytes() + struct.pack(order + "B4iB", 4, 0, 1, 2, 3, 7) + struct.pack(order + "B3iB", 3, 2, 4, 3, 7)
+    (tmp_path / "m.ply").write_bytes(header.encode() + body)
+    positions, faces, normals = load_mesh_file(str(tmp_path / "m.ply"))
+    np.testing.assert_array_equal(positions, verts[:, :3])
+    np.testing.assert_array_equal(normals, verts[:, 3:])
+    np.testing.assert_array_equal(faces, [[0, 1, 2], [0, 2, 3], [2, 4, 3]])
+    (tmp_path / "t.ply").write_bytes(header.encode() + body[:-3])  # truncated
+    with pytest.raises(MeshFileError, match="cannot parse the PLY file"):
+        load_mesh_file(str(tmp_path / "t.ply"))
+
+
+def test_ply_without_normals(tmp_path):
+    head, body = PLY_NORMALS.split("end_header\n")
+    head = head.replace("property float nx\nproperty float ny\nproperty float nz\n", "")
+    lines = body.splitlines()
+    text = head + "end_header\n" + "\n".join([" ".join(ln.split()[:3]) for ln in lines[:5]] + lines[5:]) + "\n"
+    positions, faces, normals = load_mesh_file(_write(tmp_path, "p.ply", text))
+    assert normals is None and positions.shape == (5, 3) and faces.shape == (5, 3)
+
+
+def test_off(tmp_path):
+    text = "OFF\n# a square\n4 2 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n3 0 1 2\n3 0 2 3\n"
+    positions, faces, normals = load_mesh_file(_write(tmp_path, "s.off", text))
+    assert normals is None
+    np.testing.assert_array_equal(positions, [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    np.testing.assert_array_equal(faces, [[0, 1, 2], [0, 2, 3]])
+    # counts on the header line, and a quad
+    positions, faces, _ = load_mesh_file(_write(tmp_path, "q.off", "OFF 4 1 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n"))
+    np.testing.assert_array_equal(faces, [[0, 1, 2], [0, 2, 3]])
+
+
+def test_stl_duplicate_positions_are_merged(tmp_path):
+    import trimesh
+
+    # a tetrahedron: 4 triangles x 3 corners = 12 STL vertices, 4 distinct
+    p = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float64)
+    f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    stl = trimesh.exchange.stl.export_stl(trimesh.Trimesh(p, f, process=False))
+    (tmp_path / "t.stl").write_bytes(stl)
+    positions, faces, normals = load_mesh_file(str(tmp_path / "t.stl"))
+    assert normals is None
+    np.testing.assert_array_equal(positions, p[[0, 2, 1, 3]])  # in order of first appearance
+    np.testing.assert_array_equal(positions[faces], p[f])  # every corner where it was
+    ascii_stl = trimesh.exchange.stl.export_stl_ascii(trimesh.Trimesh(p, f, process=False))
+    positions, faces, _ = load_mesh_file(_write(tmp_path, "a.stl", ascii_stl))
+    assert positions.shape == (4, 3) and faces.shape == (4, 3)
+
+
+@pytest.mark.parametrize(
+    "name, text, match",
+    [
+        ("e.obj", "", "empty"),
+        ("e.obj", "# only a comment\n\n", "no vertices"),
+        ("n.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n", "no faces"),
+        ("r.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n", "out of range"),
+        ("z.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n", "index 0"),
+        ("vn.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 1\nf 1//1 2//2 3//1\n", "normal index 2"),
+        ("b.obj", "v 0 0 zero\n", "bad vertex"),
+        ("nan.obj", "v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "not finite"),
+        ("r.off", "OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 3\n", "out of range"),
+        ("t.off", "OFF\n3 1 0\n0 0 0\n1 0 0\n", "ends before"),
+        ("h.off", "3 1 0\n0 0 0\n", "not an OFF"),
+        ("g.ply", "ply\nthis is not a header\n", "cannot parse"),
+        ("r.ply", PLY_NORMALS.replace("5 0 1 2 4 3", "5 0 1 2 9 3"), "out of range"),
+        ("g.stl", "solid x\n garbage\n", "cannot parse|no triangles"),
+        ("m.xyz", "1 2 3\n", "unknown mesh format"),
+    ],
+)
+def test_bad_mesh_files(tmp_path, name, text, match):
+    with pytest.raises(MeshFileError, match=match) as info:
+        load_mesh_file(_write(tmp_path, name, text))
+    assert "\n" not in str(info.value)
+
+
+def test_missing_and_folder_mesh(tmp_path):
+    with pytest.raises(MeshFileError, match="no such file"):
+        load_mesh_file(str(tmp_path / "nope.obj"))
+    (tmp_path / "d.obj").mkdir()
+    with pytest.raises(MeshFileError, match="not a file"):
+        load_mesh_file(str(tmp_path / "d.obj"))
