@@ -20,6 +20,7 @@ from ._raster import (
     rasterize as rasterize,
 )
 from ._render import (
+    to_jax as to_jax,
     Geometry as Geometry,
     render as render,
     scene_capacity as scene_capacity,

@@ -1,0 +1,334 @@
+"""A phongfit scene as a Mitsuba 3 scene that sees the same thing, and its renders.
+
+The mapping (docs/mitsuba.md has the table):
+
+- mesh: the scene's triangles with their vertex normals, in world space (the
+  model matrix applied as phongfit applies it: positions by M, normals by the
+  inverse transpose of M's 3x3, made unit per vertex); Mitsuba interpolates the
+  normals barycentrically at the hit point and renormalises, as the Phong scheme does.
+- sensor: `perspective`, `fov_axis: "y"`, the camera's look_at, near and far,
+  an `hdrfilm` of the camera's size (rgba, float32) with a `box` filter.
+- integrator: `direct` with one emitter sample and no BSDF sample.
+- point light -> `point` (intensity; it falls off as 1/d^2, i.e. phongfit's
+  attenuation [0, 0, 1]); directional light -> `directional` (irradiance).
+- ambient rho_a * sum(L_a) -> an `area` emitter on the mesh with that radiance
+  (sampling weight 0: it is seen, never sampled as a light).
+
+`render_mitsuba` renders one light at a time and sums (Mitsuba would otherwise
+pick one light at random per sample), and with `gl_phong` folds L_d and L_s into
+that pass's BSDF, so that the contract's model is matched for any light colours
+and (through gl_phong's attenuation correction) any attenuation.
+"""
+
+import numpy as np
+
+from .._scene import BSDF_TYPES, COMPONENTS, Scene, SceneError
+from ._env import require_mitsuba
+
+#: Defaults for the physically based BSDFs (Mitsuba's own names).
+PBR_DEFAULTS = {
+    "diffuse": {"reflectance": 0.5},
+    "roughplastic": {"alpha": 0.1, "distribution": "beckmann", "diffuse_reflectance": 0.5},
+    "plastic": {"diffuse_reflectance": 0.5},
+    "conductor": {"material": "Au"},
+    "roughconductor": {"material": "Au", "alpha": 0.1, "distribution": "beckmann"},
+}
+_COLOUR_KEYS = {"reflectance", "diffuse_reflectance", "specular_reflectance", "rho_d", "rho_s", "eta", "k"}
+
+
+def parse_bsdf_option(text: str) -> dict:
+    """Parse a `--bsdf` command-line value: `"roughplastic:alpha=0.1,int_ior=1.5"`,
+    `"diffuse:reflectance=0.2/0.4/0.8"` (an RGB triple) or just `"plastic"`.
+
+    **Returns:** a BSDF dict `{"type": ..., **params}` as the scene file's
+    `material.bsdf` takes it. Raises `SceneError` (one line) on a bad value.
+    """
+    name, _, rest = text.strip().partition(":")
+    name = name.strip()
+    if name not in BSDF_TYPES:
+        raise SceneError(f"--bsdf: unknown BSDF {name!r} (expected one of: {', '.join(BSDF_TYPES)})")
+    out: dict = {"type": name}
+    for item in filter(None, (x.strip() for x in rest.split(","))):
+        key, eq, value = item.partition("=")
+        key = key.strip()
+        if not eq or not key:
+            raise SceneError(f"--bsdf: expected key=value, got {item!r}")
+        parts = value.strip().split("/")
+        try:
+            nums = [float(p) for p in parts]
+        except ValueError:
+            if len(parts) != 1:
+                raise SceneError(f"--bsdf: {key}: expected a number or r/g/b, got {value!r}") from None
+            out[key] = value.strip()
+            continue
+        if len(nums) not in (1, 3):
+            raise SceneError(f"--bsdf: {key}: expected a number or r/g/b, got {value!r}")
+        out[key] = nums[0] if len(nums) == 1 else nums
+    return out
+
+
+def _resolve_bsdf(scene: Scene, bsdf) -> dict:
+    if bsdf is None:
+        bsdf = scene.bsdf
+    if bsdf is None:
+        return {"type": "gl_phong"}
+    if isinstance(bsdf, str):
+        bsdf = parse_bsdf_option(bsdf)
+    bsdf = dict(bsdf)
+    if bsdf.get("type") not in BSDF_TYPES:
+        raise SceneError(f"bsdf.type: unknown value {bsdf.get('type')!r} (expected one of: {', '.join(BSDF_TYPES)})")
+    return bsdf
+
+
+def _rgb(x) -> np.ndarray:
+    return np.broadcast_to(np.asarray(x, np.float64), (3,)).copy()
+
+
+def world_mesh(scene: Scene):
+    """World-space positions and unit vertex normals, as phongfit's `transform` computes them."""
+    m = np.asarray(scene.model, np.float64)
+    p = np.asarray(scene.mesh.positions, np.float64) @ m[:3, :3].T + m[:3, 3]
+    n = np.asarray(scene.mesh.normals, np.float64) @ np.linalg.inv(m[:3, :3])
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.where(norm > 0, n / np.where(norm > 0, norm, 1), 0.0)
+    return p, n, np.asarray(scene.mesh.faces, np.int64)
+
+
+def _mitsuba_mesh(mi, scene: Scene, bsdf_obj, ambient_rgb, sampled=False):
+    import drjit as dr
+
+    p, n, f = world_mesh(scene)
+    props = mi.Properties()
+    props["bsdf"] = bsdf_obj
+    if ambient_rgb is not None:
+        props["emitter"] = mi.load_dict(
+            {"type": "area", "radiance": {"type": "rgb", "value": [float(x) for x in ambient_rgb]},
+             "sampling_weight": 1.0 if sampled else 0.0}
+        )
+    mesh = mi.Mesh("phongfit_mesh", len(p), len(f), props, has_vertex_normals=True)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = dr.ravel(mi.Point3f(*[mi.Float(p[:, i].astype(np.float32)) for i in range(3)]))
+    params["vertex_normals"] = dr.ravel(mi.Normal3f(*[mi.Float(n[:, i].astype(np.float32)) for i in range(3)]))
+    params["faces"] = dr.ravel(mi.Vector3u(*[mi.UInt32(f[:, i].astype(np.uint32)) for i in range(3)]))
+    params.update()
+    return mesh
+
+
+def _sensor(scene: Scene, spp: int) -> dict:
+    import mitsuba as mi
+
+    cam = scene.camera
+    return {
+        "type": "perspective",
+        "fov_axis": "y",
+        "fov": float(cam.fov_y),
+        "near_clip": float(cam.near),
+        "far_clip": float(cam.far),
+        "to_world": mi.ScalarTransform4f().look_at(
+            origin=[float(x) for x in cam.eye], target=[float(x) for x in cam.target], up=[float(x) for x in cam.up]
+        ),
+        "film": {
+            "type": "hdrfilm",
+            "width": int(cam.width),
+            "height": int(cam.height),
+            "pixel_format": "rgba",
+            "component_format": "float32",
+            "rfilter": {"type": "box"},
+        },
+        "sampler": {"type": "independent", "sample_count": int(spp)},
+    }
+
+
+def _emitter(light, intensity) -> dict:
+    from .._material import PointLight
+
+    value = {"type": "rgb", "value": [float(x) for x in intensity]}
+    if isinstance(light, PointLight):
+        return {"type": "point", "position": [float(x) for x in light.position], "intensity": value}
+    return {"type": "directional", "direction": [float(x) for x in light.direction], "irradiance": value}
+
+
+def _pbr_dict(bsdf: dict) -> dict:
+    kind = bsdf["type"]
+    d = {**PBR_DEFAULTS[kind], **{k: v for k, v in bsdf.items() if k != "type"}}
+    out = {"type": kind}
+    for k, v in d.items():
+        if k in _COLOUR_KEYS and not isinstance(v, str):
+            v = _rgb(v)
+            out[k] = {"type": "rgb", "value": [float(x) for x in v]}
+        else:
+            out[k] = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+    return out
+
+
+def _gl_phong_dict(scene: Scene, bsdf: dict, light, components, *, fold=True) -> dict:
+    """gl_phong for a pass with one light: L_d and L_s folded into rho_d and rho_s
+    (the light's intensity is I = max(L_d, L_s) per channel), and the light's
+    attenuation made the contract's."""
+    from .._material import PointLight
+
+    mat = scene.material
+    rho_d = _rgb(bsdf.get("rho_d", mat.rho_d))
+    rho_s = _rgb(bsdf.get("rho_s", mat.rho_s))
+    s = float(bsdf.get("shininess", mat.shininess))
+    if "diffuse" not in components:
+        rho_d = rho_d * 0
+    if "specular" not in components:
+        rho_s = rho_s * 0
+    out = {"type": "gl_phong", "shininess": s, "specular_gate": bool(scene.specular_gate)}
+    if light is not None and fold:
+        i = _intensity(light)
+        safe = np.where(i > 0, i, 1.0)
+        rho_d = rho_d * np.where(i > 0, np.asarray(light.L_d) / safe, 0)
+        rho_s = rho_s * np.where(i > 0, np.asarray(light.L_s) / safe, 0)
+        if isinstance(light, PointLight):
+            k = np.asarray(light.attenuation, np.float64)
+            if not np.allclose(k, [0, 0, 1]):
+                out["light_position"] = [float(x) for x in light.position]
+                out["attenuation"] = [float(x) for x in k]
+    out["rho_d"] = [float(x) for x in rho_d]
+    out["rho_s"] = [float(x) for x in rho_s]
+    return out
+
+
+def _intensity(light) -> np.ndarray:
+    return np.maximum(np.asarray(light.L_d, np.float64), np.asarray(light.L_s, np.float64))
+
+
+def _ambient(scene: Scene, bsdf: dict, components):
+    if "ambient" not in components:
+        return None
+    rho_a = _rgb(bsdf.get("rho_a", scene.material.rho_a))
+    total = sum((np.asarray(light.L_a, np.float64) for light in scene.lights), np.zeros(3))
+    amb = rho_a * total
+    return amb if np.any(amb > 0) else None
+
+
+def _check_components(components):
+    if isinstance(components, str):
+        components = (components,)
+    components = tuple(components)
+    for c in components:
+        if c not in COMPONENTS:
+            raise SceneError(f"components: unknown value {c!r} (expected one of: {', '.join(COMPONENTS)})")
+    if not components:
+        raise SceneError("components: expected a non-empty list of: " + ", ".join(COMPONENTS))
+    return tuple(c for c in COMPONENTS if c in components)
+
+
+def _build(mi, scene, spp, bsdf, lights, components, ambient, *, fold=True):
+    if bsdf["type"] == "gl_phong":
+        light = lights[0] if len(lights) == 1 else None
+        bsdf_obj = mi.load_dict(_gl_phong_dict(scene, bsdf, light, components, fold=fold))
+        intensity = _intensity if (fold and len(lights) == 1) else (lambda l: np.asarray(l.L_d, np.float64))
+    else:
+        if ("diffuse" in components) != ("specular" in components):
+            raise SceneError(
+                f"components: a {bsdf['type']} BSDF cannot be split into diffuse and specular terms; "
+                "ask for both or neither"
+            )
+        bsdf_obj = mi.load_dict(_pbr_dict(bsdf))
+        intensity = lambda l: np.asarray(l.L_d, np.float64)  # noqa: E731
+        if "diffuse" not in components:
+            lights = ()
+    if not lights and ambient is None:
+        ambient = np.zeros(3)  # Mitsuba needs an emitter to sample: a black one
+    if not lights:
+        # Nothing lights the mesh but its own area emitter, which Mitsuba must be
+        # able to sample (an empty light distribution is an error); a black BSDF
+        # keeps that from adding interreflections.
+        bsdf_obj = mi.load_dict({"type": "diffuse", "reflectance": 0.0})
+    d = {
+        "type": "scene",
+        "integrator": {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0},
+        "sensor": _sensor(scene, spp),
+        "mesh": _mitsuba_mesh(mi, scene, bsdf_obj, ambient, sampled=not lights),
+    }
+    for i, light in enumerate(lights):
+        d[f"light_{i}"] = _emitter(light, intensity(light))
+    return d
+
+
+def to_mitsuba_dict(scene: Scene, *, spp: int, bsdf=None, components=None) -> dict:
+    """A `mi.load_dict` scene dict that sees what phongfit sees (module docstring).
+
+    All the scene's lights are in it: Mitsuba's `direct` integrator then samples
+    one of them per sample (unbiased, noisier than `render_mitsuba`, which renders
+    one light at a time). With `gl_phong`, a single light's L_d, L_s and
+    attenuation are matched exactly; with several lights each must have
+    L_s == L_d and attenuation [0, 0, 1], else use `render_mitsuba`.
+
+    **Arguments:**
+
+    - `scene`: a phongfit `Scene`.
+    - `spp`: samples per pixel.
+    - `bsdf`: None (the scene's `material.bsdf`, else `gl_phong` with the scene's
+      Phong material), a name ("roughplastic"), a `--bsdf` string
+      ("roughplastic:alpha=0.2") or a dict `{"type": ..., **params}`.
+    - `components`: the terms (default: the scene's).
+    """
+    mi = require_mitsuba()
+    bsdf = _resolve_bsdf(scene, bsdf)
+    components = _check_components(scene.components if components is None else components)
+    lights = tuple(scene.lights)
+    if bsdf["type"] == "gl_phong" and len(lights) > 1:
+        from .._material import PointLight
+
+        for i, light in enumerate(lights):
+            if not np.allclose(light.L_d, light.L_s) or (
+                isinstance(light, PointLight) and not np.allclose(light.attenuation, [0, 0, 1])
+            ):
+                raise SceneError(
+                    f"lights[{i}]: with several lights in one Mitsuba scene, gl_phong needs L_s == L_d and "
+                    "attenuation [0, 0, 1]; render_mitsuba renders one light at a time instead"
+                )
+    return _build(mi, scene, spp, bsdf, lights, components, _ambient(scene, bsdf, components))
+
+
+def _passes(scene: Scene, bsdf: dict, components):
+    """(lights, ambient) per pass: one light each, the ambient term in the first."""
+    ambient = _ambient(scene, bsdf, components)
+    lit = ("diffuse" in components or "specular" in components) and scene.lights
+    if not lit:
+        return [((), ambient)]
+    return [((light,), ambient if i == 0 else None) for i, light in enumerate(scene.lights)]
+
+
+def render_mitsuba(scene: Scene, *, spp: int = 64, seed: int = 0, bsdf=None, shading=None, components=None) -> np.ndarray:
+    """Render `scene` with Mitsuba 3 (`llvm_ad_rgb`).
+
+    **Arguments:**
+
+    - `scene`: a phongfit `Scene`; its shading must be "phong" (Gouraud and flat
+      have no Mitsuba counterpart).
+    - `spp`: samples per pixel (box filter over each pixel).
+    - `seed`: the sampler's seed; two seeds give independent noise.
+    - `bsdf`: as in `to_mitsuba_dict`.
+    - `shading`, `components`: override the scene's.
+
+    **Returns:** `(H, W, 4)` float32, linear RGB and coverage alpha (the film's
+    alpha: the fraction of the pixel's samples that hit the mesh), top row first;
+    uncovered samples show the scene's background.
+    """
+    shading = scene.shading if shading is None else shading
+    if shading != "phong":
+        raise SceneError(
+            f"shading: {shading!r} has no Mitsuba counterpart (Mitsuba shades per sample with the "
+            "interpolated normal); compare Mitsuba against the 'phong' scheme"
+        )
+    if int(spp) < 1:
+        raise SceneError(f"spp: must be >= 1, got {spp}")
+    mi = require_mitsuba()
+    bsdf = _resolve_bsdf(scene, bsdf)
+    components = _check_components(scene.components if components is None else components)
+    rgb = None
+    alpha = None
+    for lights, ambient in _passes(scene, bsdf, components):
+        d = _build(mi, scene, spp, bsdf, lights, components, ambient)
+        img = np.asarray(mi.render(mi.load_dict(d), seed=int(seed), spp=int(spp)), np.float32)
+        rgb = img[..., :3] if rgb is None else rgb + img[..., :3]
+        if alpha is None:
+            alpha = img[..., 3]
+    bg = np.asarray(scene.background, np.float32)
+    rgb = rgb + (1 - alpha)[..., None] * bg
+    return np.concatenate([rgb, alpha[..., None]], -1).astype(np.float32)
