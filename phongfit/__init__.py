@@ -3,6 +3,8 @@ differentiable JAX rasterizer checked against GLSL, and a material fitter."""
 
 from importlib.metadata import PackageNotFoundError, version as _version
 
+from ._fit import FitError as FitError, FitResult as FitResult, fit as fit
+from ._fitplot import plot_fit_report as plot_fit_report
 from ._geometry import Camera as Camera, look_at as look_at, perspective as perspective
 from ._material import (
     AbstractLight as AbstractLight,

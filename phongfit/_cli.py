@@ -54,6 +54,12 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--components", metavar="LIST", help="comma-separated subset of ambient,diffuse,specular")
     r.add_argument("--spp", type=_positive_int, metavar="N", help="samples per pixel (mitsuba only)")
     r.add_argument("--seed", type=_nonneg_int, metavar="N", help="random seed (mitsuba only)")
+    r.add_argument(
+        "--bsdf",
+        metavar="SPEC",
+        help='Mitsuba BSDF for a physically based target, e.g. "roughplastic:alpha=0.1" (mitsuba only; '
+        "default: the scene's material.bsdf, else gl_phong)",
+    )
     r.add_argument("--supersample", type=_positive_int, metavar="K", help="k x k samples per pixel, box-filtered")
     r.set_defaults(func=_render)
 
@@ -204,8 +210,8 @@ def _render(args) -> int:
 
     _check_ext(args.out, "--out", IMAGE_OUT)
     _check_writable(args.out, "--out")
-    if args.backend != "mitsuba" and (args.spp is not None or args.seed is not None):
-        raise InputError("--spp and --seed apply to --backend mitsuba only")
+    if args.backend != "mitsuba" and (args.spp is not None or args.seed is not None or args.bsdf is not None):
+        raise InputError("--spp, --seed and --bsdf apply to --backend mitsuba only")
     components = None if args.components is None else _list(args.components, "--components", COMPONENTS)
     scene = _load_scene(args.scene)
     changes = {}
@@ -229,6 +235,10 @@ def _render(args) -> int:
     else:
         render_mitsuba = _import("phongfit.mitsuba", "render_mitsuba", "the mitsuba backend")
         kwargs = {k: getattr(args, k) for k in ("spp", "seed") if getattr(args, k) is not None}
+        if args.bsdf is not None:
+            from .mitsuba import parse_bsdf_option
+
+            kwargs["bsdf"] = parse_bsdf_option(args.bsdf)
         image = render_mitsuba(scene, **kwargs)
     save_image(args.out, np.asarray(image))
     print(f"{PROG}: wrote {args.out} ({scene.camera.width}x{scene.camera.height}, backend {args.backend})")
@@ -254,6 +264,9 @@ def _fit(args) -> int:
     target = load_image(args.target)
     _check_size(target, scene, "--target", args.target)
     kwargs = {"free": free}
+    if os.path.splitext(args.target)[1].lower() in (".png", ".jpg", ".jpeg"):
+        # An 8-bit (or 16-bit) encoded target clips at 1: such pixels are saturated.
+        kwargs["saturation"] = 1.0
     if args.mask is not None:
         mask_image = load_image(args.mask)
         _check_size(mask_image, scene, "--mask", args.mask)

@@ -112,7 +112,7 @@ def _bad_scene(tmp_path, change):
         ("nan", "material.rho_d: must be finite"),
         ("nomesh", "mesh.path: gone.obj: no such file"),
         ("components", "--components: unknown value 'glow'"),
-        ("spp", "--spp and --seed apply to --backend mitsuba only"),
+        ("spp", "--spp, --seed and --bsdf apply to --backend mitsuba only"),
     ],
 )
 def test_render_bad_input_exits_2_with_one_line_and_no_file(capsys, tmp_path, scene_dir, case, words):

@@ -1,0 +1,70 @@
+"""The fit report: target | fit | difference heat map, beside the error-against-time curve."""
+
+import os
+import tempfile
+
+import numpy as np
+
+
+def _preview(rgb):
+    """Linear RGB -> display values (sRGB curve, clipped); NaN -> black."""
+    x = np.clip(np.nan_to_num(np.asarray(rgb, np.float64), nan=0.0), 0, 1)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def plot_fit_report(scene, target, result, path, *, index: int = 0, title: str | None = None) -> str:
+    """Write the report PNG of `result` (a `FitResult`) for target `index`; atomic.
+
+    **Returns:** `path`."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    tgt = np.asarray(target, np.float64)[..., :3]
+    model = result.model_images()[index]
+    fitted = np.isfinite(model[..., 0])
+    shown = np.where(fitted[..., None], model, 0.0)
+    diff = np.where(fitted, np.sqrt(np.mean((np.nan_to_num(tgt) - shown) ** 2, axis=-1)), np.nan)
+
+    fig, axes = plt.subplots(1, 4, figsize=(16, 4.2), gridspec_kw={"width_ratios": [1, 1, 1.2, 1.5]})
+    axes[0].imshow(_preview(tgt), interpolation="nearest")
+    axes[0].set_title("target")
+    axes[1].imshow(_preview(np.where(fitted[..., None], model, np.nan_to_num(tgt) * 0)), interpolation="nearest")
+    axes[1].set_title("fit (fitted pixels)")
+    vmax = np.nanmax(diff) if np.any(fitted) else 1.0
+    im = axes[2].imshow(diff, cmap="inferno", vmin=0, vmax=vmax if vmax > 0 else 1, interpolation="nearest")
+    axes[2].set_title("|target - fit| (RMS over RGB)")
+    fig.colorbar(im, ax=axes[2], fraction=0.046, pad=0.04)
+    for ax in axes[:3]:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    ax = axes[3]
+    t = np.array([h["t"] for h in result.history]) * 1e3
+    rm = np.array([h["rmse"] for h in result.history])
+    ax.semilogy(t, np.maximum(rm, 1e-17), "o-", label="image RMSE")
+    if result.history and "param_error" in result.history[0]:
+        pe = np.array([h["param_error"] for h in result.history])
+        ax.semilogy(t, np.maximum(pe, 1e-17), "s-", label="parameter error (max rel.)")
+    ax.set_xlabel("time since the start of the solve [ms]")
+    ax.set_title(f"{result.solver}: {result.iterations} it., {result.fit_seconds * 1e3:.1f} ms "
+                 f"(+{result.compile_seconds:.1f} s compile)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(suffix=".png", dir=folder)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=100)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    finally:
+        plt.close(fig)
+    return path

@@ -1,0 +1,206 @@
+"""Material fitting: the fast model equals `render`, exact targets are recovered to
+rounding, noisy ones within their standard errors, and bad inputs are refused."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phongfit as pf
+from phongfit._fit import FitError, fit
+from phongfit._fit_model import model_image, prepare
+
+TRUTH = {"rho_a": 0.3, "rho_d": 0.7, "rho_s": 0.5, "shininess": 40.0}
+FREE = ("rho_a", "rho_d", "rho_s", "shininess")
+TWO_LIGHTS = [
+    {"type": "point", "position": [2, 2, 3], "L_a": [0.2, 0.2, 0.3], "L_d": [0.6, 0.6, 0.9],
+     "L_s": [0.6, 0.6, 0.9], "attenuation": [1, 0.1, 0.05]},
+    {"type": "directional", "direction": [1, -0.5, -1], "L_a": [0.1, 0, 0], "L_d": [0.3, 0.2, 0.1],
+     "L_s": [0.5, 0.5, 0.5]},
+]
+
+
+def small(shading="phong", n=64, **changes):
+    return pf.default_scene(camera={"width": n, "height": n}, shading=shading, **changes)
+
+
+def target_of(scene, material):
+    return np.array(pf.render(scene.replace(material=material)))
+
+
+def rel_err(result, truth):
+    out = {}
+    for k in result.free:
+        got, want = np.asarray(result.material[k]), np.asarray(truth[k])
+        out[k] = float(np.max(np.abs(got - want) / np.abs(want)))
+    return out
+
+
+@pytest.mark.parametrize(
+    "shading, supersample", [("phong", 1), ("phong", 2), ("gouraud", 1), ("gouraud", 2), ("flat", 1), ("flat_face", 2)]
+)
+def test_fast_model_equals_render(shading, supersample):
+    """The precomputed model, rho_a A + rho_d D + rho_s S(s), is `render` to rounding."""
+    scene = small(shading, 48, supersample=supersample, lights=TWO_LIGHTS, background=[0.1, 0.2, 0.3],
+                  material={"rho_a": 0.3, "rho_d": [0.7, 0.5, 0.2], "rho_s": 0.5, "shininess": 40.0})
+    img = np.asarray(pf.render(scene))
+    sd, counts, used = prepare(scene, img[..., :3])  # no alpha: partly covered pixels too
+    m = scene.material
+    mi = model_image(sd, used, scene.background, m.rho_a, m.rho_d, m.rho_s, m.shininess)
+    assert counts["used"] == int(np.sum(img[..., 3] > 0)) > 500
+    np.testing.assert_allclose(mi[used], img[..., :3][used], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "shading, solver",
+    [
+        ("phong", "varpro"), ("gouraud", "varpro"), ("flat", "varpro"), ("phong", "lm"),
+        pytest.param("gouraud", "lm", marks=pytest.mark.slow), pytest.param("flat", "lm", marks=pytest.mark.slow),
+    ],
+)
+def test_exact_recovery_float64(shading, solver):
+    """A float64 target rendered by phongfit is recovered to 1e-6 in every parameter."""
+    scene = small(shading)
+    start = scene.replace(material={"rho_a": 0.5, "rho_d": 0.5, "rho_s": 0.8, "shininess": 25.0})
+    res = fit(start, target_of(scene, TRUTH), free=FREE, solver=solver, truth=TRUTH)
+    assert res.converged, res.reason
+    assert max(rel_err(res, TRUTH).values()) <= 1e-6, res.material
+    assert res.rmse < 1e-9
+    assert res.history[-1]["param_error"] <= 1e-6
+    assert res.param_error == pytest.approx(max(rel_err(res, TRUTH).values()), abs=1e-12)
+
+
+@pytest.mark.slow
+def test_rgb_rhos_keep_their_shape():
+    truth = {"rho_a": [0.3, 0.2, 0.1], "rho_d": [0.7, 0.5, 0.2], "rho_s": 0.5, "shininess": 60.0}
+    scene = small(material={"rho_a": [1, 1, 1], "rho_d": [1, 1, 1], "rho_s": 1.0})
+    res = fit(scene, target_of(scene, truth), truth=truth)
+    assert res.converged
+    assert isinstance(res.material["rho_d"], list) and isinstance(res.material["rho_s"], float)
+    assert max(rel_err(res, truth).values()) <= 1e-6
+
+
+@pytest.mark.parametrize("start", [
+    {"rho_a": 0.003, "rho_d": 70.0, "rho_s": 0.005, "shininess": 1.0},
+    {"rho_a": 30.0, "rho_d": 0.007, "rho_s": 50.0, "shininess": 1e4},
+])
+def test_far_start_converges(start):
+    """varpro scans log s, so a start 100x off in every parameter reaches the truth."""
+    scene = small()
+    res = fit(scene.replace(material=start), target_of(scene, TRUTH), truth=TRUTH)
+    assert res.converged
+    assert max(rel_err(res, TRUTH).values()) <= 1e-6
+
+
+def test_float32_recovery():
+    scene = small()
+    res = fit(scene, target_of(scene, TRUTH), dtype=jnp.float32, truth=TRUTH)
+    assert res.dtype == "float32"
+    assert max(rel_err(res, TRUTH).values()) <= 1e-3
+
+
+def test_noisy_target_within_three_standard_errors():
+    """With Gaussian noise, the Gauss-Newton standard errors cover the truth."""
+    scene = small()
+    img = target_of(scene, TRUTH)
+    rng = np.random.default_rng(7)
+    noisy = img.copy()
+    noisy[..., :3] += rng.normal(0, 0.01, img[..., :3].shape)
+    res = fit(scene, noisy, truth=TRUTH)
+    assert res.converged
+    assert 0.009 < res.rmse < 0.011
+    for k in FREE:
+        se = res.standard_errors[k]
+        assert 0 < se < 0.1 * TRUTH[k]
+        assert abs(res.material[k] - TRUTH[k]) <= 3 * se, (k, res.material[k], se)
+
+
+@pytest.mark.slow
+def test_joint_fit_two_cameras():
+    scenes = [small(), pf.default_scene(camera={"eye": [3, 1, 2.5], "width": 64, "height": 64})]
+    targets = [target_of(s, TRUTH) for s in scenes]
+    res = fit(scenes, targets, truth=TRUTH)
+    assert res.converged and len(res.pixels) == 2
+    assert max(rel_err(res, TRUTH).values()) <= 1e-6
+
+
+def test_free_light_with_fixed_reference_light():
+    """rho_d and L_d of one of two lights: identifiable because the other light's L_d is fixed."""
+    scene = small(lights=TWO_LIGHTS, material={"rho_a": TRUTH["rho_a"]})  # rho_a is not fitted
+    truth_lights = json.loads(json.dumps(TWO_LIGHTS))
+    truth_lights[1]["L_d"] = [0.5, 0.1, 0.4]
+    target = np.asarray(pf.render(scene.replace(material=TRUTH, lights=truth_lights)))
+    free = ("rho_d", "rho_s", "shininess", "lights[1].L_d")
+    res = fit(scene, target, free=free, truth={**TRUTH, "lights": truth_lights})
+    assert res.converged and res.param_error <= 1e-6
+    np.testing.assert_allclose(res.lights[1]["L_d"], [0.5, 0.1, 0.4], rtol=1e-6)
+
+
+def test_non_identifiable_products_are_refused():
+    scene = small()
+    with pytest.raises(FitError, match="only as a product"):
+        fit(scene, target_of(scene, TRUTH), free=("rho_d", "L_d"))
+    with pytest.raises(FitError, match="ambient"):
+        fit(scene, target_of(scene, TRUTH), free=("rho_a", "lights[0].L_a"))
+    with pytest.raises(FitError, match="unknown parameter"):
+        fit(scene, target_of(scene, TRUTH), free=("rho_x",))
+
+
+def test_no_visible_highlight_warns():
+    """With the highlight masked out, the fit still runs but says rho_s and s are unidentifiable."""
+    scene = small()
+    img = target_of(scene, TRUTH)
+    spec = np.asarray(pf.render(scene.replace(material=TRUTH), components=("specular",)))[..., 0]
+    mask = spec < 1e-6 * spec.max()
+    res = fit(scene, img, mask=mask)
+    assert any("no pixel sees the highlight" in w for w in res.warnings)
+    assert res.pixels[0]["masked_out"] == int(np.sum(~mask))
+    ok = fit(scene, img)
+    assert not any("highlight" in w for w in ok.warnings)
+
+
+def test_pixels_left_out_are_counted():
+    scene = small()
+    img = target_of(scene, TRUTH)
+    covered = img[..., 3] == 1
+    rows, cols = np.nonzero(covered)
+    img[rows[:5], cols[:5], 1] = np.nan
+    img[rows[5:12], cols[5:12], 0] = 9.0
+    res = fit(scene, img, saturation=5.0, truth=TRUTH)
+    px = res.pixels[0]
+    assert px["nonfinite"] == 5 and px["saturated"] == 7
+    assert px["used"] == int(np.sum(covered)) - 12
+    assert res.param_error <= 1e-6
+    rgb = fit(scene, img[..., :3], saturation=5.0)  # no alpha: coverage decides
+    assert "alpha_below_1" not in rgb.pixels[0]
+
+
+@pytest.mark.parametrize("bad", [np.zeros((32, 64, 4)), np.zeros((64, 64, 2)), np.zeros((64, 64))])
+def test_bad_target_is_refused(bad):
+    with pytest.raises(FitError, match="expected 64x64 pixels"):
+        fit(small(), bad)
+
+
+def test_result_dict_is_json_and_complete():
+    scene = small()
+    res = fit(scene, target_of(scene, TRUTH), truth=TRUTH)
+    d = json.loads(json.dumps(res.to_dict(), allow_nan=False))
+    for k in ("material", "converged", "iterations", "fit_seconds", "compile_seconds", "raster_seconds",
+              "rmse", "history", "standard_errors", "warnings", "reason"):
+        assert k in d
+    assert d["iterations"] == len(d["history"])
+    ts = [h["t"] for h in d["history"]]
+    assert ts == sorted(ts) and 0 < ts[-1] <= d["fit_seconds"]
+    again = fit(scene, target_of(scene, TRUTH))
+    assert again.compile_seconds == 0.0
+
+
+@pytest.mark.gl
+def test_recovery_from_glsl_target(gl_available):
+    from phongfit.gl import render_glsl
+
+    scene = small()
+    target = np.asarray(render_glsl(scene.replace(material=TRUTH)))
+    res = fit(scene, target, truth=TRUTH)
+    assert max(rel_err(res, TRUTH).values()) <= 1e-3
