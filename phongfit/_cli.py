@@ -14,6 +14,7 @@ import sys
 import tempfile
 import time
 
+from ._atomic import atomic_path
 from ._scene import COMPONENTS, SHADINGS
 
 PROG = "phongfit"
@@ -186,18 +187,9 @@ def _write_json(path: str, data) -> None:
         raise TypeError(f"cannot write {type(x).__name__} as JSON")
 
     text = json.dumps(data, indent=2, default=convert) + "\n"
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", encoding="utf-8") as f:
             f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.remove(tmp)
-        except OSError:
-            pass
-        raise
 
 
 # -- commands ------------------------------------------------------------------

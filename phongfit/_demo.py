@@ -11,6 +11,8 @@ import time
 
 import numpy as np
 
+from ._atomic import atomic_path
+
 HIDDEN = {"rho_a": 0.3, "rho_d": 0.7, "rho_s": 0.5, "shininess": 40.0}
 MITSUBA_SPP = 64
 
@@ -99,13 +101,11 @@ def run_demo(out_dir: str | None = None) -> int:
     d = result.to_dict()
     d["demo"] = {"target_backend": backend, "target_note": note, "hidden_material": HIDDEN,
                  "target_seconds": t_target}
-    tmp = os.path.join(out_dir, ".result.json.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(d, f, indent=2, allow_nan=False)
-    os.replace(tmp, os.path.join(out_dir, "result.json"))
-    tmp = os.path.join(out_dir, ".target.tmp.npy")
-    np.save(tmp, target.astype(np.float32))
-    os.replace(tmp, os.path.join(out_dir, "target.npy"))
+    with atomic_path(os.path.join(out_dir, "result.json")) as tmp:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(d, f, indent=2, allow_nan=False)
+    with atomic_path(os.path.join(out_dir, "target.npy"), ".npy") as tmp:
+        np.save(tmp, target.astype(np.float32))
     console.print(f"wrote {report}, result.json and target.npy in {out_dir}/ "
                   f"(total {time.perf_counter() - t_all:.1f} s)")
     return 0

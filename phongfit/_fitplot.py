@@ -1,7 +1,7 @@
 """The fit report: target | fit | difference heat map, beside the error-against-time curve."""
 
 import os
-import tempfile
+from ._atomic import atomic_path
 
 import numpy as np
 
@@ -55,16 +55,9 @@ def plot_fit_report(scene, target, result, path, *, index: int = 0, title: str |
         fig.suptitle(title)
     fig.tight_layout()
     path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=folder)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=100)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+        with atomic_path(path, ".png") as tmp:
+            fig.savefig(tmp, dpi=100, format="png")
     finally:
         plt.close(fig)
     return path

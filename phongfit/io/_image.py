@@ -11,11 +11,12 @@ needs neither.
 
 import os
 import struct
-import tempfile
 import warnings
 import zlib
 
 import numpy as np
+
+from .._atomic import atomic_path
 
 __all__ = ["ImageError", "save_image", "load_image"]
 
@@ -86,25 +87,19 @@ def save_image(path, image) -> None:
     ext = _ext(path, SAVE_FORMATS, "write")
     a = _check_image(image, path)
     folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+        why = "no such folder" if not os.path.isdir(folder) else "permission denied"
+        raise ImageError(f"{path}: cannot write in {folder} ({why})")
     try:
-        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp" + ext, dir=folder)
-    except OSError as err:
-        raise ImageError(f"{path}: cannot write in {folder} ({err.strerror or err})") from None
-    try:
-        os.close(fd)
-        if ext == ".exr":
-            _write_exr(tmp, a)
-        elif ext == ".png":
-            _write_png(tmp, a)
-        else:
-            with open(tmp, "wb") as f:
-                np.save(f, a, allow_pickle=False)
-        os.replace(tmp, path)
+        with atomic_path(path, ext) as tmp:
+            if ext == ".exr":
+                _write_exr(tmp, a)
+            elif ext == ".png":
+                _write_png(tmp, a)
+            else:
+                with open(tmp, "wb") as f:
+                    np.save(f, a, allow_pickle=False)
     except BaseException as err:
-        try:
-            os.remove(tmp)
-        except OSError:
-            pass
         if isinstance(err, ImageError):
             raise
         if not isinstance(err, Exception):
