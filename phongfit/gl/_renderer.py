@@ -28,6 +28,7 @@ does; it then shares fragment_flat_phong.glsl.
 from __future__ import annotations
 
 import os
+import re
 
 import numpy as np
 
@@ -69,9 +70,15 @@ def _create_context():
 
 
 def read_shader(name: str) -> str:
-    """The source of one of phongfit/shaders/*.glsl."""
+    """The source of one of phongfit/shaders/*.glsl, with its `#include "file"`
+    lines replaced by that file's text (the shared Phong model)."""
     with open(os.path.join(SHADER_DIR, name), encoding="utf-8") as f:
-        return f.read()
+        text = f.read()
+    out = []
+    for line in text.splitlines(keepends=True):
+        m = re.match(r'\s*#include\s+"([\w.]+)"\s*$', line)
+        out.append(read_shader(m.group(1)) if m else line)
+    return "".join(out)
 
 
 # -- host-side matrices (float64, the formulas of phongfit._geometry) ----------
