@@ -11,8 +11,11 @@ r"""Rasterization with OpenGL's rules, and attribute interpolation.
    $-w \le z \le w$, exactly what OpenGL's clipper keeps. Centres exactly on an
    edge are settled by a tie rule that is a function of the edge alone, evaluated
    on the same floating-point numbers for both triangles sharing it, so two
-   neighbours never both cover, nor both miss, a pixel. The depth test (LESS, in
-   draw order) is a scatter-min of depth, then of the triangle id.
+   neighbours never both cover, nor both miss, a pixel. Bounding boxes are cut
+   into small pixel tiles, so the per-triangle numbers are read once per tile.
+   The depth test (LESS, in draw order) is one scatter-min of a 64-bit key
+   (depth quantized to 2^-(62 - id bits), then triangle id) under float64, else a
+   scatter-min of depth, then of the triangle id.
 2. *Barycentrics* (differentiable): for the winning triangle of every pixel, the
    perspective-correct barycentrics are recomputed from the clip-space positions,
    so gradients flow to the camera, the model matrix and the vertices.
@@ -23,6 +26,8 @@ at (i + 0.5, j + 0.5). Flip to top-row-first only at the API boundary.
 
 import math
 
+import numpy as np
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -31,7 +36,6 @@ from jaxtyping import Array, Float, Int
 from ._misc import safe_div
 
 _MIN_CAPACITY = 1 << 12
-_CHUNK = 1 << 21
 
 
 class Fragments(eqx.Module):
@@ -115,7 +119,7 @@ def _setup(pos_clip, faces, width, height):
     det = jnp.sum(pts[:, 0] * e[:, 0], -1)  # det [P0 P1 P2]
     f = jnp.sign(det)[:, None, None] * e  # inside: f_k . p > 0 (exact sign flip)
     # z_ndc = (sum_k zval_k e_k) . p / det, affine in the pixel centre
-    zplane = jnp.einsum("fk,fkc->fc", zval, e) / jnp.where(det == 0, 1, det)[:, None]
+    zplane = jnp.sum(zval[:, :, None] * e, 1) / jnp.where(det == 0, 1, det)[:, None]  # no batched dot
 
     # Pixel bounding boxes. A triangle with a vertex at or behind the eye plane
     # projects without bound: give it the whole viewport.
@@ -163,52 +167,140 @@ def capacity_for(count: int) -> int:
     return max(_MIN_CAPACITY, 1 << max(0, math.ceil(math.log2(max(count, 1)))))
 
 
-def _visibility(pos_clip, faces, width, height, capacity):
+_TILE_CHUNK = 1 << 14  # tiles per step of the fragment loop
+
+
+def _tile_shape(capacity: int, num_faces: int) -> tuple[int, int]:
+    """(columns, rows) of the pixel tiles that candidate fragments are tested in.
+
+    Measured (experiments/bench_render.py scenes, 512x512, 2 cores): 4 x 2 was the
+    fastest of 2x2 ... 16x8 for icospheres of 1280 to 81920 triangles (mean
+    bounding box 400 to 6 pixels); bigger tiles test more empty candidates than
+    they save in per-tile reads.
+    """
+    return 4, 2
+
+
+def _tiles(count, bw, tx, ty):
+    bh = jnp.where(bw > 0, count // jnp.maximum(bw, 1), 0)
+    ntx = (bw + tx - 1) // tx
+    ntiles = ntx * ((bh + ty - 1) // ty)
+    return bh, ntx, ntiles
+
+
+@eqx.filter_jit
+def _counts_jit(pos_clip, faces, width: int, height: int):
+    """Bounding-box pixels and widths per triangle (to size the capacities)."""
+    _, _, _, _, bw, count = _setup(pos_clip, faces, width, height)
+    return count, bw
+
+
+def _visibility(pos_clip, faces, width, height, capacity, tile_capacity=None, tile=None, packed=None):
+    """The visible triangle of every pixel; the candidate fragments and tiles used.
+
+    Each triangle's pixel bounding box is cut into tiles of `tile` = (tx, ty)
+    pixels, so that the per-triangle numbers are gathered once per tile and the
+    candidates of a tile are tested together. The tiles are processed in chunks,
+    only as many as there are (a while loop), so the static `tile_capacity` (any
+    bound on the number of tiles; `capacity`, the number of bounding-box pixels,
+    is one) costs memory, not time. Depth test LESS in draw order: with x64, one
+    scatter-min of (depth, triangle id) packed in an int64 key; else the least
+    depth of every pixel, then the least id among the fragments at it (this keeps
+    every candidate's depth: memory grows with `tile_capacity`).
+    """
     f, zplane, i0, j0, bw, count = _setup(pos_clip, faces, width, height)
     num_faces = faces.shape[0]
     dtype = f.dtype
-    starts = jnp.cumsum(count) - count
-    total = starts[-1] + count[-1]
-    marks = jnp.zeros(capacity, jnp.int32).at[starts].add(1, mode="drop")
-    tri_of_slot = jnp.cumsum(marks) - 1
+    tx, ty = tile if tile is not None else _tile_shape(capacity, num_faces)
+    tile_capacity = capacity if tile_capacity is None else tile_capacity
+    total = jnp.sum(count.astype(jnp.int64 if jax.config.jax_enable_x64 else jnp.int32))
+    bh, ntx, ntiles = _tiles(count, bw, tx, ty)
+    starts = jnp.cumsum(ntiles) - ntiles
+    num_tiles = starts[-1] + ntiles[-1]
+    chunk = min(_TILE_CHUNK, tile_capacity)
+    length = -(-tile_capacity // chunk) * chunk
+    marks = jnp.zeros(length, jnp.int32).at[starts].add(1, mode="drop")
+    tri_of_tile = jnp.clip(jnp.cumsum(marks) - 1, 0, num_faces - 1)
+    num_chunks = jnp.minimum((num_tiles + chunk - 1) // chunk, length // chunk).astype(jnp.int32)
+    # Per-triangle numbers, gathered once per tile: edge functions and depth
+    # plane (float), bounding box and tile layout (int).
+    ftab = jnp.concatenate([f.reshape(num_faces, 9), zplane], 1)  # (F, 12)
+    tie = (f[..., 0] > 0) | ((f[..., 0] == 0) & (f[..., 1] > 0))  # (F, 3)
+    itab = jnp.stack(
+        [i0, j0, i0 + bw - 1, j0 + bh - 1, starts.astype(jnp.int32), ntx, tie[:, 0], tie[:, 1], tie[:, 2]], 1
+    ).astype(jnp.int32)  # (F, 9)
     npix = width * height
-    chunk = min(capacity, _CHUNK)
-    num_chunks = capacity // chunk
+    u = jnp.arange(tx, dtype=jnp.int32)
+    v = jnp.arange(ty, dtype=jnp.int32)
 
     def fragments(c):
-        k = c * chunk + jnp.arange(chunk, dtype=jnp.int32)
-        t = jnp.clip(jax.lax.dynamic_slice(tri_of_slot, (c * chunk,), (chunk,)), 0, num_faces - 1)
-        local = k - starts[t]
-        width_t = jnp.maximum(bw[t], 1)
-        px = i0[t] + local % width_t
-        py = j0[t] + local // width_t
+        g = c * chunk + jnp.arange(chunk, dtype=jnp.int32)
+        t = jax.lax.dynamic_slice(tri_of_tile, (c * chunk,), (chunk,))
+        it = itab[t]  # (chunk, 9)
+        ft = ftab[t]  # (chunk, 12)
+        local = g - it[:, 4]
+        row = local // jnp.maximum(it[:, 5], 1)
+        col = local - row * it[:, 5]
+        px = (it[:, 0] + col * tx)[:, None, None] + u[None, None, :]  # (chunk, ty, tx)
+        py = (it[:, 1] + row * ty)[:, None, None] + v[None, :, None]
+        ok = (px <= it[:, 2, None, None]) & (py <= it[:, 3, None, None]) & (g < num_tiles)[:, None, None]
         cx = px.astype(dtype) * _SUBPIXEL + _SUBPIXEL / 2
         cy = py.astype(dtype) * _SUBPIXEL + _SUBPIXEL / 2
-        ft = f[t]  # (chunk, 3, 3)
-        e = ft[..., 0] * cx[:, None] + ft[..., 1] * cy[:, None] + ft[..., 2]
-        tie = (ft[..., 0] > 0) | ((ft[..., 0] == 0) & (ft[..., 1] > 0))
-        inside = jnp.all((e > 0) | ((e == 0) & tie), axis=1)
-        zp = zplane[t]
-        z_ndc = zp[:, 0] * cx + zp[:, 1] * cy + zp[:, 2]
-        inside = inside & (z_ndc >= -1) & (z_ndc <= 1) & (k < total)
+        inside = ok
+        for k in range(3):
+            a, b, d = (ft[:, 3 * k + m, None, None] for m in range(3))
+            e = a * cx + b * cy + d
+            inside = inside & ((e > 0) | ((e == 0) & (it[:, 6 + k, None, None] != 0)))
+        z_ndc = ft[:, 9, None, None] * cx + ft[:, 10, None, None] * cy + ft[:, 11, None, None]
+        inside = inside & (z_ndc >= -1) & (z_ndc <= 1)
         depth = 0.5 * z_ndc + 0.5
         pix = jnp.where(inside, py * width + px, npix)
+        # Materialized, so that both passes of the two-pass test below compute
+        # bit-identical depths (the same fusion, not each fused into its consumer).
+        pix, depth = jax.lax.optimization_barrier((pix.reshape(-1), depth.reshape(-1)))
         return t, pix, depth
 
-    def depth_pass(c, zbuf):
-        _, pix, depth = fragments(c)
-        return zbuf.at[pix].min(depth, mode="drop")
+    if jax.config.jax_enable_x64 if packed is None else packed:
+        # One pass: the least key (depth, then triangle id) wins. The depth takes
+        # the high bits, quantized down to a multiple of 2^-depth_bits (2^-45 for
+        # 2^17 triangles, far finer than a GL depth buffer), the id the low bits.
+        id_bits = max(1, int(num_faces).bit_length())
+        depth_bits = 62 - id_bits
+        empty = jnp.iinfo(jnp.int64).max
 
-    zbuf = jax.lax.fori_loop(0, num_chunks, depth_pass, jnp.full(npix, jnp.inf, dtype))
+        def key_pass(c, zkey):
+            t, pix, depth = fragments(c)
+            q = jnp.floor(depth * float(2**depth_bits)).astype(jnp.int64)
+            key = (q << id_bits) | jnp.broadcast_to(t[:, None], (chunk, tx * ty)).reshape(-1).astype(jnp.int64)
+            return zkey.at[pix].min(key, mode="drop")
 
-    def id_pass(c, ids):
-        t, pix, depth = fragments(c)
-        win = depth == zbuf.at[pix].get(mode="fill", fill_value=-jnp.inf)
-        return ids.at[jnp.where(win, pix, npix)].min(t, mode="drop")
+        zkey = jax.lax.fori_loop(0, num_chunks, key_pass, jnp.full(npix, empty, jnp.int64))
+        ids = jnp.where(zkey < empty, zkey & ((1 << id_bits) - 1), num_faces).astype(jnp.int32)
+    else:
+        # 32-bit keys are too short: the least depth, then the least id at it.
+        # The depths of the first pass are kept for the second, which compares
+        # them with the depth buffer: recomputed, they could differ in the last
+        # bit (the compiler may contract a * b + c differently in each loop).
+        per = chunk * tx * ty
 
-    ids = jax.lax.fori_loop(0, num_chunks, id_pass, jnp.full(npix, num_faces, jnp.int32))
+        def depth_pass(c, carry):
+            zbuf, pix_all, depth_all = carry
+            _, pix, depth = fragments(c)
+            pix_all = jax.lax.dynamic_update_slice(pix_all, pix, (c * per,))
+            depth_all = jax.lax.dynamic_update_slice(depth_all, depth, (c * per,))
+            return zbuf.at[pix].min(depth, mode="drop"), pix_all, depth_all
+
+        zbuf, pix_all, depth_all = jax.lax.fori_loop(
+            0,
+            num_chunks,
+            depth_pass,
+            (jnp.full(npix, jnp.inf, dtype), jnp.full(length * tx * ty, npix, jnp.int32), jnp.zeros(length * tx * ty, dtype)),
+        )
+        win = depth_all == zbuf.at[pix_all].get(mode="fill", fill_value=-jnp.inf)
+        t_all = jnp.broadcast_to(tri_of_tile[:, None], (length, tx * ty)).reshape(-1)
+        ids = jnp.full(npix, num_faces, jnp.int32).at[jnp.where(win, pix_all, npix)].min(t_all, mode="drop")
     tri_id = jnp.where(ids < num_faces, ids, -1).reshape(height, width)
-    return tri_id, total
+    return tri_id, total, num_tiles
 
 
 def barycentrics(pos_clip, faces, tri_id, width: int, height: int):
@@ -217,28 +309,42 @@ def barycentrics(pos_clip, faces, tri_id, width: int, height: int):
     vh, z = _window_homogeneous(pos_clip, width, height)
     covered = tri_id >= 0
     t = jnp.where(covered, tri_id, 0)
-    v = vh[faces[t]]  # (H, W, 3, 3)
-    zf = z[faces[t]]  # (H, W, 3)
+    num_faces = faces.shape[0]
+    # One row per face (its three vertices' X', Y', W' and Z), gathered once per
+    # pixel; then every quantity is a separate (H, W) array (no minor axis of 3).
+    table = jnp.concatenate([vh[faces].reshape(num_faces, 9), z[faces]], 1)  # (F, 12)
+    table = jax.lax.optimization_barrier(table)  # made once, not once per pixel
+    rows = jax.lax.optimization_barrier(table[t])  # (H, W, 12), gathered once
+    X, Y, Wc = ([rows[..., 3 * k + c] for k in range(3)] for c in (0, 1, 2))
+    Z = [rows[..., 9 + k] for k in range(3)]
     dtype = vh.dtype
     cy, cx = jnp.meshgrid(
         jnp.arange(height, dtype=dtype) + 0.5, jnp.arange(width, dtype=dtype) + 0.5, indexing="ij"
     )
-    p = jnp.stack([cx, cy, jnp.ones_like(cx)], -1)[..., None, :]
-    e = jnp.cross(v[..., [1, 2, 0], :], v[..., [2, 0, 1], :])  # e_k = V_{k+1} x V_{k+2}
-    q = jnp.sum(e * p, -1)  # (H, W, 3), proportional to the barycentrics
-    qsum = jnp.sum(q, -1, keepdims=True)
-    qsum = jnp.where(covered[..., None], qsum, 1)
-    bary = jnp.where(covered[..., None], safe_div(q, qsum), 0)
+    # q_k = det[V_i; V_j; p] with p = (cx, cy, 1), proportional to the barycentric
+    # b_k. Subtracting W_i p and W_j p from the first two rows leaves the
+    # determinant unchanged and makes it a 2D cross product of vectors relative to
+    # the pixel centre: no cancellation of large window-coordinate products, which
+    # matters in float32 for small triangles.
+    ax = [X[k] - Wc[k] * cx for k in range(3)]
+    ay = [Y[k] - Wc[k] * cy for k in range(3)]
+    q = []
+    for k in range(3):
+        i, j = (k + 1) % 3, (k + 2) % 3
+        q.append(ax[i] * ay[j] - ay[i] * ax[j])
+    qsum = jnp.where(covered, q[0] + q[1] + q[2], 1)
+    bary = [jnp.where(covered, safe_div(qk, qsum), 0) for qk in q]
     # z_ndc = (sum_k b_k Z_k) / (sum_k b_k W_k)
-    num = jnp.sum(bary * zf, -1)
-    den = jnp.sum(bary * v[..., 2], -1)
+    num = bary[0] * Z[0] + bary[1] * Z[1] + bary[2] * Z[2]
+    den = bary[0] * Wc[0] + bary[1] * Wc[1] + bary[2] * Wc[2]
     z_ndc = safe_div(num, jnp.where(covered, den, 1))
     depth = jnp.where(covered, 0.5 * z_ndc + 0.5, 1)
-    return bary, depth
+    return jnp.stack(bary, -1), depth
 
 
 _visibility_jit = eqx.filter_jit(_visibility)
 _capacity_cache: dict = {}
+_tile_cache: dict = {}  # (faces, height, width, capacity) -> tile capacity
 
 
 def _is_traced(x) -> bool:
@@ -265,24 +371,37 @@ def visibility(pos_clip, faces, resolution: tuple[int, int], *, capacity: int | 
             )
         return _checked_visibility(pos_clip, faces, width, height, capacity_for(capacity))
     key = (int(faces.shape[0]), height, width)
-    cap = capacity_for(capacity) if capacity is not None else _capacity_cache.get(key, _MIN_CAPACITY)
     with jax.enable_x64(True):
-        tri_id, total = _visibility_jit(pos_clip, faces, width, height, cap)
-        total = int(total)
-        if total > cap:
-            if capacity is not None:
+        if capacity is None and key not in _capacity_cache:
+            # First frame at this size: count exactly (a cheap pass) rather
+            # than compile the rasterizer twice.
+            count, bw = (np.asarray(a) for a in _counts_jit(pos_clip, faces, width, height))
+            _capacity_cache[key] = capacity_for(int(count.sum()))
+            tx, ty = _tile_shape(_capacity_cache[key], key[0])
+            bh = np.where(bw > 0, count // np.maximum(bw, 1), 0)
+            ntiles = ((bw + tx - 1) // tx) * ((bh + ty - 1) // ty)
+            _tile_cache[key + (_capacity_cache[key],)] = capacity_for(int(ntiles.sum()))
+        cap = capacity_for(capacity) if capacity is not None else _capacity_cache[key]
+        tcap = min(_tile_cache.get(key + (cap,), cap), cap)
+        tri_id, total, tiles = _visibility_jit(pos_clip, faces, width, height, cap, tcap)
+        total, tiles = int(total), int(tiles)
+        if total > cap or tiles > tcap:
+            if total > cap and capacity is not None:
                 raise ValueError(
                     f"rasterize: {total} candidate fragments, more than capacity={capacity}"
                 )
-            cap = capacity_for(total)
-            tri_id, _ = _visibility_jit(pos_clip, faces, width, height, cap)
+            cap = max(cap, capacity_for(total))
+            tcap = min(capacity_for(tiles), cap)
+            tri_id, _, _ = _visibility_jit(pos_clip, faces, width, height, cap, tcap)
     if capacity is None:
         _capacity_cache[key] = cap if capacity_for(total) * 4 > cap else capacity_for(total)
+    # The tile capacity, like the fragment capacity, shrinks only when 4x too big.
+    _tile_cache[key + (cap,)] = tcap if capacity_for(tiles) * 4 > tcap else capacity_for(tiles)
     return tri_id
 
 
 def _checked_visibility(pos_clip, faces, width, height, capacity):
-    tri_id, total = _visibility(pos_clip, faces, width, height, capacity)
+    tri_id, total, _ = _visibility(pos_clip, faces, width, height, capacity)
     return eqx.error_if(
         tri_id,
         total > capacity,
@@ -343,12 +462,21 @@ def interpolate(
     pixels get 0.
     """
     t = jnp.where(frags.mask, frags.tri_id, 0)
-    tri = jnp.asarray(faces)[t]  # (H, W, 3)
+    faces = jnp.asarray(faces)
     if mode == "smooth":
-        out = jnp.einsum("hwk,hwkc->hwc", frags.bary, attr[tri])
+        # The face's three vertex values in one row, gathered once per pixel.
+        num_faces, channels = faces.shape[0], attr.shape[-1]
+        table = jax.lax.optimization_barrier(attr[faces].reshape(num_faces, 3 * channels))
+        rows = table[t]  # (H, W, 3 C)
+        b = frags.bary
+        out = (
+            b[..., 0:1] * rows[..., :channels]
+            + b[..., 1:2] * rows[..., channels : 2 * channels]
+            + b[..., 2:3] * rows[..., 2 * channels :]
+        )
     elif mode == "flat":
         k = 2 if provoking_vertex == "last" else 0
-        out = attr[tri[..., k]]
+        out = attr[faces[:, k]][t]
     else:
         raise ValueError(f"interpolate: unknown mode {mode!r} (expected 'smooth' or 'flat')")
     return jnp.where(frags.mask[..., None], out, 0)

@@ -310,3 +310,24 @@ def test_barycentrics_float32():
     b = np.asarray(frags.bary)[np.asarray(frags.mask)]
     np.testing.assert_allclose(b.sum(-1), 1, atol=1e-6)
     assert np.all(b >= -1e-6)
+
+
+def test_traced_float32_matches_concrete():
+    """Inside a float32 trace the visibility pass runs in float32 (no snapping to
+    exact float64 integers): it still agrees with the concrete float64 pass but
+    for rounding on a handful of edge pixels."""
+    scene = pf.default_scene(
+        mesh={"builtin": "icosphere", "subdivisions": 4},
+        camera={"eye": [0.2, 0.3, 3.0], "target": [0, 0, 0], "up": [0, 1, 0], "width": 96, "height": 80},
+    )
+    s = pf.to_jax(scene, jnp.float32)
+    geom = pf.transform(s)
+    ref = np.asarray(pf.rasterize(geom.pos_clip, s.mesh.faces, (80, 96)).tri_id)
+    capacity = pf.scene_capacity(scene)
+    with jax.enable_x64(False):
+        pos = jnp.asarray(np.asarray(geom.pos_clip), jnp.float32)
+        faces = jnp.asarray(np.asarray(s.mesh.faces), jnp.int32)
+        tri = np.asarray(jax.jit(lambda p: pf.rasterize(p, faces, (80, 96), capacity=capacity).tri_id)(pos))
+    assert (ref >= 0).sum() > 2000
+    assert np.sum((tri >= 0) != (ref >= 0)) <= 3
+    assert np.mean(tri != ref) < 1e-3
