@@ -76,7 +76,7 @@ def _parser() -> argparse.ArgumentParser:
     f.set_defaults(func=_fit)
 
     d = sub.add_parser("demo", help="render and fit the built-in demo", description="Run the built-in demo.")
-    d.add_argument("--out", default="phongfit_demo", metavar="DIR", help="output folder (default: ./phongfit_demo)")
+    d.add_argument("--out", default="phongfit-demo", metavar="DIR", help="output folder (default: ./phongfit-demo)")
     d.set_defaults(func=_demo)
     return p
 

@@ -24,11 +24,16 @@ def _target(scene, hidden, console):
         import phongfit.mitsuba as pfm
 
         pfm.require_mitsuba()
-        # Mitsuba's point lights fall off as 1/d^2: the fitting scene says so too.
+        # Mitsuba's point lights fall off as 1/d^2: the fitting scene says so too,
+        # with the light's colours scaled by d^2 at the object's centre so that the
+        # image is as bright as the default scene's.
         lights = scene.to_dict()["lights"]
         for light in lights:
             if light["type"] == "point":
+                d2 = float(np.sum(np.square(light["position"])))
                 light["attenuation"] = [0, 0, 1]
+                for k in ("L_d", "L_s"):
+                    light[k] = [c * d2 for c in light[k]]
         fit_scene = scene.replace(lights=lights)
         img = pfm.render_mitsuba(fit_scene.replace(material=hidden), spp=MITSUBA_SPP, bsdf="gl_phong")
         note = (f"Mitsuba 3, gl_phong BSDF, {MITSUBA_SPP} spp (point light 1/d^2; partly covered "
