@@ -51,3 +51,41 @@ def reflect(l: Float[Array, "... 3"], n: Float[Array, "... 3"]) -> Float[Array, 
 
 def dot(a, b):
     return jnp.sum(a * b, axis=-1)
+
+
+# -- Structure of arrays ---------------------------------------------------------
+#
+# The same operations on vectors held as three separate arrays (x, y, z) of any
+# one shape, rather than one array with a minor axis of 3: XLA on CPU vectorises
+# elementwise work on (H, W) arrays well and work on (H, W, 3) arrays poorly. The
+# numerics (the double-where trick) are exactly those of the functions above.
+
+
+def dot3(a, b):
+    """`<a, b>` of two vectors given as 3-tuples of arrays (or of scalars)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def safe_normalize3(x):
+    """`safe_normalize` of a 3-tuple of arrays; also returns `|x|^2`."""
+    sq = dot3(x, x)
+    nonzero = sq > 0
+    inv = jnp.reciprocal(jnp.sqrt(jnp.where(nonzero, sq, 1)))
+    return tuple(jnp.where(nonzero, c * inv, 0) for c in x), sq
+
+
+def safe_norm_sq(sq):
+    """`safe_norm` from the squared norm."""
+    nonzero = sq > 0
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1)), 0)
+
+
+def reflect3(l, n, ndotl=None):
+    """`reflect` of 3-tuples of arrays; `ndotl` = `<n, l>` if already known."""
+    k = 2 * (dot3(n, l) if ndotl is None else ndotl)
+    return tuple(lc - k * nc for lc, nc in zip(l, n))
+
+
+def unstack3(x):
+    """A (..., 3) array as a 3-tuple of (...) arrays."""
+    return x[..., 0], x[..., 1], x[..., 2]

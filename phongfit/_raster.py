@@ -306,17 +306,35 @@ def _visibility(pos_clip, faces, width, height, capacity, tile_capacity=None, ti
 def barycentrics(pos_clip, faces, tri_id, width: int, height: int):
     """Perspective-correct barycentrics and window depth of every pixel centre in
     its triangle `tri_id` (differentiable in `pos_clip`)."""
+    bary, depth, _ = barycentrics3(pos_clip, faces, tri_id, width, height)
+    return jnp.stack(bary, -1), depth
+
+
+def barycentrics3(pos_clip, faces, tri_id, width: int, height: int, attrs=()):
+    """`barycentrics` as three (H, W) arrays, and vertex attributes gathered with them.
+
+    **Arguments:** as `barycentrics`; `attrs`: vertex attributes, `(V, C)` each.
+
+    **Returns:** `(bary, depth, rows)`: `bary` a 3-tuple of (H, W) arrays; `rows`,
+    per attribute, `rows[k][c]` the value of channel `c` at vertex `k` of each
+    pixel's triangle, (H, W), read from the same per-face table as the clip-space
+    positions.
+    """
     vh, z = _window_homogeneous(pos_clip, width, height)
     covered = tri_id >= 0
     t = jnp.where(covered, tri_id, 0)
     num_faces = faces.shape[0]
-    # One row per face (its three vertices' X', Y', W' and Z), gathered once per
-    # pixel; then every quantity is a separate (H, W) array (no minor axis of 3).
-    table = jnp.concatenate([vh[faces].reshape(num_faces, 9), z[faces]], 1)  # (F, 12)
-    table = jax.lax.optimization_barrier(table)  # made once, not once per pixel
-    rows = jax.lax.optimization_barrier(table[t])  # (H, W, 12), gathered once
-    X, Y, Wc = ([rows[..., 3 * k + c] for k in range(3)] for c in (0, 1, 2))
-    Z = [rows[..., 9 + k] for k in range(3)]
+    # A channel-first table, one column per face: its three vertices' X', Y', W'
+    # and Z, then the attributes. Every pixel reads each of its rows at its
+    # triangle: (H, W) arrays (no minor axis), which XLA on CPU compiles into
+    # few, vectorised passes (a gathered (H, W, C) array is read with a stride
+    # of C by every consumer).
+    cols = [vh[faces].reshape(num_faces, 9), z[faces]]
+    cols += [a[faces].reshape(num_faces, 3 * a.shape[-1]) for a in attrs]
+    table = jnp.concatenate(cols, 1).T  # (12 + 3 sum C, F)
+    rows = [table[j][t] for j in range(table.shape[0])]  # (H, W) each
+    X, Y, Wc = ([rows[3 * k + c] for k in range(3)] for c in (0, 1, 2))
+    Z = [rows[9 + k] for k in range(3)]
     dtype = vh.dtype
     cy, cx = jnp.meshgrid(
         jnp.arange(height, dtype=dtype) + 0.5, jnp.arange(width, dtype=dtype) + 0.5, indexing="ij"
@@ -333,13 +351,27 @@ def barycentrics(pos_clip, faces, tri_id, width: int, height: int):
         i, j = (k + 1) % 3, (k + 2) % 3
         q.append(ax[i] * ay[j] - ay[i] * ax[j])
     qsum = jnp.where(covered, q[0] + q[1] + q[2], 1)
-    bary = [jnp.where(covered, safe_div(qk, qsum), 0) for qk in q]
+    bary = tuple(jnp.where(covered, safe_div(qk, qsum), 0) for qk in q)
     # z_ndc = (sum_k b_k Z_k) / (sum_k b_k W_k)
     num = bary[0] * Z[0] + bary[1] * Z[1] + bary[2] * Z[2]
     den = bary[0] * Wc[0] + bary[1] * Wc[1] + bary[2] * Wc[2]
     z_ndc = safe_div(num, jnp.where(covered, den, 1))
     depth = jnp.where(covered, 0.5 * z_ndc + 0.5, 1)
-    return jnp.stack(bary, -1), depth
+    out, off = [], 12
+    for a in attrs:
+        ch = a.shape[-1]
+        out.append([[rows[off + k * ch + c] for c in range(ch)] for k in range(3)])
+        off += 3 * ch
+    return bary, depth, out
+
+
+def interpolate3(bary, rows, covered):
+    """Perspective-correct interpolation of `barycentrics3`'s gathered rows of one
+    attribute: a tuple of (H, W) arrays, one per channel, 0 where not `covered`."""
+    return tuple(
+        jnp.where(covered, bary[0] * rows[0][c] + bary[1] * rows[1][c] + bary[2] * rows[2][c], 0)
+        for c in range(len(rows[0]))
+    )
 
 
 _visibility_jit = eqx.filter_jit(_visibility)
@@ -384,7 +416,7 @@ def visibility(pos_clip, faces, resolution: tuple[int, int], *, capacity: int | 
         cap = capacity_for(capacity) if capacity is not None else _capacity_cache[key]
         tcap = min(_tile_cache.get(key + (cap,), cap), cap)
         tri_id, total, tiles = _visibility_jit(pos_clip, faces, width, height, cap, tcap)
-        total, tiles = int(total), int(tiles)
+        total, tiles = (int(x) for x in jax.device_get((total, tiles)))  # one wait
         if total > cap or tiles > tcap:
             if total > cap and capacity is not None:
                 raise ValueError(

@@ -22,16 +22,18 @@ from ._raster import (
     gather_faces,
     interpolate,
     barycentrics,
+    barycentrics3,
+    interpolate3,
     visibility,
 )
 from ._scene import COMPONENTS, SHADINGS, PROVOKING, Scene, SceneError
-from ._shading import shade
-from ._misc import safe_normalize
+from ._shading import _shade_channels, shade
+from ._misc import safe_normalize, safe_normalize3
 
 
 def float_dtype():
     """The float dtype JAX runs in: float64 under jax_enable_x64, else float32."""
-    return jnp.zeros(()).dtype
+    return jax.dtypes.canonicalize_dtype(jnp.float64)
 
 
 def to_jax(tree, dtype=None):
@@ -41,6 +43,8 @@ def to_jax(tree, dtype=None):
     def conv(x):
         if isinstance(x, jax.core.Tracer):
             return x
+        if isinstance(x, jax.Array) and not x.weak_type and x.dtype in (dtype, jnp.int32):
+            return x  # already converted (the per-frame cost of a converted scene)
         x = jnp.asarray(x)
         if jnp.issubdtype(x.dtype, jnp.floating):
             return x.astype(dtype)
@@ -138,8 +142,9 @@ def scene_capacity(scene: Scene) -> int:
 
 
 @eqx.filter_jit
-def _clip_jit(scene):
-    return transform(scene).pos_clip
+def _clip_jit(mesh, model, camera):
+    """Clip-space positions (`transform`'s), from only the leaves they depend on."""
+    return to_clip(view_projection(camera), world_positions(model, mesh.positions))
 
 
 def render(
@@ -176,7 +181,7 @@ def render(
         tri_id = None  # rasterized inside the trace
     else:
         h, w = _raster_size(scene)
-        tri_id = visibility(_clip_jit(_strip(scene)), scene.mesh.faces, (h, w), capacity=capacity)
+        tri_id = visibility(_clip_jit(scene.mesh, scene.model, scene.camera), scene.mesh.faces, (h, w), capacity=capacity)
         capacity = 0
     return _render(scene, shading, components, capacity_for(capacity) if capacity else 0, tri_id)
 
@@ -185,12 +190,6 @@ def render(
 def _render_jit(arrays, static, shading, components, capacity, tri_id):
     scene = Scene(**arrays, **static)
     return _render_impl(scene, shading, components, capacity, tri_id)
-
-
-def _strip(scene: Scene) -> Scene:
-    """The scene without its source text, so that new values never recompile."""
-    arrays = {k: getattr(scene, k) for k in ("mesh", "model", "camera", "lights", "material", "background")}
-    return Scene(**arrays, **_static(scene))
 
 
 def _static(scene):
@@ -215,16 +214,56 @@ def _render_impl(scene: Scene, shading, components, capacity, tri_id):
     geom = transform(scene)
     if tri_id is None:
         tri_id = visibility(geom.pos_clip, scene.mesh.faces, (h, w), capacity=capacity)
-    bary, depth = barycentrics(geom.pos_clip, scene.mesh.faces, tri_id, w, h)
-    frags = Fragments(tri_id, bary, depth)
-    rgb = shade_fragments(scene, geom, frags, shading, components)
-    alpha = frags.mask.astype(rgb.dtype)
-    rgb = jnp.where(frags.mask[..., None], rgb, scene.background)
-    img = jnp.concatenate([rgb, alpha[..., None]], -1)
+    covered = tri_id >= 0
+    # The image's four channels at once: RGB and alpha (the colour computed with
+    # a fourth channel of 0, then replaced by the coverage).
+    bg = jnp.concatenate([scene.background, jnp.zeros(1, scene.background.dtype)])
+    if shading == "phong" and components != ("ambient",):
+        rgba = _phong_channels(scene, geom, tri_id, components)
+    elif shading == "gouraud" and components != ("ambient",):
+        rgba = _gouraud_channels(scene, geom, tri_id, components)
+    else:
+        bary, depth = barycentrics(geom.pos_clip, scene.mesh.faces, tri_id, w, h)
+        frags = Fragments(tri_id, bary, depth)
+        rgb = shade_fragments(scene, geom, frags, shading, components)
+        rgba = jnp.concatenate([rgb, jnp.zeros_like(rgb[..., :1])], -1)
+    is_alpha = jnp.arange(4) == 3
+    img = jnp.where(is_alpha, covered[..., None].astype(rgba.dtype), jnp.where(covered[..., None], rgba, bg))
     k = scene.supersample
     if k > 1:
         img = img.reshape(h // k, k, w // k, k, 4).mean(axis=(1, 3))
     return jnp.flipud(img)
+
+
+def _phong_channels(scene: Scene, geom: Geometry, tri_id, components):
+    """`shade_fragments` for the Phong scheme, with a fourth channel of 0: (H, W, 4).
+
+    Every vector is held as three (H, W) arrays (barycentrics, position, normal,
+    light and eye directions), read from one per-face table; only the final
+    combination with the colours has a minor axis.
+    """
+    h, w = tri_id.shape
+    covered = tri_id >= 0
+    bary, _, (p_rows, n_rows) = barycentrics3(
+        geom.pos_clip, scene.mesh.faces, tri_id, w, h, attrs=(geom.pos_world, geom.n_world)
+    )
+    p = interpolate3(bary, p_rows, covered)
+    n, _ = safe_normalize3(interpolate3(bary, n_rows, covered))
+    return _shade_channels(
+        p, n, scene.camera.eye, scene.lights, scene.material, components, scene.specular_gate, (h, w), pad=1
+    )
+
+
+def _gouraud_channels(scene: Scene, geom: Geometry, tri_id, components):
+    """`shade_fragments` for the Gouraud scheme, with a fourth channel of 0: (H, W, 4);
+    the vertex colours are read from the same per-face table as the barycentrics."""
+    h, w = tri_id.shape
+    c_v = shade(
+        geom.pos_world, geom.n_world, scene.camera.eye, scene.lights, scene.material, components, scene.specular_gate
+    )
+    bary, _, (c_rows,) = barycentrics3(geom.pos_clip, scene.mesh.faces, tri_id, w, h, attrs=(c_v,))
+    rgb = interpolate3(bary, c_rows, tri_id >= 0)
+    return jnp.stack([*rgb, jnp.zeros_like(rgb[0])], -1)
 
 
 __all__ = ["render", "transform", "shade_fragments", "scene_capacity", "Geometry", "to_jax", "float_dtype"]
