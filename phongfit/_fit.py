@@ -158,8 +158,8 @@ def _rho(v, m):
     return v[0] if m == 1 else v
 
 
-def unpack(lay: Layout, v, base, sd: SceneData):
-    """Natural free vector -> (rho_a, rho_d, rho_s, s, L_a, L_d, L_s) for one scene."""
+def _take_rhos(lay: Layout, v, base):
+    """The rho's, free ones read from the head of v; and the offset after them."""
     rhos = list(base["rho"])
     off = 0
     for x in range(3):
@@ -167,15 +167,26 @@ def unpack(lay: Layout, v, base, sd: SceneData):
             m = lay.rho_size[x]
             rhos[x] = _rho(v[off : off + m], m)
             off += m
-    s = base["s"]
-    if lay.s_free:
-        s = v[off]
-        off += 1
+    return rhos, off
+
+
+def _take_lights(lay: Layout, v, off, sd: SceneData):
+    """The lights' (L_a, L_d, L_s), free ones read from v at `off` on."""
     L = [sd.L_a, sd.L_d, sd.L_s]
     for x, l in lay.lights_free:
         L[x] = L[x].at[l].set(v[off : off + 3])
         off += 3
-    return (*rhos, s, *L)
+    return L
+
+
+def unpack(lay: Layout, v, base, sd: SceneData):
+    """Natural free vector -> (rho_a, rho_d, rho_s, s, L_a, L_d, L_s) for one scene."""
+    rhos, off = _take_rhos(lay, v, base)
+    s = base["s"]
+    if lay.s_free:
+        s = v[off]
+        off += 1
+    return (*rhos, s, *_take_lights(lay, v, off, sd))
 
 
 def _coefficients_theta(lay: Layout, theta, base, sd: SceneData):
@@ -183,17 +194,8 @@ def _coefficients_theta(lay: Layout, theta, base, sd: SceneData):
 
     A light whose L_x is free while rho_x is free too enters as the product
     P = rho_x L_x[l] (a free RGB triple); the other lights fix rho_x's scale."""
-    rhos = list(base["rho"])
-    off = 0
-    for x in range(3):
-        if lay.rho_free[x]:
-            m = lay.rho_size[x]
-            rhos[x] = _rho(theta[off : off + m], m)
-            off += m
-    L = [sd.L_a, sd.L_d, sd.L_s]
-    for x, l in lay.lights_free:
-        L[x] = L[x].at[l].set(theta[off : off + 3])
-        off += 3
+    rhos, off = _take_rhos(lay, theta, base)
+    L = _take_lights(lay, theta, off, sd)
     C = coefficients(sd, rhos[0], rhos[1], rhos[2], *L)
     n = sd.num_lights
     for x in (1, 2):

@@ -26,7 +26,7 @@ from ._raster import (
     interpolate3,
     visibility,
 )
-from ._scene import COMPONENTS, SHADINGS, PROVOKING, Scene, SceneError
+from ._scene import COMPONENTS, SHADINGS, Scene, SceneError
 from ._shading import _shade_channels, shade
 from ._misc import safe_normalize, safe_normalize3
 
@@ -63,7 +63,7 @@ class Geometry(eqx.Module):
     pos_clip: jax.Array
 
 
-def transform(scene: Scene, resolution=None) -> Geometry:
+def transform(scene: Scene) -> Geometry:
     """Model and view-projection transforms of the scene's mesh."""
     mesh = scene.mesh
     pos_world = world_positions(scene.model, mesh.positions)
@@ -108,7 +108,7 @@ def shade_fragments(
     raise SceneError(f"shading: unknown value {shading!r} (expected one of: {', '.join(SHADINGS)})")
 
 
-def _check_options(shading, components, provoking_vertex=None):
+def _check_options(shading, components):
     if shading not in SHADINGS:
         raise SceneError(f"shading: unknown value {shading!r} (expected one of: {', '.join(SHADINGS)})")
     if isinstance(components, str):
@@ -119,8 +119,6 @@ def _check_options(shading, components, provoking_vertex=None):
     for c in components:
         if c not in COMPONENTS:
             raise SceneError(f"components: unknown value {c!r} (expected one of: {', '.join(COMPONENTS)})")
-    if provoking_vertex is not None and provoking_vertex not in PROVOKING:
-        raise SceneError(f"provoking_vertex: unknown value {provoking_vertex!r} (expected 'last' or 'first')")
     return tuple(c for c in COMPONENTS if c in components)
 
 
