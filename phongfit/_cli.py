@@ -3,7 +3,12 @@
 Exit status: 0 on success; 2 for a bad input (a bad scene, image, option or path:
 one line `phongfit: error: <message>` on stderr, nothing written) and for
 argparse usage errors; 1 for anything unexpected (one line too; set
-PHONGFIT_DEBUG=1 for the traceback).
+PHONGFIT_DEBUG=1 for the traceback); 130 / 143 when SIGINT / SIGTERM stopped the
+run (`phongfit: error: interrupted`, no file written).
+
+This module imports only the standard library at import time (and `phongfit`'s
+`__init__` is lazy), so that `main` installs its signal handlers before JAX is
+imported: see `phongfit._signals`.
 """
 
 import argparse
@@ -11,11 +16,10 @@ import json
 import os
 import re
 import sys
-import tempfile
 import time
 
-from ._atomic import atomic_path
-from ._scene import COMPONENTS, SHADINGS
+from . import _signals
+from ._atomic import atomic_path, probe_folder
 
 PROG = "phongfit"
 BACKENDS = ("jax", "glsl", "mitsuba")
@@ -38,6 +42,7 @@ class NotBuilt(Exception):
 
 def _parser() -> argparse.ArgumentParser:
     from . import __version__
+    from ._scene import SHADINGS
 
     p = argparse.ArgumentParser(
         prog=PROG,
@@ -150,11 +155,9 @@ def _check_writable(path: str, flag: str) -> None:
     if not os.path.isdir(folder):
         raise InputError(f"{flag}: {path}: the folder {folder} does not exist")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=".phongfit-probe.", dir=folder)
+        probe_folder(folder)
     except OSError as err:
         raise InputError(f"{flag}: {path}: cannot write in {folder} ({err.strerror or err})") from None
-    os.close(fd)
-    os.remove(tmp)
 
 
 def _load_scene(path: str):
@@ -197,6 +200,7 @@ def _write_json(path: str, data) -> None:
 def _render(args) -> int:
     import numpy as np
 
+    from ._scene import COMPONENTS
     from .io import save_image
 
     _check_ext(args.out, "--out", IMAGE_OUT)
@@ -373,27 +377,58 @@ def _error(message: str) -> None:
 
 
 def main(argv=None) -> int:
-    """Run the command line; returns the exit status."""
+    """Run the command line; returns the exit status.
+
+    **Arguments:**
+
+    - `argv`: the arguments; None (the console script, `python -m phongfit`) reads
+      `sys.argv` and means that this call is the whole process: SIGINT and SIGTERM
+      then end it within `phongfit._signals.GRACE` seconds whatever it is doing,
+      with status 130 / 143 and no file written (see `phongfit._signals`). With a
+      list (a call from Python) the handlers are restored on return and an
+      interrupt returns 130 / 143 instead of exiting.
+    """
+    process = argv is None
+    with _signals.handled(process=process):
+        code, message = _run(argv)
+    if message is not None:
+        _error(message)
+    return code
+
+
+def _run(argv) -> tuple[int, str | None]:
+    """(exit status, error line or None); interrupts end the process in process mode."""
+    process = argv is None
     try:
-        args = _parser().parse_args(argv)
-    except SystemExit as stop:  # --help, --version, usage errors (status 2)
-        return stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 2)
-    try:
-        return args.func(args)
-    except KeyboardInterrupt:
-        _error("interrupted")
-        return 130
-    except Exception as err:  # noqa: BLE001 -- one line, never a traceback
+        _signals.check()
+        try:
+            args = _parser().parse_args(argv)
+        except SystemExit as stop:  # --help, --version, usage errors (status 2)
+            _signals.check()
+            return (stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 2)), None
+        code = args.func(args)
+        _signals.check()  # an interrupt swallowed on the way still counts
+        return code, None
+    except BaseException as err:  # noqa: BLE001 -- one line, never a traceback
+        signum = _signals.pending()
+        if signum is None and isinstance(err, _signals.Interrupted):
+            signum = err.signum
+        if signum is not None or isinstance(err, KeyboardInterrupt):
+            # An error raised while a signal is pending is the signal's doing (a
+            # C extension's import turns KeyboardInterrupt into ImportError).
+            status = 128 + (signum if signum is not None else 2)
+            if process:
+                _signals.finish(status, f"{PROG}: error: interrupted")
+            return status, "interrupted"
+        if not isinstance(err, Exception):
+            raise
         if os.environ.get("PHONGFIT_DEBUG"):
             raise
         if isinstance(err, _bad_input_types()):
-            _error(_one_line(err))
-            return 2
+            return 2, _one_line(err)
         if isinstance(err, NotBuilt):
-            _error(_one_line(err))
-            return 1
-        _error(f"unexpected {type(err).__name__}: {_one_line(err)}")
-        return 1
+            return 1, _one_line(err)
+        return 1, f"unexpected {type(err).__name__}: {_one_line(err)}"
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,9 +1,13 @@
 """The fit report: target | fit | difference heat map, beside the error-against-time curve."""
 
 import os
-from ._atomic import atomic_path
 
 import numpy as np
+
+from ._atomic import atomic_path
+
+#: The formats a report is written in, by file extension.
+FORMATS = {".png": "png", ".pdf": "pdf", ".svg": "svg"}
 
 
 def _preview(rgb):
@@ -13,9 +17,22 @@ def _preview(rgb):
 
 
 def plot_fit_report(scene, target, result, path, *, index: int = 0, title: str | None = None) -> str:
-    """Write the report PNG of `result` (a `FitResult`) for target `index`; atomic.
+    """Write the report figure of `result` for target `index`, whole or not at all.
+
+    **Arguments:**
+
+    - `scene`, `target`: what was fitted (the target as given to `fit`).
+    - `result`: the `FitResult`.
+    - `path`: the file; its extension names the format: `.png`, `.pdf` or `.svg`
+      (anything else raises `ValueError` before any work).
+    - `index`: which target of a joint fit.
+    - `title`: an optional title above the figure.
 
     **Returns:** `path`."""
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in FORMATS:
+        raise ValueError(f"{path}: unsupported extension {ext or '(none)'!r} for a report (use one of: {', '.join(FORMATS)})")
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -54,10 +71,9 @@ def plot_fit_report(scene, target, result, path, *, index: int = 0, title: str |
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    path = os.fspath(path)
     try:
-        with atomic_path(path, ".png") as tmp:
-            fig.savefig(tmp, dpi=100, format="png")
+        with atomic_path(path, ext) as tmp:
+            fig.savefig(tmp, dpi=100, format=FORMATS[ext])
     finally:
         plt.close(fig)
     return path
