@@ -25,12 +25,18 @@ def _umask() -> int:
 
 def _temporary(folder: str, prefix: str, suffix: str) -> str:
     """Create an empty temporary file, registered for removal on a forced exit."""
-    with _signals.files_lock:
-        _signals.check()  # an interrupt that was swallowed: write nothing more
-        fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=folder)
-        _signals.register(tmp)
-    os.close(fd)
-    return tmp
+    made = []
+    try:
+        with _signals.critical():
+            fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=folder)
+            os.close(fd)
+            made.append(tmp)
+            _signals.register(tmp)
+    except BaseException:  # a signal that came while it was made
+        for tmp in made:
+            _remove(tmp)
+        raise
+    return made[0]
 
 
 def _remove(tmp: str) -> None:
@@ -48,16 +54,18 @@ def atomic_path(path, suffix: str = ""):
     propagates before the block runs."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
-    tmp = _temporary(folder, "." + os.path.basename(path) + ".", ".tmp" + suffix)
+    tmp, renamed = None, False
     try:
+        tmp = _temporary(folder, "." + os.path.basename(path) + ".", ".tmp" + suffix)
         yield tmp
         os.chmod(tmp, 0o666 & ~_umask())
-        with _signals.files_lock:
-            _signals.check()  # never commit after an interrupt, even a swallowed one
+        with _signals.critical():  # not after a signal, even a swallowed one
             os.replace(tmp, path)
+            renamed = True
             _signals.forget(tmp)
     except BaseException:
-        _remove(tmp)
+        if tmp is not None and not renamed:
+            _remove(tmp)
         raise
 
 
@@ -65,5 +73,4 @@ def probe_folder(folder) -> None:
     """Create and remove a file in `folder`: raises `OSError` when it cannot be
     written (tried, not guessed: `os.access` says yes to root on a read-only file
     system)."""
-    tmp = _temporary(os.fspath(folder), ".phongfit-probe.", "")
-    _remove(tmp)
+    _remove(_temporary(os.fspath(folder), ".phongfit-probe.", ""))

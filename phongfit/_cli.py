@@ -383,10 +383,10 @@ def main(argv=None) -> int:
 
     - `argv`: the arguments; None (the console script, `python -m phongfit`) reads
       `sys.argv` and means that this call is the whole process: SIGINT and SIGTERM
-      then end it within `phongfit._signals.GRACE` seconds whatever it is doing,
-      with status 130 / 143 and no file written (see `phongfit._signals`). With a
-      list (a call from Python) the handlers are restored on return and an
-      interrupt returns 130 / 143 instead of exiting.
+      then end it at once (within `phongfit._signals.GRACE` seconds when it is
+      inside XLA), with one line, status 130 / 143 and no file written (see
+      `phongfit._signals`). With a list (a call from Python) an interrupt raises
+      inside, unwinds and returns 130 / 143; the handlers are restored on return.
     """
     process = argv is None
     with _signals.handled(process=process):
@@ -416,6 +416,8 @@ def _run(argv) -> tuple[int, str | None]:
         if signum is not None or isinstance(err, KeyboardInterrupt):
             # An error raised while a signal is pending is the signal's doing (a
             # C extension's import turns KeyboardInterrupt into ImportError).
+            # (In process mode the handler has already ended the process; this
+            # is for a KeyboardInterrupt from elsewhere.)
             status = 128 + (signum if signum is not None else 2)
             if process:
                 _signals.finish(status, f"{PROG}: error: interrupted")

@@ -1,38 +1,39 @@
 """SIGINT and SIGTERM for the command line: the run stops, nothing half-written stays.
 
 Python's default SIGINT handler raises `KeyboardInterrupt` at whatever bytecode
-the main thread runs next, and under JAX that is often a place that swallows it:
+the main thread runs next. Under JAX that is often a place where it is lost or
+does harm (each one seen in a real `phongfit render`, issue 13):
 
 - a bare `except:` in JAX's tracing code (`jax._src.core.is_constant_dim`,
-  `jax._src.api._is_ref`, ... run for every traced value), which returns as if
-  nothing happened;
+  `jax._src.api._is_ref`, ..., run for every traced value) swallows it;
 - a garbage-collector callback (`jax._src.lib._xla_gc_callback`, run at every
-  collection), where an exception is only printed as "Exception ignored in";
-- a C extension's initialisation (jaxlib's), which turns it into an `ImportError`.
+  collection) only prints it as "Exception ignored in";
+- a C extension's initialisation turns it into an `ImportError` (jaxlib), prints
+  a traceback (numpy) or aborts the process (SIGABRT: jaxlib's nanobind modules);
 
-The run then carries on and overwrites `--out`: that was the "SIGINT during
-start-up is lost" of issue 13. And while the main thread is inside XLA (a
-compilation can take many seconds) no Python handler runs at all; SIGTERM's
-default action kills the process with its temporary file still there.
+so the run carried on and overwrote `--out` ("SIGINT during start-up is lost").
+And while the main thread is inside XLA (a compilation can take many seconds)
+no Python-level handler runs at all, while SIGTERM's default action kills the
+process with its temporary file still there.
 
-`handled()` (used by `phongfit._cli.main`) makes both signals reliable:
+So `handled()` (used by `phongfit._cli.main`) installs handlers for both:
 
-1. The handler records the signal and raises `Interrupted` (a
-   `KeyboardInterrupt`): the normal path, which unwinds through
-   `phongfit._atomic.atomic_path` and removes its temporary file.
-2. The signal stays *pending*: `check()` raises it again. `atomic_path` calls it
-   before it creates a temporary file and before its rename (under `files_lock`),
-   so a swallowed interrupt can never commit a file, and the CLI takes any error
-   raised while a signal is pending for the interrupt.
-3. In a process (`process=True`), a watchdog thread is woken by the C-level
-   handler through `signal.set_wakeup_fd` (so also while the main thread is inside
-   XLA) and ends the process `GRACE` seconds after the first signal, or at once
-   on a second one, if the main thread has not done so: it removes the
-   temporary files still registered, prints the one line and exits with status
-   128 + signum (130 for SIGINT, 143 for SIGTERM) through `os._exit`. The main
-   thread ends the same way (`finish`) once it has unwound: `os._exit`, because
-   an interpreter shutdown while XLA threads are still compiling can crash
-   (a segmentation fault instead of status 130).
+- When the caller is the whole process (`process=True`: the console script),
+  the handler ends the process at once, raising nothing: it removes the
+  temporary files of `phongfit._atomic` still registered, writes the one line and
+  calls `os._exit(128 + signum)` (130 for SIGINT, 143 for SIGTERM) (`finish`).
+  `os._exit`, because an interpreter shutdown while XLA threads still compile
+  can crash (a segmentation fault instead of status 130). Inside the few
+  statements that create or rename a temporary file (`critical()`) the signal
+  waits until they are done. A watchdog thread, woken by the C-level handler
+  through `signal.set_wakeup_fd`, does the same `GRACE` seconds after the
+  signal when the main thread is inside C code and cannot run the handler.
+- When the caller is Python code (`process=False`: `main([...])`, tests), the
+  handler raises `Interrupted` (a `KeyboardInterrupt`), which unwinds through
+  `phongfit._atomic.atomic_path` and removes its temporary file; the signal
+  stays *pending*, so that a swallowed one still stops the next `critical()`
+  (no file is created or renamed after it) and the CLI takes any error raised
+  while a signal is pending for the interrupt. The handlers are restored after.
 
 A signal that the process inherited as ignored (`nohup`; a non-interactive
 shell's background job `phongfit ... &` ignores SIGINT) stays ignored, as POSIX
@@ -50,18 +51,16 @@ import sys
 import threading
 import time
 
-#: Seconds the main thread has to unwind after a signal before the watchdog ends the process.
-GRACE = 2.0
+#: Seconds after a signal before the watchdog ends a process whose main thread is inside C code.
+GRACE = 1.0
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-#: Held while a temporary file is created and registered, and while one is renamed.
-files_lock = threading.Lock()
-
+_files_lock = threading.Lock()  # held inside critical(), and by finish() from the watchdog
+_exit_lock = threading.Lock()
 _temporaries: set[str] = set()
 _pending: list[int] = []  # the signals received inside `handled()`, in order
-_exit_lock = threading.Lock()
-_finishing = False
+_state = {"process": False, "line": "", "critical": 0, "finishing": False}
 
 
 class Interrupted(KeyboardInterrupt):
@@ -87,13 +86,30 @@ def pending() -> int | None:
 
 
 def check() -> None:
-    """Raise `Interrupted` when a signal is pending (it was perhaps swallowed)."""
+    """Act on a pending signal: end the process (process mode) or raise `Interrupted`."""
     if _pending:
+        if _state["process"]:
+            finish(128 + _pending[0], _state["line"])
         raise Interrupted(_pending[0])
 
 
+@contextlib.contextmanager
+def critical():
+    """A few statements that create or rename a temporary file: a signal waits
+    until they are done; one that came before (perhaps swallowed) stops them
+    from starting."""
+    with _files_lock:
+        _state["critical"] += 1
+        try:
+            check()
+            yield
+        finally:
+            _state["critical"] -= 1
+    check()
+
+
 def register(path: str) -> None:
-    """A temporary file that a forced exit must remove."""
+    """A temporary file that a forced exit must remove (call inside `critical()`)."""
     _temporaries.add(path)
 
 
@@ -102,25 +118,19 @@ def forget(path: str) -> None:
     _temporaries.discard(path)
 
 
-def _remove_temporaries() -> None:
-    for path in list(_temporaries):
-        with contextlib.suppress(OSError):
-            os.remove(path)
-        _temporaries.discard(path)
-
-
 def finish(status: int, line: str) -> None:
     """End the process now: remove the registered temporary files, write `line` to
     stderr and `os._exit(status)`. Only one thread gets through; another one that
     calls it waits for the exit."""
-    global _finishing
-    _finishing = True  # from here on the handler no longer raises
+    _state["finishing"] = True  # from here on the handler does nothing
     with contextlib.suppress(ValueError, OSError):
         signal.pthread_sigmask(signal.SIG_BLOCK, SIGNALS)
     _exit_lock.acquire()
-    got_files = files_lock.acquire(timeout=1.0)  # no rename or new temporary file after this
-    del got_files
-    _remove_temporaries()
+    if threading.current_thread() is not threading.main_thread():
+        _files_lock.acquire(timeout=1.0)  # let the main thread finish a rename
+    for path in list(_temporaries):
+        with contextlib.suppress(OSError):
+            os.remove(path)
     with contextlib.suppress(Exception):
         sys.stdout.flush()
     with contextlib.suppress(Exception):
@@ -133,57 +143,44 @@ def finish(status: int, line: str) -> None:
 
 def _handler(signum, frame):
     _pending.append(signum)
-    if not _finishing:
-        raise Interrupted(_pending[0])
+    if _state["finishing"] or _state["critical"]:
+        return  # critical() acts on it when it is done
+    check()
 
 
-def _watch(read_fd: int, line: str) -> None:
+def _watch(read_fd: int) -> None:
     """The watchdog: wakes on the signal numbers the C-level handler writes to
-    `read_fd`; ends the process `GRACE` seconds after the first SIGINT or SIGTERM,
-    or at the second."""
-    first, deadline = None, None
+    `read_fd`; ends the process `GRACE` seconds after the first SIGINT or SIGTERM
+    (if the main thread has not by then)."""
+    deadline, first = None, None
     while True:
         timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
         try:
             ready, _, _ = select.select([read_fd], [], [], timeout)
             if not ready:
-                finish(128 + first, line)
+                finish(128 + first, _state["line"])
             data = os.read(read_fd, 64)
         except OSError:
             return
         if not data:
             return
         for signum in data:
-            if signum not in SIGNALS:
-                continue
-            if first is not None:
-                finish(128 + first, line)
-            first, deadline = signum, time.monotonic() + GRACE
-
-
-def _unraisable(previous):
-    """An `Interrupted` raised inside a gc callback or `__del__` is only reported as
-    "Exception ignored": say nothing (the interrupt is still pending)."""
-
-    def hook(unraisable):
-        if isinstance(unraisable.exc_value, Interrupted):
-            return
-        previous(unraisable)
-
-    return hook
+            if signum in SIGNALS and first is None:
+                first, deadline = signum, time.monotonic() + GRACE
 
 
 @contextlib.contextmanager
 def handled(*, process: bool, line: str = "phongfit: error: interrupted"):
-    """SIGINT and SIGTERM raise `Interrupted` inside the block (and stay pending).
+    """Inside the block, SIGINT and SIGTERM end the process (`process=True`) or
+    raise `Interrupted` (`process=False`); see the module's docstring.
 
     **Arguments:**
 
     - `process`: True when the caller is the whole process (the console script):
-      adds the watchdog that ends it `GRACE` seconds after a signal, and leaves the
-      handlers in place after the block (the caller exits next). False (a call
-      from Python): handlers only, restored after the block.
-    - `line`: what a forced exit writes on stderr.
+      a signal ends it with `line` and status 128 + signum, and the handlers stay
+      in place after the block (the caller exits next). False (a call from
+      Python): a signal raises `Interrupted`; the handlers are restored after.
+    - `line`: what the process writes on stderr when a signal ends it.
 
     Outside the main thread nothing is installed (Python allows handlers there only).
     """
@@ -191,6 +188,7 @@ def handled(*, process: bool, line: str = "phongfit: error: interrupted"):
         yield
         return
     _pending.clear()
+    _state.update(process=process, line=line)
     previous = {}
     for signum in SIGNALS:
         old = signal.getsignal(signum)
@@ -198,14 +196,11 @@ def handled(*, process: bool, line: str = "phongfit: error: interrupted"):
             continue  # inherited as ignored: keep it so
         previous[signum] = old
         signal.signal(signum, _handler)
-    wakeup = None
-    old_hook = sys.unraisablehook
     if process and previous:
         read_fd, write_fd = os.pipe()
         os.set_blocking(write_fd, False)
-        wakeup = (read_fd, write_fd, signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False))
-        threading.Thread(target=_watch, args=(read_fd, line), name="phongfit-signals", daemon=True).start()
-        sys.unraisablehook = _unraisable(old_hook)
+        signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+        threading.Thread(target=_watch, args=(read_fd,), name="phongfit-signals", daemon=True).start()
     try:
         yield
     finally:
@@ -213,6 +208,4 @@ def handled(*, process: bool, line: str = "phongfit: error: interrupted"):
             for signum, old in previous.items():
                 signal.signal(signum, old if old is not None else signal.SIG_DFL)
             _pending.clear()
-            if wakeup is not None:  # pragma: no cover - process=False never sets one
-                signal.set_wakeup_fd(wakeup[2])
-                sys.unraisablehook = old_hook
+            _state.update(process=False, line="")
