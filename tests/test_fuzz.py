@@ -82,6 +82,7 @@ def _timeout(seconds: float) -> float:
     must not make a fixed case flaky)."""
     return seconds if _CASE["open"] else max(20.0, 5 * seconds)
 
+
 # -- who fixes what ----------------------------------------------------------------
 
 LEAD_SCENE = "owner: lead (scene validation, issue 9)"
