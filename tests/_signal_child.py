@@ -15,8 +15,8 @@ script does (argv None: the whole process).
   `_xla_gc_callback`).
 - `write`: `phongfit.io`'s EXR writer writes part of the temporary file, then
   waits in Python (interruptible).
-- `write_stuck`: the same, but waits inside a C call that restarts after a
-  signal (as the main thread is while XLA compiles): no Python handler can run.
+- `write_stuck`: the same, but waits inside a C call with the signals blocked
+  in the main thread (as it is while XLA compiles): no Python handler can run.
 - `write_release`: the EXR writer waits until MARKER + ".go" exists.
 
 The `write*` scenarios replace the render by a constant image: the write is
@@ -47,12 +47,15 @@ def _wait_python() -> None:
         time.sleep(0.01)
 
 
-def _wait_in_c() -> None:
-    signal.siginterrupt(signal.SIGTERM, False)  # read() restarts: the main thread stays in C
-    signal.siginterrupt(signal.SIGINT, False)
+def _stuck_in_c() -> None:
+    """Mark, then block in C with the signals blocked in this thread: they go to
+    another thread (the C-level handler still runs there), and the main thread,
+    like one inside XLA, never gets back to Python to run the handler."""
     r, w = os.pipe()
     libc = ctypes.CDLL(None, use_errno=True)
     buf = ctypes.create_string_buffer(1)
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    _mark()
     libc.read(r, buf, 1)  # nobody writes: blocks until the process ends
 
 
@@ -98,7 +101,7 @@ def _no_render() -> None:
     _render.render = lambda scene, **kw: np.full((scene.camera.height, scene.camera.width, 4), 0.5, np.float32)
 
 
-def _patch_writer(wait) -> None:
+def _patch_writer(wait, mark=True) -> None:
     from phongfit.io import _image
 
     _no_render()
@@ -106,7 +109,8 @@ def _patch_writer(wait) -> None:
     def write_exr(path, a):
         with open(path, "wb") as f:
             f.write(b"v/1\x01 half written")
-        _mark()
+        if mark:
+            _mark()
         wait()
         raise RuntimeError("the test's signal did not come")
 
@@ -126,7 +130,7 @@ elif scenario == "gc_swallowed":
 elif scenario == "write":
     _patch_writer(_wait_python)
 elif scenario == "write_stuck":
-    _patch_writer(_wait_in_c)
+    _patch_writer(_stuck_in_c, mark=False)
 elif scenario == "write_release":
     from phongfit.io import _image
 

@@ -37,15 +37,15 @@ def work(tmp_path):
     return tmp_path
 
 
-def _start(work, scenario, preexec_fn=None):
+def _start(work, scenario, ignore_sigint=False):
     marker = str(work / "marker")
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     env.pop("PHONGFIT_DEBUG", None)
     argv = ["render", str(work / "scene.json"), "--out", str(work / "out.exr")]
-    proc = subprocess.Popen(
-        [sys.executable, CHILD, scenario, marker, *argv],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, preexec_fn=preexec_fn,
-    )  # fmt: skip
+    cmd = [sys.executable, CHILD, scenario, marker, *argv]
+    if ignore_sigint:  # through a shell: a preexec_fn would fork this (multithreaded) process
+        cmd = ["sh", "-c", 'trap "" INT; exec "$@"', "sh", *cmd]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     deadline = time.monotonic() + 120
     while not os.path.exists(marker):
         if proc.poll() is not None:
@@ -111,7 +111,7 @@ def test_sigkill_cannot_be_caught_but_out_is_intact(work):
 def test_inherited_ignored_sigint_stays_ignored(work):
     """`phongfit ... &` in a non-interactive shell starts with SIGINT ignored (as
     nohup does): a POSIX program keeps it so, and the run completes."""
-    proc = _start(work, "write_release", preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    proc = _start(work, "write_release", ignore_sigint=True)
     proc.send_signal(signal.SIGINT)
     with pytest.raises(subprocess.TimeoutExpired):  # honoured, it would end within GRACE
         proc.wait(timeout=_signals.GRACE + 0.5)
