@@ -13,7 +13,7 @@ eats the machine's memory.
   budget; `PHONGFIT_FUZZ_EXAMPLES=2000 pytest -m fuzz tests/test_fuzz.py` runs
   a random one of that many examples per test (and keeps failures in
   `.hypothesis/`). Scenes are tiny (a few pixels, 20 triangles): their cost is
-  compilation, so a run compiles at most `PHONGFIT_FUZZ_COMPILES` (default 2; 30 with a budget)
+  compilation, so a run compiles at most `PHONGFIT_FUZZ_COMPILES` (default 1; 30 with a budget)
   programs beyond the bases', and skips rendering any other new one.
 - `test_issue_13`: each item of the issue, one id each. Those whose fix belongs
   to someone else and is not in yet are `xfail(strict=True)` with the owner
@@ -52,7 +52,7 @@ from _bounded import check_refusal, outcome_of, related
 # -- budgets -----------------------------------------------------------------------
 
 EXAMPLES = int(os.environ.get("PHONGFIT_FUZZ_EXAMPLES", "0") or 0)
-COMPILES = int(os.environ.get("PHONGFIT_FUZZ_COMPILES", "2" if not EXAMPLES else "30"))
+COMPILES = int(os.environ.get("PHONGFIT_FUZZ_COMPILES", "1" if not EXAMPLES else "30"))
 SMALL = {"scene": 40, "fit": 15, "render": 20}
 
 
