@@ -29,7 +29,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 #: A message names its field first: `camera.fov_y: ...`, `lights[0].position: ...`,
 #: `--out: ...`, `free: ...`, or a path (`/tmp/x.json: ...`).
-FIELD = re.compile(r"^(?P<field>[^\s:]+|[^:\n]*/[^:\n]*): \S")
+FIELD = re.compile(r"^(?P<field>[^\s:]+|[^:\n]*/[^:\n]*): .")
 
 
 def library_errors() -> tuple:

@@ -393,9 +393,10 @@ def _raw_mutation(draw, d):
     if kind == "int_literal":
         numbers = [(p, v) for p, v in _paths(d) if isinstance(v, (int, float)) and not isinstance(v, bool) and p[0] != "mesh"]
         path, _ = draw(st.sampled_from(numbers))
-        digits = draw(st.sampled_from([40, 400, 5000]))
+        digits = draw(st.sampled_from([16, 40, 400, 5000]))
         _set(d, path, f"@@INT{digits}@@")
-        tracked = {40: None, 400: "int-literal-too-large-for-float", 5000: "int-literal-over-4300-digits"}[digits]
+        # 40 digits: a float64 beyond float32, as 1e39 is
+        tracked = {16: None, 40: "light-position-1e39", 400: "int-literal-too-large-for-float", 5000: "int-literal-over-4300-digits"}[digits]
         return _dotted(path), tracked, ("int", digits)
     if kind == "nan_literal":
         numbers = [(p, v) for p, v in _paths(d) if isinstance(v, (int, float)) and not isinstance(v, bool) and p[0] != "mesh"]
@@ -1315,8 +1316,8 @@ def _cli_cases():
         ("scene-latin1", render("{in}/latin1.json", "--out", O), "{in}/latin1.json"),
         ("scene-list", render("{in}/list.json", "--out", O), "{in}/list.json"),
         ("scene-null", render("{in}/null.json", "--out", O), "{in}/null.json"),
-        ("scene-bigint", render("{in}/bigint.json", "--out", O), "fov_y"),
-        ("scene-deep", render("{in}/deep.json", "--out", O), "{in}/deep.json"),
+        ("scene-bigint", render("{in}/bigint.json", "--out", O), "{in}/bigint.json: an integer literal of 5001 digits"),
+        ("scene-deep", render("{in}/deep.json", "--out", O), "{in}/deep.json: arrays and objects nested more than 100 deep"),
         ("scene-symlink-loop", render("{in}/loop-a.json", "--out", O), "{in}/loop-a.json"),
         ("scene-dangling-symlink", render("{in}/dangling.json", "--out", O), "{in}/dangling.json"),
         ("scene-name-too-long", render("{in}/" + "a" * 300 + ".json", "--out", O), "cannot read the scene file"),
