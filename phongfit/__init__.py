@@ -82,8 +82,14 @@ def __getattr__(name: str):
         value = _version()
     elif name in _WHERE:
         value = getattr(importlib.import_module(_WHERE[name], __name__), name)
-    elif name in _SUBMODULES:
-        value = importlib.import_module("." + name, __name__)
+    elif name in _SUBMODULES or (name.startswith("_") and not name.startswith("__")):
+        # a submodule (`pf.io`, and `pf._render` as the eager imports used to bind it)
+        try:
+            value = importlib.import_module("." + name, __name__)
+        except ModuleNotFoundError as err:
+            if err.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
     else:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     globals()[name] = value

@@ -184,6 +184,10 @@ def test_lazy_exports_match_the_type_checking_block():
         assert getattr(pf, name) is not None
     with pytest.raises(AttributeError, match="no attribute 'nothing'"):
         pf.nothing
+    # As with the eager imports: private submodules are attributes from the start.
+    code = "import phongfit as pf; print(pf._render.to_jax.__name__, pf._scene.DEFAULT_SCENE['shading'])"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["to_jax", "phong"]
 
 
 # -- --plot writes the format its extension names ------------------------------
