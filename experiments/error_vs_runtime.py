@@ -25,7 +25,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import phongfit as pf  # noqa: E402
-from phongfit._fit import SOLVERS, fit  # noqa: E402
+from phongfit.fit import SOLVERS, fit  # noqa: E402
 
 TRUTH = {"rho_a": 0.3, "rho_d": 0.7, "rho_s": 0.5, "shininess": 40.0}
 HERE = os.path.dirname(os.path.abspath(__file__))

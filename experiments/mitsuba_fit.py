@@ -63,7 +63,7 @@ def max_rel_error(material, truth):
 
 
 def _fit(scene, target, free, truth=None):
-    from phongfit._fit import fit
+    from phongfit.fit import fit
 
     t0 = time.perf_counter()
     result = fit(scene, target, free=free, truth=truth)

@@ -15,11 +15,11 @@ import tempfile
 import time
 
 from ._atomic import atomic_path
-from ._scene import COMPONENTS, SHADINGS
+from ._scene import SHADINGS, SceneError, check_components
 
 PROG = "phongfit"
 BACKENDS = ("jax", "glsl", "mitsuba")
-FREE = ("rho_a", "rho_d", "rho_s", "shininess")
+FREE = ("rho_a", "rho_d", "rho_s", "shininess")  # phongfit.fit.DEFAULT_FREE
 IMAGE_OUT = (".exr", ".png", ".npy")
 IMAGE_IN = (".exr", ".png", ".jpg", ".jpeg", ".npy")
 PLOT_OUT = (".png", ".pdf", ".svg")
@@ -100,36 +100,27 @@ _positive_int = _int_at_least(1)
 _nonneg_int = _int_at_least(0)
 
 
-def _list(text: str, flag: str, allowed) -> tuple:
+def _components(text: str) -> tuple:
+    """--components: a comma-separated subset of ambient,diffuse,specular."""
     items = [t.strip() for t in text.split(",") if t.strip()]
-    if not items:
-        raise InputError(f"{flag}: expected a comma-separated list of: {', '.join(allowed)}")
-    for t in items:
-        if t not in allowed:
-            raise InputError(f"{flag}: unknown value {t!r} (expected some of: {', '.join(allowed)})")
     if len(set(items)) != len(items):
-        raise InputError(f"{flag}: a value is repeated in {text!r}")
-    return tuple(t for t in allowed if t in items)
-
-
-_FREE_RE = re.compile(r"^(rho_a|rho_d|rho_s|shininess|L_a|L_d|L_s|lights\[\d+\]\.L_[ads])$")
+        raise InputError(f"--components: a value is repeated in {text!r}")
+    try:
+        return check_components(items, "--components")
+    except SceneError as err:
+        raise InputError(str(err)) from None
 
 
 def _free(text: str) -> tuple:
     """--free: the fitter's names (the material's, and the lights' colours: L_d for
     every light, lights[i].L_d for one), in the order given; the fitter refuses
     the sets it cannot identify."""
-    items = [t.strip() for t in text.split(",") if t.strip()]
-    if not items:
-        raise InputError(f"--free: expected a comma-separated list of: {', '.join(FREE)}")
-    for t in items:
-        if not _FREE_RE.match(t):
-            raise InputError(
-                f"--free: unknown value {t!r} (expected some of: {', '.join(FREE)}, L_a, L_d, L_s, lights[i].L_d, ...)"
-            )
-    if len(set(items)) != len(items):
-        raise InputError(f"--free: a value is repeated in {text!r}")
-    return tuple(items)
+    from .fit._params import FitError, parse_free_names
+
+    try:
+        return parse_free_names(text)
+    except FitError as err:
+        raise InputError("--" + str(err)) from None
 
 
 # -- checks done before any work -----------------------------------------------
@@ -158,7 +149,7 @@ def _check_writable(path: str, flag: str) -> None:
 
 
 def _load_scene(path: str):
-    from ._scene import load_scene
+    from ._scene_io import load_scene
 
     return load_scene(path)
 
@@ -203,7 +194,7 @@ def _render(args) -> int:
     _check_writable(args.out, "--out")
     if args.backend != "mitsuba" and (args.spp is not None or args.seed is not None or args.bsdf is not None):
         raise InputError("--spp, --seed and --bsdf apply to --backend mitsuba only")
-    components = None if args.components is None else _list(args.components, "--components", COMPONENTS)
+    components = None if args.components is None else _components(args.components)
     scene = _load_scene(args.scene)
     changes = {}
     if args.shading is not None:
@@ -266,7 +257,7 @@ def _fit(args) -> int:
         kwargs["solver"] = args.solver
     if args.max_steps is not None:
         kwargs["max_steps"] = args.max_steps
-    fit = _import("phongfit._fit", "fit", "fitting")
+    fit = _import("phongfit.fit", "fit", "fitting")
     plot = _import("phongfit._fitplot", "plot_fit_report", "--plot") if args.plot is not None else None
 
     start = time.perf_counter()
@@ -347,15 +338,13 @@ def _bad_input_types() -> tuple:
     optional backends count only where their module was imported (it is the
     only way they could have been raised)."""
     from ._optional import MissingExtra
-    from ._scene import SceneError
     from .io import ImageError, MeshFileError
 
     types = [InputError, SceneError, ImageError, MeshFileError, MissingExtra]
     for module, name in (
         ("phongfit.gl", "GLUnavailable"),
         ("phongfit.mitsuba", "MitsubaUnavailable"),
-        ("phongfit._fit", "FitError"),
-        ("phongfit._fit_model", "FitError"),
+        ("phongfit.fit._params", "FitError"),
     ):
         t = getattr(sys.modules.get(module), name, None)
         if isinstance(t, type) and issubclass(t, BaseException):

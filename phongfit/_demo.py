@@ -65,9 +65,9 @@ def run_demo(out_dir: str | None = None) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from ._fit import fit
+    from .fit import fit
     from ._fitplot import plot_fit_report
-    from ._scene import default_scene
+    from ._scene_io import default_scene
 
     console = Console()
     out_dir = os.path.abspath(out_dir or "phongfit-demo")

@@ -34,6 +34,12 @@ def _size(n: int) -> str:
     return f"{n} bytes"
 
 
+def _why(err: OSError) -> str:
+    if isinstance(err, FileNotFoundError):
+        return "no such file"
+    return (err.strerror or str(err)).lower()
+
+
 def _check_stat(st: os.stat_result, path: str, kind: str, max_bytes: int) -> None:
     if stat.S_ISDIR(st.st_mode):
         raise InputFileError(f"{path}: is a folder, not a {kind} file")
@@ -53,7 +59,7 @@ def check_input(path, kind: str, max_bytes: int | None = None) -> str:
     try:
         st = os.stat(path)
     except OSError as err:
-        raise InputFileError(f"{path}: cannot read the {kind} file ({err.strerror or err})") from None
+        raise InputFileError(f"{path}: cannot read the {kind} file ({_why(err)})") from None
     _check_stat(st, path, kind, cap)
     return path
 
@@ -65,7 +71,7 @@ def read_input(path, kind: str, max_bytes: int | None = None) -> bytes:
     try:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
     except OSError as err:
-        raise InputFileError(f"{path}: cannot read the {kind} file ({err.strerror or err})") from None
+        raise InputFileError(f"{path}: cannot read the {kind} file ({_why(err)})") from None
     try:
         _check_stat(os.fstat(fd), path, kind, cap)
         chunks, total = [], 0
@@ -79,6 +85,6 @@ def read_input(path, kind: str, max_bytes: int | None = None) -> bytes:
                 raise InputFileError(f"{path}: more than the {_size(cap)} limit for a {kind} file")
         return b"".join(chunks)
     except OSError as err:
-        raise InputFileError(f"{path}: cannot read the {kind} file ({err.strerror or err})") from None
+        raise InputFileError(f"{path}: cannot read the {kind} file ({_why(err)})") from None
     finally:
         os.close(fd)

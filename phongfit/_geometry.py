@@ -1,69 +1,38 @@
-"""Camera, transforms and normals, with OpenGL's conventions (right-handed world,
-gluLookAt, gluPerspective, clip space with w = -z_view)."""
+"""World and clip space, with OpenGL's conventions (right-handed world, gluLookAt,
+gluPerspective or glOrtho, clip space with w = -z_view for perspective).
+
+The formulas are written once; `xp` is `jax.numpy` (differentiable, the renderer)
+or `numpy` (the host side of the GLSL reference and the Mitsuba bridge).
+"""
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._misc import safe_normalize
+from ._numerics import normalize, stack, unstack
 
 
-class Camera(eqx.Module):
-    """gluLookAt(eye, target, up) + gluPerspective(fov_y, width / height, near, far)."""
+class Geometry(eqx.Module):
+    """World-space positions and unit normals, and clip-space positions, per vertex."""
 
-    eye: Float[Array, "3"]
-    target: Float[Array, "3"]
-    up: Float[Array, "3"]
-    fov_y: Float[Array, ""]
-    near: Float[Array, ""]
-    far: Float[Array, ""]
-    width: int = eqx.field(static=True)
-    height: int = eqx.field(static=True)
+    pos_world: Float[Array, "V 3"]
+    n_world: Float[Array, "V 3"]
+    pos_clip: Float[Array, "V 4"]
 
 
-def look_at(eye, target, up) -> Float[Array, "4 4"]:
-    """The view matrix of gluLookAt."""
-    f = safe_normalize(target - eye)
-    s = safe_normalize(jnp.cross(f, up))
-    u = jnp.cross(s, f)
-    rot = jnp.stack([s, u, -f])
-    t = -rot @ eye
-    top = jnp.concatenate([rot, t[:, None]], axis=1)
-    bottom = jnp.zeros((1, 4), rot.dtype).at[0, 3].set(1)
-    return jnp.concatenate([top, bottom], axis=0)
-
-
-def perspective(fov_y, aspect, near, far) -> Float[Array, "4 4"]:
-    """The projection matrix of gluPerspective (fov_y in degrees)."""
-    f = 1 / jnp.tan(jnp.deg2rad(fov_y) / 2)
-    z = jnp.zeros_like(f)
-    one = jnp.ones_like(f)
-    return jnp.stack(
-        [
-            jnp.stack([f / aspect, z, z, z]),
-            jnp.stack([z, f, z, z]),
-            jnp.stack([z, z, (far + near) / (near - far), 2 * far * near / (near - far)]),
-            jnp.stack([z, z, -one, z]),
-        ]
-    )
-
-
-def view_projection(camera: Camera) -> Float[Array, "4 4"]:
-    aspect = camera.width / camera.height
-    return perspective(camera.fov_y, aspect, camera.near, camera.far) @ look_at(
-        camera.eye, camera.target, camera.up
-    )
-
-
-def world_positions(model, positions) -> Float[Array, "V 3"]:
+def world_positions(model, positions, xp=jnp) -> Float[Array, "V 3"]:
+    """`M @ [p, 1]` for every vertex."""
     return positions @ model[:3, :3].T + model[:3, 3]
 
 
-def world_normals(model, normals) -> Float[Array, "V 3"]:
+def world_normals(model, normals, xp=jnp) -> Float[Array, "V 3"]:
     """Normals through the inverse transpose of the model's 3x3, made unit."""
-    normal_matrix = jnp.linalg.inv(model[:3, :3]).T
-    return safe_normalize(normals @ normal_matrix.T)
+    n = normals @ xp.linalg.inv(model[:3, :3])
+    if xp is np:
+        norm = np.linalg.norm(n, axis=-1, keepdims=True)
+        return np.where(norm > 0, n / np.where(norm > 0, norm, 1), 0.0)
+    return stack(normalize(unstack(n))[0])
 
 
 def to_clip(vp: Float[Array, "4 4"], pos_world: Float[Array, "V 3"]) -> Float[Array, "V 4"]:
@@ -73,16 +42,47 @@ def to_clip(vp: Float[Array, "4 4"], pos_world: Float[Array, "V 3"]) -> Float[Ar
 def face_normals(pos: Float[Array, "V 3"], faces: Int[Array, "F 3"]) -> Float[Array, "F 3"]:
     """Unit geometric normals (counter-clockwise winding), 0 for zero-area faces."""
     a, b, c = pos[faces[:, 0]], pos[faces[:, 1]], pos[faces[:, 2]]
-    return safe_normalize(jnp.cross(b - a, c - a))
+    return stack(normalize(unstack(jnp.cross(b - a, c - a)))[0])
 
 
 def vertex_normals_np(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """The normalised sum of the area-weighted normals of the faces around each
-    vertex (host side, used when a mesh file stores none)."""
+    vertex (used when a mesh has none)."""
     a, b, c = (positions[faces[:, i]] for i in range(3))
     fn = np.cross(b - a, c - a)  # length = 2 * area: area weighting for free
     vn = np.zeros_like(positions)
     for i in range(3):
         np.add.at(vn, faces[:, i], fn)
-    norm = np.linalg.norm(vn, axis=1, keepdims=True)
-    return np.where(norm > 0, vn / np.where(norm > 0, norm, 1), 0.0)
+    return unit_rows_np(vn)
+
+
+def unit_rows_np(v: np.ndarray) -> np.ndarray:
+    """Each row made unit; zero rows stay zero."""
+    norm = np.linalg.norm(v, axis=1, keepdims=True)
+    return np.where(norm > 0, v / np.where(norm > 0, norm, 1), 0.0)
+
+
+def transform(scene) -> Geometry:
+    """Model and view-projection transforms of the scene's mesh (JAX)."""
+    mesh = scene.mesh
+    pos_world = world_positions(scene.model, mesh.positions)
+    n_world = world_normals(scene.model, mesh.normals)
+    pos_clip = to_clip(scene.camera.view_projection(), pos_world)
+    return Geometry(pos_world, n_world, pos_clip)
+
+
+def world_mesh_np(scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World-space positions, unit normals and faces on the host (float64 numpy), as
+    `transform` computes them."""
+    m = np.asarray(scene.model, np.float64)
+    p = world_positions(m, np.asarray(scene.mesh.positions, np.float64), np)
+    n = world_normals(m, np.asarray(scene.mesh.normals, np.float64), np)
+    return p, n, np.asarray(scene.mesh.faces)
+
+
+def view_projection_np(camera) -> np.ndarray:
+    """The camera's view-projection matrix on the host (float64 numpy)."""
+    return np.asarray(camera.view_projection(np), np.float64)
+
+
+__all__ = ["Geometry", "transform", "world_positions", "world_normals", "to_clip", "face_normals"]

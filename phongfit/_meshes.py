@@ -26,14 +26,15 @@ def _uv_sphere(rings: int = 16, segments: int = 32, radius: float = 1.0):
     idx = np.arange((rings + 1) * (segments + 1)).reshape(rings + 1, segments + 1)
     a, b = idx[:-1, :-1], idx[:-1, 1:]
     c, d = idx[1:, :-1], idx[1:, 1:]
-    faces = []
-    for i in range(rings):
-        for j in range(segments):
-            if i != 0:
-                faces.append((a[i, j], c[i, j], b[i, j]))
-            if i != rings - 1:
-                faces.append((b[i, j], c[i, j], d[i, j]))
-    return n * radius, np.asarray(faces, np.int32), n.copy()
+    # Per quad (i, j): (a, c, b) except on the top ring, (b, c, d) except on the
+    # bottom ring; quads in raster order, the first triangle of a quad first.
+    upper = np.stack([a, c, b], -1)
+    lower = np.stack([b, c, d], -1)
+    keep_upper = np.broadcast_to((np.arange(rings) != 0)[:, None], (rings, segments))
+    keep_lower = np.broadcast_to((np.arange(rings) != rings - 1)[:, None], (rings, segments))
+    tris = np.stack([upper, lower], 2).reshape(-1, 3)
+    keep = np.stack([keep_upper, keep_lower], 2).reshape(-1)
+    return n * radius, tris[keep].astype(np.int32), n.copy()
 
 
 def _blob(subdivisions: int = 4, seed: int = 0, amplitude: float = 0.2, octaves: int = 3):
@@ -96,39 +97,49 @@ def _plane(size: float = 2.0, subdivisions: int = 1):
     return v, faces.astype(np.int32), n
 
 
-#: name -> (builder, {parameter: (type, default, lower bound)})
+#: name -> (builder, {parameter: (type, default, lower bound, upper bound)})
 BUILTINS = {
-    "icosphere": (_icosphere, {"subdivisions": (int, 3, 0), "radius": (float, 1.0, 0.0)}),
+    "icosphere": (_icosphere, {"subdivisions": (int, 3, 0, 9), "radius": (float, 1.0, 0.0, None)}),
     "uv_sphere": (
         _uv_sphere,
-        {"rings": (int, 16, 2), "segments": (int, 32, 3), "radius": (float, 1.0, 0.0)},
+        {"rings": (int, 16, 2, 4096), "segments": (int, 32, 3, 4096), "radius": (float, 1.0, 0.0, None)},
     ),
     "blob": (
         _blob,
         {
-            "subdivisions": (int, 4, 0),
-            "seed": (int, 0, None),
-            "amplitude": (float, 0.2, 0.0),
-            "octaves": (int, 3, 1),
+            "subdivisions": (int, 4, 0, 9),
+            "seed": (int, 0, 0, 2**63 - 1),
+            "amplitude": (float, 0.2, 0.0, None),
+            "octaves": (int, 3, 1, 16),
         },
     ),
     "torus": (
         _torus,
         {
-            "major_radius": (float, 1.0, 0.0),
-            "minor_radius": (float, 0.4, 0.0),
-            "major_segments": (int, 48, 3),
-            "minor_segments": (int, 24, 3),
+            "major_radius": (float, 1.0, 0.0, None),
+            "minor_radius": (float, 0.4, 0.0, None),
+            "major_segments": (int, 48, 3, 4096),
+            "minor_segments": (int, 24, 3, 4096),
         },
     ),
-    "plane": (_plane, {"size": (float, 2.0, 0.0), "subdivisions": (int, 1, 1)}),
+    "plane": (_plane, {"size": (float, 2.0, 0.0, None), "subdivisions": (int, 1, 1, 2048)}),
 }
 
-_MAX_SUBDIVISIONS = 8
+
+def builtin_face_count(name: str, params: dict) -> int:
+    """The number of triangles `builtin_mesh(name, params)` makes, without making them."""
+    p = params
+    if name in ("icosphere", "blob"):
+        return 20 * 4 ** p["subdivisions"]
+    if name == "uv_sphere":
+        return 2 * p["rings"] * p["segments"] - 2 * p["segments"]
+    if name == "torus":
+        return 2 * p["major_segments"] * p["minor_segments"]
+    return 2 * p["subdivisions"] ** 2
 
 
 def builtin_mesh(name: str, params: dict):
-    builder, spec = BUILTINS[name]
-    if params.get("subdivisions", 0) > _MAX_SUBDIVISIONS and name in ("icosphere", "blob"):
-        raise ValueError(f"subdivisions must be <= {_MAX_SUBDIVISIONS}")
+    """`(positions, faces, normals or None)` of a built-in mesh (parameters as
+    validated against `BUILTINS`)."""
+    builder, _ = BUILTINS[name]
     return builder(**params)

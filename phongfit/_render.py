@@ -1,34 +1,35 @@
-"""The three shading schemes as short recipes over the pipeline stages, and `render`.
+"""`render`: shading points -> shade -> to pixels -> image.
 
-    transform -> rasterize -> interpolate -> shade -> image
+    transform -> visibility -> scheme.points -> shade_points -> scheme.to_pixels -> compose
 
-They differ only in *where* L_f is evaluated: per vertex then interpolated
-(Gouraud), per pixel after interpolating position and normal (Phong), or per face
-at the provoking vertex (flat, GLSL `flat`). The scene's structure (shading,
-components, light types, attenuation on or off) is static: a term nobody asked
-for is not traced at all; values (camera, lights, material) are traced, so new
-values never recompile.
+The scene's structure (shading, components, light types, attenuation on or off,
+the camera's projection, supersampling, the mesh and image sizes) is static: a
+term nobody asked for is not traced at all; values (camera, lights, material,
+model matrix, vertices) are traced, so new values never recompile.
+
+A call on a concrete scene is one compiled program (visibility, shading and the
+image, compiled under `jax.enable_x64` so that the visibility pass has float64
+and int64 whatever the image's dtype). The scene's small leaves travel as one
+packed array and the mesh's arrays are converted once per mesh object, so the
+Python work per call stays small. A call inside the user's `jit`/`grad` is
+traced inline.
 """
+
+import functools
+import warnings
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
 
-from ._geometry import face_normals, to_clip, view_projection, world_normals, world_positions
-from ._raster import (
-    Fragments,
-    capacity_for,
-    fragment_count,
-    gather_faces,
-    interpolate,
-    barycentrics,
-    barycentrics3,
-    interpolate3,
-    visibility,
-)
-from ._scene import COMPONENTS, SHADINGS, Scene, SceneError
-from ._shading import _shade_channels, shade
-from ._misc import safe_normalize, safe_normalize3
+from ._geometry import Geometry, to_clip, transform, world_normals, world_positions
+from ._raster import _visibility64, in_x64
+from ._scene import Scene, SceneError, check_components, check_shading
+from ._schemes import SCHEMES, MeshRaster
+from ._shading import shade_points
 
 
 def float_dtype():
@@ -36,15 +37,30 @@ def float_dtype():
     return jax.dtypes.canonicalize_dtype(jnp.float64)
 
 
+def check_dtype(dtype, field: str = "dtype") -> np.dtype:
+    """float32 or float64 (default: JAX's); float64 needs jax_enable_x64."""
+    if dtype is None:
+        return np.dtype(float_dtype())
+    try:
+        dt = np.dtype(dtype)
+    except TypeError:
+        raise SceneError(f"{field}: expected float32 or float64, got {dtype!r}") from None
+    if dt not in (np.float32, np.float64):
+        raise SceneError(f"{field}: expected float32 or float64, got {dt}")
+    if dt == np.float64 and not jax.config.jax_enable_x64:
+        raise SceneError(f"{field}: float64 needs jax_enable_x64 (jax.config.update('jax_enable_x64', True))")
+    return dt
+
+
 def to_jax(tree, dtype=None):
     """Numpy leaves to JAX arrays: floats in `dtype` (default: JAX's), ints int32."""
-    dtype = dtype or float_dtype()
+    dtype = check_dtype(dtype)
 
     def conv(x):
         if isinstance(x, jax.core.Tracer):
             return x
         if isinstance(x, jax.Array) and not x.weak_type and x.dtype in (dtype, jnp.int32):
-            return x  # already converted (the per-frame cost of a converted scene)
+            return x  # already converted
         x = jnp.asarray(x)
         if jnp.issubdtype(x.dtype, jnp.floating):
             return x.astype(dtype)
@@ -55,94 +71,176 @@ def to_jax(tree, dtype=None):
     return jax.tree_util.tree_map(conv, tree)
 
 
-class Geometry(eqx.Module):
-    """World-space positions and unit normals, and clip-space positions."""
+class RenderSpec(NamedTuple):
+    """Everything static about a render: one compiled program per value."""
 
-    pos_world: jax.Array
-    n_world: jax.Array
-    pos_clip: jax.Array
+    shading: str
+    components: tuple
+    specular_gate: bool
+    provoking_vertex: str
+    supersample: int
 
-
-def transform(scene: Scene) -> Geometry:
-    """Model and view-projection transforms of the scene's mesh."""
-    mesh = scene.mesh
-    pos_world = world_positions(scene.model, mesh.positions)
-    n_world = world_normals(scene.model, mesh.normals)
-    pos_clip = to_clip(view_projection(scene.camera), pos_world)
-    return Geometry(pos_world, n_world, pos_clip)
-
-
-def shade_fragments(
-    scene: Scene,
-    geom: Geometry,
-    frags: Fragments,
-    shading: str,
-    components: tuple,
-):
-    """Shade rasterized fragments with one of the three schemes; (H, W, 3), bottom row first."""
-    faces = scene.mesh.faces
-    eye = scene.camera.eye
-    opts = dict(components=components, specular_gate=scene.specular_gate)
-    if components == ("ambient",):
-        # The ambient term needs no geometry at all.
-        colour = shade(jnp.zeros((1, 3), eye.dtype), jnp.zeros((1, 3), eye.dtype), eye, scene.lights, scene.material, **opts)
-        return jnp.where(frags.mask[..., None], colour[0], 0)
-    if shading == "gouraud":
-        c_v = shade(geom.pos_world, geom.n_world, eye, scene.lights, scene.material, **opts)
-        return interpolate(c_v, frags, faces, mode="smooth")
-    if shading == "phong":
-        p = interpolate(geom.pos_world, frags, faces, mode="smooth")
-        n = safe_normalize(interpolate(geom.n_world, frags, faces, mode="smooth"))
-        c = shade(p, n, eye, scene.lights, scene.material, **opts)
-        return jnp.where(frags.mask[..., None], c, 0)
-    if shading in ("flat", "flat_face"):
-        k = 2 if scene.provoking_vertex == "last" else 0
-        v = faces[:, k]
-        p = geom.pos_world[v]
-        if shading == "flat":
-            n = geom.n_world[v]
-        else:
-            n = face_normals(geom.pos_world, faces)
-        c_f = shade(p, n, eye, scene.lights, scene.material, **opts)
-        return gather_faces(c_f, frags)
-    raise SceneError(f"shading: unknown value {shading!r} (expected one of: {', '.join(SHADINGS)})")
+    @classmethod
+    def of(cls, scene: Scene, shading=None, components=None) -> "RenderSpec":
+        return cls(
+            check_shading(scene.shading if shading is None else shading),
+            check_components(scene.components if components is None else components),
+            scene.specular_gate,
+            scene.provoking_vertex,
+            scene.supersample,
+        )
 
 
-def _check_options(shading, components):
-    if shading not in SHADINGS:
-        raise SceneError(f"shading: unknown value {shading!r} (expected one of: {', '.join(SHADINGS)})")
-    if isinstance(components, str):
-        components = (components,)
-    components = tuple(components)
-    if not components:
-        raise SceneError("components: expected a non-empty list of: " + ", ".join(COMPONENTS))
-    for c in components:
-        if c not in COMPONENTS:
-            raise SceneError(f"components: unknown value {c!r} (expected one of: {', '.join(COMPONENTS)})")
-    return tuple(c for c in COMPONENTS if c in components)
+# -- visibility from the scene's leaves -----------------------------------------------
+
+
+def _clip64(positions, model, camera):
+    """Clip-space positions in float64 (call in x64 mode), from the given leaves."""
+    up = lambda x: jnp.asarray(x).astype(jnp.float64)  # noqa: E731
+    cam = jax.tree.map(up, camera)
+    return to_clip(cam.view_projection(), world_positions(up(model), up(positions)))
+
+
+@functools.partial(jax.jit, static_argnames=("resolution",))
+def _scene_visibility_jit(positions, faces, model, camera, *, resolution):
+    h, w = resolution
+    return _visibility64(_clip64(positions, model, camera), faces, w, h)[0]
+
+
+def scene_visibility(positions, faces, model, camera, resolution) -> Array:
+    """The visible triangle of every sample (bottom row first), decided in float64
+    from the leaves as given, so traced and untraced renders, float32 and float64,
+    decide the same pixels."""
+    fn = functools.partial(_scene_visibility_jit, resolution=resolution)
+    return in_x64(fn, jax.ShapeDtypeStruct(resolution, jnp.int32), positions, faces, model, camera)
+
+
+def scene_capacity(scene: Scene) -> int:  # pragma: no cover - kept for phongfit 0.1 scripts
+    """phongfit 0.1's fragment capacity; `render` no longer needs one (returns 0)."""
+    warnings.warn("scene_capacity: render no longer needs a capacity", DeprecationWarning, stacklevel=2)
+    return 0
+
+
+# -- the program --------------------------------------------------------------------
+
+
+class Parts(eqx.Module):
+    """The dynamic parts of a scene, as `render`'s program takes them."""
+
+    positions: Float[Array, "V 3"]
+    normals: Float[Array, "V 3"]
+    faces: Array
+    model: Array
+    camera: eqx.Module
+    lights: tuple
+    material: eqx.Module
+    background: Array
+
+
+def mesh_raster(parts: Parts, spec: RenderSpec, tri_id=None) -> MeshRaster:
+    """World and clip space, and the visible triangle of every sample (computed
+    unless given): what every scheme's recipe starts from."""
+    k = spec.supersample
+    cam = parts.camera
+    if tri_id is None:
+        tri_id = scene_visibility(parts.positions, parts.faces, parts.model, cam, (cam.height * k, cam.width * k))
+    pos_world = world_positions(parts.model, parts.positions)
+    geom = Geometry(pos_world, world_normals(parts.model, parts.normals), to_clip(cam.view_projection(), pos_world))
+    return MeshRaster(geom, parts.faces, tri_id, spec.provoking_vertex)
+
+
+def _image(parts: Parts, spec: RenderSpec, tri_id=None) -> Float[Array, "H W 4"]:
+    """The image of `parts`, top row first (`tri_id`: the visibility, when known)."""
+    k = spec.supersample
+    cam = parts.camera
+    h, w = cam.height * k, cam.width * k
+    dtype = jnp.result_type(parts.positions)
+    raster = mesh_raster(parts, spec, tri_id)
+    covered = raster.covered
+    lit = bool(parts.lights) and ("diffuse" in spec.components or "specular" in spec.components)
+    if lit:
+        recipe = SCHEMES[spec.shading]
+        pts = recipe.points(raster)
+        e = cam.eye_direction(pts.p) if "specular" in spec.components else None
+        values = shade_points(
+            pts.p, pts.n, e, parts.lights, parts.material, spec.components, spec.specular_gate, dtype
+        )
+        rgb = recipe.to_pixels(values, raster)
+    else:
+        # The ambient term (or nothing) needs no shading point at all.
+        amb = shade_points((jnp.zeros((), dtype),) * 3, (jnp.zeros((), dtype),) * 3, None, parts.lights,
+                           parts.material, spec.components, dtype=dtype)
+        rgb = tuple(jnp.where(covered, a, 0) for a in amb)
+    bg = jnp.asarray(parts.background, dtype)
+    channels = [jnp.where(covered, rgb[c], bg[c]) for c in range(3)] + [covered.astype(dtype)]
+    img = jnp.stack(channels, -1)
+    if k > 1:
+        img = img.reshape(h // k, k, w // k, k, 4).mean(axis=(1, 3))
+    return jnp.flipud(img)
+
+
+def _pack(tree, dtype):
+    """The float leaves of a small pytree as one flat host array, and how to unpack it."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    arrays = [np.asarray(x, dtype) for x in leaves]
+    shapes = tuple(a.shape for a in arrays)
+    flat = np.concatenate([a.ravel() for a in arrays]) if arrays else np.zeros(0, dtype)
+    return flat, (treedef, shapes)
+
+
+def _unpack(flat, layout):
+    treedef, shapes = layout
+    out, off = [], 0
+    for shape in shapes:
+        n = int(np.prod(shape, dtype=np.int64))
+        out.append(flat[off : off + n].reshape(shape))
+        off += n
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+@functools.partial(jax.jit, static_argnames=("cam_layout", "resolution"))
+def _visibility_packed(positions, faces, cam_flat, *, cam_layout, resolution):
+    model, camera = _unpack(cam_flat, cam_layout)
+    h, w = resolution
+    return _visibility64(_clip64(positions, model, camera), faces, w, h)[0]
+
+
+@functools.partial(jax.jit, static_argnames=("cam_layout", "layout", "spec"))
+def _render_packed(positions, normals, faces, cam_flat, flat, tri_id, *, cam_layout, layout, spec):
+    model, camera = _unpack(cam_flat, cam_layout)
+    lights, material, background = _unpack(flat, layout)
+    return _image(Parts(positions, normals, faces, model, camera, lights, material, background), spec, tri_id)
+
+
+def scene_parts(scene: Scene, dtype) -> Parts:
+    """The scene's dynamic parts in `dtype` (traced leaves are kept as they are)."""
+    m = scene.mesh
+    if _is_traced(m):
+        mesh = (*to_jax((m.positions, m.normals), dtype), jnp.asarray(m.faces, jnp.int32))
+    else:
+        mesh = device_mesh(m, dtype)
+    small = (scene.model, scene.camera, scene.lights, scene.material, scene.background)
+    return Parts(*mesh, *to_jax(small, dtype))
+
+
+def device_mesh(mesh, dtype) -> tuple:
+    """The mesh's positions, normals and faces as device arrays in `dtype`, made once
+    per mesh object and dtype (a Mesh's numpy arrays are read-only)."""
+    key = "_device_" + np.dtype(dtype).name
+    cached = mesh.__dict__.get(key)
+    if cached is None:
+        cached = (
+            jnp.asarray(np.asarray(mesh.positions, dtype)),
+            jnp.asarray(np.asarray(mesh.normals, dtype)),
+            jnp.asarray(np.asarray(mesh.faces, np.int32)),
+        )
+        if all(isinstance(a, np.ndarray) and not a.flags.writeable for a in (mesh.positions, mesh.normals)):
+            object.__setattr__(mesh, key, cached)
+    return cached
 
 
 def _is_traced(tree) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
-
-
-def _raster_size(scene: Scene):
-    k = scene.supersample
-    return scene.camera.height * k, scene.camera.width * k
-
-
-def scene_capacity(scene: Scene) -> int:
-    """The fragment capacity `render` needs at the scene's camera (pass it as
-    `capacity=` when the camera, model or mesh is traced)."""
-    scene = to_jax(scene)
-    geom = transform(scene)
-    return capacity_for(fragment_count(geom.pos_clip, scene.mesh.faces, _raster_size(scene)))
-
-
-@eqx.filter_jit
-def _clip_jit(mesh, model, camera):
-    """Clip-space positions (`transform`'s), from only the leaves they depend on."""
-    return to_clip(view_projection(camera), world_positions(model, mesh.positions))
 
 
 def render(
@@ -150,9 +248,9 @@ def render(
     *,
     shading: str | None = None,
     components=None,
-    capacity: int | None = None,
     dtype=None,
-) -> jax.Array:
+    capacity=None,
+) -> Float[Array, "H W 4"]:
     """Render a scene: `(H, W, 4)`, linear RGB and coverage alpha, top row first.
 
     **Arguments:**
@@ -160,108 +258,46 @@ def render(
     - `scene`: a `Scene` (its leaves may be traced: `render` is differentiable in
       the camera, lights, material, model matrix and vertex positions).
     - `shading`, `components`: override the scene's.
-    - `capacity`: fragment capacity (see `scene_capacity`); needed only when the
-      camera, model matrix or mesh is traced.
-    - `dtype`: float dtype (default: JAX's, float32 unless jax_enable_x64).
+    - `dtype`: float32 or float64 (default: JAX's, float32 unless jax_enable_x64).
+    - `capacity`: ignored (phongfit 0.1 needed it for traced cameras).
 
-    Compiled once per mesh size, resolution and set of options.
+    **Returns:** the image, in `dtype`.
+
+    Compiled once per mesh size, resolution and set of options: new values of the
+    camera, the lights, the material or the vertices never recompile.
     """
-    shading = scene.shading if shading is None else shading
-    components = _check_options(shading, scene.components if components is None else components)
-    scene = to_jax(scene, dtype)
-    if _is_traced((scene.mesh.positions, scene.mesh.faces, scene.model, scene.camera)):
-        if capacity is None:
-            raise ValueError(
-                "render: the camera, model matrix or mesh is traced, so the fragment count "
-                "cannot be taken here; pass capacity=phongfit.scene_capacity(scene) (computed "
-                "outside the trace)"
-            )
-        tri_id = None  # rasterized inside the trace
-    else:
-        h, w = _raster_size(scene)
-        tri_id = visibility(_clip_jit(scene.mesh, scene.model, scene.camera), scene.mesh.faces, (h, w), capacity=capacity)
-        capacity = 0
-    return _render(scene, shading, components, capacity_for(capacity) if capacity else 0, tri_id)
-
-
-@eqx.filter_jit
-def _render_jit(arrays, static, shading, components, capacity, tri_id):
-    scene = Scene(**arrays, **static)
-    return _render_impl(scene, shading, components, capacity, tri_id)
-
-
-def _static(scene):
-    return dict(
-        shading=scene.shading,
-        components=scene.components,
-        specular_gate=scene.specular_gate,
-        provoking_vertex=scene.provoking_vertex,
-        supersample=scene.supersample,
-        source="",
-        base_dir="",
+    if not isinstance(scene, Scene):
+        raise SceneError(f"scene: expected a phongfit Scene, got {type(scene).__name__}")
+    if capacity is not None:
+        warnings.warn("render: capacity is no longer needed and is ignored", DeprecationWarning, stacklevel=2)
+    spec = RenderSpec.of(scene, shading, components)
+    dt = check_dtype(dtype)
+    small = (scene.model, scene.camera, scene.lights, scene.material, scene.background)
+    if _is_traced((scene.mesh, small)):
+        return _image(scene_parts(scene, dt), spec)
+    positions, normals, faces = device_mesh(scene.mesh, dt)
+    cam_flat, cam_layout = _pack((scene.model, scene.camera), dt)
+    flat, layout = _pack((scene.lights, scene.material, scene.background), dt)
+    tri_id = _concrete_visibility(scene, positions, faces, cam_flat, cam_layout)
+    return _render_packed(
+        positions, normals, faces, cam_flat, flat, tri_id, cam_layout=cam_layout, layout=layout, spec=spec
     )
 
 
-def _render(scene, shading, components, capacity, tri_id):
-    arrays = {k: getattr(scene, k) for k in ("mesh", "model", "camera", "lights", "material", "background")}
-    return _render_jit(arrays, _static(scene), shading, components, capacity, tri_id)
-
-
-def _render_impl(scene: Scene, shading, components, capacity, tri_id):
-    h, w = _raster_size(scene)
-    geom = transform(scene)
-    if tri_id is None:
-        tri_id = visibility(geom.pos_clip, scene.mesh.faces, (h, w), capacity=capacity)
-    covered = tri_id >= 0
-    # The image's four channels at once: RGB and alpha (the colour computed with
-    # a fourth channel of 0, then replaced by the coverage).
-    bg = jnp.concatenate([scene.background, jnp.zeros(1, scene.background.dtype)])
-    if shading == "phong" and components != ("ambient",):
-        rgba = _phong_channels(scene, geom, tri_id, components)
-    elif shading == "gouraud" and components != ("ambient",):
-        rgba = _gouraud_channels(scene, geom, tri_id, components)
-    else:
-        bary, depth = barycentrics(geom.pos_clip, scene.mesh.faces, tri_id, w, h)
-        frags = Fragments(tri_id, bary, depth)
-        rgb = shade_fragments(scene, geom, frags, shading, components)
-        rgba = jnp.concatenate([rgb, jnp.zeros_like(rgb[..., :1])], -1)
-    is_alpha = jnp.arange(4) == 3
-    img = jnp.where(is_alpha, covered[..., None].astype(rgba.dtype), jnp.where(covered[..., None], rgba, bg))
+def _concrete_visibility(scene, positions, faces, cam_flat, cam_layout):
     k = scene.supersample
-    if k > 1:
-        img = img.reshape(h // k, k, w // k, k, 4).mean(axis=(1, 3))
-    return jnp.flipud(img)
+    resolution = (scene.camera.height * k, scene.camera.width * k)
+    with jax.enable_x64(True):
+        return _visibility_packed(positions, faces, cam_flat, cam_layout=cam_layout, resolution=resolution)
 
 
-def _phong_channels(scene: Scene, geom: Geometry, tri_id, components):
-    """`shade_fragments` for the Phong scheme, with a fourth channel of 0: (H, W, 4).
-
-    Every vector is held as three (H, W) arrays (barycentrics, position, normal,
-    light and eye directions), read from one per-face table; only the final
-    combination with the colours has a minor axis.
-    """
-    h, w = tri_id.shape
-    covered = tri_id >= 0
-    bary, _, (p_rows, n_rows) = barycentrics3(
-        geom.pos_clip, scene.mesh.faces, tri_id, w, h, attrs=(geom.pos_world, geom.n_world)
-    )
-    p = interpolate3(bary, p_rows, covered)
-    n, _ = safe_normalize3(interpolate3(bary, n_rows, covered))
-    return _shade_channels(
-        p, n, scene.camera.eye, scene.lights, scene.material, components, scene.specular_gate, (h, w), pad=1
-    )
+def visibility_of(scene: Scene, dtype) -> Array:
+    """The visible triangle of every sample of a concrete scene, bottom row first:
+    the program `render` runs first (float64, one per mesh size, resolution and
+    camera type, whatever the shading options)."""
+    positions, _, faces = device_mesh(scene.mesh, dtype)
+    cam_flat, cam_layout = _pack((scene.model, scene.camera), dtype)
+    return _concrete_visibility(scene, positions, faces, cam_flat, cam_layout)
 
 
-def _gouraud_channels(scene: Scene, geom: Geometry, tri_id, components):
-    """`shade_fragments` for the Gouraud scheme, with a fourth channel of 0: (H, W, 4);
-    the vertex colours are read from the same per-face table as the barycentrics."""
-    h, w = tri_id.shape
-    c_v = shade(
-        geom.pos_world, geom.n_world, scene.camera.eye, scene.lights, scene.material, components, scene.specular_gate
-    )
-    bary, _, (c_rows,) = barycentrics3(geom.pos_clip, scene.mesh.faces, tri_id, w, h, attrs=(c_v,))
-    rgb = interpolate3(bary, c_rows, tri_id >= 0)
-    return jnp.stack([*rgb, jnp.zeros_like(rgb[0])], -1)
-
-
-__all__ = ["render", "transform", "shade_fragments", "scene_capacity", "Geometry", "to_jax", "float_dtype"]
+__all__ = ["render", "transform", "scene_visibility", "to_jax", "float_dtype", "RenderSpec", "Geometry"]

@@ -1,85 +1,160 @@
-"""The scene: mesh, model matrix, camera, lights, material and options, validated.
+r"""The scene as pure pytrees: mesh, camera, lights, material and the static options.
 
-A `Scene` is an immutable equinox Module (a pytree): its float arrays are leaves, so
-`jax.grad` can flow into the camera, lights and material; its options (shading,
-components, ...) are static. `load_scene` / `Scene.from_dict` validate a scene
-file (docs/conventions.md section 4) and raise `SceneError` with one line that
-names the field.
+Every float array is a leaf, so `jax.grad` flows into the camera, the lights, the
+material, the model matrix and the vertices; the options that decide what is
+computed (shading, components, light types, attenuation on or off, the camera's
+projection, supersampling) are static. Nothing here remembers the file a scene
+came from: `Scene.to_dict()` is derived from the leaves, so an `eqx.tree_at` edit
+survives `to_dict()` and `replace()`.
+
+For one light, at a surface point $p$ with unit normal $n$, seen from the eye $c$:
+
+$$l = \frac{p - p_\text{light}}{|p - p_\text{light}|}\ \text{(point)},\quad
+  l = \frac{d}{|d|}\ \text{(directional)},\quad r = l - 2\langle n, l\rangle n,\quad
+  e = \frac{p - c}{|p - c|}$$
+
+$$L_f = \rho_a L_a + \frac{\rho_d L_d \max(-n\cdot l, 0)
+       + \rho_s L_s \max(-r\cdot e, 0)^{s}}{k_c + k_l d + k_q d^2}$$
+
+$l$ points from the light to $p$, $e$ from the eye to $p$ (the seed's minus signs
+only hold that way, see docs/conventions.md). Several lights add up.
+
+Lights and cameras answer for themselves: a light gives its direction and
+attenuation at a point (`incident`), its GLSL uniforms and its Mitsuba emitter; a
+camera gives its matrices and the eye direction at a point. The renderer, the
+GLSL reference and the Mitsuba bridge never ask what type they are.
 """
 
-import copy
+import hashlib
 import json
-import math
-import os
-from typing import Any
+from typing import ClassVar
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float, Int
 
-from ._geometry import Camera, vertex_normals_np
-from ._material import DirectionalLight, Material, PointLight
-from ._meshes import BUILTINS, builtin_mesh
+from ._geometry import unit_rows_np, vertex_normals_np
+from ._numerics import Vec3, normalize, sqrt_of_square, sub, unstack
 
 SHADINGS = ("gouraud", "phong", "flat", "flat_face")
 COMPONENTS = ("ambient", "diffuse", "specular")
 PROVOKING = ("last", "first")
-
-DEFAULT_SCENE: dict[str, Any] = {
-    "mesh": {"builtin": "blob", "subdivisions": 4, "seed": 0},
-    "model": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
-    "camera": {
-        "eye": [0, 0, 4],
-        "target": [0, 0, 0],
-        "up": [0, 1, 0],
-        "fov_y": 40.0,
-        "near": 0.1,
-        "far": 100.0,
-        "width": 256,
-        "height": 256,
-    },
-    "lights": [
-        {
-            "type": "point",
-            "position": [2, 2, 3],
-            "L_a": [0.2, 0.2, 0.3],
-            "L_d": [0.6, 0.6, 0.9],
-            "L_s": [0.6, 0.6, 0.9],
-            "attenuation": [1, 0, 0],
-        }
-    ],
-    "material": {"rho_a": 1.0, "rho_d": 1.0, "rho_s": 1.0, "shininess": 10.0},
-    "shading": "phong",
-    "components": ["ambient", "diffuse", "specular"],
-    "background": [0, 0, 0],
-}
-
-_TOP_KEYS = {
-    "mesh",
-    "model",
-    "camera",
-    "lights",
-    "material",
-    "shading",
-    "components",
-    "background",
-    "specular_gate",
-    "provoking_vertex",
-    "supersample",
-}
-_CAMERA_KEYS = ("eye", "target", "up", "fov_y", "near", "far", "width", "height")
-_MATERIAL_KEYS = ("rho_a", "rho_d", "rho_s", "shininess")
+PROJECTIONS = ("perspective", "orthographic")
+MAX_SUPERSAMPLE = 16
 
 
 class SceneError(ValueError):
     """A scene (file, dict or option) is invalid; the message names the field."""
 
 
-class Mesh(eqx.Module):
-    """Triangles as the file gives them: positions, unit vertex normals, faces."""
+def fail(field: str, msg: str):
+    """Raise `SceneError` with the one-line message `field: msg`."""
+    raise SceneError(f"{field}: {msg}" if field else msg)
 
-    positions: np.ndarray  # (V, 3) float64
-    normals: np.ndarray  # (V, 3) float64
-    faces: np.ndarray  # (F, 3) int32
+
+def _tolist(x):
+    """A leaf as plain JSON data (refusing tracers: a traced scene has no file form)."""
+    try:
+        a = np.asarray(x, np.float64)
+    except Exception as err:  # noqa: BLE001 -- jax raises a TracerArrayConversionError
+        raise SceneError(f"to_dict: a leaf is not concrete ({type(err).__name__}); call it outside jit/grad") from None
+    return a.tolist()
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+# -- options ----------------------------------------------------------------------
+
+
+def check_shading(shading, field: str = "shading") -> str:
+    if not isinstance(shading, str) or shading not in SHADINGS:
+        fail(field, f"unknown value {_show(shading)} (expected one of: {', '.join(SHADINGS)})")
+    return shading
+
+
+def check_components(components, field: str = "components") -> tuple:
+    """The components in canonical order (ambient, diffuse, specular); a string is one."""
+    if isinstance(components, str):
+        components = (components,)
+    if not isinstance(components, (list, tuple)) or not components:
+        fail(field, "expected a non-empty list of: " + ", ".join(COMPONENTS))
+    for i, c in enumerate(components):
+        if not isinstance(c, str) or c not in COMPONENTS:
+            fail(f"{field}[{i}]", f"unknown value {_show(c)} (expected one of: {', '.join(COMPONENTS)})")
+    return tuple(c for c in COMPONENTS if c in components)
+
+
+def _show(v) -> str:
+    try:
+        text = json.dumps(v)
+    except (TypeError, ValueError):
+        text = type(v).__name__
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+# -- geometry -----------------------------------------------------------------------
+
+
+def _fingerprint(*arrays) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str((a.shape, a.dtype.str)).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+class Mesh(eqx.Module):
+    """Triangles: vertex positions, faces and unit vertex normals.
+
+    `Mesh(positions, faces, normals=None)`: without normals, each vertex gets the
+    normalised sum of the area-weighted normals of its faces; given normals are
+    made unit. `origin` (static) is the scene file's description of the mesh
+    (`{"builtin": ...}` or `{"path": ...}`), kept only while the arrays are
+    unchanged: `to_dict()` falls back to the arrays themselves after an edit.
+    """
+
+    positions: Float[Array, "V 3"]
+    faces: Int[Array, "F 3"]
+    normals: Float[Array, "V 3"]
+    origin: str | None = eqx.field(static=True, default=None)
+    fingerprint: str | None = eqx.field(static=True, default=None)
+
+    def __init__(self, positions, faces, normals=None, *, origin: dict | None = None):
+        positions = np.asarray(positions, np.float64)
+        faces = np.asarray(faces)
+        if normals is not None:
+            normals = np.asarray(normals)
+            if np.issubdtype(normals.dtype, np.integer) and np.issubdtype(faces.dtype, np.floating):
+                # phongfit 0.1's order, Mesh(positions, normals, faces).
+                faces, normals = normals, faces
+        if positions.ndim != 2 or positions.shape[1] != 3:
+            fail("mesh.positions", f"expected a (V, 3) array, got shape {positions.shape}")
+        if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
+            fail("mesh.faces", f"expected a (F, 3) integer array, got shape {faces.shape} {faces.dtype}")
+        if len(faces) == 0:
+            fail("mesh", "has no triangles")
+        if faces.min() < 0 or faces.max() >= len(positions):
+            fail("mesh.faces", f"vertex index out of range (the mesh has {len(positions)} vertices)")
+        faces = faces.astype(np.int32)
+        if normals is None:
+            normals = vertex_normals_np(positions, faces)
+        else:
+            normals = np.asarray(normals, np.float64)
+            if normals.shape != positions.shape:
+                fail("mesh.normals", f"expected shape {positions.shape} (one per vertex), got {normals.shape}")
+            normals = unit_rows_np(normals)
+        if not (np.all(np.isfinite(positions)) and np.all(np.isfinite(normals))):
+            fail("mesh.positions", "must be finite")
+        self.positions = _readonly(positions)
+        self.faces = _readonly(faces)
+        self.normals = _readonly(normals)
+        self.origin = None if origin is None else json.dumps(origin, sort_keys=True)
+        self.fingerprint = None if origin is None else _fingerprint(positions, faces, normals)
 
     @property
     def num_vertices(self) -> int:
@@ -89,348 +164,405 @@ class Mesh(eqx.Module):
     def num_faces(self) -> int:
         return int(self.faces.shape[0])
 
-
-# -- validation helpers --------------------------------------------------------
-
-
-def _fail(field: str, msg: str):
-    raise SceneError(f"{field}: {msg}")
-
-
-def _number(v, field, *, positive=False, nonneg=False):
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        _fail(field, f"expected a number, got {_show(v)}")
-    v = float(v)
-    if not math.isfinite(v):
-        _fail(field, f"must be finite, got {v}")
-    if positive and v <= 0:
-        _fail(field, f"must be > 0, got {v:g}")
-    if nonneg and v < 0:
-        _fail(field, f"must be >= 0, got {v:g}")
-    return v
+    def to_dict(self) -> dict:
+        """The scene file's `mesh`: its origin while the arrays are the ones loaded
+        from it, else the arrays inline (`positions`, `faces`, `normals`)."""
+        if self.origin is not None and isinstance(self.positions, np.ndarray):
+            if _fingerprint(self.positions, self.faces, self.normals) == self.fingerprint:
+                return json.loads(self.origin)
+        return {
+            "positions": _tolist(self.positions),
+            "faces": np.asarray(self.faces).tolist(),
+            "normals": _tolist(self.normals),
+        }
 
 
-def _show(v):
-    try:
-        text = json.dumps(v)
-    except (TypeError, ValueError):
-        text = type(v).__name__
-    return text if len(text) <= 60 else text[:57] + "..."
+# -- cameras ------------------------------------------------------------------------
 
 
-def _vector(v, field, n=3, *, nonneg=False, nonzero=False):
-    if isinstance(v, np.ndarray):
-        v = v.tolist()
-    if not isinstance(v, (list, tuple)) or len(v) != n:
-        _fail(field, f"expected a list of {n} numbers, got {_show(v)}")
-    out = np.array([_number(x, f"{field}[{i}]", nonneg=nonneg) for i, x in enumerate(v)])
-    if nonzero and not np.any(out != 0):
-        _fail(field, "must not be the zero vector")
-    return out
+class AbstractCamera(eqx.Module):
+    """gluLookAt(eye, target, up) and a projection onto a `width` x `height` image."""
+
+    eye: eqx.AbstractVar[Float[Array, "3"]]
+    target: eqx.AbstractVar[Float[Array, "3"]]
+    up: eqx.AbstractVar[Float[Array, "3"]]
+    near: eqx.AbstractVar[Float[Array, ""]]
+    far: eqx.AbstractVar[Float[Array, ""]]
+    width: eqx.AbstractVar[int]
+    height: eqx.AbstractVar[int]
+    projection: ClassVar[str]
+
+    def view_matrix(self, xp=jnp) -> Float[Array, "4 4"]:
+        """gluLookAt(eye, target, up); `xp=numpy` computes it on the host."""
+        return look_at(self.eye, self.target, self.up, xp)
+
+    def projection_matrix(self, xp=jnp) -> Float[Array, "4 4"]:
+        raise NotImplementedError
+
+    def view_projection(self, xp=jnp) -> Float[Array, "4 4"]:
+        return self.projection_matrix(xp) @ self.view_matrix(xp)
+
+    def view_direction(self) -> Vec3:
+        """The unit direction the camera looks along (from eye to target)."""
+        return normalize(unstack(jnp.asarray(self.target) - jnp.asarray(self.eye)))[0]
+
+    def eye_direction(self, p: Vec3) -> Vec3:
+        """e at world points `p`: the unit direction from the eye to each point."""
+        raise NotImplementedError
+
+    def _common_dict(self) -> dict:
+        return {
+            "eye": _tolist(self.eye),
+            "target": _tolist(self.target),
+            "up": _tolist(self.up),
+            "near": float(_tolist(self.near)),
+            "far": float(_tolist(self.far)),
+            "width": int(self.width),
+            "height": int(self.height),
+        }
 
 
-def _coefficient(v, field):
-    """rho: a non-negative scalar or RGB triple; keeps its shape."""
-    if isinstance(v, np.ndarray):
-        v = v.tolist()
-    if isinstance(v, (list, tuple)):
-        return _vector(v, field, 3, nonneg=True)
-    return np.array(_number(v, field, nonneg=True))
+class PerspectiveCamera(AbstractCamera):
+    """gluPerspective(fov_y in degrees, width / height, near, far)."""
+
+    eye: Float[Array, "3"]
+    target: Float[Array, "3"]
+    up: Float[Array, "3"]
+    fov_y: Float[Array, ""]
+    near: Float[Array, ""]
+    far: Float[Array, ""]
+    width: int = eqx.field(static=True)
+    height: int = eqx.field(static=True)
+    projection: ClassVar[str] = "perspective"
+
+    def projection_matrix(self, xp=jnp) -> Float[Array, "4 4"]:
+        return perspective(self.fov_y, self.width / self.height, self.near, self.far, xp)
+
+    def eye_direction(self, p: Vec3) -> Vec3:
+        return normalize(sub(p, unstack(jnp.asarray(self.eye))))[0]
+
+    def to_dict(self) -> dict:
+        d = self._common_dict()
+        d["fov_y"] = float(_tolist(self.fov_y))
+        return d
 
 
-def _integer(v, field, lo=None, hi=None):
-    if isinstance(v, bool) or not (isinstance(v, int) or (isinstance(v, float) and v.is_integer())):
-        _fail(field, f"expected an integer, got {_show(v)}")
-    v = int(v)
-    if lo is not None and v < lo:
-        _fail(field, f"must be >= {lo}, got {v}")
-    if hi is not None and v > hi:
-        _fail(field, f"must be <= {hi}, got {v}")
-    return v
+class OrthographicCamera(AbstractCamera):
+    """glOrtho with a view volume `height_world` high and `height_world * width /
+    height` wide, centred on the view axis; e is the view direction everywhere."""
+
+    eye: Float[Array, "3"]
+    target: Float[Array, "3"]
+    up: Float[Array, "3"]
+    height_world: Float[Array, ""]
+    near: Float[Array, ""]
+    far: Float[Array, ""]
+    width: int = eqx.field(static=True)
+    height: int = eqx.field(static=True)
+    projection: ClassVar[str] = "orthographic"
+
+    def projection_matrix(self, xp=jnp) -> Float[Array, "4 4"]:
+        return orthographic(self.height_world, self.width / self.height, self.near, self.far, xp)
+
+    def eye_direction(self, p: Vec3) -> Vec3:
+        return self.view_direction()
+
+    def to_dict(self) -> dict:
+        d = self._common_dict()
+        d["projection"] = "orthographic"
+        d["height_world"] = float(_tolist(self.height_world))
+        return d
 
 
-def _keys(d, field, allowed, required=()):
-    if not isinstance(d, dict):
-        _fail(field, f"expected an object, got {_show(d)}")
-    for k in d:
-        if k not in allowed:
-            name = f"{field}.{k}" if field else k
-            _fail(name, f"unknown key (allowed: {', '.join(sorted(allowed))})")
-    for k in required:
-        if k not in d:
-            _fail(f"{field}.{k}" if field else k, "missing")
+#: phongfit 0.1's name of the perspective camera.
+Camera = PerspectiveCamera
 
 
-def _enum(v, field, allowed):
-    if v not in allowed:
-        _fail(field, f"unknown value {_show(v)} (expected one of: {', '.join(allowed)})")
-    return v
+# The matrices, written once for JAX (differentiable) and numpy (the host side of
+# the GLSL reference and the Mitsuba bridge): `xp` is `jax.numpy` or `numpy`.
 
 
-# -- parts ---------------------------------------------------------------------
+def _unit(v, xp):
+    sq = xp.sum(v * v)
+    return xp.where(sq > 0, v / xp.sqrt(xp.where(sq > 0, sq, 1)), 0)
 
 
-def _load_mesh(d, base_dir) -> Mesh:
-    if not isinstance(d, dict):
-        _fail("mesh", 'expected an object: {"builtin": ...} or {"path": ...}')
-    if ("builtin" in d) == ("path" in d):
-        _fail("mesh", 'give exactly one of "builtin" and "path"')
-    if "path" in d:
-        _keys(d, "mesh", {"path"})
-        path = d["path"]
-        if not isinstance(path, str) or not path:
-            _fail("mesh.path", "expected a file name")
-        full = path if os.path.isabs(path) else os.path.join(base_dir or ".", path)
-        from .io._mesh import MeshFileError, load_mesh_file
-
-        try:
-            positions, faces, normals = load_mesh_file(full)
-        except MeshFileError as err:
-            _fail("mesh.path", f"{path}: {err}")
-    else:
-        name = _enum(d["builtin"], "mesh.builtin", tuple(BUILTINS))
-        _, spec = BUILTINS[name]
-        _keys(d, "mesh", {"builtin", *spec})
-        params = {}
-        for k, (typ, default, lo) in spec.items():
-            v = d.get(k, default)
-            field = f"mesh.{k}"
-            if typ is int:
-                params[k] = _integer(v, field, lo=lo)
-            else:
-                params[k] = _number(v, field, positive=lo == 0.0)
-        try:
-            positions, faces, normals = builtin_mesh(name, params)
-        except ValueError as err:
-            _fail("mesh", str(err))
-    positions = np.asarray(positions, np.float64)
-    faces = np.asarray(faces, np.int32)
-    if len(faces) == 0:
-        _fail("mesh", "has no triangles")
-    if normals is None:
-        normals = vertex_normals_np(positions, faces)
-    else:
-        normals = np.asarray(normals, np.float64)
-        norm = np.linalg.norm(normals, axis=1, keepdims=True)
-        normals = np.where(norm > 0, normals / np.where(norm > 0, norm, 1), 0.0)
-    return Mesh(positions, normals, faces)
+def look_at(eye, target, up, xp=jnp) -> Float[Array, "4 4"]:
+    """The view matrix of gluLookAt."""
+    eye, target, up = (xp.asarray(x) for x in (eye, target, up))
+    f = _unit(target - eye, xp)
+    s = _unit(xp.cross(f, up), xp)
+    u = xp.cross(s, f)
+    rot = xp.stack([s, u, -f])
+    top = xp.concatenate([rot, (-rot @ eye)[:, None]], axis=1)
+    return xp.concatenate([top, xp.asarray([[0, 0, 0, 1]], rot.dtype)], axis=0)
 
 
-def _load_light(d, i):
-    field = f"lights[{i}]"
-    if not isinstance(d, dict):
-        _fail(field, "expected an object")
-    if "type" not in d:
-        _fail(f"{field}.type", 'missing ("point" or "directional")')
-    kind = _enum(d["type"], f"{field}.type", ("point", "directional"))
-    colours = {k: _vector(d.get(k, [0, 0, 0]), f"{field}.{k}", nonneg=True) for k in ("L_a", "L_d", "L_s")}
-    if kind == "point":
-        _keys(d, field, {"type", "position", "L_a", "L_d", "L_s", "attenuation"}, ("position",))
-        att = _vector(d.get("attenuation", [1, 0, 0]), f"{field}.attenuation", nonneg=True)
-        if att[0] <= 0 and not np.any(att[1:] > 0):
-            _fail(f"{field}.attenuation", "k_c + k_l d + k_q d^2 must be positive: give k_c > 0 or k_l, k_q > 0")
-        return PointLight(
-            position=_vector(d["position"], f"{field}.position"),
-            attenuation=att,
-            attenuated=bool(np.any(att != np.array([1.0, 0.0, 0.0]))),
-            **colours,
-        )
-    _keys(d, field, {"type", "direction", "L_a", "L_d", "L_s"}, ("direction",))
-    return DirectionalLight(direction=_vector(d["direction"], f"{field}.direction", nonzero=True), **colours)
-
-
-def _load_camera(d):
-    _keys(d, "camera", set(_CAMERA_KEYS), _CAMERA_KEYS[:3])
-    d = {**DEFAULT_SCENE["camera"], **d}
-    eye = _vector(d["eye"], "camera.eye")
-    target = _vector(d["target"], "camera.target")
-    up = _vector(d["up"], "camera.up", nonzero=True)
-    if not np.any(eye != target):
-        _fail("camera.target", "must differ from camera.eye")
-    f = target - eye
-    if np.linalg.norm(np.cross(f, up)) <= 1e-12 * np.linalg.norm(f) * np.linalg.norm(up):
-        _fail("camera.up", "must not be parallel to the viewing direction")
-    fov = _number(d["fov_y"], "camera.fov_y", positive=True)
-    if fov >= 180:
-        _fail("camera.fov_y", f"must be < 180 degrees, got {fov:g}")
-    near = _number(d["near"], "camera.near", positive=True)
-    far = _number(d["far"], "camera.far", positive=True)
-    if far <= near:
-        _fail("camera.far", f"must be > camera.near ({near:g}), got {far:g}")
-    width = _integer(d["width"], "camera.width", lo=1, hi=16384)
-    height = _integer(d["height"], "camera.height", lo=1, hi=16384)
-    return Camera(eye, target, up, np.array(fov), np.array(near), np.array(far), width, height)
-
-
-BSDF_TYPES = ("gl_phong", "diffuse", "roughplastic", "plastic", "conductor", "roughconductor")
-
-
-def _check_bsdf(d):
-    """material.bsdf: an optional Mitsuba BSDF for physically based targets (the
-    Mitsuba backend only; the JAX and GLSL backends use the Phong material)."""
-    if isinstance(d, str):
-        d = {"type": d}
-    if not isinstance(d, dict):
-        _fail("material.bsdf", f'expected an object {{"type": ...}} or a type name, got {_show(d)}')
-    _keys(d, "material.bsdf", set(d) | {"type"}, ("type",))
-    _enum(d["type"], "material.bsdf.type", BSDF_TYPES)
-    for k, v in d.items():
-        if k == "type" or isinstance(v, str):
-            continue
-        if isinstance(v, (list, tuple)):
-            _vector(v, f"material.bsdf.{k}")
-        else:
-            _number(v, f"material.bsdf.{k}")
-    return d
-
-
-def _load_material(d):
-    _keys(d, "material", set(_MATERIAL_KEYS) | {"bsdf"})
-    if "bsdf" in d:
-        _check_bsdf(d["bsdf"])
-    d = {**DEFAULT_SCENE["material"], **d}
-    return Material(
-        rho_a=_coefficient(d["rho_a"], "material.rho_a"),
-        rho_d=_coefficient(d["rho_d"], "material.rho_d"),
-        rho_s=_coefficient(d["rho_s"], "material.rho_s"),
-        shininess=np.array(_number(d["shininess"], "material.shininess", positive=True)),
+def perspective(fov_y, aspect, near, far, xp=jnp) -> Float[Array, "4 4"]:
+    """The projection matrix of gluPerspective (fov_y in degrees)."""
+    f = 1 / xp.tan(xp.deg2rad(xp.asarray(fov_y)) / 2)
+    z = xp.zeros_like(f)
+    one = xp.ones_like(f)
+    return xp.stack(
+        [
+            xp.stack([f / aspect, z, z, z]),
+            xp.stack([z, f, z, z]),
+            xp.stack([z, z, (far + near) / (near - far) * one, 2 * far * near / (near - far) * one]),
+            xp.stack([z, z, -one, z]),
+        ]
     )
 
 
-def _load_model(v):
-    if isinstance(v, np.ndarray):
-        v = v.tolist()
-    if not isinstance(v, (list, tuple)) or len(v) != 4:
-        _fail("model", "expected a 4x4 matrix (a list of 4 rows of 4 numbers)")
-    m = np.stack([_vector(row, f"model[{i}]", 4) for i, row in enumerate(v)])
-    if abs(np.linalg.det(m[:3, :3])) < 1e-12:
-        _fail("model", "its 3x3 part is singular: normals cannot be transformed")
-    if not np.allclose(m[3], [0, 0, 0, 1]):
-        _fail("model[3]", "the last row must be [0, 0, 0, 1] (an affine transform)")
-    return m
+def orthographic(height_world, aspect, near, far, xp=jnp) -> Float[Array, "4 4"]:
+    """glOrtho(-w/2, w/2, -h/2, h/2, near, far) with h = height_world, w = h * aspect."""
+    h = xp.asarray(height_world)
+    z = xp.zeros_like(h)
+    one = xp.ones_like(h)
+    return xp.stack(
+        [
+            xp.stack([2 / (h * aspect), z, z, z]),
+            xp.stack([z, 2 / h, z, z]),
+            xp.stack([z, z, -2 / (far - near) * one, -(far + near) / (far - near) * one]),
+            xp.stack([z, z, z, one]),
+        ]
+    )
 
 
-def _jsonify(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, dict):
-        return {k: _jsonify(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonify(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
+# -- lights -------------------------------------------------------------------------
+
+
+class AbstractLight(eqx.Module):
+    """A light with ambient, diffuse and specular RGB colours.
+
+    Subclasses say where light comes from (`incident`), and how the GLSL shaders
+    (`gl_uniforms`), Mitsuba (`mitsuba_emitter`) and the scene file (`to_dict`)
+    spell them. `group_key` (static) tells which lights can be stacked and
+    shaded in one loop.
+    """
+
+    L_a: eqx.AbstractVar[Float[Array, "3"]]
+    L_d: eqx.AbstractVar[Float[Array, "3"]]
+    L_s: eqx.AbstractVar[Float[Array, "3"]]
+    kind: ClassVar[str]
+
+    def incident(self, p: Vec3):
+        """`(l, inv_att)` at world points `p`: the unit direction from the light to
+        each point, and the inverse attenuation (None where there is none)."""
+        raise NotImplementedError
+
+    @property
+    def group_key(self) -> tuple:
+        return (type(self),)
+
+    def gl_uniforms(self) -> dict:
+        raise NotImplementedError
+
+    def mitsuba_emitter(self, intensity) -> dict:
+        raise NotImplementedError
+
+    def mitsuba_correction(self) -> dict | None:
+        """What Mitsuba's `gl_phong` BSDF must add so that the emitter's own falloff
+        (1/d^2 for a point light, none for a directional one) becomes this light's
+        attenuation; None where they agree."""
+        return None
+
+    def _colours(self) -> dict:
+        return {k: _tolist(getattr(self, k)) for k in ("L_a", "L_d", "L_s")}
+
+
+class PointLight(AbstractLight):
+    """A point light at `position`; `attenuation = (k_c, k_l, k_q)` divides the
+    diffuse and specular terms by `k_c + k_l d + k_q d^2`. `attenuated` is static:
+    when False the division is not computed at all (the default (1, 0, 0))."""
+
+    position: Float[Array, "3"]
+    L_a: Float[Array, "3"]
+    L_d: Float[Array, "3"]
+    L_s: Float[Array, "3"]
+    attenuation: Float[Array, "3"]
+    attenuated: bool = eqx.field(static=True, default=True)
+    kind: ClassVar[str] = "point"
+
+    def incident(self, p: Vec3):
+        l, sq = normalize(sub(p, unstack(jnp.asarray(self.position))))
+        if not self.attenuated:
+            return l, None
+        d = sqrt_of_square(sq)
+        k = jnp.asarray(self.attenuation)
+        denom = k[0] + k[1] * d + k[2] * d * d
+        # A light exactly on the surface with k_c = 0: no direction, and neither
+        # term; 0 rather than 0 * inf.
+        ok = denom > 0
+        return l, jnp.where(ok, 1 / jnp.where(ok, denom, 1), 0)
+
+    @property
+    def group_key(self) -> tuple:
+        return (type(self), self.attenuated)
+
+    def gl_uniforms(self) -> dict:
+        return {
+            "light_type": 0,
+            "light_position": _tolist(self.position),
+            "light_direction": [0.0, 0.0, 0.0],
+            "attenuation": _tolist(self.attenuation),
+            "attenuated": int(self.attenuated),
+        }
+
+    def mitsuba_emitter(self, intensity) -> dict:
+        value = {"type": "rgb", "value": [float(x) for x in intensity]}
+        return {"type": "point", "position": _tolist(self.position), "intensity": value}
+
+    def mitsuba_correction(self) -> dict | None:
+        k = _tolist(self.attenuation)
+        if np.allclose(k, [0, 0, 1]):
+            return None
+        return {"light_position": _tolist(self.position), "attenuation": k}
+
+    def to_dict(self) -> dict:
+        return {"type": "point", "position": _tolist(self.position), **self._colours(),
+                "attenuation": _tolist(self.attenuation)}
+
+
+class DirectionalLight(AbstractLight):
+    """A light at infinity; `direction` is the way the light travels."""
+
+    direction: Float[Array, "3"]
+    L_a: Float[Array, "3"]
+    L_d: Float[Array, "3"]
+    L_s: Float[Array, "3"]
+    kind: ClassVar[str] = "directional"
+
+    def incident(self, p: Vec3):
+        # The same direction at every point: three scalars, no per-point vector.
+        return normalize(unstack(jnp.asarray(self.direction)))[0], None
+
+    def gl_uniforms(self) -> dict:
+        return {
+            "light_type": 1,
+            "light_position": [0.0, 0.0, 0.0],
+            "light_direction": _tolist(self.direction),
+            "attenuation": [1.0, 0.0, 0.0],
+            "attenuated": 0,
+        }
+
+    def mitsuba_emitter(self, intensity) -> dict:
+        value = {"type": "rgb", "value": [float(x) for x in intensity]}
+        return {"type": "directional", "direction": _tolist(self.direction), "irradiance": value}
+
+    def to_dict(self) -> dict:
+        return {"type": "directional", "direction": _tolist(self.direction), **self._colours()}
+
+
+# -- material ----------------------------------------------------------------------
+
+
+class Material(eqx.Module):
+    """Phong material. Each `rho` is a scalar or an RGB triple (shape `()` or `(3,)`).
+
+    `bsdf` (static, optional) names a Mitsuba BSDF for physically based targets:
+    only the Mitsuba backend reads it."""
+
+    rho_a: Float[Array, "*c"]
+    rho_d: Float[Array, "*c"]
+    rho_s: Float[Array, "*c"]
+    shininess: Float[Array, ""]
+    bsdf_json: str | None = eqx.field(static=True, default=None)
+
+    @property
+    def bsdf(self) -> dict | None:
+        return None if self.bsdf_json is None else json.loads(self.bsdf_json)
+
+    def to_dict(self) -> dict:
+        d = {k: _tolist(getattr(self, k)) for k in ("rho_a", "rho_d", "rho_s", "shininess")}
+        if self.bsdf_json is not None:
+            d["bsdf"] = json.loads(self.bsdf_json)
+        return d
+
+
+# -- the scene ---------------------------------------------------------------------
 
 
 class Scene(eqx.Module):
-    """A validated scene. Build one with `load_scene`, `Scene.from_dict` or
-    `default_scene`; change one with `scene.replace(...)`."""
+    """A validated scene. Build one with `load_scene`, `Scene.from_dict`,
+    `default_scene` or directly from its parts; change one with `replace(...)` or
+    `eqx.tree_at`. The static options are checked when it is built."""
 
     mesh: Mesh
-    model: np.ndarray
-    camera: Camera
+    model: Float[Array, "4 4"]
+    camera: AbstractCamera
     lights: tuple
     material: Material
-    background: np.ndarray
-    shading: str = eqx.field(static=True)
-    components: tuple = eqx.field(static=True)
-    specular_gate: bool = eqx.field(static=True)
-    provoking_vertex: str = eqx.field(static=True)
-    supersample: int = eqx.field(static=True)
-    source: str = eqx.field(static=True)  # the scene dict, as JSON
-    base_dir: str = eqx.field(static=True)
+    background: Float[Array, "3"]
+    shading: str = eqx.field(static=True, default="phong")
+    components: tuple = eqx.field(static=True, default=COMPONENTS)
+    specular_gate: bool = eqx.field(static=True, default=False)
+    provoking_vertex: str = eqx.field(static=True, default="last")
+    supersample: int = eqx.field(static=True, default=1)
+    base_dir: str = eqx.field(static=True, default=".")
 
-    @classmethod
-    def from_dict(cls, d: dict, base_dir: str | None = None, *, _mesh: Mesh | None = None) -> "Scene":
-        """Validate a scene dict (the scene file's content). Relative mesh paths are
-        taken relative to `base_dir` (default: the current directory)."""
-        _keys(d, "", _TOP_KEYS, ("mesh", "camera", "lights", "material"))
-        d = _jsonify(copy.deepcopy(d))
-        mesh = _mesh if _mesh is not None else _load_mesh(d["mesh"], base_dir)
-        model = _load_model(d.get("model", DEFAULT_SCENE["model"]))
-        camera = _load_camera(d["camera"])
-        if not isinstance(d["lights"], list):
-            _fail("lights", "expected a list of lights")
-        lights = tuple(_load_light(x, i) for i, x in enumerate(d["lights"]))
-        material = _load_material(d["material"])
-        shading = _enum(d.get("shading", "phong"), "shading", SHADINGS)
-        comps = d.get("components", list(COMPONENTS))
-        if isinstance(comps, str):
-            comps = [comps]
-        if not isinstance(comps, list) or not comps:
-            _fail("components", "expected a non-empty list of: " + ", ".join(COMPONENTS))
-        for i, c in enumerate(comps):
-            _enum(c, f"components[{i}]", COMPONENTS)
-        components = tuple(c for c in COMPONENTS if c in comps)
-        background = _vector(d.get("background", [0, 0, 0]), "background")
-        gate = d.get("specular_gate", False)
-        if not isinstance(gate, bool):
-            _fail("specular_gate", f"expected true or false, got {json.dumps(gate)}")
-        provoking = _enum(d.get("provoking_vertex", "last"), "provoking_vertex", PROVOKING)
-        supersample = _integer(d.get("supersample", 1), "supersample", lo=1, hi=16)
-        return cls(
-            mesh=mesh,
-            model=model,
-            camera=camera,
-            lights=lights,
-            material=material,
-            background=background,
-            shading=shading,
-            components=components,
-            specular_gate=gate,
-            provoking_vertex=provoking,
-            supersample=supersample,
-            source=json.dumps(d, sort_keys=True),
-            base_dir=os.path.abspath(base_dir or "."),
-        )
+    def __check_init__(self):
+        check_shading(self.shading)
+        if check_components(self.components) != tuple(self.components):
+            fail("components", f"expected canonical order ambient, diffuse, specular, got {self.components}")
+        if not isinstance(self.specular_gate, bool):
+            fail("specular_gate", f"expected true or false, got {_show(self.specular_gate)}")
+        if self.provoking_vertex not in PROVOKING:
+            fail("provoking_vertex", f"unknown value {_show(self.provoking_vertex)} (expected one of: last, first)")
+        if not isinstance(self.supersample, int) or not 1 <= self.supersample <= MAX_SUPERSAMPLE:
+            fail("supersample", f"expected an integer in 1..{MAX_SUPERSAMPLE}, got {_show(self.supersample)}")
+        if not isinstance(self.lights, tuple) or not all(isinstance(x, AbstractLight) for x in self.lights):
+            fail("lights", "expected a tuple of lights")
 
     @property
     def bsdf(self) -> dict | None:
         """material.bsdf, the Mitsuba BSDF for physically based targets, or None."""
-        b = self.to_dict()["material"].get("bsdf")
-        return {"type": b} if isinstance(b, str) else b
+        return self.material.bsdf
+
+    @classmethod
+    def from_dict(cls, d: dict, base_dir: str | None = None, *, mesh: Mesh | None = None) -> "Scene":
+        """Validate a scene dict (the scene file's content). Relative mesh paths are
+        taken relative to `base_dir` (default: the current directory); `mesh`, when
+        given, is used instead of loading `d["mesh"]`."""
+        from ._scene_io import scene_from_dict
+
+        return scene_from_dict(d, base_dir, mesh=mesh)
 
     def to_dict(self) -> dict:
-        """The scene dict this scene was validated from."""
-        return json.loads(self.source)
+        """The scene file's dict, derived from the leaves (`eqx.tree_at` edits included)."""
+        return {
+            "mesh": self.mesh.to_dict(),
+            "model": _tolist(self.model),
+            "camera": self.camera.to_dict(),
+            "lights": [light.to_dict() for light in self.lights],
+            "material": self.material.to_dict(),
+            "shading": self.shading,
+            "components": list(self.components),
+            "background": _tolist(self.background),
+            "specular_gate": self.specular_gate,
+            "provoking_vertex": self.provoking_vertex,
+            "supersample": self.supersample,
+        }
 
     def replace(self, **changes) -> "Scene":
         """A new scene with some of the scene file's keys changed, partially for
-        `camera` and `material` (dicts are merged one level deep); the mesh is not
-        reloaded unless `mesh` changes."""
-        d = self.to_dict()
-        for k, v in changes.items():
-            if k not in _TOP_KEYS:
-                _fail(k, f"unknown key (allowed: {', '.join(sorted(_TOP_KEYS))})")
-            v = _jsonify(v)
-            if k in ("camera", "material") and isinstance(v, dict) and isinstance(d.get(k), dict):
-                d[k] = {**d[k], **v}
-            else:
-                d[k] = v
-        keep_mesh = "mesh" not in changes
-        return Scene.from_dict(d, self.base_dir, _mesh=self.mesh if keep_mesh else None)
+        `camera` and `material` (dicts are merged one level deep). `mesh` may be a
+        `Mesh`; lights and materials may be given as objects. The mesh is not
+        reloaded unless `mesh` changes. The old scene is unchanged."""
+        from ._scene_io import replace_scene
+
+        return replace_scene(self, changes)
 
 
-def load_scene(path: str | os.PathLike) -> Scene:
-    """Read and validate a JSON scene file; raises `SceneError` naming the field."""
-    path = os.fspath(path)
-    try:
-        with open(path, encoding="utf-8") as f:
-            text = f.read()
-    except OSError as err:
-        raise SceneError(f"{path}: cannot read the scene file ({err.strerror or err})") from None
-    except UnicodeDecodeError:
-        raise SceneError(f"{path}: not valid JSON (the file is not UTF-8 text)") from None
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise SceneError(f"{path}: not valid JSON (line {err.lineno}, column {err.colno}: {err.msg})") from None
-    if not isinstance(d, dict):
-        raise SceneError(f"{path}: the scene file must hold a JSON object")
-    return Scene.from_dict(d, os.path.dirname(os.path.abspath(path)))
-
-
-def default_scene(**changes) -> Scene:
-    """The built-in default scene (the seed's blob under a bluish point light)."""
-    scene = Scene.from_dict(DEFAULT_SCENE)
-    return scene.replace(**changes) if changes else scene
+__all__ = [
+    "Scene",
+    "Mesh",
+    "Material",
+    "AbstractLight",
+    "PointLight",
+    "DirectionalLight",
+    "AbstractCamera",
+    "PerspectiveCamera",
+    "OrthographicCamera",
+    "Camera",
+    "SceneError",
+]

@@ -1,19 +1,30 @@
-"""The Phong reflection model at surface points (any batch shape).
+r"""The Phong reflection model at shading points (reads line for line against
+shaders/phong_model.glsl).
 
-`light_factors` computes the geometric factors of one light (they do not depend on
-the material); `shade` combines them with the material. The fitter uses the split
-to precompute everything that does not change during a fit.
+A shading point has a world position $p$ and a unit normal $n$ (any batch shape:
+vertices, faces or pixels, see `_schemes`), and an eye direction $e$ from the
+camera. `light_terms` computes the geometric factors of one light, which do not
+depend on the material; `shade_points` combines them with the material. The
+fitter uses the split to precompute everything that does not change in a fit.
 
-Internally the vectors are held as three separate arrays (x, y, z) of the batch
-shape (`_light_factors3`, `_shade_channels`): XLA on CPU compiles elementwise
-work on those far better than on arrays with a minor axis of 3. The renderer
-calls the channel-separate functions directly.
+The specular base $x = -r\cdot e$ is computed without cancellation near the
+peak: for unit $r$ and $e$, $1 - x = |r + e|^2 / 2$, so that $\log x =
+\operatorname{log1p}(-|r + e|^2/2)$ keeps float32 accurate to the lobe's peak up
+to $s = 10^7$ (the direct $1 + r\cdot e$ loses every digit there). GLSL's `pow`
+does not do this; at the shininess of the parity scenes the two agree.
+
+Lights are shaded in groups of one type (`AbstractLight.group_key`): a group of
+more than `UNROLL` lights runs as one loop, so compile time does not grow with
+the number of lights.
 """
 
+import jax
 import jax.numpy as jnp
 
-from ._material import DirectionalLight, PointLight
-from ._misc import dot3, reflect3, safe_norm_sq, safe_normalize, safe_normalize3, safe_pow, unstack3
+from ._numerics import Vec3, dot, normalize, reflect_vec, sub, unstack
+
+#: Groups of more lights than this are shaded in a loop rather than unrolled.
+UNROLL = 4
 
 
 def specular_floor(dtype):
@@ -22,108 +33,133 @@ def specular_floor(dtype):
     return jnp.sqrt(jnp.finfo(dtype).tiny)
 
 
-def _eye_dir3(p, eye):
-    """e = normalize(p - eye), as a 3-tuple."""
-    e, _ = safe_normalize3(tuple(p[c] - eye[c] for c in range(3)))
-    return e
+def light_terms(p: Vec3, n: Vec3, e: Vec3 | None, light, *, diffuse=True, specular=True, specular_gate=False):
+    """The geometric factors of one light at shading points.
 
-
-def _light_factors3(p, n, eye, light, *, specular=True, diffuse=True, specular_gate=False, e=None):
-    """`light_factors` on 3-tuples of arrays `p`, `n`; `e` = `_eye_dir3(p, eye)` if known."""
-    if isinstance(light, PointLight):
-        l, sq = safe_normalize3(tuple(p[c] - light.position[c] for c in range(3)))
-        if light.attenuated:
-            dist = safe_norm_sq(sq)
-            k_c, k_l, k_q = light.attenuation[0], light.attenuation[1], light.attenuation[2]
-            denom = k_c + k_l * dist + k_q * dist * dist
-            # A light exactly on the surface with k_c = 0: no direction, and
-            # neither term; 0 rather than 0 * inf.
-            ok = denom > 0
-            att = jnp.where(ok, 1 / jnp.where(ok, denom, 1), 0)
-        else:
-            att = None
-    elif isinstance(light, DirectionalLight):
-        # The same direction at every point: three scalars, no per-point vector.
-        l = unstack3(safe_normalize(light.direction))
-        att = None
-    else:
-        raise TypeError(f"unknown light type {type(light).__name__}")
-    ndotl = dot3(n, l)
+    **Returns:** `(cos_d, lobe, att)`: `max(-n.l, 0)`; the specular lobe as a pair
+    `(log_x, visible)` with `log_x = log(-r.e)` where `visible` (0 elsewhere), so
+    that the lobe is `where(visible, exp(s log_x), 0)` (`lobe_value`); and the
+    inverse attenuation `1 / (k_c + k_l d + k_q d^2)` (None when the light has
+    none). A factor not asked for is None.
+    """
+    l, att = light.incident(p)
+    ndotl = dot(n, l)
     cos_d = jnp.maximum(-ndotl, 0) if diffuse else None
-    x_s = None
+    lobe = None
     if specular:
-        r = reflect3(l, n, ndotl)
-        if e is None:
-            e = _eye_dir3(p, eye)
-        x_s = jnp.maximum(-dot3(r, e), 0)
-        x_s = jnp.where(x_s > specular_floor(x_s.dtype), x_s, 0)
+        r = reflect_vec(l, n, ndotl)
+        x = -dot(r, e)
+        r_plus_e = tuple(rc + ec for rc, ec in zip(r, e))
+        one_minus_x = 0.5 * dot(r_plus_e, r_plus_e)
+        near_peak = x > 0.5  # r and e unit: 1 - x = |r + e|^2 / 2 exactly
+        visible = x > specular_floor(jnp.result_type(x))
         if specular_gate:
-            x_s = jnp.where(ndotl < 0, x_s, 0)
-    return cos_d, x_s, att
+            visible = visible & (ndotl < 0)
+        log_x = jnp.where(
+            near_peak,
+            jnp.log1p(-jnp.where(near_peak, jnp.minimum(one_minus_x, 0.5), 0)),
+            jnp.log(jnp.where(visible & ~near_peak, x, 1)),
+        )
+        lobe = (jnp.where(visible, log_x, 0), visible)
+    return cos_d, lobe, att
 
 
-def _batch_shape(p, n):
-    return jnp.broadcast_shapes(p.shape[:-1], n.shape[:-1])
+def lobe_value(lobe, s):
+    """`max(-r.e, 0)^s` from `light_terms`'s `(log_x, visible)`."""
+    log_x, visible = lobe
+    return jnp.where(visible, jnp.exp(s * log_x), 0)
+
+
+def group_lights(lights) -> list:
+    """The lights as stacked groups of one `group_key`, in order of first appearance:
+    a list of `(light with a leading axis, count)`."""
+    groups: dict = {}
+    for light in lights:
+        groups.setdefault(light.group_key, []).append(light)
+    return [(jax.tree.map(lambda *xs: jnp.stack(xs), *g), len(g)) for g in groups.values()]
+
+
+def _one(group, i):
+    return jax.tree.map(lambda x: x[i], group)
+
+
+def shade_points(p: Vec3, n: Vec3, e: Vec3 | None, lights, material, components, specular_gate=False, dtype=None):
+    """L_f at shading points, as three channel arrays of the points' shape.
+
+    Only the terms named in `components` are computed; `e` may be None when
+    specular is not among them.
+    """
+    want_d = "diffuse" in components
+    want_s = "specular" in components
+    dtype = dtype or jnp.result_type(p[0])
+    shape = jnp.broadcast_shapes(*(jnp.shape(c) for c in (*p, *n)))
+    out = [jnp.zeros(shape, dtype) for _ in range(3)]
+    if "ambient" in components:
+        total = sum((jnp.asarray(light.L_a, dtype) for light in lights), jnp.zeros(3, dtype))
+        amb = jnp.broadcast_to(material.rho_a, (3,)) * total
+        out = [o + amb[c] for c, o in enumerate(out)]
+    if not (want_d or want_s) or not lights:
+        return tuple(out)
+    rho_d = jnp.broadcast_to(jnp.asarray(material.rho_d, dtype), (3,))
+    rho_s = jnp.broadcast_to(jnp.asarray(material.rho_s, dtype), (3,))
+
+    def add(light, acc):
+        cos_d, lobe, att = light_terms(p, n, e, light, diffuse=want_d, specular=want_s, specular_gate=specular_gate)
+        spec = lobe_value(lobe, material.shininess) if want_s else None
+        new = []
+        for c in range(3):
+            term = 0
+            if want_d:
+                term = term + (rho_d[c] * light.L_d[c]) * cos_d
+            if want_s:
+                term = term + (rho_s[c] * light.L_s[c]) * spec
+            if att is not None:
+                term = term * att
+            new.append(acc[c] + term)
+        return new
+
+    for group, count in group_lights(lights):
+        if count <= UNROLL:
+            for i in range(count):
+                out = add(_one(group, i), out)
+        else:
+            out = jax.lax.fori_loop(0, count, lambda i, acc: add(_one(group, i), acc), out)
+    return tuple(out)
+
+
+# -- the public (..., 3) forms --------------------------------------------------------
+
+
+def _eye_dirs(p: Vec3, eye) -> Vec3:
+    return normalize(sub(p, unstack(jnp.asarray(eye))))[0]
 
 
 def light_factors(p, n, eye, light, *, specular=True, diffuse=True, specular_gate=False):
-    """Geometric factors of one light at points `p` with unit normals `n`.
+    """Geometric factors of one light at points `p` (..., 3) with unit normals `n`,
+    seen from `eye`.
 
     **Returns:** `(cos_d, x_s, att)`: `max(-n.l, 0)`, `max(-r.e, 0)` and the inverse
     attenuation `1 / (k_c + k_l d + k_q d^2)` (None when the light has none); a
     factor that is not asked for is None.
     """
-    shape = _batch_shape(p, n)
-    out = _light_factors3(
-        unstack3(p), unstack3(n), eye, light, specular=specular, diffuse=diffuse, specular_gate=specular_gate
+    p3, n3 = unstack(jnp.asarray(p)), unstack(jnp.asarray(n))
+    shape = jnp.broadcast_shapes(jnp.shape(p)[:-1], jnp.shape(n)[:-1])
+    cos_d, lobe, att = light_terms(
+        p3, n3, _eye_dirs(p3, eye), light, diffuse=diffuse, specular=specular, specular_gate=specular_gate
     )
-    return tuple(None if x is None else jnp.broadcast_to(x, shape) for x in out)
-
-
-def ambient_colour(lights, material):
-    """rho_a * sum of L_a (the same at every covered point)."""
-    total = sum((light.L_a for light in lights), jnp.zeros(3, material.rho_a.dtype))
-    return material.rho_a * total
-
-
-def _shade_channels(p, n, eye, lights, material, components, specular_gate, shape, pad=0):
-    """L_f at 3-tuples of arrays `p`, `n` (of shape `shape`), as one `shape + (3 + pad,)`
-    array: the per-point factors of every light are computed channel by channel
-    (no minor axis of 3), then combined with the (3,) colours by broadcasting;
-    the `pad` extra channels are 0."""
-    want_d = "diffuse" in components
-    want_s = "specular" in components
-    dtype = p[0].dtype
-
-    def colour(c):
-        return jnp.concatenate([jnp.broadcast_to(c, (3,)), jnp.zeros(pad, c.dtype)]) if pad else c
-
-    out = jnp.zeros(tuple(shape) + (3 + pad,), dtype)
-    if "ambient" in components:
-        out = out + colour(ambient_colour(lights, material))
-    if not (want_d or want_s):
-        return out
-    e = _eye_dir3(p, eye) if want_s else None
-    for light in lights:
-        cos_d, x_s, att = _light_factors3(
-            p, n, eye, light, specular=want_s, diffuse=want_d, specular_gate=specular_gate, e=e
-        )
-        term = 0
-        if want_d:
-            term = term + colour(material.rho_d * light.L_d) * cos_d[..., None]
-        if want_s:
-            term = term + colour(material.rho_s * light.L_s) * safe_pow(x_s, material.shininess)[..., None]
-        if att is not None:
-            term = term * att[..., None]
-        out = out + term
-    return out
+    x_s = None if lobe is None else lobe_value(lobe, 1.0)
+    return tuple(None if v is None else jnp.broadcast_to(v, shape) for v in (cos_d, x_s, att))
 
 
 def shade(p, n, eye, lights, material, components=("ambient", "diffuse", "specular"), specular_gate=False):
-    """L_f at points `p` (..., 3) with unit normals `n`, seen from `eye`.
+    """L_f at points `p` (..., 3) with unit normals `n`, seen from `eye`: (..., 3).
 
     Only the terms named in `components` are computed.
     """
-    return _shade_channels(
-        unstack3(p), unstack3(n), eye, lights, material, components, specular_gate, _batch_shape(p, n)
-    )
+    p3, n3 = unstack(jnp.asarray(p)), unstack(jnp.asarray(n))
+    e = _eye_dirs(p3, eye) if "specular" in components else None
+    rgb = shade_points(p3, n3, e, lights, material, tuple(components), specular_gate)
+    return jnp.stack(rgb, -1)
+
+
+__all__ = ["shade", "light_factors", "shade_points", "light_terms", "lobe_value", "group_lights"]

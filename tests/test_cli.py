@@ -13,7 +13,7 @@ import pytest
 
 import phongfit as pf
 from phongfit import _cli
-from phongfit._scene import DEFAULT_SCENE
+from phongfit._scene_io import DEFAULT_SCENE
 from phongfit.io import _image
 
 W, H = 48, 40  # small: compile time
@@ -110,8 +110,8 @@ def _bad_scene(tmp_path, change):
         ("badjson", "not valid JSON"),
         ("unknownkey", "camera.zoom: unknown key"),
         ("nan", "material.rho_d: must be finite"),
-        ("nomesh", "mesh.path: gone.obj: no such file"),
-        ("components", "--components: unknown value 'glow'"),
+        ("nomesh", "mesh.path: gone.obj: cannot read the mesh file (no such file)"),
+        ("components", "--components[1]: unknown value \"glow\""),
         ("spp", "--spp, --seed and --bsdf apply to --backend mitsuba only"),
     ],
 )
@@ -255,7 +255,7 @@ def fake_fit(monkeypatch):
             f.write(b"png")
 
     plot.plot_fit_report = plot_fit_report
-    monkeypatch.setitem(sys.modules, "phongfit._fit", mod)
+    monkeypatch.setitem(sys.modules, "phongfit.fit", mod)
     monkeypatch.setitem(sys.modules, "phongfit._fitplot", plot)
     return calls
 
@@ -312,7 +312,7 @@ def test_fit_failed_write_leaves_nothing(capsys, tmp_path, scene_dir, reference,
         ("missing", "no such file"),
         ("corrupt", "cannot read the image"),
         ("ext", "--target:"),
-        ("free", "--free: unknown value 'rho_x'"),
+        ("free", "--free: unknown parameter 'rho_x'"),
         ("out", "use a .json file name"),
         ("plot", "--plot:"),
     ],
@@ -350,10 +350,10 @@ def test_fit_bad_input_exits_2_with_one_line_and_no_file(capsys, tmp_path, scene
 
 
 def test_fit_not_built_is_one_line(capsys, tmp_path, scene_dir, reference, monkeypatch):
-    monkeypatch.setitem(sys.modules, "phongfit._fit", None)  # import raises ModuleNotFoundError(name="phongfit._fit")
+    monkeypatch.setitem(sys.modules, "phongfit.fit", None)  # import raises ModuleNotFoundError(name="phongfit.fit")
     np.save(tmp_path / "t.npy", reference)
     code, _, err = _run(capsys, "fit", scene_dir / "scene.json", "--target", tmp_path / "t.npy", "--out", tmp_path / "r.json")
-    assert code == 1 and err == "phongfit: error: fitting is not built yet (phongfit._fit is missing)\n"
+    assert code == 1 and err == "phongfit: error: fitting is not built yet (phongfit.fit is missing)\n"
     assert os.listdir(tmp_path) == ["t.npy"]
 
 

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 import phongfit as pf
-from phongfit._fit import FitError, fit
-from phongfit._fit_model import model_image, prepare
+from phongfit.fit import FitError, fit
+from phongfit.fit._model import model_image, prepare
+from phongfit.fit._params import Params
 
 TRUTH = {"rho_a": 0.3, "rho_d": 0.7, "rho_s": 0.5, "shininess": 40.0}
 FREE = ("rho_a", "rho_d", "rho_s", "shininess")
@@ -46,8 +47,7 @@ def test_fast_model_equals_render(shading, supersample):
                   material={"rho_a": 0.3, "rho_d": [0.7, 0.5, 0.2], "rho_s": 0.5, "shininess": 40.0})
     img = np.asarray(pf.render(scene))
     sd, counts, used = prepare(scene, img[..., :3])  # no alpha: partly covered pixels too
-    m = scene.material
-    mi = model_image(sd, used, scene.background, m.rho_a, m.rho_d, m.rho_s, m.shininess)
+    mi = model_image(sd, used, scene.background, Params.of_scene(scene))
     assert counts["used"] == int(np.sum(img[..., 3] > 0)) > 500
     np.testing.assert_allclose(mi[used], img[..., :3][used], rtol=0, atol=1e-12)
 

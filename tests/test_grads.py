@@ -10,7 +10,7 @@ import pytest
 from jax.test_util import check_grads
 
 import phongfit as pf
-from phongfit._misc import safe_normalize, safe_pow
+from phongfit._numerics import safe_normalize, safe_pow
 
 SIZE = 14
 
@@ -31,7 +31,7 @@ def small_scene(**changes):
 
 WEIGHTS = jnp.asarray(np.random.default_rng(0).uniform(0.5, 1.5, (SIZE, SIZE, 4)))
 
-# name -> (getter for eqx.tree_at, needs capacity: the camera is traced)
+# name -> (getter for eqx.tree_at, the camera is traced)
 PARAMS = {
     "rho_a": (lambda s: s.material.rho_a, False),
     "rho_d": (lambda s: s.material.rho_d, False),
@@ -46,17 +46,16 @@ PARAMS = {
 }
 
 
-def loss_fn(scene, names, shading, capacity, dtype=None):
+def loss_fn(scene, names, shading, dtype=None):
     """A scalar function of the parameters `names` (a tuple), and their values."""
-    scene = pf._render.to_jax(scene, dtype)
+    scene = pf.to_jax(scene, dtype)
     getters = [PARAMS[n][0] for n in names]
-    traced_camera = any(PARAMS[n][1] for n in names)
 
     def f(*xs):
         sc = scene
         for get, x in zip(getters, xs):
             sc = eqx.tree_at(get, sc, x)
-        img = pf.render(sc, shading=shading, capacity=capacity if traced_camera else None)
+        img = pf.render(sc, shading=shading)
         return jnp.sum(img * WEIGHTS.astype(img.dtype))
 
     return f, tuple(get(scene) for get in getters)
@@ -68,7 +67,7 @@ def test_check_grads(shading):
     derivatives against central differences along random directions."""
     scene = small_scene()
     names = tuple(PARAMS)
-    f, x0 = loss_fn(scene, names, shading, pf.scene_capacity(scene))
+    f, x0 = loss_fn(scene, names, shading)
     check_grads(f, x0, order=1, modes=("fwd", "rev"), eps=1e-5, atol=1e-6, rtol=1e-5)
     grads = jax.grad(f, argnums=tuple(range(len(names))))(*x0)
     for name, g in zip(names, grads):
@@ -81,7 +80,7 @@ def test_check_grads(shading):
 def test_check_grads_one_parameter(name):
     """Each of the stiffer parameters alone (a joint check could hide one)."""
     scene = small_scene()
-    f, x0 = loss_fn(scene, (name,), "phong", pf.scene_capacity(scene))
+    f, x0 = loss_fn(scene, (name,), "phong")
     check_grads(f, x0, order=1, modes=("fwd", "rev"), eps=1e-5, atol=1e-6, rtol=1e-5)
 
 
@@ -111,8 +110,7 @@ def _extreme_scenes():
     p = base.mesh.positions.copy()
     f = base.mesh.faces.copy()
     f[::5, 2] = f[::5, 1]  # degenerate: two equal corners
-    mesh = pf.Mesh(p, n, f)
-    yield "zero_normals_and_areas", pf.Scene(**{**{k: getattr(base, k) for k in base.__dataclass_fields__}, "mesh": mesh})
+    yield "zero_normals_and_areas", base.replace(mesh=pf.Mesh(p, f, n))
     # Eye looking along a face (r.e = 0 on it) and the light at the eye.
     yield "light_at_eye", base.replace(lights=[{"type": "point", "position": [0.3, 0.4, 3.5], "L_d": [1, 1, 1], "L_s": [1, 1, 1]}])
 
@@ -124,7 +122,6 @@ EXTREMES = list(_extreme_scenes())
 @pytest.mark.parametrize("case", EXTREMES, ids=[c[0] for c in EXTREMES])
 def test_no_nan_at_extremes(case, dtype):
     _, scene = case
-    capacity = pf.scene_capacity(scene)
     names = ("rho_a", "rho_d", "rho_s", "shininess", "eye")
     if isinstance(scene.lights[0], pf.PointLight):
         names = names + ("light_position",)
@@ -132,7 +129,7 @@ def test_no_nan_at_extremes(case, dtype):
         img = pf.render(scene, shading=shading, dtype=dtype)
         assert img.dtype == dtype
         assert np.all(np.isfinite(np.asarray(img))), shading
-        f, x0 = loss_fn(scene, names, shading, capacity, dtype=dtype)
+        f, x0 = loss_fn(scene, names, shading, dtype=dtype)
         grads = jax.grad(f, argnums=tuple(range(len(names))))(*x0)
         for name, g in zip(names, grads):
             assert g.dtype == dtype
@@ -145,7 +142,7 @@ def test_no_nan_at_extremes(case, dtype):
 def test_shininess_gradient_finite_over_range(s):
     scene = small_scene(material={"rho_a": 0.4, "rho_d": 0.5, "rho_s": 0.7, "shininess": s})
     for dtype in (jnp.float32, jnp.float64):
-        f, (x0,) = loss_fn(scene, ("shininess",), "phong", None, dtype=dtype)
+        f, (x0,) = loss_fn(scene, ("shininess",), "phong", dtype=dtype)
         log_f = lambda u: f(jnp.exp(u))  # noqa: E731  (the fitter's parametrisation)
         g = jax.grad(log_f)(jnp.log(x0))
         assert np.isfinite(float(g))

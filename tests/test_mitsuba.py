@@ -204,7 +204,7 @@ def test_to_mitsuba_dict_loads(mitsuba_available):
 def test_fit_gl_phong_target_recovers_parameters(mitsuba_available):
     """pf.fit on a gl_phong render (alpha < 1 pixels left out) recovers every
     parameter to within 2%."""
-    from phongfit._fit import fit
+    from phongfit.fit import fit
 
     truth = {"rho_a": 0.4, "rho_d": 0.7, "rho_s": 0.5, "shininess": 15.0}
     scene = _scene(96, 96, lights=[_scene().to_dict()["lights"][0]], material=truth)

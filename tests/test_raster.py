@@ -283,23 +283,20 @@ def test_flat_interpolation_provoking_vertex():
     assert np.all(last[~m] == 0)
 
 
-def test_capacity_errors():
+def test_traced_positions_rasterize_without_a_capacity():
+    """Nothing is sized in advance: concrete and traced positions (float32 or float64,
+    jitted or not) give the same pixels, whatever the fragment count."""
     size = (128, 128)
     pos = jnp.asarray(clip_from_window([(0.0, 0.0), (128.0, 0.0), (0.0, 128.0)], size=size))
     faces = jnp.asarray([[0, 1, 2]], jnp.int32)
-    n = pf.fragment_count(pos, faces, size)
-    assert n == 128 * 128  # the bounding box is the whole viewport
-    with pytest.raises(ValueError, match="capacity"):
-        pf.rasterize(pos, faces, size, capacity=100)
-    with pytest.raises(Exception, match="capacity"):
-        jax.block_until_ready(jax.jit(lambda p: pf.rasterize(p, faces, size, capacity=100).tri_id)(pos))
-    with pytest.raises(ValueError, match="capacity"):
-        jax.jit(lambda p: pf.rasterize(p, faces, size).tri_id)(pos)
-    # With an explicit capacity, traced positions rasterize. The centres on the
-    # hypotenuse (x + y = 128) belong to the triangle on its upper right: left out.
-    tri = jax.jit(lambda p: pf.rasterize(p, faces, size, capacity=n).tri_id)(pos)
-    assert int((tri >= 0).sum()) == 127 * 128 // 2
-    assert int((pf.rasterize(pos, faces, size).tri_id >= 0).sum()) == 127 * 128 // 2
+    assert pf.fragment_count(pos, faces, size) == 128 * 128  # the bounding box is the whole viewport
+    # The centres on the hypotenuse (x + y = 128) belong to the triangle on its
+    # upper right: left out.
+    ref = np.asarray(pf.rasterize(pos, faces, size).tri_id)
+    assert int((ref >= 0).sum()) == 127 * 128 // 2
+    for dtype in (jnp.float32, jnp.float64):
+        tri = jax.jit(lambda p: pf.rasterize(p, faces, size).tri_id)(pos.astype(dtype))
+        np.testing.assert_array_equal(np.asarray(tri), ref)
 
 
 def test_barycentrics_float32():
@@ -313,9 +310,8 @@ def test_barycentrics_float32():
 
 
 def test_traced_float32_matches_concrete():
-    """Inside a float32 trace the visibility pass runs in float32 (no snapping to
-    exact float64 integers): it still agrees with the concrete float64 pass but
-    for rounding on a handful of edge pixels."""
+    """Inside a float32 trace without x64 (JAX's default) the visibility pass runs on
+    the host in float64, so it decides exactly the pixels the concrete pass decides."""
     scene = pf.default_scene(
         mesh={"builtin": "icosphere", "subdivisions": 4},
         camera={"eye": [0.2, 0.3, 3.0], "target": [0, 0, 0], "up": [0, 1, 0], "width": 96, "height": 80},
@@ -323,11 +319,9 @@ def test_traced_float32_matches_concrete():
     s = pf.to_jax(scene, jnp.float32)
     geom = pf.transform(s)
     ref = np.asarray(pf.rasterize(geom.pos_clip, s.mesh.faces, (80, 96)).tri_id)
-    capacity = pf.scene_capacity(scene)
     with jax.enable_x64(False):
         pos = jnp.asarray(np.asarray(geom.pos_clip), jnp.float32)
         faces = jnp.asarray(np.asarray(s.mesh.faces), jnp.int32)
-        tri = np.asarray(jax.jit(lambda p: pf.rasterize(p, faces, (80, 96), capacity=capacity).tri_id)(pos))
+        tri = np.asarray(jax.jit(lambda p: pf.rasterize(p, faces, (80, 96)).tri_id)(pos))
     assert (ref >= 0).sum() > 2000
-    assert np.sum((tri >= 0) != (ref >= 0)) <= 3
-    assert np.mean(tri != ref) < 1e-3
+    np.testing.assert_array_equal(tri, ref)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import phongfit as pf
-from phongfit._render import _render_jit
+from phongfit._render import _render_packed
 
 SIZE = 24
 
@@ -172,8 +172,7 @@ def test_flat_face_uses_the_geometric_normal():
     the true face normal (here +z, so head-on diffuse = rho_d L_d)."""
     scene = plane_scene()
     tilted = np.tile([0.6, 0.0, 0.8], (scene.mesh.num_vertices, 1))
-    mesh = pf.Mesh(scene.mesh.positions, tilted, scene.mesh.faces)
-    scene = pf.Scene(**{**{k: getattr(scene, k) for k in scene.__dataclass_fields__}, "mesh": mesh})
+    scene = scene.replace(mesh=pf.Mesh(scene.mesh.positions, scene.mesh.faces, tilted))
     face = np.asarray(pf.render(scene, shading="flat_face", components=("diffuse",)))
     flat = np.asarray(pf.render(scene, shading="flat", components=("diffuse",)))
     m = face[..., 3] == 1
@@ -202,7 +201,7 @@ def test_components_add_up_and_two_lights_add_up():
         {"type": "point", "position": [1, 1, 2], "L_a": [0.1, 0.1, 0.1], "L_d": [0.5, 0.4, 0.3], "L_s": [0.2, 0.2, 0.2], "attenuation": [1, 0.1, 0.05]},
         {"type": "directional", "direction": [-0.3, 0.2, -1], "L_a": [0.05, 0, 0], "L_d": [0.1, 0.3, 0.2], "L_s": [0.6, 0.6, 0.6]},
     ]
-    scene = pf.default_scene(lights=lights, camera={**pf._scene.DEFAULT_SCENE["camera"], "width": 32, "height": 32}, mesh={"builtin": "icosphere", "subdivisions": 2})
+    scene = pf.default_scene(lights=lights, camera={**pf._scene_io.DEFAULT_SCENE["camera"], "width": 32, "height": 32}, mesh={"builtin": "icosphere", "subdivisions": 2})
     for shading in ("gouraud", "phong", "flat"):
         total = np.asarray(pf.render(scene, shading=shading))
         parts = sum(np.asarray(pf.render(scene, shading=shading, components=(c,)))[..., :3] for c in ("ambient", "diffuse", "specular"))
@@ -218,7 +217,7 @@ def test_top_row_first():
     scene = pf.default_scene(
         mesh={"builtin": "icosphere", "subdivisions": 3},
         lights=[{"type": "directional", "direction": [0, -1, 0], "L_d": [1, 1, 1]}],
-        camera={**pf._scene.DEFAULT_SCENE["camera"], "width": 32, "height": 32},
+        camera={**pf._scene_io.DEFAULT_SCENE["camera"], "width": 32, "height": 32},
         components=["diffuse"],
     )
     img = np.asarray(pf.render(scene))
@@ -247,24 +246,24 @@ def test_supersample_box_filter():
 
 
 def test_new_values_do_not_recompile():
-    scene = pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 1}, camera={**pf._scene.DEFAULT_SCENE["camera"], "width": 20, "height": 20})
+    scene = pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 1}, camera={**pf._scene_io.DEFAULT_SCENE["camera"], "width": 20, "height": 20})
     pf.render(scene)
-    n = _render_jit._cached._cache_size()
+    n = _render_packed._cache_size()
     pf.render(scene.replace(camera={"eye": [0.1, 0.2, 3.5]}, material={"rho_s": 0.3, "shininess": 3.0}))
     pf.render(scene.replace(lights=[{"type": "point", "position": [-1, 2, 3], "L_d": [1, 0, 0]}]))
-    assert _render_jit._cached._cache_size() == n
+    assert _render_packed._cache_size() == n
     # A different set of components is a different program.
     pf.render(scene, components=("diffuse",))
-    assert _render_jit._cached._cache_size() == n + 1
+    assert _render_packed._cache_size() == n + 1
 
 
 def test_occlusion_nearest_surface_wins():
     """Two spheres, one in front of the other: the front one's colour shows."""
-    scene = pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 2}, camera={**pf._scene.DEFAULT_SCENE["camera"], "width": 32, "height": 32})
+    scene = pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 2}, camera={**pf._scene_io.DEFAULT_SCENE["camera"], "width": 32, "height": 32})
     m = scene.mesh
     front = np.concatenate([m.positions * 0.5 + [0, 0, 1.5], m.positions])
-    mesh = pf.Mesh(front, np.concatenate([m.normals, m.normals]), np.concatenate([m.faces, m.faces + m.num_vertices]).astype(np.int32))
-    scene = pf.Scene(**{**{k: getattr(scene, k) for k in scene.__dataclass_fields__}, "mesh": mesh})
+    mesh = pf.Mesh(front, np.concatenate([m.faces, m.faces + m.num_vertices]), np.concatenate([m.normals, m.normals]))
+    scene = scene.replace(mesh=mesh)
     s = pf._render.to_jax(scene)
     geom = pf.transform(s)
     frags = pf.rasterize(geom.pos_clip, s.mesh.faces, (32, 32))

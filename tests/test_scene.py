@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import phongfit as pf
-from phongfit._scene import DEFAULT_SCENE
+from phongfit._scene_io import DEFAULT_SCENE
 
 
 def _base():
@@ -161,8 +161,8 @@ def test_unreadable_json(tmp_path, text, words):
 def test_unreadable_scene_files(tmp_path):
     with pytest.raises(pf.SceneError, match="cannot read the scene file"):
         pf.load_scene(tmp_path / "missing.json")
-    with pytest.raises(pf.SceneError, match="cannot read the scene file"):
-        pf.load_scene(tmp_path)  # a folder
+    with pytest.raises(pf.SceneError, match="is a folder, not a scene file"):
+        pf.load_scene(tmp_path)
     (tmp_path / "latin.json").write_bytes(b'{"mesh": "\xe9"}')
     with pytest.raises(pf.SceneError, match="not UTF-8"):
         pf.load_scene(tmp_path / "latin.json")

@@ -32,7 +32,7 @@ import re
 
 import numpy as np
 
-from .._material import DirectionalLight, PointLight
+from .._geometry import view_projection_np
 from .._optional import MissingExtra, require
 
 MAX_LIGHTS = 8
@@ -79,45 +79,6 @@ def read_shader(name: str) -> str:
         m = re.match(r'\s*#include\s+"([\w.]+)"\s*$', line)
         out.append(read_shader(m.group(1)) if m else line)
     return "".join(out)
-
-
-# -- host-side matrices (float64, the formulas of phongfit._geometry) ----------
-
-
-def _normalize(x):
-    n = np.linalg.norm(x)
-    return x / n if n > 0 else np.zeros_like(x)
-
-
-def look_at_np(eye, target, up) -> np.ndarray:
-    """gluLookAt, as `phongfit.look_at`."""
-    f = _normalize(target - eye)
-    s = _normalize(np.cross(f, up))
-    u = np.cross(s, f)
-    m = np.eye(4)
-    m[0, :3], m[1, :3], m[2, :3] = s, u, -f
-    m[:3, 3] = -m[:3, :3] @ eye
-    return m
-
-
-def perspective_np(fov_y, aspect, near, far) -> np.ndarray:
-    """gluPerspective (fov_y in degrees), as `phongfit.perspective`."""
-    f = 1 / np.tan(np.deg2rad(fov_y) / 2)
-    return np.array(
-        [
-            [f / aspect, 0, 0, 0],
-            [0, f, 0, 0],
-            [0, 0, (far + near) / (near - far), 2 * far * near / (near - far)],
-            [0, 0, -1, 0],
-        ]
-    )
-
-
-def view_projection_np(camera) -> np.ndarray:
-    c = camera
-    vp = perspective_np(float(c.fov_y), c.width / c.height, float(c.near), float(c.far))
-    eye, target, up = (np.asarray(x, np.float64) for x in (c.eye, c.target, c.up))
-    return vp @ look_at_np(eye, target, up)
 
 
 def _mat(m) -> bytes:
@@ -262,28 +223,13 @@ class GLRenderer:
         lights = scene.lights
         if len(lights) > MAX_LIGHTS:
             raise ValueError(f"lights: the GLSL renderer takes at most {MAX_LIGHTS} lights, got {len(lights)}")
-        types, positions, directions, atts, flags = [], [], [], [], []
-        for light in lights:
-            if isinstance(light, PointLight):
-                types.append(0)
-                positions.append(np.asarray(light.position, np.float64))
-                directions.append(np.zeros(3))
-                atts.append(np.asarray(light.attenuation, np.float64))
-                flags.append(int(light.attenuated))
-            elif isinstance(light, DirectionalLight):
-                types.append(1)
-                positions.append(np.zeros(3))
-                directions.append(np.asarray(light.direction, np.float64))
-                atts.append(np.array([1.0, 0.0, 0.0]))
-                flags.append(0)
-            else:
-                raise TypeError(f"lights: unknown light type {type(light).__name__}")
+        uniforms = [light.gl_uniforms() for light in lights]
+        column = lambda key: [u[key] for u in uniforms]  # noqa: E731
         self._set(prog, "num_lights", len(lights))
-        self._set_array(prog, "light_type", types, "i")
-        self._set_array(prog, "attenuated", flags, "i")
-        self._set_array(prog, "light_position", positions, "f")
-        self._set_array(prog, "light_direction", directions, "f")
-        self._set_array(prog, "attenuation", atts, "f")
+        for name in ("light_type", "attenuated"):
+            self._set_array(prog, name, column(name), "i")
+        for name in ("light_position", "light_direction", "attenuation"):
+            self._set_array(prog, name, column(name), "f")
         for name in ("L_a", "L_d", "L_s"):
             self._set_array(prog, name, [np.asarray(getattr(l, name), np.float64) for l in lights], "f")
         for c in ("ambient", "diffuse", "specular"):
@@ -297,10 +243,10 @@ class GLRenderer:
 
         `shading` and `components` override the scene's, as in `phongfit.render`.
         """
-        from .._render import _check_options
+        from .._render import RenderSpec
 
-        shading = scene.shading if shading is None else shading
-        components = _check_options(shading, scene.components if components is None else components)
+        spec = RenderSpec.of(scene, shading, components)
+        shading, components = spec.shading, spec.components
         mgl = self._mgl
         ctx = self.ctx
         k = scene.supersample

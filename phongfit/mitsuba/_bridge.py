@@ -22,7 +22,9 @@ and (through gl_phong's attenuation correction) any attenuation.
 
 import numpy as np
 
-from .._scene import BSDF_TYPES, COMPONENTS, Scene, SceneError
+from .._geometry import world_mesh_np
+from .._scene import Scene, SceneError, check_components, check_shading
+from .._scene_io import BSDF_TYPES
 from ._env import require_mitsuba
 
 #: Defaults for the physically based BSDFs (Mitsuba's own names).
@@ -86,12 +88,8 @@ def _rgb(x) -> np.ndarray:
 
 def world_mesh(scene: Scene):
     """World-space positions and unit vertex normals, as phongfit's `transform` computes them."""
-    m = np.asarray(scene.model, np.float64)
-    p = np.asarray(scene.mesh.positions, np.float64) @ m[:3, :3].T + m[:3, 3]
-    n = np.asarray(scene.mesh.normals, np.float64) @ np.linalg.inv(m[:3, :3])
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    n = np.where(norm > 0, n / np.where(norm > 0, norm, 1), 0.0)
-    return p, n, np.asarray(scene.mesh.faces, np.int64)
+    p, n, f = world_mesh_np(scene)
+    return p, n, f.astype(np.int64)
 
 
 def _mitsuba_mesh(mi, scene: Scene, bsdf_obj, ambient_rgb, sampled=False):
@@ -139,15 +137,6 @@ def _sensor(scene: Scene, spp: int) -> dict:
     }
 
 
-def _emitter(light, intensity) -> dict:
-    from .._material import PointLight
-
-    value = {"type": "rgb", "value": [float(x) for x in intensity]}
-    if isinstance(light, PointLight):
-        return {"type": "point", "position": [float(x) for x in light.position], "intensity": value}
-    return {"type": "directional", "direction": [float(x) for x in light.direction], "irradiance": value}
-
-
 def _pbr_dict(bsdf: dict) -> dict:
     kind = bsdf["type"]
     d = {**PBR_DEFAULTS[kind], **{k: v for k, v in bsdf.items() if k != "type"}}
@@ -165,8 +154,6 @@ def _gl_phong_dict(scene: Scene, bsdf: dict, light, components, *, fold=True) ->
     """gl_phong for a pass with one light: L_d and L_s folded into rho_d and rho_s
     (the light's intensity is I = max(L_d, L_s) per channel), and the light's
     attenuation made the contract's."""
-    from .._material import PointLight
-
     mat = scene.material
     rho_d = _rgb(bsdf.get("rho_d", mat.rho_d))
     rho_s = _rgb(bsdf.get("rho_s", mat.rho_s))
@@ -181,11 +168,7 @@ def _gl_phong_dict(scene: Scene, bsdf: dict, light, components, *, fold=True) ->
         safe = np.where(i > 0, i, 1.0)
         rho_d = rho_d * np.where(i > 0, np.asarray(light.L_d) / safe, 0)
         rho_s = rho_s * np.where(i > 0, np.asarray(light.L_s) / safe, 0)
-        if isinstance(light, PointLight):
-            k = np.asarray(light.attenuation, np.float64)
-            if not np.allclose(k, [0, 0, 1]):
-                out["light_position"] = [float(x) for x in light.position]
-                out["attenuation"] = [float(x) for x in k]
+        out.update(light.mitsuba_correction() or {})
     out["rho_d"] = [float(x) for x in rho_d]
     out["rho_s"] = [float(x) for x in rho_s]
     return out
@@ -202,18 +185,6 @@ def _ambient(scene: Scene, bsdf: dict, components):
     total = sum((np.asarray(light.L_a, np.float64) for light in scene.lights), np.zeros(3))
     amb = rho_a * total
     return amb if np.any(amb > 0) else None
-
-
-def _check_components(components):
-    if isinstance(components, str):
-        components = (components,)
-    components = tuple(components)
-    for c in components:
-        if c not in COMPONENTS:
-            raise SceneError(f"components: unknown value {c!r} (expected one of: {', '.join(COMPONENTS)})")
-    if not components:
-        raise SceneError("components: expected a non-empty list of: " + ", ".join(COMPONENTS))
-    return tuple(c for c in COMPONENTS if c in components)
 
 
 def _build(mi, scene, spp, bsdf, lights, components, ambient, *, fold=True):
@@ -245,7 +216,7 @@ def _build(mi, scene, spp, bsdf, lights, components, ambient, *, fold=True):
         "mesh": _mitsuba_mesh(mi, scene, bsdf_obj, ambient, sampled=not lights),
     }
     for i, light in enumerate(lights):
-        d[f"light_{i}"] = _emitter(light, intensity(light))
+        d[f"light_{i}"] = light.mitsuba_emitter(intensity(light))
     return d
 
 
@@ -269,15 +240,11 @@ def to_mitsuba_dict(scene: Scene, *, spp: int, bsdf=None, components=None) -> di
     """
     mi = require_mitsuba()
     bsdf = _resolve_bsdf(scene, bsdf)
-    components = _check_components(scene.components if components is None else components)
+    components = check_components(scene.components if components is None else components)
     lights = tuple(scene.lights)
     if bsdf["type"] == "gl_phong" and len(lights) > 1:
-        from .._material import PointLight
-
         for i, light in enumerate(lights):
-            if not np.allclose(light.L_d, light.L_s) or (
-                isinstance(light, PointLight) and not np.allclose(light.attenuation, [0, 0, 1])
-            ):
+            if not np.allclose(light.L_d, light.L_s) or light.mitsuba_correction() is not None:
                 raise SceneError(
                     f"lights[{i}]: with several lights in one Mitsuba scene, gl_phong needs L_s == L_d and "
                     "attenuation [0, 0, 1]; render_mitsuba renders one light at a time instead"
@@ -310,7 +277,7 @@ def render_mitsuba(scene: Scene, *, spp: int = 64, seed: int = 0, bsdf=None, sha
     alpha: the fraction of the pixel's samples that hit the mesh), top row first;
     uncovered samples show the scene's background.
     """
-    shading = scene.shading if shading is None else shading
+    shading = check_shading(scene.shading if shading is None else shading)
     if shading != "phong":
         raise SceneError(
             f"shading: {shading!r} has no Mitsuba counterpart (Mitsuba shades per sample with the "
@@ -320,7 +287,7 @@ def render_mitsuba(scene: Scene, *, spp: int = 64, seed: int = 0, bsdf=None, sha
         raise SceneError(f"spp: must be >= 1, got {spp}")
     mi = require_mitsuba()
     bsdf = _resolve_bsdf(scene, bsdf)
-    components = _check_components(scene.components if components is None else components)
+    components = check_components(scene.components if components is None else components)
     rgb = None
     alpha = None
     for lights, ambient in _passes(scene, bsdf, components):

@@ -1,4 +1,4 @@
-r"""The fitting model: rasterize once, precompute, then shade only what the material changes.
+r"""The fitting model: rasterize once, precompute, then shade only what the parameters change.
 
 For fixed geometry, camera and light positions, every scheme's image is, per pixel
 $p$ and channel $c$,
@@ -12,26 +12,22 @@ box-filtered) diffuse factor $\max(-n\cdot l, 0)/\text{att}$ of light $l$, and
 $$S_{lp}(s) = \textstyle\sum_m w_{pm}\, a_{lq}\, \exp(s \log x_{lq}),\quad q = q_{pm}$$
 
 the specular factor at the shading points $q$ (pixel samples for Phong, vertices for
-Gouraud, faces for flat), interpolated with the weights $w_{pm}$ (barycentrics and the
-box filter). Everything but $\exp(s \log x)$ and the small sums is precomputed here,
-once per fit: `prepare` rasterizes and evaluates `light_factors` at the shading points.
+Gouraud, faces for flat), carried to the pixels by the scheme's `pixel_map` (the
+weights $w_{pm}$: barycentrics and the box filter). `prepare` evaluates the lights'
+factors at the same shading points `render` shades (through `_schemes`), once per fit.
 """
+
+import functools
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._geometry import face_normals
-from ._raster import interpolate, rasterize
-from ._render import to_jax, transform
-from ._scene import Scene
-from ._shading import light_factors
-from ._misc import safe_normalize
-
-
-class FitError(ValueError):
-    """A fit cannot be set up (bad target, bad `free`, nothing to fit); one line."""
+from .._render import RenderSpec, mesh_raster, scene_parts, visibility_of
+from .._schemes import SCHEMES
+from .._shading import group_lights, light_terms
+from ._params import FitError, Params
 
 
 class SceneData(eqx.Module):
@@ -55,7 +51,7 @@ class SceneData(eqx.Module):
 
     @property
     def num_lights(self) -> int:
-        return int(self.L_a.shape[0])
+        return int(self.sw.shape[0])
 
 
 def specular_basis(sd: SceneData, s) -> jax.Array:
@@ -66,13 +62,18 @@ def specular_basis(sd: SceneData, s) -> jax.Array:
     return jnp.sum(e[:, sd.idx] * sd.w, axis=-1)
 
 
-def coefficients(sd: SceneData, rho_a, rho_d, rho_s, L_a, L_d, L_s) -> jax.Array:
-    """The (1 + 2L, 3) coefficients of the basis rows [cov, D_l..., S_l...]."""
+def coefficients(sd: SceneData, params: Params, own_lights: bool = True) -> jax.Array:
+    """The (1 + 2L, 3) coefficients of the basis rows [cov, D_l..., S_l...]; the
+    lights' colours are the scene's own (`own_lights`) or those of `params`."""
     dt = sd.y.dtype
     n = sd.num_lights
-    ca = jnp.broadcast_to(rho_a, (3,)) * jnp.sum(L_a, 0) if sd.ambient else jnp.zeros(3, dt)
-    cd = jnp.broadcast_to(rho_d, (3,)) * L_d if sd.diffuse else jnp.zeros((n, 3), dt)
-    cs = jnp.broadcast_to(rho_s, (3,)) * L_s if sd.specular else jnp.zeros((n, 3), dt)
+    if own_lights or not n:
+        L = [sd.L_a, sd.L_d, sd.L_s]
+    else:
+        L = [jnp.stack([getattr(l, k) for l in params.lights]) for k in ("L_a", "L_d", "L_s")]
+    ca = jnp.broadcast_to(params.rho_a, (3,)) * jnp.sum(L[0], 0) if sd.ambient else jnp.zeros(3, dt)
+    cd = jnp.broadcast_to(params.rho_d, (3,)) * L[1] if sd.diffuse else jnp.zeros((n, 3), dt)
+    cs = jnp.broadcast_to(params.rho_s, (3,)) * L[2] if sd.specular else jnp.zeros((n, 3), dt)
     return jnp.concatenate([ca[None], cd, cs], 0)
 
 
@@ -80,6 +81,12 @@ def model_residual(sd: SceneData, S, C) -> jax.Array:
     """Model minus target at the fitted pixels, (N, 3)."""
     n0 = sd.B0.shape[0]
     return sd.B0.T @ C[:n0] + S.T @ C[n0:] - sd.y
+
+
+def residual(sd: SceneData, params: Params, own_lights: bool = True) -> jax.Array:
+    """Model minus target at the fitted pixels of one scene, flattened."""
+    C = coefficients(sd, params, own_lights)
+    return model_residual(sd, specular_basis(sd, params.shininess), C).ravel()
 
 
 def gram(sd: SceneData, S):
@@ -95,50 +102,54 @@ def gram(sd: SceneData, S):
     return GB, By
 
 
+def lobe_peak(sd: SceneData, s) -> jax.Array:
+    """The largest value of the specular lobe over the fitted shading points."""
+    lobe = jnp.where(sd.sw > 0, jnp.exp(s * sd.logx), 0)
+    return jnp.max(lobe) if lobe.size else jnp.zeros((), lobe.dtype)
+
+
 # -- preparation -----------------------------------------------------------------
 
 
-@eqx.filter_jit
-def _point_factors(scene: Scene, geom, frags, shading: str, components: tuple):
-    """Light factors at the shading points and the per-sample (index, weight) entries.
+@functools.partial(jax.jit, static_argnames=("spec",))
+def _point_factors(parts, tri_id, spec: RenderSpec):
+    """The lights' factors at the scheme's shading points and the scheme's pixel map.
 
-    Returns `cosd, sw, logx` of shape (L, Q0) and `idx, w` of shape (h, w, K),
-    bottom row first (raster order)."""
-    faces = scene.mesh.faces
-    eye = scene.camera.eye
-    mask = frags.mask
-    h, w = mask.shape
-    dt = geom.pos_world.dtype
-    if shading == "phong":
-        p = interpolate(geom.pos_world, frags, faces, mode="smooth").reshape(-1, 3)
-        n = safe_normalize(interpolate(geom.n_world, frags, faces, mode="smooth")).reshape(-1, 3)
-        idx = jnp.arange(h * w, dtype=jnp.int32).reshape(h, w, 1)
-        wts = mask.astype(dt)[..., None]
-    elif shading == "gouraud":
-        p, n = geom.pos_world, geom.n_world
-        t = jnp.where(mask, frags.tri_id, 0)
-        idx = faces[t]
-        wts = jnp.where(mask[..., None], frags.bary, 0)
+    Returns `cosd, sw, logx` of shape (L, Q) (diffuse factor times attenuation,
+    specular weight, log x_s), `idx, w` of shape (h, w, K) and the coverage, bottom
+    row first (raster order)."""
+    raster = mesh_raster(parts, spec, tri_id)
+    recipe = SCHEMES[spec.shading]
+    pts = recipe.points(raster)
+    e = parts.camera.eye_direction(pts.p)
+    shape = pts.shape
+    want_d = "diffuse" in spec.components
+    want_s = "specular" in spec.components
+
+    def factors(light):
+        cos_d, (log_x, visible), att = light_terms(pts.p, pts.n, e, light, specular_gate=spec.specular_gate)
+        a = jnp.ones(shape, cos_d.dtype) if att is None else jnp.broadcast_to(att, shape)
+        cosd = jnp.broadcast_to(cos_d, shape) * a if want_d else jnp.zeros(shape, cos_d.dtype)
+        sw = jnp.where(visible, a, 0) if want_s else jnp.zeros(shape, cos_d.dtype)
+        return cosd.reshape(-1), sw.reshape(-1), jnp.broadcast_to(log_x, shape).reshape(-1)
+
+    out = [jax.vmap(factors)(group) for group, _ in group_lights(parts.lights)]
+    if out:
+        order = _group_order(parts.lights)
+        cosd, sw, logx = (jnp.concatenate([o[i] for o in out])[order] for i in range(3))
     else:
-        k = 2 if scene.provoking_vertex == "last" else 0
-        v = faces[:, k]
-        p = geom.pos_world[v]
-        n = geom.n_world[v] if shading == "flat" else face_normals(geom.pos_world, faces)
-        idx = jnp.where(mask, frags.tri_id, 0)[..., None]
-        wts = mask.astype(dt)[..., None]
-    want_d = "diffuse" in components
-    want_s = "specular" in components
-    cosd, sw, logx = [], [], []
-    for light in scene.lights:
-        c, x, att = light_factors(
-            p, n, eye, light, specular=True, diffuse=True, specular_gate=scene.specular_gate
-        )
-        a = jnp.ones_like(c) if att is None else att
-        cosd.append(c * a if want_d else jnp.zeros_like(c))
-        positive = x > 0
-        sw.append(jnp.where(positive, a, 0) if want_s else jnp.zeros_like(c))
-        logx.append(jnp.where(positive, jnp.log(jnp.where(positive, x, 1)), 0))
-    return jnp.stack(cosd), jnp.stack(sw), jnp.stack(logx), idx, wts, mask
+        cosd = sw = logx = jnp.zeros((0, int(np.prod(shape))), jnp.result_type(pts.p[0]))
+    idx, wts = recipe.pixel_map(raster)
+    return cosd, sw, logx, idx, wts, raster.covered
+
+
+def _group_order(lights) -> np.ndarray:
+    """The permutation from `group_lights`' order back to the scene's."""
+    keys: dict = {}
+    for i, light in enumerate(lights):
+        keys.setdefault(light.group_key, []).append(i)
+    grouped = [i for ids in keys.values() for i in ids]
+    return np.argsort(np.asarray(grouped, np.int64)) if grouped else np.zeros(0, np.int64)
 
 
 def bucket(n: int) -> int:
@@ -149,8 +160,8 @@ def bucket(n: int) -> int:
     return -(-n // step) * step
 
 
-def check_target(scene: Scene, target, what="target") -> np.ndarray:
-    """The target as an (H, W, 3 or 4) float array, or a FitError naming the mismatch."""
+def check_target(scene, target, what="target") -> np.ndarray:
+    """The target as an (H, W, 3 or 4) float64 array, or a FitError naming the mismatch."""
     h, w = scene.camera.height, scene.camera.width
     try:
         arr = np.asarray(target)
@@ -161,39 +172,17 @@ def check_target(scene: Scene, target, what="target") -> np.ndarray:
             f"{what}: expected {h}x{w} pixels with 3 (RGB) or 4 (RGBA) channels, the camera's "
             f"size, got an array of shape {tuple(arr.shape)}"
         )
-    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)) or arr.dtype == bool:
         raise FitError(f"{what}: expected numbers, got dtype {arr.dtype}")
     return arr.astype(np.float64)
 
 
-def prepare(scene: Scene, target, *, mask=None, dtype=None, saturation=None, what="target"):
-    """Rasterize once and precompute the fitting model of one scene and its target.
-
-    **Returns:** `(SceneData, counts, used)`: counts of the pixels left out (and why),
-    and the (H, W) boolean image of the fitted pixels (top row first).
-    """
-    tgt = check_target(scene, target, what)
-    H, W = scene.camera.height, scene.camera.width
-    k = scene.supersample
-    sj = to_jax(scene, dtype)
-    dt = sj.camera.eye.dtype
-    geom = transform(sj)
-    frags = rasterize(geom.pos_clip, sj.mesh.faces, (H * k, W * k))
-    cosd, sw, logx, idx, wts, smask = _point_factors(sj, geom, frags, scene.shading, scene.components)
-    # Top row first, then the k x k samples of each pixel side by side.
-    kk = k * k
-    K = idx.shape[-1]
-
-    idx_px = np.asarray(idx)[::-1].reshape(H, k, W, k, K).swapaxes(1, 2).reshape(H, W, kk * K)
-    w_px = np.asarray(wts)[::-1].reshape(H, k, W, k, K).swapaxes(1, 2).reshape(H, W, kk * K) / kk
-    cov = np.asarray(smask)[::-1].reshape(H, k, W, k).mean(axis=(1, 3))
-
-    # Which pixels are fitted.
+def _used_pixels(tgt, cov, mask, saturation, H, W):
+    """Which pixels are fitted, and the counts of those left out (and why)."""
     rgb = tgt[..., :3]
     finite = np.all(np.isfinite(tgt), axis=-1)
-    counts = {"total": H * W}
+    counts = {"total": H * W, "nonfinite": int(np.sum(~finite))}
     used = finite.copy()
-    counts["nonfinite"] = int(np.sum(~finite))
     if tgt.shape[2] == 4:
         opaque = np.where(finite, tgt[..., 3], 0) >= 1
         counts["alpha_below_1"] = int(np.sum(~opaque))
@@ -213,28 +202,46 @@ def prepare(scene: Scene, target, *, mask=None, dtype=None, saturation=None, wha
     counts["not_covered"] = int(np.sum(~covered))
     used &= covered
     counts["used"] = int(np.sum(used))
+    return used, counts
+
+
+def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what="target"):
+    """Rasterize once and precompute the fitting model of one scene and its target.
+
+    **Returns:** `(SceneData, counts, used)`: counts of the pixels left out (and why),
+    and the (H, W) boolean image of the fitted pixels (top row first).
+    """
+    tgt = check_target(scene, target, what)
+    H, W = scene.camera.height, scene.camera.width
+    k = scene.supersample
+    dt = np.dtype(dtype)
+    out = _point_factors(scene_parts(scene, dt), visibility_of(scene, dt), RenderSpec.of(scene))
+    cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in out)
+    # Top row first, then the k x k samples of each pixel side by side.
+    kk = k * k
+    K = idx.shape[-1]
+    idx_px = idx[::-1].reshape(H, k, W, k, K).swapaxes(1, 2).reshape(H, W, kk * K)
+    w_px = wts[::-1].reshape(H, k, W, k, K).swapaxes(1, 2).reshape(H, W, kk * K) / kk
+    cov = smask[::-1].reshape(H, k, W, k).mean(axis=(1, 3))
+    used, counts = _used_pixels(tgt, cov, mask, saturation, H, W)
     sel = np.flatnonzero(used.ravel())
     idx_u = idx_px.reshape(H * W, -1)[sel]
-    w_u = w_px.reshape(H * W, -1)[sel]
+    w_u = w_px.reshape(H * W, -1)[sel].astype(np.float64)
     cov_u = cov.ravel()[sel]
     bg = np.asarray(scene.background, np.float64)
-    y = rgb.reshape(H * W, 3)[sel] - bg * (1 - cov_u)[:, None]
-
-    cosd, sw, logx = np.asarray(cosd), np.asarray(sw), np.asarray(logx)
+    y = tgt[..., :3].reshape(H * W, 3)[sel] - bg * (1 - cov_u)[:, None]
     if scene.shading == "phong" and k == 1:
         q = idx_u[:, 0]
-        sw_q, logx_q = sw[:, q], logx[:, q]
+        sw_q, logx_q = sw[:, q] * w_u[:, 0], logx[:, q]
         D = cosd[:, q] * w_u[:, 0]
-        sw_q = sw_q * w_u[:, 0]
         idx_j = w_j = None
     else:
         uq, inv = np.unique(idx_u, return_inverse=True)
         inv = inv.reshape(idx_u.shape)
         sw_q, logx_q = sw[:, uq], logx[:, uq]
         D = np.sum(cosd[:, uq][:, inv] * w_u, axis=-1)
-        idx_j = jnp.asarray(inv, jnp.int32)
-        w_j = jnp.asarray(w_u, dt)
-    B0 = np.concatenate([cov_u[None], D], 0)
+        idx_j, w_j = inv, w_u
+    B0 = np.concatenate([cov_u[None], D.reshape(len(scene.lights), -1)], 0)
     # Zero-padded to a few sizes, so that fits of similar targets share a compiled program.
     n_pad = bucket(len(sel)) - len(sel)
     B0 = np.pad(B0, ((0, 0), (0, n_pad)))
@@ -244,9 +251,8 @@ def prepare(scene: Scene, target, *, mask=None, dtype=None, saturation=None, wha
     sw_q = np.pad(sw_q, ((0, 0), (0, q_pad)))
     logx_q = np.pad(logx_q, ((0, 0), (0, q_pad)))
     if idx_j is not None:
-        idx_j = jnp.asarray(np.pad(np.asarray(idx_j), ((0, n_pad), (0, 0))), jnp.int32)
-        w_j = jnp.asarray(np.pad(np.asarray(w_j), ((0, n_pad), (0, 0))), dt)
-    lights = scene.lights
+        idx_j = jnp.asarray(np.pad(idx_j, ((0, n_pad), (0, 0))), jnp.int32)
+        w_j = jnp.asarray(np.pad(w_j, ((0, n_pad), (0, 0))), dt)
     sd = SceneData(
         y=jnp.asarray(y, dt),
         B0=jnp.asarray(B0, dt),
@@ -256,9 +262,9 @@ def prepare(scene: Scene, target, *, mask=None, dtype=None, saturation=None, wha
         logx=jnp.asarray(logx_q, dt),
         idx=idx_j,
         w=w_j,
-        L_a=jnp.asarray(np.stack([np.asarray(l.L_a) for l in lights]), dt),
-        L_d=jnp.asarray(np.stack([np.asarray(l.L_d) for l in lights]), dt),
-        L_s=jnp.asarray(np.stack([np.asarray(l.L_s) for l in lights]), dt),
+        L_a=_colours(scene, "L_a", dt),
+        L_d=_colours(scene, "L_d", dt),
+        L_s=_colours(scene, "L_s", dt),
         count=jnp.asarray(3 * len(sel), dt),
         ambient="ambient" in scene.components,
         diffuse="diffuse" in scene.components,
@@ -267,16 +273,15 @@ def prepare(scene: Scene, target, *, mask=None, dtype=None, saturation=None, wha
     return sd, counts, used
 
 
-def model_image(sd: SceneData, used, background, rho_a, rho_d, rho_s, s, L_a=None, L_d=None, L_s=None):
+def _colours(scene, key, dt):
+    return jnp.asarray(np.reshape([np.asarray(getattr(l, key), np.float64) for l in scene.lights], (-1, 3)), dt)
+
+
+def model_image(sd: SceneData, used, background, params: Params, own_lights: bool = True) -> np.ndarray:
     """The fitted model as an (H, W, 3) numpy image (NaN where not fitted)."""
-    L_a = sd.L_a if L_a is None else L_a
-    L_d = sd.L_d if L_d is None else L_d
-    L_s = sd.L_s if L_s is None else L_s
-    dt = sd.y.dtype
-    C = coefficients(sd, *(jnp.asarray(v, dt) for v in (rho_a, rho_d, rho_s, L_a, L_d, L_s)))
-    S = specular_basis(sd, jnp.asarray(s, dt))
+    r = residual(sd, params, own_lights).reshape(-1, 3) + sd.y
     n = int(np.sum(used))
-    r = np.asarray(model_residual(sd, S, C) + sd.y, np.float64)[:n]
+    r = np.asarray(r, np.float64)[:n]
     cov = np.asarray(sd.B0[0], np.float64)[:n]
     r = r + np.asarray(background, np.float64) * (1 - cov)[:, None]
     out = np.full(used.shape + (3,), np.nan)

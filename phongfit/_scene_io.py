@@ -1,0 +1,461 @@
+"""Scene files: JSON <-> `Scene`, validated, with one-line errors that name the field.
+
+`scene_from_dict` is the one place a scene's values and options are checked
+against docs/conventions.md section 4 and against what the renderer can hold
+(docs/scene_format.md lists the limits): a bad value raises `SceneError` whose
+message starts with the field (`camera.fov_y: ...`, `lights[2].position[1]: ...`).
+"""
+
+import json
+import math
+import os
+from typing import Any
+
+import numpy as np
+
+from ._files import InputFileError, check_input, read_input
+from ._meshes import BUILTINS, builtin_face_count, builtin_mesh
+from ._scene import (
+    COMPONENTS,
+    MAX_SUPERSAMPLE,
+    PROJECTIONS,
+    PROVOKING,
+    DirectionalLight,
+    Material,
+    Mesh,
+    OrthographicCamera,
+    PerspectiveCamera,
+    PointLight,
+    Scene,
+    SceneError,
+    _show,
+    check_components,
+    check_shading,
+    fail,
+)
+
+#: What the renderer can hold (docs/scene_format.md).
+LIMITS = {
+    "max_abs": 1e15,  # any number: products of two stay finite in float32
+    "max_side": 16384,  # camera.width, camera.height
+    "max_samples": 1 << 24,  # (width * supersample) * (height * supersample)
+    "max_faces": 1 << 24,
+    "max_vertices": 1 << 24,
+    "max_lights": 1024,
+    "max_depth": 64,  # nesting of the scene dict
+}
+
+DEFAULT_SCENE: dict[str, Any] = {
+    "mesh": {"builtin": "blob", "subdivisions": 4, "seed": 0},
+    "model": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+    "camera": {
+        "eye": [0, 0, 4],
+        "target": [0, 0, 0],
+        "up": [0, 1, 0],
+        "fov_y": 40.0,
+        "near": 0.1,
+        "far": 100.0,
+        "width": 256,
+        "height": 256,
+    },
+    "lights": [
+        {
+            "type": "point",
+            "position": [2, 2, 3],
+            "L_a": [0.2, 0.2, 0.3],
+            "L_d": [0.6, 0.6, 0.9],
+            "L_s": [0.6, 0.6, 0.9],
+            "attenuation": [1, 0, 0],
+        }
+    ],
+    "material": {"rho_a": 1.0, "rho_d": 1.0, "rho_s": 1.0, "shininess": 10.0},
+    "shading": "phong",
+    "components": ["ambient", "diffuse", "specular"],
+    "background": [0, 0, 0],
+}
+
+TOP_KEYS = (
+    "mesh",
+    "model",
+    "camera",
+    "lights",
+    "material",
+    "shading",
+    "components",
+    "background",
+    "specular_gate",
+    "provoking_vertex",
+    "supersample",
+)
+_CAMERA_COMMON = ("projection", "eye", "target", "up", "near", "far", "width", "height")
+_CAMERA_KEYS = {"perspective": _CAMERA_COMMON + ("fov_y",), "orthographic": _CAMERA_COMMON + ("height_world",)}
+_CAMERA_DEFAULTS = {"fov_y": 40.0, "height_world": 2.0, "near": 0.1, "far": 100.0, "width": 256, "height": 256}
+_MATERIAL_KEYS = ("rho_a", "rho_d", "rho_s", "shininess", "bsdf")
+BSDF_TYPES = ("gl_phong", "diffuse", "roughplastic", "plastic", "conductor", "roughconductor")
+
+
+# -- values -------------------------------------------------------------------------
+
+
+def _number(v, field, *, positive=False, nonneg=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        fail(field, f"expected a number, got {_show(v)}")
+    try:
+        x = float(v)
+    except OverflowError:
+        fail(field, f"must be finite, got an integer of {len(str(int(v)))} digits")
+    if not math.isfinite(x):
+        fail(field, f"must be finite, got {x}")
+    if abs(x) > LIMITS["max_abs"]:
+        fail(field, f"must be at most {LIMITS['max_abs']:g} in magnitude (float32 arithmetic), got {x:g}")
+    if positive and x <= 0:
+        fail(field, f"must be > 0, got {x:g}")
+    if nonneg and x < 0:
+        fail(field, f"must be >= 0, got {x:g}")
+    return x
+
+
+def _vector(v, field, n=3, *, nonneg=False, nonzero=False):
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if not isinstance(v, (list, tuple)) or len(v) != n:
+        fail(field, f"expected a list of {n} numbers, got {_show(v)}")
+    out = np.array([_number(x, f"{field}[{i}]", nonneg=nonneg) for i, x in enumerate(v)])
+    if nonzero and not np.any(out != 0):
+        fail(field, "must not be the zero vector")
+    return out
+
+
+def _coefficient(v, field):
+    """rho: a non-negative scalar or RGB triple; keeps its shape."""
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, (list, tuple)):
+        return _vector(v, field, 3, nonneg=True)
+    return np.array(_number(v, field, nonneg=True))
+
+
+def _integer(v, field, lo=None, hi=None):
+    integral = isinstance(v, (int, np.integer)) or (isinstance(v, float) and math.isfinite(v) and v.is_integer())
+    if isinstance(v, bool) or not integral:
+        fail(field, f"expected an integer, got {_show(v)}")
+    v = int(v)
+    if lo is not None and v < lo:
+        fail(field, f"must be >= {lo}, got {v}")
+    if hi is not None and v > hi:
+        fail(field, f"must be <= {hi}, got {v if abs(v) < 10**12 else f'{v:.3g}'}")
+    return v
+
+
+def _keys(d, field, allowed, required=()):
+    if not isinstance(d, dict):
+        fail(field or "scene", f"expected an object, got {_show(d)}")
+    for k in d:
+        if k not in allowed:
+            fail(f"{field}.{k}" if field else str(k), f"unknown key (allowed: {', '.join(sorted(allowed))})")
+    for k in required:
+        if k not in d:
+            fail(f"{field}.{k}" if field else k, "missing")
+
+
+def _enum(v, field, allowed):
+    if not isinstance(v, str) or v not in allowed:
+        fail(field, f"unknown value {_show(v)} (expected one of: {', '.join(allowed)})")
+    return v
+
+
+def plain(x, field="scene", depth=0, seen=None):
+    """`x` as plain JSON data (numpy arrays and scalars converted, phongfit objects
+    through their `to_dict`), refusing cycles and nesting beyond the limit."""
+    if depth > LIMITS["max_depth"]:
+        fail(field, f"nested more than {LIMITS['max_depth']} levels deep")
+    if hasattr(x, "to_dict") and not isinstance(x, dict):
+        x = x.to_dict()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, (dict, list, tuple)):
+        seen = set() if seen is None else seen
+        if id(x) in seen:
+            fail(field, "refers to itself")
+        seen = seen | {id(x)}
+        if isinstance(x, dict):
+            return {k: plain(v, f"{field}.{k}" if field != "scene" else str(k), depth + 1, seen) for k, v in x.items()}
+        return [plain(v, f"{field}[{i}]", depth + 1, seen) for i, v in enumerate(x)]
+    return x
+
+
+# -- parts --------------------------------------------------------------------------
+
+
+def _load_mesh(d, base_dir) -> Mesh:
+    if not isinstance(d, dict):
+        fail("mesh", 'expected an object: {"builtin": ...}, {"path": ...} or {"positions": ..., "faces": ...}')
+    forms = [k for k in ("builtin", "path", "positions") if k in d]
+    if len(forms) != 1:
+        fail("mesh", 'give exactly one of "builtin", "path" and "positions"')
+    if "path" in d:
+        _keys(d, "mesh", {"path"})
+        path = d["path"]
+        if not isinstance(path, str) or not path:
+            fail("mesh.path", "expected a file name")
+        full = path if os.path.isabs(path) else os.path.join(base_dir or ".", path)
+        from .io._mesh import MeshFileError, load_mesh_file
+
+        try:
+            check_input(full, "mesh")
+            positions, faces, normals = load_mesh_file(full)
+        except (MeshFileError, InputFileError) as err:
+            fail("mesh.path", f"{path}: {str(err).removeprefix(full + ': ')}")
+        origin = {"path": os.path.abspath(full)}
+    elif "builtin" in d:
+        name = _enum(d["builtin"], "mesh.builtin", tuple(BUILTINS))
+        _, spec = BUILTINS[name]
+        _keys(d, "mesh", {"builtin", *spec})
+        params = {}
+        for k, (typ, default, lo, hi) in spec.items():
+            v = d.get(k, default)
+            field = f"mesh.{k}"
+            params[k] = _integer(v, field, lo=lo, hi=hi) if typ is int else _number(v, field, positive=lo == 0.0)
+        count = builtin_face_count(name, params)
+        if count > LIMITS["max_faces"]:
+            fail("mesh", f"{name} with these parameters has {count} triangles, more than {LIMITS['max_faces']}")
+        positions, faces, normals = builtin_mesh(name, params)
+        origin = dict(d)
+    else:
+        _keys(d, "mesh", {"positions", "faces", "normals"}, ("faces",))
+        positions = _array(d["positions"], "mesh.positions", float)
+        faces = _array(d["faces"], "mesh.faces", int)
+        normals = None if d.get("normals") is None else _array(d["normals"], "mesh.normals", float)
+        origin = None
+    if len(positions) > LIMITS["max_vertices"]:
+        fail("mesh", f"{len(positions)} vertices, more than {LIMITS['max_vertices']}")
+    if len(faces) > LIMITS["max_faces"]:
+        fail("mesh", f"{len(faces)} triangles, more than {LIMITS['max_faces']}")
+    return Mesh(positions, faces, normals, origin=origin)
+
+
+def _array(v, field, kind):
+    try:
+        a = np.asarray(v, np.float64 if kind is float else np.int64)
+    except (ValueError, TypeError, OverflowError):
+        fail(field, "expected a list of rows of 3 numbers")
+    if a.ndim != 2 or a.shape[1] != 3:
+        fail(field, f"expected a list of rows of 3 numbers, got shape {a.shape}")
+    if kind is float and not np.all(np.isfinite(a)):
+        fail(field, "must be finite")
+    if kind is float and a.size and np.max(np.abs(a)) > LIMITS["max_abs"]:
+        fail(field, f"must be at most {LIMITS['max_abs']:g} in magnitude")
+    return a
+
+
+def _load_light(d, i):
+    field = f"lights[{i}]"
+    if not isinstance(d, dict):
+        fail(field, "expected an object")
+    if "type" not in d:
+        fail(f"{field}.type", 'missing ("point" or "directional")')
+    kind = _enum(d["type"], f"{field}.type", ("point", "directional"))
+    if kind == "point":
+        _keys(d, field, {"type", "position", "L_a", "L_d", "L_s", "attenuation"}, ("position",))
+    else:
+        _keys(d, field, {"type", "direction", "L_a", "L_d", "L_s"}, ("direction",))
+    colours = {k: _vector(d.get(k, [0, 0, 0]), f"{field}.{k}", nonneg=True) for k in ("L_a", "L_d", "L_s")}
+    if kind == "point":
+        att = _vector(d.get("attenuation", [1, 0, 0]), f"{field}.attenuation", nonneg=True)
+        if att[0] <= 0 and not np.any(att[1:] > 0):
+            fail(f"{field}.attenuation", "k_c + k_l d + k_q d^2 must be positive: give k_c > 0 or k_l, k_q > 0")
+        return PointLight(
+            position=_vector(d["position"], f"{field}.position"),
+            attenuation=att,
+            attenuated=bool(np.any(att != np.array([1.0, 0.0, 0.0]))),
+            **colours,
+        )
+    return DirectionalLight(direction=_vector(d["direction"], f"{field}.direction", nonzero=True), **colours)
+
+
+def _load_camera(d):
+    if not isinstance(d, dict):
+        fail("camera", f"expected an object, got {_show(d)}")
+    projection = _enum(d.get("projection", "perspective"), "camera.projection", PROJECTIONS)
+    _keys(d, "camera", set(_CAMERA_KEYS[projection]), ("eye", "target", "up"))
+    d = {**_CAMERA_DEFAULTS, **d}
+    eye = _vector(d["eye"], "camera.eye")
+    target = _vector(d["target"], "camera.target")
+    up = _vector(d["up"], "camera.up", nonzero=True)
+    if not np.any(eye != target):
+        fail("camera.target", "must differ from camera.eye")
+    f = target - eye
+    if np.linalg.norm(np.cross(f, up)) <= 1e-12 * np.linalg.norm(f) * np.linalg.norm(up):
+        fail("camera.up", "must not be parallel to the viewing direction")
+    near = _number(d["near"], "camera.near", positive=True)
+    far = _number(d["far"], "camera.far", positive=True)
+    if far <= near:
+        fail("camera.far", f"must be > camera.near ({near:g}), got {far:g}")
+    width = _integer(d["width"], "camera.width", lo=1, hi=LIMITS["max_side"])
+    height = _integer(d["height"], "camera.height", lo=1, hi=LIMITS["max_side"])
+    if projection == "orthographic":
+        h = _number(d["height_world"], "camera.height_world", positive=True)
+        return OrthographicCamera(eye, target, up, np.array(h), np.array(near), np.array(far), width, height)
+    fov = _number(d["fov_y"], "camera.fov_y", positive=True)
+    if fov >= 180:
+        fail("camera.fov_y", f"must be < 180 degrees, got {fov:g}")
+    return PerspectiveCamera(eye, target, up, np.array(fov), np.array(near), np.array(far), width, height)
+
+
+def check_bsdf(d, field="material.bsdf") -> dict:
+    """material.bsdf: an optional Mitsuba BSDF for physically based targets (the
+    Mitsuba backend only; the JAX and GLSL backends use the Phong material)."""
+    if isinstance(d, str):
+        d = {"type": d}
+    if not isinstance(d, dict):
+        fail(field, f'expected an object {{"type": ...}} or a type name, got {_show(d)}')
+    _keys(d, field, set(d) | {"type"}, ("type",))
+    _enum(d["type"], f"{field}.type", BSDF_TYPES)
+    for k, v in d.items():
+        if k == "type" or isinstance(v, str):
+            continue
+        if isinstance(v, (list, tuple)):
+            _vector(v, f"{field}.{k}")
+        else:
+            _number(v, f"{field}.{k}")
+    return d
+
+
+def _load_material(d):
+    _keys(d, "material", set(_MATERIAL_KEYS))
+    bsdf = check_bsdf(d["bsdf"]) if "bsdf" in d else None
+    d = {**DEFAULT_SCENE["material"], **d}
+    return Material(
+        rho_a=_coefficient(d["rho_a"], "material.rho_a"),
+        rho_d=_coefficient(d["rho_d"], "material.rho_d"),
+        rho_s=_coefficient(d["rho_s"], "material.rho_s"),
+        shininess=np.array(_number(d["shininess"], "material.shininess", positive=True)),
+        bsdf_json=None if bsdf is None else json.dumps(bsdf, sort_keys=True),
+    )
+
+
+def _load_model(v):
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if not isinstance(v, (list, tuple)) or len(v) != 4:
+        fail("model", "expected a 4x4 matrix (a list of 4 rows of 4 numbers)")
+    m = np.stack([_vector(row, f"model[{i}]", 4) for i, row in enumerate(v)])
+    if abs(np.linalg.det(m[:3, :3])) < 1e-12:
+        fail("model", "its 3x3 part is singular: normals cannot be transformed")
+    if not np.allclose(m[3], [0, 0, 0, 1]):
+        fail("model[3]", "the last row must be [0, 0, 0, 1] (an affine transform)")
+    return m
+
+
+def _options(d) -> dict:
+    try:
+        components = check_components(d.get("components", list(COMPONENTS)))
+    except SceneError as err:
+        raise err from None
+    gate = d.get("specular_gate", False)
+    if not isinstance(gate, bool):
+        fail("specular_gate", f"expected true or false, got {_show(gate)}")
+    return {
+        "shading": check_shading(d.get("shading", "phong")),
+        "components": components,
+        "specular_gate": gate,
+        "provoking_vertex": _enum(d.get("provoking_vertex", "last"), "provoking_vertex", PROVOKING),
+        "supersample": _integer(d.get("supersample", 1), "supersample", lo=1, hi=MAX_SUPERSAMPLE),
+    }
+
+
+# -- scenes -------------------------------------------------------------------------
+
+
+def scene_from_dict(d, base_dir: str | None = None, *, mesh: Mesh | None = None) -> Scene:
+    """Validate a scene dict; see `Scene.from_dict`."""
+    d = plain(d)
+    _keys(d, "", set(TOP_KEYS), ("mesh", "camera", "lights", "material"))
+    options = _options(d)
+    camera = _load_camera(d["camera"])
+    k = options["supersample"]
+    samples = camera.width * k * camera.height * k
+    if samples > LIMITS["max_samples"]:
+        fail(
+            "supersample" if k > 1 else "camera.width",
+            f"{camera.width}x{camera.height} at {k}x{k} samples is {samples} samples, more than "
+            f"{LIMITS['max_samples']} (4096 x 4096) the renderer holds",
+        )
+    if not isinstance(d["lights"], list):
+        fail("lights", "expected a list of lights")
+    if len(d["lights"]) > LIMITS["max_lights"]:
+        fail("lights", f"{len(d['lights'])} lights, more than {LIMITS['max_lights']}")
+    lights = tuple(_load_light(x, i) for i, x in enumerate(d["lights"]))
+    material = _load_material(d["material"])
+    background = _vector(d.get("background", [0, 0, 0]), "background")
+    model = _load_model(d.get("model", DEFAULT_SCENE["model"]))
+    mesh = mesh if mesh is not None else _load_mesh(d["mesh"], base_dir)
+    return Scene(
+        mesh=mesh,
+        model=model,
+        camera=camera,
+        lights=lights,
+        material=material,
+        background=background,
+        base_dir=os.path.abspath(base_dir or "."),
+        **options,
+    )
+
+
+def replace_scene(scene: Scene, changes: dict) -> Scene:
+    """`Scene.replace`: merge the changes into `scene.to_dict()` and validate."""
+    mesh = changes.get("mesh", scene.mesh)
+    if "mesh" in changes and not isinstance(mesh, Mesh):
+        mesh = None  # reload from its dict
+    d = scene.to_dict()
+    d["mesh"] = {"builtin": "plane"}  # not loaded: the mesh object is passed on
+    for key, v in changes.items():
+        if key not in TOP_KEYS:
+            fail(key, f"unknown key (allowed: {', '.join(sorted(TOP_KEYS))})")
+        if key == "mesh" and mesh is not None:
+            continue
+        v = plain(v, key)
+        if key in ("camera", "material") and isinstance(v, dict):
+            merged = {**d[key], **v}
+            if key == "camera" and v.get("projection", merged.get("projection")) != d[key].get("projection"):
+                merged = v  # a new projection takes no keys of the old one
+            d[key] = merged
+        else:
+            d[key] = v
+    return scene_from_dict(d, scene.base_dir, mesh=mesh)
+
+
+def load_scene(path) -> Scene:
+    """Read and validate a JSON scene file; raises `SceneError` naming the field.
+
+    **Arguments:** `path`: the scene file (a regular file of at most 64 MiB);
+    relative mesh paths in it are taken relative to its folder.
+
+    **Returns:** the `Scene`.
+    """
+    path = os.fspath(path)
+    try:
+        text = read_input(path, "scene")
+    except InputFileError as err:
+        raise SceneError(str(err)) from None
+    try:
+        d = json.loads(text.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise SceneError(f"{path}: not valid JSON (the file is not UTF-8 text)") from None
+    except json.JSONDecodeError as err:
+        raise SceneError(f"{path}: not valid JSON (line {err.lineno}, column {err.colno}: {err.msg})") from None
+    except (ValueError, RecursionError) as err:
+        raise SceneError(f"{path}: not valid JSON ({str(err).splitlines()[0] if str(err) else type(err).__name__})") from None
+    if not isinstance(d, dict):
+        raise SceneError(f"{path}: the scene file must hold a JSON object")
+    return scene_from_dict(d, os.path.dirname(os.path.abspath(path)))
+
+
+def default_scene(**changes) -> Scene:
+    """The built-in default scene (the seed's blob under a bluish point light),
+    with `changes` applied as `Scene.replace` takes them."""
+    scene = scene_from_dict(DEFAULT_SCENE)
+    return scene.replace(**changes) if changes else scene
+

@@ -1,0 +1,252 @@
+r"""Variable projection (Golub & Pereyra 1973): exact linear coefficients for each shininess.
+
+The model image is linear in $\rho_a, \rho_d, \rho_s$ (and in the lights' $L_a, L_d,
+L_s$) once $s$ is fixed. For a given $u = \log s$ the linear unknowns solve a small
+non-negative least-squares problem exactly (`nnls`, every active set tried), so only
+$u$ is left: a coarse scan over $s$ picks the basin, and a Gauss-Newton trust region
+on the 1-D projected residual (`refine`) converges in a few steps. $u$ is kept inside
+`S_BOUNDS`; an optimum on a bound is reported as such, not as converged.
+
+A light whose $L_x$ is free while $\rho_x$ is free too enters as the product
+$P = \rho_x L_x$ (a free RGB triple); the lights whose $L_x$ is fixed set $\rho_x$'s scale.
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from ._model import SceneData, coefficients, gram, model_residual, specular_basis
+from ._params import FreeSet, Params
+from ._progress import report
+
+#: The coarse scan of the projected problem: s from 1e-1 to 1e5.
+SCAN_RANGE = (1e-1, 1e5)
+SCAN_POINTS = 48
+#: The refinement keeps s inside the range the model is documented for.
+S_BOUNDS = (1e-3, 1e5)
+
+
+def _subsets(p: int) -> np.ndarray:
+    return ((np.arange(2**p)[:, None] >> np.arange(p)[None]) & 1).astype(bool)
+
+
+def _spd_solve(A, b):
+    """Gaussian elimination without pivoting, unrolled (A is symmetric positive
+    definite after Jacobi scaling; a singular one gives non-finite values)."""
+    p = b.shape[0]
+    rows = jnp.arange(p)
+    for k in range(p):
+        below = rows > k
+        f = jnp.where(below, A[:, k] / A[k, k], 0)
+        A = A - f[:, None] * A[k][None, :]
+        b = b - f * b[k]
+    x = jnp.zeros_like(b)
+    for k in reversed(range(p)):
+        x = x.at[k].set((b[k] - A[k] @ x) / A[k, k])
+    return x
+
+
+def nnls(G, b):
+    """argmin_{x >= 0} x^T G x - 2 b^T x for p <= 10 unknowns, by trying every active
+    set: the feasible candidate with the least objective is the exact optimum."""
+    p = b.shape[0]
+    d = jnp.sqrt(jnp.diagonal(G))
+    d = jnp.where(d > 0, d, 1)
+    Gs = G / (d[:, None] * d[None, :])
+    bs = b / d
+    eye = jnp.eye(p, dtype=G.dtype)
+
+    def one(m):
+        A = jnp.where(m[:, None] & m[None, :], Gs, eye)
+        x = jnp.where(m, _spd_solve(A, jnp.where(m, bs, 0)), 0)
+        ok = jnp.all(x >= 0) & jnp.all(jnp.isfinite(x))
+        obj = x @ (Gs @ x) - 2 * bs @ x
+        return x, jnp.where(ok, obj, jnp.inf)
+
+    xs, objs = jax.vmap(one)(jnp.asarray(_subsets(p)))
+    return xs[jnp.argmin(objs)] / d
+
+
+def _linear_mask(fs: FreeSet) -> Params:
+    return eqx.tree_at(lambda m: m.shininess, fs.mask, False)
+
+
+class Projected(eqx.Module):
+    """The variable-projection problem: for u = log s, the exact linear coefficients."""
+
+    fs: FreeSet = eqx.field(static=True)
+    data: tuple
+    base: Params
+    C0: tuple
+    K: tuple
+    yy: jax.Array
+    n: jax.Array
+
+    @classmethod
+    def build(cls, fs: FreeSet, data, base: Params):
+        p = fs.num_linear
+        C0, K = [], []
+        for sd in data:
+            zero = jnp.zeros(p, sd.y.dtype)
+            f = lambda th, sd=sd: _coefficients_theta(fs, th, base, sd)  # noqa: E731
+            C0.append(f(zero))
+            K.append(jax.jacfwd(f)(zero))  # (nb, 3, p); exact: f is affine
+        yy = sum(jnp.sum(sd.y * sd.y) for sd in data)
+        n = sum(sd.count for sd in data)
+        return cls(fs, tuple(data), base, tuple(C0), tuple(K), yy, n)
+
+    def s_of(self, u):
+        return jnp.exp(u) if self.fs.s_free else self.base.shininess
+
+    def solve(self, u):
+        """Exact non-negative linear coefficients at u, the specular bases, and the RSS."""
+        dt = self.yy.dtype
+        s = self.s_of(jnp.asarray(u, dt))
+        p = self.fs.num_linear
+        G = jnp.zeros((p, p), dt)
+        b = jnp.zeros(p, dt)
+        parts = []
+        for sd, C0, K in zip(self.data, self.C0, self.K):
+            S = specular_basis(sd, s)
+            GB, By = gram(sd, S)
+            G = G + jnp.einsum("bcj,be,eck->jk", K, GB, K)
+            b = b + jnp.einsum("bcj,bc->j", K, By - GB @ C0)
+            parts.append((S, GB, By))
+        theta = nnls(G, b) if p else jnp.zeros(0, dt)
+        rss = self.yy
+        for (S, GB, By), C0, K in zip(parts, self.C0, self.K):
+            C = C0 + K @ theta
+            rss = rss - 2 * jnp.sum(C * By) + jnp.sum(C * (GB @ C))
+        return theta, s, parts, rss
+
+    def residual(self, u, args=None):
+        """The projected residual at u (scaled by 1/sqrt(n)), and the natural free vector."""
+        theta, s, parts, _ = self.solve(u)
+        rs = [
+            model_residual(sd, S, C0 + K @ theta).ravel()
+            for sd, (S, _, _), C0, K in zip(self.data, parts, self.C0, self.K)
+        ]
+        r = jnp.concatenate(rs) / jnp.sqrt(self.n)
+        return r, theta_to_natural(self.fs, theta, s, self.base)
+
+    def rss(self, u):
+        return self.solve(u)[3]
+
+    def residual_shape(self):
+        return (sum(int(sd.y.size) for sd in self.data),)
+
+
+def _coefficients_theta(fs: FreeSet, theta, base: Params, sd: SceneData):
+    """The coefficient matrix from the linear unknowns theta (affine in theta)."""
+    free, fixed = eqx.partition(base, _linear_mask(fs), is_leaf=lambda x: x is None)
+    _, unravel = ravel_pytree(free)
+    params = eqx.combine(unravel(theta), fixed)
+    own = not fs.lights_free
+    C = coefficients(sd, params, own)
+    n = fs.num_lights
+    for x in (1, 2):
+        prod = np.flatnonzero(fs.product(x))
+        if prod.size:
+            key = ("L_a", "L_d", "L_s")[x]
+            rows = 1 + (x - 1) * n + prod
+            C = C.at[rows].set(jnp.stack([getattr(params.lights[l], key) for l in prod]))
+    return C
+
+
+def theta_to_natural(fs: FreeSet, theta, s, base: Params):
+    """Linear unknowns (and s) -> the natural free vector (products divided back)."""
+    free, fixed = eqx.partition(base, _linear_mask(fs), is_leaf=lambda x: x is None)
+    _, unravel = ravel_pytree(free)
+    params = eqx.combine(unravel(theta), fixed)
+    params = eqx.tree_at(lambda q: q.shininess, params, jnp.asarray(s, jnp.result_type(theta)))
+    for x in (1, 2):
+        key = ("L_a", "L_d", "L_s")[x]
+        r = jnp.broadcast_to(getattr(params, ("rho_a", "rho_d", "rho_s")[x]), (3,))
+        for l in np.flatnonzero(fs.product(x)):
+            P = getattr(params.lights[l], key)
+            params = eqx.tree_at(
+                lambda q, l=l, key=key: getattr(q.lights[l], key), params, jnp.where(r > 0, P / jnp.where(r > 0, r, 1), 0)
+            )
+    return fs.ravel(params)[0] if fs.size else jnp.zeros(0, jnp.result_type(theta))
+
+
+def refine(prob: Projected, u0, max_steps: int, rtol: float, atol: float, bounds=S_BOUNDS, token=None):
+    """Gauss-Newton on the 1-D projected residual r(u), u = log s, with a trust region
+    and u kept in log(`bounds`).
+
+    One Jacobian-vector product per iteration gives the residual and its exact
+    derivative (through the non-negative solve: Golub and Pereyra's full Jacobian) at
+    the trial point; the step is accepted when the RSS does not grow. Converged: an
+    accepted step, or a trust radius, below atol + rtol |u|.
+
+    **Returns:** `(u, v, iterations, code, at_bound, history)` with `history` the
+    natural vector and RMSE of the accepted point after each iteration
+    (`(max_steps + 1, p)` and `(max_steps + 1,)`, valid up to `iterations`).
+    """
+    dt = jnp.result_type(u0)
+    lo, hi = (jnp.asarray(math.log(b), dt) for b in bounds)
+    p = prob.fs.size
+
+    def eval_at(u):
+        (r, v), (dr, _) = jax.jvp(prob.residual, (u,), (jnp.ones((), dt),))
+        return r, dr, v
+
+    def cond(c):
+        return (~c[1]) & (c[0] < max_steps + 1)
+
+    def body(c):
+        k, _, u, f, r, J, v, u_try, radius, hv, hr = c
+        r_new, J_new, v_new = eval_at(u_try)
+        f_new = jnp.sum(r_new * r_new)
+        step = u_try - u
+        accept = jnp.isfinite(f_new) & (f_new <= f)
+        u, f, r, J, v = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(accept, a, b), (u_try, f_new, r_new, J_new, v_new), (u, f, r, J, v)
+        )
+        tol = atol + rtol * jnp.abs(u)
+        radius = jnp.where(accept, jnp.maximum(radius, 2 * jnp.abs(step)), jnp.abs(step) / 4)
+        H = jnp.sum(J * J)
+        g = jnp.sum(J * r)
+        nxt = jnp.clip(jnp.where(H > 0, -g / jnp.where(H > 0, H, 1), 0), -radius, radius)
+        # On a bound, a step that leaves the range is cut at the bound: a zero step
+        # there ends the iteration.
+        u_next = jnp.clip(u + nxt, lo, hi)
+        done = (k > 0) & ((accept & (jnp.abs(step) <= tol)) | (radius <= tol) | (u_next == u)) | (H == 0)
+        hv = hv.at[k].set(v.astype(hv.dtype))
+        hr = hr.at[k].set(jnp.sqrt(f).astype(hr.dtype))
+        report(token, k + 1, jnp.sqrt(f))
+        return k + 1, done, u, f, r, J, v, u_next, radius, hv, hr
+
+    zero_r = jnp.zeros(prob.residual_shape(), dt)
+    v0 = jnp.zeros(p, dt)
+    inf = jnp.asarray(jnp.inf, dt)
+    u0 = jnp.clip(u0, lo, hi)
+    hv = jnp.full((max_steps + 1, p), jnp.nan, dt)
+    hr = jnp.full((max_steps + 1,), jnp.nan, dt)
+    c = (jnp.array(0), jnp.array(False), u0, inf, zero_r, zero_r, v0, u0, jnp.ones((), dt), hv, hr)
+    k, done, u, f, r, J, v, _, _, hv, hr = jax.lax.while_loop(cond, body, c)
+    finite = jnp.all(jnp.isfinite(v)) & jnp.isfinite(u)
+    code = jnp.where(~finite, 2, jnp.where(done, 0, 1))
+    at_bound = (u <= lo) | (u >= hi)
+    return u, v, k, code, at_bound, (hv, hr)
+
+
+def varpro(fs: FreeSet, data, base: Params, max_steps: int, rtol: float, atol: float, token=None):
+    """The whole variable-projection solve: `(v, iterations, code, at_bound, history)`."""
+    prob = Projected.build(fs, data, base)
+    dt = prob.yy.dtype
+    if not fs.s_free:  # linear least squares: one exact solve
+        r, v = prob.residual(jnp.zeros((), dt))
+        rmse = jnp.sqrt(jnp.sum(r**2))
+        report(token, 1, rmse)
+        return v, jnp.array(1), jnp.array(0), jnp.array(False), (v[None], rmse[None])
+    grid = jnp.linspace(math.log(SCAN_RANGE[0]), math.log(SCAN_RANGE[1]), SCAN_POINTS, dtype=dt)
+    rss = jax.lax.map(prob.rss, grid, batch_size=16)
+    rss = jnp.where(jnp.isfinite(rss), rss, jnp.inf)
+    u0 = grid[jnp.argmin(rss)]
+    u, v, n, code, at_bound, hist = refine(prob, u0, max_steps - 1, rtol, atol, token=token)
+    return v, n, code, at_bound, hist
