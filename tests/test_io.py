@@ -3,12 +3,14 @@ atomic writes, and meshes read as the file gives them."""
 
 import os
 import struct
+import sys
+import time
 import zlib
 
 import numpy as np
 import pytest
 
-from phongfit.io import ImageError, MeshFileError, load_image, load_mesh_file, save_image
+from phongfit.io import ImageError, MeshFileError, load_image, load_mask, load_mesh_file, load_normal_map, save_image
 from phongfit.io import _image
 
 
@@ -122,24 +124,176 @@ def _png16(path, array, filters):
     def chunk(kind, body):
         return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
 
-    ctype = {3: 2, 4: 6}[c]
+    ctype = {1: 0, 2: 4, 3: 2, 4: 6}[c]
     png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, ctype, 0, 0, 0))
     png += chunk(b"IDAT", zlib.compress(b"".join(out))) + chunk(b"IEND", b"")
     with open(path, "wb") as f:
         f.write(png)
 
 
-@pytest.mark.parametrize("channels", [3, 4])
-def test_png_16_bit_keeps_16_bits(tmp_path, channels):
-    codes = np.random.default_rng(1).integers(0, 65536, (5, 4, channels)).astype(np.uint16)
+@pytest.mark.parametrize("channels", [1, 2, 3, 4])
+def test_png_16_bit_linear_keeps_all_16_bits(tmp_path, channels):
+    """Every filter type, every code: the library decodes the hand-filtered rows exactly."""
+    codes = np.random.default_rng(1).integers(0, 65536, (6, 5, channels)).astype(np.uint16)
+    codes[0, 0] = 65535
+    codes[0, 1] = 0
     _png16(tmp_path / "x.png", codes, filters=[0, 1, 2, 3, 4])
-    back = load_image(tmp_path / "x.png")
-    assert back.shape == (5, 4, channels)
+    raw, bits = _image.read_image_codes(tmp_path / "x.png")
+    assert bits == 16 and raw.dtype == np.uint16
+    np.testing.assert_array_equal(raw, codes)
+    back = load_image(tmp_path / "x.png", encoding="linear")
+    assert back.shape == (6, 5, 4 if channels in (2, 4) else 3) and back.dtype == np.float32
+    colour_codes = codes[..., :3] if channels >= 3 else np.repeat(codes[..., :1], 3, axis=2)
+    np.testing.assert_array_equal(np.round(back[..., :3].astype(np.float64) * 65535), colour_codes)
+    np.testing.assert_array_equal(back[..., :3], (colour_codes / 65535).astype(np.float32))
+    if channels in (2, 4):
+        np.testing.assert_array_equal(np.round(back[..., 3].astype(np.float64) * 65535), codes[..., -1])
+
+
+def test_png_16_bit_srgb_is_the_srgb_curve_on_16_bit_codes(tmp_path):
+    codes = np.random.default_rng(2).integers(0, 65536, (4, 3, 4)).astype(np.uint16)
+    _png16(tmp_path / "x.png", codes, filters=[4])
+    back = load_image(tmp_path / "x.png", encoding="srgb")
     x = codes.astype(np.float64) / 65535
-    expected = _image._srgb_decode(x[..., :3])
-    np.testing.assert_allclose(back[..., :3], expected, rtol=0, atol=1e-6)  # 16-bit steps are 1.5e-5
-    if channels == 4:
-        np.testing.assert_allclose(back[..., 3], x[..., 3], atol=1e-7)
+    np.testing.assert_allclose(back[..., :3], _image._srgb_decode(x[..., :3]), rtol=0, atol=1e-7)
+    np.testing.assert_allclose(back[..., 3], x[..., 3], rtol=0, atol=1e-7)  # alpha is linear
+    # 16-bit steps (1.5e-5) are resolved, unlike an 8-bit reduction
+    assert len(np.unique(back[..., 0])) == len(np.unique(codes[..., 0]))
+
+
+def test_png_16_bit_written_by_the_library_round_trips(tmp_path):
+    import imagecodecs
+
+    # every 16-bit code, three times
+    codes = np.random.default_rng(6).permutation(np.tile(np.arange(65536, dtype=np.uint16), 3)).reshape(256, 256, 3)
+    (tmp_path / "ramp.png").write_bytes(imagecodecs.png_encode(codes))
+    back = load_image(tmp_path / "ramp.png", encoding="linear")
+    np.testing.assert_array_equal(np.round(back.astype(np.float64) * 65535).astype(np.uint16), codes)
+
+
+@pytest.mark.parametrize("ext", [".png", ".tif"])
+def test_16_bit_file_must_say_its_encoding(tmp_path, ext):
+    import imagecodecs
+    import tifffile
+
+    path = tmp_path / ("photo" + ext)
+    codes = np.full((2, 3, 3), 40000, np.uint16)
+    if ext == ".png":
+        path.write_bytes(imagecodecs.png_encode(codes))
+    else:
+        tifffile.imwrite(path, codes, photometric="rgb")
+    with pytest.raises(ImageError) as info:
+        load_image(path)
+    msg = str(info.value)
+    assert "\n" not in msg and msg.startswith(str(path)) and 'encoding="linear"' in msg and 'encoding="srgb"' in msg
+    np.testing.assert_array_equal(load_image(path, encoding="linear"), np.float32(40000 / 65535))
+
+
+def test_8_bit_files_default_to_srgb_and_can_be_linear(tmp_path):
+    from PIL import Image
+
+    codes = np.arange(256, dtype=np.uint8).reshape(16, 16)
+    Image.fromarray(np.stack([codes] * 3, axis=2), "RGB").save(tmp_path / "x.png")
+    linear = load_image(tmp_path / "x.png", encoding="linear")
+    np.testing.assert_array_equal(linear[..., 0], (codes / 255).astype(np.float32))
+    default = load_image(tmp_path / "x.png")
+    np.testing.assert_array_equal(default, load_image(tmp_path / "x.png", encoding="srgb"))
+    np.testing.assert_allclose(default[..., 0], _image._srgb_decode(codes / 255), rtol=0, atol=1e-7)
+
+
+@pytest.mark.parametrize(
+    "kwargs, channels",
+    [
+        ({"photometric": "rgb"}, 3),
+        ({"photometric": "rgb", "compression": "zlib"}, 3),
+        ({"photometric": "rgb", "compression": "lzw"}, 3),
+        ({"photometric": "rgb", "planarconfig": "separate"}, 3),
+        ({"photometric": "rgb", "extrasamples": ["unassalpha"]}, 4),
+        ({"photometric": "minisblack"}, 1),
+    ],
+)
+def test_tiff_16_bit_is_exact(tmp_path, kwargs, channels):
+    import tifffile
+
+    codes = np.random.default_rng(3).integers(0, 65536, (7, 6, channels)).astype(np.uint16)
+    data = codes[..., 0] if channels == 1 else codes
+    if kwargs.get("planarconfig") == "separate":
+        data = np.moveaxis(codes, -1, 0)
+    tifffile.imwrite(tmp_path / "x.tif", data, **kwargs)
+    raw, bits = _image.read_image_codes(tmp_path / "x.tif")
+    assert bits == 16
+    np.testing.assert_array_equal(raw, codes)
+    back = load_image(tmp_path / "x.tif", encoding="linear")
+    assert back.shape == (7, 6, 4 if channels == 4 else 3)
+    np.testing.assert_array_equal(np.round(back.astype(np.float64) * 65535)[..., : min(channels, 4)], codes if channels > 1 else codes[..., :1])
+
+
+def test_float_tiff_is_linear(tmp_path):
+    import tifffile
+
+    values = np.random.default_rng(4).random((3, 4, 3)).astype(np.float32) * 4
+    tifffile.imwrite(tmp_path / "x.tiff", values, photometric="rgb")
+    np.testing.assert_array_equal(load_image(tmp_path / "x.tiff"), values)
+    with pytest.raises(ImageError, match="linear values"):
+        load_image(tmp_path / "x.tiff", encoding="srgb")
+
+
+def test_linear_files_refuse_srgb_and_bad_encodings_are_refused(tmp_path):
+    save_image(tmp_path / "x.exr", _rng_image())
+    np.save(tmp_path / "x.npy", _rng_image())
+    for name in ("x.exr", "x.npy"):
+        with pytest.raises(ImageError, match="linear values"):
+            load_image(tmp_path / name, encoding="srgb")
+        np.testing.assert_array_equal(load_image(tmp_path / name, encoding="linear"), load_image(tmp_path / name))
+    with pytest.raises(ImageError, match="encoding: expected 'srgb' or 'linear'"):
+        load_image(tmp_path / "x.exr", encoding="sRGB-ish")
+
+
+def _photo_png(tmp_path):
+    import imagecodecs
+
+    codes = np.random.default_rng(5).integers(0, 65536, (64, 80, 3)).astype(np.uint16)
+    data = imagecodecs.png_encode(codes)
+    assert data[12:16] == b"IHDR"
+    return data
+
+
+@pytest.mark.parametrize("damage", ["half", "header only", "idat flipped", "no ihdr", "signature only"])
+def test_truncated_or_corrupt_16_bit_png_names_the_path(tmp_path, damage):
+    data = _photo_png(tmp_path)
+    idat = data.index(b"IDAT")
+    bad = {
+        "half": data[: len(data) // 2],
+        "header only": data[:33],
+        "idat flipped": data[: idat + 40] + bytes(b ^ 0x5A for b in data[idat + 40 : idat + 400]) + data[idat + 400 :],
+        "no ihdr": data[:12] + b"JUNK" + data[16:],
+        "signature only": data[:8],
+    }[damage]
+    path = tmp_path / "broken.png"
+    path.write_bytes(bad)
+    with pytest.raises(ImageError) as info:
+        load_image(path, encoding="linear")
+    msg = str(info.value)
+    assert msg.startswith(f"{path}: ") and "\n" not in msg
+    assert "cannot read the image" in msg
+
+
+def test_image_header_claiming_too_many_pixels_is_refused(tmp_path):
+    data = bytearray(_photo_png(tmp_path))
+    data[16:24] = struct.pack(">II", 100_000, 100_000)
+    data[29:33] = struct.pack(">I", zlib.crc32(bytes(data[12:29])) & 0xFFFFFFFF)
+    (tmp_path / "huge.png").write_bytes(bytes(data))
+    with pytest.raises(ImageError, match=r"huge\.png: the header gives 100000 x 100000 pixels, more than the limit"):
+        load_image(tmp_path / "huge.png", encoding="linear")
+
+
+def test_fifo_and_folder_are_refused_without_blocking(tmp_path):
+    os.mkfifo(tmp_path / "fifo.png")
+    with pytest.raises(ImageError, match=r"fifo\.png: not a regular file"):
+        load_image(tmp_path / "fifo.png")
+    (tmp_path / "dir.exr").mkdir()
+    with pytest.raises(ImageError, match=r"dir\.exr: is a folder"):
+        load_image(tmp_path / "dir.exr")
 
 
 def test_npy_round_trip(tmp_path):
@@ -214,23 +368,133 @@ def test_load_refuses_corrupt_files(tmp_path, name, content):
 
 
 def test_load_refuses_missing_and_unknown(tmp_path):
-    with pytest.raises(ImageError, match="no such file"):
+    with pytest.raises(ImageError, match="nope.exr: no such file"):
         load_image(tmp_path / "nope.exr")
+    (tmp_path / "x.bmp").write_bytes(b"BM")
+    with pytest.raises(ImageError, match="extension '.bmp'"):
+        load_image(tmp_path / "x.bmp")
     (tmp_path / "x.tif").write_bytes(b"II*\x00")
-    with pytest.raises(ImageError, match="extension '.tif'"):
+    with pytest.raises(ImageError, match=r"x\.tif: cannot read the image"):
         load_image(tmp_path / "x.tif")
     np.save(tmp_path / "bad.npy", np.zeros((3, 3)))
     with pytest.raises(ImageError, match="shape"):
         load_image(tmp_path / "bad.npy")
 
 
-def test_io_import_does_not_load_openexr_or_colour():
+def test_io_import_does_not_load_the_file_libraries():
     import subprocess
     import sys
 
-    code = "import sys, phongfit, phongfit.io; print('OpenEXR' in sys.modules, 'colour' in sys.modules)"
+    heavy = ["OpenEXR", "colour", "cv2", "imagecodecs", "tifffile", "scipy", "plyfile", "trimesh"]
+    code = f"import sys, phongfit, phongfit.io; print([m for m in {heavy!r} if m in sys.modules])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["False", "False"]
+    assert out.stdout.strip() == "[]"
+
+
+# -- normal maps and masks -----------------------------------------------------
+
+
+def _unit_normals(h=5, w=4, seed=7):
+    n = np.random.default_rng(seed).normal(size=(h, w, 3))
+    return n / np.linalg.norm(n, axis=2, keepdims=True)
+
+
+def test_normal_map_npy_and_exr(tmp_path):
+    n = _unit_normals()
+    np.save(tmp_path / "n.npy", n)
+    back = load_normal_map(tmp_path / "n.npy")
+    assert back.dtype == np.float64
+    np.testing.assert_array_equal(back, n)
+    save_image(tmp_path / "n.exr", n)  # float32 channels R, G, B
+    np.testing.assert_array_equal(load_normal_map(tmp_path / "n.exr"), n.astype(np.float32))
+
+
+def test_normal_map_mat_first_three_channel_array_or_the_named_one(tmp_path):
+    import scipy.io
+
+    n, other = _unit_normals(seed=1), _unit_normals(seed=2)
+    scipy.io.savemat(tmp_path / "n.mat", {"mask": np.ones((5, 4)), "Normal_gt": n, "other": other})
+    np.testing.assert_array_equal(load_normal_map(tmp_path / "n.mat"), n)
+    np.testing.assert_array_equal(load_normal_map(tmp_path / "n.mat", variable="other"), other)
+    with pytest.raises(ImageError, match=r"n\.mat: no variable 'N' in the MATLAB file \(it has: mask, Normal_gt, other\)"):
+        load_normal_map(tmp_path / "n.mat", variable="N")
+    with pytest.raises(ImageError, match=r"expected an \(H, W, 3\) normal map, got shape \(5, 4\)"):
+        load_normal_map(tmp_path / "n.mat", variable="mask")
+    scipy.io.savemat(tmp_path / "flat.mat", {"mask": np.ones((5, 4))})
+    with pytest.raises(ImageError, match=r"flat\.mat: no \(H, W, 3\) numeric array in the MATLAB file \(it has: mask \(5, 4\)\)"):
+        load_normal_map(tmp_path / "flat.mat")
+    (tmp_path / "h5.mat").write_bytes(b"MATLAB 7.3 MAT-file, Platform: x" + b"\0" * 200)
+    with pytest.raises(ImageError, match=r"h5\.mat: a MATLAB v7\.3 \(HDF5\) file"):
+        load_normal_map(tmp_path / "h5.mat")
+    (tmp_path / "junk.mat").write_bytes(b"\0" * 300)
+    with pytest.raises(ImageError, match=r"junk\.mat: cannot read the MATLAB file"):
+        load_normal_map(tmp_path / "junk.mat")
+
+
+def test_normal_map_mat_without_scipy_names_the_extra(tmp_path, monkeypatch):
+    import scipy.io
+
+    from phongfit._optional import MissingExtra
+
+    scipy.io.savemat(tmp_path / "n.mat", {"n": _unit_normals()})
+    monkeypatch.setitem(sys.modules, "scipy.io", None)  # makes `import scipy.io` fail
+    with pytest.raises(MissingExtra, match=r"n\.mat: .*pip install 'phongfit\[photo\]'"):
+        load_normal_map(tmp_path / "n.mat")
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+def test_normal_map_png_holds_n_plus_one_over_two(tmp_path, bits):
+    import imagecodecs
+
+    top = (1 << bits) - 1
+    codes = np.random.default_rng(8).integers(0, top + 1, (3, 4, 3)).astype(np.uint8 if bits == 8 else np.uint16)
+    (tmp_path / "n.png").write_bytes(imagecodecs.png_encode(codes))
+    n = load_normal_map(tmp_path / "n.png")
+    np.testing.assert_allclose(n, 2 * codes.astype(np.float64) / top - 1, rtol=0, atol=1e-15)  # no sRGB curve
+    assert n.min() >= -1 and n.max() <= 1
+
+
+def test_normal_map_refusals(tmp_path):
+    import imagecodecs
+
+    np.save(tmp_path / "four.npy", np.zeros((3, 4, 4)))
+    with pytest.raises(ImageError, match=r"four\.npy: expected an \(H, W, 3\) normal map, got shape \(3, 4, 4\)"):
+        load_normal_map(tmp_path / "four.npy")
+    bad = _unit_normals()
+    bad[1, 2, 0] = np.nan
+    np.save(tmp_path / "nan.npy", bad)
+    with pytest.raises(ImageError, match=r"nan\.npy: a normal is not finite"):
+        load_normal_map(tmp_path / "nan.npy")
+    (tmp_path / "grey.png").write_bytes(imagecodecs.png_encode(np.zeros((3, 4), np.uint8)))
+    with pytest.raises(ImageError, match=r"grey\.png: a grey image cannot hold normals"):
+        load_normal_map(tmp_path / "grey.png")
+    np.save(tmp_path / "n.npy", _unit_normals())
+    with pytest.raises(ImageError, match="applies only to MATLAB"):
+        load_normal_map(tmp_path / "n.npy", variable="n")
+    with pytest.raises(ImageError, match=r"n\.jpg: cannot read normal maps from images with extension '\.jpg'"):
+        load_normal_map(tmp_path / "n.jpg")
+
+
+def test_mask_is_non_zero_in_any_colour_channel(tmp_path):
+    import imagecodecs
+
+    grey = np.array([[0, 1, 255], [0, 0, 7]], np.uint8)
+    (tmp_path / "g.png").write_bytes(imagecodecs.png_encode(grey))
+    np.testing.assert_array_equal(load_mask(tmp_path / "g.png"), grey != 0)
+    rgba = np.zeros((2, 3, 4), np.uint16)
+    rgba[0, 0, 1] = 1  # green only
+    rgba[1, 2, 3] = 65535  # alpha only: ignored
+    (tmp_path / "c.png").write_bytes(imagecodecs.png_encode(rgba))
+    m = load_mask(tmp_path / "c.png")
+    assert m.dtype == np.bool_ and m.shape == (2, 3)
+    np.testing.assert_array_equal(m, [[True, False, False], [False, False, False]])
+    np.save(tmp_path / "m.npy", grey.astype(bool))
+    np.testing.assert_array_equal(load_mask(tmp_path / "m.npy"), grey != 0)
+    np.save(tmp_path / "bad.npy", np.zeros((2, 3, 2)))
+    with pytest.raises(ImageError, match=r"bad\.npy: expected an \(H, W\) mask"):
+        load_mask(tmp_path / "bad.npy")
+    with pytest.raises(ImageError, match=r"nope\.png: no such file"):
+        load_mask(tmp_path / "nope.png")
 
 
 # -- meshes --------------------------------------------------------------------

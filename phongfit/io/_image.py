@@ -1,27 +1,43 @@
-"""Image files: EXR (linear float32), PNG (8-bit sRGB), JPEG (read only), NPY.
+"""Image files: EXR (linear float32), PNG and TIFF (8- or 16-bit), JPEG (read
+only), NPY; normal maps (also MATLAB `.mat`) and masks.
 
 Images are `(H, W, 3)` or `(H, W, 4)` linear float, top row first (the public
 API's convention: `phongfit.render` already returns top row first, so nothing is
-flipped here). sRGB is only an encoding for 8- and 16-bit files, done with
-colour-science's exact piecewise curve; alpha is stored linearly.
+flipped here). Integer-coded files (PNG, TIFF, JPEG) say how their codes map to
+linear values with `encoding`: `"srgb"` (colour-science's exact piecewise curve;
+the default for 8-bit files) or `"linear"` (code / max); a 16-bit file must say
+which (photometric data is linear, a 16-bit picture from an editor is sRGB).
+Alpha is always stored linearly.
 
-OpenEXR and colour-science are imported inside the functions: `import phongfit`
-needs neither.
+Decoders (all maintained libraries, imported inside the functions, so that
+`import phongfit` loads none of them): imagecodecs' libpng for PNG (8 and 16
+bits exactly; Pillow reduces 16-bit colour PNGs to 8 bits), tifffile for TIFF,
+Pillow for JPEG, OpenEXR for EXR, scipy.io for `.mat`. Every path is read
+through `phongfit._files.read_input` (regular files only, size cap), and the
+image size is checked from the file's header before anything is decoded.
 """
 
+import io
 import os
 import struct
 import warnings
-import zlib
 
 import numpy as np
 
 from .._atomic import atomic_path
+from .._files import InputFileError, read_input
 
-__all__ = ["ImageError", "save_image", "load_image"]
+__all__ = ["ImageError", "save_image", "load_image", "load_normal_map", "load_mask", "read_image_codes"]
 
 SAVE_FORMATS = (".exr", ".png", ".npy")
-LOAD_FORMATS = (".exr", ".png", ".jpg", ".jpeg", ".npy")
+CODED_FORMATS = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
+LOAD_FORMATS = (".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg", ".npy")
+NORMAL_MAP_FORMATS = (".npy", ".exr", ".mat", ".png", ".tif", ".tiff")
+MASK_FORMATS = (".png", ".tif", ".tiff", ".npy", ".exr")
+ENCODINGS = ("srgb", "linear")
+
+#: The largest image read: 8192 x 8192 pixels (checked from the header, before decoding).
+MAX_PIXELS = 1 << 26
 
 
 class ImageError(ValueError):
@@ -128,45 +144,229 @@ def _write_png(path: str, a: np.ndarray) -> None:
     Image.fromarray(q, "RGBA" if a.shape[2] == 4 else "RGB").save(path, format="PNG")
 
 
-def load_image(path) -> np.ndarray:
+# -- reading -------------------------------------------------------------------
+
+
+def _first_line(err: BaseException) -> str:
+    lines = str(err).strip().splitlines()
+    return lines[0] if lines else type(err).__name__
+
+
+def _read_bytes(path: str) -> bytes:
+    if not os.path.lexists(path):
+        raise ImageError(f"{path}: no such file")
+    try:
+        data = read_input(path, "image")
+    except InputFileError as err:
+        raise ImageError(str(err)) from None
+    if not data:
+        raise ImageError(f"{path}: the file is empty")
+    return data
+
+
+def _check_pixels(path: str, h: int, w: int) -> None:
+    if h <= 0 or w <= 0:
+        raise ImageError(f"{path}: the header gives an empty image ({w} x {h} pixels)")
+    if h * w > MAX_PIXELS:
+        raise ImageError(f"{path}: the header gives {w} x {h} pixels, more than the limit of {MAX_PIXELS} pixels")
+
+
+def _check_encoding(encoding) -> None:
+    if encoding is not None and encoding not in ENCODINGS:
+        raise ImageError(f"encoding: expected 'srgb' or 'linear' (or None), got {encoding!r}")
+
+
+def read_image_codes(path) -> tuple[np.ndarray, int]:
+    """The integer codes of a PNG, TIFF or JPEG file, exactly as stored.
+
+    **Arguments:**
+
+    - `path`: a `.png`, `.tif` / `.tiff` or `.jpg` / `.jpeg` file.
+
+    **Returns:**
+
+    `(codes, bits)`: `(H, W, C)` uint8 or uint16 codes with C = 1 (grey),
+    2 (grey and alpha), 3 (RGB) or 4 (RGBA), top row first, and the bit depth
+    (8 or 16). The largest code is `2**bits - 1`.
+
+    Raises `ImageError` (one line naming the file) for a missing, oversized,
+    truncated or corrupt file, or one whose samples are not 8- or 16-bit
+    unsigned integers.
+    """
+    path = os.fspath(path)
+    ext = _ext(path, CODED_FORMATS, "read")
+    data = _read_bytes(path)
+    try:
+        if ext == ".png":
+            codes = _decode_png(path, data)
+        elif ext in (".tif", ".tiff"):
+            codes = _decode_tiff(path, data)
+        else:
+            codes = _decode_jpeg(path, data)
+    except ImageError:
+        raise
+    except Exception as err:  # noqa: BLE001 -- a corrupt file, whatever the decoder says
+        raise ImageError(f"{path}: cannot read the image ({_first_line(err)})") from None
+    return _check_codes(path, codes)
+
+
+def _check_codes(path: str, codes: np.ndarray) -> tuple[np.ndarray, int]:
+    if codes.ndim == 2:
+        codes = codes[:, :, None]
+    if codes.ndim != 3 or codes.shape[2] not in (1, 2, 3, 4):
+        raise ImageError(f"{path}: expected a grey, grey + alpha, RGB or RGBA image, got samples of shape {codes.shape}")
+    if codes.dtype == np.uint8:
+        return codes, 8
+    if codes.dtype == np.uint16:
+        return codes, 16
+    raise ImageError(f"{path}: samples of type {codes.dtype} (expected 8- or 16-bit unsigned integers)")
+
+
+def _decode_png(path: str, data: bytes) -> np.ndarray:
+    import imagecodecs
+
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        raise ValueError("not a PNG file: no PNG signature")
+    if len(data) < 33 or data[12:16] != b"IHDR":
+        raise ValueError("truncated or corrupt PNG file: no IHDR header")
+    w, h = struct.unpack(">II", data[16:24])
+    _check_pixels(path, h, w)
+    return imagecodecs.png_decode(data)
+
+
+def _decode_tiff(path: str, data: bytes) -> np.ndarray:
+    import tifffile
+
+    with tifffile.TiffFile(io.BytesIO(data)) as tif:
+        if not tif.pages:
+            raise ValueError("the TIFF file has no image")
+        page = tif.pages.first
+        shape = dict(zip(page.axes, page.shape, strict=True))
+        _check_pixels(path, shape.get("Y", 0), shape.get("X", 0))
+        if set(page.axes) - set("YXS"):
+            raise ImageError(f"{path}: a TIFF image with axes {page.axes!r} (expected one plane: Y, X and samples)")
+        codes = page.asarray()
+        if page.axes == "SYX":
+            codes = np.moveaxis(codes, 0, -1)
+        elif page.axes == "YX":
+            codes = codes[:, :, None]
+    return codes  # float samples are read as linear values by load_image
+
+
+def _decode_jpeg(path: str, data: bytes) -> np.ndarray:
+    from PIL import Image
+
+    if data[:2] != b"\xff\xd8":
+        raise ValueError("not a JPEG file: no JPEG signature")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Pillow's decompression-bomb warning: checked below
+        with Image.open(io.BytesIO(data), formats=["JPEG"]) as im:
+            w, h = im.size
+            _check_pixels(path, h, w)
+            if im.mode not in ("L", "RGB"):
+                im = im.convert("RGB")  # CMYK, YCCK
+            im.load()
+            return np.asarray(im)
+
+
+def load_image(path, encoding=None) -> np.ndarray:
     """Read an image as linear float32, top row first.
 
     **Arguments:**
 
-    - `path`: `.exr` (R, G, B and A if present), `.png` / `.jpg` / `.jpeg` (8- or
-      16-bit sRGB, decoded to linear; alpha as value / max) or `.npy`.
+    - `path`: `.exr` (R, G, B and A if present; or Y), `.png` / `.tif` / `.tiff`
+      (8- or 16-bit), `.jpg` / `.jpeg` (8-bit) or `.npy` (`(H, W, 3)` or
+      `(H, W, 4)`, values as stored).
+    - `encoding`: how the codes of a PNG, TIFF or JPEG file map to linear values:
+      `"srgb"` (the piecewise sRGB curve of IEC 61966-2-1, colour-science's) or
+      `"linear"` ($x = k / (2^b - 1)$ for code $k$ at $b$ bits). `None` means
+      `"srgb"` for 8-bit files; a 16-bit file must say which. EXR, NPY and float
+      TIFF files hold linear values: `None` or `"linear"`. Alpha is linear.
 
     **Returns:**
 
-    `(H, W, 4)` float32 when the file has alpha, else `(H, W, 3)`.
+    `(H, W, 4)` float32 when the file has alpha, else `(H, W, 3)`; grey files
+    are repeated into R, G and B. All 16 bits are kept: for a 16-bit code $k$,
+    `round(x * 65535) == k`.
 
-    Raises `ImageError` (one line) for an unknown extension or a missing or
-    corrupt file.
+    Raises `ImageError` (one line naming the file) for an unknown extension, a
+    missing, oversized, truncated or corrupt file, or a 16-bit file without an
+    `encoding`.
     """
     path = os.fspath(path)
+    _check_encoding(encoding)
     ext = _ext(path, LOAD_FORMATS, "read")
-    if not os.path.isfile(path):
-        raise ImageError(f"{path}: no such file" if not os.path.exists(path) else f"{path}: not a file")
+    if ext == ".exr" or ext == ".npy":
+        if encoding == "srgb":
+            raise ImageError(f"{path}: {ext[1:].upper()} files hold linear values; encoding='srgb' applies to 8- and 16-bit files")
+        a = _read_exr(path) if ext == ".exr" else _read_npy(path)
+        return np.ascontiguousarray(a, np.float32)
+    codes, bits = _coded_or_float(path)
+    if bits == 0:  # a float TIFF
+        if encoding == "srgb":
+            raise ImageError(f"{path}: a floating-point TIFF holds linear values; encoding='srgb' applies to 8- and 16-bit files")
+        x = codes.astype(np.float64)
+        return np.ascontiguousarray(_to_rgb(x, linear=True), np.float32)
+    if encoding is None:
+        if bits == 16:
+            raise ImageError(
+                f'{path}: a 16-bit image: say how it is encoded, with encoding="linear" '
+                '(photometric data, raw sensor values) or encoding="srgb"'
+            )
+        encoding = "srgb"
+    x = codes.astype(np.float64) / float((1 << bits) - 1)
+    return np.ascontiguousarray(_to_rgb(x, linear=encoding == "linear"), np.float32)
+
+
+def _coded_or_float(path: str) -> tuple[np.ndarray, int]:
+    """Codes and bit depth as `read_image_codes`, or `(values, 0)` for a float TIFF."""
+    ext = os.path.splitext(path)[1].lower()
+    if ext in (".tif", ".tiff"):
+        data = _read_bytes(path)
+        try:
+            a = _decode_tiff(path, data)
+        except ImageError:
+            raise
+        except Exception as err:  # noqa: BLE001
+            raise ImageError(f"{path}: cannot read the image ({_first_line(err)})") from None
+        if np.issubdtype(a.dtype, np.floating):
+            if a.ndim != 3 or a.shape[2] not in (1, 2, 3, 4):
+                raise ImageError(f"{path}: expected a grey, grey + alpha, RGB or RGBA image, got samples of shape {a.shape}")
+            if not np.all(np.isfinite(a)):
+                raise ImageError(f"{path}: a sample is not finite")
+            return a, 0
+        return _check_codes(path, a)
+    return read_image_codes(path)
+
+
+def _to_rgb(x: np.ndarray, linear: bool) -> np.ndarray:
+    """(H, W, C) values in [0, 1] -> (H, W, 3) or (H, W, 4) linear (C: 1 to 4)."""
+    c = x.shape[2]
+    colour_planes = x[:, :, :3] if c >= 3 else np.repeat(x[:, :, :1], 3, axis=2)
+    rgb = colour_planes if linear else _srgb_decode(colour_planes)
+    if c in (2, 4):
+        return np.concatenate([rgb, x[:, :, -1:]], axis=2)
+    return rgb
+
+
+def _exr_channels(path: str) -> dict:
+    import OpenEXR
+
+    data = _read_bytes(path)
     try:
-        if ext == ".exr":
-            a = _read_exr(path)
-        elif ext == ".npy":
-            a = _read_npy(path)
-        else:
-            a = _read_pillow(path)
+        with OpenEXR.File(io.BytesIO(data), separate_channels=True, header_only=True) as f:
+            (x0, y0), (x1, y1) = (np.asarray(v).tolist() for v in f.header()["dataWindow"])
+        _check_pixels(path, y1 - y0 + 1, x1 - x0 + 1)
+        with OpenEXR.File(io.BytesIO(data), separate_channels=True) as f:
+            return {name: np.asarray(c.pixels) for name, c in f.channels().items()}
     except ImageError:
         raise
-    except Exception as err:  # noqa: BLE001 -- a corrupt file, whatever the reader says
-        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise ImageError(f"{path}: cannot read the image ({msg})") from None
-    return np.ascontiguousarray(a, np.float32)
+    except Exception as err:  # noqa: BLE001
+        raise ImageError(f"{path}: cannot read the image ({_first_line(err)})") from None
 
 
 def _read_exr(path: str) -> np.ndarray:
-    import OpenEXR
-
-    with OpenEXR.File(path, separate_channels=True) as f:
-        channels = {name: np.asarray(c.pixels) for name, c in f.channels().items()}
+    channels = _exr_channels(path)
     names = [c for c in "RGB" if c in channels]
     if names == ["R", "G", "B"]:
         planes = [channels[c] for c in "RGB"]
@@ -176,14 +376,21 @@ def _read_exr(path: str) -> np.ndarray:
         raise ImageError(f"{path}: the EXR file has no R, G, B channels (it has: {', '.join(sorted(channels))})")
     if "A" in channels:
         planes.append(channels["A"])
-    shapes = {p.shape for p in planes}
-    if len(shapes) != 1:
+    if len({p.shape for p in planes}) != 1:
         raise ImageError(f"{path}: the EXR channels differ in size (subsampled channels are not supported)")
     return np.stack([p.astype(np.float32) for p in planes], axis=2)
 
 
+def _load_npy(path: str) -> np.ndarray:
+    data = _read_bytes(path)
+    try:
+        return np.load(io.BytesIO(data), allow_pickle=False)
+    except Exception as err:  # noqa: BLE001
+        raise ImageError(f"{path}: cannot read the array ({_first_line(err)})") from None
+
+
 def _read_npy(path: str) -> np.ndarray:
-    a = np.load(path, allow_pickle=False)
+    a = _load_npy(path)
     if a.ndim != 3 or a.shape[2] not in (3, 4) or 0 in a.shape:
         raise ImageError(f"{path}: expected an (H, W, 3) or (H, W, 4) array, got shape {a.shape}")
     if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
@@ -191,102 +398,127 @@ def _read_npy(path: str) -> np.ndarray:
     return a.astype(np.float32)
 
 
-def _read_pillow(path: str) -> np.ndarray:
-    from PIL import Image
+# -- normal maps and masks -------------------------------------------------------
 
-    with Image.open(path) as im:
-        im.load()
-        mode = im.mode
-        if mode in ("RGB", "RGBA", "LA") and im.format == "PNG" and _png_bit_depth(path) == 16:
-            data = _read_png16(path)  # pillow reduces 16-bit colour PNGs to 8 bits
-            maxval = 65535.0
-        elif mode in ("I;16", "I;16B", "I;16L", "I"):
-            data = np.asarray(im).astype(np.float64)[:, :, None]
-            maxval = 65535.0
+
+def load_normal_map(path, variable=None) -> np.ndarray:
+    """Read a per-pixel normal map, top row first.
+
+    **Arguments:**
+
+    - `path`: `.npy` (an `(H, W, 3)` array), `.exr` (channels R, G, B, or X, Y,
+      Z), `.mat` (MATLAB v5 / v7: the variable named `variable`, else the first
+      `(H, W, 3)` array in the file; needs scipy, `pip install 'phongfit[photo]'`)
+      or an 8- or 16-bit `.png` / `.tif` whose RGB codes $k$ hold
+      $(n + 1) / 2$: $n = 2 k / (2^b - 1) - 1$ (no sRGB curve).
+    - `variable`: for `.mat` files only, the name of the variable to read.
+
+    **Returns:**
+
+    `(H, W, 3)` float64, as stored: not normalised (pixels outside the object's
+    mask often hold zeros), but every value finite.
+
+    Raises `ImageError` (one line naming the file) for a missing, oversized or
+    corrupt file, a wrong shape or a non-finite value; `MissingExtra` for a
+    `.mat` file without scipy.
+    """
+    path = os.fspath(path)
+    ext = _ext(path, NORMAL_MAP_FORMATS, "read normal maps from")
+    if variable is not None and ext != ".mat":
+        raise ImageError(f"{path}: variable={variable!r} applies only to MATLAB .mat files")
+    if ext == ".npy":
+        a = _load_npy(path)
+        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+            raise ImageError(f"{path}: expected a numeric array, got dtype {a.dtype}")
+    elif ext == ".exr":
+        channels = _exr_channels(path)
+        for names in ("RGB", "XYZ"):
+            if all(c in channels for c in names):
+                a = np.stack([channels[c] for c in names], axis=2)
+                break
         else:
-            if mode not in ("RGB", "RGBA", "L", "LA"):
-                im = im.convert("RGBA" if ("A" in mode or "transparency" in im.info) else "RGB")
-            data = np.asarray(im)
-            if data.ndim == 2:
-                data = data[:, :, None]
-            maxval = 255.0
-    x = data.astype(np.float64) / maxval
-    c = x.shape[2]
-    colour_planes = x[:, :, :3] if c >= 3 else np.repeat(x[:, :, :1], 3, axis=2)
-    rgb = _srgb_decode(colour_planes)
-    if c in (2, 4):
-        return np.concatenate([rgb, x[:, :, -1:]], axis=2)
-    return rgb
+            raise ImageError(f"{path}: the EXR file has no R, G, B (or X, Y, Z) channels (it has: {', '.join(sorted(channels))})")
+    elif ext == ".mat":
+        a = _read_mat(path, variable)
+    else:
+        codes, bits = read_image_codes(path)
+        if codes.shape[2] < 3:
+            raise ImageError(f"{path}: a grey image cannot hold normals (expected RGB codes holding (n + 1) / 2)")
+        a = codes[:, :, :3].astype(np.float64) * (2.0 / ((1 << bits) - 1)) - 1.0
+    if a.ndim != 3 or a.shape[2] != 3 or 0 in a.shape:
+        raise ImageError(f"{path}: expected an (H, W, 3) normal map, got shape {a.shape}")
+    _check_pixels(path, a.shape[0], a.shape[1])
+    a = np.ascontiguousarray(a, np.float64)
+    if not np.all(np.isfinite(a)):
+        raise ImageError(f"{path}: a normal is not finite")
+    return a
 
 
-# -- 16-bit colour PNG (pillow has no 16-bit RGB mode) ------------------------
+def _read_mat(path: str, variable) -> np.ndarray:
+    try:
+        import scipy.io
+    except ImportError as err:
+        from .._optional import MissingExtra
+
+        raise MissingExtra(f"{path}: reading MATLAB .mat files needs scipy ({err}); install it with: pip install 'phongfit[photo]'") from None
+    data = _read_bytes(path)
+    if data[:19] == b"MATLAB 7.3 MAT-file" or data[:8] == b"\x89HDF\r\n\x1a\n":
+        raise ImageError(f"{path}: a MATLAB v7.3 (HDF5) file; save it with save(..., '-v7') to read it here")
+    try:
+        contents = scipy.io.loadmat(io.BytesIO(data), squeeze_me=False, mat_dtype=False)
+    except Exception as err:  # noqa: BLE001
+        raise ImageError(f"{path}: cannot read the MATLAB file ({_first_line(err)})") from None
+    arrays = {k: v for k, v in contents.items() if not k.startswith("__")}
+    if variable is not None:
+        if variable not in arrays:
+            raise ImageError(f"{path}: no variable {variable!r} in the MATLAB file (it has: {', '.join(arrays) or 'none'})")
+        a = arrays[variable]
+        if not isinstance(a, np.ndarray) or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+            raise ImageError(f"{path}: the variable {variable!r} is not a numeric array")
+        return a
+    for a in arrays.values():
+        if isinstance(a, np.ndarray) and a.ndim == 3 and a.shape[2] == 3 and (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+            return a
+    shown = ", ".join(f"{k} {getattr(v, 'shape', type(v).__name__)}" for k, v in arrays.items()) or "none"
+    raise ImageError(f"{path}: no (H, W, 3) numeric array in the MATLAB file (it has: {shown})")
 
 
-def _png_chunks(data: bytes):
-    if data[:8] != b"\x89PNG\r\n\x1a\n":
-        raise ImageError("not a PNG file")
-    pos = 8
-    while pos + 8 <= len(data):
-        (n,) = struct.unpack(">I", data[pos : pos + 4])
-        kind = data[pos + 4 : pos + 8]
-        yield kind, data[pos + 8 : pos + 8 + n]
-        pos += 12 + n
-        if kind == b"IEND":
-            return
+def load_mask(path) -> np.ndarray:
+    """Read a mask: the pixels where any colour channel is non-zero.
 
+    **Arguments:**
 
-def _png_bit_depth(path: str) -> int:
-    with open(path, "rb") as f:
-        head = f.read(26)
-    return head[24] if len(head) >= 26 and head[12:16] == b"IHDR" else 8
+    - `path`: `.png` / `.tif` (8- or 16-bit grey or colour; alpha is ignored),
+      `.npy` (an `(H, W)` or `(H, W, C)` numeric or boolean array) or `.exr`
+      (R, G, B or Y).
 
+    **Returns:**
 
-def _read_png16(path: str) -> np.ndarray:
-    with open(path, "rb") as f:
-        data = f.read()
-    idat = []
-    for kind, body in _png_chunks(data):
-        if kind == b"IHDR":
-            w, h, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", body)
-        elif kind == b"IDAT":
-            idat.append(body)
-    channels = {2: 3, 6: 4, 4: 2, 0: 1}.get(ctype)
-    if depth != 16 or channels is None:
-        raise ImageError(f"unsupported PNG (bit depth {depth}, colour type {ctype})")
-    if interlace:
-        raise ImageError("interlaced 16-bit PNG files are not supported")
-    bpp = 2 * channels
-    stride = w * bpp
-    raw = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8)
-    if raw.size < h * (stride + 1):
-        raise ImageError("truncated PNG data")
-    rows = raw[: h * (stride + 1)].reshape(h, stride + 1)
-    out = np.zeros((h, stride), np.uint8)
-    prev = np.zeros(stride, np.int64)
-    for y in range(h):
-        ftype, line = rows[y, 0], rows[y, 1:].astype(np.int64)
-        if ftype == 0:
-            cur = line
-        elif ftype == 1:  # Sub: a running sum along each byte lane
-            cur = np.cumsum(line.reshape(w, bpp), axis=0).ravel() & 0xFF
-        elif ftype == 2:  # Up
-            cur = (line + prev) & 0xFF
-        elif ftype in (3, 4):  # Average, Paeth: sequential along the row
-            cur = line.copy()
-            up = prev
-            for i in range(0, stride, bpp):
-                a = cur[i - bpp : i] if i else np.zeros(bpp, np.int64)
-                b = up[i : i + bpp]
-                if ftype == 3:
-                    pred = (a + b) >> 1
-                else:
-                    c = up[i - bpp : i] if i else np.zeros(bpp, np.int64)
-                    p = a + b - c
-                    pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - c)
-                    pred = np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
-                cur[i : i + bpp] = (cur[i : i + bpp] + pred) & 0xFF
+    `(H, W)` bool, top row first.
+
+    Raises `ImageError` (one line naming the file) for a missing, oversized or
+    corrupt file or a wrong shape.
+    """
+    path = os.fspath(path)
+    ext = _ext(path, MASK_FORMATS, "read masks from")
+    if ext == ".npy":
+        a = _load_npy(path)
+        if a.ndim == 3 and a.shape[2] in (1, 3):
+            pass
+        elif a.ndim == 2:
+            a = a[:, :, None]
         else:
-            raise ImageError(f"bad PNG filter type {ftype}")
-        out[y] = cur
-        prev = cur
-    return out.view(">u2").reshape(h, w, channels).astype(np.float64)
+            raise ImageError(f"{path}: expected an (H, W) mask, got shape {a.shape}")
+        if not (a.dtype == np.bool_ or np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+            raise ImageError(f"{path}: expected a numeric or boolean mask, got dtype {a.dtype}")
+    elif ext == ".exr":
+        a = _read_exr(path)[:, :, :3]
+    else:
+        codes, _ = read_image_codes(path)
+        a = codes[:, :, : (3 if codes.shape[2] >= 3 else 1)]
+    if 0 in a.shape:
+        raise ImageError(f"{path}: an empty mask (shape {a.shape[:2]})")
+    _check_pixels(path, a.shape[0], a.shape[1])
+    if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
+        raise ImageError(f"{path}: a mask value is not finite")
+    return np.ascontiguousarray(np.any(a != 0, axis=2))
