@@ -701,23 +701,244 @@ def test_stl_duplicate_positions_are_merged(tmp_path):
         ("b.obj", "v 0 0 zero\n", "bad vertex"),
         ("nan.obj", "v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "not finite"),
         ("r.off", "OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 3\n", "out of range"),
-        ("t.off", "OFF\n3 1 0\n0 0 0\n1 0 0\n", "ends before"),
+        ("t.off", "OFF\n3 1 0\n0 0 0\n1 0 0\n", "claims 3 vertices and 1 faces, but the file has only 2 lines"),
         ("h.off", "3 1 0\n0 0 0\n", "not an OFF"),
-        ("g.ply", "ply\nthis is not a header\n", "cannot parse"),
+        ("g.ply", "ply\nthis is not a header\n", "not a PLY file"),
+        ("h.ply", "ply\nformat ascii 1.0\nelement vertex x\nend_header\n", r"bad PLY header \(line 3: "),
+        ("p.ply", PLY_NORMALS.split("element face")[0] + "end_header\n" + "0 0 0 0 0 1\n" * 5, "no faces"),
         ("r.ply", PLY_NORMALS.replace("5 0 1 2 4 3", "5 0 1 2 9 3"), "out of range"),
         ("g.stl", "solid x\n garbage\n", "cannot parse|no triangles"),
         ("m.xyz", "1 2 3\n", "unknown mesh format"),
     ],
 )
 def test_bad_mesh_files(tmp_path, name, text, match):
+    path = _write(tmp_path, name, text)
     with pytest.raises(MeshFileError, match=match) as info:
-        load_mesh_file(_write(tmp_path, name, text))
-    assert "\n" not in str(info.value)
+        load_mesh_file(path)
+    assert "\n" not in str(info.value) and str(info.value).startswith(f"{path}: ")
+    assert info.value.path == path and str(info.value) == f"{path}: {info.value.reason}"
 
 
 def test_missing_and_folder_mesh(tmp_path):
-    with pytest.raises(MeshFileError, match="no such file"):
+    with pytest.raises(MeshFileError, match=r"nope\.obj: no such file"):
         load_mesh_file(str(tmp_path / "nope.obj"))
     (tmp_path / "d.obj").mkdir()
-    with pytest.raises(MeshFileError, match="not a file"):
+    with pytest.raises(MeshFileError, match=r"d\.obj: is a folder"):
         load_mesh_file(str(tmp_path / "d.obj"))
+    os.mkfifo(tmp_path / "f.ply")
+    with pytest.raises(MeshFileError, match=r"f\.ply: not a regular file"):
+        load_mesh_file(str(tmp_path / "f.ply"))
+
+
+# -- header bombs: refused from the header, before anything is allocated ---------
+
+
+def _ply_header(fmt, nv, nf, normals=False):
+    props = ("x", "y", "z", "nx", "ny", "nz") if normals else ("x", "y", "z")
+    return (
+        f"ply\nformat {fmt} 1.0\nelement vertex {nv}\n"
+        + "".join(f"property float {k}\n" for k in props)
+        + f"element face {nf}\nproperty list uchar int vertex_indices\nend_header\n"
+    ).encode()
+
+
+def test_ply_claiming_a_billion_vertices_is_refused_at_once(tmp_path):
+    body = np.zeros(9, "<f4").tobytes() + struct.pack("<B3i", 3, 0, 1, 2)
+    (tmp_path / "bomb.ply").write_bytes(_ply_header("binary_little_endian", 10**9, 1) + body)
+    start = time.perf_counter()
+    with pytest.raises(MeshFileError) as info:
+        load_mesh_file(str(tmp_path / "bomb.ply"))
+    assert time.perf_counter() - start < 5  # not a speed test: a guard against reading 12 GB
+    assert str(info.value) == (
+        f"{tmp_path / 'bomb.ply'}: the PLY header claims 1000000000 vertex records (12000000000 bytes at least), "
+        f"but the file has {len(body)} bytes after its header"
+    )
+    text = _ply_header("ascii", 10**9, 1) + b"0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"
+    (tmp_path / "bomb_ascii.ply").write_bytes(text)
+    with pytest.raises(MeshFileError, match=r"bomb_ascii\.ply: the PLY header claims 1000000000 vertex, 1 face records \(one per line\), but the file has 5 lines"):
+        load_mesh_file(str(tmp_path / "bomb_ascii.ply"))
+    # a face element that needs more bytes than the file has left after the vertices
+    body = np.zeros(9, "<f4").tobytes() + struct.pack("<B3i", 3, 0, 1, 2)
+    (tmp_path / "faces.ply").write_bytes(_ply_header("binary_little_endian", 3, 10**6) + body)
+    with pytest.raises(MeshFileError, match=r"claims 1000000 face records \(1000000 bytes at least\), but the file has 13 bytes"):
+        load_mesh_file(str(tmp_path / "faces.ply"))
+
+
+def test_stl_claiming_four_billion_triangles_is_refused_at_once(tmp_path):
+    (tmp_path / "bomb.stl").write_bytes(b"\0" * 80 + struct.pack("<I", 4_000_000_000) + b"\0" * 50)
+    with pytest.raises(MeshFileError) as info:
+        load_mesh_file(str(tmp_path / "bomb.stl"))
+    assert str(info.value) == (
+        f"{tmp_path / 'bomb.stl'}: the binary STL header claims 4000000000 triangles "
+        "(84 + 50 x 4000000000 = 200000000084 bytes), but the file has 134 bytes"
+    )
+    (tmp_path / "short.stl").write_bytes(b"\x01\x02")
+    with pytest.raises(MeshFileError, match=r"short\.stl: not an STL file"):
+        load_mesh_file(str(tmp_path / "short.stl"))
+
+
+def test_ascii_stl_in_latin_1_needs_no_encoding_guess(tmp_path):
+    text = "solid caf\xe9\n facet normal 0 0 1\n  outer loop\n   vertex 0 0 0\n   vertex 1 0 0\n   vertex 0 1 0\n  endloop\n endfacet\nendsolid caf\xe9\n"
+    (tmp_path / "l.stl").write_bytes(text.encode("latin-1"))
+    positions, faces, normals = load_mesh_file(str(tmp_path / "l.stl"))
+    np.testing.assert_array_equal(positions, [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    np.testing.assert_array_equal(faces, [[0, 1, 2]])
+
+
+# -- PLY: the file's vertices and normals, as stored -----------------------------
+
+
+def test_binary_ply_keeps_duplicate_and_unused_vertices_and_their_normals(tmp_path):
+    """No merging: two vertices at one position with different normals stay two."""
+    verts = np.array(
+        [[0, 0, 0, 0, 0, 1], [1, 0, 0, 0, 0, 1], [0, 1, 0, 0, 0, 1], [0, 0, 0, 1, 0, 0], [9, 9, 9, 0, 1, 0]], "<f4"
+    )
+    faces = np.zeros(2, dtype=[("n", "u1"), ("i", "<i4", 3)])
+    faces["n"], faces["i"] = 3, [[0, 1, 2], [3, 2, 1]]
+    (tmp_path / "d.ply").write_bytes(_ply_header("binary_little_endian", 5, 2, normals=True) + verts.tobytes() + faces.tobytes())
+    positions, f, normals = load_mesh_file(str(tmp_path / "d.ply"))
+    np.testing.assert_array_equal(positions, verts[:, :3])
+    np.testing.assert_array_equal(normals, verts[:, 3:])
+    np.testing.assert_array_equal(f, [[0, 1, 2], [3, 2, 1]])
+
+
+def test_binary_ply_mixed_polygons_read_with_plyfile_match_the_ascii_file(tmp_path):
+    positions_a, faces_a, normals_a = load_mesh_file(_write(tmp_path, "a.ply", PLY_NORMALS))
+    verts = np.array([[float(x) for x in ln.split()] for ln in PLY_NORMALS.split("end_header\n")[1].splitlines()[:5]], "<f4")
+    body = verts.tobytes() + struct.pack("<B4i", 4, 0, 1, 2, 3) + struct.pack("<B5i", 5, 0, 1, 2, 4, 3)
+    (tmp_path / "b.ply").write_bytes(_ply_header("binary_little_endian", 5, 2, normals=True) + body)
+    positions_b, faces_b, normals_b = load_mesh_file(str(tmp_path / "b.ply"))
+    np.testing.assert_array_equal(positions_a, positions_b)
+    np.testing.assert_array_equal(normals_a, normals_b)
+    np.testing.assert_array_equal(faces_a, faces_b)
+
+
+# -- OBJ: the vectorised parser against a corner-by-corner reference -------------
+
+
+def _reference_obj(text):
+    """The contract, corner by corner: one vertex per distinct (v, vn) pair; the
+    first pair met for a position keeps its index, the others are appended."""
+    from phongfit._geometry import vertex_normals_np
+
+    v, vn, tris = [], [], []
+    for line in text.splitlines():
+        parts = line.split("#", 1)[0].split()
+        if not parts:
+            continue
+        if parts[0] == "v":
+            v.append([float(x) for x in parts[1:4]])
+        elif parts[0] == "vn":
+            vn.append([float(x) for x in parts[1:4]])
+        elif parts[0] == "f":
+            poly = []
+            for tok in parts[1:]:
+                fields = tok.split("/")
+                i = int(fields[0])
+                vi = i - 1 if i > 0 else len(v) + i
+                ni = -1
+                if len(fields) >= 3 and fields[2]:
+                    j = int(fields[2])
+                    ni = j - 1 if j > 0 else len(vn) + j
+                poly.append((vi, ni))
+            tris += [(poly[0], poly[i], poly[i + 1]) for i in range(1, len(poly) - 1)]
+    positions = np.array(v)
+    tri_v = np.array([[c[0] for c in t] for t in tris])
+    if all(c[1] < 0 for t in tris for c in t):
+        return positions, tri_v, None
+    smooth = vertex_normals_np(positions, tri_v.astype(np.int32))
+    slot, index, extra = {}, {}, []
+    faces = []
+    for t in tris:
+        row = []
+        for key in t:
+            if key not in index:
+                if key[0] not in slot:
+                    slot[key[0]] = key
+                    index[key] = key[0]
+                else:
+                    index[key] = len(v) + len(extra)
+                    extra.append(key)
+            row.append(index[key])
+        faces.append(row)
+    out_p = np.concatenate([positions, positions[[k[0] for k in extra]].reshape(-1, 3)])
+    out_n = np.concatenate([smooth, np.zeros((len(extra), 3))])
+    for vi, key in slot.items():
+        if key[1] >= 0:
+            out_n[vi] = vn[key[1]]
+    for j, key in enumerate(extra, len(v)):
+        out_n[j] = vn[key[1]] if key[1] >= 0 else smooth[key[0]]
+    return out_p, np.array(faces), out_n
+
+
+def _random_obj(seed, forms):
+    rng = np.random.default_rng(seed)
+    nv, nn = 30, 12
+    lines = ["# random mesh", "o thing", "mtllib none.mtl"]
+    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in rng.normal(size=(nv, 3))]
+    lines += [f"  vn {x:.6f} {y:.6f} {z:.6f}   # indented, with a comment" for x, y, z in rng.normal(size=(nn, 3))]
+    lines += ["vt 0.5 0.5", "s 1", "usemtl none"]
+    for _ in range(40):
+        k = int(rng.integers(3, 7))
+        corners = []
+        for vi in rng.choice(nv, size=k, replace=False):
+            ni = int(rng.integers(nn))
+            form = forms[int(rng.integers(len(forms)))]
+            a = vi + 1 if rng.random() < 0.7 else vi - nv  # some negative (relative) indices
+            b = ni + 1 if rng.random() < 0.7 else ni - nn
+            corners.append({"v": f"{a}", "v/vt": f"{a}/1", "v//vn": f"{a}//{b}", "v/vt/vn": f"{a}/1/{b}"}[form])
+        lines.append("f " + " ".join(corners))
+    return "\r\n".join(lines) + "\r\n"
+
+
+@pytest.mark.parametrize(
+    "seed, forms",
+    [(0, ["v//vn"]), (1, ["v/vt/vn"]), (2, ["v"]), (3, ["v/vt"]), (4, ["v", "v//vn", "v/vt/vn", "v/vt"]), (5, ["v//vn", "v"])],
+)
+def test_obj_vectorised_parser_matches_the_corner_by_corner_contract(tmp_path, seed, forms):
+    text = _random_obj(seed, forms)
+    positions, faces, normals = load_mesh_file(_write(tmp_path, "r.obj", text))
+    ref_p, ref_f, ref_n = _reference_obj(text)
+    np.testing.assert_array_equal(positions, ref_p)
+    np.testing.assert_array_equal(faces, ref_f)
+    if ref_n is None:
+        assert normals is None
+    else:
+        np.testing.assert_allclose(normals, ref_n, rtol=1e-12, atol=1e-15)
+    if "v//vn" in forms or "v/vt/vn" in forms:
+        assert len(positions) > 30  # some positions met with two normals were split
+
+
+def test_obj_extra_vertex_numbers_and_empty_normal_fields(tmp_path):
+    text = "v 0 0 0 1\nv 1 0 0 0.5 0.2 0.1\nv 0 1 0\nf 1/1/ 2/1/ 3/1/\n"  # w, a colour, empty vn fields
+    positions, faces, normals = load_mesh_file(_write(tmp_path, "w.obj", text))
+    np.testing.assert_array_equal(positions, [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    assert normals is None
+    np.testing.assert_array_equal(faces, [[0, 1, 2]])
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("v 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "line 1: a vertex needs 3 coordinates"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 x 1\nf 1 2 3\n", "line 4: bad normal coordinates"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2\n", "line 4: a face needs at least 3 corners"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 -4\n", r"line 4: vertex index -4 is out of range \(3 defined\)"),
+        ("v 0 0 0\nf 1 2 3\nv 1 0 0\nv 0 1 0\n", r"line 2: vertex index 2 is out of range \(1 defined\)"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 x\n", "line 4: bad vertex index"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 1\nf 1//1 2//1 3//q\n", "line 5: bad normal index"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 1\nf 1//1 2//1 3//0\n", "line 5: normal index 0"),
+    ],
+)
+def test_obj_errors_name_the_line(tmp_path, text, match):
+    path = _write(tmp_path, "e.obj", text)
+    with pytest.raises(MeshFileError, match=match) as info:
+        load_mesh_file(path)
+    assert str(info.value).startswith(f"{path}: line ")
+
+
+def test_noff_keeps_its_normals(tmp_path):
+    text = "NOFF\n4 1 0\n0 0 0 0 0 1\n1 0 0 0 0 1\n1 1 0 0 0.6 0.8\n0 1 0 0 0 1\n4 0 1 2 3\n"
+    positions, faces, normals = load_mesh_file(_write(tmp_path, "n.off", text))
+    np.testing.assert_array_equal(normals[2], [0, 0.6, 0.8])
+    np.testing.assert_array_equal(faces, [[0, 1, 2], [0, 2, 3]])
