@@ -386,7 +386,7 @@ def test_io_import_does_not_load_the_file_libraries():
     import sys
 
     heavy = ["OpenEXR", "colour", "cv2", "imagecodecs", "tifffile", "scipy", "plyfile", "trimesh"]
-    code = f"import sys, phongfit, phongfit.io; print([m for m in {heavy!r} if m in sys.modules])"
+    code = f"import sys, phongfit, phongfit.io, phongfit.datasets; print([m for m in {heavy!r} if m in sys.modules])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 
