@@ -426,6 +426,9 @@ def test_normal_map_mat_first_three_channel_array_or_the_named_one(tmp_path):
     (tmp_path / "h5.mat").write_bytes(b"MATLAB 7.3 MAT-file, Platform: x" + b"\0" * 200)
     with pytest.raises(ImageError, match=r"h5\.mat: a MATLAB v7\.3 \(HDF5\) file"):
         load_normal_map(tmp_path / "h5.mat")
+    scipy.io.savemat(tmp_path / "cell.mat", {"c": np.array([["a", "b"]], dtype=object)})
+    with pytest.raises(ImageError, match=r"cell\.mat: the variable 'c' is not a numeric array"):
+        load_normal_map(tmp_path / "cell.mat", variable="c")
     (tmp_path / "junk.mat").write_bytes(b"\0" * 300)
     with pytest.raises(ImageError, match=r"junk\.mat: cannot read the MATLAB file"):
         load_normal_map(tmp_path / "junk.mat")
@@ -468,6 +471,10 @@ def test_normal_map_refusals(tmp_path):
     (tmp_path / "grey.png").write_bytes(imagecodecs.png_encode(np.zeros((3, 4), np.uint8)))
     with pytest.raises(ImageError, match=r"grey\.png: a grey image cannot hold normals"):
         load_normal_map(tmp_path / "grey.png")
+    data = (tmp_path / "nan.npy").read_bytes()
+    (tmp_path / "forged.npy").write_bytes(data.replace(b"(5, 4, 3)", b"(50000, 40000, 3)"))
+    with pytest.raises(ImageError, match=r"forged\.npy: the NPY header claims shape \(50000, 40000, 3\) \(48000000000 bytes\), but the file has \d+ bytes of data"):
+        load_normal_map(tmp_path / "forged.npy")
     np.save(tmp_path / "n.npy", _unit_normals())
     with pytest.raises(ImageError, match="applies only to MATLAB"):
         load_normal_map(tmp_path / "n.npy", variable="n")

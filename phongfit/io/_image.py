@@ -382,9 +382,21 @@ def _read_exr(path: str) -> np.ndarray:
 
 
 def _load_npy(path: str) -> np.ndarray:
+    """An NPY array, after checking the shape its header claims against the
+    file's size (numpy's header reader), so a forged shape allocates nothing."""
+    from numpy.lib import format as npy
+
     data = _read_bytes(path)
+    stream = io.BytesIO(data)
     try:
+        version = npy.read_magic(stream)
+        shape, _, dtype = npy.read_array_header_1_0(stream) if version == (1, 0) else npy.read_array_header_2_0(stream)
+        need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+        if need > len(data) - stream.tell():
+            raise ImageError(f"{path}: the NPY header claims shape {shape} ({need} bytes), but the file has {len(data) - stream.tell()} bytes of data")
         return np.load(io.BytesIO(data), allow_pickle=False)
+    except ImageError:
+        raise
     except Exception as err:  # noqa: BLE001
         raise ImageError(f"{path}: cannot read the array ({_first_line(err)})") from None
 
@@ -464,23 +476,35 @@ def _read_mat(path: str, variable) -> np.ndarray:
     data = _read_bytes(path)
     if data[:19] == b"MATLAB 7.3 MAT-file" or data[:8] == b"\x89HDF\r\n\x1a\n":
         raise ImageError(f"{path}: a MATLAB v7.3 (HDF5) file; save it with save(..., '-v7') to read it here")
+    numeric = ("double", "single", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64", "uint64")
     try:
-        contents = scipy.io.loadmat(io.BytesIO(data), squeeze_me=False, mat_dtype=False)
+        # the variables' names, shapes and classes from their headers (compressed
+        # variables are not inflated), so that only the one wanted is loaded
+        listing = scipy.io.whosmat(io.BytesIO(data))
     except Exception as err:  # noqa: BLE001
         raise ImageError(f"{path}: cannot read the MATLAB file ({_first_line(err)})") from None
-    arrays = {k: v for k, v in contents.items() if not k.startswith("__")}
+    shapes = {name: (tuple(shape), cls) for name, shape, cls in listing}
     if variable is not None:
-        if variable not in arrays:
-            raise ImageError(f"{path}: no variable {variable!r} in the MATLAB file (it has: {', '.join(arrays) or 'none'})")
-        a = arrays[variable]
-        if not isinstance(a, np.ndarray) or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
-            raise ImageError(f"{path}: the variable {variable!r} is not a numeric array")
-        return a
-    for a in arrays.values():
-        if isinstance(a, np.ndarray) and a.ndim == 3 and a.shape[2] == 3 and (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
-            return a
-    shown = ", ".join(f"{k} {getattr(v, 'shape', type(v).__name__)}" for k, v in arrays.items()) or "none"
-    raise ImageError(f"{path}: no (H, W, 3) numeric array in the MATLAB file (it has: {shown})")
+        if variable not in shapes:
+            raise ImageError(f"{path}: no variable {variable!r} in the MATLAB file (it has: {', '.join(shapes) or 'none'})")
+        if shapes[variable][1] not in numeric:
+            raise ImageError(f"{path}: the variable {variable!r} is not a numeric array (MATLAB class {shapes[variable][1]})")
+        name = variable
+    else:
+        name = next((k for k, (shape, cls) in shapes.items() if len(shape) == 3 and shape[2] == 3 and cls in numeric), None)
+        if name is None:
+            shown = ", ".join(f"{k} {shape}" for k, (shape, _) in shapes.items()) or "none"
+            raise ImageError(f"{path}: no (H, W, 3) numeric array in the MATLAB file (it has: {shown})")
+    shape = shapes[name][0]
+    if len(shape) == 3:
+        _check_pixels(path, shape[0], shape[1])
+    elif int(np.prod(shape, dtype=object)) > 3 * MAX_PIXELS:
+        raise ImageError(f"{path}: the variable {name!r} has shape {shape}, more than a normal map of {MAX_PIXELS} pixels")
+    try:
+        a = scipy.io.loadmat(io.BytesIO(data), variable_names=[name], squeeze_me=False, mat_dtype=False)[name]
+    except Exception as err:  # noqa: BLE001
+        raise ImageError(f"{path}: cannot read the MATLAB file ({_first_line(err)})") from None
+    return np.asarray(a)
 
 
 def load_mask(path) -> np.ndarray:
