@@ -228,6 +228,17 @@ def test_tiff_16_bit_is_exact(tmp_path, kwargs, channels):
     np.testing.assert_array_equal(np.round(back.astype(np.float64) * 65535)[..., : min(channels, 4)], codes if channels > 1 else codes[..., :1])
 
 
+@pytest.mark.parametrize("photometric", ["miniswhite", "palette", "separated"])
+def test_tiff_whose_samples_are_not_grey_or_rgb_is_refused(tmp_path, photometric):
+    import tifffile
+
+    shape = {"separated": (3, 4, 4)}.get(photometric, (3, 4))
+    kwargs = {"colormap": np.zeros((3, 256), np.uint16)} if photometric == "palette" else {}
+    tifffile.imwrite(tmp_path / "x.tif", np.zeros(shape, np.uint8), photometric=photometric, **kwargs)
+    with pytest.raises(ImageError, match=rf"x\.tif: a {photometric.upper()} TIFF \(expected grey"):
+        load_image(tmp_path / "x.tif")
+
+
 def test_float_tiff_is_linear(tmp_path):
     import tifffile
 

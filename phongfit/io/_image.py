@@ -245,6 +245,10 @@ def _decode_tiff(path: str, data: bytes) -> np.ndarray:
         _check_pixels(path, shape.get("Y", 0), shape.get("X", 0))
         if set(page.axes) - set("YXS"):
             raise ImageError(f"{path}: a TIFF image with axes {page.axes!r} (expected one plane: Y, X and samples)")
+        photometric = tifffile.PHOTOMETRIC(page.photometric)
+        rgb_jpeg = photometric == tifffile.PHOTOMETRIC.YCBCR and page.compression == tifffile.COMPRESSION.JPEG
+        if photometric not in (tifffile.PHOTOMETRIC.MINISBLACK, tifffile.PHOTOMETRIC.RGB) and not rgb_jpeg:
+            raise ImageError(f"{path}: a {photometric.name} TIFF (expected grey (MINISBLACK) or RGB samples)")
         codes = page.asarray()
         if page.axes == "SYX":
             codes = np.moveaxis(codes, 0, -1)
