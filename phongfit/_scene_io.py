@@ -206,7 +206,9 @@ def _load_mesh(d, base_dir) -> Mesh:
         try:
             check_input(full, "mesh")
             positions, faces, normals = load_mesh_file(full)
-        except (MeshFileError, InputFileError) as err:
+        except MeshFileError as err:
+            fail("mesh.path", f"{path}: {err.reason}")
+        except InputFileError as err:
             fail("mesh.path", f"{path}: {str(err).removeprefix(full + ': ')}")
         origin = {"path": os.path.abspath(full)}
     elif "builtin" in d:
