@@ -170,25 +170,25 @@ def _visibility64(pos_clip, faces, width: int, height: int):
     chunk = _TILE_CHUNK
     bh = jnp.where(bw > 0, count // jnp.maximum(bw, 1), 0)
     ntx = (bw + tx - 1) // tx
-    ntiles = ntx * ((bh + ty - 1) // ty)
+    ntiles = (ntx * ((bh + ty - 1) // ty)).astype(jnp.int64)
     starts = jnp.cumsum(ntiles) - ntiles
     num_tiles = jnp.sum(ntiles)
     # The triangles that have tiles, in draw order, and their first tile: the
     # tiles of a chunk belong to a contiguous run of at most chunk + 1 of them.
     has = ntiles > 0
     size = num_faces + chunk + 1
-    slot = jnp.where(has, jnp.cumsum(has) - 1, size)  # out of bounds: dropped
+    slot = jnp.where(has, jnp.cumsum(has.astype(jnp.int32)) - 1, size)  # out of bounds: dropped
     sentinel = jnp.iinfo(jnp.int64).max
     c_tri = jnp.zeros(size, jnp.int32).at[slot].set(jnp.arange(num_faces, dtype=jnp.int32), mode="drop")
-    c_start = jnp.full(size, sentinel, jnp.int64).at[slot].set(starts.astype(jnp.int64), mode="drop")
+    c_start = jnp.full(size, sentinel, jnp.int64).at[slot].set(starts, mode="drop")
     num_chunks = (num_tiles + chunk - 1) // chunk
     # Per-triangle numbers, gathered once per tile: edge functions and depth
     # plane (float), bounding box and tile layout (int).
     ftab = jnp.concatenate([f.reshape(num_faces, 9), zplane], 1)  # (F, 12)
     tie = (f[..., 0] > 0) | ((f[..., 0] == 0) & (f[..., 1] > 0))  # (F, 3)
     itab = jnp.stack(
-        [i0, j0, i0 + bw - 1, j0 + bh - 1, starts.astype(jnp.int32), ntx, tie[:, 0], tie[:, 1], tie[:, 2]], 1
-    ).astype(jnp.int32)  # (F, 9)
+        [i0, j0, i0 + bw - 1, j0 + bh - 1, ntx, tie[:, 0], tie[:, 1], tie[:, 2]], 1, dtype=jnp.int32
+    )  # (F, 8)
     npix = width * height
     u = jnp.arange(tx, dtype=jnp.int32)
     v = jnp.arange(ty, dtype=jnp.int32)
@@ -200,19 +200,19 @@ def _visibility64(pos_clip, faces, width: int, height: int):
     def tiles_of(c):
         """The triangle of each tile of chunk c."""
         first = c.astype(jnp.int64) * chunk
-        base = jnp.searchsorted(c_start, first, side="right") - 1
+        base = jnp.searchsorted(c_start, first, side="right").astype(jnp.int64) - 1
         run = jax.lax.dynamic_slice(c_start, (base + 1,), (chunk,)) - first  # later starts, local
         marks = jnp.zeros(chunk, jnp.int32).at[jnp.where(run < chunk, run, chunk)].add(1, mode="drop")
-        k = base + jnp.cumsum(marks)
+        k = base + jnp.cumsum(marks).astype(jnp.int64)
         return c_tri[jnp.clip(k, 0, num_faces - 1)], first + lane
 
     def key_pass(c, zkey):
         t, g = tiles_of(c)
-        it = itab[t]  # (chunk, 9)
+        it = itab[t]  # (chunk, 8)
         ft = ftab[t]  # (chunk, 12)
-        local = (g - it[:, 4]).astype(jnp.int32)
-        row = local // jnp.maximum(it[:, 5], 1)
-        col = local - row * it[:, 5]
+        local = (g - starts[t]).astype(jnp.int32)
+        row = local // jnp.maximum(it[:, 4], 1)
+        col = local - row * it[:, 4]
         px = (it[:, 0] + col * tx)[:, None, None] + u[None, None, :]  # (chunk, ty, tx)
         py = (it[:, 1] + row * ty)[:, None, None] + v[None, :, None]
         ok = (px <= it[:, 2, None, None]) & (py <= it[:, 3, None, None]) & (g < num_tiles)[:, None, None]
@@ -222,7 +222,7 @@ def _visibility64(pos_clip, faces, width: int, height: int):
         for k in range(3):
             a, b, d = (ft[:, 3 * k + m, None, None] for m in range(3))
             e = a * cx + b * cy + d
-            inside = inside & ((e > 0) | ((e == 0) & (it[:, 6 + k, None, None] != 0)))
+            inside = inside & ((e > 0) | ((e == 0) & (it[:, 5 + k, None, None] != 0)))
         z_ndc = ft[:, 9, None, None] * cx + ft[:, 10, None, None] * cy + ft[:, 11, None, None]
         inside = inside & (z_ndc >= -1) & (z_ndc <= 1)
         depth = 0.5 * z_ndc + 0.5

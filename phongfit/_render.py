@@ -239,6 +239,14 @@ def device_mesh(mesh, dtype) -> tuple:
     return cached
 
 
+def _jax_dtype(tree):
+    """The float dtype of a tree's JAX leaves (a converted or traced scene runs in
+    its own dtype), or None when it has none (numpy leaves: JAX's default)."""
+    dts = {x.dtype for x in jax.tree_util.tree_leaves(tree)
+           if isinstance(x, (jax.Array, jax.core.Tracer)) and jnp.issubdtype(x.dtype, jnp.floating)}
+    return dts.pop() if len(dts) == 1 else None
+
+
 def _is_traced(tree) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
 
@@ -258,7 +266,9 @@ def render(
     - `scene`: a `Scene` (its leaves may be traced: `render` is differentiable in
       the camera, lights, material, model matrix and vertex positions).
     - `shading`, `components`: override the scene's.
-    - `dtype`: float32 or float64 (default: JAX's, float32 unless jax_enable_x64).
+    - `dtype`: float32 or float64 (default: the dtype of the scene's JAX leaves when
+      it has some, as `to_jax` or a trace leaves them; else JAX's, float32 unless
+      jax_enable_x64).
     - `capacity`: ignored (phongfit 0.1 needed it for traced cameras).
 
     **Returns:** the image, in `dtype`.
@@ -271,7 +281,7 @@ def render(
     if capacity is not None:
         warnings.warn("render: capacity is no longer needed and is ignored", DeprecationWarning, stacklevel=2)
     spec = RenderSpec.of(scene, shading, components)
-    dt = check_dtype(dtype)
+    dt = check_dtype(dtype if dtype is not None else _jax_dtype(scene))
     small = (scene.model, scene.camera, scene.lights, scene.material, scene.background)
     if _is_traced((scene.mesh, small)):
         return _image(scene_parts(scene, dt), spec)

@@ -6,6 +6,9 @@ import os
 import jax
 
 jax.config.update("jax_enable_x64", True)
+# Mixing float32 and float64 (or int and float) silently is a bug in a library
+# that promises both dtypes: the suite runs with JAX's strict promotion.
+jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 import pytest  # noqa: E402
 
