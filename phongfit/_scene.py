@@ -181,15 +181,16 @@ class Mesh(eqx.Module):
 
 
 class AbstractCamera(eqx.Module):
-    """gluLookAt(eye, target, up) and a projection onto a `width` x `height` image."""
+    """gluLookAt(eye, target, up) and a projection onto a `width` x `height` image,
+    with the depth range [near, far]; subclasses add the projection's own size."""
 
-    eye: eqx.AbstractVar[Float[Array, "3"]]
-    target: eqx.AbstractVar[Float[Array, "3"]]
-    up: eqx.AbstractVar[Float[Array, "3"]]
-    near: eqx.AbstractVar[Float[Array, ""]]
-    far: eqx.AbstractVar[Float[Array, ""]]
-    width: eqx.AbstractVar[int]
-    height: eqx.AbstractVar[int]
+    eye: Float[Array, "3"]
+    target: Float[Array, "3"]
+    up: Float[Array, "3"]
+    near: Float[Array, ""]
+    far: Float[Array, ""]
+    width: int = eqx.field(static=True)
+    height: int = eqx.field(static=True)
     projection: ClassVar[str]
 
     def view_matrix(self, xp=jnp) -> Float[Array, "4 4"]:
@@ -225,14 +226,7 @@ class AbstractCamera(eqx.Module):
 class PerspectiveCamera(AbstractCamera):
     """gluPerspective(fov_y in degrees, width / height, near, far)."""
 
-    eye: Float[Array, "3"]
-    target: Float[Array, "3"]
-    up: Float[Array, "3"]
     fov_y: Float[Array, ""]
-    near: Float[Array, ""]
-    far: Float[Array, ""]
-    width: int = eqx.field(static=True)
-    height: int = eqx.field(static=True)
     projection: ClassVar[str] = "perspective"
 
     def projection_matrix(self, xp=jnp) -> Float[Array, "4 4"]:
@@ -251,14 +245,7 @@ class OrthographicCamera(AbstractCamera):
     """glOrtho with a view volume `height_world` high and `height_world * width /
     height` wide, centred on the view axis; e is the view direction everywhere."""
 
-    eye: Float[Array, "3"]
-    target: Float[Array, "3"]
-    up: Float[Array, "3"]
     height_world: Float[Array, ""]
-    near: Float[Array, ""]
-    far: Float[Array, ""]
-    width: int = eqx.field(static=True)
-    height: int = eqx.field(static=True)
     projection: ClassVar[str] = "orthographic"
 
     def projection_matrix(self, xp=jnp) -> Float[Array, "4 4"]:

@@ -59,14 +59,7 @@ DEFAULT_SCENE: dict[str, Any] = {
         "height": 256,
     },
     "lights": [
-        {
-            "type": "point",
-            "position": [2, 2, 3],
-            "L_a": [0.2, 0.2, 0.3],
-            "L_d": [0.6, 0.6, 0.9],
-            "L_s": [0.6, 0.6, 0.9],
-            "attenuation": [1, 0, 0],
-        }
+        {"type": "point", "position": [2, 2, 3], "L_a": [0.2, 0.2, 0.3], "L_d": [0.6, 0.6, 0.9], "L_s": [0.6, 0.6, 0.9], "attenuation": [1, 0, 0]},
     ],
     "material": {"rho_a": 1.0, "rho_d": 1.0, "rho_s": 1.0, "shininess": 10.0},
     "shading": "phong",
@@ -299,11 +292,13 @@ def _load_camera(d):
     height = _integer(d["height"], "camera.height", lo=1, hi=LIMITS["max_side"])
     if projection == "orthographic":
         h = _number(d["height_world"], "camera.height_world", positive=True)
-        return OrthographicCamera(eye, target, up, np.array(h), np.array(near), np.array(far), width, height)
+        return OrthographicCamera(eye=eye, target=target, up=up, near=np.array(near), far=np.array(far), width=width,
+                                  height=height, height_world=np.array(h))
     fov = _number(d["fov_y"], "camera.fov_y", positive=True)
     if fov >= 180:
         fail("camera.fov_y", f"must be < 180 degrees, got {fov:g}")
-    return PerspectiveCamera(eye, target, up, np.array(fov), np.array(near), np.array(far), width, height)
+    return PerspectiveCamera(eye=eye, target=target, up=up, near=np.array(near), far=np.array(far), width=width,
+                             height=height, fov_y=np.array(fov))
 
 
 def check_bsdf(d, field="material.bsdf") -> dict:

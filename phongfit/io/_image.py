@@ -17,6 +17,7 @@ through `phongfit._files.read_input` (regular files only, size cap), and the
 image size is checked from the file's header before anything is decoded.
 """
 
+import contextlib
 import io
 import os
 import struct
@@ -152,6 +153,18 @@ def _first_line(err: BaseException) -> str:
     return lines[0] if lines else type(err).__name__
 
 
+@contextlib.contextmanager
+def _decoding(path: str, what: str = "image"):
+    """Whatever a decoder raises inside the block becomes one `ImageError` line
+    naming the file (a corrupt file, whatever the library says about it)."""
+    try:
+        yield
+    except ImageError:
+        raise
+    except Exception as err:  # noqa: BLE001
+        raise ImageError(f"{path}: cannot read the {what} ({_first_line(err)})") from None
+
+
 def _read_bytes(path: str) -> bytes:
     if not os.path.lexists(path):
         raise ImageError(f"{path}: no such file")
@@ -196,17 +209,13 @@ def read_image_codes(path) -> tuple[np.ndarray, int]:
     path = os.fspath(path)
     ext = _ext(path, CODED_FORMATS, "read")
     data = _read_bytes(path)
-    try:
+    with _decoding(path):
         if ext == ".png":
             codes = _decode_png(path, data)
         elif ext in (".tif", ".tiff"):
             codes = _decode_tiff(path, data)
         else:
             codes = _decode_jpeg(path, data)
-    except ImageError:
-        raise
-    except Exception as err:  # noqa: BLE001 -- a corrupt file, whatever the decoder says
-        raise ImageError(f"{path}: cannot read the image ({_first_line(err)})") from None
     return _check_codes(path, codes)
 
 
@@ -327,12 +336,8 @@ def _coded_or_float(path: str) -> tuple[np.ndarray, int]:
     ext = os.path.splitext(path)[1].lower()
     if ext in (".tif", ".tiff"):
         data = _read_bytes(path)
-        try:
+        with _decoding(path):
             a = _decode_tiff(path, data)
-        except ImageError:
-            raise
-        except Exception as err:  # noqa: BLE001
-            raise ImageError(f"{path}: cannot read the image ({_first_line(err)})") from None
         if np.issubdtype(a.dtype, np.floating):
             if a.ndim != 3 or a.shape[2] not in (1, 2, 3, 4):
                 raise ImageError(f"{path}: expected a grey, grey + alpha, RGB or RGBA image, got samples of shape {a.shape}")
@@ -357,16 +362,12 @@ def _exr_channels(path: str) -> dict:
     import OpenEXR
 
     data = _read_bytes(path)
-    try:
+    with _decoding(path):
         with OpenEXR.File(io.BytesIO(data), separate_channels=True, header_only=True) as f:
             (x0, y0), (x1, y1) = (np.asarray(v).tolist() for v in f.header()["dataWindow"])
         _check_pixels(path, y1 - y0 + 1, x1 - x0 + 1)
         with OpenEXR.File(io.BytesIO(data), separate_channels=True) as f:
             return {name: np.asarray(c.pixels) for name, c in f.channels().items()}
-    except ImageError:
-        raise
-    except Exception as err:  # noqa: BLE001
-        raise ImageError(f"{path}: cannot read the image ({_first_line(err)})") from None
 
 
 def _read_exr(path: str) -> np.ndarray:
@@ -392,17 +393,13 @@ def _load_npy(path: str) -> np.ndarray:
 
     data = _read_bytes(path)
     stream = io.BytesIO(data)
-    try:
+    with _decoding(path, "array"):
         version = npy.read_magic(stream)
         shape, _, dtype = npy.read_array_header_1_0(stream) if version == (1, 0) else npy.read_array_header_2_0(stream)
         need = int(np.prod(shape, dtype=object)) * dtype.itemsize
         if need > len(data) - stream.tell():
             raise ImageError(f"{path}: the NPY header claims shape {shape} ({need} bytes), but the file has {len(data) - stream.tell()} bytes of data")
         return np.load(io.BytesIO(data), allow_pickle=False)
-    except ImageError:
-        raise
-    except Exception as err:  # noqa: BLE001
-        raise ImageError(f"{path}: cannot read the array ({_first_line(err)})") from None
 
 
 def _read_npy(path: str) -> np.ndarray:
