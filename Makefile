@@ -1,7 +1,9 @@
 # The two set-up commands of the README:
 #   make demo   set up (Debian packages, .venv, phongfit[all]) and run `phongfit demo`
-#   make test   the same set-up, then the whole test suite (what CI runs)
-.PHONY: setup demo test bench
+#   make test   the same set-up, then the linter and the whole test suite (what CI runs)
+# and, for the edit loop:
+#   make test-fast   the tests that are not slow and need neither OpenGL nor Mitsuba
+.PHONY: setup demo test test-fast lint bench
 
 setup:
 	@bash scripts/setup.sh
@@ -11,8 +13,14 @@ demo: setup
 
 # The optional backends are installed by the set-up, so here a missing OpenGL
 # context or Mitsuba fails the suite instead of skipping it.
-test: setup
+test: setup lint
 	PHONGFIT_REQUIRE_GL=1 PHONGFIT_REQUIRE_MITSUBA=1 .venv/bin/python -m pytest -q -n 2 --durations=15
+
+test-fast: setup
+	.venv/bin/python -m pytest -q -n 2 -m "not slow and not gl and not mitsuba"
+
+lint: setup
+	.venv/bin/ruff check phongfit tests experiments
 
 bench: setup
 	.venv/bin/python experiments/bench_render.py

@@ -103,6 +103,7 @@ def _summary(first, times):
 
 def work_phongfit(args):
     import jax
+
     import phongfit as pf
     from phongfit import _render as R
 
@@ -110,7 +111,6 @@ def work_phongfit(args):
     n = args.warmup + args.frames
     scenes = [scene.replace(camera={"eye": e.tolist()}) for e in eyes(scene, n)]
     rss_before = current_rss_mb()
-    shading, components = scene.shading, tuple(scene.components)
     out = {"triangles": int(scene.mesh.faces.shape[0]), "size": args.size}
 
     # Scenes converted to JAX arrays before timing.

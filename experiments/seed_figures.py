@@ -134,10 +134,10 @@ def main(argv=None):
         "| figure | coverage mismatch (px) | p99.9 | max |",
         "|---|---|---|---|",
     ]
-    for stem, title, stats, _ in rows:
+    for _stem, title, stats, _ in rows:
         lines.append(f"| {title} | {stats['coverage_mismatch']} | {stats['p999']:.2e} | {stats['max']:.2e} |")
     lines.append("")
-    for stem, title, stats, _ in rows:
+    for stem, title, _stats, _ in rows:
         lines += [f"## {title}", "", f"![{title}](figures/{stem}.png)", ""]
     lines += [
         "Regenerate with:",

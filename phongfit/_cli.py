@@ -9,7 +9,6 @@ PHONGFIT_DEBUG=1 for the traceback).
 import argparse
 import json
 import os
-import re
 import sys
 import tempfile
 import time

@@ -65,9 +65,9 @@ def run_demo(out_dir: str | None = None) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from .fit import fit
     from ._fitplot import plot_fit_report
     from ._scene_io import default_scene
+    from .fit import fit
 
     console = Console()
     out_dir = os.path.abspath(out_dir or "phongfit-demo")

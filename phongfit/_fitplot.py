@@ -1,9 +1,10 @@
 """The fit report: target | fit | difference heat map, beside the error-against-time curve."""
 
 import os
-from ._atomic import atomic_path
 
 import numpy as np
+
+from ._atomic import atomic_path
 
 
 def _preview(rgb):

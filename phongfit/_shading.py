@@ -123,7 +123,7 @@ def shade_points(p: Vec3, n: Vec3, e: Vec3 | None, lights, material, components,
             for i in range(count):
                 out = add(_one(group, i), out)
         else:
-            out = jax.lax.fori_loop(0, count, lambda i, acc: add(_one(group, i), acc), out)
+            out = jax.lax.fori_loop(0, count, lambda i, acc, group=group: add(_one(group, i), acc), out)
     return tuple(out)
 
 

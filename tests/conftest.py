@@ -41,3 +41,14 @@ def mitsuba_available():
             raise
         pytest.skip(f"Mitsuba unavailable: {err}")
     return True
+
+
+def pytest_collection_modifyitems(config, items):
+    """A test that asks for a back end's fixture carries its marker, so that
+    `make test-fast` (-m "not slow and not gl and not mitsuba") leaves it out."""
+    for item in items:
+        names = getattr(item, "fixturenames", ())
+        if "gl_available" in names:
+            item.add_marker(pytest.mark.gl)
+        if "mitsuba_available" in names:
+            item.add_marker(pytest.mark.mitsuba)

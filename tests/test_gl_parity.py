@@ -9,10 +9,9 @@ go to either triangle, and flat colours jump there). Plus closed forms the GLSL
 renderer must meet on its own.
 """
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
-
-import jax.numpy as jnp
 
 import phongfit as pf
 from phongfit.gl._parity import COMPONENT_SETS, compare, describe, parity_scenes, passes

@@ -143,6 +143,6 @@ def test_shininess_gradient_finite_over_range(s):
     scene = small_scene(material={"rho_a": 0.4, "rho_d": 0.5, "rho_s": 0.7, "shininess": s})
     for dtype in (jnp.float32, jnp.float64):
         f, (x0,) = loss_fn(scene, ("shininess",), "phong", dtype=dtype)
-        log_f = lambda u: f(jnp.exp(u))  # noqa: E731  (the fitter's parametrisation)
+        log_f = lambda u, f=f: f(jnp.exp(u))  # noqa: E731  (the fitter's parametrisation)
         g = jax.grad(log_f)(jnp.log(x0))
         assert np.isfinite(float(g))

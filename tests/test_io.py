@@ -10,8 +10,16 @@ import zlib
 import numpy as np
 import pytest
 
-from phongfit.io import ImageError, MeshFileError, load_image, load_mask, load_mesh_file, load_normal_map, save_image
-from phongfit.io import _image
+from phongfit.io import (
+    ImageError,
+    MeshFileError,
+    _image,
+    load_image,
+    load_mask,
+    load_mesh_file,
+    load_normal_map,
+    save_image,
+)
 
 
 def _rng_image(h=6, w=5, c=4, scale=1.0, seed=0):

@@ -10,7 +10,7 @@ HEAVY = ("moderngl", "glcontext", "mitsuba", "drjit", "OpenEXR", "colour", "trim
 
 
 def test_import_is_light():
-    code = "import sys, phongfit; print(','.join(m for m in %r if m in sys.modules))" % (HEAVY,)
+    code = f"import sys, phongfit; print(','.join(m for m in {HEAVY!r} if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "", f"import phongfit imported: {out.stdout.strip()}"
 

@@ -2,7 +2,6 @@
 conventions (top row first, background, alpha, dtype), and trace-time
 specialisation (no recompilation for new values)."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

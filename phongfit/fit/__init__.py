@@ -9,7 +9,8 @@ optimistix's solvers with a recorded history), `_report` (statistics, warnings,
 """
 
 from ._fit import fit as fit
-from ._params import DEFAULT_FREE as DEFAULT_FREE, FitError as FitError
+from ._params import DEFAULT_FREE as DEFAULT_FREE
+from ._params import FitError as FitError
 from ._report import FitResult as FitResult
 from ._solve import SOLVERS as SOLVERS
 

@@ -1,7 +1,7 @@
 r"""`fit(scene, target, free=...)`: validate, prepare, compile (cached), solve, report."""
 
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp

@@ -1,7 +1,7 @@
 """Live progress of a fit, for callers that ask for it, without module state per fit."""
 
 import threading
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 

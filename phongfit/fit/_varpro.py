@@ -118,7 +118,7 @@ class Projected(eqx.Module):
             parts.append((S, GB, By))
         theta = nnls(G, b) if p else jnp.zeros(0, dt)
         rss = self.yy
-        for (S, GB, By), C0, K in zip(parts, self.C0, self.K):
+        for (_, GB, By), C0, K in zip(parts, self.C0, self.K):
             C = C0 + K @ theta
             rss = rss - 2 * jnp.sum(C * By) + jnp.sum(C * (GB @ C))
         return theta, s, parts, rss

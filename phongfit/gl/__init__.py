@@ -8,14 +8,12 @@ is imported only when a context is made.
     image = render_glsl(scene, shading="phong")   # (H, W, 4) float32, top row first
 """
 
-from ._renderer import (
-    MAX_LIGHTS as MAX_LIGHTS,
-    SHADER_DIR as SHADER_DIR,
-    GLRenderer as GLRenderer,
-    GLUnavailable as GLUnavailable,
-    probe_context as probe_context,
-    read_shader as read_shader,
-    render_glsl as render_glsl,
-)
+from ._renderer import MAX_LIGHTS as MAX_LIGHTS
+from ._renderer import SHADER_DIR as SHADER_DIR
+from ._renderer import GLRenderer as GLRenderer
+from ._renderer import GLUnavailable as GLUnavailable
+from ._renderer import probe_context as probe_context
+from ._renderer import read_shader as read_shader
+from ._renderer import render_glsl as render_glsl
 
 __all__ = ["GLRenderer", "GLUnavailable", "MAX_LIGHTS", "SHADER_DIR", "probe_context", "read_shader", "render_glsl"]

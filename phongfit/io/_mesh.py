@@ -30,6 +30,7 @@ import os
 import re
 import struct
 import warnings
+
 import numpy as np
 
 from .._files import InputFileError, read_input
@@ -73,13 +74,13 @@ def load_mesh_file(path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     if ext not in FORMATS:
         raise MeshFileError(path, f"unknown mesh format {ext or '(no extension)'!r} (expected one of: {', '.join(FORMATS)})")
     if not os.path.lexists(path):
-        raise MeshFileError(path, f"no such file")
+        raise MeshFileError(path, "no such file")
     try:
         data = read_input(path, "mesh")
     except InputFileError as err:
         raise MeshFileError(path, str(err).removeprefix(f"{path}: ")) from None
     if not data.strip():
-        raise MeshFileError(path, f"the file is empty")
+        raise MeshFileError(path, "the file is empty")
     try:
         if ext == ".obj":
             positions, faces, normals = _parse_obj(path, data)
@@ -107,23 +108,23 @@ def _text(data: bytes) -> str:
 def _check(path, positions, faces, normals):
     positions = np.asarray(positions, np.float64).reshape(-1, 3)
     if len(positions) == 0:
-        raise MeshFileError(path, f"the file has no vertices")
+        raise MeshFileError(path, "the file has no vertices")
     faces = np.asarray(faces, np.int64).reshape(-1, 3)
     if len(faces) == 0:
-        raise MeshFileError(path, f"the file has no faces")
+        raise MeshFileError(path, "the file has no faces")
     if len(positions) > MAX_ELEMENTS or len(faces) > MAX_ELEMENTS:
         raise MeshFileError(path, f"more than {MAX_ELEMENTS} vertices or faces")
     lo, hi = int(faces.min()), int(faces.max())
     if lo < 0 or hi >= len(positions):
         raise MeshFileError(path, f"a face index ({lo if lo < 0 else hi}) is out of range (the file has {len(positions)} vertices)")
     if not np.all(np.isfinite(positions)):
-        raise MeshFileError(path, f"a vertex position is not finite")
+        raise MeshFileError(path, "a vertex position is not finite")
     if normals is not None:
         normals = np.asarray(normals, np.float64).reshape(-1, 3)
         if normals.shape != positions.shape:
             raise MeshFileError(path, f"{len(normals)} normals for {len(positions)} vertices")
         if not np.all(np.isfinite(normals)):
-            raise MeshFileError(path, f"a vertex normal is not finite")
+            raise MeshFileError(path, "a vertex normal is not finite")
     return positions, faces.astype(np.int32), normals
 
 
@@ -304,10 +305,10 @@ def _parse_obj(path, data: bytes):
     positions = _obj_rows(path, data, work, starts, ends, kind, counts, 1, "vertex")
     normals_in = _obj_rows(path, data, work, starts, ends, kind, counts, 2, "normal")
     if not len(positions):
-        raise MeshFileError(path, f"the file has no vertices")
+        raise MeshFileError(path, "the file has no vertices")
     f_lines = np.flatnonzero(kind == 3)
     if not len(f_lines):
-        raise MeshFileError(path, f"the file has no faces")
+        raise MeshFileError(path, "the file has no faces")
     ncorner = counts[f_lines]
     if np.any(ncorner < 3):
         raise MeshFileError(path, f"line {f_lines[np.argmax(ncorner < 3)] + 1}: a face needs at least 3 corners")
@@ -360,10 +361,10 @@ def _parse_off(path, text: str):
     lines = [ln.split("#", 1)[0].split() for ln in text.splitlines()]
     lines = [ln for ln in lines if ln]
     if not lines:
-        raise MeshFileError(path, f"the file is empty")
+        raise MeshFileError(path, "the file is empty")
     head = lines[0][0].upper()
     if not head.endswith("OFF"):
-        raise MeshFileError(path, f"not an OFF file (no OFF header)")
+        raise MeshFileError(path, "not an OFF file (no OFF header)")
     if head not in ("OFF", "COFF", "NOFF", "CNOFF"):
         raise MeshFileError(path, f"unsupported OFF variant {lines[0][0]!r}")
     has_normals = "N" in head
@@ -372,11 +373,11 @@ def _parse_off(path, text: str):
     try:
         nv, nf = int(counts[0]), int(counts[1])
     except (IndexError, ValueError):
-        raise MeshFileError(path, f"bad vertex/face count line") from None
+        raise MeshFileError(path, "bad vertex/face count line") from None
     if nv <= 0:
-        raise MeshFileError(path, f"the file has no vertices")
+        raise MeshFileError(path, "the file has no vertices")
     if nf <= 0:
-        raise MeshFileError(path, f"the file has no faces")
+        raise MeshFileError(path, "the file has no faces")
     if len(body) < nv + nf:
         raise MeshFileError(path, f"the header claims {nv} vertices and {nf} faces, but the file has only {len(body)} lines after it")
     width = 6 if has_normals else 3
@@ -386,12 +387,12 @@ def _parse_off(path, text: str):
     try:
         block = np.array([x for ln in vlines for x in ln[:width]], np.float64).reshape(nv, width)
     except ValueError:
-        raise MeshFileError(path, f"bad vertex coordinates") from None
+        raise MeshFileError(path, "bad vertex coordinates") from None
     flines = body[nv : nv + nf]
     try:
         sizes = np.array([ln[0] for ln in flines]).astype(np.int64)
     except ValueError:
-        raise MeshFileError(path, f"bad face corner count") from None
+        raise MeshFileError(path, "bad face corner count") from None
     lens = np.fromiter(map(len, flines), np.int64, nf) - 1
     bad = (sizes < 3) | (lens < sizes)  # numbers after the corners: a face colour
     if np.any(bad):
@@ -399,7 +400,7 @@ def _parse_off(path, text: str):
     try:
         flat = np.array([x for ln, n in zip(flines, sizes.tolist(), strict=True) for x in ln[1 : 1 + n]]).astype(np.int64)
     except ValueError:
-        raise MeshFileError(path, f"bad face index") from None
+        raise MeshFileError(path, "bad face index") from None
     return block[:, :3], _fan(sizes, flat), block[:, 3:6] if has_normals else None
 
 
@@ -424,13 +425,13 @@ def _ply_header(path, data: bytes):
     except plyfile.PlyHeaderParseError as err:
         raise MeshFileError(path, f"bad PLY header ({err})") from None
     except UnicodeDecodeError:
-        raise MeshFileError(path, f"bad PLY header (not ASCII text)") from None
+        raise MeshFileError(path, "bad PLY header (not ASCII text)") from None
     body = len(data) - stream.tell()
     names = [e.name for e in header.elements]
     if "vertex" not in names:
-        raise MeshFileError(path, f"the PLY header declares no vertex element")
+        raise MeshFileError(path, "the PLY header declares no vertex element")
     if "face" not in names:
-        raise MeshFileError(path, f"the file has no faces (the PLY header declares no face element)")
+        raise MeshFileError(path, "the file has no faces (the PLY header declares no face element)")
     if header.text:
         lines = data.count(b"\n", stream.tell()) + 1
         total = sum(e.count for e in header.elements)
@@ -467,13 +468,13 @@ def _load_ply(path, data: bytes):
         # trimesh's binary reader takes every face list to be as long as the first
         return _read_plyfile(path, data)
     if "vertices" not in kw:
-        raise MeshFileError(path, f"the file has no vertices")
+        raise MeshFileError(path, "the file has no vertices")
     raw = kw.get("metadata", {}).get("_ply_raw", {})
     lists = _face_lists(raw)
     if lists is None:
         faces = kw.get("faces")
         if faces is None:
-            raise MeshFileError(path, f"the file has no faces")
+            raise MeshFileError(path, "the file has no faces")
     else:
         faces = _fan_lists(path, lists)
     return np.asarray(kw["vertices"], np.float64), faces, kw.get("vertex_normals")
@@ -508,7 +509,7 @@ def _fan_lists(path, lists) -> np.ndarray:
         counts = np.fromiter(map(len, seq), np.int64, len(seq))
         flat = np.concatenate(seq) if seq else np.zeros(0, np.int64)
     if np.any(counts < 3):
-        raise MeshFileError(path, f"a face has fewer than 3 corners")
+        raise MeshFileError(path, "a face has fewer than 3 corners")
     return _fan(counts, flat.astype(np.int64))
 
 
@@ -520,13 +521,13 @@ def _read_plyfile(path, data: bytes):
     v = ply["vertex"].data
     names = set(v.dtype.names)
     if not {"x", "y", "z"} <= names:
-        raise MeshFileError(path, f"the vertex element has no x, y, z properties")
+        raise MeshFileError(path, "the vertex element has no x, y, z properties")
     positions = np.stack([v[k] for k in "xyz"], axis=1)
     normals = np.stack([v[k] for k in ("nx", "ny", "nz")], axis=1) if {"nx", "ny", "nz"} <= names else None
     f = ply["face"].data
     key = next((k for k in ("vertex_indices", "vertex_index") if k in f.dtype.names), None)
     if key is None:
-        raise MeshFileError(path, f"the face element has no vertex_indices list")
+        raise MeshFileError(path, "the face element has no vertex_indices list")
     return positions, _fan_lists(path, f[key]), normals
 
 
@@ -553,7 +554,7 @@ def _load_stl(path, data: bytes):
     corners = np.asarray(kw["vertices"], np.float64).reshape(-1, 3)
     faces = np.asarray(kw["faces"], np.int64).reshape(-1, 3)
     if len(corners) == 0 or len(faces) == 0:
-        raise MeshFileError(path, f"the file has no triangles")
+        raise MeshFileError(path, "the file has no triangles")
     # merge equal positions, keeping the order of first appearance (rows compared
     # as bytes, after + 0.0 has made -0.0 into 0.0: twice as fast as axis=0)
     rows = np.ascontiguousarray(corners + 0.0).view(np.dtype((np.void, 24))).ravel()
