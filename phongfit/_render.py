@@ -29,7 +29,7 @@ from ._geometry import Geometry, to_clip, transform, world_normals, world_positi
 from ._raster import _visibility64, in_x64
 from ._scene import Scene, SceneError, check_components, check_shading
 from ._schemes import SCHEMES, MeshRaster
-from ._shading import shade_points
+from ._shading import group_lights, shade_points
 
 
 def float_dtype():
@@ -132,7 +132,7 @@ class Parts(eqx.Module):
     faces: Array
     model: Array
     camera: eqx.Module
-    lights: tuple
+    light_groups: tuple  # the lights, stacked by type (`_shading.group_lights`)
     material: eqx.Module
     background: Array
 
@@ -157,18 +157,18 @@ def _image(parts: Parts, spec: RenderSpec, tri_id=None) -> Float[Array, "H W 4"]
     dtype = jnp.result_type(parts.positions)
     raster = mesh_raster(parts, spec, tri_id)
     covered = raster.covered
-    lit = bool(parts.lights) and ("diffuse" in spec.components or "specular" in spec.components)
+    lit = bool(parts.light_groups) and ("diffuse" in spec.components or "specular" in spec.components)
     if lit:
         recipe = SCHEMES[spec.shading]
         pts = recipe.points(raster)
         e = cam.eye_direction(pts.p) if "specular" in spec.components else None
         values = shade_points(
-            pts.p, pts.n, e, parts.lights, parts.material, spec.components, spec.specular_gate, dtype
+            pts.p, pts.n, e, parts.light_groups, parts.material, spec.components, spec.specular_gate, dtype
         )
         rgb = recipe.to_pixels(values, raster)
     else:
         # The ambient term (or nothing) needs no shading point at all.
-        amb = shade_points((jnp.zeros((), dtype),) * 3, (jnp.zeros((), dtype),) * 3, None, parts.lights,
+        amb = shade_points((jnp.zeros((), dtype),) * 3, (jnp.zeros((), dtype),) * 3, None, parts.light_groups,
                            parts.material, spec.components, dtype=dtype)
         rgb = tuple(jnp.where(covered, a, 0) for a in amb)
     bg = jnp.asarray(parts.background, dtype)
@@ -219,7 +219,8 @@ def scene_parts(scene: Scene, dtype) -> Parts:
         mesh = (*to_jax((m.positions, m.normals), dtype), jnp.asarray(m.faces, jnp.int32))
     else:
         mesh = device_mesh(m, dtype)
-    small = (scene.model, scene.camera, scene.lights, scene.material, scene.background)
+    xp = jnp if _is_traced(scene.lights) else np
+    small = (scene.model, scene.camera, group_lights(scene.lights, xp), scene.material, scene.background)
     return Parts(*mesh, *to_jax(small, dtype))
 
 
@@ -287,7 +288,7 @@ def render(
         return _image(scene_parts(scene, dt), spec)
     positions, normals, faces = device_mesh(scene.mesh, dt)
     cam_flat, cam_layout = _pack((scene.model, scene.camera), dt)
-    flat, layout = _pack((scene.lights, scene.material, scene.background), dt)
+    flat, layout = _pack((group_lights(scene.lights, np), scene.material, scene.background), dt)
     tri_id = _concrete_visibility(scene, positions, faces, cam_flat, cam_layout)
     return _render_packed(
         positions, normals, faces, cam_flat, flat, tri_id, cam_layout=cam_layout, layout=layout, spec=spec

@@ -70,24 +70,33 @@ def lobe_value(lobe, s):
     return jnp.where(visible, jnp.exp(s * log_x), 0)
 
 
-def group_lights(lights) -> list:
+def group_lights(lights, xp=jnp) -> tuple:
     """The lights as stacked groups of one `group_key`, in order of first appearance:
-    a list of `(light with a leading axis, count)`."""
+    each a light whose leaves have a leading axis (the group's count). `xp=numpy`
+    stacks on the host, so that a program takes a few arrays whatever the count."""
     groups: dict = {}
     for light in lights:
         groups.setdefault(light.group_key, []).append(light)
-    return [(jax.tree.map(lambda *xs: jnp.stack(xs), *g), len(g)) for g in groups.values()]
+    return tuple(jax.tree.map(lambda *xs: xp.stack([xp.asarray(x) for x in xs]), *g) for g in groups.values())
+
+
+def group_order(lights) -> list:
+    """The scene's light index of each light in `group_lights`' order."""
+    groups: dict = {}
+    for i, light in enumerate(lights):
+        groups.setdefault(light.group_key, []).append(i)
+    return [i for ids in groups.values() for i in ids]
 
 
 def _one(group, i):
     return jax.tree.map(lambda x: x[i], group)
 
 
-def shade_points(p: Vec3, n: Vec3, e: Vec3 | None, lights, material, components, specular_gate=False, dtype=None):
+def shade_points(p: Vec3, n: Vec3, e: Vec3 | None, groups, material, components, specular_gate=False, dtype=None):
     """L_f at shading points, as three channel arrays of the points' shape.
 
-    Only the terms named in `components` are computed; `e` may be None when
-    specular is not among them.
+    `groups`: the lights as `group_lights` stacks them. Only the terms named in
+    `components` are computed; `e` may be None when specular is not among them.
     """
     want_d = "diffuse" in components
     want_s = "specular" in components
@@ -95,10 +104,10 @@ def shade_points(p: Vec3, n: Vec3, e: Vec3 | None, lights, material, components,
     shape = jnp.broadcast_shapes(*(jnp.shape(c) for c in (*p, *n)))
     out = [jnp.zeros(shape, dtype) for _ in range(3)]
     if "ambient" in components:
-        total = sum((jnp.asarray(light.L_a, dtype) for light in lights), jnp.zeros(3, dtype))
+        total = sum((jnp.sum(jnp.asarray(g.L_a, dtype), 0) for g in groups), jnp.zeros(3, dtype))
         amb = jnp.broadcast_to(material.rho_a, (3,)) * total
         out = [o + amb[c] for c, o in enumerate(out)]
-    if not (want_d or want_s) or not lights:
+    if not (want_d or want_s) or not groups:
         return tuple(out)
     rho_d = jnp.broadcast_to(jnp.asarray(material.rho_d, dtype), (3,))
     rho_s = jnp.broadcast_to(jnp.asarray(material.rho_s, dtype), (3,))
@@ -118,7 +127,8 @@ def shade_points(p: Vec3, n: Vec3, e: Vec3 | None, lights, material, components,
             new.append(acc[c] + term)
         return new
 
-    for group, count in group_lights(lights):
+    for group in groups:
+        count = group.L_a.shape[0]
         if count <= UNROLL:
             for i in range(count):
                 out = add(_one(group, i), out)
@@ -158,8 +168,8 @@ def shade(p, n, eye, lights, material, components=("ambient", "diffuse", "specul
     """
     p3, n3 = unstack(jnp.asarray(p)), unstack(jnp.asarray(n))
     e = _eye_dirs(p3, eye) if "specular" in components else None
-    rgb = shade_points(p3, n3, e, lights, material, tuple(components), specular_gate)
+    rgb = shade_points(p3, n3, e, group_lights(lights), material, tuple(components), specular_gate)
     return jnp.stack(rgb, -1)
 
 
-__all__ = ["shade", "light_factors", "shade_points", "light_terms", "lobe_value", "group_lights"]
+__all__ = ["shade", "light_factors", "shade_points", "light_terms", "lobe_value", "group_lights", "group_order"]

@@ -25,8 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._render import RenderSpec, mesh_raster, scene_parts, visibility_of
+from .._scene_io import LIMITS
 from .._schemes import SCHEMES
-from .._shading import group_lights, light_terms
+from .._shading import group_order, light_terms
 from ._params import FitError, Params
 
 
@@ -133,23 +134,13 @@ def _point_factors(parts, tri_id, spec: RenderSpec):
         sw = jnp.where(visible, a, 0) if want_s else jnp.zeros(shape, cos_d.dtype)
         return cosd.reshape(-1), sw.reshape(-1), jnp.broadcast_to(log_x, shape).reshape(-1)
 
-    out = [jax.vmap(factors)(group) for group, _ in group_lights(parts.lights)]
-    if out:
-        order = _group_order(parts.lights)
-        cosd, sw, logx = (jnp.concatenate([o[i] for o in out])[order] for i in range(3))
+    out = [jax.vmap(factors)(group) for group in parts.light_groups]
+    if out:  # in group_lights' order
+        cosd, sw, logx = (jnp.concatenate([o[i] for o in out]) for i in range(3))
     else:
         cosd = sw = logx = jnp.zeros((0, int(np.prod(shape))), jnp.result_type(pts.p[0]))
     idx, wts = recipe.pixel_map(raster)
     return cosd, sw, logx, idx, wts, raster.covered
-
-
-def _group_order(lights) -> np.ndarray:
-    """The permutation from `group_lights`' order back to the scene's."""
-    keys: dict = {}
-    for i, light in enumerate(lights):
-        keys.setdefault(light.group_key, []).append(i)
-    grouped = [i for ids in keys.values() for i in ids]
-    return np.argsort(np.asarray(grouped, np.int64)) if grouped else np.zeros(0, np.int64)
 
 
 def bucket(n: int) -> int:
@@ -174,7 +165,11 @@ def check_target(scene, target, what="target") -> np.ndarray:
         )
     if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)) or arr.dtype == bool:
         raise FitError(f"{what}: expected numbers, got dtype {arr.dtype}")
-    return arr.astype(np.float64)
+    arr = arr.astype(np.float64)
+    big = np.max(np.abs(np.where(np.isfinite(arr), arr, 0)), initial=0)
+    if big > LIMITS["max_abs"]:
+        raise FitError(f"{what}: values must be at most {LIMITS['max_abs']:g} in magnitude (float32 arithmetic), got {big:g}")
+    return arr
 
 
 def _used_pixels(tgt, cov, mask, saturation, H, W):
@@ -217,6 +212,9 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
     dt = np.dtype(dtype)
     out = _point_factors(scene_parts(scene, dt), visibility_of(scene, dt), RenderSpec.of(scene))
     cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in out)
+    if len(scene.lights):  # back to the scene's order of lights
+        back = np.argsort(np.asarray(group_order(scene.lights)))
+        cosd, sw, logx = cosd[back], sw[back], logx[back]
     # Top row first, then the k x k samples of each pixel side by side.
     kk = k * k
     K = idx.shape[-1]
