@@ -1,7 +1,12 @@
 # The two set-up commands of the README:
 #   make demo   set up (Debian packages, .venv, phongfit[all]) and run `phongfit demo`
-#   make test   the same set-up, then the whole test suite (what CI runs)
-.PHONY: setup demo test bench
+#   make test   the same set-up, the documentation site built with --strict, then
+#               the whole test suite (what CI runs)
+#   make docs   serve the documentation site (mkdocs serve, http://127.0.0.1:8000)
+.PHONY: setup demo test bench docs
+
+# mkdocs-material's banner about its successor, printed on every build.
+export NO_MKDOCS_2_WARNING := 1
 
 setup:
 	@bash scripts/setup.sh
@@ -12,7 +17,11 @@ demo: setup
 # The optional backends are installed by the set-up, so here a missing OpenGL
 # context or Mitsuba fails the suite instead of skipping it.
 test: setup
+	.venv/bin/mkdocs build --strict --quiet --site-dir site
 	PHONGFIT_REQUIRE_GL=1 PHONGFIT_REQUIRE_MITSUBA=1 .venv/bin/python -m pytest -q -n 2 --durations=15
 
 bench: setup
 	.venv/bin/python experiments/bench_render.py
+
+docs: setup
+	.venv/bin/mkdocs serve
