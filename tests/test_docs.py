@@ -1,0 +1,172 @@
+"""The documentation site: every public name has an API entry in docs/api/, and
+the tutorials' code blocks run.
+
+To document a new public name, add a `::: module.name` line to the page of
+docs/api/ where it belongs (a name re-exported from two modules needs one entry,
+under either). A new public module goes into MODULES below and gets a page in
+docs/api/ and in mkdocs.yml's nav. `make test` also builds the site with
+`mkdocs build --strict`, which resolves every entry and link.
+"""
+
+import importlib
+import inspect
+import os
+import pkgutil
+import re
+
+import pytest
+
+import phongfit
+
+pytest_plugins = ["pytester"]
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DOCS = os.path.join(ROOT, "docs")
+
+#: The modules whose public names need an entry: `__all__` where a module has
+#: one, else every attribute not starting with "_" that is not a module and was
+#: not imported from outside phongfit.
+MODULES = ["phongfit", "phongfit.io", "phongfit.gl", "phongfit.mitsuba", "phongfit.testing", "_phongfit_pytestplugin"]
+
+#: The tutorials whose code runs here (docs/tutorials/NAME.md), with their marks.
+TUTORIALS = {
+    "seed_figures": [pytest.mark.slow],
+    "fit_mitsuba": [pytest.mark.mitsuba, pytest.mark.slow],
+    "gradient_check": [pytest.mark.slow],
+}
+
+
+def public_names(module) -> list[str]:
+    if hasattr(module, "__all__"):
+        return list(module.__all__)
+    names = []
+    for name, value in vars(module).items():
+        if name.startswith("_") or inspect.ismodule(value):
+            continue
+        origin = getattr(value, "__module__", None) or module.__name__
+        if origin.split(".")[0] in ("phongfit", "_phongfit_pytestplugin"):
+            names.append(name)
+    return names
+
+
+def api_entries() -> dict[str, str]:
+    """`::: path` entry -> the docs/api page that holds it."""
+    entries = {}
+    for page in sorted(os.listdir(os.path.join(DOCS, "api"))):
+        if page.endswith(".md"):
+            with open(os.path.join(DOCS, "api", page), encoding="utf-8") as f:
+                for path in re.findall(r"^::: *([\w.]+)\s*$", f.read(), re.M):
+                    entries[path] = f"docs/api/{page}"
+    return entries
+
+
+def resolve(path: str):
+    parts = path.split(".")
+    for i in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:i]))
+        except ImportError:
+            continue
+        for attr in parts[i:]:
+            obj = getattr(obj, attr)
+        return obj
+    raise ImportError(path)
+
+
+def test_every_public_name_has_an_api_entry():
+    entries = api_entries()
+    documented = set()
+    for path in entries:
+        try:
+            obj = resolve(path)
+        except (ImportError, AttributeError):
+            continue  # test_every_api_entry_exists reports it
+        if inspect.isclass(obj) or inspect.isroutine(obj):
+            documented.add(id(obj))
+    missing = []
+    for modname in MODULES:
+        module = importlib.import_module(modname)
+        for name in public_names(module):
+            obj = getattr(module, name)
+            path = f"{modname}.{name}"
+            if path in entries or ((inspect.isclass(obj) or inspect.isroutine(obj)) and id(obj) in documented):
+                continue
+            missing.append(path)
+    assert not missing, (
+        "public names without an API entry (add a `::: name` line to a page of docs/api/): " + ", ".join(missing)
+    )
+
+
+def test_every_api_entry_exists():
+    bad = []
+    for path, page in api_entries().items():
+        try:
+            resolve(path)
+        except (ImportError, AttributeError):
+            bad.append(f"{page}: ::: {path}")
+    assert not bad, "API entries that name nothing: " + "; ".join(bad)
+
+
+def test_every_public_subpackage_is_listed():
+    """A new public subpackage of phongfit (phongfit/NAME/ without a leading
+    underscore) needs a place in MODULES and an API page. One shadowed by a
+    public name of the same name (phongfit.NAME is not the module) is internal."""
+    unlisted = []
+    for info in pkgutil.iter_modules(phongfit.__path__):
+        if info.name.startswith("_") or not info.ispkg:
+            continue
+        module = importlib.import_module(f"phongfit.{info.name}")
+        if getattr(phongfit, info.name, module) is module and f"phongfit.{info.name}" not in MODULES:
+            unlisted.append(f"phongfit.{info.name}")
+    assert not unlisted, f"public subpackages missing from MODULES in tests/test_docs.py: {unlisted}"
+
+
+# -- the tutorials ---------------------------------------------------------------
+
+FENCE = re.compile(r"^```(\w+)([^\n]*)\n(.*?)^```\s*$", re.M | re.S)
+
+
+def python_blocks(text: str) -> list[tuple[int, str, str | None]]:
+    """(first line number, source, title) of each ```python block, in order."""
+    blocks = []
+    for m in FENCE.finditer(text):
+        if m.group(1) != "python":
+            continue
+        title = re.search(r'title="([^"]+)"', m.group(2))
+        line = text.count("\n", 0, m.start(3)) + 1
+        blocks.append((line, m.group(3), title.group(1) if title else None))
+    return blocks
+
+
+def test_every_tutorial_runs_here():
+    pages = {f[:-3] for f in os.listdir(os.path.join(DOCS, "tutorials")) if f.endswith(".md")}
+    assert pages == set(TUTORIALS), "docs/tutorials/ and TUTORIALS in tests/test_docs.py differ"
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=m) for n, m in TUTORIALS.items()])
+def test_tutorial(name, request, pytester, monkeypatch):
+    """Runs the page's ```python blocks in order in one namespace, in a fresh
+    folder; blocks titled like a file (title="test_x.py") are also written out
+    and run by pytest, as the user would."""
+    if any(m.name == "mitsuba" for m in request.node.iter_markers()):
+        request.getfixturevalue("mitsuba_available")
+    path = os.path.join(DOCS, "tutorials", name + ".md")
+    with open(path, encoding="utf-8") as f:
+        blocks = python_blocks(f.read())
+    assert blocks, f"{path}: no ```python blocks"
+    monkeypatch.chdir(pytester.path)
+    namespace = {"__name__": f"tutorial_{name}"}
+    ran = 0
+    for line, source, _ in blocks:
+        exec(compile("\n" * (line - 1) + source, path, "exec"), namespace)
+        ran += 1
+    assert ran == len(blocks)
+
+    files = {title: source for _, source, title in blocks if title and title.endswith(".py")}
+    if files:
+        for title, source in files.items():
+            pytester.path.joinpath(title).write_text(source, encoding="utf-8")
+        result = pytester.runpytest_inprocess("-p", "no:cacheprovider", *sorted(t for t in files if t.startswith("test_")))
+        outcomes = result.parseoutcomes()
+        assert result.ret == 0 and outcomes.get("passed", 0) >= 1, result.stdout.str()
+        assert not set(outcomes) - {"passed", "warnings"}, result.stdout.str()  # nothing skipped
