@@ -6,6 +6,7 @@ site_name: phongfit
 site_description: Differentiable Phong rendering (Gouraud, Phong, flat) in JAX, checked against GLSL, with material fitting
 docs_dir: docs
 site_dir: site
+watch: [phongfit, _phongfit_pytestplugin.py]  # `make docs` reloads on docstring changes
 strict: true
 
 validation:
