@@ -74,22 +74,24 @@ def resolve(path: str):
 
 
 def test_every_public_name_has_an_api_entry():
-    entries = api_entries()
-    documented = set()
-    for path in entries:
+    resolved = {}
+    for path in api_entries():
         try:
-            obj = resolve(path)
+            resolved[path] = resolve(path)
         except (ImportError, AttributeError):
             continue  # test_every_api_entry_exists reports it
-        if inspect.isclass(obj) or inspect.isroutine(obj):
-            documented.add(id(obj))
+    documented = {id(obj) for obj in resolved.values() if inspect.isclass(obj) or inspect.isroutine(obj)}
     missing = []
     for modname in MODULES:
         module = importlib.import_module(modname)
         for name in public_names(module):
             obj = getattr(module, name)
             path = f"{modname}.{name}"
-            if path in entries or ((inspect.isclass(obj) or inspect.isroutine(obj)) and id(obj) in documented):
+            # By path, the entry must show this object: `::: phongfit.fit` shows
+            # the subpackage phongfit/fit/ if there is one, not the function.
+            if (path in resolved and resolved[path] is obj) or (
+                (inspect.isclass(obj) or inspect.isroutine(obj)) and id(obj) in documented
+            ):
                 continue
             missing.append(path)
     assert not missing, (
@@ -144,7 +146,7 @@ def test_every_tutorial_runs_here():
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=m) for n, m in TUTORIALS.items()])
-def test_tutorial(name, request, pytester, monkeypatch):
+def test_tutorial(name, request, tmp_path, monkeypatch):
     """Runs the page's ```python blocks in order in one namespace, in a fresh
     folder; blocks titled like a file (title="test_x.py") are also written out
     and run by pytest, as the user would."""
@@ -154,7 +156,7 @@ def test_tutorial(name, request, pytester, monkeypatch):
     with open(path, encoding="utf-8") as f:
         blocks = python_blocks(f.read())
     assert blocks, f"{path}: no ```python blocks"
-    monkeypatch.chdir(pytester.path)
+    monkeypatch.chdir(tmp_path)
     namespace = {"__name__": f"tutorial_{name}"}
     ran = 0
     for line, source, _ in blocks:
@@ -164,6 +166,10 @@ def test_tutorial(name, request, pytester, monkeypatch):
 
     files = {title: source for _, source, title in blocks if title and title.endswith(".py")}
     if files:
+        # Only now: pytester restores sys.modules when the test ends, and must not
+        # drop what the page imported (a second import of Mitsuba's extension
+        # modules in this process crashes it).
+        pytester = request.getfixturevalue("pytester")
         for title, source in files.items():
             pytester.path.joinpath(title).write_text(source, encoding="utf-8")
         result = pytester.runpytest_inprocess("-p", "no:cacheprovider", *sorted(t for t in files if t.startswith("test_")))
