@@ -6,6 +6,11 @@ docs/api/ where it belongs (a name re-exported from two modules needs one entry,
 under either). A new public module goes into MODULES below and gets a page in
 docs/api/ and in mkdocs.yml's nav. `make test` also builds the site with
 `mkdocs build --strict`, which resolves every entry and link.
+
+Entries name public paths (`::: phongfit.render`), so moving code between
+private modules changes nothing here. A subpackage named like a public name
+(phongfit/fit/ beside the function `phongfit.fit`) makes `::: phongfit.fit`
+show the package: the test then reports `phongfit.fit` as missing.
 """
 
 import importlib
