@@ -106,8 +106,9 @@ nav:
   - API reference:
       - Scenes: api/scene.md
       - Rendering: api/render.md
-      - Fitting: api/fit.md
+      - Fitting (phongfit.fit): api/fit.md
       - Files (phongfit.io): api/io.md
+      - Datasets (phongfit.datasets): api/datasets.md
       - GLSL reference (phongfit.gl): api/gl.md
       - Mitsuba (phongfit.mitsuba): api/mitsuba.md
       - Testing (phongfit.testing): api/testing.md

@@ -31,7 +31,16 @@ DOCS = os.path.join(ROOT, "docs")
 #: The modules whose public names need an entry: `__all__` where a module has
 #: one, else every attribute not starting with "_" that is not a module and was
 #: not imported from outside phongfit.
-MODULES = ["phongfit", "phongfit.io", "phongfit.gl", "phongfit.mitsuba", "phongfit.testing", "_phongfit_pytestplugin"]
+MODULES = [
+    "phongfit",
+    "phongfit.fit",
+    "phongfit.io",
+    "phongfit.datasets",
+    "phongfit.gl",
+    "phongfit.mitsuba",
+    "phongfit.testing",
+    "_phongfit_pytestplugin",
+]
 
 #: The tutorials whose code runs here (docs/tutorials/NAME.md), with their marks.
 TUTORIALS = {
@@ -116,15 +125,12 @@ def test_every_api_entry_exists():
 
 def test_every_public_subpackage_is_listed():
     """A new public subpackage of phongfit (phongfit/NAME/ without a leading
-    underscore) needs a place in MODULES and an API page. One shadowed by a
-    public name of the same name (phongfit.NAME is not the module) is internal."""
-    unlisted = []
-    for info in pkgutil.iter_modules(phongfit.__path__):
-        if info.name.startswith("_") or not info.ispkg:
-            continue
-        module = importlib.import_module(f"phongfit.{info.name}")
-        if getattr(phongfit, info.name, module) is module and f"phongfit.{info.name}" not in MODULES:
-            unlisted.append(f"phongfit.{info.name}")
+    underscore) needs a place in MODULES and an API page."""
+    unlisted = [
+        f"phongfit.{info.name}"
+        for info in pkgutil.iter_modules(phongfit.__path__)
+        if info.ispkg and not info.name.startswith("_") and f"phongfit.{info.name}" not in MODULES
+    ]
     assert not unlisted, f"public subpackages missing from MODULES in tests/test_docs.py: {unlisted}"
 
 
