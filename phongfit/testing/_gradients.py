@@ -84,9 +84,11 @@ def check_gradients(
     leaf, or, for a leaf with more than `max_entries` entries, `max_entries`
     random unit directions — the finite difference is
 
-    $$D_v = \frac{f(x + h v) - f(x - h v)}{2 h},\qquad h = \text{eps}\cdot\max(1, \|x\|_\infty),$$
+    $$D_v = \frac{f(x + h v) - f(x - h v)}{2 h},$$
 
-    with every other leaf fixed. Forward mode (`"fwd"`) compares the
+    with every other leaf fixed, and the step $h = \text{eps}\cdot\max(1, |x_j|)$
+    along entry $j$ ($\text{eps}\cdot\max(1, \|x\|_\infty)$ along a random
+    direction). Forward mode (`"fwd"`) compares the
     `jax.linearize` JVP along $v$ with $D_v$, output entry by output entry;
     reverse mode (`"rev"`) compares $\langle \bar x, v\rangle$, where
     $\bar x$ is the VJP of a random cotangent $u$ (1 for a scalar $f$), with
