@@ -26,7 +26,7 @@ test-fast: setup
 	.venv/bin/python -m pytest -q -n 2 -m "not slow and not gl and not mitsuba"
 
 lint: setup
-	.venv/bin/ruff check phongfit tests experiments
+	.venv/bin/ruff check phongfit tests experiments _phongfit_pytestplugin.py
 
 bench: setup
 	.venv/bin/python experiments/bench_render.py

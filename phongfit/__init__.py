@@ -1,10 +1,8 @@
 """phongfit: the Phong reflection model under Gouraud, Phong and flat shading, as a
 differentiable JAX rasterizer checked against GLSL, and a material fitter."""
 
+
 from . import _cache
-
-_cache.enable()  # compiled programs are kept between processes ($PHONGFIT_CACHE_DIR)
-
 from ._fitplot import plot_fit_report as plot_fit_report
 from ._geometry import Geometry as Geometry
 from ._geometry import transform as transform
@@ -44,6 +42,8 @@ from .fit import fit as fit
 from .io import ImageError as ImageError
 from .io import load_image as load_image
 from .io import save_image as save_image
+
+_cache.enable()  # compiled programs are kept between processes ($PHONGFIT_CACHE_DIR)
 
 __all__ = [
     "AbstractCamera",
