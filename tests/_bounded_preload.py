@@ -5,7 +5,7 @@ import OpenEXR  # noqa: F401
 
 import _bounded  # noqa: F401
 import phongfit._cli  # noqa: F401
-import phongfit._fit  # noqa: F401
+import phongfit.fit  # noqa: F401
 import phongfit._jsonio  # noqa: F401
 import phongfit._render  # noqa: F401
 import phongfit._scene  # noqa: F401
