@@ -154,11 +154,11 @@ def case_mesh_file(path) -> dict:
     return outcome_of(run)
 
 
-def case_image_file(path, expected=None) -> dict:
+def case_image_file(path, expected=None, **kwargs) -> dict:
     import phongfit as pf
 
     def run():
-        image = pf.load_image(path)
+        image = pf.load_image(path, **kwargs)
         same = None if expected is None else bool(np.array_equal(image[..., : expected.shape[-1]], expected.astype(image.dtype)))
         return {"shape": image.shape, "same": same}
 

@@ -80,7 +80,7 @@ def test_paths_that_are_not_regular_files(tmp_path):
         tmp_path / "fifo": "not a regular file",
         "/dev/zero": "not a regular file",
         tmp_path: "is a folder",
-        tmp_path / "none.json": "cannot read the scene file (No such file or directory)",
+        tmp_path / "none.json": "cannot read the scene file (no such file)",
     }
     for path, words in cases.items():
         start = time.perf_counter()
