@@ -60,6 +60,8 @@ def check_input(path, kind: str, max_bytes: int | None = None) -> str:
         st = os.stat(path)
     except OSError as err:
         raise InputFileError(f"{path}: cannot read the {kind} file ({_why(err)})") from None
+    except ValueError as err:  # a NUL byte in the name: no file can have it
+        raise InputFileError(f"{path!r}: not a file name ({err})") from None
     _check_stat(st, path, kind, cap)
     return path
 

@@ -100,6 +100,7 @@ OPEN = {
     "scene-300k-lights": "owner: lead (scene validation): the light-count limit is checked after every light is validated (refused after 3.7 s, 21 s under load)",
     # found by this suite, not in the issue's list
     "found-fit-saturation-nan": LEAD_FIT,
+    "found-empty-top-level-key": LEAD_SCENE,
 }
 
 
@@ -263,7 +264,7 @@ def _mutation(draw, d, text_ok=True):
         path, target = draw(st.sampled_from(dicts))
         key = draw(st.sampled_from(["zoom", "Mesh", "", "__proto__", "rho_D", "lights[0]", "\u00e9"]))
         target[key] = 1
-        tracked = "from-dict-list-message" if not path and key == "" else None  # ": unknown key" names nothing
+        tracked = "found-empty-top-level-key" if not path and key == "" else None  # "unknown key" names nothing
         return _dotted((*path, key)) if path else key, tracked, None
     if op == "enum":
         options = [(p, vals) for p, vals in ENUMS.items() if _get(d, p) is not None]
@@ -1133,6 +1134,19 @@ def _issue_cases():
     def _(files, fit_case, tmp_path):
         """Refused, not rendered in float64."""
         check_refusal(_bounded.run("case_render", S("phong"), dtype=np.int32, timeout=_timeout(2.5)), ["dtype"])
+
+    @case("found-empty-top-level-key")
+    def _(files, fit_case, tmp_path):
+        """A scene with the key "" is refused with a message that names it."""
+        d = S("phong")
+        d[""] = 1
+        message = check_refusal(outcome_of(pf.Scene.from_dict, d)) and outcome_of(pf.Scene.from_dict, d)["message"]
+        assert message.startswith(('"": ', "'': ")), message
+
+    @case("found-mesh-path-nul")
+    def _(files, fit_case, tmp_path):
+        """A NUL byte in mesh.path: refused naming mesh.path (os.stat raises ValueError)."""
+        check_refusal(outcome_of(pf.Scene.from_dict, S("phong", mesh={"path": "tet.obj\x00x"}), str(files)), ["mesh.path"])
 
     @case("found-blob-amplitude-1e300")
     def _(files, fit_case, tmp_path):

@@ -90,6 +90,12 @@ def test_paths_that_are_not_regular_files(tmp_path):
         assert time.perf_counter() - start < 1.0
 
 
+def test_a_nul_byte_in_the_name(tmp_path):
+    """os.stat raises ValueError, not OSError, for such a name (found by tests/test_fuzz.py)."""
+    with pytest.raises(InputFileError, match=r"not a file name \(embedded null byte\)"):
+        load_json(str(tmp_path / "a\x00b.json"), "scene")
+
+
 def test_size_cap_is_the_kinds(tmp_path, monkeypatch):
     from phongfit import _files
 
