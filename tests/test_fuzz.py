@@ -609,6 +609,10 @@ def test_fuzz_fit(data):
     assume(tracked not in SKIPPED and not any(k in SKIPPED for k in _tracked_options(options)))
     options.setdefault("dtype", jnp.float32)
     outcome = outcome_of(pf.fit, start, t, **options)
+    if outcome["kind"] == "raised" and options.get("progress") is _boom and outcome["type"] == "RuntimeError":
+        assert outcome["message"] == "the progress callback failed"  # the callback's own error, passed on
+        event("callback error passed on")
+        return
     if outcome["kind"] == "raised":
         fields = [*named, "target", "scenes"]
         check_refusal(outcome, fields, within=REFUSE_WITHIN)
