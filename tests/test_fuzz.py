@@ -39,15 +39,16 @@ import sys
 import time
 import zlib
 
+import _bounded
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, event, given, settings, strategies as st
-
-import _bounded
-import phongfit as pf
 from _bounded import check_refusal, outcome_of, related
+from hypothesis import HealthCheck, assume, event, given, settings
+from hypothesis import strategies as st
+
+import phongfit as pf
 
 # -- budgets -----------------------------------------------------------------------
 
@@ -747,11 +748,11 @@ def _grid_obj(n_faces: int, face_normals: bool = False) -> str:
     idx = np.arange(k * k).reshape(k, k)
     a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
     f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])[:n_faces] + 1
-    lines = ["v %.6f %.6f %.6f" % tuple(x) for x in v]
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in v]
     if face_normals:
-        lines += ["vn 0 0 1"] * len(f) + ["f %d//%d %d//%d %d//%d" % (a, k, b, k, c, k) for k, (a, b, c) in enumerate(f, 1)]
+        lines += ["vn 0 0 1"] * len(f) + [f"f {a}//{k} {b}//{k} {c}//{k}" for k, (a, b, c) in enumerate(f, 1)]
     else:
-        lines += ["f %d %d %d" % tuple(x) for x in f]
+        lines += [f"f {a} {b} {c}" for a, b, c in f]
     return "\n".join(lines) + "\n"
 
 
@@ -1289,11 +1290,11 @@ def _cli_cases():
         ("out-is-a-folder", render(S, "--out", "{out}/folder.png"), "is a folder"),
         ("out-under-a-file", render(S, "--out", "{in}/afile/o.png"), "does not exist"),
         ("out-in-proc", render(S, "--out", "/proc/o.png"), "/proc/o.png"),
-        
+
         # render options
         ("components-glow", render(S, "--out", O, "--components", "ambient,glow"), "--components[1]: unknown value \"glow\""),
         ("components-empty", render(S, "--out", O, "--components", ""), "--components"),
-        
+
         ("components-repeated", render(S, "--out", O, "--components", "diffuse,diffuse"), "--components: a value is repeated"),
         ("spp-with-jax", render(S, "--out", O, "--spp", "4"), "--spp, --seed and --bsdf"),
         ("bsdf-with-jax", render(S, "--out", O, "--bsdf", "diffuse"), "--spp, --seed and --bsdf"),

@@ -183,7 +183,7 @@ def test_lazy_exports_match_the_type_checking_block():
     for name in pf.__all__:
         assert getattr(pf, name) is not None
     with pytest.raises(AttributeError, match="no attribute 'nothing'"):
-        pf.nothing
+        getattr(pf, "nothing")  # noqa: B009
     # As with the eager imports: private submodules are attributes from the start.
     code = "import phongfit as pf; print(pf._render.to_jax.__name__, pf._scene_io.DEFAULT_SCENE['shading'])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
