@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ._files import InputFileError, check_input, read_input
+from ._files import InputFileError, check_input
 from ._meshes import BUILTINS, builtin_face_count, builtin_mesh
 from ._scene import (
     COMPONENTS,
@@ -145,7 +145,8 @@ def _keys(d, field, allowed, required=()):
         fail(field or "scene", f"expected an object, got {_show(d)}")
     for k in d:
         if k not in allowed:
-            fail(f"{field}.{k}" if field else str(k), f"unknown key (allowed: {', '.join(sorted(allowed))})")
+            name = str(k) if k != "" else '""'
+            fail(f"{field}.{name}" if field else name, f"unknown key (allowed: {', '.join(sorted(allowed))})")
     for k in required:
         if k not in d:
             fail(f"{field}.{k}" if field else k, "missing")
@@ -368,6 +369,8 @@ def _options(d) -> dict:
 
 def scene_from_dict(d, base_dir: str | None = None, *, mesh: Mesh | None = None) -> Scene:
     """Validate a scene dict; see `Scene.from_dict`."""
+    if isinstance(d, dict) and isinstance(d.get("lights"), list) and len(d["lights"]) > LIMITS["max_lights"]:
+        fail("lights", f"{len(d['lights'])} lights, more than {LIMITS['max_lights']}")  # before reading them
     d = plain(d)
     _keys(d, "", set(TOP_KEYS), ("mesh", "camera", "lights", "material"))
     options = _options(d)
@@ -432,19 +435,13 @@ def load_scene(path) -> Scene:
 
     **Returns:** the `Scene`.
     """
+    from ._jsonio import load_json
+
     path = os.fspath(path)
     try:
-        text = read_input(path, "scene")
+        d = load_json(path, "scene")
     except InputFileError as err:
         raise SceneError(str(err)) from None
-    try:
-        d = json.loads(text.decode("utf-8"))
-    except UnicodeDecodeError:
-        raise SceneError(f"{path}: not valid JSON (the file is not UTF-8 text)") from None
-    except json.JSONDecodeError as err:
-        raise SceneError(f"{path}: not valid JSON (line {err.lineno}, column {err.colno}: {err.msg})") from None
-    except (ValueError, RecursionError) as err:
-        raise SceneError(f"{path}: not valid JSON ({str(err).splitlines()[0] if str(err) else type(err).__name__})") from None
     if not isinstance(d, dict):
         raise SceneError(f"{path}: the scene file must hold a JSON object")
     return scene_from_dict(d, os.path.dirname(os.path.abspath(path)))

@@ -97,12 +97,7 @@ IO = "owner: io helper"
 
 #: Regression ids still failing, with the owner of the fix. Removing an entry
 #: turns its case into a plain test and lets the fuzzer generate that input.
-OPEN = {
-    "scene-300k-lights": "owner: lead (scene validation): the light-count limit is checked after every light is validated (refused after 3.7 s, 21 s under load)",
-    # found by this suite, not in the list
-    "found-fit-saturation-nan": LEAD_FIT,
-    "found-empty-top-level-key": LEAD_SCENE,
-}
+OPEN: dict = {}
 
 
 #: PHONGFIT_FUZZ_ALL=1: the fuzzers generate the inputs of open items too (to try fixes).
@@ -1334,10 +1329,7 @@ def _cli_cases():
 
 
 CLI_CASES = _cli_cases()
-CLI_OPEN = {
-    "scene-bigint": LEAD_WIRING,
-    "scene-deep": LEAD_WIRING,
-}
+CLI_OPEN: dict = {}
 
 
 def test_cli_case_count():

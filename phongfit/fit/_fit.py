@@ -38,7 +38,7 @@ def _as_list(x, what: str, n: int | None = None) -> list:
     return [x] * (n or 1)
 
 
-def _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol, progress):
+def _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol, saturation, progress):
     if not scenes or not all(isinstance(s, Scene) for s in scenes):
         raise FitError("scene: expected a phongfit Scene (or a list of them)")
     if len(targets) != len(scenes):
@@ -56,6 +56,11 @@ def _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol,
     for name, v in (("rtol", rtol), ("atol", atol)):
         if v is not None and not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
             raise FitError(f"{name}: expected a finite number >= 0, got {v!r}")
+    if saturation is not None and not (
+        isinstance(saturation, (int, float, np.integer, np.floating)) and not isinstance(saturation, bool)
+        and np.isfinite(saturation) and saturation > 0
+    ):
+        raise FitError(f"saturation: expected a finite number > 0 (or None), got {saturation!r}")
     if progress is not None and not callable(progress):
         raise FitError(f"progress: expected a callable, got {type(progress).__name__}")
     return dt
@@ -154,7 +159,7 @@ def fit(
         raise FitError("target: a list of targets needs a list of scenes (one per target)")
     targets = _as_list(target, "target")
     masks = list(mask) if isinstance(mask, (list, tuple)) else [mask] * len(scenes)
-    dtype = _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol, progress)
+    dtype = _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol, saturation, progress)
     fs = parse_free(free, scenes)
     if solver == "varpro" and fs.num_linear > 10:
         raise FitError(
