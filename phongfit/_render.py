@@ -163,17 +163,17 @@ def _image(parts: Parts, spec: RenderSpec, tri_id=None) -> Float[Array, "H W 4"]
         pts = recipe.points(raster)
         e = cam.eye_direction(pts.p) if "specular" in spec.components else None
         values = shade_points(
-            pts.p, pts.n, e, parts.light_groups, parts.material, spec.components, spec.specular_gate, dtype
+            pts.p, pts.n, e, parts.light_groups, parts.material, spec.components, spec.specular_gate, dtype, 4
         )
-        rgb = recipe.to_pixels(values, raster)
+        rgba = recipe.to_pixels(values, raster)
     else:
         # The ambient term (or nothing) needs no shading point at all.
-        amb = shade_points((jnp.zeros((), dtype),) * 3, (jnp.zeros((), dtype),) * 3, None, parts.light_groups,
-                           parts.material, spec.components, dtype=dtype)
-        rgb = tuple(jnp.where(covered, a, 0) for a in amb)
-    bg = jnp.asarray(parts.background, dtype)
-    channels = [jnp.where(covered, rgb[c], bg[c]) for c in range(3)] + [covered.astype(dtype)]
-    img = jnp.stack(channels, -1)
+        zero = (jnp.zeros((), dtype),) * 3
+        rgba = shade_points(zero, zero, None, parts.light_groups, parts.material, spec.components, dtype=dtype, channels=4)
+    # The colour channels over the background, and the coverage as alpha.
+    bg = jnp.concatenate([jnp.asarray(parts.background, dtype), jnp.zeros(1, dtype)])
+    is_alpha = jnp.arange(4) == 3
+    img = jnp.where(is_alpha, covered[..., None].astype(dtype), jnp.where(covered[..., None], rgba, bg))
     if k > 1:
         img = img.reshape(h // k, k, w // k, k, 4).mean(axis=(1, 3))
     return jnp.flipud(img)

@@ -22,7 +22,7 @@ from jaxtyping import Array, Float, Int
 
 from ._geometry import Geometry, face_normals
 from ._numerics import normalize, unstack
-from ._raster import barycentrics, gather_face_values, interpolate_rows
+from ._raster import barycentrics, interpolate_rows
 
 
 class MeshRaster(eqx.Module):
@@ -61,8 +61,9 @@ class AbstractScheme(eqx.Module):
     def points(self, raster: MeshRaster) -> ShadingPoints:
         raise NotImplementedError
 
-    def to_pixels(self, values: tuple, raster: MeshRaster) -> tuple:
-        """Channels at the shading points -> channels at the samples, (H, W), 0 where uncovered."""
+    def to_pixels(self, values, raster: MeshRaster):
+        """Values at the shading points, `points' shape + (C,)` -> at the samples,
+        `(H, W, C)` (undefined where uncovered: the caller masks them)."""
         raise NotImplementedError
 
     def pixel_map(self, raster: MeshRaster) -> tuple[Int[Array, "H W K"], Float[Array, "H W K"]]:
@@ -78,8 +79,8 @@ class Gouraud(AbstractScheme):
 
     def to_pixels(self, values, raster):
         g = raster.geom
-        frags, (rows,) = barycentrics(g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (jnp.stack(values, -1),))
-        return interpolate_rows(frags.weights, rows, raster.covered)
+        frags, (rows,) = barycentrics(g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (values,))
+        return jnp.stack(interpolate_rows(frags.weights, rows, raster.covered), -1)
 
     def pixel_map(self, raster):
         g = raster.geom
@@ -104,8 +105,7 @@ class Phong(AbstractScheme):
         return ShadingPoints(p, n)
 
     def to_pixels(self, values, raster):
-        covered = raster.covered
-        return tuple(jnp.where(covered, v, 0) for v in values)
+        return values
 
     def pixel_map(self, raster):
         h, w = raster.resolution
@@ -130,7 +130,7 @@ class Flat(AbstractScheme):
         return ShadingPoints(unstack(raster.geom.pos_world[v]), self.normals(raster))
 
     def to_pixels(self, values, raster):
-        return gather_face_values(values, raster.tri_id)
+        return values[jnp.where(raster.covered, raster.tri_id, 0)]
 
     def pixel_map(self, raster):
         covered = raster.covered

@@ -92,40 +92,49 @@ def _one(group, i):
     return jax.tree.map(lambda x: x[i], group)
 
 
-def shade_points(p: Vec3, n: Vec3, e: Vec3 | None, groups, material, components, specular_gate=False, dtype=None):
-    """L_f at shading points, as three channel arrays of the points' shape.
+def shade_points(
+    p: Vec3, n: Vec3, e: Vec3 | None, groups, material, components, specular_gate=False, dtype=None, channels=3
+):
+    """L_f at shading points: an array of the points' shape plus a last axis of
+    `channels` (RGB, then zeros: the renderer asks for 4 and puts the coverage in
+    the fourth).
 
     `groups`: the lights as `group_lights` stacks them. Only the terms named in
     `components` are computed; `e` may be None when specular is not among them.
+
+    Each light's factors (`cos_d`, the lobe, the attenuation) are arrays of the
+    points' shape, combined with its colours by broadcasting them along the last
+    axis: XLA on CPU then computes every factor once, where a stack of three
+    channel expressions would have it redo the light's whole computation for
+    each channel.
     """
     want_d = "diffuse" in components
     want_s = "specular" in components
     dtype = dtype or jnp.result_type(p[0])
-    shape = jnp.broadcast_shapes(*(jnp.shape(c) for c in (*p, *n)))
-    out = [jnp.zeros(shape, dtype) for _ in range(3)]
+    shape = tuple(jnp.broadcast_shapes(*(jnp.shape(c) for c in (*p, *n))))
+
+    def colour(c):
+        c = jnp.broadcast_to(jnp.asarray(c, dtype), (3,))
+        return jnp.concatenate([c, jnp.zeros(channels - 3, dtype)]) if channels > 3 else c
+
+    out = jnp.zeros(shape + (channels,), dtype)
     if "ambient" in components:
         total = sum((jnp.sum(jnp.asarray(g.L_a, dtype), 0) for g in groups), jnp.zeros(3, dtype))
-        amb = jnp.broadcast_to(material.rho_a, (3,)) * total
-        out = [o + amb[c] for c, o in enumerate(out)]
+        out = out + colour(jnp.broadcast_to(material.rho_a, (3,)) * total)
     if not (want_d or want_s) or not groups:
-        return tuple(out)
-    rho_d = jnp.broadcast_to(jnp.asarray(material.rho_d, dtype), (3,))
-    rho_s = jnp.broadcast_to(jnp.asarray(material.rho_s, dtype), (3,))
+        return out
 
     def add(light, acc):
         cos_d, lobe, att = light_terms(p, n, e, light, diffuse=want_d, specular=want_s, specular_gate=specular_gate)
-        spec = lobe_value(lobe, material.shininess) if want_s else None
-        new = []
-        for c in range(3):
-            term = 0
-            if want_d:
-                term = term + (rho_d[c] * light.L_d[c]) * cos_d
-            if want_s:
-                term = term + (rho_s[c] * light.L_s[c]) * spec
-            if att is not None:
-                term = term * att
-            new.append(acc[c] + term)
-        return new
+        term = 0
+        if want_d:
+            term = term + colour(material.rho_d * light.L_d) * jnp.broadcast_to(cos_d, shape)[..., None]
+        if want_s:
+            spec = lobe_value(lobe, material.shininess)
+            term = term + colour(material.rho_s * light.L_s) * jnp.broadcast_to(spec, shape)[..., None]
+        if att is not None:
+            term = term * jnp.broadcast_to(att, shape)[..., None]
+        return acc + term
 
     for group in groups:
         count = group.L_a.shape[0]
@@ -134,7 +143,7 @@ def shade_points(p: Vec3, n: Vec3, e: Vec3 | None, groups, material, components,
                 out = add(_one(group, i), out)
         else:
             out = jax.lax.fori_loop(0, count, lambda i, acc, group=group: add(_one(group, i), acc), out)
-    return tuple(out)
+    return out
 
 
 # -- the public (..., 3) forms --------------------------------------------------------
@@ -168,8 +177,7 @@ def shade(p, n, eye, lights, material, components=("ambient", "diffuse", "specul
     """
     p3, n3 = unstack(jnp.asarray(p)), unstack(jnp.asarray(n))
     e = _eye_dirs(p3, eye) if "specular" in components else None
-    rgb = shade_points(p3, n3, e, group_lights(lights), material, tuple(components), specular_gate)
-    return jnp.stack(rgb, -1)
+    return shade_points(p3, n3, e, group_lights(lights), material, tuple(components), specular_gate)
 
 
 __all__ = ["shade", "light_factors", "shade_points", "light_terms", "lobe_value", "group_lights", "group_order"]
