@@ -334,8 +334,12 @@ def barycentrics(pos_clip, faces, tri_id, resolution: tuple[int, int], attrs=())
     ax = [X[k] - Wc[k] * cx for k in range(3)]
     ay = [Y[k] - Wc[k] * cy for k in range(3)]
     q = [ax[(k + 1) % 3] * ay[(k + 2) % 3] - ay[(k + 1) % 3] * ax[(k + 2) % 3] for k in range(3)]
-    qsum = jnp.where(covered, q[0] + q[1] + q[2], 1)
-    bary = tuple(jnp.where(covered, safe_div(qk, qsum), 0) for qk in q)
+    # One guard on the sum (a covered pixel of a triangle whose q's cancel in
+    # rounding divides by 1, finite): a safe_div per barycentric makes XLA on CPU
+    # recompute the cross products in every consumer (docs/performance.md).
+    s = q[0] + q[1] + q[2]
+    qsum = jnp.where(covered & (s != 0), s, 1)
+    bary = tuple(jnp.where(covered, qk / qsum, 0) for qk in q)
     # z_ndc = (sum_k b_k Z_k) / (sum_k b_k W_k)
     num = bary[0] * Z[0] + bary[1] * Z[1] + bary[2] * Z[2]
     den = bary[0] * Wc[0] + bary[1] * Wc[1] + bary[2] * Wc[2]
