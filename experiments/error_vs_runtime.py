@@ -9,6 +9,11 @@ shininess), the final errors, the iterations, and the compile time (apart).
     python experiments/error_vs_runtime.py [--quick] [--seeds 5] [--out experiments/out/error_vs_runtime]
 
 Writes results.json, table.md and figures (also copied to docs/figures/fit_*.png).
+It times the phongfit that `import phongfit` finds: to time another checkout, run
+this file with that checkout's interpreter and `PYTHONPATH`, e.g.
+
+    PYTHONPATH=/work/wt/baseline /work/wt/baseline/.venv/bin/python \
+        experiments/error_vs_runtime.py --no-docs --out experiments/out/error_vs_runtime_baseline
 """
 
 import argparse
@@ -25,7 +30,12 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import phongfit as pf  # noqa: E402
-from phongfit._fit import SOLVERS, fit  # noqa: E402
+
+fit = pf.fit
+try:
+    from phongfit._fit import SOLVERS  # noqa: E402
+except ImportError:  # moved in a later layout: the solvers this benchmark has always compared
+    SOLVERS = ("varpro", "lm", "gauss_newton", "dogleg", "bfgs")
 
 TRUTH = {"rho_a": 0.3, "rho_d": 0.7, "rho_s": 0.5, "shininess": 40.0}
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -167,11 +177,13 @@ def main(argv=None):
         sizes, seeds = [s for s in sizes if s <= 128] or [64], min(seeds, 2)
     os.makedirs(a.out, exist_ok=True)
     print(f"sizes {sizes}, seeds {seeds}, solvers {a.solvers}, jax {jax.__version__}, "
-          f"devices {jax.devices()}", flush=True)
+          f"devices {jax.devices()}, phongfit {pf.__file__}", flush=True)
     t0 = time.perf_counter()
     rows, curves = run(sizes, [jnp.float32, jnp.float64], a.solvers.split(","), seeds, a.max_steps)
     with open(os.path.join(a.out, "results.json"), "w") as f:
-        json.dump({"rows": rows, "curves": curves, "truth": TRUTH, "seeds": seeds}, f, indent=1)
+        json.dump({"rows": rows, "curves": curves, "truth": TRUTH, "seeds": seeds, "phongfit": pf.__file__,
+                   "jax": jax.__version__, "load_after": os.getloadavg(),
+                   "total_s": time.perf_counter() - t0}, f, indent=1)
     md = table(rows)
     with open(os.path.join(a.out, "table.md"), "w") as f:
         f.write(md + "\n")
