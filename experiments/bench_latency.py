@@ -28,9 +28,14 @@ Several checkouts can be timed in one run: give `--repo DIR` (and `--python PATH
 default `DIR/.venv/bin/python`) once per checkout. The children get
 `PYTHONPATH=DIR`, and the script checks that `import phongfit` resolves into DIR.
 Runs are interleaved: repetition, then workload, then checkout (A, B, A, B, ...),
-so that the machine's load falls on every checkout alike. Reported: the median and
+so that the machine's load falls on every checkout alike; before each timed run the
+script waits (at most `--idle-wait` s) until other processes use less than
+`--idle-below` of the cores, and it reports the share of the cores other processes
+used during each run ("others' load", from /proc/stat minus the run's own CPU
+time). Reported: the median and
 the minimum of `--runs` (>= 5) runs, and the median divided by the median of the
-same checkout's floor in the same run.
+same checkout's floor in the same run; also the median CPU time (user + system,
+`os.wait4`), which the load of other processes inflates less than the wall time.
 
 `--compiles` also runs the README block once more per checkout and cache state with
 JAX's monitoring listeners on (`jax.monitoring.register_event_duration_secs_listener`;
@@ -167,6 +172,47 @@ def readme_script(compiles: bool) -> str:
     return "\n".join(head + body + tail) + "\n"
 
 
+# -- the machine's load ---------------------------------------------------------------
+
+
+def cpu_ticks():
+    """(busy, total) CPU seconds of the whole machine so far (/proc/stat, all cores)."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+    except OSError:
+        return None
+    hz = os.sysconf("SC_CLK_TCK")
+    idle = v[3] + (v[4] if len(v) > 4 else 0)
+    return (sum(v[:8]) - idle) / hz, sum(v[:8]) / hz
+
+
+def wait_for_idle(below: float, max_wait: float, window: float = 2.0) -> float:
+    """Wait until the machine was busy less than `below` of its cores over `window`
+    seconds (other users' processes), at most `max_wait` seconds; returns the wait."""
+    t0 = now()
+    while max_wait > 0:
+        a = cpu_ticks()
+        if a is None:
+            break
+        time.sleep(window)
+        b = cpu_ticks()
+        if b[1] > a[1] and (b[0] - a[0]) / (b[1] - a[1]) < below:
+            break
+        if now() - t0 > max_wait:
+            break
+    return now() - t0
+
+
+def others_cpu(before, after, own_cpu_s: float, wall_s: float) -> dict:
+    """CPU seconds other processes used during a run (the machine's busy time minus
+    the run's own), and as a fraction of the cores' time."""
+    if before is None or after is None:
+        return {}
+    other = max(0.0, (after[0] - before[0]) - own_cpu_s)
+    return {"others_cpu_s": other, "others_frac": other / max(wall_s * (os.cpu_count() or 1), 1e-9)}
+
+
 # -- running one process ------------------------------------------------------------
 
 
@@ -182,6 +228,7 @@ def child_env(repo: Path, cache_dir: str | None) -> dict:
 def run_process(cmd, env, cwd, timeout: float) -> dict:
     """One fresh process: wall time from launch to exit, CPU time, peak RSS."""
     with tempfile.TemporaryFile() as so, tempfile.TemporaryFile() as se:
+        load0 = cpu_ticks()
         t0 = now()
         p = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=so, stderr=se, stdin=subprocess.DEVNULL)
         timer = threading.Timer(timeout, p.kill)
@@ -191,12 +238,14 @@ def run_process(cmd, env, cwd, timeout: float) -> dict:
         finally:
             timer.cancel()
         t1 = now()
+        load1 = cpu_ticks()
         p.returncode = os.waitstatus_to_exitcode(status)
         so.seek(0)
         se.seek(0)
         stdout, stderr = so.read().decode(errors="replace"), se.read().decode(errors="replace")
     out = {"wall_s": t1 - t0, "t_launch": t0, "cpu_s": ru.ru_utime + ru.ru_stime,
            "peak_rss_mb": ru.ru_maxrss / 1024, "rc": p.returncode}
+    out.update(others_cpu(load0, load1, out["cpu_s"], out["wall_s"]))
     for line in stderr.splitlines():
         if line.startswith(MARK):
             out["child"] = json.loads(line[len(MARK):])
@@ -267,7 +316,8 @@ def summarize(runs):
     return {"median_s": float(np.median(walls)), "min_s": float(np.min(walls)),
             "max_s": float(np.max(walls)), "n": len(walls),
             "cpu_median_s": float(np.median([r["cpu_s"] for r in runs if r["rc"] == 0])),
-            "peak_rss_mb": float(np.max([r["peak_rss_mb"] for r in runs if r["rc"] == 0]))}
+            "peak_rss_mb": float(np.max([r["peak_rss_mb"] for r in runs if r["rc"] == 0])),
+            "others_frac_median": float(np.median([r.get("others_frac", np.nan) for r in runs if r["rc"] == 0]))}
 
 
 def stage_table(runs):
@@ -314,8 +364,8 @@ def fmt(x, spec=".2f"):
 def markdown(res) -> str:
     labels = [c["label"] for c in res["checkouts"]]
     head = "| workload | cache | " + " | ".join(
-        f"{lab} median s | min s | / floor" for lab in labels) + (" | " + " / ".join(labels[1:]) + " vs " + labels[0] if len(labels) > 1 else "") + " |"
-    ncol = 2 + 3 * len(labels) + (1 if len(labels) > 1 else 0)
+        f"{lab} median s | min s | / floor | CPU s | others' load" for lab in labels) + (" | " + " / ".join(labels[1:]) + " vs " + labels[0] if len(labels) > 1 else "") + " |"
+    ncol = 2 + 5 * len(labels) + (1 if len(labels) > 1 else 0)
     lines = [head, "|" + "---|" * ncol]
     for key in res["order"]:
         wl, cache = key.split("/") if "/" in key else (key, "–")
@@ -326,7 +376,8 @@ def markdown(res) -> str:
             floor = res["summary"][lab].get("floor", {}).get("median_s")
             med = s.get("median_s")
             meds.append(med)
-            cells += [fmt(med), fmt(s.get("min_s")), fmt(med / floor if med and floor else None) + "x"]
+            cells += [fmt(med), fmt(s.get("min_s")), fmt(med / floor if med and floor else None) + "x",
+                      fmt(s.get("cpu_median_s")), fmt(s.get("others_frac_median"), ".0%")]
         if len(labels) > 1:
             cells.append(", ".join(fmt(m / meds[0] if m and meds[0] else None) + "x" for m in meds[1:]))
         lines.append(f"| {wl} | {cache} | " + " | ".join(cells) + " |")
@@ -398,6 +449,10 @@ def main(argv=None):
     ap.add_argument("--caches", default="cold,warm", help="cache states for readme, render, fit")
     ap.add_argument("--compiles", action="store_true", help="also count the README block's programs (one run per checkout and cache state)")
     ap.add_argument("--timeout", type=float, default=600, help="seconds per process")
+    ap.add_argument("--idle-below", type=float, default=0.25,
+                    help="before each run, wait until other processes use less than this fraction of the cores")
+    ap.add_argument("--idle-wait", type=float, default=60,
+                    help="... for at most this many seconds per run (0: do not wait)")
     ap.add_argument("--out", default=str(OUT))
     a = ap.parse_args(argv)
 
@@ -468,7 +523,9 @@ def main(argv=None):
         else:
             cache = None
         before = files_in(cache)
+        waited = wait_for_idle(a.idle_below, a.idle_wait) if timed else 0.0
         r = run_process(argv_, child_env(c.repo, cache), work, a.timeout)
+        r["waited_for_idle_s"] = waited
         r["cache_files_before"], r["cache_files_after"] = before, files_in(cache)
         if cs == "cold":
             shutil.rmtree(cache, ignore_errors=True)
@@ -478,19 +535,20 @@ def main(argv=None):
 
     # Untimed: one floor per checkout (the file cache), and the warm caches filled.
     for c in checkouts:
-        one(c, "floor")
+        one(c, "floor", timed=False)
     res["priming"] = {c.label: {} for c in checkouts}
     for c in checkouts:
         for key in keys:
             if key.endswith("/warm"):
-                res["priming"][c.label][key] = one(c, key)
+                res["priming"][c.label][key] = one(c, key, timed=False)
     t_start = now()
     for i in range(a.runs):
         for key in keys:
             for c in checkouts:
                 r = one(c, key)
                 raw[c.label][key].append(r)
-                print(f"run {i + 1}/{a.runs} {key:12s} {c.label}: {r['wall_s']:.2f} s"
+                print(f"run {i + 1}/{a.runs} {key:12s} {c.label}: {r['wall_s']:.2f} s, CPU {r['cpu_s']:.2f} s, "
+                      f"others {r.get('others_frac', float('nan')):.0%} (waited {r['waited_for_idle_s']:.0f} s)"
                       + (f" (exit {r['rc']})" if r["rc"] else ""), file=sys.stderr, flush=True)
     res["timed_s"] = now() - t_start
     if a.compiles:

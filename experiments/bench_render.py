@@ -19,7 +19,8 @@ What is timed, per frame (wall clock, `time.perf_counter`):
   call a user makes.
 - phongfit, "to_jax": the same, on scenes converted to JAX arrays
   (`pf.to_jax(scene)`) before timing (the second column; the conversion is then
-  not in the frame).
+  not in the frame). After the main column's first call, the two columns' frames
+  alternate in the same process (numpy scene, converted scene, ...).
 - llvmpipe: `phongfit.gl.GLRenderer().render(scene)` on the same moved numpy
   scenes (the project's GLSL shaders through moderngl on Mesa's llvmpipe, EGL,
   float32 framebuffer): the uniforms (view-projection and normal matrices computed
@@ -37,7 +38,10 @@ What is timed, per frame (wall clock, `time.perf_counter`):
 - jaxrenderer 0.3.2 (its own venv): one jitted frame of `renderer.render` with a
   Phong point-light shader, read back into numpy (experiments/jaxrenderer_driver.py).
 
-Each renderer, checkout and size runs in a fresh subprocess, so that its compile
+Each renderer, checkout and size runs in a fresh subprocess, started once the
+machine is idle (other processes below `--idle-below` of the cores, waiting at most
+`--idle-wait` s; the share they took during each worker is reported as "others'
+load", from /proc/stat: see bench_latency.py), so that its compile
 time and peak resident memory (`getrusage` ru_maxrss: the whole process, Python,
 JAX or Mesa included) are its own; `--baseline DIR` also times the phongfit of
 another checkout (its own `.venv/bin/python` if it has one, `PYTHONPATH=DIR`), in
@@ -176,21 +180,38 @@ def work_phongfit(args):
     if to_jax is None:  # older layouts
         from phongfit._render import to_jax
     scene = load(args)
-    n = args.warmup + args.frames + 1
+    n = args.warmup + args.frames  # the first call, warmup - 1 untimed frames, then `frames` timed ones
     scenes = moved_scenes(scene, n)
     rss_before = current_rss_mb()
     out = {"triangles": int(np.asarray(scene.mesh.faces).shape[0]), "size": args.size, "phongfit": pf.__file__}
 
-    # The main column: the public call, numpy scene in, numpy image out.
-    first, times, img = _time_frames(lambda s: np.asarray(pf.render(s)), scenes, args.warmup)
-    out["render"] = _summary(first, times)
-
-    # Scenes converted to JAX arrays before timing.
-    if not args.main_only:
-        converted = [to_jax(s) for s in scenes]
+    # The main column: the public call, numpy scene in, numpy image out. Its first
+    # call (compile) comes first; then, with the second column, the frames of the
+    # two columns alternate (numpy scene, converted scene, ...), so that neither
+    # gets the quieter or the noisier part of the process's life.
+    frame = lambda s: np.asarray(pf.render(s))  # noqa: E731
+    if args.main_only:
+        first, times, img = _time_frames(frame, scenes, args.warmup)
+        out["render"] = _summary(first, times)
+    else:
+        converted = [to_jax(s) for s in scenes]  # scenes converted to JAX arrays before timing
         jax.block_until_ready(converted)
-        first, times, img = _time_frames(lambda s: np.asarray(pf.render(s)), converted, args.warmup)
-        out["to_jax"] = _summary(first, times)
+        t0 = time.perf_counter()
+        img = frame(scenes[0])
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        frame(converted[0])
+        first_converted = time.perf_counter() - t0
+        times, times_converted = [], []
+        for i in range(1, len(scenes)):
+            for s, ts in ((scenes[i], times), (converted[i], times_converted)):
+                t0 = time.perf_counter()
+                img = frame(s)
+                dt = time.perf_counter() - t0
+                if i >= args.warmup:
+                    ts.append(dt)
+        out["render"] = _summary(first, times)
+        out["to_jax"] = _summary(first_converted, times_converted)
     try:  # diagnostics; not every version has them public
         out["capacity"] = int(pf.scene_capacity(scenes[0]))
         c0 = to_jax(scenes[0])
@@ -210,7 +231,7 @@ def work_llvmpipe(args):
     from phongfit.gl import GLRenderer
 
     scene = load(args)
-    n = args.warmup + args.frames + 1
+    n = args.warmup + args.frames  # the first call, warmup - 1 untimed frames, then `frames` timed ones
     scenes = moved_scenes(scene, n)
     rss_before = current_rss_mb()
     gl = GLRenderer()
@@ -297,17 +318,32 @@ def run_jaxrenderer(python, subdivisions, size, frames, timeout):
     return out
 
 
+IDLE = {"below": 0.25, "wait": 60.0}  # set from --idle-below / --idle-wait
+
+
 def run_worker(kind, subdivisions, size, frames, warmup, extra=(), python=None, pythonpath=None):
     """One worker in a fresh process: `python` (default: this one) with `pythonpath`
-    first on the path (a checkout's phongfit)."""
+    first on the path (a checkout's phongfit). It starts once other processes use
+    less than IDLE["below"] of the cores (waiting at most IDLE["wait"] s), and the
+    share of the cores they used while it ran is recorded (`others_frac`)."""
+    from bench_latency import cpu_ticks, others_cpu, wait_for_idle
+
     cmd = [python or sys.executable, __file__, "--worker", kind, "--subdivisions", str(subdivisions),
            "--size", str(size), "--frames", str(frames), "--warmup", str(warmup),
            "--scene-file", str(scene_file(subdivisions, size)), *extra]
     env = dict(os.environ, PYTHONPATH=str(pythonpath or ROOT))
+    waited = wait_for_idle(IDLE["below"], IDLE["wait"])
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    load0, t0 = cpu_ticks(), time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    wall, load1 = time.perf_counter() - t0, cpu_ticks()
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    own = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
     if p.returncode != 0:
         return {"error": (p.stderr.strip().splitlines() or [f"exit {p.returncode}"])[-1]}
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    out.update(others_cpu(load0, load1, own, wall), waited_for_idle_s=waited)
+    return out
 
 
 def pooled(runs):
@@ -325,6 +361,7 @@ def pooled(runs):
             out[col] = {"first_call_s": first, "frame_ms": frames, "median_ms": med, "min_ms": float(np.min(frames)),
                         "compile_s": float(np.median([r[col]["compile_s"] for r in runs])), "repeats": len(runs)}
     out["peak_rss_mb"] = float(np.median([r["peak_rss_mb"] for r in runs]))
+    out["others_frac"] = [r.get("others_frac") for r in runs]
     return out
 
 
@@ -365,6 +402,13 @@ def _ratio(a, b, spec=".2f"):
     return _fmt(a / b if a and b else None, spec)
 
 
+def _load(row) -> str:
+    """The largest share of the cores other processes used during this row's workers."""
+    fr = [f for k in ("phongfit", "phongfit_baseline", "llvmpipe") for f in
+          (row.get(k, {}).get("others_frac") or []) if isinstance(row.get(k, {}).get("others_frac"), list) and f is not None]
+    return f"max {max(fr):.0%}" if fr else "–"
+
+
 def table(res) -> str:
     """The Markdown table of a run (also printed)."""
     base = bool(res.get("baseline"))
@@ -372,7 +416,8 @@ def table(res) -> str:
             "compile s", "phongfit peak MB"]
     if base:
         head += ["baseline pf.render ms", "baseline to_jax ms", "baseline compile s", "pf.render / baseline"]
-    head += ["llvmpipe ms", "llvmpipe lean ms", "pf.render / lean", "llvmpipe peak MB", "jaxrenderer ms"]
+    head += ["llvmpipe ms", "llvmpipe lean ms", "pf.render / lean", "llvmpipe peak MB", "jaxrenderer ms",
+             "others' load"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in res["sizes"]:
         pf_, gl, jr, b = r.get("phongfit", {}), r.get("llvmpipe", {}), r.get("jaxrenderer", {}), r.get("phongfit_baseline", {})
@@ -392,7 +437,8 @@ def table(res) -> str:
         cells += [_fmt(gl_ms, ".1f") if "error" not in gl else f"error: {gl['error']}",
                   _fmt(gl.get("gl_min_frame", {}).get("median_ms"), ".1f"),
                   _ratio(ms, gl.get("gl_min_frame", {}).get("median_ms")), _fmt(gl.get("peak_rss_mb"), ".0f"),
-                  _fmt(jr_ms, ".0f") if jr_ms else jr.get("note", jr.get("error", "–"))]
+                  _fmt(jr_ms, ".0f") if jr_ms else jr.get("note", jr.get("error", "–")),
+                  _load(r)]
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     big = res.get("big")
     if big:
@@ -489,7 +535,7 @@ def plot(res):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="sizes 3 and 5, 7 frames, no jaxrenderer, no big scene")
-    ap.add_argument("--sizes", type=int, nargs="+", default=[3, 5, 6], help="icosphere subdivisions")
+    ap.add_argument("--sizes", type=int, nargs="*", default=[3, 5, 6], help="icosphere subdivisions (none: only the scaling check)")
     ap.add_argument("--size", type=int, default=512, help="image width = height")
     ap.add_argument("--frames", type=int, default=9, help="timed frames (median; at least 7)")
     ap.add_argument("--warmup", type=int, default=2, help="untimed frames after the first call")
@@ -510,6 +556,9 @@ def main(argv=None):
     ap.add_argument("--baseline-python", metavar="PATH",
                     help="the interpreter for --baseline (default: DIR/.venv/bin/python if there, else this one)")
     ap.add_argument("--baseline-label", help="its name in the docs (default: DIR and its commit)")
+    ap.add_argument("--idle-below", type=float, default=0.25,
+                    help="start each worker once other processes use less than this fraction of the cores")
+    ap.add_argument("--idle-wait", type=float, default=60, help="... waiting at most this many seconds (0: never wait)")
     ap.add_argument("--results", default="results", help="name of the JSON and Markdown files in experiments/out/bench_render")
     ap.add_argument("--no-docs", action="store_true", help="do not write docs/performance.md and the figure")
     ap.add_argument("--worker", choices=["phongfit", "llvmpipe"], help=argparse.SUPPRESS)
@@ -523,6 +572,7 @@ def main(argv=None):
         print(json.dumps(work(args)))
         return
 
+    IDLE.update(below=args.idle_below, wait=args.idle_wait)
     if args.quick:
         args.sizes, args.frames = [3, 5], 7
         args.no_jaxrenderer = args.no_big = True
