@@ -48,7 +48,10 @@ another checkout (its own `.venv/bin/python` if it has one, `PYTHONPATH=DIR`), i
 the same run, next to this one. Reported: the median of the timed frames after
 warm-up frames (at least 7 frames); compile = the first call minus that median
 (the first call of the main column, in a fresh process: tracing, compiling, and
-the eager conversions' first dispatch).
+the eager conversions' first dispatch). The workers get `PHONGFIT_CACHE_DIR` set to
+a new, empty folder each (removed after), so that the compile time is a first
+run's and nothing is read from or written to `~/.cache/phongfit`; `--cache-dir`
+names another folder (or `off`).
 
     python experiments/bench_render.py             # full run, writes docs/performance.md
     python experiments/bench_render.py --quick     # 2 sizes, fewer frames, no jaxrenderer, no big scene
@@ -60,8 +63,10 @@ import json
 import os
 import platform
 import resource
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -174,6 +179,7 @@ def _time_frames(frame, items, warmup):
 
 def work_phongfit(args):
     import jax
+
     import phongfit as pf
 
     to_jax = getattr(pf, "to_jax", None)
@@ -319,6 +325,7 @@ def run_jaxrenderer(python, subdivisions, size, frames, timeout):
 
 
 IDLE = {"below": 0.25, "wait": 60.0}  # set from --idle-below / --idle-wait
+CACHE = {"dir": None}  # --cache-dir: None = a new, empty PHONGFIT_CACHE_DIR per worker
 
 
 def run_worker(kind, subdivisions, size, frames, warmup, extra=(), python=None, pythonpath=None):
@@ -332,6 +339,10 @@ def run_worker(kind, subdivisions, size, frames, warmup, extra=(), python=None, 
            "--size", str(size), "--frames", str(frames), "--warmup", str(warmup),
            "--scene-file", str(scene_file(subdivisions, size)), *extra]
     env = dict(os.environ, PYTHONPATH=str(pythonpath or ROOT))
+    # The compile time of a first-time user: the persistent cache (phongfit >= the
+    # cache commit) in a fresh folder, unless --cache-dir names one (or "off").
+    fresh = tempfile.mkdtemp(prefix="bench_render_cache_") if CACHE["dir"] is None else None
+    env["PHONGFIT_CACHE_DIR"] = fresh or CACHE["dir"]
     waited = wait_for_idle(IDLE["below"], IDLE["wait"])
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     load0, t0 = cpu_ticks(), time.perf_counter()
@@ -339,6 +350,8 @@ def run_worker(kind, subdivisions, size, frames, warmup, extra=(), python=None, 
     wall, load1 = time.perf_counter() - t0, cpu_ticks()
     ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     own = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+    if fresh:
+        shutil.rmtree(fresh, ignore_errors=True)
     if p.returncode != 0:
         return {"error": (p.stderr.strip().splitlines() or [f"exit {p.returncode}"])[-1]}
     out = json.loads(p.stdout.strip().splitlines()[-1])
@@ -559,6 +572,8 @@ def main(argv=None):
     ap.add_argument("--idle-below", type=float, default=0.25,
                     help="start each worker once other processes use less than this fraction of the cores")
     ap.add_argument("--idle-wait", type=float, default=60, help="... waiting at most this many seconds (0: never wait)")
+    ap.add_argument("--cache-dir", help="PHONGFIT_CACHE_DIR for the phongfit workers (default: a new empty "
+                    "folder per worker, so compile times are a first run's; 'off' turns the cache off)")
     ap.add_argument("--results", default="results", help="name of the JSON and Markdown files in experiments/out/bench_render")
     ap.add_argument("--no-docs", action="store_true", help="do not write docs/performance.md and the figure")
     ap.add_argument("--worker", choices=["phongfit", "llvmpipe"], help=argparse.SUPPRESS)
@@ -573,6 +588,7 @@ def main(argv=None):
         return
 
     IDLE.update(below=args.idle_below, wait=args.idle_wait)
+    CACHE["dir"] = args.cache_dir
     if args.quick:
         args.sizes, args.frames = [3, 5], 7
         args.no_jaxrenderer = args.no_big = True

@@ -31,11 +31,10 @@ import numpy as np  # noqa: E402
 
 import phongfit as pf  # noqa: E402
 
-fit = pf.fit
 try:
-    from phongfit._fit import SOLVERS  # noqa: E402
-except ImportError:  # moved in a later layout: the solvers this benchmark has always compared
-    SOLVERS = ("varpro", "lm", "gauss_newton", "dogleg", "bfgs")
+    from phongfit.fit import SOLVERS, fit  # noqa: E402  (the fit package, after the refactor)
+except ImportError:  # dfefe1c and before, where pf.fit is a function in phongfit._fit
+    from phongfit._fit import SOLVERS, fit  # noqa: E402
 
 TRUTH = {"rho_a": 0.3, "rho_d": 0.7, "rho_s": 0.5, "shininess": 40.0}
 HERE = os.path.dirname(os.path.abspath(__file__))

@@ -3,23 +3,26 @@
 Exit status: 0 on success; 2 for a bad input (a bad scene, image, option or path:
 one line `phongfit: error: <message>` on stderr, nothing written) and for
 argparse usage errors; 1 for anything unexpected (one line too; set
-PHONGFIT_DEBUG=1 for the traceback).
+PHONGFIT_DEBUG=1 for the traceback); 130 / 143 when SIGINT / SIGTERM stopped the
+run (`phongfit: error: interrupted`, no file written).
+
+This module imports only the standard library at import time (and `phongfit`'s
+`__init__` is lazy), so that `main` installs its signal handlers before JAX is
+imported: see `phongfit._signals`.
 """
 
 import argparse
 import json
 import os
-import re
 import sys
-import tempfile
 import time
 
-from ._atomic import atomic_path
-from ._scene import COMPONENTS, SHADINGS
+from . import _signals
+from ._atomic import atomic_path, probe_folder
 
 PROG = "phongfit"
 BACKENDS = ("jax", "glsl", "mitsuba")
-FREE = ("rho_a", "rho_d", "rho_s", "shininess")
+FREE = ("rho_a", "rho_d", "rho_s", "shininess")  # phongfit.fit.DEFAULT_FREE
 IMAGE_OUT = (".exr", ".png", ".npy")
 IMAGE_IN = (".exr", ".png", ".jpg", ".jpeg", ".npy")
 PLOT_OUT = (".png", ".pdf", ".svg")
@@ -38,6 +41,7 @@ class NotBuilt(Exception):
 
 def _parser() -> argparse.ArgumentParser:
     from . import __version__
+    from ._scene import SHADINGS
 
     p = argparse.ArgumentParser(
         prog=PROG,
@@ -100,36 +104,29 @@ _positive_int = _int_at_least(1)
 _nonneg_int = _int_at_least(0)
 
 
-def _list(text: str, flag: str, allowed) -> tuple:
+def _components(text: str) -> tuple:
+    """--components: a comma-separated subset of ambient,diffuse,specular."""
+    from ._scene import SceneError, check_components
+
     items = [t.strip() for t in text.split(",") if t.strip()]
-    if not items:
-        raise InputError(f"{flag}: expected a comma-separated list of: {', '.join(allowed)}")
-    for t in items:
-        if t not in allowed:
-            raise InputError(f"{flag}: unknown value {t!r} (expected some of: {', '.join(allowed)})")
     if len(set(items)) != len(items):
-        raise InputError(f"{flag}: a value is repeated in {text!r}")
-    return tuple(t for t in allowed if t in items)
-
-
-_FREE_RE = re.compile(r"^(rho_a|rho_d|rho_s|shininess|L_a|L_d|L_s|lights\[\d+\]\.L_[ads])$")
+        raise InputError(f"--components: a value is repeated in {text!r}")
+    try:
+        return check_components(items, "--components")
+    except SceneError as err:
+        raise InputError(str(err)) from None
 
 
 def _free(text: str) -> tuple:
     """--free: the fitter's names (the material's, and the lights' colours: L_d for
     every light, lights[i].L_d for one), in the order given; the fitter refuses
     the sets it cannot identify."""
-    items = [t.strip() for t in text.split(",") if t.strip()]
-    if not items:
-        raise InputError(f"--free: expected a comma-separated list of: {', '.join(FREE)}")
-    for t in items:
-        if not _FREE_RE.match(t):
-            raise InputError(
-                f"--free: unknown value {t!r} (expected some of: {', '.join(FREE)}, L_a, L_d, L_s, lights[i].L_d, ...)"
-            )
-    if len(set(items)) != len(items):
-        raise InputError(f"--free: a value is repeated in {text!r}")
-    return tuple(items)
+    from .fit._params import FitError, parse_free_names
+
+    try:
+        return parse_free_names(text)
+    except FitError as err:
+        raise InputError("--" + str(err)) from None
 
 
 # -- checks done before any work -----------------------------------------------
@@ -150,15 +147,13 @@ def _check_writable(path: str, flag: str) -> None:
     if not os.path.isdir(folder):
         raise InputError(f"{flag}: {path}: the folder {folder} does not exist")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=".phongfit-probe.", dir=folder)
+        probe_folder(folder)
     except OSError as err:
         raise InputError(f"{flag}: {path}: cannot write in {folder} ({err.strerror or err})") from None
-    os.close(fd)
-    os.remove(tmp)
 
 
 def _load_scene(path: str):
-    from ._scene import load_scene
+    from ._scene_io import load_scene
 
     return load_scene(path)
 
@@ -203,7 +198,7 @@ def _render(args) -> int:
     _check_writable(args.out, "--out")
     if args.backend != "mitsuba" and (args.spp is not None or args.seed is not None or args.bsdf is not None):
         raise InputError("--spp, --seed and --bsdf apply to --backend mitsuba only")
-    components = None if args.components is None else _list(args.components, "--components", COMPONENTS)
+    components = None if args.components is None else _components(args.components)
     scene = _load_scene(args.scene)
     changes = {}
     if args.shading is not None:
@@ -266,7 +261,7 @@ def _fit(args) -> int:
         kwargs["solver"] = args.solver
     if args.max_steps is not None:
         kwargs["max_steps"] = args.max_steps
-    fit = _import("phongfit._fit", "fit", "fitting")
+    fit = _import("phongfit.fit", "fit", "fitting")
     plot = _import("phongfit._fitplot", "plot_fit_report", "--plot") if args.plot is not None else None
 
     start = time.perf_counter()
@@ -354,8 +349,7 @@ def _bad_input_types() -> tuple:
     for module, name in (
         ("phongfit.gl", "GLUnavailable"),
         ("phongfit.mitsuba", "MitsubaUnavailable"),
-        ("phongfit._fit", "FitError"),
-        ("phongfit._fit_model", "FitError"),
+        ("phongfit.fit._params", "FitError"),
     ):
         t = getattr(sys.modules.get(module), name, None)
         if isinstance(t, type) and issubclass(t, BaseException):
@@ -373,27 +367,63 @@ def _error(message: str) -> None:
 
 
 def main(argv=None) -> int:
-    """Run the command line; returns the exit status."""
+    """Run the command line; returns the exit status.
+
+    **Arguments:**
+
+    - `argv`: the arguments; None (the console script, `python -m phongfit`) reads
+      `sys.argv` and means that this call is the whole process: SIGINT and SIGTERM
+      then end it at once (within `phongfit._signals.GRACE` seconds when it is
+      inside XLA), with one line, status 130 / 143 and no file written (see
+      `phongfit._signals`). With a list (a call from Python) an interrupt raises
+      inside, unwinds and returns 130 / 143; the handlers are restored on return.
+    """
+    process = argv is None
+    with _signals.handled(process=process):
+        code, message = _run(argv)
+    if message is not None:
+        _error(message)
+    return code
+
+
+def _run(argv) -> tuple[int, str | None]:
+    """(exit status, error line or None); interrupts end the process in process mode."""
+    process = argv is None
     try:
-        args = _parser().parse_args(argv)
-    except SystemExit as stop:  # --help, --version, usage errors (status 2)
-        return stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 2)
-    try:
-        return args.func(args)
-    except KeyboardInterrupt:
-        _error("interrupted")
-        return 130
-    except Exception as err:  # noqa: BLE001 -- one line, never a traceback
+        _signals.check()
+        from . import _cache  # imports JAX: after the handlers
+
+        _cache.enable()
+        try:
+            args = _parser().parse_args(argv)
+        except SystemExit as stop:  # --help, --version, usage errors (status 2)
+            _signals.check()
+            return (stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 2)), None
+        code = args.func(args)
+        _signals.check()  # an interrupt swallowed on the way still counts
+        return code, None
+    except BaseException as err:  # noqa: BLE001 -- one line, never a traceback
+        signum = _signals.pending()
+        if signum is None and isinstance(err, _signals.Interrupted):
+            signum = err.signum
+        if signum is not None or isinstance(err, KeyboardInterrupt):
+            # An error raised while a signal is pending is the signal's doing (a
+            # C extension's import turns KeyboardInterrupt into ImportError).
+            # (In process mode the handler has already ended the process; this
+            # is for a KeyboardInterrupt from elsewhere.)
+            status = 128 + (signum if signum is not None else 2)
+            if process:
+                _signals.finish(status, f"{PROG}: error: interrupted")
+            return status, "interrupted"
+        if not isinstance(err, Exception):
+            raise
         if os.environ.get("PHONGFIT_DEBUG"):
             raise
         if isinstance(err, _bad_input_types()):
-            _error(_one_line(err))
-            return 2
+            return 2, _one_line(err)
         if isinstance(err, NotBuilt):
-            _error(_one_line(err))
-            return 1
-        _error(f"unexpected {type(err).__name__}: {_one_line(err)}")
-        return 1
+            return 1, _one_line(err)
+        return 1, f"unexpected {type(err).__name__}: {_one_line(err)}"
 
 
 if __name__ == "__main__":  # pragma: no cover

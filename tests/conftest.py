@@ -6,6 +6,9 @@ import os
 import jax
 
 jax.config.update("jax_enable_x64", True)
+# Mixing float32 and float64 (or int and float) silently is a bug in a library
+# that promises both dtypes: the suite runs with JAX's strict promotion.
+jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 import pytest  # noqa: E402
 
@@ -38,3 +41,14 @@ def mitsuba_available():
             raise
         pytest.skip(f"Mitsuba unavailable: {err}")
     return True
+
+
+def pytest_collection_modifyitems(config, items):
+    """A test that asks for a back end's fixture carries its marker, so that
+    `make test-fast` (-m "not slow and not gl and not mitsuba") leaves it out."""
+    for item in items:
+        names = getattr(item, "fixturenames", ())
+        if "gl_available" in names:
+            item.add_marker(pytest.mark.gl)
+        if "mitsuba_available" in names:
+            item.add_marker(pytest.mark.mitsuba)
