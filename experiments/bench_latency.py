@@ -573,7 +573,7 @@ def main(argv=None):
             nw = max([r["cache_files_before"] for r in warm] or [0])
             nc = max([r["cache_files_after"] for r in cold] or [0])
             res["cache_note"][c.label] = (
-                f"PHONGFIT_CACHE_DIR stayed empty (no persistent cache): cold and warm are the same measurement"
+                "PHONGFIT_CACHE_DIR stayed empty (no persistent cache): cold and warm are the same measurement"
                 if nw == 0 and nc == 0 else
                 f"PHONGFIT_CACHE_DIR in use: a cold run leaves up to {nc} files, the warm runs found {nw}")
     failed = [(lab, k) for lab, d in raw.items() for k, v in d.items() if any(r["rc"] != 0 for r in v)]
