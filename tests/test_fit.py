@@ -204,3 +204,14 @@ def test_recovery_from_glsl_target(gl_available):
     target = np.asarray(render_glsl(scene.replace(material=TRUTH)))
     res = fit(scene, target, truth=TRUTH)
     assert max(rel_err(res, TRUTH).values()) <= 1e-3
+
+
+@pytest.mark.parametrize("solver", ["lm", "gauss_newton", "dogleg", "bfgs"])
+def test_optimistix_solvers_in_float32_with_x64_on(solver):
+    """The pixels in float32, the solver's own state in float64 (x64 is on here):
+    every optimistix solver runs and recovers an exact target."""
+    scene = pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 2}, camera={"width": 32, "height": 32})
+    target = np.asarray(pf.render(scene.replace(material={"rho_d": 0.6, "shininess": 30.0}), dtype=jnp.float32))
+    r = fit(scene, target, solver=solver, dtype=jnp.float32, free=["rho_d", "shininess"])
+    assert r.converged and r.dtype == "float32", r.reason
+    assert abs(r.material["rho_d"] - 0.6) < 1e-3 and abs(r.material["shininess"] - 30.0) < 0.05

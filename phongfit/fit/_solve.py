@@ -124,16 +124,23 @@ def natural_residual(fs: FreeSet, v, base: Params, data) -> jax.Array:
     return jnp.concatenate([residual(sd, params, own) for sd in data])
 
 
+def _outer(dtype):
+    """The solvers' own dtype: float64 whenever JAX has it (optimistix mixes its float
+    constants with y's dtype), while the pixels are computed in the fit's dtype."""
+    return jnp.float64 if jax.config.jax_enable_x64 else dtype
+
+
 def _optimistix(fs, name, rtol, atol, max_steps, data, base, v0, token):
     dt = v0.dtype
+    outer = _outer(dt)
     scale = 1 / jnp.sqrt(sum(sd.count for sd in data))
 
     def fn(z, args):
-        r = natural_residual(fs, jnp.exp(z), base, data) * scale
+        r = (natural_residual(fs, jnp.exp(z).astype(dt), base, data) * scale).astype(outer)
         return r, jnp.sqrt(jnp.sum(r * r))
 
     inner = make_solver(name, rtol, atol)
-    z0 = jnp.log(v0)
+    z0 = jnp.log(v0).astype(outer)
     if name == "bfgs":
         solver = RecordingMinimiser(inner, max_steps, token)
         fmin = lambda z, args: (0.5 * fn(z, args)[1] ** 2, fn(z, args)[1])  # noqa: E731
@@ -149,11 +156,11 @@ def _optimistix(fs, name, rtol, atol, max_steps, data, base, v0, token):
         return jax.lax.cond(
             i < k,
             lambda: fn(ys[i], None)[1],
-            lambda: jnp.asarray(jnp.nan, dt),
+            lambda: jnp.asarray(jnp.nan, outer),
         )
 
     hist_r = jax.lax.map(rmse_at, jnp.arange(max_steps + 1))
-    return jnp.exp(sol.value).astype(dt), k, _code(sol.result), jnp.array(False), (hist_v, hist_r)
+    return jnp.exp(sol.value).astype(dt), k, _code(sol.result), jnp.array(False), (hist_v.astype(dt), hist_r.astype(dt))
 
 
 def program(fs: FreeSet, solver: str, rtol: float, atol: float, max_steps: int, live: bool):
