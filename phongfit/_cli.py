@@ -66,6 +66,7 @@ def _parser() -> argparse.ArgumentParser:
         "default: the scene's material.bsdf, else gl_phong)",
     )
     r.add_argument("--supersample", type=_positive_int, metavar="K", help="k x k samples per pixel, box-filtered")
+    r.add_argument("--quiet", action="store_true", help="no progress bar (none is shown off a terminal anyway)")
     r.set_defaults(func=_render)
 
     f = sub.add_parser("fit", help="fit the material of a scene to a target image", description="Fit the scene's material to a target image.")
@@ -77,6 +78,7 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--mask", metavar="IMG", help="image of the target's size: pixels whose mean RGB is > 0.5 are fitted")
     f.add_argument("--plot", metavar="REPORT.png", help="also write a report figure (.png, .pdf or .svg)")
     f.add_argument("--max-steps", type=_positive_int, metavar="N", help="solver step limit")
+    f.add_argument("--quiet", action="store_true", help="no live progress (none is shown off a terminal anyway)")
     f.set_defaults(func=_fit)
 
     d = sub.add_parser("demo", help="render and fit the built-in demo", description="Run the built-in demo.")
@@ -225,7 +227,7 @@ def _render(args) -> int:
             from .mitsuba import parse_bsdf_option
 
             kwargs["bsdf"] = parse_bsdf_option(args.bsdf)
-        image = render_mitsuba(scene, **kwargs)
+        image = render_mitsuba(scene, quiet=args.quiet, **kwargs)
     save_image(args.out, np.asarray(image))
     print(f"{PROG}: wrote {args.out} ({scene.camera.width}x{scene.camera.height}, backend {args.backend})")
     return 0
@@ -265,7 +267,7 @@ def _fit(args) -> int:
     plot = _import("phongfit._fitplot", "plot_fit_report", "--plot") if args.plot is not None else None
 
     start = time.perf_counter()
-    result = _fit_with_progress(fit, scene, target, kwargs)
+    result = _fit_with_progress(fit, scene, target, kwargs, quiet=args.quiet)
     data = result.to_dict()
     _write_json(args.out, data)
     if plot is not None:
@@ -275,15 +277,21 @@ def _fit(args) -> int:
     return 0
 
 
-def _fit_with_progress(fit, scene, target, kwargs):
-    """Run `fit` with a live line on stderr (iteration, rmse, elapsed). The line
-    starts with the first iteration, so that an error raised before (a bad `free`
-    or solver) stays the only line; on a terminal a spinner shows the wait."""
+def _fit_with_progress(fit, scene, target, kwargs, quiet=False):
+    """Run `fit`, on a terminal with a live line on stderr (iteration, rmse,
+    elapsed) that starts with the first iteration, so that an error raised before
+    (a bad `free` or solver) stays the only line, and a spinner for the wait.
+    Elsewhere (or with --quiet) the fit runs without live progress, which keeps
+    its compiled program cacheable between processes."""
+    from ._bars import enabled
+
+    if not enabled(quiet):
+        return fit(scene, target, **kwargs)
     from rich.console import Console
     from rich.progress import Progress, TextColumn, TimeElapsedColumn
 
     console = Console(stderr=True)
-    spinner = console.status("fit: preparing and compiling") if console.is_terminal else None
+    spinner = console.status("fit: preparing and compiling")
     state = {}
 
     def progress(info: dict) -> None:

@@ -191,7 +191,7 @@ def test_mitsuba_backend_gets_spp_and_seed(capsys, tmp_path, scene_dir, monkeypa
         capsys, "render", scene_dir / "scene.json", "--out", tmp_path / "m.npy", "--backend", "mitsuba", "--spp", "16", "--seed", "3"
     )
     assert code == 0, err
-    assert calls == [{"spp": 16, "seed": 3}]
+    assert calls == [{"spp": 16, "seed": 3, "quiet": False}]
     np.testing.assert_array_equal(np.load(tmp_path / "m.npy"), reference * 0.5)
 
 
@@ -237,13 +237,16 @@ class _FakeResult:
 
 @pytest.fixture
 def fake_fit(monkeypatch):
+    import phongfit.fit._params  # noqa: F401  (the CLI parses --free with it; loaded before the fake)
+
     calls = {}
     mod = types.ModuleType("phongfit._fit")
 
-    def fit(scene, target, *, free, progress, **kw):
-        calls.update(scene=scene, target=target, free=free, **kw)
+    def fit(scene, target, *, free, progress=None, **kw):
+        calls.update(scene=scene, target=target, free=free, live=progress is not None, **kw)
         for i in range(3):
-            progress({"iteration": i, "t": 0.1 * i, "rmse": 1.0 / (i + 1)})
+            if progress is not None:
+                progress({"iteration": i, "t": 0.1 * i, "rmse": 1.0 / (i + 1)})
         return _FakeResult({"rho_a": 0.5, "rho_d": np.array([0.8, 0.5, 0.3]), "rho_s": 0.7, "shininess": 20.0})
 
     mod.fit = fit
@@ -260,7 +263,8 @@ def fake_fit(monkeypatch):
     return calls
 
 
-def test_fit_writes_result_json(capsys, tmp_path, scene_dir, reference, fake_fit):
+def test_fit_writes_result_json(capsys, tmp_path, scene_dir, reference, fake_fit, monkeypatch):
+    monkeypatch.setattr("phongfit._bars.enabled", lambda quiet=None, stream=None: not quiet)  # as on a terminal
     pf.io.save_image(tmp_path / "target.exr", reference)
     mask = np.zeros((H, W, 3), np.float32)
     mask[: H // 2] = 1
@@ -279,7 +283,7 @@ def test_fit_writes_result_json(capsys, tmp_path, scene_dir, reference, fake_fit
     np.testing.assert_array_equal(fake_fit["target"], reference)
     np.testing.assert_array_equal(fake_fit["mask"], np.arange(H)[:, None].repeat(W, 1) < H // 2)
     assert fake_fit["plot"] == str(tmp_path / "report.png")
-    assert "iteration" in err and "rmse" in err  # the progress line, on stderr
+    assert "iteration" in err and "rmse" in err and fake_fit["live"]  # the progress line, on stderr
     assert "res.json" in out
     assert sorted(os.listdir(tmp_path)) == ["mask.png", "report.png", "res.json", "target.exr"]
 
@@ -290,6 +294,7 @@ def test_fit_defaults(capsys, tmp_path, scene_dir, reference, fake_fit):
     assert code == 0, err
     assert fake_fit["free"] == ("rho_a", "rho_d", "rho_s", "shininess")
     assert "solver" not in fake_fit and "mask" not in fake_fit and "max_steps" not in fake_fit
+    assert not fake_fit["live"]  # off a terminal: no live progress, so the fit's program can be cached
 
 
 def test_fit_failed_write_leaves_nothing(capsys, tmp_path, scene_dir, reference, fake_fit, monkeypatch):
@@ -388,7 +393,6 @@ def test_fit_recovers_the_material_through_the_cli(capsys, tmp_path, scene_dir, 
     np.testing.assert_allclose(m["rho_d"], [0.8, 0.5, 0.3], rtol=1e-3)
     np.testing.assert_allclose([m["rho_a"], m["rho_s"], m["shininess"]], [0.5, 0.7, 20.0], rtol=1e-3)
     assert result["converged"] is True and result["rmse"] < 1e-4
-    assert "iteration" in err
 
 
 # -- demo, version, help, usage --------------------------------------------------

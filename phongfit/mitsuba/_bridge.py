@@ -22,6 +22,7 @@ and (through gl_phong's attenuation correction) any attenuation.
 
 import numpy as np
 
+from .._bars import progress
 from .._geometry import world_mesh_np
 from .._scene import Scene, SceneError, check_components, check_shading
 from .._scene_io import BSDF_TYPES
@@ -261,7 +262,9 @@ def _passes(scene: Scene, bsdf: dict, components):
     return [((light,), ambient if i == 0 else None) for i, light in enumerate(scene.lights)]
 
 
-def render_mitsuba(scene: Scene, *, spp: int = 64, seed: int = 0, bsdf=None, shading=None, components=None) -> np.ndarray:
+def render_mitsuba(
+    scene: Scene, *, spp: int = 64, seed: int = 0, bsdf=None, shading=None, components=None, quiet: bool | None = None
+) -> np.ndarray:
     """Render `scene` with Mitsuba 3 (`llvm_ad_rgb`).
 
     **Arguments:**
@@ -272,6 +275,8 @@ def render_mitsuba(scene: Scene, *, spp: int = 64, seed: int = 0, bsdf=None, sha
     - `seed`: the sampler's seed; two seeds give independent noise.
     - `bsdf`: as in `to_mitsuba_dict`.
     - `shading`, `components`: override the scene's.
+    - `quiet`: no progress bar (one is shown, one step per light pass, on a
+      terminal; default: `PHONGFIT_QUIET`).
 
     **Returns:** `(H, W, 4)` float32, linear RGB and coverage alpha (the film's
     alpha: the fraction of the pixel's samples that hit the mesh), top row first;
@@ -290,12 +295,15 @@ def render_mitsuba(scene: Scene, *, spp: int = 64, seed: int = 0, bsdf=None, sha
     components = check_components(scene.components if components is None else components)
     rgb = None
     alpha = None
-    for lights, ambient in _passes(scene, bsdf, components):
-        d = _build(mi, scene, spp, bsdf, lights, components, ambient)
-        img = np.asarray(mi.render(mi.load_dict(d), seed=int(seed), spp=int(spp)), np.float32)
-        rgb = img[..., :3] if rgb is None else rgb + img[..., :3]
-        if alpha is None:
-            alpha = img[..., 3]
+    passes = _passes(scene, bsdf, components)
+    with progress(f"Mitsuba, {spp} spp", total=len(passes), quiet=quiet) as advance:
+        for lights, ambient in passes:
+            d = _build(mi, scene, spp, bsdf, lights, components, ambient)
+            img = np.asarray(mi.render(mi.load_dict(d), seed=int(seed), spp=int(spp)), np.float32)
+            rgb = img[..., :3] if rgb is None else rgb + img[..., :3]
+            if alpha is None:
+                alpha = img[..., 3]
+            advance()
     bg = np.asarray(scene.background, np.float32)
     rgb = rgb + (1 - alpha)[..., None] * bg
     return np.concatenate([rgb, alpha[..., None]], -1).astype(np.float32)
