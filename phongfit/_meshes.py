@@ -5,6 +5,8 @@ with counter-clockwise (outward-facing) triangles and analytic unit normals
 where the surface has them.
 """
 
+import os
+
 import numpy as np
 
 
@@ -140,6 +142,55 @@ def builtin_face_count(name: str, params: dict) -> int:
 
 def builtin_mesh(name: str, params: dict):
     """`(positions, faces, normals or None)` of a built-in mesh (parameters as
-    validated against `BUILTINS`)."""
+    validated against `BUILTINS`).
+
+    The icosphere and the blob are built on trimesh, whose import alone takes
+    about 0.4 s; their arrays are kept in the persistent cache's folder
+    (`meshes/`, keyed by the name, the parameters and the trimesh version), so that
+    a later process reads them back instead.
+    """
     builder, _ = BUILTINS[name]
-    return builder(**params)
+    if name not in ("icosphere", "blob"):
+        return builder(**params)
+    path = _cache_path(name, params)
+    if path is not None and os.path.isfile(path):
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                normals = z["normals"] if z["normals"].size else None
+                return z["positions"], z["faces"], normals
+        except Exception:  # noqa: BLE001 -- a damaged entry is rebuilt
+            pass
+    positions, faces, normals = builder(**params)
+    if path is not None:
+        _store(path, positions, faces, normals)
+    return positions, faces, normals
+
+
+def _cache_path(name: str, params: dict) -> str | None:
+    import hashlib
+    import importlib.metadata
+    import json
+
+    from ._cache import cache_dir
+
+    folder = cache_dir()
+    if folder is None:
+        return None
+    try:
+        version = importlib.metadata.version("trimesh")
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    key = json.dumps([name, params, version, 1], sort_keys=True)
+    return os.path.join(folder, "meshes", hashlib.blake2b(key.encode(), digest_size=16).hexdigest() + ".npz")
+
+
+def _store(path: str, positions, faces, normals) -> None:
+    from ._atomic import atomic_path
+
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with atomic_path(path, ".npz") as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, positions=positions, faces=faces, normals=np.zeros(0) if normals is None else normals)
+    except OSError:
+        pass  # a read-only cache: build again next time

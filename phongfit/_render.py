@@ -52,6 +52,17 @@ def check_dtype(dtype, field: str = "dtype") -> np.dtype:
     return dt
 
 
+def to_device(x, dtype):
+    """A host array on the device, cast on the host first (floats to `dtype`, ints to
+    int32): a transfer, not an eager JAX program per leaf."""
+    a = np.asarray(x)
+    if np.issubdtype(a.dtype, np.floating):
+        a = a.astype(dtype, copy=False)
+    elif np.issubdtype(a.dtype, np.integer):
+        a = a.astype(np.int32, copy=False)
+    return jax.device_put(a)
+
+
 def to_jax(tree, dtype=None):
     """Numpy leaves to JAX arrays: floats in `dtype` (default: JAX's), ints int32."""
     dtype = check_dtype(dtype)
@@ -59,14 +70,11 @@ def to_jax(tree, dtype=None):
     def conv(x):
         if isinstance(x, jax.core.Tracer):
             return x
-        if isinstance(x, jax.Array) and not x.weak_type and x.dtype in (dtype, jnp.int32):
-            return x  # already converted
-        x = jnp.asarray(x)
-        if jnp.issubdtype(x.dtype, jnp.floating):
-            return x.astype(dtype)
-        if jnp.issubdtype(x.dtype, jnp.integer):
-            return x.astype(jnp.int32)
-        return x
+        if isinstance(x, jax.Array):
+            if not x.weak_type and x.dtype in (dtype, jnp.int32):
+                return x  # already converted
+            x = np.asarray(x)
+        return to_device(x, dtype)
 
     return jax.tree_util.tree_map(conv, tree)
 
@@ -230,11 +238,7 @@ def device_mesh(mesh, dtype) -> tuple:
     key = "_device_" + np.dtype(dtype).name
     cached = mesh.__dict__.get(key)
     if cached is None:
-        cached = (
-            jnp.asarray(np.asarray(mesh.positions, dtype)),
-            jnp.asarray(np.asarray(mesh.normals, dtype)),
-            jnp.asarray(np.asarray(mesh.faces, np.int32)),
-        )
+        cached = tuple(to_device(a, dtype) for a in (mesh.positions, mesh.normals, mesh.faces))
         if all(isinstance(a, np.ndarray) and not a.flags.writeable for a in (mesh.positions, mesh.normals)):
             object.__setattr__(mesh, key, cached)
     return cached

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._render import check_dtype
+from .._render import check_dtype, to_device
 from .._scene import Scene, SceneError
 from ._model import model_image, prepare
 from ._params import (
@@ -92,7 +92,7 @@ def _truth_vector(fs: FreeSet, truth, scene: Scene, base: Params) -> np.ndarray 
         )
     except (ValueError, TypeError, IndexError) as err:
         raise FitError(f"truth: cannot be read as the scene's material ({err})") from None
-    return np.asarray(fs.ravel(t)[0], np.float64)
+    return np.asarray(fs.ravel(t, np)[0], np.float64)
 
 
 class _Clock:
@@ -187,10 +187,10 @@ def fit(
     if sum(c["used"] for c in pixels) * 3 <= fs.size:
         raise FitError(f"target: {sum(c['used'] for c in pixels)} pixels are too few for {fs.size} unknowns")
     start = Params.of_scene(scenes[0])
-    base = jax.tree.map(lambda x: jnp.asarray(x, dtype), start)
-    v0_np = np.asarray(fs.ravel(start)[0], np.float64)
+    base = jax.tree.map(lambda x: to_device(x, dtype), start)
+    v0_np = np.asarray(fs.ravel(start, np)[0], np.float64)
     # Log-space solvers cannot start at 0.
-    v0 = jnp.asarray(np.maximum(v0_np, 1e-3), dtype)
+    v0 = to_device(np.maximum(v0_np, 1e-3), dtype)
     truth_v = _truth_vector(fs, truth, scenes[0], start)
 
     # -- compile (cached)
@@ -235,7 +235,7 @@ def _report(fs, scenes, data, used_maps, pixels, base, start, stats, solver, dty
             v, n_iter, code, at_bound, hist_v, hist_r, clock, truth_v,
             fit_seconds, compile_seconds, raster_seconds, v0_np) -> FitResult:
     v = np.asarray(v, np.float64)
-    _, unravel = fs.ravel(start)
+    _, unravel = fs.ravel(start, np)
     n_hist = min(n_iter, len(hist_r))
     if clock is not None and len(clock.times) >= n_hist:
         times, timing = clock.times[:n_hist], "measured"
@@ -251,7 +251,7 @@ def _report(fs, scenes, data, used_maps, pixels, base, start, stats, solver, dty
             entry["param_error"] = param_error(vi, truth_v)
         history.append(entry)
 
-    se, rmse, peak, n_weak, _ = (np.asarray(x) for x in stats(jnp.asarray(v, dtype), base, data))
+    se, rmse, peak, n_weak, _ = (np.asarray(x) for x in stats(to_device(v, dtype), base, data))
     se = np.asarray(se, np.float64)
     reason = REASONS[code]
     converged = code == 0

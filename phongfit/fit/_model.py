@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._render import RenderSpec, mesh_raster, scene_parts, visibility_of
+from .._render import RenderSpec, mesh_raster, scene_parts, to_device, visibility_of
 from .._scene_io import LIMITS
 from .._schemes import SCHEMES
 from .._shading import group_order, light_terms
@@ -249,21 +249,21 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
     sw_q = np.pad(sw_q, ((0, 0), (0, q_pad)))
     logx_q = np.pad(logx_q, ((0, 0), (0, q_pad)))
     if idx_j is not None:
-        idx_j = jnp.asarray(np.pad(idx_j, ((0, n_pad), (0, 0))), jnp.int32)
-        w_j = jnp.asarray(np.pad(w_j, ((0, n_pad), (0, 0))), dt)
+        idx_j = to_device(np.pad(idx_j, ((0, n_pad), (0, 0))), dt)
+        w_j = to_device(np.pad(w_j, ((0, n_pad), (0, 0))), dt)
     sd = SceneData(
-        y=jnp.asarray(y, dt),
-        B0=jnp.asarray(B0, dt),
-        M=jnp.asarray(M, dt),
-        G0=jnp.asarray(B0 @ M, dt),
-        sw=jnp.asarray(sw_q, dt),
-        logx=jnp.asarray(logx_q, dt),
+        y=to_device(y, dt),
+        B0=to_device(B0, dt),
+        M=to_device(M, dt),
+        G0=to_device(B0 @ M, dt),
+        sw=to_device(sw_q, dt),
+        logx=to_device(logx_q, dt),
         idx=idx_j,
         w=w_j,
         L_a=_colours(scene, "L_a", dt),
         L_d=_colours(scene, "L_d", dt),
         L_s=_colours(scene, "L_s", dt),
-        count=jnp.asarray(3 * len(sel), dt),
+        count=to_device(float(3 * len(sel)), dt),
         ambient="ambient" in scene.components,
         diffuse="diffuse" in scene.components,
         specular="specular" in scene.components,
@@ -272,7 +272,7 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
 
 
 def _colours(scene, key, dt):
-    return jnp.asarray(np.reshape([np.asarray(getattr(l, key), np.float64) for l in scene.lights], (-1, 3)), dt)
+    return to_device(np.reshape([np.asarray(getattr(l, key), np.float64) for l in scene.lights], (-1, 3)), dt)
 
 
 def model_image(sd: SceneData, used, background, params: Params, own_lights: bool = True) -> np.ndarray:

@@ -133,11 +133,28 @@ class FreeSet:
         """`(free, fixed)` halves of `params` (eqx.partition by the mask)."""
         return eqx.partition(params, self.mask, is_leaf=lambda x: x is None)
 
-    def ravel(self, params: Params):
-        """The free leaves as one vector, and the function that puts a vector back."""
+    def ravel(self, params: Params, xp=jnp):
+        """The free leaves as one vector, and the function that puts a vector back.
+
+        `xp=numpy` does it on the host (numpy leaves, numpy vectors: no JAX
+        program runs); inside programs `jax.flatten_util.ravel_pytree` does it."""
         free, fixed = self.split(params)
-        vec, unravel = ravel_pytree(free)
-        return vec, lambda v: eqx.combine(unravel(v), fixed)
+        if xp is not np:
+            vec, unravel = ravel_pytree(free)
+            return vec, lambda v: eqx.combine(unravel(v), fixed)
+        leaves, treedef = jax.tree_util.tree_flatten(free)
+        shapes = [np.shape(x) for x in leaves]
+        vec = np.concatenate([np.ravel(x) for x in leaves]) if leaves else np.zeros(0)
+
+        def unravel_np(v):
+            out, off = [], 0
+            for shape in shapes:
+                n = int(np.prod(shape, dtype=np.int64))
+                out.append(np.reshape(np.asarray(v[off : off + n]), shape))
+                off += n
+            return eqx.combine(jax.tree_util.tree_unflatten(treedef, out), fixed)
+
+        return vec, unravel_np
 
     def values(self, v) -> dict:
         """A free vector as `{name: float or [r, g, b]}` (host side)."""
