@@ -210,6 +210,22 @@ class AbstractCamera(eqx.Module):
         """e at world points `p`: the unit direction from the eye to each point."""
         raise NotImplementedError
 
+    def gl_uniforms(self) -> dict:
+        """The shaders' camera uniforms: `eye` (c), `orthographic` (0 or 1) and
+        `view_dir` (the unit view direction, e of an orthographic camera)."""
+        eye, target = (np.asarray(_tolist(x), np.float64) for x in (self.eye, self.target))
+        f = target - eye
+        return {
+            "eye": tuple(float(x) for x in eye),
+            "orthographic": int(self.projection == "orthographic"),
+            "view_dir": tuple(float(x) for x in f / np.linalg.norm(f)),
+        }
+
+    def mitsuba_sensor(self, look_at) -> dict:
+        """The Mitsuba sensor's own keys (no film, no sampler), given `look_at`, the
+        `mi.ScalarTransform4f` of gluLookAt(eye, target, up) in Mitsuba's form."""
+        raise NotImplementedError
+
     def _common_dict(self) -> dict:
         return {
             "eye": _tolist(self.eye),
@@ -241,6 +257,16 @@ class PerspectiveCamera(AbstractCamera):
     def eye_direction(self, p: Vec3) -> Vec3:
         return normalize(sub(p, unstack(jnp.asarray(self.eye))))[0]
 
+    def mitsuba_sensor(self, look_at) -> dict:
+        return {
+            "type": "perspective",
+            "fov_axis": "y",
+            "fov": float(_tolist(self.fov_y)),
+            "near_clip": float(_tolist(self.near)),
+            "far_clip": float(_tolist(self.far)),
+            "to_world": look_at,
+        }
+
     def to_dict(self) -> dict:
         d = self._common_dict()
         d["fov_y"] = float(_tolist(self.fov_y))
@@ -266,6 +292,18 @@ class OrthographicCamera(AbstractCamera):
 
     def eye_direction(self, p: Vec3) -> Vec3:
         return self.view_direction()
+
+    def mitsuba_sensor(self, look_at) -> dict:
+        # Mitsuba's orthographic sensor sees [-1, 1] across the film's width (and
+        # [-1, 1] / aspect across its height) in camera space: scaling x and y by
+        # half the view volume's width gives glOrtho's volume.
+        half_width = 0.5 * float(_tolist(self.height_world)) * self.width / self.height
+        return {
+            "type": "orthographic",
+            "near_clip": float(_tolist(self.near)),
+            "far_clip": float(_tolist(self.far)),
+            "to_world": look_at.scale([half_width, half_width, 1.0]),
+        }
 
     def to_dict(self) -> dict:
         d = self._common_dict()

@@ -1,6 +1,6 @@
 """Pixel parity of `phongfit.render` (float32) with the GLSL shaders (phongfit.gl).
 
-Six scenes (phongfit/gl/_parity.py) x the three schemes x each term alone and the
+Seven scenes (phongfit/gl/_parity.py, one with an orthographic camera) x the three schemes x each term alone and the
 sum. Pass: coverage (alpha > 0.5) differs on at most 0.1% of all pixels; on the
 common coverage eroded by one pixel (8-neighbourhood), the 99.9th percentile of
 max_rgb |JAX - GLSL| is at most 1e-3 for Gouraud and Phong, and for flat shading
@@ -27,6 +27,7 @@ SCENE_NAMES = (
     "plane_near_clip",
     "obj_two_spheres",
     "uv_sphere_first_ss2",
+    "icosphere_ortho",
 )
 
 

@@ -269,3 +269,45 @@ def test_experiment_quick(mitsuba_available, tmp_path):
     curve = out["mitsuba_adam"]["curve"]
     assert curve[-1][1] < curve[0][1]
     assert out["phongfit"]["curve"][-1][1] < 0.05
+
+
+def _ortho(scene, **camera):
+    cam = {"projection": "orthographic", "eye": [0.4, 0.6, 4.0], "target": [0, 0, 0], "up": [0, 1, 0],
+           "height_world": 2.6, "near": 0.5, "far": 20.0, "width": scene.camera.width, "height": scene.camera.height}
+    return scene.replace(camera={**cam, **camera})
+
+
+@pytest.mark.mitsuba
+def test_orthographic_sensor_matches_phong(mitsuba_available):
+    """Mitsuba's `orthographic` sensor, its to_world scaled to glOrtho's view volume
+    (height_world high, height_world * width / height wide): the same silhouette and,
+    inside, the same colours as phongfit's orthographic camera (e = the view
+    direction at every pixel), within the Monte-Carlo noise of the pixel box filter.
+    A view volume 3% larger, or e taken from the eye position, does not match."""
+    scene = _ortho(_scene())
+    a = pfm.render_mitsuba(scene, spp=SPP, seed=0)
+    b = pfm.render_mitsuba(scene, spp=SPP, seed=1)
+    r = np.asarray(pf.render(scene))
+    m = _interior(scene, a, b, r)
+    assert m.sum() > 1000
+    sigma = _rms((a - b)[m][:, :3]) / math.sqrt(2)
+    assert 1e-5 < sigma < 5e-3
+    assert _rms((a - r)[m][:, :3]) < 1.5 * sigma
+    r4 = np.asarray(pf.render(scene.replace(supersample=4)))[..., 3]
+    assert np.minimum(a[..., 3], r4).sum() / np.maximum(a[..., 3], r4).sum() >= 0.99
+    bigger = np.asarray(pf.render(_ortho(_scene(), height_world=2.6 * 1.03).replace(supersample=4)))[..., 3]
+    assert np.minimum(a[..., 3], bigger).sum() / np.maximum(a[..., 3], bigger).sum() < 0.97
+    # e from the eye position (a perspective camera's), everything else the same:
+    # only the specular term moves, and by much more than the noise.
+    from phongfit._scene import OrthographicCamera
+
+    class _FromEye(OrthographicCamera):
+        def eye_direction(self, p):
+            return pf.PerspectiveCamera.eye_direction(self, p)
+
+    import equinox as eqx
+
+    c = scene.camera
+    from_eye = _FromEye(c.eye, c.target, c.up, c.height_world, c.near, c.far, c.width, c.height)
+    wrong = np.asarray(pf.render(eqx.tree_at(lambda s: s.camera, scene, from_eye)))
+    assert _rms((a - wrong)[m][:, :3]) > 5 * sigma

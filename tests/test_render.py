@@ -44,8 +44,31 @@ def pixel_points(scene):
     return np.flipud(eye + t[..., None] * d)
 
 
-def reference_colour(p, n, eye, lights, rho_a, rho_d, rho_s, s, gate=False, components=("ambient", "diffuse", "specular")):
-    """The contract's formulas, in plain numpy float64."""
+def ortho_pixel_points(scene):
+    """World points of the plane z = 0 seen through each pixel centre of an
+    orthographic camera (top row first): the pixel's ray starts at eye + x s + y u
+    (s, u: gluLookAt's right and up; x, y spanning the view volume) and runs
+    along the view direction f."""
+    cam = scene.camera
+    h, w = cam.height, cam.width
+    eye, target, up = (np.asarray(v, float) for v in (cam.eye, cam.target, cam.up))
+    f = (target - eye) / np.linalg.norm(target - eye)
+    s = np.cross(f, up)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    hw = float(cam.height_world)
+    j, i = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
+    x = (2 * i / w - 1) * hw * w / h / 2
+    y = (2 * j / h - 1) * hw / 2
+    o = eye + x[..., None] * s + y[..., None] * u
+    t = -o[..., 2] / f[2]
+    return np.flipud(o + t[..., None] * f), f
+
+
+def reference_colour(p, n, eye, lights, rho_a, rho_d, rho_s, s, gate=False, components=("ambient", "diffuse", "specular"),
+                     view_dir=None):
+    """The contract's formulas, in plain numpy float64 (`view_dir`: an
+    orthographic camera's e, the same at every point)."""
     out = np.zeros(p.shape[:-1] + (3,))
     for L in lights:
         if "ambient" in components:
@@ -61,7 +84,7 @@ def reference_colour(p, n, eye, lights, rho_a, rho_d, rho_s, s, gate=False, comp
             att = 1.0
         ndotl = np.sum(n * l, -1, keepdims=True)
         r = l - 2 * ndotl * n
-        e = (p - eye) / np.linalg.norm(p - eye, axis=-1, keepdims=True)
+        e = (p - eye) / np.linalg.norm(p - eye, axis=-1, keepdims=True) if view_dir is None else view_dir
         if "diffuse" in components:
             out += att * rho_d * np.asarray(L["L_d"]) * np.maximum(-ndotl, 0)
         if "specular" in components:
@@ -110,6 +133,29 @@ def test_phong_scheme_per_pixel_closed_form(light, components):
     m = img[..., 3] == 1
     assert m.sum() > 150
     np.testing.assert_allclose(img[m, :3], ref[m], rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("light", ["directional", "point"])
+def test_orthographic_closed_form(light):
+    """glOrtho, height_world high and height_world * width / height wide around the
+    view axis; e is the view direction at every pixel (section 8)."""
+    lights = [{"type": "directional", "direction": [0.3, -0.2, -1], "L_a": [0.2, 0.3, 0.4], "L_d": [0.5, 0.6, 0.7], "L_s": [0.3, 0.2, 0.1]}]
+    if light == "point":
+        lights = [{"type": "point", "position": [0.5, 0.7, 1.5], "L_a": [0.2, 0.3, 0.4], "L_d": [0.5, 0.6, 0.7], "L_s": [0.9, 0.8, 0.7], "attenuation": [0.5, 0.3, 0.2]}]
+    cam = {"projection": "orthographic", "eye": [0.4, -0.3, 3.0], "target": [0.1, 0, 0], "up": [0, 1, 0], "height_world": 2.5,
+           "near": 0.1, "far": 100.0, "width": 32, "height": 20}
+    scene = plane_scene(lights=lights).replace(camera=cam)
+    img = np.asarray(pf.render(scene, shading="phong"))
+    p, f = ortho_pixel_points(scene)
+    ref = reference_colour(p, np.array([0, 0, 1.0]), None, lights, 0.5, np.array([0.9, 0.5, 0.25]), 0.8, 7.0, view_dir=f)
+    inside = np.all(np.abs(p[..., :2]) < 1 - 1e-9, axis=-1)
+    m = img[..., 3] == 1
+    np.testing.assert_array_equal(m, inside)  # the square's silhouette: the projection
+    assert m.sum() > 150 and (~m).sum() > 100
+    np.testing.assert_allclose(img[m, :3], ref[m], rtol=1e-9, atol=1e-12)
+    # the eye's position does not enter: only its direction
+    far = scene.replace(camera={**cam, "eye": [0.1 + 4 * 0.3, -0.3 * 4, 3.0 * 4], "far": 500.0})
+    np.testing.assert_allclose(np.asarray(pf.render(far)), img, rtol=1e-12, atol=1e-12)
 
 
 def test_gouraud_interpolates_vertex_colours():

@@ -214,6 +214,21 @@ def parity_scene_dicts(tmp_dir: str) -> dict:
             None,
             "uv sphere, provoking vertex first, supersample 2, coloured background",
         ),
+        "icosphere_ortho": (
+            {
+                "mesh": {"builtin": "icosphere", "subdivisions": 3},
+                "model": _affine(_rot_y(-25) @ _rot_x(15) @ np.diag([1.2, 0.8, 1.0]), (0.1, 0.05, 0)),
+                "camera": _camera([1.2, 0.9, 3.5], [0.05, 0.0, 0.0], width=112, height=88, projection="orthographic",
+                                  height_world=2.4, near=0.5, far=20.0),
+                "lights": [
+                    _POINT,
+                    {"type": "directional", "direction": [-0.5, -0.2, -1.0], "L_a": [0.05, 0.05, 0.0], "L_d": [0.3, 0.5, 0.2], "L_s": [0.5, 0.5, 0.5]},
+                ],
+                "material": {"rho_a": 1.0, "rho_d": [0.6, 0.8, 0.9], "rho_s": 0.8, "shininess": 30.0},
+            },
+            None,
+            "icosphere, orthographic camera (glOrtho, e = the view direction), oblique, 112x88, point + directional light",
+        ),
     }
 
 

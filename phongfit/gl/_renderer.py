@@ -13,7 +13,9 @@ What the shaders get:
   in float64) are uniforms, and the vertex shader makes each normal unit, as
   `phongfit._geometry.world_normals` does. So a new model matrix or camera costs
   uniforms only, never a buffer upload.
-- `view_projection` = gluPerspective @ gluLookAt, computed here in float64.
+- `view_projection` = gluPerspective (or glOrtho) @ gluLookAt, computed here in
+  float64; the camera's uniforms (`eye`, and `orthographic`, `view_dir`: an
+  orthographic camera's e is its view direction) from `camera.gl_uniforms()`.
 - the material (`rho_a`, `rho_d`, `rho_s` as vec3, `shininess`), up to
   `MAX_LIGHTS` lights as uniform arrays (`light_type`, `light_position`,
   `light_direction`, `L_a`, `L_d`, `L_s`, `attenuation`, `attenuated`), the
@@ -213,7 +215,8 @@ class GLRenderer:
         if "normal_matrix" in prog:
             prog["normal_matrix"].write(_mat(np.linalg.inv(model[:3, :3]).T))
         prog["view_projection"].write(_mat(view_projection_np(scene.camera)))
-        self._set(prog, "eye", _rgb(scene.camera.eye))
+        for name, value in scene.camera.gl_uniforms().items():
+            self._set(prog, name, value)
         self._set(prog, "provoking_last", int(scene.provoking_vertex == "last"))
         m = scene.material
         self._set(prog, "rho_a", _rgb(m.rho_a))

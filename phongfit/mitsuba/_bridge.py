@@ -6,8 +6,10 @@ The mapping (docs/mitsuba.md has the table):
   model matrix applied as phongfit applies it: positions by M, normals by the
   inverse transpose of M's 3x3, made unit per vertex); Mitsuba interpolates the
   normals barycentrically at the hit point and renormalises, as the Phong scheme does.
-- sensor: `perspective`, `fov_axis: "y"`, the camera's look_at, near and far,
-  an `hdrfilm` of the camera's size (rgba, float32) with a `box` filter.
+- sensor: the camera's own (`AbstractCamera.mitsuba_sensor`): `perspective`
+  (`fov_axis: "y"`) or `orthographic` (its to_world scaled to glOrtho's view
+  volume), the camera's look_at, near and far, an `hdrfilm` of the camera's size
+  (rgba, float32) with a `box` filter.
 - integrator: `direct` with one emitter sample and no BSDF sample.
 - point light -> `point` (intensity; it falls off as 1/d^2, i.e. phongfit's
   attenuation [0, 0, 1]); directional light -> `directional` (irradiance).
@@ -116,15 +118,11 @@ def _sensor(scene: Scene, spp: int) -> dict:
     import mitsuba as mi
 
     cam = scene.camera
+    look_at = mi.ScalarTransform4f().look_at(
+        origin=[float(x) for x in cam.eye], target=[float(x) for x in cam.target], up=[float(x) for x in cam.up]
+    )
     return {
-        "type": "perspective",
-        "fov_axis": "y",
-        "fov": float(cam.fov_y),
-        "near_clip": float(cam.near),
-        "far_clip": float(cam.far),
-        "to_world": mi.ScalarTransform4f().look_at(
-            origin=[float(x) for x in cam.eye], target=[float(x) for x in cam.target], up=[float(x) for x in cam.up]
-        ),
+        **cam.mitsuba_sensor(look_at),
         "film": {
             "type": "hdrfilm",
             "width": int(cam.width),

@@ -3,6 +3,7 @@
  * (GLSL 330 core has no include directive of its own). */
 /* -- The Phong reflection model (docs/conventions.md section 1) --
  * l: from the light TO p; e: from the eye TO p; r = reflect(l, n).
+ * Orthographic cameras (section 8): e is the view direction, the same at every p.
  * Operation order follows phongfit/_shading.py, so that float32 rounding agrees. */
 const int MAX_LIGHTS = 8;
 const int POINT_LIGHT = 0;
@@ -29,6 +30,9 @@ uniform int diffuse;
 uniform int specular;
 uniform int specular_gate;                    // 1: specular = 0 where dot(n, l) >= 0
 
+uniform int orthographic;                     // 1: e = view_dir everywhere (glOrtho)
+uniform vec3 view_dir;                        // unit, from the eye towards the target
+
 vec3 safe_normalize(vec3 x)
 {
     float q = dot(x, x);
@@ -46,7 +50,7 @@ vec3 phong_L_f(vec3 p, vec3 n, vec3 c)
     }
     if (diffuse == 0 && specular == 0)
         return L_f;
-    vec3 e = safe_normalize(p - c);
+    vec3 e = orthographic != 0 ? view_dir : safe_normalize(p - c);
     for (int i = 0; i < num_lights; ++i) {
         vec3 l;
         float att = 1.0;
