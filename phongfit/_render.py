@@ -1,6 +1,9 @@
 """`render`: shading points -> shade -> to pixels -> image.
 
-    transform -> visibility -> scheme.points -> shade_points -> scheme.to_pixels -> compose
+    source.visibility -> source.raster -> scheme.points -> shade_points -> scheme.to_pixels -> compose
+
+The geometry is a source (`_sources`: a mesh, rasterized, or a normal map, one
+point per pixel); its raster says which scheme's recipe (`_schemes`) applies.
 
 The scene's structure (shading, components, light types, attenuation on or off,
 the camera's projection, supersampling, the mesh and image sizes) is static: a
@@ -25,11 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._geometry import Geometry, to_clip, transform, world_normals, world_positions
-from ._raster import _visibility64, in_x64
+from ._geometry import Geometry, transform
+from ._raster import _visibility64
 from ._scene import Scene, SceneError, check_components, check_shading
-from ._schemes import SCHEMES, MeshRaster
+from ._schemes import MeshRaster
 from ._shading import shade_points
+from ._sources import AbstractSource, MeshSource, _clip64, scene_visibility, source_of
 
 
 def float_dtype():
@@ -91,30 +95,6 @@ class RenderSpec(NamedTuple):
         )
 
 
-# -- visibility from the scene's leaves -----------------------------------------------
-
-
-def _clip64(positions, model, camera):
-    """Clip-space positions in float64 (call in x64 mode), from the given leaves."""
-    up = lambda x: jnp.asarray(x).astype(jnp.float64)  # noqa: E731
-    cam = jax.tree.map(up, camera)
-    return to_clip(cam.view_projection(), world_positions(up(model), up(positions)))
-
-
-@functools.partial(jax.jit, static_argnames=("resolution",))
-def _scene_visibility_jit(positions, faces, model, camera, *, resolution):
-    h, w = resolution
-    return _visibility64(_clip64(positions, model, camera), faces, w, h)[0]
-
-
-def scene_visibility(positions, faces, model, camera, resolution) -> Array:
-    """The visible triangle of every sample (bottom row first), decided in float64
-    from the leaves as given, so traced and untraced renders, float32 and float64,
-    decide the same pixels."""
-    fn = functools.partial(_scene_visibility_jit, resolution=resolution)
-    return in_x64(fn, jax.ShapeDtypeStruct(resolution, jnp.int32), positions, faces, model, camera)
-
-
 def scene_capacity(scene: Scene) -> int:  # pragma: no cover - kept for phongfit 0.1 scripts
     """phongfit 0.1's fragment capacity; `render` no longer needs one (returns 0)."""
     warnings.warn("scene_capacity: render no longer needs a capacity", DeprecationWarning, stacklevel=2)
@@ -125,11 +105,10 @@ def scene_capacity(scene: Scene) -> int:  # pragma: no cover - kept for phongfit
 
 
 class Parts(eqx.Module):
-    """The dynamic parts of a scene, as `render`'s program takes them."""
+    """The dynamic parts of a scene, as `render`'s program takes them: the
+    geometry as a source (`_sources`: a mesh or a normal map) and the small leaves."""
 
-    positions: Float[Array, "V 3"]
-    normals: Float[Array, "V 3"]
-    faces: Array
+    source: AbstractSource
     model: Array
     camera: eqx.Module
     lights: tuple
@@ -138,28 +117,21 @@ class Parts(eqx.Module):
 
 
 def mesh_raster(parts: Parts, spec: RenderSpec, tri_id=None) -> MeshRaster:
-    """World and clip space, and the visible triangle of every sample (computed
-    unless given): what every scheme's recipe starts from."""
-    k = spec.supersample
-    cam = parts.camera
-    if tri_id is None:
-        tri_id = scene_visibility(parts.positions, parts.faces, parts.model, cam, (cam.height * k, cam.width * k))
-    pos_world = world_positions(parts.model, parts.positions)
-    geom = Geometry(pos_world, world_normals(parts.model, parts.normals), to_clip(cam.view_projection(), pos_world))
-    return MeshRaster(geom, parts.faces, tri_id, spec.provoking_vertex)
+    """The raster of `parts` (phongfit 0.2's name; any source: `parts.source.raster`)."""
+    return parts.source.raster(parts.model, parts.camera, spec, tri_id)
 
 
-def _image(parts: Parts, spec: RenderSpec, tri_id=None) -> Float[Array, "H W 4"]:
-    """The image of `parts`, top row first (`tri_id`: the visibility, when known)."""
+def _image(parts: Parts, spec: RenderSpec, vis=None) -> Float[Array, "H W 4"]:
+    """The image of `parts`, top row first (`vis`: the visibility, when known)."""
     k = spec.supersample
     cam = parts.camera
     h, w = cam.height * k, cam.width * k
-    dtype = jnp.result_type(parts.positions)
-    raster = mesh_raster(parts, spec, tri_id)
+    dtype = parts.source.dtype
+    raster = parts.source.raster(parts.model, cam, spec, vis)
+    recipe = raster.scheme(spec.shading)
     covered = raster.covered
     lit = bool(parts.lights) and ("diffuse" in spec.components or "specular" in spec.components)
     if lit:
-        recipe = SCHEMES[spec.shading]
         pts = recipe.points(raster)
         e = cam.eye_direction(pts.p) if "specular" in spec.components else None
         values = shade_points(
@@ -206,37 +178,23 @@ def _visibility_packed(positions, faces, cam_flat, *, cam_layout, resolution):
 
 
 @functools.partial(jax.jit, static_argnames=("cam_layout", "layout", "spec"))
-def _render_packed(positions, normals, faces, cam_flat, flat, tri_id, *, cam_layout, layout, spec):
+def _render_packed(source, cam_flat, flat, vis, *, cam_layout, layout, spec):
     model, camera = _unpack(cam_flat, cam_layout)
     lights, material, background = _unpack(flat, layout)
-    return _image(Parts(positions, normals, faces, model, camera, lights, material, background), spec, tri_id)
+    return _image(Parts(source, model, camera, lights, material, background), spec, vis)
 
 
 def scene_parts(scene: Scene, dtype) -> Parts:
     """The scene's dynamic parts in `dtype` (traced leaves are kept as they are)."""
-    m = scene.mesh
-    if _is_traced(m):
-        mesh = (*to_jax((m.positions, m.normals), dtype), jnp.asarray(m.faces, jnp.int32))
-    else:
-        mesh = device_mesh(m, dtype)
     small = (scene.model, scene.camera, scene.lights, scene.material, scene.background)
-    return Parts(*mesh, *to_jax(small, dtype))
+    return Parts(source_of(scene.mesh, dtype), *to_jax(small, dtype))
 
 
 def device_mesh(mesh, dtype) -> tuple:
     """The mesh's positions, normals and faces as device arrays in `dtype`, made once
     per mesh object and dtype (a Mesh's numpy arrays are read-only)."""
-    key = "_device_" + np.dtype(dtype).name
-    cached = mesh.__dict__.get(key)
-    if cached is None:
-        cached = (
-            jnp.asarray(np.asarray(mesh.positions, dtype)),
-            jnp.asarray(np.asarray(mesh.normals, dtype)),
-            jnp.asarray(np.asarray(mesh.faces, np.int32)),
-        )
-        if all(isinstance(a, np.ndarray) and not a.flags.writeable for a in (mesh.positions, mesh.normals)):
-            object.__setattr__(mesh, key, cached)
-    return cached
+    src = source_of(mesh, dtype)
+    return src.positions, src.normals, src.faces
 
 
 def _jax_dtype(tree):
@@ -285,29 +243,31 @@ def render(
     small = (scene.model, scene.camera, scene.lights, scene.material, scene.background)
     if _is_traced((scene.mesh, small)):
         return _image(scene_parts(scene, dt), spec)
-    positions, normals, faces = device_mesh(scene.mesh, dt)
+    source = source_of(scene.mesh, dt)
     cam_flat, cam_layout = _pack((scene.model, scene.camera), dt)
     flat, layout = _pack((scene.lights, scene.material, scene.background), dt)
-    tri_id = _concrete_visibility(scene, positions, faces, cam_flat, cam_layout)
-    return _render_packed(
-        positions, normals, faces, cam_flat, flat, tri_id, cam_layout=cam_layout, layout=layout, spec=spec
-    )
+    vis = _concrete_visibility(scene, source, cam_flat, cam_layout)
+    return _render_packed(source, cam_flat, flat, vis, cam_layout=cam_layout, layout=layout, spec=spec)
 
 
-def _concrete_visibility(scene, positions, faces, cam_flat, cam_layout):
+def _concrete_visibility(scene, source, cam_flat, cam_layout):
+    """The visibility of a concrete scene: a mesh's float64 pass (one program per
+    mesh size, resolution and camera type), or a normal map's mask."""
+    if not isinstance(source, MeshSource):
+        return source.visibility(scene.model, scene.camera, None)
     k = scene.supersample
     resolution = (scene.camera.height * k, scene.camera.width * k)
     with jax.enable_x64(True):
-        return _visibility_packed(positions, faces, cam_flat, cam_layout=cam_layout, resolution=resolution)
+        return _visibility_packed(source.positions, source.faces, cam_flat, cam_layout=cam_layout, resolution=resolution)
 
 
 def visibility_of(scene: Scene, dtype) -> Array:
-    """The visible triangle of every sample of a concrete scene, bottom row first:
-    the program `render` runs first (float64, one per mesh size, resolution and
-    camera type, whatever the shading options)."""
-    positions, _, faces = device_mesh(scene.mesh, dtype)
+    """What covers every sample of a concrete scene, bottom row first: the program
+    `render` runs first (a mesh's visible triangles, float64, whatever the shading
+    options; a normal map's mask)."""
+    source = source_of(scene.mesh, dtype)
     cam_flat, cam_layout = _pack((scene.model, scene.camera), dtype)
-    return _concrete_visibility(scene, positions, faces, cam_flat, cam_layout)
+    return _concrete_visibility(scene, source, cam_flat, cam_layout)
 
 
 __all__ = ["render", "transform", "scene_visibility", "to_jax", "float_dtype", "RenderSpec", "Geometry"]

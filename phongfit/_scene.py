@@ -32,7 +32,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ._geometry import unit_rows_np, vertex_normals_np
 from ._numerics import Vec3, normalize, sqrt_of_square, sub, unstack
@@ -123,6 +123,7 @@ class Mesh(eqx.Module):
     normals: Float[Array, "V 3"]
     origin: str | None = eqx.field(static=True, default=None)
     fingerprint: str | None = eqx.field(static=True, default=None)
+    scene_key: ClassVar[str] = "mesh"
 
     def __init__(self, positions, faces, normals=None, *, origin: dict | None = None):
         positions = np.asarray(positions, np.float64)
@@ -175,6 +176,69 @@ class Mesh(eqx.Module):
             "faces": np.asarray(self.faces).tolist(),
             "normals": _tolist(self.normals),
         }
+
+
+class NormalMap(eqx.Module):
+    """Per-pixel geometry: unit normals in camera coordinates and the object's mask.
+
+    `NormalMap(normals, mask=None)`: `normals` is `(H, W, 3)`, camera coordinates
+    (x right, y up, z towards the viewer), row 0 the top of the image, one per pixel
+    of the camera's width x height; `mask` `(H, W)` marks the pixels the object
+    covers (default: where the normal is non-zero). Normals inside the mask are
+    made unit (a zero one there is refused); outside they are zero. The scene's
+    camera must be orthographic and takes the normals to world coordinates
+    (section 8 of docs/conventions.md). `origin` (static) is the scene file's
+    `normal_map` object, kept only while the arrays are unchanged.
+    """
+
+    normals: Float[Array, "H W 3"]
+    mask: Bool[Array, "H W"]
+    origin: str | None = eqx.field(static=True, default=None)
+    fingerprint: str | None = eqx.field(static=True, default=None)
+    scene_key: ClassVar[str] = "normal_map"
+
+    def __init__(self, normals, mask=None, *, origin: dict | None = None):
+        normals = np.asarray(normals, np.float64)
+        if normals.ndim != 3 or normals.shape[2] != 3 or 0 in normals.shape:
+            fail("normal_map.normals", f"expected an (H, W, 3) array, got shape {normals.shape}")
+        if not np.all(np.isfinite(normals)):
+            fail("normal_map.normals", "must be finite")
+        length = np.linalg.norm(normals, axis=2)
+        if mask is None:
+            mask = length > 0
+        mask = np.asarray(mask)
+        if mask.shape != normals.shape[:2]:
+            fail("normal_map.mask", f"expected shape {normals.shape[:2]} (one per normal), got {mask.shape}")
+        if not (mask.dtype == np.bool_ or np.issubdtype(mask.dtype, np.number)):
+            fail("normal_map.mask", f"expected booleans, got dtype {mask.dtype}")
+        mask = mask.astype(bool)
+        if not mask.any():
+            fail("normal_map.mask", "covers no pixel")
+        zero = mask & ~(length > 0)
+        if zero.any():
+            r, c = np.argwhere(zero)[0]
+            fail("normal_map.normals", f"{int(zero.sum())} pixels inside the mask have a zero normal (first at row {r}, column {c})")
+        # Unit vectors are kept as they are (dividing by a length of 1 - eps would
+        # move them by an ulp, and a scene would not survive to_dict exactly).
+        scale = np.where(np.abs(length - 1) > 4 * np.finfo(np.float64).eps, length, 1.0)
+        unit = np.where(mask[..., None], normals / np.where(length > 0, scale, 1)[..., None], 0.0)
+        self.normals = _readonly(unit)
+        self.mask = _readonly(mask)
+        self.origin = None if origin is None else json.dumps(origin, sort_keys=True)
+        self.fingerprint = None if origin is None else _fingerprint(unit, mask)
+
+    @property
+    def resolution(self) -> tuple[int, int]:
+        """(height, width)."""
+        return tuple(int(x) for x in self.mask.shape)
+
+    def to_dict(self) -> dict:
+        """The scene file's `normal_map`: its origin while the arrays are the ones
+        loaded from it, else the arrays inline (`normals`, `mask`)."""
+        if self.origin is not None and isinstance(self.normals, np.ndarray):
+            if _fingerprint(self.normals, np.asarray(self.mask)) == self.fingerprint:
+                return json.loads(self.origin)
+        return {"normals": _tolist(self.normals), "mask": np.asarray(self.mask).astype(int).tolist()}
 
 
 # -- cameras ------------------------------------------------------------------------
@@ -520,12 +584,36 @@ class Material(eqx.Module):
 # -- the scene ---------------------------------------------------------------------
 
 
+def check_pixel_shading(shading, field: str = "shading") -> str:
+    """The schemes a per-pixel geometry (a normal map) can take: "phong" only."""
+    if check_shading(shading, field) != "phong":
+        fail(field, f"{_show(shading)} needs vertices; a normal-map geometry renders and fits with \"phong\" only")
+    return shading
+
+
+def check_normal_map_scene(geometry: NormalMap, camera, shading: str, supersample: int) -> None:
+    """What a normal-map scene needs: an orthographic camera of the map's size,
+    per-pixel shading and one sample per pixel."""
+    if not isinstance(camera, OrthographicCamera):
+        fail("camera.projection", 'a normal-map geometry needs an orthographic camera ("projection": "orthographic")')
+    if geometry.resolution != (camera.height, camera.width):
+        h, w = geometry.resolution
+        fail("normal_map", f"a {w} x {h} normal map for a {camera.width} x {camera.height} camera (one normal per pixel)")
+    check_pixel_shading(shading)
+    if supersample != 1:
+        fail("supersample", "a normal map has one normal per pixel: supersample must be 1")
+
+
 class Scene(eqx.Module):
     """A validated scene. Build one with `load_scene`, `Scene.from_dict`,
     `default_scene` or directly from its parts; change one with `replace(...)` or
-    `eqx.tree_at`. The static options are checked when it is built."""
+    `eqx.tree_at`. The static options are checked when it is built.
 
-    mesh: Mesh
+    `mesh` holds the geometry: a `Mesh`, or a `NormalMap` (per-pixel normals seen
+    by an orthographic camera; the scene file's `normal_map`); `geometry` is the
+    same object under its general name."""
+
+    mesh: Mesh | NormalMap
     model: Float[Array, "4 4"]
     camera: AbstractCamera
     lights: tuple
@@ -550,6 +638,15 @@ class Scene(eqx.Module):
             fail("supersample", f"expected an integer in 1..{MAX_SUPERSAMPLE}, got {_show(self.supersample)}")
         if not isinstance(self.lights, tuple) or not all(isinstance(x, AbstractLight) for x in self.lights):
             fail("lights", "expected a tuple of lights")
+        if not isinstance(self.mesh, (Mesh, NormalMap)):
+            fail("mesh", f"expected a Mesh or a NormalMap, got {type(self.mesh).__name__}")
+        if isinstance(self.mesh, NormalMap):
+            check_normal_map_scene(self.mesh, self.camera, self.shading, self.supersample)
+
+    @property
+    def geometry(self) -> "Mesh | NormalMap":
+        """The scene's geometry (the `mesh` field): a `Mesh` or a `NormalMap`."""
+        return self.mesh
 
     @property
     def bsdf(self) -> dict | None:
@@ -568,7 +665,7 @@ class Scene(eqx.Module):
     def to_dict(self) -> dict:
         """The scene file's dict, derived from the leaves (`eqx.tree_at` edits included)."""
         return {
-            "mesh": self.mesh.to_dict(),
+            self.mesh.scene_key: self.mesh.to_dict(),
             "model": _tolist(self.model),
             "camera": self.camera.to_dict(),
             "lights": [light.to_dict() for light in self.lights],
@@ -594,6 +691,7 @@ class Scene(eqx.Module):
 __all__ = [
     "Scene",
     "Mesh",
+    "NormalMap",
     "Material",
     "AbstractLight",
     "PointLight",

@@ -23,6 +23,7 @@ from ._scene import (
     DirectionalLight,
     Material,
     Mesh,
+    NormalMap,
     OrthographicCamera,
     PerspectiveCamera,
     PointLight,
@@ -30,6 +31,7 @@ from ._scene import (
     SceneError,
     _show,
     check_components,
+    check_pixel_shading,
     check_shading,
     fail,
 )
@@ -76,6 +78,7 @@ DEFAULT_SCENE: dict[str, Any] = {
 
 TOP_KEYS = (
     "mesh",
+    "normal_map",
     "model",
     "camera",
     "lights",
@@ -238,6 +241,56 @@ def _load_mesh(d, base_dir) -> Mesh:
     return Mesh(positions, faces, normals, origin=origin)
 
 
+def _load_normal_map(d, base_dir) -> NormalMap:
+    """`normal_map`: {"path": FILE, "mask": FILE, "variable": NAME} (files relative
+    to the scene file; mask optional: default, where the normal is non-zero;
+    variable: for .mat files) or {"normals": [...], "mask": [...]} inline."""
+    if not isinstance(d, dict):
+        fail("normal_map", 'expected an object: {"path": ..., "mask": ...} or {"normals": ..., "mask": ...}')
+    if ("path" in d) == ("normals" in d):
+        fail("normal_map", 'give exactly one of "path" and "normals"')
+    if "normals" in d:
+        _keys(d, "normal_map", {"normals", "mask"})
+        try:
+            normals = np.asarray(d["normals"], np.float64)
+            mask = None if d.get("mask") is None else np.asarray(d["mask"], np.float64)
+        except (ValueError, TypeError, OverflowError):
+            fail("normal_map", "normals and mask must be nested lists of numbers")
+        return NormalMap(normals, mask)
+    _keys(d, "normal_map", {"path", "mask", "variable"})
+    from ._optional import MissingExtra
+    from .io._image import ImageError, load_mask, load_normal_map
+
+    def full(key):
+        v = d[key]
+        if not isinstance(v, str) or not v:
+            fail(f"normal_map.{key}", "expected a file name")
+        return v if os.path.isabs(v) else os.path.join(base_dir or ".", v)
+
+    variable = d.get("variable")
+    if variable is not None and not isinstance(variable, str):
+        fail("normal_map.variable", f"expected a variable name, got {_show(variable)}")
+    origin = {"path": os.path.abspath(full("path"))}
+    try:
+        normals = load_normal_map(full("path"), variable=variable)
+    except ImageError as err:
+        fail("normal_map.path", str(err))
+    except MissingExtra as err:
+        fail("normal_map.path", str(err))
+    if variable is not None:
+        origin["variable"] = variable
+    mask = None
+    if d.get("mask") is not None:
+        origin["mask"] = os.path.abspath(full("mask"))
+        try:
+            mask = load_mask(full("mask"))
+        except ImageError as err:
+            fail("normal_map.mask", str(err))
+        if mask.shape != normals.shape[:2]:
+            fail("normal_map.mask", f"a {mask.shape[1]} x {mask.shape[0]} mask for a {normals.shape[1]} x {normals.shape[0]} normal map")
+    return NormalMap(normals, mask, origin=origin)
+
+
 def _array(v, field, kind):
     try:
         a = np.asarray(v, np.float64 if kind is float else np.int64)
@@ -371,10 +424,12 @@ def _options(d) -> dict:
 # -- scenes -------------------------------------------------------------------------
 
 
-def scene_from_dict(d, base_dir: str | None = None, *, mesh: Mesh | None = None) -> Scene:
+def scene_from_dict(d, base_dir: str | None = None, *, mesh: Mesh | NormalMap | None = None) -> Scene:
     """Validate a scene dict; see `Scene.from_dict`."""
     d = plain(d)
-    _keys(d, "", set(TOP_KEYS), ("mesh", "camera", "lights", "material"))
+    _keys(d, "", set(TOP_KEYS), ("camera", "lights", "material"))
+    if mesh is None and ("mesh" in d) == ("normal_map" in d):
+        fail("mesh", 'give exactly one of "mesh" and "normal_map"' if "mesh" in d else "missing")
     options = _options(d)
     camera = _load_camera(d["camera"])
     k = options["supersample"]
@@ -393,7 +448,16 @@ def scene_from_dict(d, base_dir: str | None = None, *, mesh: Mesh | None = None)
     material = _load_material(d["material"])
     background = _vector(d.get("background", [0, 0, 0]), "background")
     model = _load_model(d.get("model", DEFAULT_SCENE["model"]))
-    mesh = mesh if mesh is not None else _load_mesh(d["mesh"], base_dir)
+    if mesh is None and "normal_map" in d:
+        # Checked before the files are read: the cheap mistakes first.
+        if camera.projection != "orthographic":
+            fail("camera.projection", 'a normal-map geometry needs an orthographic camera ("projection": "orthographic")')
+        check_pixel_shading(options["shading"])
+        mesh = _load_normal_map(d["normal_map"], base_dir)
+    elif mesh is None:
+        mesh = _load_mesh(d["mesh"], base_dir)
+    if isinstance(mesh, NormalMap) and not np.array_equal(model, np.eye(4)):
+        fail("model", "a normal map is given in camera coordinates: the model matrix must be the identity")
     return Scene(
         mesh=mesh,
         model=model,
@@ -407,16 +471,20 @@ def scene_from_dict(d, base_dir: str | None = None, *, mesh: Mesh | None = None)
 
 
 def replace_scene(scene: Scene, changes: dict) -> Scene:
-    """`Scene.replace`: merge the changes into `scene.to_dict()` and validate."""
-    mesh = changes.get("mesh", scene.mesh)
-    if "mesh" in changes and not isinstance(mesh, Mesh):
-        mesh = None  # reload from its dict
+    """`Scene.replace`: merge the changes into `scene.to_dict()` and validate. The
+    geometry object is passed on unless `mesh` or `normal_map` changes (a `Mesh` or
+    `NormalMap` object is taken as it is; a dict is loaded)."""
+    geometry = scene.mesh
     d = scene.to_dict()
-    d["mesh"] = {"builtin": "plane"}  # not loaded: the mesh object is passed on
+    d.pop(scene.mesh.scene_key)  # not loaded again: the object is passed on
+    for key in ("mesh", "normal_map"):
+        if key in changes:
+            v = changes[key]
+            geometry = v if isinstance(v, (Mesh, NormalMap)) else None
     for key, v in changes.items():
         if key not in TOP_KEYS:
             fail(key, f"unknown key (allowed: {', '.join(sorted(TOP_KEYS))})")
-        if key == "mesh" and mesh is not None:
+        if key in ("mesh", "normal_map") and geometry is not None:
             continue
         v = plain(v, key)
         if key in ("camera", "material") and isinstance(v, dict):
@@ -426,7 +494,7 @@ def replace_scene(scene: Scene, changes: dict) -> Scene:
             d[key] = merged
         else:
             d[key] = v
-    return scene_from_dict(d, scene.base_dir, mesh=mesh)
+    return scene_from_dict(d, scene.base_dir, mesh=geometry)
 
 
 def load_scene(path) -> Scene:

@@ -6,23 +6,27 @@
 | `phong`     | the pixel samples (interpolated p, n) | identity                         |
 | `flat`      | the faces, at the provoking vertex    | the face's value (gather)        |
 | `flat_face` | the faces, with the geometric normal  | the face's value (gather)        |
+| `phong` on a normal map | the pixels (p, n given per pixel) | identity               |
 
 `render` and the fitter's precomputation both go through these recipes: render
 shades the points and calls `to_pixels`; the fitter evaluates the lights' factors
 at the same points and keeps `pixel_map`, the same path as a sparse linear map
-(pixel = sum over k of `w[..., k]` times point `idx[..., k]`). A new source of
-shading points (a normal map) or a new scheme is one more class here.
+(pixel = sum over k of `w[..., k]` times point `idx[..., k]`). The raster says
+which recipes it takes (`raster.scheme(shading)`): a `MeshRaster` every scheme, a
+`PixelRaster` (a normal map's world points and normals, `_sources`) only the
+per-pixel one. A new source of shading points or a new scheme is one more class here.
 """
 
 from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ._geometry import Geometry, face_normals
 from ._numerics import normalize, unstack
 from ._raster import barycentrics, gather_face_values, interpolate_rows
+from ._scene import check_pixel_shading
 
 
 class MeshRaster(eqx.Module):
@@ -40,6 +44,40 @@ class MeshRaster(eqx.Module):
     @property
     def resolution(self) -> tuple[int, int]:
         return tuple(self.tri_id.shape)
+
+    @property
+    def dtype(self):
+        return self.geom.pos_world.dtype
+
+    def scheme(self, shading: str) -> "AbstractScheme":
+        """The recipe of `shading`: a mesh takes every scheme."""
+        return SCHEMES[shading]
+
+
+class PixelRaster(eqx.Module):
+    """A world point and unit normal at every pixel, and the pixels covered (a
+    normal map's geometry, bottom row first)."""
+
+    p: tuple
+    n: tuple
+    mask: Bool[Array, "H W"]
+
+    @property
+    def covered(self):
+        return self.mask
+
+    @property
+    def resolution(self) -> tuple[int, int]:
+        return tuple(self.mask.shape)
+
+    @property
+    def dtype(self):
+        return jnp.result_type(self.p[0])
+
+    def scheme(self, shading: str) -> "AbstractScheme":
+        """Only the per-pixel recipe: the other schemes need vertices or faces."""
+        check_pixel_shading(shading)
+        return PIXEL_PHONG
 
 
 class ShadingPoints(eqx.Module):
@@ -111,7 +149,7 @@ class Phong(AbstractScheme):
         h, w = raster.resolution
         covered = raster.covered
         idx = jnp.arange(h * w, dtype=jnp.int32).reshape(h, w, 1)
-        return idx, covered[..., None].astype(raster.geom.pos_world.dtype)
+        return idx, covered[..., None].astype(raster.dtype)
 
 
 class Flat(AbstractScheme):
@@ -135,7 +173,7 @@ class Flat(AbstractScheme):
     def pixel_map(self, raster):
         covered = raster.covered
         idx = jnp.where(covered, raster.tri_id, 0)[..., None]
-        return idx, covered[..., None].astype(raster.geom.pos_world.dtype)
+        return idx, covered[..., None].astype(raster.dtype)
 
 
 class FlatFace(Flat):
@@ -147,11 +185,31 @@ class FlatFace(Flat):
         return unstack(face_normals(raster.geom.pos_world, raster.faces))
 
 
+class PixelPhong(Phong):
+    """Phong shading where the geometry gives a point and a normal per pixel (a
+    normal map): nothing to interpolate; to the pixels as `Phong` does."""
+
+    def points(self, raster: PixelRaster) -> ShadingPoints:
+        return ShadingPoints(raster.p, raster.n)
+
+
 SCHEMES: dict[str, AbstractScheme] = {s.name: s for s in (Gouraud(), Phong(), Flat(), FlatFace())}
+PIXEL_PHONG = PixelPhong()
 
 
 def scheme(name: str) -> AbstractScheme:
     return SCHEMES[name]
 
 
-__all__ = ["AbstractScheme", "Gouraud", "Phong", "Flat", "FlatFace", "MeshRaster", "ShadingPoints", "SCHEMES"]
+__all__ = [
+    "AbstractScheme",
+    "Gouraud",
+    "Phong",
+    "Flat",
+    "FlatFace",
+    "PixelPhong",
+    "MeshRaster",
+    "PixelRaster",
+    "ShadingPoints",
+    "SCHEMES",
+]

@@ -24,8 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._render import RenderSpec, mesh_raster, scene_parts, visibility_of
-from .._schemes import SCHEMES
+from .._render import RenderSpec, scene_parts, visibility_of
 from .._shading import group_lights, light_terms
 from ._params import FitError, Params
 
@@ -118,8 +117,8 @@ def _point_factors(parts, tri_id, spec: RenderSpec):
     Returns `cosd, sw, logx` of shape (L, Q) (diffuse factor times attenuation,
     specular weight, log x_s), `idx, w` of shape (h, w, K) and the coverage, bottom
     row first (raster order)."""
-    raster = mesh_raster(parts, spec, tri_id)
-    recipe = SCHEMES[spec.shading]
+    raster = parts.source.raster(parts.model, parts.camera, spec, tri_id)
+    recipe = raster.scheme(spec.shading)
     pts = recipe.points(raster)
     e = parts.camera.eye_direction(pts.p)
     shape = pts.shape

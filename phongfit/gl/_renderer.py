@@ -248,6 +248,10 @@ class GLRenderer:
         """
         from .._render import RenderSpec
 
+        from .._scene import Mesh, SceneError
+
+        if not isinstance(scene.mesh, Mesh):
+            raise SceneError("normal_map: the GLSL renderer draws triangles; render a normal-map geometry with the jax backend")
         spec = RenderSpec.of(scene, shading, components)
         shading, components = spec.shading, spec.components
         mgl = self._mgl

@@ -25,7 +25,7 @@ and (through gl_phong's attenuation correction) any attenuation.
 import numpy as np
 
 from .._geometry import world_mesh_np
-from .._scene import Scene, SceneError, check_components, check_shading
+from .._scene import Mesh, Scene, SceneError, check_components, check_shading
 from .._scene_io import BSDF_TYPES
 from ._env import require_mitsuba
 
@@ -88,8 +88,14 @@ def _rgb(x) -> np.ndarray:
     return np.broadcast_to(np.asarray(x, np.float64), (3,)).copy()
 
 
+def _check_mesh(scene: Scene) -> None:
+    if not isinstance(scene.mesh, Mesh):
+        raise SceneError("normal_map: Mitsuba traces rays against triangles; render a normal-map geometry with the jax backend")
+
+
 def world_mesh(scene: Scene):
     """World-space positions and unit vertex normals, as phongfit's `transform` computes them."""
+    _check_mesh(scene)
     p, n, f = world_mesh_np(scene)
     return p, n, f.astype(np.int64)
 
@@ -236,6 +242,7 @@ def to_mitsuba_dict(scene: Scene, *, spp: int, bsdf=None, components=None) -> di
       ("roughplastic:alpha=0.2") or a dict `{"type": ..., **params}`.
     - `components`: the terms (default: the scene's).
     """
+    _check_mesh(scene)
     mi = require_mitsuba()
     bsdf = _resolve_bsdf(scene, bsdf)
     components = check_components(scene.components if components is None else components)
@@ -275,6 +282,7 @@ def render_mitsuba(scene: Scene, *, spp: int = 64, seed: int = 0, bsdf=None, sha
     alpha: the fraction of the pixel's samples that hit the mesh), top row first;
     uncovered samples show the scene's background.
     """
+    _check_mesh(scene)
     shading = check_shading(scene.shading if shading is None else shading)
     if shading != "phong":
         raise SceneError(

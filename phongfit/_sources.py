@@ -1,0 +1,166 @@
+r"""Where shading points come from: a mesh (rasterized) or a normal map (one per pixel).
+
+A *source* is a scene's geometry as device arrays. It answers three questions,
+so that `render` and the fitter's precomputation never ask which kind it is:
+
+- `visibility(model, camera, resolution)`: what covers each sample (bottom row
+  first). A mesh runs the float64 visibility pass (`_raster`), decided from the
+  leaves as given; a normal map's coverage is its mask, nothing to compute.
+- `raster(model, camera, spec, vis)`: the raster a scheme's recipe starts from:
+  `MeshRaster` (world and clip space, the visible triangle of every sample) or
+  `PixelRaster` (a world point and normal at every pixel).
+- through the raster, `scheme(shading)`: the recipe (`_schemes`) that evaluates
+  the model there. A mesh takes every scheme; a normal map takes "phong" only.
+
+For a normal map seen by an orthographic camera with gluLookAt frame $(s, u, -f)$
+($f$ the view direction), pixel $(i, j)$ (window coordinates) has the normal
+
+$$n_\text{world} = n_x s + n_y u - n_z f$$
+
+and the point where its view ray meets the plane through the target perpendicular
+to $f$:
+
+$$p = \text{target} + \tfrac{w_\text{world}}{2} x_\text{ndc}\, s + \tfrac{h_\text{world}}{2} y_\text{ndc}\, u,
+  \quad x_\text{ndc} = \tfrac{2 (i + 1/2)}{W} - 1,\ y_\text{ndc} = \tfrac{2 (j + 1/2)}{H} - 1.$$
+
+A new source of geometry is one class here, with its raster and recipe in `_schemes`.
+"""
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._geometry import Geometry, to_clip, world_normals, world_positions
+from ._numerics import normalize, unstack
+from ._raster import _visibility64, in_x64
+from ._scene import Mesh, NormalMap, OrthographicCamera, SceneError, fail
+from ._schemes import MeshRaster, PixelRaster
+
+
+def _clip64(positions, model, camera):
+    """Clip-space positions in float64 (call in x64 mode), from the given leaves."""
+    up = lambda x: jnp.asarray(x).astype(jnp.float64)  # noqa: E731
+    cam = jax.tree.map(up, camera)
+    return to_clip(cam.view_projection(), world_positions(up(model), up(positions)))
+
+
+@functools.partial(jax.jit, static_argnames=("resolution",))
+def _scene_visibility_jit(positions, faces, model, camera, *, resolution):
+    h, w = resolution
+    return _visibility64(_clip64(positions, model, camera), faces, w, h)[0]
+
+
+def scene_visibility(positions, faces, model, camera, resolution) -> Array:
+    """The visible triangle of every sample (bottom row first), decided in float64
+    from the leaves as given, so traced and untraced renders, float32 and float64,
+    decide the same pixels."""
+    fn = functools.partial(_scene_visibility_jit, resolution=resolution)
+    return in_x64(fn, jax.ShapeDtypeStruct(resolution, jnp.int32), positions, faces, model, camera)
+
+
+class AbstractSource(eqx.Module):
+    """A scene's geometry as device arrays (see the module docstring)."""
+
+    @property
+    def dtype(self):
+        raise NotImplementedError
+
+    def visibility(self, model, camera, resolution):
+        raise NotImplementedError
+
+    def raster(self, model, camera, spec, vis=None):
+        raise NotImplementedError
+
+
+class MeshSource(AbstractSource):
+    """Vertex positions and normals (model space) and the faces."""
+
+    positions: Float[Array, "V 3"]
+    normals: Float[Array, "V 3"]
+    faces: Int[Array, "F 3"]
+
+    @property
+    def dtype(self):
+        return jnp.result_type(self.positions)
+
+    def visibility(self, model, camera, resolution) -> Int[Array, "H W"]:
+        return scene_visibility(self.positions, self.faces, model, camera, resolution)
+
+    def raster(self, model, camera, spec, vis=None) -> MeshRaster:
+        k = spec.supersample
+        if vis is None:
+            vis = self.visibility(model, camera, (camera.height * k, camera.width * k))
+        pos_world = world_positions(model, self.positions)
+        geom = Geometry(pos_world, world_normals(model, self.normals), to_clip(camera.view_projection(), pos_world))
+        return MeshRaster(geom, self.faces, vis, spec.provoking_vertex)
+
+
+class NormalMapSource(AbstractSource):
+    """Unit normals in camera coordinates and the mask, bottom row first (raster order)."""
+
+    normals: Float[Array, "H W 3"]
+    mask: Bool[Array, "H W"]
+
+    @property
+    def dtype(self):
+        return jnp.result_type(self.normals)
+
+    def visibility(self, model, camera, resolution) -> Bool[Array, "H W"]:
+        return self.mask
+
+    def raster(self, model, camera, spec, vis=None) -> PixelRaster:
+        if not isinstance(camera, OrthographicCamera):
+            fail("camera.projection", 'a normal-map geometry needs an orthographic camera ("projection": "orthographic")')
+        if spec.supersample != 1:
+            fail("supersample", "a normal map has one normal per pixel: supersample must be 1")
+        h, w = self.mask.shape
+        if (camera.height, camera.width) != (h, w):
+            fail("normal_map", f"a {w} x {h} normal map for a {camera.width} x {camera.height} camera (one normal per pixel)")
+        dt = self.dtype
+        eye, target, up = (jnp.asarray(x, dt) for x in (camera.eye, camera.target, camera.up))
+        f = normalize(unstack(target - eye))[0]
+        side = normalize(unstack(jnp.cross(jnp.stack(f), up)))[0]
+        upv = tuple(jnp.cross(jnp.stack(side), jnp.stack(f)))
+        half_h = jnp.asarray(camera.height_world, dt) / 2
+        half_w = half_h * (w / h)
+        x = (2 * (jnp.arange(w, dtype=dt) + 0.5) / w - 1)[None, :] * half_w
+        y = (2 * (jnp.arange(h, dtype=dt) + 0.5) / h - 1)[:, None] * half_h
+        p = tuple(target[c] + x * side[c] + y * upv[c] for c in range(3))
+        nx, ny, nz = unstack(self.normals)
+        n = tuple(nx * side[c] + ny * upv[c] - nz * f[c] for c in range(3))
+        return PixelRaster(p, n, self.mask)
+
+
+def _make_source(geometry, dtype, traced: bool) -> AbstractSource:
+    xp = jnp if traced else np
+    flt = lambda a: jnp.asarray(xp.asarray(a).astype(dtype))  # noqa: E731
+    if isinstance(geometry, Mesh):
+        faces = jnp.asarray(xp.asarray(geometry.faces).astype(np.int32))
+        return MeshSource(flt(geometry.positions), flt(geometry.normals), faces)
+    if isinstance(geometry, NormalMap):
+        # Raster order: bottom row first.
+        return NormalMapSource(flt(xp.asarray(geometry.normals)[::-1]), jnp.asarray(xp.asarray(geometry.mask)[::-1]).astype(bool))
+    raise SceneError(f"mesh: expected a Mesh or a NormalMap, got {type(geometry).__name__}")
+
+
+def source_of(geometry, dtype) -> AbstractSource:
+    """The geometry's device arrays in `dtype` (traced leaves are kept traced), made
+    once per geometry object and dtype when its arrays are read-only numpy arrays
+    (a `Mesh`'s and a `NormalMap`'s are)."""
+    leaves = jax.tree_util.tree_leaves(geometry)
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return _make_source(geometry, dtype, traced=True)
+    key = "_source_" + np.dtype(dtype).name
+    cached = geometry.__dict__.get(key)
+    if cached is None:
+        cached = _make_source(geometry, dtype, traced=False)
+        if all(isinstance(a, np.ndarray) and not a.flags.writeable for a in leaves):
+            object.__setattr__(geometry, key, cached)
+    return cached
+
+
+__all__ = ["AbstractSource", "MeshSource", "NormalMapSource", "source_of", "scene_visibility"]
