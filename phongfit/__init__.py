@@ -33,12 +33,20 @@ from ._scene_io import default_scene as default_scene, load_scene as load_scene
 from ._shading import light_factors as light_factors, shade as shade
 from ._version import __version__ as __version__
 from .fit import FitError as FitError, FitResult as FitResult, fit as fit
-from .io import ImageError as ImageError, load_image as load_image, save_image as save_image
+from .datasets import DatasetError as DatasetError, load_photometric_stereo as load_photometric_stereo
+from .io import (
+    ImageError as ImageError,
+    load_image as load_image,
+    load_mask as load_mask,
+    load_normal_map as load_normal_map,
+    save_image as save_image,
+)
 
 __all__ = [
     "AbstractCamera",
     "AbstractLight",
     "Camera",
+    "DatasetError",
     "DirectionalLight",
     "FitError",
     "FitResult",
@@ -60,6 +68,9 @@ __all__ = [
     "interpolate",
     "light_factors",
     "load_image",
+    "load_mask",
+    "load_normal_map",
+    "load_photometric_stereo",
     "load_scene",
     "look_at",
     "orthographic",

@@ -23,6 +23,7 @@ FREE = ("rho_a", "rho_d", "rho_s", "shininess")  # phongfit.fit.DEFAULT_FREE
 IMAGE_OUT = (".exr", ".png", ".npy")
 IMAGE_IN = (".exr", ".png", ".jpg", ".jpeg", ".npy")
 PLOT_OUT = (".png", ".pdf", ".svg")
+ENCODINGS = ("srgb", "linear")
 
 
 class InputError(Exception):
@@ -64,11 +65,33 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--supersample", type=_positive_int, metavar="K", help="k x k samples per pixel, box-filtered")
     r.set_defaults(func=_render)
 
-    f = sub.add_parser("fit", help="fit the material of a scene to a target image", description="Fit the scene's material to a target image.")
-    f.add_argument("scene", metavar="SCENE.json")
-    f.add_argument("--target", required=True, metavar="IMG", help="target image: .exr, .png, .jpg or .npy (linear after decoding)")
+    f = sub.add_parser(
+        "fit",
+        help="fit the material of a scene to a target image, or to photometric-stereo photographs",
+        description="Fit the scene's material to a target image (SCENE.json --target IMG), or one material to "
+        "the photographs of a photometric-stereo folder (--photometric-stereo FOLDER).",
+    )
+    f.add_argument("scene", metavar="SCENE.json", nargs="?", help="the scene (not with --photometric-stereo)")
+    f.add_argument("--target", metavar="IMG", help="target image: .exr, .png, .jpg or .npy (linear after decoding)")
+    f.add_argument(
+        "--encoding", choices=ENCODINGS, help="how a PNG/JPEG target's codes map to linear values (default: srgb "
+        "for 8-bit files; a 16-bit file must say)"
+    )
+    f.add_argument(
+        "--photometric-stereo", metavar="FOLDER", dest="photometric_stereo",
+        help="a folder in the DiLiGenT layout (filenames.txt, light_directions.txt, light_intensities.txt, "
+        "mask.png, Normal_gt.mat, 16-bit linear photographs): one fit to all its photographs",
+    )
+    f.add_argument(
+        "--images", metavar="LIST", help="with --photometric-stereo: comma-separated 0-based indices into "
+        "filenames.txt and/or file names it lists (default: all)"
+    )
     f.add_argument("--out", required=True, metavar="RESULT.json", help="where to write the fit result (JSON)")
-    f.add_argument("--free", default=",".join(FREE), metavar="LIST", help=f"parameters to fit (default: {','.join(FREE)}; also L_a, L_d, L_s, lights[i].L_d, ...)")
+    f.add_argument(
+        "--free", metavar="LIST", help=f"parameters to fit (default: {','.join(FREE)} for a scene; the parameters of "
+        "the components the scenes have, rho_d,rho_s,shininess, for --photometric-stereo; also L_a, L_d, L_s, "
+        "lights[i].L_d, ...)"
+    )
     f.add_argument("--solver", metavar="NAME", help="solver name (default: the fitter's)")
     f.add_argument("--mask", metavar="IMG", help="image of the target's size: pixels whose mean RGB is > 0.5 are fitted")
     f.add_argument("--plot", metavar="REPORT.png", help="also write a report figure (.png, .pdf or .svg)")
@@ -234,21 +257,39 @@ def _fit(args) -> int:
 
     if os.path.splitext(args.out)[1].lower() != ".json":
         raise InputError(f"--out: {args.out}: the fit result is written as JSON (use a .json file name)")
+    photometric = args.photometric_stereo is not None
+    if photometric:
+        for flag, value in (("SCENE.json", args.scene), ("--target", args.target), ("--mask", args.mask), ("--encoding", args.encoding)):
+            if value is not None:
+                raise InputError(f"{flag}: not with --photometric-stereo (the folder gives the scenes and targets)")
+    else:
+        if args.scene is None or args.target is None:
+            raise InputError("fit: give SCENE.json --target IMG, or --photometric-stereo FOLDER")
+        if args.images is not None:
+            raise InputError("--images: applies to --photometric-stereo only")
     _check_writable(args.out, "--out")
     if args.plot is not None:
         _check_ext(args.plot, "--plot", PLOT_OUT)
         _check_writable(args.plot, "--plot")
-    _check_ext(args.target, "--target", IMAGE_IN)
+    if not photometric:
+        _check_ext(args.target, "--target", IMAGE_IN)
     if args.mask is not None:
         _check_ext(args.mask, "--mask", IMAGE_IN)
-    free = _free(args.free)
-    scene = _load_scene(args.scene)
-    target = load_image(args.target)
-    _check_size(target, scene, "--target", args.target)
+    free = _free(args.free) if args.free is not None else (None if photometric else FREE)
     kwargs = {"free": free}
-    if os.path.splitext(args.target)[1].lower() in (".png", ".jpg", ".jpeg"):
-        # An 8-bit (or 16-bit) encoded target clips at 1: such pixels are saturated.
-        kwargs["saturation"] = 1.0
+    if photometric:
+        from .datasets import read_photometric_stereo
+        from .datasets._photometric import photometric_scenes
+
+        photos = read_photometric_stereo(args.photometric_stereo, _images(args.images))
+        scene, target = photometric_scenes(photos), list(photos.targets)
+    else:
+        scene = _load_scene(args.scene)
+        target = load_image(args.target, encoding=args.encoding)
+        _check_size(target, scene, "--target", args.target)
+        if os.path.splitext(args.target)[1].lower() in (".png", ".jpg", ".jpeg"):
+            # An 8-bit (or 16-bit) encoded target clips at 1: such pixels are saturated.
+            kwargs["saturation"] = 1.0
     if args.mask is not None:
         mask_image = load_image(args.mask)
         _check_size(mask_image, scene, "--mask", args.mask)
@@ -263,12 +304,28 @@ def _fit(args) -> int:
     start = time.perf_counter()
     result = _fit_with_progress(fit, scene, target, kwargs)
     data = result.to_dict()
+    if photometric:
+        data["photometric_stereo"] = {"folder": os.path.abspath(args.photometric_stereo), "images": list(photos.names)}
     _write_json(args.out, data)
     if plot is not None:
-        plot(scene, target, result, args.plot)
+        if photometric:
+            plot(scene[0], target[0], result, args.plot)
+        else:
+            plot(scene, target, result, args.plot)
     summary = ", ".join(f"{k} {data[k]:.6g}" if isinstance(data[k], float) else f"{k} {data[k]}" for k in ("rmse", "iterations", "converged") if k in data)
-    print(f"{PROG}: wrote {args.out} ({summary}; {time.perf_counter() - start:.1f} s)")
+    what = f"{len(scene)} photographs, " if photometric else ""
+    print(f"{PROG}: wrote {args.out} ({what}{summary}; {time.perf_counter() - start:.1f} s)")
     return 0
+
+
+def _images(text):
+    """--images: comma-separated 0-based indices and/or file names, or None (all)."""
+    if text is None:
+        return None
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        raise InputError("--images: expected a comma-separated list of 0-based indices or file names")
+    return [int(t) if re.fullmatch(r"[0-9]+", t) else t for t in items]
 
 
 def _fit_with_progress(fit, scene, target, kwargs):
@@ -342,6 +399,7 @@ def _bad_input_types() -> tuple:
 
     types = [InputError, SceneError, ImageError, MeshFileError, MissingExtra]
     for module, name in (
+        ("phongfit.datasets._diligent", "DatasetError"),
         ("phongfit.gl", "GLUnavailable"),
         ("phongfit.mitsuba", "MitsubaUnavailable"),
         ("phongfit.fit._params", "FitError"),

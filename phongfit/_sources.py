@@ -72,6 +72,10 @@ class AbstractSource(eqx.Module):
     def visibility(self, model, camera, resolution):
         raise NotImplementedError
 
+    def covered(self, vis):
+        """Which samples `vis` (what `visibility` returned) covers."""
+        raise NotImplementedError
+
     def raster(self, model, camera, spec, vis=None):
         raise NotImplementedError
 
@@ -89,6 +93,9 @@ class MeshSource(AbstractSource):
 
     def visibility(self, model, camera, resolution) -> Int[Array, "H W"]:
         return scene_visibility(self.positions, self.faces, model, camera, resolution)
+
+    def covered(self, vis):
+        return vis >= 0
 
     def raster(self, model, camera, spec, vis=None) -> MeshRaster:
         k = spec.supersample
@@ -111,6 +118,9 @@ class NormalMapSource(AbstractSource):
 
     def visibility(self, model, camera, resolution) -> Bool[Array, "H W"]:
         return self.mask
+
+    def covered(self, vis):
+        return vis
 
     def raster(self, model, camera, spec, vis=None) -> PixelRaster:
         if not isinstance(camera, OrthographicCamera):

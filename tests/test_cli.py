@@ -365,7 +365,7 @@ def test_fit_not_built_is_one_line(capsys, tmp_path, scene_dir, reference, monke
     ],
 )
 def test_fit_errors_of_the_fitter_exit_2(capsys, tmp_path, scene_dir, reference, extra, words):
-    pytest.importorskip("phongfit._fit")
+    pytest.importorskip("phongfit.fit._fit")
     np.save(tmp_path / "t.npy", reference)
     out = tmp_path / "work"
     out.mkdir()
@@ -376,7 +376,7 @@ def test_fit_errors_of_the_fitter_exit_2(capsys, tmp_path, scene_dir, reference,
 
 @pytest.mark.slow
 def test_fit_recovers_the_material_through_the_cli(capsys, tmp_path, scene_dir, reference):
-    pytest.importorskip("phongfit._fit")
+    pytest.importorskip("phongfit.fit._fit")
     pf.io.save_image(tmp_path / "target.exr", reference)
     d = json.loads((scene_dir / "scene.json").read_text())
     d["material"] = {"rho_a": 0.2, "rho_d": [0.4, 0.4, 0.4], "rho_s": 0.3, "shininess": 60.0}  # the start
@@ -389,6 +389,91 @@ def test_fit_recovers_the_material_through_the_cli(capsys, tmp_path, scene_dir, 
     np.testing.assert_allclose([m["rho_a"], m["rho_s"], m["shininess"]], [0.5, 0.7, 20.0], rtol=1e-3)
     assert result["converged"] is True and result["rmse"] < 1e-4
     assert "iteration" in err
+
+
+def test_fit_16_bit_png_target_needs_an_encoding(capsys, tmp_path, scene_dir, reference, fake_fit):
+    import imagecodecs
+
+    codes = np.round(np.clip(reference[..., :3], 0, 1) * 65535).astype(np.uint16)
+    (tmp_path / "t16.png").write_bytes(imagecodecs.png_encode(codes))
+    work = tmp_path / "work"
+    work.mkdir()
+    code, _, err = _run(capsys, "fit", scene_dir / "scene.json", "--target", tmp_path / "t16.png", "--out", work / "r.json")
+    assert code == 2 and err.count("\n") == 1 and "16-bit" in err and "encoding" in err, err
+    assert os.listdir(work) == [] and "scene" not in fake_fit
+    code, _, err = _run(capsys, "fit", scene_dir / "scene.json", "--target", tmp_path / "t16.png", "--out", work / "r.json",
+                        "--encoding", "linear")
+    assert code == 0, err
+    np.testing.assert_array_equal(fake_fit["target"], (codes / 65535).astype(np.float32))
+    assert fake_fit["saturation"] == 1.0  # 65535 is saturated
+
+
+def _photo_folder(tmp_path):
+    sys.path.insert(0, os.path.dirname(__file__))
+    try:
+        from test_photometric import make_folder
+    finally:
+        sys.path.pop(0)
+    return make_folder(tmp_path, k=4)
+
+
+def test_fit_photometric_stereo_wiring(capsys, tmp_path, fake_fit):
+    folder, made = _photo_folder(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    code, stdout, err = _run(capsys, "fit", "--photometric-stereo", folder, "--images", "2,001.png", "--out", out / "r.json",
+                             "--plot", out / "p.png")
+    assert code == 0, err
+    assert fake_fit["free"] is None  # the fitter's default: the components' parameters
+    scenes, targets = fake_fit["scene"], fake_fit["target"]
+    assert len(scenes) == len(targets) == 2
+    np.testing.assert_array_equal(scenes[0].lights[0].direction, -made["directions"][2])
+    np.testing.assert_array_equal(scenes[1].lights[0].direction, -made["directions"][0])
+    assert targets[0].shape == made["mask"].shape + (4,)
+    result = json.loads((out / "r.json").read_text())
+    assert result["photometric_stereo"] == {"folder": str(folder), "images": [made["names"][2], made["names"][0]]}
+    assert "2 photographs" in stdout and fake_fit["plot"] == str(out / "p.png")
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["--images", "9"], "images[0] = 9 is out of range"),
+        (["--images", "nope.png"], "images[0] = 'nope.png' is not listed"),
+        (["--target", "x.npy"], "--target: not with --photometric-stereo"),
+        (["--encoding", "linear"], "--encoding: not with --photometric-stereo"),
+        (["--free", "rho_a"], "free: the scene's components leave out ambient"),
+    ],
+)
+def test_fit_photometric_stereo_bad_input(capsys, tmp_path, argv, words):
+    pytest.importorskip("phongfit.fit._fit")
+    folder, _ = _photo_folder(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    code, _, err = _run(capsys, "fit", "--photometric-stereo", folder, "--out", out / "r.json", *argv)
+    assert code == 2 and err.count("\n") == 1 and words in err, err
+    assert os.listdir(out) == []
+
+
+def test_fit_photometric_stereo_bad_folder(capsys, tmp_path):
+    folder, _ = _photo_folder(tmp_path)
+    os.remove(folder / "light_intensities.txt")
+    code, _, err = _run(capsys, "fit", "--photometric-stereo", folder, "--out", tmp_path / "r.json")
+    assert code == 2 and err.count("\n") == 1 and str(folder / "light_intensities.txt") in err, err
+    code, _, err = _run(capsys, "fit", "--out", tmp_path / "r.json")
+    assert code == 2 and "give SCENE.json --target IMG, or --photometric-stereo FOLDER" in err
+
+
+@pytest.mark.slow
+def test_fit_photometric_stereo_recovers_the_material(capsys, tmp_path):
+    folder, _ = _photo_folder(tmp_path)
+    code, _, err = _run(capsys, "fit", "--photometric-stereo", folder, "--out", tmp_path / "r.json", "--plot", tmp_path / "p.png")
+    assert code == 0, err
+    result = json.loads((tmp_path / "r.json").read_text())
+    assert result["converged"] is True and result["free"] == ["rho_d", "rho_s", "shininess"]
+    np.testing.assert_allclose(result["material"]["rho_d"], [0.55, 0.45, 0.35], rtol=1e-3)
+    np.testing.assert_allclose(result["material"]["shininess"], 40.0, rtol=1e-2)
+    assert (tmp_path / "p.png").stat().st_size > 1000
 
 
 # -- demo, version, help, usage --------------------------------------------------

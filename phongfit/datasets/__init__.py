@@ -1,8 +1,10 @@
-"""Readers for datasets of real photographs, as plain numpy data (no JAX): the
-scenes and targets are made from them elsewhere."""
+"""Datasets of real photographs: `read_photometric_stereo` reads a folder as plain
+numpy data (no JAX); `load_photometric_stereo` makes phongfit scenes and targets
+of it."""
 
 from ._diligent import (
     DatasetError as DatasetError,
     PhotometricStereoData as PhotometricStereoData,
     read_photometric_stereo as read_photometric_stereo,
 )
+from ._photometric import load_photometric_stereo as load_photometric_stereo

@@ -9,16 +9,16 @@ import numpy as np
 
 from .._render import check_dtype
 from .._scene import Scene, SceneError
-from ._model import model_image, prepare
+from ._model import model_image, prepare_many, scene_item, stack_scenes
 from ._params import (
     COLOURS,
-    DEFAULT_FREE,
     FitError,
     FreeSet,
     LightColours,
     Params,
     lights_list,
     material_dict,
+    default_free,
     parse_free,
 )
 from ._progress import REPORTERS
@@ -113,7 +113,7 @@ def fit(
     scene: Scene | Sequence[Scene],
     target,
     *,
-    free=DEFAULT_FREE,
+    free=None,
     solver: str = "varpro",
     mask=None,
     dtype=None,
@@ -129,14 +129,19 @@ def fit(
     **Arguments:**
 
     - `scene`: the scene (geometry, camera, lights, shading); its material is the start.
-      A list of scenes with a list of targets fits one material to all jointly.
+      A list of scenes with a list of targets fits one material to all jointly;
+      scenes that share their geometry object, camera and options (photographs of
+      one object under many lights, `load_photometric_stereo`) are rasterized once,
+      and scenes of one static shape are solved as one stacked batch.
     - `target`: `(H, W, 3)` or `(H, W, 4)` linear RGB(A), top row first, the camera's size.
       Pixels that are not finite, whose alpha is below 1, that `mask` leaves out, that are
       saturated (any channel >= `saturation`, when given) or that the model does not
       cover are left out and counted in `result.pixels`.
     - `free`: names among `rho_a`, `rho_d`, `rho_s`, `shininess`, `L_a`, `L_d`, `L_s`
       (every light's) and `lights[i].L_a` etc. Combinations that only enter as a
-      product are refused with `FitError`.
+      product are refused with `FitError`. Default: the parameters of the
+      components the scenes have (`rho_a` when some light has an `L_a`, `rho_d`,
+      `rho_s` and `shininess`).
     - `solver`: `"varpro"` (default), `"lm"`, `"gauss_newton"`, `"dogleg"`, `"bfgs"`.
     - `mask`: `(H, W)` booleans, True where the pixel is fitted (a list for joint fits).
     - `dtype`: float32 or float64 (default: JAX's).
@@ -155,7 +160,7 @@ def fit(
     targets = _as_list(target, "target")
     masks = list(mask) if isinstance(mask, (list, tuple)) else [mask] * len(scenes)
     dtype = _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol, progress)
-    fs = parse_free(free, scenes)
+    fs = parse_free(default_free(scenes) if free is None else free, scenes)
     if solver == "varpro" and fs.num_linear > 10:
         raise FitError(
             f"free: {fs.num_linear} linear unknowns are too many for the varpro solver's exact "
@@ -165,18 +170,18 @@ def fit(
     rtol = d_rtol if rtol is None else float(rtol)
     atol = d_atol if atol is None else float(atol)
 
-    # -- prepare
+    # -- prepare: scenes that share their geometry are rasterized once; scenes of one
+    # static shape are stacked, so that the program does not grow with their number.
     t0 = time.perf_counter()
-    data, pixels, used_maps = [], [], []
-    for i, (sc, tg, mk) in enumerate(zip(scenes, targets, masks)):
-        what = "target" if len(scenes) == 1 else f"target[{i}]"
-        sd, counts, used = prepare(sc, tg, mask=mk, dtype=dtype, saturation=saturation, what=what)
+    whats = ["target"] if len(scenes) == 1 else [f"target[{i}]" for i in range(len(scenes))]
+    prepared = prepare_many(scenes, targets, masks, dtype=dtype, saturation=saturation, whats=whats)
+    for what, (_, counts, _) in zip(whats, prepared):
         if counts["used"] == 0:
             raise FitError(f"{what}: no pixel is left to fit ({counts})")
-        data.append(sd)
-        pixels.append(counts)
-        used_maps.append(used)
-    data = tuple(data)
+    data, where = stack_scenes([p[0] for p in prepared])
+    pixels = [p[1] for p in prepared]
+    used_maps = [p[2] for p in prepared]
+    del prepared
     jax.block_until_ready(data)
     raster_seconds = time.perf_counter() - t0
     if sum(c["used"] for c in pixels) * 3 <= fs.size:
@@ -220,13 +225,13 @@ def fit(
 
     # -- report
     return _report(
-        fs, scenes, data, used_maps, pixels, base, start, stats, solver, dtype, max_steps,
+        fs, scenes, data, where, used_maps, pixels, base, start, stats, solver, dtype, max_steps,
         v, int(n_iter), int(code), bool(at_bound), hist_v, hist_r, clock, truth_v,
         fit_seconds, compile_seconds, raster_seconds, v0_np,
     )
 
 
-def _report(fs, scenes, data, used_maps, pixels, base, start, stats, solver, dtype, max_steps,
+def _report(fs, scenes, data, where, used_maps, pixels, base, start, stats, solver, dtype, max_steps,
             v, n_iter, code, at_bound, hist_v, hist_r, clock, truth_v,
             fit_seconds, compile_seconds, raster_seconds, v0_np) -> FitResult:
     v = np.asarray(v, np.float64)
@@ -263,7 +268,7 @@ def _report(fs, scenes, data, used_maps, pixels, base, start, stats, solver, dty
     own = not fs.lights_free
 
     def model_fn(i):
-        return lambda: model_image(data[i], used_maps[i], scenes[i].background, jax.tree.map(
+        return lambda: model_image(scene_item(data, where[i]), used_maps[i], scenes[i].background, jax.tree.map(
             lambda x: jnp.asarray(x, dtype), fitted), own)
 
     return FitResult(

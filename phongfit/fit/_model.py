@@ -18,13 +18,14 @@ factors at the same shading points `render` shades (through `_schemes`), once pe
 """
 
 import functools
+import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._render import RenderSpec, scene_parts, visibility_of
+from .._render import RenderSpec, _pack, scene_parts, to_jax, visibility_of
 from .._shading import group_lights, light_terms
 from ._params import FitError, Params
 
@@ -53,9 +54,60 @@ class SceneData(eqx.Module):
         return int(self.sw.shape[0])
 
 
+def lobe(logx, s):
+    r"""$x^s = \exp(s \log x)$, taken as 0 below $e^2 \sqrt{\text{tiny}}$ ($10^{-153}$ in
+    float64, $8 \cdot 10^{-19}$ in float32: far below any value it is added to).
+
+    Without the floor, a large $s$ sends many $x^s$, their squares and their
+    products into the subnormal range, where CPU arithmetic is ~100x slower: a fit
+    of the 48 DiLiGenT photographs spent most of its time there. The exponent is
+    clipped before `exp`, so no subnormal is ever computed (`logx <= 0`: no overflow).
+    """
+    floor = 0.5 * math.log(float(jnp.finfo(logx.dtype).tiny)) + 2
+    arg = s * logx
+    return jnp.where(arg > floor, jnp.exp(jnp.maximum(arg, floor)), 0)
+
+
+class SceneBatch(eqx.Module):
+    """B scenes of one static shape stacked along a leading axis (`items`: a
+    `SceneData` whose every leaf has it). The model's functions below take a batch
+    wherever they take a `SceneData` and return a leading B axis (`specular_basis`,
+    `gram`, `model_residual`; `residual` is flattened over all of them; the solvers
+    sum the products over that axis), so a fit of many photographs is one loop
+    body, not one per photograph. `gram` contracts over the pixels with the pixels
+    as the minor axis of both operands (`MT`), and `model_residual` is written as
+    broadcast products: on CPU, vmapped matrix products of these shapes run 4x
+    slower, and a broadcast product summed over the pixels 40x slower in float32."""
+
+    items: SceneData
+    MT: jax.Array  # (B, n0 + 3, N): items.M transposed, pixels last
+    yT: jax.Array  # (B, 3, N): items.y transposed, pixels last
+
+    @property
+    def y(self) -> jax.Array:
+        return self.items.y  # (B, N, 3)
+
+    @property
+    def count(self) -> jax.Array:
+        return jnp.sum(self.items.count)
+
+    @property
+    def size(self) -> int:
+        return int(self.items.count.shape[0])
+
+    @property
+    def num_lights(self) -> int:
+        return int(self.items.sw.shape[1])
+
+    def item(self, j: int) -> SceneData:
+        return jax.tree.map(lambda x: x[j], self.items)
+
+
 def specular_basis(sd: SceneData, s) -> jax.Array:
     """$S_{lp}(s)$, (L, N): the only part of the image that costs anything per iteration."""
-    e = sd.sw * jnp.exp(s * sd.logx)  # (L, Q); logx <= 0, so no overflow
+    if isinstance(sd, SceneBatch):
+        return jax.vmap(lambda one: specular_basis(one, s))(sd.items)
+    e = sd.sw * lobe(sd.logx, s)  # (L, Q)
     if sd.idx is None:
         return e
     return jnp.sum(e[:, sd.idx] * sd.w, axis=-1)
@@ -64,6 +116,8 @@ def specular_basis(sd: SceneData, s) -> jax.Array:
 def coefficients(sd: SceneData, params: Params, own_lights: bool = True) -> jax.Array:
     """The (1 + 2L, 3) coefficients of the basis rows [cov, D_l..., S_l...]; the
     lights' colours are the scene's own (`own_lights`) or those of `params`."""
+    if isinstance(sd, SceneBatch):
+        return jax.vmap(lambda one: coefficients(one, params, own_lights))(sd.items)
     dt = sd.y.dtype
     n = sd.num_lights
     if own_lights or not n:
@@ -77,13 +131,23 @@ def coefficients(sd: SceneData, params: Params, own_lights: bool = True) -> jax.
 
 
 def model_residual(sd: SceneData, S, C) -> jax.Array:
-    """Model minus target at the fitted pixels, (N, 3)."""
+    """Model minus target at the fitted pixels, (N, 3) ((B, 3, N) for a batch)."""
+    if isinstance(sd, SceneBatch):
+        # (B, 3, N), the pixels last (the solvers only sum over the residual, so its
+        # order is free; a minor axis of 3 would not vectorise).
+        B0 = sd.items.B0
+        r = -sd.yT
+        for k in range(B0.shape[1]):
+            r = r + C[:, k, :, None] * B0[:, k, None, :]
+        for l in range(S.shape[1]):
+            r = r + C[:, B0.shape[1] + l, :, None] * S[:, l, None, :]
+        return r
     n0 = sd.B0.shape[0]
     return sd.B0.T @ C[:n0] + S.T @ C[n0:] - sd.y
 
 
 def residual(sd: SceneData, params: Params, own_lights: bool = True) -> jax.Array:
-    """Model minus target at the fitted pixels of one scene, flattened."""
+    """Model minus target at the fitted pixels of one scene (or batch), flattened."""
     C = coefficients(sd, params, own_lights)
     return model_residual(sd, specular_basis(sd, params.shininess), C).ravel()
 
@@ -91,6 +155,16 @@ def residual(sd: SceneData, params: Params, own_lights: bool = True) -> jax.Arra
 def gram(sd: SceneData, S):
     """Gram matrix of the basis rows [B0; S], (nb, nb), and their products with the
     target, (nb, 3). The rows of B0 are fixed: their part is precomputed (`sd.G0`)."""
+    if isinstance(sd, SceneBatch):
+        G0 = sd.items.G0
+        n0 = G0.shape[1]
+        P = jnp.einsum("bln,bkn->blk", S, sd.MT)  # (B, L, n0 + 3)
+        GSS = jnp.einsum("bln,bmn->blm", S, S)
+        GB = jnp.concatenate(
+            [jnp.concatenate([G0[:, :, :n0], jnp.swapaxes(P[:, :, :n0], 1, 2)], 2),
+             jnp.concatenate([P[:, :, :n0], GSS], 2)], 1
+        )
+        return GB, jnp.concatenate([G0[:, :, n0:], P[:, :, n0:]], 1)
     n0 = sd.B0.shape[0]
     P = S @ sd.M  # (L, n0 + 3): S against B0's rows and the target, in one pass
     GSS = S @ S.T
@@ -103,23 +177,85 @@ def gram(sd: SceneData, S):
 
 def lobe_peak(sd: SceneData, s) -> jax.Array:
     """The largest value of the specular lobe over the fitted shading points."""
-    lobe = jnp.where(sd.sw > 0, jnp.exp(s * sd.logx), 0)
-    return jnp.max(lobe) if lobe.size else jnp.zeros((), lobe.dtype)
+    if isinstance(sd, SceneBatch):
+        sd = sd.items  # the same maximum over every scene's points
+    peak = jnp.where(sd.sw > 0, lobe(sd.logx, s), 0)
+    return jnp.max(peak) if peak.size else jnp.zeros((), peak.dtype)
+
+
+def _batch_key(sd: SceneData) -> tuple:
+    return (sd.ambient, sd.diffuse, sd.specular, sd.num_lights, sd.idx is None,
+            None if sd.idx is None else sd.idx.shape[1], str(sd.y.dtype))
+
+
+def _pad_to(x, axis: int, n: int):
+    if x is None or x.shape[axis] == n:
+        return x
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (0, n - x.shape[axis])
+    return jnp.pad(x, pad)
+
+
+def stack_scenes(data, min_batch: int = 2):
+    """The scenes' `SceneData` with those of one static shape (components, number of
+    lights, scheme's layout) stacked into `SceneBatch`es: each is zero-padded to the
+    batch's largest pixel and point counts (zero rows add nothing to any product).
+
+    **Returns:** `(data, where)`: a tuple of `SceneData` and `SceneBatch`, and for
+    each input scene `(position in data, index in its batch or None)`.
+    """
+    groups: dict = {}
+    for i, sd in enumerate(data):
+        groups.setdefault(_batch_key(sd), []).append(i)
+    out, where = [], [None] * len(data)
+    for members in groups.values():
+        if len(members) < min_batch:
+            for i in members:
+                where[i] = (len(out), None)
+                out.append(data[i])
+            continue
+        ds = [data[i] for i in members]
+        n = max(sd.y.shape[0] for sd in ds)
+        q = max(sd.sw.shape[1] for sd in ds)
+        padded = [
+            eqx.tree_at(
+                lambda t: (t.y, t.B0, t.M, t.sw, t.logx, t.idx, t.w),
+                sd,
+                (_pad_to(sd.y, 0, n), _pad_to(sd.B0, 1, n), _pad_to(sd.M, 0, n), _pad_to(sd.sw, 1, q),
+                 _pad_to(sd.logx, 1, q), _pad_to(sd.idx, 0, n), _pad_to(sd.w, 0, n)),
+                is_leaf=lambda x: x is None,
+            )
+            for sd in ds
+        ]
+        for j, i in enumerate(members):
+            where[i] = (len(out), j)
+        items = jax.tree.map(lambda *xs: jnp.stack(xs), *padded)
+        out.append(SceneBatch(items, jnp.swapaxes(items.M, 1, 2), jnp.swapaxes(items.y, 1, 2)))
+    return tuple(out), where
+
+
+def scene_item(data, loc) -> SceneData:
+    """One scene's `SceneData` from `stack_scenes`' output and its `where` entry."""
+    d, j = loc
+    return data[d] if j is None else data[d].item(j)
 
 
 # -- preparation -----------------------------------------------------------------
 
 
 @functools.partial(jax.jit, static_argnames=("spec",))
-def _point_factors(parts, tri_id, spec: RenderSpec):
+def _point_factors(parts, tri_id, spec: RenderSpec, sel=None):
     """The lights' factors at the scheme's shading points and the scheme's pixel map.
 
     Returns `cosd, sw, logx` of shape (L, Q) (diffuse factor times attenuation,
     specular weight, log x_s), `idx, w` of shape (h, w, K) and the coverage, bottom
-    row first (raster order)."""
+    row first (raster order). `sel`, for a scheme whose points are the samples
+    (`pixel_map` the identity): only those points (raster-order indices), Q = len(sel)."""
     raster = parts.source.raster(parts.model, parts.camera, spec, tri_id)
     recipe = raster.scheme(spec.shading)
     pts = recipe.points(raster)
+    if sel is not None:
+        pts = jax.tree.map(lambda a: jnp.broadcast_to(a, raster.resolution).reshape(-1)[sel], pts)
     e = parts.camera.eye_direction(pts.p)
     shape = pts.shape
     want_d = "diffuse" in spec.components
@@ -210,12 +346,67 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
     **Returns:** `(SceneData, counts, used)`: counts of the pixels left out (and why),
     and the (H, W) boolean image of the fitted pixels (top row first).
     """
-    tgt = check_target(scene, target, what)
+    return prepare_many([scene], [target], [mask], dtype=dtype, saturation=saturation, whats=[what])[0]
+
+
+def _shared_key(scene) -> tuple:
+    """Scenes with equal keys see the same shading points: one geometry object, one
+    camera and model matrix, one set of options (their lights may differ)."""
+    flat, layout = _pack((scene.model, scene.camera), np.float64)
+    return (id(scene.mesh), flat.tobytes(), layout, RenderSpec.of(scene))
+
+
+def prepare_many(scenes, targets, masks=None, *, dtype=np.float64, saturation=None, whats=None):
+    """`prepare` for many scenes: those that share their geometry, camera and options
+    (photographs of one object under different lights) are rasterized once, and
+    the factors of all their lights are evaluated in one program, at the covered
+    samples only where the scheme's points are the samples.
+
+    **Returns:** one `(SceneData, counts, used)` per scene, in order.
+    """
+    n = len(scenes)
+    masks = [None] * n if masks is None else list(masks)
+    whats = [f"target[{i}]" for i in range(n)] if whats is None else list(whats)
+    tgts = [check_target(sc, tg, w) for sc, tg, w in zip(scenes, targets, whats)]
+    dt = np.dtype(dtype)
+    groups: dict = {}
+    for i, sc in enumerate(scenes):
+        groups.setdefault(_shared_key(sc), []).append(i)
+    out = [None] * n
+    for members in groups.values():
+        for i, f in zip(members, _group_factors([scenes[i] for i in members], dt)):
+            out[i] = _scene_data(scenes[i], tgts[i], f, masks[i], dt, saturation)
+    return out
+
+
+def _group_factors(scenes, dt) -> list:
+    """The point factors of scenes that share their shading points: the lights of all
+    of them in one call. Returns, per scene, `(cosd, sw, logx, idx, wts, covered, sel)`
+    (`sel`: the raster-order samples the factors' columns stand for, or None when
+    they are the scheme's points)."""
+    first = scenes[0]
+    spec = RenderSpec.of(first)
+    vis = visibility_of(first, dt)
+    lights = tuple(l for sc in scenes for l in sc.lights)
+    parts = eqx.tree_at(lambda p: p.lights, scene_parts(first, dt), to_jax(lights, dt))
+    sel = sel_pad = None
+    if spec.shading == "phong" and spec.supersample == 1:
+        covered = np.asarray(parts.source.covered(vis))
+        sel = np.flatnonzero(covered.ravel()).astype(np.int32)
+        sel_pad = jnp.asarray(np.pad(sel, (0, bucket(len(sel)) - len(sel))), jnp.int32)
+    cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in _point_factors(parts, vis, spec, sel_pad))
+    out, off = [], 0
+    for sc in scenes:
+        rows = slice(off, off + len(sc.lights))
+        off += len(sc.lights)
+        out.append((cosd[rows], sw[rows], logx[rows], idx, wts, smask, sel))
+    return out
+
+
+def _scene_data(scene, tgt, factors, mask, dt, saturation):
+    cosd, sw, logx, idx, wts, smask, sel = factors
     H, W = scene.camera.height, scene.camera.width
     k = scene.supersample
-    dt = np.dtype(dtype)
-    out = _point_factors(scene_parts(scene, dt), visibility_of(scene, dt), RenderSpec.of(scene))
-    cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in out)
     # Top row first, then the k x k samples of each pixel side by side.
     kk = k * k
     K = idx.shape[-1]
@@ -223,14 +414,16 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
     w_px = wts[::-1].reshape(H, k, W, k, K).swapaxes(1, 2).reshape(H, W, kk * K) / kk
     cov = smask[::-1].reshape(H, k, W, k).mean(axis=(1, 3))
     used, counts = _used_pixels(tgt, cov, mask, saturation, H, W)
-    sel = np.flatnonzero(used.ravel())
-    idx_u = idx_px.reshape(H * W, -1)[sel]
-    w_u = w_px.reshape(H * W, -1)[sel].astype(np.float64)
-    cov_u = cov.ravel()[sel]
+    sel_used = np.flatnonzero(used.ravel())
+    idx_u = idx_px.reshape(H * W, -1)[sel_used]
+    w_u = w_px.reshape(H * W, -1)[sel_used].astype(np.float64)
+    cov_u = cov.ravel()[sel_used]
     bg = np.asarray(scene.background, np.float64)
-    y = tgt[..., :3].reshape(H * W, 3)[sel] - bg * (1 - cov_u)[:, None]
-    if scene.shading == "phong" and k == 1:
-        q = idx_u[:, 0]
+    y = tgt[..., :3].reshape(H * W, 3)[sel_used] - bg * (1 - cov_u)[:, None]
+    if sel is not None:
+        # The factors' columns are the covered samples `sel` (sorted); a fitted
+        # pixel is covered, so it is among them.
+        q = np.searchsorted(sel, idx_u[:, 0])
         sw_q, logx_q = sw[:, q] * w_u[:, 0], logx[:, q]
         D = cosd[:, q] * w_u[:, 0]
         idx_j = w_j = None
@@ -242,7 +435,7 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
         idx_j, w_j = inv, w_u
     B0 = np.concatenate([cov_u[None], D.reshape(len(scene.lights), -1)], 0)
     # Zero-padded to a few sizes, so that fits of similar targets share a compiled program.
-    n_pad = bucket(len(sel)) - len(sel)
+    n_pad = bucket(len(sel_used)) - len(sel_used)
     B0 = np.pad(B0, ((0, 0), (0, n_pad)))
     y = np.pad(y, ((0, n_pad), (0, 0)))
     M = np.concatenate([B0.T, y], 1)
@@ -264,7 +457,7 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
         L_a=_colours(scene, "L_a", dt),
         L_d=_colours(scene, "L_d", dt),
         L_s=_colours(scene, "L_s", dt),
-        count=jnp.asarray(3 * len(sel), dt),
+        count=jnp.asarray(3 * len(sel_used), dt),
         ambient="ambient" in scene.components,
         diffuse="diffuse" in scene.components,
         specular="specular" in scene.components,

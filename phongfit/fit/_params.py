@@ -149,6 +149,22 @@ class FreeSet:
         return out
 
 
+def default_free(scenes) -> tuple:
+    """The parameters of the components every scene has (what `fit` frees when not
+    told): rho_a for ambient (when some light has an L_a, else the term is 0),
+    rho_d for diffuse, rho_s and the shininess for specular (when there are lights)."""
+    comps = set.intersection(*(set(sc.components) for sc in scenes))
+    lit = all(sc.lights for sc in scenes)
+    out = []
+    if "ambient" in comps and any(np.any(np.asarray(l.L_a) > 0) for sc in scenes for l in sc.lights):
+        out.append("rho_a")
+    if lit and "diffuse" in comps:
+        out.append("rho_d")
+    if lit and "specular" in comps:
+        out += ["rho_s", "shininess"]
+    return tuple(out) or DEFAULT_FREE  # nothing enters: parse_free says why
+
+
 def parse_free(free, scenes) -> FreeSet:
     """Check `free` against the scenes; refuse what the image cannot determine."""
     free = parse_free_names(free)

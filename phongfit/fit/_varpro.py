@@ -113,8 +113,9 @@ class Projected(eqx.Module):
         for sd, C0, K in zip(self.data, self.C0, self.K):
             S = specular_basis(sd, s)
             GB, By = gram(sd, S)
-            G = G + jnp.einsum("bcj,be,eck->jk", K, GB, K)
-            b = b + jnp.einsum("bcj,bc->j", K, By - GB @ C0)
+            # A leading axis (a SceneBatch: many scenes of one shape) is summed over.
+            G = G + jnp.einsum("...bcj,...be,...eck->jk", K, GB, K)
+            b = b + jnp.einsum("...bcj,...bc->j", K, By - GB @ C0)
             parts.append((S, GB, By))
         theta = nnls(G, b) if p else jnp.zeros(0, dt)
         rss = self.yy
