@@ -184,6 +184,38 @@ def test_mixed_sizes_stack_with_padding(folder):
     np.testing.assert_allclose(res.material["shininess"], TRUTH["shininess"], rtol=1e-3)
 
 
+def test_scenes_of_different_sizes_stack_with_padding(monkeypatch):
+    """Two normal maps of different sizes (1024 and 2304 fitted pixels after
+    padding) under different lights stack into one batch; the fit equals the
+    unstacked one."""
+    scenes, targets = [], []
+    for (h, w), d in (((28, 36), [0.3, 0.2, 1.0]), ((64, 60), [-0.4, 0.1, 1.0]), ((64, 60), [0.1, -0.5, 1.0])):
+        n, mask = sphere_normals(h, w)
+        cam = {"projection": "orthographic", "eye": [0, 0, 1], "target": [0, 0, 0], "up": [0, 1, 0],
+               "height_world": float(h), "near": 0.5, "far": 1.5, "width": w, "height": h}
+        sc = pf.Scene.from_dict({
+            "normal_map": {"normals": n.tolist(), "mask": mask.astype(int).tolist()}, "camera": cam,
+            "lights": [{"type": "directional", "direction": (-np.asarray(d)).tolist(), "L_d": [1.2, 1.0, 0.9], "L_s": [1.2, 1.0, 0.9]}],
+            "material": {"rho_a": 0.0, "rho_d": [0.5] * 3, "rho_s": [0.5] * 3, "shininess": 10.0},
+            "components": ["diffuse", "specular"],
+        })
+        scenes.append(sc)
+        targets.append(np.asarray(pf.render(sc.replace(material=TRUTH))))
+    prepared = _model.prepare_many(scenes, targets, dtype=np.float64)
+    assert {p[0].y.shape[0] for p in prepared} == {1024, 2304}
+    data, _ = _model.stack_scenes([p[0] for p in prepared])
+    assert len(data) == 1 and data[0].y.shape == (3, 2304, 3)
+    stacked = pf.fit(scenes, targets)
+    np.testing.assert_allclose(stacked.material["shininess"], TRUTH["shininess"], rtol=1e-8)
+    monkeypatch.setattr(_fit_mod, "stack_scenes", lambda data: _model.stack_scenes(data, min_batch=10**9))
+    unrolled = pf.fit(scenes, targets)
+    for key in ("rho_d", "rho_s", "shininess"):
+        np.testing.assert_allclose(stacked.material[key], unrolled.material[key], rtol=1e-9)
+    for a, b, t in zip(stacked.model_images(), unrolled.model_images(), targets):
+        np.testing.assert_allclose(a, b, rtol=1e-9, equal_nan=True)
+        np.testing.assert_allclose(a[np.isfinite(a[..., 0])], t[np.isfinite(a[..., 0]), :3], atol=1e-9)
+
+
 def test_float32_fit(folder):
     path, _ = folder
     scenes, targets = pf.load_photometric_stereo(path)

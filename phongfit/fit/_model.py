@@ -74,14 +74,22 @@ class SceneBatch(eqx.Module):
     wherever they take a `SceneData` and return a leading B axis (`specular_basis`,
     `gram`, `model_residual`; `residual` is flattened over all of them; the solvers
     sum the products over that axis), so a fit of many photographs is one loop
-    body, not one per photograph. `gram` contracts over the pixels with the pixels
-    as the minor axis of both operands (`MT`), and `model_residual` is written as
-    broadcast products: on CPU, vmapped matrix products of these shapes run 4x
-    slower, and a broadcast product summed over the pixels 40x slower in float32."""
+    body, not one per photograph.
+
+    Layout, for speed on CPU: `gram` contracts over the pixels with the pixels as
+    the minor axis of both operands (`MT`), and `model_residual` is written as
+    broadcast products in (B, 3, N) (vmapped matrix products of these shapes run 4x
+    slower, a broadcast product summed over the pixels 40x slower in float32).
+    Where the pixels are the shading points (`idx` None), each scene's pixels are
+    reordered so that those with a specular weight come first (`order`: the batch
+    position -> the scene's own pixel), and the specular arrays (`sw`, `logx`, `MT`)
+    keep only the first Ns columns: the lobe is zero on the rest (for a light at
+    infinity, half of a sphere's pixels), so the specular work halves."""
 
     items: SceneData
-    MT: jax.Array  # (B, n0 + 3, N): items.M transposed, pixels last
+    MT: jax.Array  # (B, n0 + 3, Ns): items.M transposed, pixels last, the specular columns
     yT: jax.Array  # (B, 3, N): items.y transposed, pixels last
+    order: jax.Array | None  # (B, N) int32, or None when the pixels keep their order
 
     @property
     def y(self) -> jax.Array:
@@ -100,7 +108,18 @@ class SceneBatch(eqx.Module):
         return int(self.items.sw.shape[1])
 
     def item(self, j: int) -> SceneData:
-        return jax.tree.map(lambda x: x[j], self.items)
+        """Scene j as its own `SceneData`, its pixels in their own order again."""
+        one = jax.tree.map(lambda x: x[j], self.items)
+        if self.order is None:
+            return one
+        n = one.y.shape[0]
+        inv = jnp.argsort(self.order[j])
+        full = lambda a: _pad_to(a, 1, n)[:, inv]  # noqa: E731
+        return eqx.tree_at(
+            lambda t: (t.y, t.B0, t.M, t.sw, t.logx),
+            one,
+            (one.y[inv], one.B0[:, inv], one.M[inv], full(one.sw), full(one.logx)),
+        )
 
 
 def specular_basis(sd: SceneData, s) -> jax.Array:
@@ -134,14 +153,17 @@ def model_residual(sd: SceneData, S, C) -> jax.Array:
     """Model minus target at the fitted pixels, (N, 3) ((B, 3, N) for a batch)."""
     if isinstance(sd, SceneBatch):
         # (B, 3, N), the pixels last (the solvers only sum over the residual, so its
-        # order is free; a minor axis of 3 would not vectorise).
+        # order is free; a minor axis of 3 would not vectorise). S covers the first
+        # Ns pixels (the rest have no specular term).
         B0 = sd.items.B0
+        n0, ns = B0.shape[1], S.shape[-1]
         r = -sd.yT
-        for k in range(B0.shape[1]):
+        for k in range(n0):
             r = r + C[:, k, :, None] * B0[:, k, None, :]
-        for l in range(S.shape[1]):
-            r = r + C[:, B0.shape[1] + l, :, None] * S[:, l, None, :]
-        return r
+        spec = sum(C[:, n0 + l, :, None] * S[:, l, None, :] for l in range(S.shape[1]))
+        if S.shape[1] == 0:
+            return r
+        return r + spec if ns == r.shape[-1] else r.at[:, :, :ns].add(spec)
     n0 = sd.B0.shape[0]
     return sd.B0.T @ C[:n0] + S.T @ C[n0:] - sd.y
 
@@ -183,6 +205,15 @@ def lobe_peak(sd: SceneData, s) -> jax.Array:
     return jnp.max(peak) if peak.size else jnp.zeros((), peak.dtype)
 
 
+def scan_batch_size(data) -> int:
+    """How many shininess values a coarse scan evaluates at once: 16 for small
+    problems (vectorised over the grid), 1 once the specular arrays of 16 values
+    would not stay in cache (above 2^21 entries; 48 DiLiGenT photographs: 24x that),
+    where one value at a time runs 2-3x faster."""
+    points = sum(int(np.prod(sd.items.sw.shape if isinstance(sd, SceneBatch) else sd.sw.shape)) for sd in data)
+    return 16 if 16 * points <= 1 << 21 else 1
+
+
 def _batch_key(sd: SceneData) -> tuple:
     return (sd.ambient, sd.diffuse, sd.specular, sd.num_lights, sd.idx is None,
             None if sd.idx is None else sd.idx.shape[1], str(sd.y.dtype))
@@ -199,7 +230,9 @@ def _pad_to(x, axis: int, n: int):
 def stack_scenes(data, min_batch: int = 2):
     """The scenes' `SceneData` with those of one static shape (components, number of
     lights, scheme's layout) stacked into `SceneBatch`es: each is zero-padded to the
-    batch's largest pixel and point counts (zero rows add nothing to any product).
+    batch's largest pixel and point counts (zero rows add nothing to any product),
+    and where the pixels are the shading points, reordered so that the pixels with
+    a specular weight come first (see `SceneBatch`).
 
     **Returns:** `(data, where)`: a tuple of `SceneData` and `SceneBatch`, and for
     each input scene `(position in data, index in its batch or None)`.
@@ -216,22 +249,51 @@ def stack_scenes(data, min_batch: int = 2):
             continue
         ds = [data[i] for i in members]
         n = max(sd.y.shape[0] for sd in ds)
-        q = max(sd.sw.shape[1] for sd in ds)
-        padded = [
-            eqx.tree_at(
-                lambda t: (t.y, t.B0, t.M, t.sw, t.logx, t.idx, t.w),
-                sd,
-                (_pad_to(sd.y, 0, n), _pad_to(sd.B0, 1, n), _pad_to(sd.M, 0, n), _pad_to(sd.sw, 1, q),
-                 _pad_to(sd.logx, 1, q), _pad_to(sd.idx, 0, n), _pad_to(sd.w, 0, n)),
-                is_leaf=lambda x: x is None,
-            )
-            for sd in ds
-        ]
+        if ds[0].idx is None:
+            batch = _stack_reordered(ds, n)
+        else:
+            q = max(sd.sw.shape[1] for sd in ds)
+            padded = [
+                eqx.tree_at(
+                    lambda t: (t.y, t.B0, t.M, t.sw, t.logx, t.idx, t.w),
+                    sd,
+                    (_pad_to(sd.y, 0, n), _pad_to(sd.B0, 1, n), _pad_to(sd.M, 0, n), _pad_to(sd.sw, 1, q),
+                     _pad_to(sd.logx, 1, q), _pad_to(sd.idx, 0, n), _pad_to(sd.w, 0, n)),
+                )
+                for sd in ds
+            ]
+            items = jax.tree.map(lambda *xs: jnp.stack(xs), *padded)
+            batch = SceneBatch(items, jnp.swapaxes(items.M, 1, 2), jnp.swapaxes(items.y, 1, 2), None)
         for j, i in enumerate(members):
             where[i] = (len(out), j)
-        items = jax.tree.map(lambda *xs: jnp.stack(xs), *padded)
-        out.append(SceneBatch(items, jnp.swapaxes(items.M, 1, 2), jnp.swapaxes(items.y, 1, 2)))
+        out.append(batch)
     return tuple(out), where
+
+
+def _stack_reordered(ds, n: int) -> SceneBatch:
+    """Scenes whose shading points are their pixels, each reordered so that the
+    pixels with a specular weight come first, stacked (host side)."""
+    host = [jax.tree.map(np.asarray, sd) for sd in ds]
+    active = [np.any(h.sw > 0, axis=0) for h in host]  # (N_i,)
+    ns = min(bucket(max(int(a.sum()) for a in active)), n)
+    orders, parts = [], []
+    for h, a in zip(host, active):
+        order = np.argsort(~np.pad(a, (0, n - len(a))), kind="stable").astype(np.int32)
+        orders.append(order)
+        pad = lambda x, axis: np.pad(x, [(0, n - x.shape[axis]) if i == axis else (0, 0) for i in range(x.ndim)])  # noqa: E731
+        parts.append((pad(h.y, 0)[order], pad(h.B0, 1)[:, order], pad(h.M, 0)[order],
+                      pad(h.sw, 1)[:, order][:, :ns], pad(h.logx, 1)[:, order][:, :ns]))
+    y, B0, M, sw, logx = (jnp.asarray(np.stack([p[k] for p in parts]), ds[0].y.dtype) for k in range(5))
+    dt = ds[0].y.dtype
+    stack = lambda key: jnp.stack([getattr(sd, key) for sd in ds])  # noqa: E731
+    first = ds[0]
+    items = SceneData(
+        y=y, B0=B0, M=M, G0=stack("G0"), sw=sw, logx=logx, idx=None, w=None,
+        L_a=stack("L_a"), L_d=stack("L_d"), L_s=stack("L_s"), count=stack("count"),
+        ambient=first.ambient, diffuse=first.diffuse, specular=first.specular,
+    )
+    MT = jnp.asarray(np.swapaxes(M, 1, 2)[:, :, :ns], dt)
+    return SceneBatch(items, MT, jnp.asarray(np.swapaxes(y, 1, 2), dt), jnp.asarray(np.stack(orders)))
 
 
 def scene_item(data, loc) -> SceneData:

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ._model import SceneData, coefficients, gram, model_residual, specular_basis
+from ._model import SceneData, coefficients, gram, model_residual, scan_batch_size, specular_basis
 from ._params import FreeSet, Params
 from ._progress import report
 
@@ -246,7 +246,7 @@ def varpro(fs: FreeSet, data, base: Params, max_steps: int, rtol: float, atol: f
         report(token, 1, rmse)
         return v, jnp.array(1), jnp.array(0), jnp.array(False), (v[None], rmse[None])
     grid = jnp.linspace(math.log(SCAN_RANGE[0]), math.log(SCAN_RANGE[1]), SCAN_POINTS, dtype=dt)
-    rss = jax.lax.map(prob.rss, grid, batch_size=16)
+    rss = jax.lax.map(prob.rss, grid, batch_size=scan_batch_size(data))
     rss = jnp.where(jnp.isfinite(rss), rss, jnp.inf)
     u0 = grid[jnp.argmin(rss)]
     u, v, n, code, at_bound, hist = refine(prob, u0, max_steps - 1, rtol, atol, token=token)
