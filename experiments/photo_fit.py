@@ -27,6 +27,8 @@ with its measured intensity, components diffuse + specular) and one target
     .venv/bin/python experiments/photo_fit.py                 # everything; experiments/out/photo_fit/results.json
     .venv/bin/python experiments/photo_fit.py --figures       # and docs/figures/photo_*.png
     .venv/bin/python experiments/photo_fit.py --quick         # timing only, 2 repeats, no solver sweep
+    .venv/bin/python experiments/photo_fit.py --timing-only   # part 1 again, into the last results.json
+    .venv/bin/python experiments/photo_fit.py --tables        # the markdown tables of docs/photos.md
 """
 
 import argparse
@@ -320,13 +322,67 @@ def figure_solvers(rows, path):
     plt.close(fig)
 
 
+def tables(results) -> str:
+    """The markdown tables of docs/photos.md, from results.json."""
+    out = []
+    t = results["timing"]
+    out.append(f"One 612x512 16-bit photograph: `pf.load_image(..., encoding=\"linear\")` "
+               f"{t['load_image_ms_median_of_7']:.1f} ms (median of 7); the folder "
+               f"(`pf.load_photometric_stereo`, {t['photographs']} photographs): {t['load_photometric_stereo_s']:.2f} s.\n")
+    out.append("| dtype | fit_seconds, median of 5 | the 5 | iterations | compile (first fit) | prepare (raster_seconds) | RMSE |")
+    out.append("|---|---|---|---|---|---|---|")
+    for name, f in t["fits"].items():
+        out.append(f"| {name} | **{f['fit_seconds_median']:.3f} s** | {', '.join('%.3f' % x for x in f['fit_seconds'])} | "
+                   f"{f['iterations']} | {f['compile_seconds_first']:.1f} s | {f['raster_seconds_median']:.2f} s | {f['rmse']:.5f} |")
+    la = results.get("load_average_at_start"), results.get("load_average_at_end")
+    if la[0] is not None:
+        out.append(f"\n(load average {la[0][0]:.1f} at the start, {la[1][0]:.1f} at the end, on {results['cpus']} CPUs.)\n")
+    if "held_out" in results:
+        out.append("| fitted on | model | held-out relative RMSE | in-sample | rho_d | rho_s | s | fit_seconds |")
+        out.append("|---|---|---|---|---|---|---|---|")
+        for r in results["held_out"]:
+            m = r["material"]
+            rs = "0" if r["model"] == "lambertian" else ", ".join("%.3f" % x for x in m["rho_s"])
+            ss = "-" if r["model"] == "lambertian" else f"{m['shininess']:.0f}"
+            out.append(f"| {r['fit_on']} half | {r['model']} | **{r['held_out_relative_rmse']:.4f}** | {r['in_sample_relative_rmse']:.4f} | "
+                       f"{', '.join('%.3f' % x for x in m['rho_d'])} | {rs} | {ss} | {r['fit_seconds']:.2f} |")
+        rows = {(r["fit_on"], r["model"]): r["held_out_relative_rmse"] for r in results["held_out"]}
+        for half in ("even", "odd"):
+            p, l = rows[(half, "phong")], rows[(half, "lambertian")]
+            out.append(f"\nFitted on the {half} half: Phong's held-out error is {100 * (1 - p / l):.0f}% below Lambert's.")
+        out.append("")
+    if "regions" in results:
+        out.append("| region (held-out odd half, fit on even) | pixels | share of Phong's squared error | Phong rel. RMSE | Lambert rel. RMSE | Phong mean (model - photo) |")
+        out.append("|---|---|---|---|---|---|")
+        for r in results["regions"]:
+            out.append(f"| {r['region']} | {r['pixels']} | {100 * r['share_of_phong_sq_error']:.1f}% | {r['phong_relative_rmse']:.3f} | "
+                       f"{r['lambertian_relative_rmse']:.3f} | {r['phong_mean_signed_residual']:+.5f} |")
+        sat = results["saturated"]
+        out.append(f"\nSaturated (left out): {sat['pixels']} pixels in {sat['photographs_with_saturation']} of the 24 held-out photographs; "
+                   f"there the fit predicts a brightest channel of {sat['phong_prediction_max_rgb_median']:.3f} (median; min "
+                   f"{sat['phong_prediction_max_rgb_min']:.3f}), below the sensor's 1.0 for {100 * sat['fraction_predicted_below_saturation']:.0f}% of them.\n")
+    if "solvers" in results:
+        out.append("| solver (float64, 24 photographs) | fit_seconds | iterations | converged | in-sample RMSE | held-out relative RMSE | s |")
+        out.append("|---|---|---|---|---|---|---|")
+        for r in results["solvers"]:
+            out.append(f"| {r['solver']} | {r['fit_seconds']:.2f} | {r['iterations']} | {r['converged']} ({r['reason']}) | {r['rmse']:.6f} | "
+                       f"{r['held_out_relative_rmse']:.4f} | {r['material']['shininess']:.1f} |")
+    return "\n".join(out)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--folder", default=DEFAULT_FOLDER)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--quick", action="store_true", help="timing only, 2 repeats")
     p.add_argument("--figures", action="store_true", help="write docs/figures/photo_*.png")
+    p.add_argument("--tables", action="store_true", help="print the markdown tables of the last results.json and stop")
+    p.add_argument("--timing-only", action="store_true", help="only part 1 (timing), merged into the last results.json")
     args = p.parse_args(argv)
+    if args.tables:
+        with open(os.path.join(OUT, "results.json")) as f:
+            print(tables(json.load(f)))
+        return 0
 
     import jax
 
@@ -343,7 +399,10 @@ def main(argv=None):
         results["load_average_at_start"] = os.getloadavg()
     repeats = 2 if args.quick else args.repeats
     results["timing"], scenes, targets = timing(args.folder, repeats)
-    if not args.quick:
+    if args.timing_only:
+        with open(os.path.join(OUT, "results.json")) as f:
+            results = {**json.load(f), **{k: v for k, v in results.items()}}
+    elif not args.quick:
         results["held_out"], keep = held_out(scenes, targets, jnp.float64)
         results["regions"], results["saturated"] = region_table(scenes, targets, keep)
         results["solvers"] = solver_sweep(scenes, targets, jnp.float64)

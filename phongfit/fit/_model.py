@@ -285,7 +285,7 @@ def _stack_reordered(ds, n: int) -> SceneBatch:
                       pad(h.sw, 1)[:, order][:, :ns], pad(h.logx, 1)[:, order][:, :ns]))
     y, B0, M, sw, logx = (jnp.asarray(np.stack([p[k] for p in parts]), ds[0].y.dtype) for k in range(5))
     dt = ds[0].y.dtype
-    stack = lambda key: jnp.stack([getattr(sd, key) for sd in ds])  # noqa: E731
+    stack = lambda key: jnp.asarray(np.stack([getattr(h, key) for h in host]), dt)  # noqa: E731
     first = ds[0]
     items = SceneData(
         y=y, B0=B0, M=M, G0=stack("G0"), sw=sw, logx=logx, idx=None, w=None,
