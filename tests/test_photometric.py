@@ -216,6 +216,41 @@ def test_scenes_of_different_sizes_stack_with_padding(monkeypatch):
         np.testing.assert_allclose(a[np.isfinite(a[..., 0])], t[np.isfinite(a[..., 0]), :3], atol=1e-9)
 
 
+def test_batch_functions_equal_the_scene_functions(folder):
+    """Every model function on a SceneBatch equals the same function on each scene
+    (in the scene's own pixel order once `item` undoes the batch's), including
+    `shift_target`, which the solvers may use to fit the target minus a reference."""
+    path, _ = folder
+    scenes, targets = pf.load_photometric_stereo(path, images=[0, 1, 2])
+    prepared = _model.prepare_many(scenes, targets, dtype=np.float64)
+    sds = [p[0] for p in prepared]
+    (batch,), _ = _model.stack_scenes(sds)
+    from phongfit.fit._params import Params
+
+    params = jax.tree.map(jnp.asarray, Params.of_scene(scenes[0].replace(material=TRUTH)))
+    C = _model.coefficients(batch, params)
+    shifted = _model.shift_target(batch, C * 0.5)
+    for j, sd in enumerate(sds):
+        one = batch.item(j)
+        for key in ("y", "B0", "M", "G0", "sw", "logx"):
+            np.testing.assert_array_equal(getattr(one, key), getattr(sd, key), err_msg=key)
+        np.testing.assert_allclose(_model.residual(batch.item(j), params), _model.residual(sd, params), rtol=1e-12)
+        ref = _model.shift_target(sd, _model.coefficients(sd, params) * 0.5)
+        for key in ("y", "M", "G0"):
+            np.testing.assert_allclose(getattr(shifted.item(j), key), getattr(ref, key), rtol=1e-12, atol=1e-15, err_msg=key)
+    r_batch = np.sort(np.asarray(_model.residual(batch, params)))
+    r_each = np.sort(np.concatenate([np.asarray(_model.residual(sd, params)) for sd in sds]))
+    assert r_batch.shape == r_each.shape  # the same padding here: an order apart, the same numbers
+    np.testing.assert_allclose(r_batch, r_each, rtol=1e-12, atol=1e-15)
+    s = jnp.asarray(TRUTH["shininess"])
+    GB, By = _model.gram(batch, _model.specular_basis(batch, s))
+    for j, sd in enumerate(sds):
+        gb, by = _model.gram(sd, _model.specular_basis(sd, s))
+        np.testing.assert_allclose(GB[j], gb, rtol=1e-11)
+        np.testing.assert_allclose(By[j], by, rtol=1e-11)
+    assert float(_model.lobe_peak(batch, s)) == max(float(_model.lobe_peak(sd, s)) for sd in sds)
+
+
 def test_float32_fit(folder):
     path, _ = folder
     scenes, targets = pf.load_photometric_stereo(path)

@@ -96,6 +96,14 @@ class SceneBatch(eqx.Module):
         return self.items.y  # (B, N, 3)
 
     @property
+    def B0(self) -> jax.Array:
+        return self.items.B0  # (B, n0, N)
+
+    @property
+    def G0(self) -> jax.Array:
+        return self.items.G0  # (B, n0, n0 + 3)
+
+    @property
     def count(self) -> jax.Array:
         return jnp.sum(self.items.count)
 
@@ -203,6 +211,24 @@ def lobe_peak(sd: SceneData, s) -> jax.Array:
         sd = sd.items  # the same maximum over every scene's points
     peak = jnp.where(sd.sw > 0, lobe(sd.logx, s), 0)
     return jnp.max(peak) if peak.size else jnp.zeros((), peak.dtype)
+
+
+def shift_target(sd, C):
+    """The same data with the target minus the fixed rows' part of the model
+    (`y - B0^T C[:n0]`, C the (nb, 3) coefficients, (B, nb, 3) for a batch), and
+    everything derived from the target (M, G0; a batch's yT and MT) made again."""
+    if isinstance(sd, SceneBatch):
+        it = sd.items
+        n0 = it.B0.shape[1]
+        y = it.y - jnp.einsum("bkn,bkc->bnc", it.B0, C[:, :n0])
+        M = jnp.concatenate([jnp.swapaxes(it.B0, 1, 2), y], -1)
+        items = eqx.tree_at(lambda t: (t.y, t.M, t.G0), it, (y, M, jnp.einsum("bkn,bnm->bkm", it.B0, M)))
+        MT = jnp.swapaxes(M, 1, 2)[:, :, : sd.MT.shape[-1]]
+        return SceneBatch(items, MT, jnp.swapaxes(y, 1, 2), sd.order)
+    n0 = sd.B0.shape[0]
+    y = sd.y - sd.B0.T @ C[:n0]
+    M = jnp.concatenate([sd.B0.T, y], 1)
+    return eqx.tree_at(lambda t: (t.y, t.M, t.G0), sd, (y, M, sd.B0 @ M))
 
 
 def scan_batch_size(data) -> int:
