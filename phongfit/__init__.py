@@ -38,6 +38,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from ._scene import DirectionalLight as DirectionalLight
     from ._scene import Material as Material
     from ._scene import Mesh as Mesh
+    from ._scene import NormalMap as NormalMap
     from ._scene import OrthographicCamera as OrthographicCamera
     from ._scene import PerspectiveCamera as PerspectiveCamera
     from ._scene import PointLight as PointLight
@@ -50,11 +51,15 @@ if TYPE_CHECKING:  # pragma: no cover
     from ._scene_io import load_scene as load_scene
     from ._shading import light_factors as light_factors
     from ._shading import shade as shade
+    from .datasets import DatasetError as DatasetError
+    from .datasets import load_photometric_stereo as load_photometric_stereo
     from .fit import FitError as FitError
     from .fit import FitResult as FitResult
     from .fit import fit as fit
     from .io import ImageError as ImageError
     from .io import load_image as load_image
+    from .io import load_mask as load_mask
+    from .io import load_normal_map as load_normal_map
     from .io import save_image as save_image
 
 #: module -> the public names it defines (the same as the block above).
@@ -64,11 +69,12 @@ _EXPORTS = {
     "._numerics": ('reflect', 'safe_normalize', 'safe_pow',),
     "._raster": ('Fragments', 'fragment_count', 'gather_faces', 'interpolate', 'rasterize',),
     "._render": ('render', 'scene_capacity', 'to_jax',),
-    "._scene": ('AbstractCamera', 'AbstractLight', 'Camera', 'DirectionalLight', 'Material', 'Mesh', 'OrthographicCamera', 'PerspectiveCamera', 'PointLight', 'Scene', 'SceneError', 'look_at', 'orthographic', 'perspective',),
+    "._scene": ('AbstractCamera', 'AbstractLight', 'Camera', 'DirectionalLight', 'Material', 'Mesh', 'NormalMap', 'OrthographicCamera', 'PerspectiveCamera', 'PointLight', 'Scene', 'SceneError', 'look_at', 'orthographic', 'perspective',),
     "._scene_io": ('default_scene', 'load_scene',),
     "._shading": ('light_factors', 'shade',),
+    ".datasets": ('DatasetError', 'load_photometric_stereo',),
     ".fit": ('FitError', 'FitResult', 'fit',),
-    ".io": ('ImageError', 'load_image', 'save_image',),
+    ".io": ('ImageError', 'load_image', 'load_mask', 'load_normal_map', 'save_image',),
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 _SUBMODULES = ("io",)

@@ -275,15 +275,18 @@ def test_reader_uses_no_jax():
 
     import phongfit._atomic
     import phongfit._files
+    import phongfit._signals
     import phongfit.datasets._diligent
     import phongfit.io._image
 
-    for mod in (phongfit.datasets._diligent, phongfit.io._image, phongfit._files, phongfit._atomic):
+    for mod in (phongfit.datasets._diligent, phongfit.io._image, phongfit._files, phongfit._atomic, phongfit._signals):
         with open(mod.__file__) as f:
             tree = ast.parse(f.read())
         top = [n for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom))]
         names = {a.name.split(".")[0] for n in top if isinstance(n, ast.Import) for a in n.names}
         names |= {n.module.split(".")[0] for n in top if isinstance(n, ast.ImportFrom) and n.level == 0}
-        assert names <= {"os", "io", "stat", "struct", "warnings", "contextlib", "tempfile", "dataclasses", "numpy"}, (mod.__name__, names)
-        relative = {n.module for n in top if isinstance(n, ast.ImportFrom) and n.level > 0}
-        assert relative <= {"_files", "_atomic", "io._image"}, (mod.__name__, relative)
+        stdlib = {"os", "io", "stat", "struct", "warnings", "contextlib", "tempfile", "dataclasses", "select", "signal", "sys", "threading", "time"}
+        assert names <= stdlib | {"numpy"}, (mod.__name__, names)
+        # `from .x import y` names x; `from . import y` names y.
+        relative = {n.module or a.name for n in top if isinstance(n, ast.ImportFrom) and n.level > 0 for a in n.names}
+        assert relative <= {"_files", "_atomic", "_signals", "io._image"}, (mod.__name__, relative)

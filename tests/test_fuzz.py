@@ -1248,7 +1248,7 @@ def _cli_cases():
         ("shading-toon", render(S, "--out", O, "--shading", "toon"), usage),
         ("unknown-flag", render(S, "--out", O, "--bogus-flag"), usage),
         ("extra-positional", render(S, "extra", "--out", O), usage),
-        ("fit-no-target", fit(S, "--out", R), usage),
+        ("fit-no-target", fit(S, "--out", R), "give SCENE.json --target IMG, or --photometric-stereo FOLDER"),
         ("max-steps-0", fit(S, "--target", T, "--out", R, "--max-steps", "0"), usage),
         ("max-steps-float", fit(S, "--target", T, "--out", R, "--max-steps", "2.5"), usage),
         ("demo-unknown-flag", ["demo", "--bogus"], usage),

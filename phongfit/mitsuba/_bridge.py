@@ -6,8 +6,10 @@ The mapping (docs/mitsuba.md has the table):
   model matrix applied as phongfit applies it: positions by M, normals by the
   inverse transpose of M's 3x3, made unit per vertex); Mitsuba interpolates the
   normals barycentrically at the hit point and renormalises, as the Phong scheme does.
-- sensor: `perspective`, `fov_axis: "y"`, the camera's look_at, near and far,
-  an `hdrfilm` of the camera's size (rgba, float32) with a `box` filter.
+- sensor: the camera's own (`AbstractCamera.mitsuba_sensor`): `perspective`
+  (`fov_axis: "y"`) or `orthographic` (its to_world scaled to glOrtho's view
+  volume), the camera's look_at, near and far, an `hdrfilm` of the camera's size
+  (rgba, float32) with a `box` filter.
 - integrator: `direct` with one emitter sample and no BSDF sample.
 - point light -> `point` (intensity; it falls off as 1/d^2, i.e. phongfit's
   attenuation [0, 0, 1]); directional light -> `directional` (irradiance).
@@ -24,7 +26,7 @@ import numpy as np
 
 from .._bars import progress
 from .._geometry import world_mesh_np
-from .._scene import Scene, SceneError, check_components, check_shading
+from .._scene import Mesh, Scene, SceneError, check_components, check_shading
 from .._scene_io import BSDF_TYPES
 from ._env import require_mitsuba
 
@@ -87,8 +89,14 @@ def _rgb(x) -> np.ndarray:
     return np.broadcast_to(np.asarray(x, np.float64), (3,)).copy()
 
 
+def _check_mesh(scene: Scene) -> None:
+    if not isinstance(scene.mesh, Mesh):
+        raise SceneError("normal_map: Mitsuba traces rays against triangles; render a normal-map geometry with the jax backend")
+
+
 def world_mesh(scene: Scene):
     """World-space positions and unit vertex normals, as phongfit's `transform` computes them."""
+    _check_mesh(scene)
     p, n, f = world_mesh_np(scene)
     return p, n, f.astype(np.int64)
 
@@ -117,15 +125,11 @@ def _sensor(scene: Scene, spp: int) -> dict:
     import mitsuba as mi
 
     cam = scene.camera
+    look_at = mi.ScalarTransform4f().look_at(
+        origin=[float(x) for x in cam.eye], target=[float(x) for x in cam.target], up=[float(x) for x in cam.up]
+    )
     return {
-        "type": "perspective",
-        "fov_axis": "y",
-        "fov": float(cam.fov_y),
-        "near_clip": float(cam.near),
-        "far_clip": float(cam.far),
-        "to_world": mi.ScalarTransform4f().look_at(
-            origin=[float(x) for x in cam.eye], target=[float(x) for x in cam.target], up=[float(x) for x in cam.up]
-        ),
+        **cam.mitsuba_sensor(look_at),
         "film": {
             "type": "hdrfilm",
             "width": int(cam.width),
@@ -239,6 +243,7 @@ def to_mitsuba_dict(scene: Scene, *, spp: int, bsdf=None, components=None) -> di
       ("roughplastic:alpha=0.2") or a dict `{"type": ..., **params}`.
     - `components`: the terms (default: the scene's).
     """
+    _check_mesh(scene)
     mi = require_mitsuba()
     bsdf = _resolve_bsdf(scene, bsdf)
     components = check_components(scene.components if components is None else components)
@@ -282,6 +287,7 @@ def render_mitsuba(
     alpha: the fraction of the pixel's samples that hit the mesh), top row first;
     uncovered samples show the scene's background.
     """
+    _check_mesh(scene)
     shading = check_shading(scene.shading if shading is None else shading)
     if shading != "phong":
         raise SceneError(
