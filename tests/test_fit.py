@@ -147,17 +147,22 @@ def test_non_identifiable_products_are_refused():
         fit(scene, target_of(scene, TRUTH), free=("rho_x",))
 
 
-def test_no_visible_highlight_warns():
-    """With the highlight masked out, the fit still runs but says rho_s and s are unidentifiable."""
+def test_masked_highlight_is_judged_from_the_fit():
+    """With the highlight masked out (the lobe below 1e-6 of its peak at every fitted
+    pixel), a clean target still determines rho_s and s through the lobe's tail, and
+    varpro recovers them with nothing to warn of; under noise of 0.01 the tail no
+    longer does, and the fit says so (from its standard errors)."""
     scene = small()
     img = target_of(scene, TRUTH)
     spec = np.asarray(pf.render(scene.replace(material=TRUTH), components=("specular",)))[..., 0]
     mask = spec < 1e-6 * spec.max()
-    res = fit(scene, img, mask=mask)
-    assert any("no pixel sees the highlight" in w for w in res.warnings)
+    res = fit(scene, img, mask=mask, truth=TRUTH)
     assert res.pixels[0]["masked_out"] == int(np.sum(~mask))
-    ok = fit(scene, img)
-    assert not any("highlight" in w for w in ok.warnings)
+    assert res.converged and res.param_error <= 1e-6 and res.warnings == []
+    noisy = img.copy()
+    noisy[..., :3] += np.random.default_rng(3).normal(0, 0.01, img[..., :3].shape)
+    res = fit(scene, noisy, mask=mask)
+    assert any("shininess" in w and "not determined" in w for w in res.warnings), res.warnings
 
 
 def test_pixels_left_out_are_counted():

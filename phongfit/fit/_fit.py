@@ -22,8 +22,8 @@ from ._params import (
     parse_free,
 )
 from ._progress import REPORTERS
-from ._report import FitResult, jsonable, param_error, statistics, warnings_for
-from ._solve import PROGRAMS, REASONS, SOLVERS, program, shape_key
+from ._report import FitResult, jsonable, param_error, statistics, verdict
+from ._solve import PROGRAMS, SOLVERS, program, shape_key
 
 
 def _default_tols(dtype):
@@ -208,7 +208,7 @@ def fit(
         if clock is not None:
             clock.t0 = ts
         out = compiled(data, base, v0, jnp.asarray(token, jnp.int32)) if live else compiled(data, base, v0)
-        v, n_iter, code, at_bound, (hist_v, hist_r) = jax.device_get(out)
+        v, n_iter, code, at_bound, (hist_v, hist_r), profile = jax.device_get(out)
         if live:
             jax.effects_barrier()
         fit_seconds = time.perf_counter() - ts
@@ -222,13 +222,13 @@ def fit(
     return _report(
         fs, scenes, data, used_maps, pixels, base, start, stats, solver, dtype, max_steps,
         v, int(n_iter), int(code), bool(at_bound), hist_v, hist_r, clock, truth_v,
-        fit_seconds, compile_seconds, raster_seconds, v0_np,
+        fit_seconds, compile_seconds, raster_seconds, v0_np, profile,
     )
 
 
 def _report(fs, scenes, data, used_maps, pixels, base, start, stats, solver, dtype, max_steps,
             v, n_iter, code, at_bound, hist_v, hist_r, clock, truth_v,
-            fit_seconds, compile_seconds, raster_seconds, v0_np) -> FitResult:
+            fit_seconds, compile_seconds, raster_seconds, v0_np, profile) -> FitResult:
     v = np.asarray(v, np.float64)
     _, unravel = fs.ravel(start)
     n_hist = min(n_iter, len(hist_r))
@@ -246,19 +246,10 @@ def _report(fs, scenes, data, used_maps, pixels, base, start, stats, solver, dty
             entry["param_error"] = param_error(vi, truth_v)
         history.append(entry)
 
-    se, rmse, peak, n_weak, _ = (np.asarray(x) for x in stats(jnp.asarray(v, dtype), base, data))
-    se = np.asarray(se, np.float64)
-    reason = REASONS[code]
-    converged = code == 0
-    if code == 1:
-        reason += f" (max_steps={max_steps})"
-    if at_bound and converged:
-        converged = False
-        reason = "shininess at the bound of its range [1e-3, 1e5]"
-    if not np.isfinite(rmse) and converged:
-        converged, reason = False, REASONS[2]
-    values = fs.values(v)
-    warnings = warnings_for(fs, values, se, float(peak), int(n_weak))
+    st = jax.device_get(stats(jnp.asarray(v, dtype), base, data))
+    se = np.asarray(st[0], np.float64)
+    rmse = float(np.sqrt(np.float64(st[1]) / np.float64(st[2])))
+    converged, reason, warnings = verdict(fs, v, st, code, at_bound, profile, max_steps, dtype)
     fitted = unravel(v)
     own = not fs.lights_free
 

@@ -1,9 +1,21 @@
-r"""What a fit reports: statistics at the solution, warnings, and `FitResult`.
+r"""What a fit reports: statistics at the solution, the verdict, warnings, and `FitResult`.
 
 Standard errors come from the Gauss-Newton covariance $\sigma^2 (J^T J)^{-1}$ with
 $\sigma^2 = \text{RSS} / (n - p)$, $J$ the Jacobian of the residual in the natural
 parameters at the solution; a direction that the (Jacobi-scaled) $J^T J$ cannot see
 makes the standard errors of its parameters infinite (reported as None).
+
+Those standard errors are a linearisation. Whether the data determine a parameter
+is judged from the fit itself (`verdict`): the scaled $J^T J$ (singular: not
+identifiable), each standard error against its value, and, when the shininess is
+free, the profile of the least RSS over $s$ (`_varpro.Profile`): if it stays within
+`PROFILE_LEVEL` $\sigma^2$ of the fit's RSS at an $s$ farther than `PROFILE_SPREAD`
+standard errors of $\log s$ (and 5%), the RSS is not the quadratic bowl the standard errors
+assume (a second basin, or a plateau: a highlight that only a pixel or two sees,
+under noise), and the warning says over which range of $s$ the data fit as well.
+The profile also certifies the other solvers: an answer whose RSS lies above the
+profile's least one, at parameters more than 5% away, is a local minimum and is
+not called converged.
 """
 
 import dataclasses
@@ -14,13 +26,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._model import lobe_peak
 from ._params import FreeSet
-from ._solve import natural_residual
+from ._solve import REASONS, natural_residual
+from ._varpro import S_BOUNDS, SCAN_RANGE
+
+#: A profile point whose RSS is within this many sigma^2 of the fit's fits the data
+#: as well (a 3-sigma likelihood-ratio interval for one parameter)...
+PROFILE_LEVEL = 9.0
+#: ... and one farther than this many standard errors of log s from the fit shows
+#: that the standard errors understate the uncertainty (twice the 3-sigma Wald interval),
+PROFILE_SPREAD = 6.0
+#: when it is also more than 5% away in s (or, for the linear coefficients, in value).
+PROFILE_MIN_SPREAD = 0.05
 
 
 def statistics(fs: FreeSet, v, base, data):
-    """`(standard errors, rmse, lobe peak, number of unseen directions, scaled condition number)`."""
+    """`(standard errors, RSS, number of fitted values, largest |target|, number of
+    unseen directions, condition number of the Jacobi-scaled J^T J)`."""
     r = natural_residual(fs, v, base, data)
     J = jax.jacfwd(lambda vv: natural_residual(fs, vv, base, data))(v)
     p = J.shape[1]
@@ -36,13 +58,13 @@ def statistics(fs: FreeSet, v, base, data):
     good = evals > tol
     inv = (evecs * jnp.where(good, 1 / jnp.where(good, evals, 1), 0)) @ evecs.T
     var = sigma2 * jnp.diagonal(inv) / (ds * ds)
-    weak = jnp.any((~good)[None, :] & (jnp.abs(evecs) > 1e-6), axis=1) | (d == 0)
+    # A parameter is in an unseen direction when it has a share of it above rounding.
+    share = max(1e-6, math.sqrt(float(jnp.finfo(A.dtype).eps)))
+    weak = jnp.any((~good)[None, :] & (jnp.abs(evecs) > share), axis=1) | (d == 0)
     se = jnp.where(weak, jnp.inf, jnp.sqrt(jnp.maximum(var, 0)))
-    _, unravel = fs.ravel(base)
-    s = unravel(v).shininess
-    peak = jnp.max(jnp.stack([lobe_peak(sd, s) for sd in data]))
     cond = jnp.max(evals) / jnp.maximum(jnp.min(evals), jnp.finfo(A.dtype).tiny)
-    return se, jnp.sqrt(rss / n), peak, jnp.sum(~good), cond
+    ymax = jnp.max(jnp.stack([jnp.max(jnp.abs(sd.y)) for sd in data]))
+    return se, rss, n, ymax, jnp.sum(~good), cond
 
 
 def jsonable(x):
@@ -119,17 +141,112 @@ class FitResult:
         return [f() for f in (self._model or [])]
 
 
-def warnings_for(fs: FreeSet, values: dict, se: np.ndarray, peak: float, n_weak: int) -> list:
-    """The warnings a user should read next to the numbers."""
+def verdict(fs: FreeSet, v, stats, code: int, at_bound: bool, profile, max_steps: int, dtype):
+    """`(converged, reason, warnings)`: the solver's word, checked against the fit itself.
+
+    **Arguments:** `v` the natural free vector (host), `stats` what `statistics`
+    returns (host), `code` and `at_bound` the solver's, `profile` a `Profile` (host)."""
+    se, rss, n, ymax, n_weak, _ = (np.asarray(x, np.float64) for x in stats)
+    rss, n, ymax = float(rss), float(n), float(ymax)
+    v = np.asarray(v, np.float64)
+    reason = REASONS[code]
+    converged = code == 0
+    if code == 1:
+        reason += f" (max_steps={max_steps})"
+    if at_bound and converged:
+        converged = False
+        reason = f"shininess at the bound of its range [{S_BOUNDS[0]:g}, {S_BOUNDS[1]:g}]"
+    if not np.isfinite(rss) and converged:
+        converged, reason = False, REASONS[2]
+    pu, prss, pv = (np.asarray(x, np.float64) for x in (profile.u, profile.rss, profile.v))
+    ok = np.isfinite(prss)
+    pu, prss, pv = pu[ok], prss[ok], pv[ok]
+    # A lower RSS on the profile: the answer is not the least-squares one.
+    eps = float(np.finfo(dtype).eps)
+    # (a relative 1e-6, or the rounding of an RSS: residuals each rounded by eps |y|)
+    tol = 1e-6 * rss + 4 * math.sqrt(max(rss, 0) * n) * eps * ymax + n * (eps * ymax) ** 2
+    best = int(np.argmin(prss)) if prss.size else 0
+    if converged and prss.size and np.isfinite(rss) and rss - prss[best] > tol and _apart(v, pv[best]):
+        where = f" at s = {math.exp(pu[best]):.4g}" if fs.s_free else ""
+        converged = False
+        reason = (f"a local minimum: RSS {rss:.4g}, where varpro's profile reaches {prss[best]:.4g}{where}")
+    values = fs.values(v)
+    # The RSS as low at an end of the scan range, far from the answer: s runs off
+    # (an estimate on a plateau that reaches the end is no better than the end).
+    amp = values.get("rho_s")
+    specular = amp is None or np.any(np.asarray(amp) > 0)
+    if converged and fs.s_free and specular and prss.size > 1 and np.isfinite(rss):
+        j = [nm for nm, m in zip(fs.names(), fs.sizes()) for _ in range(m)].index("shininess")
+        grid_u, grid_rss = pu[:-1], prss[:-1]
+        for end in (int(np.argmax(grid_u)), int(np.argmin(grid_u))):
+            if grid_rss[end] <= rss + tol and abs(grid_u[end] - math.log(v[j])) > PROFILE_MIN_SPREAD:
+                converged = False
+                reason = (f"shininess runs off: the RSS at s = {math.exp(grid_u[end]):.3g}, an end of the "
+                          f"scan range [{SCAN_RANGE[0]:g}, {SCAN_RANGE[1]:g}], is as low as at the answer")
+                break
+    warnings = warnings_for(fs, values, se, int(n_weak))
+    if fs.s_free and prss.size > 1 and np.isfinite(rss):
+        w = _profile_warning(fs, v, se, rss, n, pu, prss, pv)
+        if w:
+            warnings.append(w)
+    return bool(converged), reason, warnings
+
+
+def _apart(v, w) -> bool:
+    """Two free vectors differ by more than PROFILE_MIN_SPREAD (relative) somewhere:
+    another basin, not the same minimum reached to a solver's tolerance."""
+    scale = np.maximum(np.maximum(np.abs(v), np.abs(w)), np.finfo(np.float64).tiny)
+    return bool(np.any(np.abs(v - w) / scale > PROFILE_MIN_SPREAD))
+
+
+def _profile_warning(fs: FreeSet, v, se, rss, n, pu, prss, pv) -> str | None:
+    """The warning when the profile over s is far wider than the standard errors say."""
+    names = [nm for nm, m in zip(fs.names(), fs.sizes()) for _ in range(m)]
+    j = names.index("shininess")
+    s_hat = v[j]
+    sigma2 = rss / max(n - fs.size, 1)
+    if not (s_hat > 0 and sigma2 > 0):
+        return None
+    se_u = se[j] / s_hat
+    if not np.isfinite(se_u):
+        return None  # already reported as not identifiable
+    near = (prss - rss) <= PROFILE_LEVEL * sigma2
+    far = np.abs(pu - math.log(s_hat)) > max(PROFILE_SPREAD * se_u, PROFILE_MIN_SPREAD)
+    if not np.any(near & far):
+        return None
+    us = np.append(pu[near], math.log(s_hat))
+    vs = np.vstack([pv[near], v[None]])
+    loose = ["shininess"]
+    spans = []
+    for k, name in enumerate(names):
+        if k == j or name in loose:
+            continue
+        lo, hi = vs[:, k].min(), vs[:, k].max()
+        if hi - lo > max(PROFILE_SPREAD * se[k], PROFILE_MIN_SPREAD * abs(v[k])):
+            loose.append(name)
+            spans.append(f"{name} from {lo:.3g} to {hi:.3g}")
+    there = f" ({', '.join(spans)} there)" if spans else ""
+    return (
+        f"the data do not determine {', '.join(loose)}: s from {math.exp(us.min()):.3g} to "
+        f"{math.exp(us.max()):.3g} fits as well (RSS within {PROFILE_LEVEL:g} sigma^2 of the fit's){there}; "
+        "their standard errors understate the uncertainty"
+    )
+
+
+def warnings_for(fs: FreeSet, values: dict, se: np.ndarray, n_weak: int) -> list:
+    """The warnings a user should read next to the numbers (from J^T J and the standard errors)."""
     out = []
-    if (fs.rho_free[2] or fs.s_free) and peak < 0.5:
-        out.append("no pixel sees the highlight: rho_s and shininess are not identifiable")
+    errors = fs.values(se)
     if n_weak:
-        weak = [name for name, val in fs.values(se).items() if val is None or not np.all(np.isfinite(val))]
+        weak = [name for name, val in errors.items() if val is None or not np.all(np.isfinite(val))]
         out.append("J^T J is singular at the solution: " + (", ".join(weak) or "some parameters") + " not identifiable")
     for name, val in values.items():
-        if name.startswith("rho") and np.any(np.asarray(val) == 0):
+        val = np.asarray(val, np.float64)
+        err = np.asarray(errors[name], np.float64)
+        if name.startswith("rho") and np.any(val == 0):
             out.append(f"{name} is at its bound 0")
+        elif np.all(np.isfinite(err)) and np.any(err > np.abs(val)):
+            out.append(f"{name} is not determined by the data: its standard error exceeds its value")
     return out
 
 

@@ -1,11 +1,27 @@
 """The solve: one compiled program per free set, solver and data shape.
 
 `"varpro"` runs `_varpro.varpro`. The other solvers are optimistix's, on all free
-parameters at once in log space ($\\rho = e^z$, $s = e^u$), through its public
-entry points (`optx.least_squares`, `optx.minimise`) with `Recording`, a solver that
-wraps the chosen one and keeps each accepted iterate in its state: the history
-needs no host callback, so the program can be kept in the persistent compilation
-cache. Only when a caller asks for live progress (`progress=` in `fit`) does the
+parameters at once, through its public entry points (`optx.least_squares`,
+`optx.minimise`) with `Recording`, a solver that wraps the chosen one and keeps
+each accepted iterate in its state: the history needs no host callback, so the
+program can be kept in the persistent compilation cache.
+
+Their coordinates (`Coordinates`): `"lm"` (Levenberg-Marquardt with Moré's scaling,
+`_lm`) works on the coefficients themselves, kept >= 0 as $\\rho = |z|$ (the model
+is even in z, so a coefficient reaches 0, to the solver's tolerance, and can leave
+it again; in log space 0 is infinitely far), on $u = \\log s$,
+and measures the specular coefficient by the highlight it makes at the brightest
+fitted point, $\\rho_s x_{max}^s$, rather than by $\\rho_s$: the image is nearly a
+function of that product when few pixels see the highlight, and in $(\\rho_s, s)$
+the valley along it is curved so that a local solver crawls. `"gauss_newton"`,
+`"dogleg"` and `"bfgs"` work in log space ($\\rho = e^z$, $s = e^u$). Every solver
+keeps $s$ in `S_BOUNDS` (u is clipped) and reports an answer on a bound.
+
+Each program also returns the varpro profile (`_varpro.Profile`): for varpro its
+own scan, for the others the scan and optimum that varpro finds, so that `fit` can
+say when a solver stopped above the least RSS (a local minimum).
+
+Only when a caller asks for live progress (`progress=` in `fit`) does the
 program report each iteration to the host (`jax.debug.callback`), and then the
 history's times are measured rather than spread evenly over the solve.
 
@@ -24,10 +40,13 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
+import numpy as np
+
+from ._lm import MoreLevenbergMarquardt
 from ._model import residual
 from ._params import FitError, FreeSet, Params
 from ._progress import report
-from ._varpro import varpro
+from ._varpro import S_BOUNDS, profile_of, varpro
 
 SOLVERS = ("varpro", "lm", "gauss_newton", "dogleg", "bfgs")
 
@@ -42,7 +61,7 @@ REASONS = {
 
 def make_solver(name: str, rtol: float, atol: float):
     if name == "lm":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+        return MoreLevenbergMarquardt(rtol=rtol, atol=atol)
     if name == "gauss_newton":
         return optx.GaussNewton(rtol=rtol, atol=atol)
     if name == "dogleg":
@@ -123,16 +142,79 @@ def natural_residual(fs: FreeSet, v, base: Params, data) -> jax.Array:
     return jnp.concatenate([residual(sd, params, own) for sd in data])
 
 
+class Coordinates(eqx.Module):
+    """The map from a solver's coordinates z to the natural free vector v (see the
+    module docstring): `"linear"` (lm) or `"log"` (the others)."""
+
+    kind: str = eqx.field(static=True)
+    s_mask: tuple = eqx.field(static=True)  # (p,) bools: the shininess entry
+    amp_mask: tuple = eqx.field(static=True)  # (p,) bools: rho_s (or the free L_s) entries
+    log_peak: jax.Array  # max log x over the fitted points (<= 0)
+
+    @classmethod
+    def of(cls, fs: FreeSet, kind: str, data) -> "Coordinates":
+        names = [n for n, m in zip(fs.names(), fs.sizes()) for _ in range(m)]
+        is_s = np.array([n == "shininess" for n in names], bool)
+        amp_name = "rho_s" if "rho_s" in names else None
+        is_amp = np.array([n == amp_name or (amp_name is None and n.endswith("L_s")) for n in names], bool)
+        if not fs.s_free:
+            is_amp[:] = False
+        peaks = [jnp.max(jnp.where(sd.sw > 0, sd.logx, -jnp.inf)) if sd.sw.size else None for sd in data]
+        peaks = [q for q in peaks if q is not None]
+        dt = data[0].y.dtype
+        peak = jnp.max(jnp.stack(peaks)) if peaks else jnp.zeros((), dt)
+        return cls(kind, tuple(map(bool, is_s)), tuple(map(bool, is_amp)), jnp.where(jnp.isfinite(peak), peak, 0).astype(dt))
+
+    @property
+    def is_s(self) -> np.ndarray:
+        return np.asarray(self.s_mask, bool)
+
+    @property
+    def is_amp(self) -> np.ndarray:
+        return np.asarray(self.amp_mask, bool)
+
+    def _bounds(self, dt):
+        return (jnp.asarray(float(np.log(b)), dt) for b in S_BOUNDS)
+
+    def _amp_factor(self, s):
+        """exp(-s log x_max): rho_s = (the highlight at the brightest point) * this."""
+        dt = jnp.result_type(s)
+        return jnp.exp(jnp.minimum(-s * self.log_peak, 0.5 * float(np.log(np.finfo(dt).max))))
+
+    def to_v(self, z):
+        lo, hi = self._bounds(z.dtype)
+        s = jnp.exp(jnp.clip(z, lo, hi))
+        if self.kind == "log":
+            return jnp.where(self.is_s, s, jnp.exp(z))
+        v = jnp.where(self.is_s, s, jnp.abs(z))
+        if self.is_amp.any():
+            v = jnp.where(self.is_amp, v * self._amp_factor(jnp.sum(jnp.where(self.is_s, s, 0))), v)
+        return v
+
+    def of_v(self, v):
+        if self.kind == "log":
+            return jnp.log(v)
+        z = jnp.where(self.is_s, jnp.log(jnp.where(self.is_s, v, 1)), v)
+        if self.is_amp.any():
+            z = jnp.where(self.is_amp, z / self._amp_factor(jnp.sum(jnp.where(self.is_s, v, 0))), z)
+        return z
+
+    def at_bound(self, z):
+        lo, hi = self._bounds(z.dtype)
+        return jnp.any(self.is_s & ((z <= lo) | (z >= hi)))
+
+
 def _optimistix(fs, name, rtol, atol, max_steps, data, base, v0, token):
     dt = v0.dtype
     scale = 1 / jnp.sqrt(sum(sd.count for sd in data))
+    coords = Coordinates.of(fs, "linear" if name == "lm" else "log", data)
 
     def fn(z, args):
-        r = natural_residual(fs, jnp.exp(z), base, data) * scale
+        r = natural_residual(fs, coords.to_v(z), base, data) * scale
         return r, jnp.sqrt(jnp.sum(r * r))
 
     inner = make_solver(name, rtol, atol)
-    z0 = jnp.log(v0)
+    z0 = coords.of_v(v0)
     if name == "bfgs":
         solver = RecordingMinimiser(inner, max_steps, token)
         fmin = lambda z, args: (0.5 * fn(z, args)[1] ** 2, fn(z, args)[1])  # noqa: E731
@@ -142,7 +224,7 @@ def _optimistix(fs, name, rtol, atol, max_steps, data, base, v0, token):
         sol = optx.least_squares(fn, solver, z0, has_aux=True, max_steps=max_steps, throw=False)
     k = sol.stats["num_steps"]
     ys = sol.state.ys
-    hist_v = jnp.exp(ys)
+    hist_v = jax.vmap(coords.to_v)(ys)
 
     def rmse_at(i):
         return jax.lax.cond(
@@ -152,13 +234,15 @@ def _optimistix(fs, name, rtol, atol, max_steps, data, base, v0, token):
         )
 
     hist_r = jax.lax.map(rmse_at, jnp.arange(max_steps + 1))
-    return jnp.exp(sol.value).astype(dt), k, _code(sol.result), jnp.array(False), (hist_v, hist_r)
+    v = coords.to_v(sol.value).astype(dt)
+    profile = profile_of(fs, data, base, rtol, atol)
+    return v, k, _code(sol.result), coords.at_bound(sol.value), (hist_v, hist_r), profile
 
 
 def program(fs: FreeSet, solver: str, rtol: float, atol: float, max_steps: int, live: bool):
     """The whole solve as one function of (data, base, start[, token]), to be compiled once.
 
-    It returns `(v, iterations, code, at_bound, (history_v, history_rmse))`."""
+    It returns `(v, iterations, code, at_bound, (history_v, history_rmse), profile)`."""
 
     def run(data, base, v0, token=None):
         if solver == "varpro":

@@ -7,6 +7,15 @@ $u$ is left: a coarse scan over $s$ picks the basin, and a Gauss-Newton trust re
 on the 1-D projected residual (`refine`) converges in a few steps. $u$ is kept inside
 `S_BOUNDS`; an optimum on a bound is reported as such, not as converged.
 
+The scan is also the fit's *profile*: the least RSS at each $s$ of the grid, with
+the linear coefficients that reach it (`Profile`). Every solver returns it, so the
+report can judge from the data whether $s$ is determined (the RSS may stay within
+the noise over a wide range of $s$), and whether another solver's answer is the
+least-squares one (`fit` says when the profile finds a lower RSS). Its RSS is the
+sum of the squared residuals themselves, not the expansion
+$y^T y - 2 c^T B y + c^T G c$, which cancels to nothing in float32 when the
+highlight is faint.
+
 A light whose $L_x$ is free while $\rho_x$ is free too enters as the product
 $P = \rho_x L_x$ (a free RGB triple); the lights whose $L_x$ is fixed set $\rho_x$'s scale.
 """
@@ -50,20 +59,23 @@ def _spd_solve(A, b):
     return x
 
 
-def nnls(G, b):
-    """argmin_{x >= 0} x^T G x - 2 b^T x for p <= 10 unknowns, by trying every active
-    set: the feasible candidate with the least objective is the exact optimum."""
+def nnls(G, b, lo=None):
+    """argmin_{x >= lo} x^T G x - 2 b^T x (lo = 0 by default) for p <= 10 unknowns, by
+    trying every active set: the feasible candidate with the least objective is the
+    exact optimum."""
     p = b.shape[0]
     d = jnp.sqrt(jnp.diagonal(G))
     d = jnp.where(d > 0, d, 1)
     Gs = G / (d[:, None] * d[None, :])
     bs = b / d
+    ls = jnp.zeros_like(b) if lo is None else lo * d
     eye = jnp.eye(p, dtype=G.dtype)
 
     def one(m):
         A = jnp.where(m[:, None] & m[None, :], Gs, eye)
-        x = jnp.where(m, _spd_solve(A, jnp.where(m, bs, 0)), 0)
-        ok = jnp.all(x >= 0) & jnp.all(jnp.isfinite(x))
+        rhs = bs - Gs @ jnp.where(m, 0, ls)
+        x = jnp.where(m, _spd_solve(A, jnp.where(m, rhs, 0)), ls)
+        ok = jnp.all(x >= ls) & jnp.all(jnp.isfinite(x))
         obj = x @ (Gs @ x) - 2 * bs @ x
         return x, jnp.where(ok, obj, jnp.inf)
 
@@ -76,34 +88,60 @@ def _linear_mask(fs: FreeSet) -> Params:
 
 
 class Projected(eqx.Module):
-    """The variable-projection problem: for u = log s, the exact linear coefficients."""
+    """The variable-projection problem: for u = log s, the exact linear coefficients.
+
+    The normal equations are formed on the target minus a reference model (the best
+    fit without the specular term, `theta_ref`), not on the target itself: their
+    right-hand side is then a sum of small numbers instead of a difference of two
+    large ones, which in float32 would cancel a faint highlight away. The unknowns
+    are the offsets from `theta_ref`, bounded below by `-theta_ref`."""
 
     fs: FreeSet = eqx.field(static=True)
-    data: tuple
+    data: tuple  # the scenes with y replaced by y - (the reference model's fixed rows)
     base: Params
-    C0: tuple
+    C0: tuple  # coefficients at the reference (its fixed rows, in y already, zeroed)
     K: tuple
+    theta_ref: jax.Array
     yy: jax.Array
     n: jax.Array
 
     @classmethod
     def build(cls, fs: FreeSet, data, base: Params):
         p = fs.num_linear
+        dt = data[0].y.dtype
         C0, K = [], []
         for sd in data:
-            zero = jnp.zeros(p, sd.y.dtype)
+            zero = jnp.zeros(p, dt)
             f = lambda th, sd=sd: _coefficients_theta(fs, th, base, sd)  # noqa: E731
             C0.append(f(zero))
             K.append(jax.jacfwd(f)(zero))  # (nb, 3, p); exact: f is affine
-        yy = sum(jnp.sum(sd.y * sd.y) for sd in data)
+        # The reference: the exact fit by the fixed rows (coverage, diffuse) alone.
+        G = jnp.zeros((p, p), dt)
+        b = jnp.zeros(p, dt)
+        for sd, c0, k in zip(data, C0, K):
+            n0 = sd.B0.shape[0]
+            GB, By = sd.G0[:, :n0], sd.G0[:, n0:]
+            G = G + jnp.einsum("bcj,be,eck->jk", k[:n0], GB, k[:n0])
+            b = b + jnp.einsum("bcj,bc->j", k[:n0], By - GB @ c0[:n0])
+        theta_ref = nnls(G, b) if p else jnp.zeros(0, dt)
+        shifted, C_ref = [], []
+        for sd, c0, k in zip(data, C0, K):
+            n0 = sd.B0.shape[0]
+            c = c0 + k @ theta_ref
+            y = sd.y - sd.B0.T @ c[:n0]
+            M = jnp.concatenate([sd.B0.T, y], 1)
+            shifted.append(eqx.tree_at(lambda t: (t.y, t.M, t.G0), sd, (y, M, sd.B0 @ M)))
+            C_ref.append(c.at[:n0].set(0))
+        yy = sum(jnp.sum(sd.y * sd.y) for sd in shifted)
         n = sum(sd.count for sd in data)
-        return cls(fs, tuple(data), base, tuple(C0), tuple(K), yy, n)
+        return cls(fs, tuple(shifted), base, tuple(C_ref), tuple(K), theta_ref, yy, n)
 
     def s_of(self, u):
         return jnp.exp(u) if self.fs.s_free else self.base.shininess
 
     def solve(self, u):
-        """Exact non-negative linear coefficients at u, the specular bases, and the RSS."""
+        """Exact non-negative linear coefficients at u, their offsets from the
+        reference, s and the specular bases."""
         dt = self.yy.dtype
         s = self.s_of(jnp.asarray(u, dt))
         p = self.fs.num_linear
@@ -116,25 +154,27 @@ class Projected(eqx.Module):
             G = G + jnp.einsum("bcj,be,eck->jk", K, GB, K)
             b = b + jnp.einsum("bcj,bc->j", K, By - GB @ C0)
             parts.append((S, GB, By))
-        theta = nnls(G, b) if p else jnp.zeros(0, dt)
-        rss = self.yy
-        for (S, GB, By), C0, K in zip(parts, self.C0, self.K):
-            C = C0 + K @ theta
-            rss = rss - 2 * jnp.sum(C * By) + jnp.sum(C * (GB @ C))
-        return theta, s, parts, rss
+        delta = nnls(G, b, -self.theta_ref) if p else jnp.zeros(0, dt)
+        return jnp.maximum(self.theta_ref + delta, 0), delta, s, parts
 
     def residual(self, u, args=None):
         """The projected residual at u (scaled by 1/sqrt(n)), and the natural free vector."""
-        theta, s, parts, _ = self.solve(u)
+        theta, delta, s, parts = self.solve(u)
         rs = [
-            model_residual(sd, S, C0 + K @ theta).ravel()
+            model_residual(sd, S, C0 + K @ delta).ravel()
             for sd, (S, _, _), C0, K in zip(self.data, parts, self.C0, self.K)
         ]
         r = jnp.concatenate(rs) / jnp.sqrt(self.n)
         return r, theta_to_natural(self.fs, theta, s, self.base)
 
     def rss(self, u):
-        return self.solve(u)[3]
+        """The least RSS at u, from the residuals themselves (accurate in float32)."""
+        return self.point(u)[0]
+
+    def point(self, u):
+        """`(rss, natural free vector)` at u."""
+        r, v = self.residual(u)
+        return jnp.sum(r * r) * self.n, v
 
     def residual_shape(self):
         return (sum(int(sd.y.size) for sd in self.data),)
@@ -180,8 +220,13 @@ def refine(prob: Projected, u0, max_steps: int, rtol: float, atol: float, bounds
 
     One Jacobian-vector product per iteration gives the residual and its exact
     derivative (through the non-negative solve: Golub and Pereyra's full Jacobian) at
-    the trial point; the step is accepted when the RSS does not grow. Converged: an
-    accepted step, or a trust radius, below atol + rtol |u|.
+    the trial point; the step is accepted when the RSS does not grow by more than its
+    rounding error (on a plateau, where the RSS changes by less than that, the
+    iteration so moves on, to the bound if the plateau reaches it, rather than
+    stalling between rejected steps). Converged: an accepted step, or a trust
+    radius, below atol + rtol |u|, or three accepted steps in a row that change the
+    RSS by no more than its rounding (nothing is left to gain: a minimum at the
+    rounding floor, or a plateau, which the report then judges from the profile).
 
     **Returns:** `(u, v, iterations, code, at_bound, history)` with `history` the
     natural vector and RMSE of the accepted point after each iteration
@@ -190,6 +235,9 @@ def refine(prob: Projected, u0, max_steps: int, rtol: float, atol: float, bounds
     dt = jnp.result_type(u0)
     lo, hi = (jnp.asarray(math.log(b), dt) for b in bounds)
     p = prob.fs.size
+    eps = jnp.finfo(dt).eps
+    ymax = jnp.max(jnp.stack([jnp.max(jnp.abs(sd.y)) for sd in prob.data]))
+    f_floor = 4 * jnp.square(eps * ymax)  # a mean square of residuals that are rounding alone
 
     def eval_at(u):
         (r, v), (dr, _) = jax.jvp(prob.residual, (u,), (jnp.ones((), dt),))
@@ -199,11 +247,13 @@ def refine(prob: Projected, u0, max_steps: int, rtol: float, atol: float, bounds
         return (~c[1]) & (c[0] < max_steps + 1)
 
     def body(c):
-        k, _, u, f, r, J, v, u_try, radius, hv, hr = c
+        k, _, u, f, r, J, v, u_try, radius, stall, hv, hr = c
         r_new, J_new, v_new = eval_at(u_try)
         f_new = jnp.sum(r_new * r_new)
         step = u_try - u
-        accept = jnp.isfinite(f_new) & (f_new <= f)
+        f_tol = 64 * eps * f + f_floor
+        accept = jnp.isfinite(f_new) & (f_new <= f + f_tol)
+        stall = jnp.where(accept & (jnp.abs(f_new - f) <= f_tol), stall + 1, jnp.where(accept, 0, stall))
         u, f, r, J, v = jax.tree_util.tree_map(
             lambda a, b: jnp.where(accept, a, b), (u_try, f_new, r_new, J_new, v_new), (u, f, r, J, v)
         )
@@ -215,11 +265,11 @@ def refine(prob: Projected, u0, max_steps: int, rtol: float, atol: float, bounds
         # On a bound, a step that leaves the range is cut at the bound: a zero step
         # there ends the iteration.
         u_next = jnp.clip(u + nxt, lo, hi)
-        done = (k > 0) & ((accept & (jnp.abs(step) <= tol)) | (radius <= tol) | (u_next == u)) | (H == 0)
+        done = (k > 0) & ((accept & (jnp.abs(step) <= tol)) | (stall >= 3) | (radius <= tol) | (u_next == u)) | (H == 0)
         hv = hv.at[k].set(v.astype(hv.dtype))
         hr = hr.at[k].set(jnp.sqrt(f).astype(hr.dtype))
         report(token, k + 1, jnp.sqrt(f))
-        return k + 1, done, u, f, r, J, v, u_next, radius, hv, hr
+        return k + 1, done, u, f, r, J, v, u_next, radius, stall, hv, hr
 
     zero_r = jnp.zeros(prob.residual_shape(), dt)
     v0 = jnp.zeros(p, dt)
@@ -227,26 +277,55 @@ def refine(prob: Projected, u0, max_steps: int, rtol: float, atol: float, bounds
     u0 = jnp.clip(u0, lo, hi)
     hv = jnp.full((max_steps + 1, p), jnp.nan, dt)
     hr = jnp.full((max_steps + 1,), jnp.nan, dt)
-    c = (jnp.array(0), jnp.array(False), u0, inf, zero_r, zero_r, v0, u0, jnp.ones((), dt), hv, hr)
-    k, done, u, f, r, J, v, _, _, hv, hr = jax.lax.while_loop(cond, body, c)
+    c = (jnp.array(0), jnp.array(False), u0, inf, zero_r, zero_r, v0, u0, jnp.ones((), dt), jnp.array(0), hv, hr)
+    k, done, u, f, r, J, v, _, _, _, hv, hr = jax.lax.while_loop(cond, body, c)
     finite = jnp.all(jnp.isfinite(v)) & jnp.isfinite(u)
     code = jnp.where(~finite, 2, jnp.where(done, 0, 1))
     at_bound = (u <= lo) | (u >= hi)
     return u, v, k, code, at_bound, (hv, hr)
 
 
+class Profile(eqx.Module):
+    """The projected problem on the scan's grid and at the refined point (the last
+    entry): log s, the least RSS there, and the natural free vector that reaches it.
+    Empty (no entries) where the linear unknowns are too many for the exact solve."""
+
+    u: jax.Array  # (G,)
+    rss: jax.Array  # (G,)
+    v: jax.Array  # (G, p)
+
+    @classmethod
+    def empty(cls, p: int, dtype) -> "Profile":
+        return cls(jnp.zeros(0, dtype), jnp.zeros(0, dtype), jnp.zeros((0, p), dtype))
+
+
+def scan_grid(dtype) -> jax.Array:
+    return jnp.linspace(math.log(SCAN_RANGE[0]), math.log(SCAN_RANGE[1]), SCAN_POINTS, dtype=dtype)
+
+
 def varpro(fs: FreeSet, data, base: Params, max_steps: int, rtol: float, atol: float, token=None):
-    """The whole variable-projection solve: `(v, iterations, code, at_bound, history)`."""
+    """The whole variable-projection solve: `(v, iterations, code, at_bound, history, profile)`."""
     prob = Projected.build(fs, data, base)
     dt = prob.yy.dtype
     if not fs.s_free:  # linear least squares: one exact solve
         r, v = prob.residual(jnp.zeros((), dt))
-        rmse = jnp.sqrt(jnp.sum(r**2))
-        report(token, 1, rmse)
-        return v, jnp.array(1), jnp.array(0), jnp.array(False), (v[None], rmse[None])
-    grid = jnp.linspace(math.log(SCAN_RANGE[0]), math.log(SCAN_RANGE[1]), SCAN_POINTS, dtype=dt)
-    rss = jax.lax.map(prob.rss, grid, batch_size=16)
+        rss = jnp.sum(r**2)
+        report(token, 1, jnp.sqrt(rss))
+        profile = Profile(jnp.zeros(1, dt), (rss * prob.n)[None], v[None])
+        return v, jnp.array(1), jnp.array(0), jnp.array(False), (v[None], jnp.sqrt(rss)[None]), profile
+    grid = scan_grid(dt)
+    rss, vs = jax.lax.map(prob.point, grid, batch_size=16)
     rss = jnp.where(jnp.isfinite(rss), rss, jnp.inf)
     u0 = grid[jnp.argmin(rss)]
     u, v, n, code, at_bound, hist = refine(prob, u0, max_steps - 1, rtol, atol, token=token)
-    return v, n, code, at_bound, hist
+    rss_u, _ = prob.point(u)
+    profile = Profile(jnp.append(grid, u), jnp.append(rss, rss_u), jnp.concatenate([vs, v[None]]))
+    return v, n, code, at_bound, hist, profile
+
+
+def profile_of(fs: FreeSet, data, base: Params, rtol: float, atol: float, max_steps: int = 50) -> Profile:
+    """The profile a varpro solve finds (its scan and refined optimum), as a certificate
+    for another solver's answer; empty where varpro cannot run (over 10 linear unknowns)."""
+    if fs.num_linear > 10:
+        return Profile.empty(fs.size, data[0].y.dtype)
+    return varpro(fs, data, base, max_steps, rtol, atol)[5]
