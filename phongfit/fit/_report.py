@@ -173,8 +173,10 @@ def verdict(fs: FreeSet, v, stats, code: int, at_bound: bool, profile, max_steps
     values = fs.values(v)
     # The RSS as low at an end of the scan range, far from the answer: s runs off
     # (an estimate on a plateau that reaches the end is no better than the end).
+    # Not where rho_s is not significantly above 0: s then means nothing, and the
+    # warnings say that rho_s is at 0 or not determined.
     amp = values.get("rho_s")
-    specular = amp is None or np.any(np.asarray(amp) > 0)
+    specular = amp is None or _significant(amp, fs.values(se)["rho_s"])
     if converged and fs.s_free and specular and prss.size > 1 and np.isfinite(rss):
         j = [nm for nm, m in zip(fs.names(), fs.sizes()) for _ in range(m)].index("shininess")
         grid_u, grid_rss = pu[:-1], prss[:-1]
@@ -190,6 +192,13 @@ def verdict(fs: FreeSet, v, stats, code: int, at_bound: bool, profile, max_steps
         if w:
             warnings.append(w)
     return bool(converged), reason, warnings
+
+
+def _significant(value, error) -> bool:
+    """Some channel of a coefficient is more than 3 standard errors above 0 (an
+    infinite standard error counts: the coefficient may be anything)."""
+    value, error = np.asarray(value, np.float64), np.asarray(error, np.float64)
+    return bool(np.any((value > 0) & (~np.isfinite(error) | (value > 3 * error))))
 
 
 def _apart(v, w) -> bool:

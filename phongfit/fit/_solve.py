@@ -46,7 +46,7 @@ from ._lm import MoreLevenbergMarquardt
 from ._model import residual
 from ._params import FitError, FreeSet, Params
 from ._progress import report
-from ._varpro import S_BOUNDS, profile_of, varpro
+from ._varpro import S_BOUNDS, log_peak, profile_of, varpro
 
 SOLVERS = ("varpro", "lm", "gauss_newton", "dogleg", "bfgs")
 
@@ -159,11 +159,7 @@ class Coordinates(eqx.Module):
         is_amp = np.array([n == amp_name or (amp_name is None and n.endswith("L_s")) for n in names], bool)
         if not fs.s_free:
             is_amp[:] = False
-        peaks = [jnp.max(jnp.where(sd.sw > 0, sd.logx, -jnp.inf)) if sd.sw.size else None for sd in data]
-        peaks = [q for q in peaks if q is not None]
-        dt = data[0].y.dtype
-        peak = jnp.max(jnp.stack(peaks)) if peaks else jnp.zeros((), dt)
-        return cls(kind, tuple(map(bool, is_s)), tuple(map(bool, is_amp)), jnp.where(jnp.isfinite(peak), peak, 0).astype(dt))
+        return cls(kind, tuple(map(bool, is_s)), tuple(map(bool, is_amp)), log_peak(data))
 
     @property
     def is_s(self) -> np.ndarray:

@@ -83,21 +83,36 @@ def nnls(G, b, lo=None):
     return xs[jnp.argmin(objs)] / d
 
 
+def log_peak(data) -> jax.Array:
+    """max log x over the fitted points of every light and scene (0 when none is lit)."""
+    dt = data[0].y.dtype
+    peaks = [jnp.max(jnp.where(sd.sw > 0, sd.logx, -jnp.inf)) for sd in data if sd.sw.size]
+    m = jnp.max(jnp.stack(peaks)) if peaks else jnp.zeros((), dt)
+    return jnp.where(jnp.isfinite(m), m, 0).astype(dt)
+
+
 def _linear_mask(fs: FreeSet) -> Params:
     return eqx.tree_at(lambda m: m.shininess, fs.mask, False)
 
 
 class Projected(eqx.Module):
-    """The variable-projection problem: for u = log s, the exact linear coefficients.
+    r"""The variable-projection problem: for u = log s, the exact linear coefficients.
 
     The normal equations are formed on the target minus a reference model (the best
     fit without the specular term, `theta_ref`), not on the target itself: their
     right-hand side is then a sum of small numbers instead of a difference of two
     large ones, which in float32 would cancel a faint highlight away. The unknowns
-    are the offsets from `theta_ref`, bounded below by `-theta_ref`."""
+    are the offsets from `theta_ref`, bounded below by `-theta_ref`.
+
+    The specular bases are carried relative to the brightest fitted point of any
+    light, $\exp(s (\log x - \max \log x))$, and the specular unknowns ($\rho_s$,
+    free $L_s$) in units of $\exp(s \max \log x)$, the lobe there: at high s the
+    basis itself is far below 1 and its Gram matrix would underflow (float32, from
+    s ~ 1e5 on the blob), and the unknowns grow as fast as it shrinks."""
 
     fs: FreeSet = eqx.field(static=True)
-    data: tuple  # the scenes with y replaced by y - (the reference model's fixed rows)
+    data: tuple  # the scenes with y - (the reference model's fixed rows), log x - max log x
+    log_peak: jax.Array  # max log x over the fitted points of every light and scene
     base: Params
     C0: tuple  # coefficients at the reference (its fixed rows, in y already, zeroed)
     K: tuple
@@ -132,9 +147,17 @@ class Projected(eqx.Module):
             M = jnp.concatenate([sd.B0.T, y], 1)
             shifted.append(eqx.tree_at(lambda t: (t.y, t.M, t.G0), sd, (y, M, sd.B0 @ M)))
             C_ref.append(c.at[:n0].set(0))
+        m = log_peak(data)
+        shifted = [eqx.tree_at(lambda t: t.logx, sd, jnp.where(sd.sw > 0, sd.logx - m, 0)) for sd in shifted]
         yy = sum(jnp.sum(sd.y * sd.y) for sd in shifted)
         n = sum(sd.count for sd in data)
-        return cls(fs, tuple(shifted), base, tuple(C_ref), tuple(K), theta_ref, yy, n)
+        return cls(fs, tuple(shifted), m, base, tuple(C_ref), tuple(K), theta_ref, yy, n)
+
+    @property
+    def specular_unknowns(self) -> np.ndarray:
+        """Which linear unknowns enter only the specular rows (rho_s, free L_s)."""
+        names = [nm for nm, k in zip(self.fs.names(), self.fs.sizes()) if nm != "shininess" for _ in range(k)]
+        return np.array([nm == "rho_s" or nm.endswith("L_s") for nm in names], bool)
 
     def s_of(self, u):
         return jnp.exp(u) if self.fs.s_free else self.base.shininess
@@ -148,22 +171,25 @@ class Projected(eqx.Module):
         G = jnp.zeros((p, p), dt)
         b = jnp.zeros(p, dt)
         parts = []
+        f = jnp.exp(s * self.log_peak)  # the lobe at the brightest point
         for sd, C0, K in zip(self.data, self.C0, self.K):
-            S = specular_basis(sd, s)
+            S = specular_basis(sd, s)  # relative to the brightest point
+            C0 = C0.at[sd.B0.shape[0]:].multiply(f)  # fixed specular terms, in the same units
             GB, By = gram(sd, S)
             G = G + jnp.einsum("bcj,be,eck->jk", K, GB, K)
             b = b + jnp.einsum("bcj,bc->j", K, By - GB @ C0)
-            parts.append((S, GB, By))
+            parts.append((S, C0))
         delta = nnls(G, b, -self.theta_ref) if p else jnp.zeros(0, dt)
-        return jnp.maximum(self.theta_ref + delta, 0), delta, s, parts
+        # The specular unknowns back in natural units (inf where the lobe underflows).
+        spec = self.specular_unknowns
+        natural = jnp.where(delta == 0, 0, delta * jnp.exp(-s * self.log_peak))
+        theta = jnp.maximum(self.theta_ref + jnp.where(spec, natural, delta), 0)
+        return theta, delta, s, parts
 
     def residual(self, u, args=None):
         """The projected residual at u (scaled by 1/sqrt(n)), and the natural free vector."""
         theta, delta, s, parts = self.solve(u)
-        rs = [
-            model_residual(sd, S, C0 + K @ delta).ravel()
-            for sd, (S, _, _), C0, K in zip(self.data, parts, self.C0, self.K)
-        ]
+        rs = [model_residual(sd, S, C0 + K @ delta).ravel() for sd, (S, C0), K in zip(self.data, parts, self.K)]
         r = jnp.concatenate(rs) / jnp.sqrt(self.n)
         return r, theta_to_natural(self.fs, theta, s, self.base)
 
