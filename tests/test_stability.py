@@ -46,7 +46,8 @@ def test_traced_camera_renders_the_untraced_image_in_float32(near, far):
     traced eye is the untraced one, pixel for pixel, at far/near up to 1e12."""
     sj = pf.to_jax(sphere(near, far), jnp.float32)
     plain = np.asarray(pf.render(sj, dtype=jnp.float32))
-    traced = np.asarray(jax.jit(lambda e: pf.render(eqx.tree_at(lambda s: s.camera.eye, sj, e), dtype=jnp.float32))(sj.camera.eye))
+    render = jax.jit(lambda e: pf.render(eqx.tree_at(lambda s: s.camera.eye, sj, e), dtype=jnp.float32))
+    traced = np.asarray(render(sj.camera.eye))
     assert plain.dtype == traced.dtype == np.float32
     np.testing.assert_array_equal(traced[..., 3], plain[..., 3])
     assert np.max(np.abs(traced - plain)) <= 1e-6

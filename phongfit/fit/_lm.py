@@ -10,6 +10,13 @@ makes the iteration invariant to a rescaling of each parameter. `ScaledDampedNew
 is that descent; `MoreLevenbergMarquardt` pairs it with optimistix's
 `ClassicalTrustRegion` in optimistix's Gauss-Newton loop (the same acceptance and
 termination as `optx.LevenbergMarquardt`).
+
+The descent can also cap the step in some coordinates (`capped`, `cap`): the whole
+step is shortened until none of them moves by more than `cap`. The fitter caps
+log s at 1 (s changes by at most a factor e per step): the model is doubly
+exponential in log s, so its linearisation holds only that far, and a long first
+step that switches the highlight off (s -> 1e5) lowers the RSS, is accepted, and
+leaves the solver on a plateau where nothing depends on s.
 """
 
 from typing import Any, Callable
@@ -29,7 +36,11 @@ class _ScaledState(eqx.Module):
 
 class ScaledDampedNewton(optx.AbstractDescent):
     r"""The step $\delta = \arg\min |J\delta + r|^2 + \lambda |D\delta|^2$ with
-    $\lambda = 1 / \text{step size}$ (least squares on the stacked system, by QR)."""
+    $\lambda = 1 / \text{step size}$ (least squares on the stacked system, by QR),
+    shortened so that no `capped` coordinate moves by more than `cap`."""
+
+    capped: tuple = eqx.field(static=True, default=())
+    cap: float = eqx.field(static=True, default=1.0)
 
     def init(self, y, f_info_struct):
         m = f_info_struct.residual.size
@@ -49,7 +60,11 @@ class ScaledDampedNewton(optx.AbstractDescent):
         A = jnp.concatenate([state.jac / d, jnp.sqrt(lam) * jnp.eye(p, dtype=dt)], 0)
         b = jnp.concatenate([state.residual, jnp.zeros(p, dt)])
         sol = lx.linear_solve(lx.MatrixLinearOperator(A), b, lx.QR(), throw=False)
-        return -sol.value / d, optx.RESULTS.promote(sol.result)
+        step = -sol.value / d
+        if any(self.capped):
+            big = jnp.max(jnp.where(jnp.asarray(self.capped), jnp.abs(step), 0))
+            step = step * jnp.minimum(1, self.cap / jnp.where(big > 0, big, 1))
+        return step, optx.RESULTS.promote(sol.result)
 
 
 def _quiet(**kwargs) -> None:

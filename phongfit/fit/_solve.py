@@ -15,7 +15,8 @@ fitted point, $\\rho_s x_{max}^s$, rather than by $\\rho_s$: the image is nearly
 function of that product when few pixels see the highlight, and in $(\\rho_s, s)$
 the valley along it is curved so that a local solver crawls. `"gauss_newton"`,
 `"dogleg"` and `"bfgs"` work in log space ($\\rho = e^z$, $s = e^u$). Every solver
-keeps $s$ in `S_BOUNDS` (u is clipped) and reports an answer on a bound.
+keeps $s$ in `S_BOUNDS` (u is reflected at the bounds, `Coordinates.log_s`) and
+reports an answer on a bound.
 
 Each program also returns the varpro profile (`_varpro.Profile`): for varpro its
 own scan, for the others the scan and optimum that varpro finds, so that `fit` can
@@ -42,7 +43,7 @@ import optimistix as optx
 
 import numpy as np
 
-from ._lm import MoreLevenbergMarquardt
+from ._lm import MoreLevenbergMarquardt, ScaledDampedNewton
 from ._model import residual
 from ._params import FitError, FreeSet, Params
 from ._progress import report
@@ -59,9 +60,11 @@ REASONS = {
 }
 
 
-def make_solver(name: str, rtol: float, atol: float):
+def make_solver(name: str, rtol: float, atol: float, capped: tuple = ()):
+    """optimistix's solver `name`; for lm, `capped` marks the coordinates whose step
+    is capped at 1 (log s)."""
     if name == "lm":
-        return MoreLevenbergMarquardt(rtol=rtol, atol=atol)
+        return MoreLevenbergMarquardt(rtol=rtol, atol=atol, descent=ScaledDampedNewton(capped=capped, cap=1.0))
     if name == "gauss_newton":
         return optx.GaussNewton(rtol=rtol, atol=atol)
     if name == "dogleg":
@@ -143,23 +146,27 @@ def natural_residual(fs: FreeSet, v, base: Params, data) -> jax.Array:
 
 
 class Coordinates(eqx.Module):
-    """The map from a solver's coordinates z to the natural free vector v (see the
-    module docstring): `"linear"` (lm) or `"log"` (the others)."""
+    """The map from a solver's coordinates z to the free vector (see the module
+    docstring): `"linear"` (lm) or `"log"` (the others).
+
+    In the linear kind with rho_s and s both free, the residual is evaluated on
+    scenes whose log x is relative to the brightest fitted point (`model_data`) and
+    the rho_s entries of the model vector (`to_model`) are the highlight there,
+    $\\rho_s x_{max}^s$: no $x_{max}^{-s}$ is ever formed, which overflows (float32
+    from $s \\approx 88 / |\\log x_{max}|$). `to_v` gives the natural vector (rho_s
+    itself: inf where it is beyond the float range)."""
 
     kind: str = eqx.field(static=True)
     s_mask: tuple = eqx.field(static=True)  # (p,) bools: the shininess entry
-    amp_mask: tuple = eqx.field(static=True)  # (p,) bools: rho_s (or the free L_s) entries
+    amp_mask: tuple = eqx.field(static=True)  # (p,) bools: the rho_s entries, measured at x_max
     log_peak: jax.Array  # max log x over the fitted points (<= 0)
 
     @classmethod
     def of(cls, fs: FreeSet, kind: str, data) -> "Coordinates":
         names = [n for n, m in zip(fs.names(), fs.sizes()) for _ in range(m)]
-        is_s = np.array([n == "shininess" for n in names], bool)
-        amp_name = "rho_s" if "rho_s" in names else None
-        is_amp = np.array([n == amp_name or (amp_name is None and n.endswith("L_s")) for n in names], bool)
-        if not fs.s_free:
-            is_amp[:] = False
-        return cls(kind, tuple(map(bool, is_s)), tuple(map(bool, is_amp)), log_peak(data))
+        is_s = [n == "shininess" for n in names]
+        is_amp = [kind == "linear" and fs.s_free and n == "rho_s" for n in names]
+        return cls(kind, tuple(is_s), tuple(is_amp), log_peak(data))
 
     @property
     def is_s(self) -> np.ndarray:
@@ -172,44 +179,64 @@ class Coordinates(eqx.Module):
     def _bounds(self, dt):
         return (jnp.asarray(float(np.log(b)), dt) for b in S_BOUNDS)
 
-    def _amp_factor(self, s):
-        """exp(-s log x_max): rho_s = (the highlight at the brightest point) * this."""
-        dt = jnp.result_type(s)
-        return jnp.exp(jnp.minimum(-s * self.log_peak, 0.5 * float(np.log(np.finfo(dt).max))))
-
-    def to_v(self, z):
+    def log_s(self, z):
+        """log s from its coordinate: z folded into [log 1e-3, log 1e5] by reflection at
+        the bounds (a triangle wave: slope +-1 everywhere, so that a step beyond a bound
+        lands inside and can come back, where a clip would hold it with a zero slope)."""
         lo, hi = self._bounds(z.dtype)
-        s = jnp.exp(jnp.clip(z, lo, hi))
+        w = hi - lo
+        t = jnp.mod(z - lo, 2 * w)
+        return lo + jnp.where(t <= w, t, 2 * w - t)
+
+    def model_data(self, data):
+        """The scenes the residual is evaluated on (log x shifted when rho_s is measured at x_max)."""
+        if not self.is_amp.any():
+            return data
+        return tuple(eqx.tree_at(lambda t: t.logx, sd, jnp.where(sd.sw > 0, sd.logx - self.log_peak, 0)) for sd in data)
+
+    def to_model(self, z):
+        """The free vector of the model on `model_data`."""
+        s = jnp.exp(self.log_s(z))
         if self.kind == "log":
             return jnp.where(self.is_s, s, jnp.exp(z))
-        v = jnp.where(self.is_s, s, jnp.abs(z))
+        return jnp.where(self.is_s, s, jnp.abs(z))
+
+    def to_v(self, z):
+        """The natural free vector."""
+        v = self.to_model(z)
         if self.is_amp.any():
-            v = jnp.where(self.is_amp, v * self._amp_factor(jnp.sum(jnp.where(self.is_s, s, 0))), v)
+            s = jnp.sum(jnp.where(self.is_s, v, 0))
+            v = jnp.where(self.is_amp, jnp.where(v == 0, 0, v * jnp.exp(-s * self.log_peak)), v)
         return v
 
     def of_v(self, v):
+        """The coordinates of a natural free vector (the start)."""
         if self.kind == "log":
             return jnp.log(v)
         z = jnp.where(self.is_s, jnp.log(jnp.where(self.is_s, v, 1)), v)
         if self.is_amp.any():
-            z = jnp.where(self.is_amp, z / self._amp_factor(jnp.sum(jnp.where(self.is_s, v, 0))), z)
+            s = jnp.sum(jnp.where(self.is_s, v, 0))
+            z = jnp.where(self.is_amp, z * jnp.exp(s * self.log_peak), z)
         return z
 
     def at_bound(self, z):
+        """s within 0.1% of a bound."""
         lo, hi = self._bounds(z.dtype)
-        return jnp.any(self.is_s & ((z <= lo) | (z >= hi)))
+        u = self.log_s(z)
+        return jnp.any(self.is_s & ((u <= lo + 1e-3) | (u >= hi - 1e-3)))
 
 
 def _optimistix(fs, name, rtol, atol, max_steps, data, base, v0, token):
     dt = v0.dtype
     scale = 1 / jnp.sqrt(sum(sd.count for sd in data))
     coords = Coordinates.of(fs, "linear" if name == "lm" else "log", data)
+    model_data = coords.model_data(data)
 
     def fn(z, args):
-        r = natural_residual(fs, coords.to_v(z), base, data) * scale
+        r = natural_residual(fs, coords.to_model(z), base, model_data) * scale
         return r, jnp.sqrt(jnp.sum(r * r))
 
-    inner = make_solver(name, rtol, atol)
+    inner = make_solver(name, rtol, atol, coords.s_mask)
     z0 = coords.of_v(v0)
     if name == "bfgs":
         solver = RecordingMinimiser(inner, max_steps, token)
