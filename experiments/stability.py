@@ -3,15 +3,15 @@
 For every case of `stability_cases.py` (the sweep of issue 12, and the mirror
 planes that sample the specular lobe at its peak up to s = 1e7) and each dtype:
 
-- value: max |I - I_float64| of the image (RGB), and the pixels where a render with
-  a traced eye differs from the untraced one (> 1e-6);
+- value: max |I - I_float64| of the image (RGB) over its largest value, and the
+  pixels where a render with a traced eye differs from the untraced one (> 1e-6);
 - gradients: the loss sum(I * W) (fixed random weights W) differentiated in rho_s,
   the shininess, the light's position (or direction) and the eye, reverse mode
-  (`jax.grad`) and forward mode (`jax.jacfwd`), along a random unit direction per
-  parameter, against central differences of the float64 render; the error is
-  |D_AD - D_FD| / max(|D_FD|, 1e-6 |L|) with D the derivative per relative change
-  of the parameter (times its scale); a case where the differences with h and 2h
-  disagree by more than 1e-4 has no derivative to compare with (a pole, a
+  (`jax.grad`) and forward mode (`jax.jacfwd`), against central differences of the
+  float64 render in each coordinate; per parameter the error is
+  max |g_AD - g_FD| / max(max |g_FD|, 1e-6 |L|), derivatives taken per relative
+  change of the parameter (times its scale); a parameter whose differences with h
+  and 2h disagree by more than 1e-4 has no derivative to compare with (a pole, a
   visibility edge) and says so;
 - fits: the case's material recovered with varpro and lm from the start
   {0.5, 0.5, 0.5, s = 10}, on a float64 target: the largest relative error over
@@ -26,8 +26,8 @@ conditioning of J^T J at the solution, and the light on a vertex.
     .venv/bin/python experiments/stability.py --quick    # a few cases, no doc
     .venv/bin/python experiments/stability.py --only-doc # re-render the doc from the saved JSON
 
-Every number is deterministic (seeds: the weights 0, the directions 1, the noise
-100-109). Results go to experiments/out/stability/results.json.
+Every number is deterministic (seeds: the weights 0, the noise 100-109). Results go
+to experiments/out/stability/results.json.
 """
 
 import argparse
@@ -91,27 +91,9 @@ def _loss(scene, names, dtype, weights):
     return f, tuple(get(sj) for get in getters)
 
 
-def _directions(x0, seed=1):
-    rng = np.random.default_rng(seed)
-    out = []
-    for x in x0:
-        d = rng.normal(size=np.shape(x))
-        out.append(d / np.linalg.norm(d) if d.ndim else np.sign(d) or 1.0)
-    return out
-
-
 def _scales(names, x0, length):
-    out = []
-    for n, x in zip(names, x0):
-        if n == "rho_s":
-            out.append(1.0)
-        elif n == "shininess":
-            out.append(float(x))
-        elif n == "light" and np.ndim(x) and not np.isclose(np.linalg.norm(np.asarray(x)), 0):
-            out.append(length)
-        else:
-            out.append(length)
-    return out
+    """Each parameter's scale: derivatives are taken per relative change."""
+    return [1.0 if n == "rho_s" else float(x) if n == "shininess" else length for n, x in zip(names, x0)]
 
 
 def case_row(name, scene, length, weights):
@@ -120,20 +102,26 @@ def case_row(name, scene, length, weights):
     img64 = np.asarray(pf.render(scene, dtype=jnp.float64))
     row = {"name": name, "pixels": int(img64[..., 3].sum())}
     f64, x64 = _loss(scene, names, jnp.float64, weights)
-    dirs = _directions(x64)
     scales = _scales(names, x64, length)
     L = float(f64(*x64))
     fd, fd_ok = [], []
-    for i, (d, sc) in enumerate(zip(dirs, scales)):
-        vals = []
-        for h in (1e-6, 2e-6):
-            step = h * sc
-            plus = [x if j != i else x + step * jnp.asarray(d, x.dtype) for j, x in enumerate(x64)]
-            minus = [x if j != i else x - step * jnp.asarray(d, x.dtype) for j, x in enumerate(x64)]
-            vals.append(float(f64(*plus) - f64(*minus)) / (2 * h))  # per relative change
-        fd.append(vals[0])
-        fd_ok.append(abs(vals[0] - vals[1]) <= 1e-4 * max(abs(vals[0]), 1e-6 * abs(L)))
-    row["fd"] = dict(zip(names, fd))
+    for i, sc in enumerate(scales):
+        size = int(np.size(x64[i]))
+        g, ok = np.zeros(size), True
+        for c in range(size):
+            e = np.zeros(size)
+            e[c] = 1.0
+            vals = []
+            for h in (1e-6, 2e-6):
+                step = jnp.asarray(h * sc * e.reshape(np.shape(x64[i])), x64[i].dtype)
+                plus = [x if j != i else x + step for j, x in enumerate(x64)]
+                minus = [x if j != i else x - step for j, x in enumerate(x64)]
+                vals.append(float(f64(*plus) - f64(*minus)) / (2 * h))  # per relative change
+            g[c] = vals[0]
+            ok &= abs(vals[0] - vals[1]) <= 1e-4 * max(abs(vals[0]), 1e-6 * abs(L))
+        fd.append(g)
+        fd_ok.append(bool(ok))
+    row["fd"] = {n: g.tolist() for n, g in zip(names, fd)}
     row["fd_smooth"] = dict(zip(names, fd_ok))
     for dt in DTYPES:
         dtype = jnp.dtype(dt)
@@ -145,15 +133,15 @@ def case_row(name, scene, length, weights):
         rev = jax.grad(f, argnums=tuple(range(len(names))))(*x0)
         fwd = jax.jacfwd(f, argnums=tuple(range(len(names))))(*x0)
         cell = {
-            "value": float(np.max(np.abs(img[..., :3] - img64[..., :3]))),
+            "value": float(np.max(np.abs(img[..., :3] - img64[..., :3])) / max(np.max(np.abs(img64[..., :3])), 1e-300)),
             "traced_px": int(np.sum(np.max(np.abs(traced - img), -1) > 1e-6)),
             "finite": bool(np.all(np.isfinite(img)) and all(np.all(np.isfinite(np.asarray(g))) for g in rev)),
         }
         for mode, grads in (("rev", rev), ("fwd", fwd)):
             errs = {}
-            for n, g, d, sc, ref in zip(names, grads, dirs, scales, fd):
-                ad = float(np.sum(np.asarray(g, np.float64) * d)) * sc
-                errs[n] = abs(ad - ref) / max(abs(ref), 1e-6 * abs(L))
+            for n, g, sc, ref in zip(names, grads, scales, fd):
+                ad = np.asarray(g, np.float64).ravel() * sc
+                errs[n] = float(np.max(np.abs(ad - ref)) / max(np.max(np.abs(ref)), 1e-6 * abs(L)))
             cell[mode] = errs
         row[dt] = cell
     return row
@@ -346,8 +334,8 @@ def document(res) -> str:
     add("")
     add(f"Generated by `experiments/stability.py` (phongfit {pf.__version__}, jax {res['jax']}, CPU; "
         f"{res['seconds'] / 60:.0f} min on this 2-core machine shared with other jobs). Every number is "
-        "deterministic: rerun the script and they come back the same (seeds: weights 0, directions 1, noise "
-        "100-109). The cases are `experiments/stability_cases.py`; the tests that hold the fixes are "
+        "deterministic: rerun the script and they come back the same (seeds: weights 0, noise 100-109). "
+        "The cases are `experiments/stability_cases.py`; the tests that hold the fixes are "
         "`tests/test_stability.py`.")
     add("")
     add("## What phongfit guarantees, and what it does not")
@@ -357,10 +345,12 @@ def document(res) -> str:
     add("")
     add("## The matrix")
     add("")
-    add("Per case and dtype. **value**: max |I - I_float64| over the image (RGB); **traced**: pixels where a render "
+    add("Per case and dtype. **value**: max |I - I_float64| over the image (RGB), relative to the image's "
+        "largest value; **traced**: pixels where a render "
         "with a traced eye (what eye gradients use) differs from the untraced one. **reverse / forward**: the "
-        "largest error over rho_s, s, the light and the eye of the derivative against central differences of the "
-        "float64 render (per relative change; |AD - FD| / max(|FD|, 1e-6 |L|)); the worst parameter is named "
+        "largest error over rho_s, s, the light and the eye of the gradient against central differences of the "
+        "float64 render in each coordinate (per relative change; max |AD - FD| / max(max |FD|, 1e-6 |L|) per "
+        "parameter); the worst parameter is named "
         "when above 1e-3; 'no derivative' where the differences at h and 2h disagree (a pole or a visibility "
         "edge at the point). **varpro / lm**: largest relative error over (rho_a, rho_d, rho_s, s) of a fit of "
         "the case's own material from {0.5, 0.5, 0.5, s = 10} to a float64 target, with its verdict: conv "
@@ -456,8 +446,12 @@ def document(res) -> str:
     for r in res["conditioning"]:
         add(f"| {r['s']:g} | {r['natural']:.1e} | {r['log_s']:.1e} | {r['scaled']:.1f} |")
     add("")
-    add("Log space removes s^2 from the growth but not the rest; only scaling each column (Jacobi, as the "
-        "standard errors do, and Moré's damping in lm does) makes it flat.")
+    c = {r["s"]: r for r in res["conditioning"]}
+    flat = [c[s]["scaled"] for s in (10.0, 100.0, 1000.0)]
+    add(f"Log space removes a factor s^2 from the growth, not the growth: only scaling each column to unit norm "
+        f"(Jacobi, as the standard errors do, and as Moré's damping in lm does) makes it flat, {min(flat):.0f} to "
+        f"{max(flat):.0f} for s = 10 to 1000. At s = 1e4, where one pixel carries the highlight, even the scaled "
+        f"condition number is {c[1e4]['scaled']:.1e}: the data barely determine (rho_s, s) there.")
     add("")
     add("### A point light exactly on a vertex (attenuation [0, 0, 1])")
     add("")
@@ -487,8 +481,13 @@ def guarantees(res) -> list:
     traced = max(r[dt]["traced_px"] for r in rows.values() for dt in DTYPES)
     g64 = max(max(r["float64"][m][p] for m in ("rev", "fwd") for p in PARAMS if r["fd_smooth"][p])
               for r in rows.values() if any(r["fd_smooth"].values()))
-    g32 = max(max(r["float32"][m][p] for m in ("rev", "fwd") for p in PARAMS if r["fd_smooth"][p])
-              for r in rows.values() if any(r["fd_smooth"].values()))
+    def worst32(r):
+        return max(r["float32"][m][p] for m in ("rev", "fwd") for p in PARAMS if r["fd_smooth"][p])
+
+    smooth_rows = {n: r for n, r in rows.items() if any(r["fd_smooth"].values())}
+    bad32 = sorted(n for n, r in smooth_rows.items() if worst32(r) > 1e-3)
+    g32_ok = max(worst32(r) for n, r in smooth_rows.items() if n not in bad32)
+    bad32_text = "; ".join(f"{n}: {_e(worst32(rows[n]))}" for n in bad32)
     finite = all(r[dt]["finite"] for r in rows.values() for dt in DTYPES)
     peak = max(r["rel"] for r in res["mirror"])
     unflagged = sum(1 for r in res["noisy"] if r["off"] > 1 and not r["flagged"])
@@ -500,10 +499,11 @@ def guarantees(res) -> list:
         f"({'all finite' if finite else 'NOT all finite'}).",
         f"- Visibility decides the same pixels traced and untraced, in float32 and float64 (largest count of "
         f"differing pixels over all cases: {traced}), and with x64 off (the near/far table).",
-        f"- float32 images within {_e(v32)} of float64 in every case with s <= 1e5 ({_e(v32_all)} with the s = 1e7 "
-        f"cases); the sampled specular peak within {_e(peak)} up to s = 1e7.",
+        f"- float32 images within {_e(v32)} of float64 (relative to the image's largest value) in every case with "
+        f"s <= 1e5 ({_e(v32_all)} with the s = 1e7 cases); the sampled specular peak within {_e(peak)} up to s = 1e7.",
         f"- Gradients against finite differences wherever a derivative exists: within {_e(g64)} in float64 and "
-        f"{_e(g32)} in float32 (largest over the cases, parameters and both modes).",
+        f"{_e(g32_ok)} in float32 (largest over the cases, parameters and both modes"
+        + (f"; float32 except {', '.join(bad32)}, below" if bad32 else "") + ").",
         "- varpro keeps s in [1e-3, 1e5]. A fit whose s runs off to an end of the range (or onto a plateau "
         "that reaches it), or that stops on its step limit, is not converged; lm (or any optimistix solver) "
         "whose RSS lies above varpro's profile at parameters more than 5% away is reported as a local minimum, "
@@ -523,9 +523,12 @@ def guarantees(res) -> list:
         "second-brightest pixel is below rounding).",
         "- Standard errors are a linearisation: trust them only when no warning says otherwise; against a "
         "target that the model does not produce exactly (Mitsuba, photographs) they leave out the model error.",
-        f"- No derivative at singular points, where the value is defined by convention: {', '.join(singular) or 'none'} "
-        "(a point light on a vertex: the gradient is the one from inside, 0; edges and coincident triangles: "
-        "coverage is piecewise constant, see conventions.md). An optimiser started exactly there can stall.",
+        "- No derivative at singular points, where the value is defined by convention: "
+        + (f"in the matrix, {', '.join(singular)}; " if singular else "none in the matrix (Phong shading); ")
+        + "a point light exactly on a vertex under Gouraud or flat shading (below: the gradient returned is the one "
+        "from inside, 0); edges and coincident triangles (coverage is piecewise constant, see conventions.md). "
+        "An optimiser started exactly there can stall.",
+        *([f"- float32 gradients to 1e-3 in every case: {bad32_text}. Use float64 there."] if bad32 else []),
         "- GLSL's `pow(x, s)` is not accurate in float32 at high s (x rounded near 1); phongfit's float32 is, so "
         "the two agree only at the shininess of the parity scenes.",
         "- lm, gauss_newton, dogleg and bfgs are local: from a far start they can stop in a local minimum, which "
