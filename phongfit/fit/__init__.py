@@ -3,9 +3,11 @@
 The layers, each in its own module: `_params` (the free parameters as a masked
 pytree), `_model` (the precomputed image model, through the same shading-point
 recipes as `render`), `_varpro` (variable projection: exact NNLS for the linear
-unknowns and a bounded 1-D refinement of log s), `_solve` (the compiled programs,
-optimistix's solvers with a recorded history), `_report` (statistics, warnings,
-`FitResult`) and `_fit` (`fit` itself).
+unknowns and a bounded 1-D refinement of log s; its scan is the profile that
+certifies every solver), `_lm` (Levenberg-Marquardt with Moré's scaling, an
+optimistix solver), `_solve` (the compiled programs, optimistix's solvers with a
+recorded history), `_report` (statistics, the verdict and warnings judged from the
+fit, `FitResult`) and `_fit` (`fit` itself).
 """
 
 from ._fit import fit as fit
