@@ -399,9 +399,10 @@ def main(argv=None):
         results["load_average_at_start"] = os.getloadavg()
     repeats = 2 if args.quick else args.repeats
     results["timing"], scenes, targets = timing(args.folder, repeats)
-    if args.timing_only:
-        with open(os.path.join(OUT, "results.json")) as f:
-            results = {**json.load(f), **{k: v for k, v in results.items()}}
+    last = os.path.join(OUT, "results.json")
+    if args.timing_only and os.path.isfile(last):
+        with open(last) as f:
+            results = {**json.load(f), **results}
     elif not args.quick:
         results["held_out"], keep = held_out(scenes, targets, jnp.float64)
         results["regions"], results["saturated"] = region_table(scenes, targets, keep)

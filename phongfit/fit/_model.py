@@ -232,6 +232,14 @@ def shift_target(sd, C):
     return eqx.tree_at(lambda t: (t.y, t.M, t.G0), sd, (y, M, sd.B0 @ M))
 
 
+def map_logx(sd, f):
+    """The same data with log x replaced by `f(sw, logx)` (a batch: every scene's)."""
+    if isinstance(sd, SceneBatch):
+        it = sd.items
+        return eqx.tree_at(lambda t: t.items.logx, sd, f(it.sw, it.logx))
+    return eqx.tree_at(lambda t: t.logx, sd, f(sd.sw, sd.logx))
+
+
 def scan_batch_size(data) -> int:
     """How many shininess values a coarse scan evaluates at once: 16 for small
     problems (vectorised over the grid), 1 once the specular arrays of 16 values

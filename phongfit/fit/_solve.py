@@ -1,11 +1,28 @@
 """The solve: one compiled program per free set, solver and data shape.
 
 `"varpro"` runs `_varpro.varpro`. The other solvers are optimistix's, on all free
-parameters at once in log space ($\\rho = e^z$, $s = e^u$), through its public
-entry points (`optx.least_squares`, `optx.minimise`) with `Recording`, a solver that
-wraps the chosen one and keeps each accepted iterate in its state: the history
-needs no host callback, so the program can be kept in the persistent compilation
-cache. Only when a caller asks for live progress (`progress=` in `fit`) does the
+parameters at once, through its public entry points (`optx.least_squares`,
+`optx.minimise`) with `Recording`, a solver that wraps the chosen one and keeps
+each accepted iterate in its state: the history needs no host callback, so the
+program can be kept in the persistent compilation cache.
+
+Their coordinates (`Coordinates`): `"lm"` (Levenberg-Marquardt with Moré's scaling,
+`_lm`) works on the coefficients themselves, kept >= 0 as $\\rho = |z|$ (the model
+is even in z, so a coefficient reaches 0, to the solver's tolerance, and can leave
+it again; in log space 0 is infinitely far), on $u = \\log s$,
+and measures the specular coefficient by the highlight it makes at the brightest
+fitted point, $\\rho_s x_{max}^s$, rather than by $\\rho_s$: the image is nearly a
+function of that product when few pixels see the highlight, and in $(\\rho_s, s)$
+the valley along it is curved so that a local solver crawls. `"gauss_newton"`,
+`"dogleg"` and `"bfgs"` work in log space ($\\rho = e^z$, $s = e^u$). Every solver
+keeps $s$ in `S_BOUNDS` (u is reflected at the bounds, `Coordinates.log_s`) and
+reports an answer on a bound.
+
+Each program also returns the varpro profile (`_varpro.Profile`): for varpro its
+own scan, for the others the scan and optimum that varpro finds, so that `fit` can
+say when a solver stopped above the least RSS (a local minimum).
+
+Only when a caller asks for live progress (`progress=` in `fit`) does the
 program report each iteration to the host (`jax.debug.callback`), and then the
 history's times are measured rather than spread evenly over the solve.
 
@@ -23,12 +40,14 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 
-from ._model import residual
+from ._lm import MoreLevenbergMarquardt, ScaledDampedNewton
+from ._model import map_logx, residual
 from ._params import FitError, FreeSet, Params
 from ._progress import report
-from ._varpro import varpro
+from ._varpro import S_BOUNDS, log_peak, profile_of, varpro
 
 SOLVERS = ("varpro", "lm", "gauss_newton", "dogleg", "bfgs")
 
@@ -41,9 +60,11 @@ REASONS = {
 }
 
 
-def make_solver(name: str, rtol: float, atol: float):
+def make_solver(name: str, rtol: float, atol: float, capped: tuple = ()):
+    """optimistix's solver `name`; for lm, `capped` marks the coordinates whose step
+    is capped at 1 (log s)."""
     if name == "lm":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+        return MoreLevenbergMarquardt(rtol=rtol, atol=atol, descent=ScaledDampedNewton(capped=capped, cap=1.0))
     if name == "gauss_newton":
         return optx.GaussNewton(rtol=rtol, atol=atol)
     if name == "dogleg":
@@ -124,6 +145,88 @@ def natural_residual(fs: FreeSet, v, base: Params, data) -> jax.Array:
     return jnp.concatenate([residual(sd, params, own) for sd in data])
 
 
+class Coordinates(eqx.Module):
+    """The map from a solver's coordinates z to the free vector (see the module
+    docstring): `"linear"` (lm) or `"log"` (the others).
+
+    In the linear kind with rho_s and s both free, the residual is evaluated on
+    scenes whose log x is relative to the brightest fitted point (`model_data`) and
+    the rho_s entries of the model vector (`to_model`) are the highlight there,
+    $\\rho_s x_{max}^s$: no $x_{max}^{-s}$ is ever formed, which overflows (float32
+    from $s \\approx 88 / |\\log x_{max}|$). `to_v` gives the natural vector (rho_s
+    itself: inf where it is beyond the float range)."""
+
+    kind: str = eqx.field(static=True)
+    s_mask: tuple = eqx.field(static=True)  # (p,) bools: the shininess entry
+    amp_mask: tuple = eqx.field(static=True)  # (p,) bools: the rho_s entries, measured at x_max
+    log_peak: jax.Array  # max log x over the fitted points (<= 0)
+
+    @classmethod
+    def of(cls, fs: FreeSet, kind: str, data) -> "Coordinates":
+        names = [n for n, m in zip(fs.names(), fs.sizes()) for _ in range(m)]
+        is_s = [n == "shininess" for n in names]
+        is_amp = [kind == "linear" and fs.s_free and n == "rho_s" for n in names]
+        return cls(kind, tuple(is_s), tuple(is_amp), log_peak(data))
+
+    @property
+    def is_s(self) -> np.ndarray:
+        return np.asarray(self.s_mask, bool)
+
+    @property
+    def is_amp(self) -> np.ndarray:
+        return np.asarray(self.amp_mask, bool)
+
+    def _bounds(self, dt):
+        return (jnp.asarray(float(np.log(b)), dt) for b in S_BOUNDS)
+
+    def log_s(self, z):
+        """log s from its coordinate: z folded into [log 1e-3, log 1e5] by reflection at
+        the bounds (a triangle wave: slope +-1 everywhere, so that a step beyond a bound
+        lands inside and can come back, where a clip would hold it with a zero slope)."""
+        lo, hi = self._bounds(z.dtype)
+        w = hi - lo
+        t = jnp.mod(z - lo, 2 * w)
+        return lo + jnp.where(t <= w, t, 2 * w - t)
+
+    def model_data(self, data):
+        """The scenes the residual is evaluated on (log x shifted when rho_s is measured at x_max)."""
+        if not self.is_amp.any():
+            return data
+        m = self.log_peak.astype(data[0].y.dtype)
+        return tuple(map_logx(sd, lambda sw, logx: jnp.where(sw > 0, logx - m, 0)) for sd in data)
+
+    def to_model(self, z):
+        """The free vector of the model on `model_data`."""
+        s = jnp.exp(self.log_s(z))
+        if self.kind == "log":
+            return jnp.where(self.is_s, s, jnp.exp(z))
+        return jnp.where(self.is_s, s, jnp.abs(z))
+
+    def to_v(self, z):
+        """The natural free vector."""
+        v = self.to_model(z)
+        if self.is_amp.any():
+            s = jnp.sum(jnp.where(self.is_s, v, 0))
+            v = jnp.where(self.is_amp, jnp.where(v == 0, 0, v * jnp.exp(-s * self.log_peak)), v)
+        return v
+
+    def of_v(self, v):
+        """The coordinates of a natural free vector (the start)."""
+        if self.kind == "log":
+            return jnp.log(v)
+        z = jnp.where(self.is_s, jnp.log(jnp.where(self.is_s, v, 1)), v)
+        if self.is_amp.any():
+            s = jnp.sum(jnp.where(self.is_s, v, 0))
+            z = jnp.where(self.is_amp, z * jnp.exp(s * self.log_peak), z)
+        return z
+
+    def at_bound(self, z):
+        """s within 0.1% of a bound."""
+        lo, hi = self._bounds(z.dtype)
+        u = self.log_s(z)
+        return jnp.any(self.is_s & ((u <= lo + 1e-3) | (u >= hi - 1e-3)))
+
+
 def _outer(dtype):
     """The solvers' own dtype: float64 whenever JAX has it (optimistix mixes its float
     constants with y's dtype), while the pixels are computed in the fit's dtype."""
@@ -134,13 +237,16 @@ def _optimistix(fs, name, rtol, atol, max_steps, data, base, v0, token):
     dt = v0.dtype
     outer = _outer(dt)
     scale = 1 / jnp.sqrt(sum(sd.count for sd in data))
+    coords = Coordinates.of(fs, "linear" if name == "lm" else "log", data)
+    model_data = coords.model_data(data)
+    coords = eqx.tree_at(lambda c: c.log_peak, coords, coords.log_peak.astype(outer))
 
     def fn(z, args):
-        r = (natural_residual(fs, jnp.exp(z).astype(dt), base, data) * scale).astype(outer)
+        r = (natural_residual(fs, coords.to_model(z).astype(dt), base, model_data) * scale).astype(outer)
         return r, jnp.sqrt(jnp.sum(r * r))
 
-    inner = make_solver(name, rtol, atol)
-    z0 = jnp.log(v0).astype(outer)
+    inner = make_solver(name, rtol, atol, coords.s_mask)
+    z0 = coords.of_v(v0.astype(outer))
     if name == "bfgs":
         solver = RecordingMinimiser(inner, max_steps, token)
         fmin = lambda z, args: (0.5 * fn(z, args)[1] ** 2, fn(z, args)[1])  # noqa: E731
@@ -150,7 +256,7 @@ def _optimistix(fs, name, rtol, atol, max_steps, data, base, v0, token):
         sol = optx.least_squares(fn, solver, z0, has_aux=True, max_steps=max_steps, throw=False)
     k = sol.stats["num_steps"]
     ys = sol.state.ys
-    hist_v = jnp.exp(ys)
+    hist_v = jax.vmap(coords.to_v)(ys)
 
     def rmse_at(i):
         return jax.lax.cond(
@@ -160,13 +266,15 @@ def _optimistix(fs, name, rtol, atol, max_steps, data, base, v0, token):
         )
 
     hist_r = jax.lax.map(rmse_at, jnp.arange(max_steps + 1))
-    return jnp.exp(sol.value).astype(dt), k, _code(sol.result), jnp.array(False), (hist_v.astype(dt), hist_r.astype(dt))
+    v = coords.to_v(sol.value).astype(dt)
+    profile = profile_of(fs, data, base, rtol, atol)
+    return v, k, _code(sol.result), coords.at_bound(sol.value), (hist_v.astype(dt), hist_r.astype(dt)), profile
 
 
 def program(fs: FreeSet, solver: str, rtol: float, atol: float, max_steps: int, live: bool):
     """The whole solve as one function of (data, base, start[, token]), to be compiled once.
 
-    It returns `(v, iterations, code, at_bound, (history_v, history_rmse))`."""
+    It returns `(v, iterations, code, at_bound, (history_v, history_rmse), profile)`."""
 
     def run(data, base, v0, token=None):
         if solver == "varpro":
