@@ -1,5 +1,12 @@
-r"""`fit(scene, target, free=...)`: validate, prepare, compile (cached), solve, report."""
+r"""`fit(scene, target, free=...)`: validate and prepare (`setup`), compile (cached,
+`compile_program`), solve (`solve`), report (`report`).
 
+The stages are separate so that `fit_many` runs the same lines for each job and
+vmaps only the solve (`_batch`): a `Prepared` job holds everything that a solve
+and its report need, and its `key` is everything static about its program.
+"""
+
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 
@@ -109,6 +116,140 @@ class _Clock:
                 self.error = err
 
 
+MATERIAL = ("rho_a", "rho_d", "rho_s", "shininess")
+
+
+@dataclasses.dataclass
+class Prepared:
+    """One fit, validated and prepared: what its solve and its report need.
+
+    `key` is everything static about its program (free set, solver, tolerances, step
+    limit and the shapes of `(data, base, v0)`): fits with equal keys can share one
+    compiled program, and `fit_many` solves them together.
+    """
+
+    fs: FreeSet
+    solver: str
+    dtype: np.dtype
+    rtol: float
+    atol: float
+    max_steps: int
+    scenes: list
+    data: tuple
+    pixels: list
+    used_maps: list
+    start: Params
+    base: Params
+    v0: jax.Array
+    v0_np: np.ndarray
+    truth_v: np.ndarray | None
+    raster_seconds: float
+
+    @property
+    def key(self) -> tuple:
+        return (self.fs, self.solver, self.rtol, self.atol, self.max_steps, shape_key((self.data, self.base, self.v0)))
+
+    @property
+    def args(self) -> tuple:
+        return self.data, self.base, self.v0
+
+
+def setup(
+    scene: Scene | Sequence[Scene],
+    target,
+    *,
+    free=DEFAULT_FREE,
+    solver: str = "varpro",
+    mask=None,
+    dtype=None,
+    truth=None,
+    max_steps: int = 200,
+    rtol: float | None = None,
+    atol: float | None = None,
+    saturation: float | None = None,
+    progress=None,
+    factors=None,
+) -> Prepared:
+    """Validate a fit's arguments (as `fit` takes them) and prepare its model.
+
+    `factors`: per scene, its `_model.point_factors` when already computed (or None).
+    Raises `FitError` with one line for a fit that cannot be set up.
+    """
+    scenes = list(scene) if isinstance(scene, (list, tuple)) else [scene]
+    if isinstance(target, (list, tuple)) and not isinstance(scene, (list, tuple)):
+        raise FitError("target: a list of targets needs a list of scenes (one per target)")
+    targets = _as_list(target, "target")
+    masks = list(mask) if isinstance(mask, (list, tuple)) else [mask] * len(scenes)
+    dtype = _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol, progress)
+    fs = parse_free(free, scenes)
+    if solver == "varpro" and fs.num_linear > 10:
+        raise FitError(
+            f"free: {fs.num_linear} linear unknowns are too many for the varpro solver's exact "
+            "non-negative solve (at most 10); use solver='lm'"
+        )
+    d_rtol, d_atol = _default_tols(dtype)
+    rtol = d_rtol if rtol is None else float(rtol)
+    atol = d_atol if atol is None else float(atol)
+    factors = [None] * len(scenes) if factors is None else list(factors)
+
+    t0 = time.perf_counter()
+    data, pixels, used_maps = [], [], []
+    for i, (sc, tg, mk, fc) in enumerate(zip(scenes, targets, masks, factors)):
+        what = "target" if len(scenes) == 1 else f"target[{i}]"
+        sd, counts, used = prepare(sc, tg, mask=mk, dtype=dtype, saturation=saturation, what=what, factors=fc)
+        if counts["used"] == 0:
+            raise FitError(f"{what}: no pixel is left to fit ({counts})")
+        data.append(sd)
+        pixels.append(counts)
+        used_maps.append(used)
+    data = tuple(data)
+    jax.block_until_ready(data)
+    raster_seconds = time.perf_counter() - t0
+    if sum(c["used"] for c in pixels) * 3 <= fs.size:
+        raise FitError(f"target: {sum(c['used'] for c in pixels)} pixels are too few for {fs.size} unknowns")
+    start = Params.of_scene(scenes[0])
+    base = jax.tree.map(lambda x: jnp.asarray(x, dtype), start)
+    v0_np = np.asarray(fs.ravel(start)[0], np.float64)
+    # Log-space solvers cannot start at 0.
+    v0 = jnp.asarray(np.maximum(v0_np, 1e-3), dtype)
+    truth_v = _truth_vector(fs, truth, scenes[0], start)
+    return Prepared(fs, solver, dtype, rtol, atol, max_steps, scenes, data, pixels, used_maps,
+                    start, base, v0, v0_np, truth_v, raster_seconds)
+
+
+def compile_program(p: Prepared, live: bool = False, args=None, wrap=None, tag=()):
+    """The compiled solve and statistics of `p`'s key, built on first use (cached).
+
+    `wrap` (e.g. `jax.vmap`) transforms both functions before they are compiled for
+    `args` (`(data, base, v0)`, default `p.args`); `tag` tells such programs apart
+    in the cache.
+
+    **Returns:** `((solve, stats), seconds spent compiling now)`.
+    """
+    fs = p.fs
+    args = p.args if args is None else args
+    wrap = (lambda f: f) if wrap is None else wrap
+    run_args = args + ((jnp.asarray(0, jnp.int32),) if live else ())
+
+    def build():
+        run = jax.jit(wrap(program(fs, p.solver, p.rtol, p.atol, p.max_steps, live))).lower(*run_args).compile()
+        data, base, v0 = args
+        stats = jax.jit(wrap(lambda v, b, d: statistics(fs, v, b, d))).lower(v0, base, data).compile()
+        return run, stats
+
+    return PROGRAMS.get(p.key + (live,) + tuple(tag), build)
+
+
+def solve(compiled, args, token=None):
+    """Run a compiled solve on `args`; the outputs on the host, and the seconds taken."""
+    ts = time.perf_counter()
+    out = compiled(*args, jnp.asarray(token, jnp.int32)) if token is not None else compiled(*args)
+    out = jax.device_get(out)
+    if token is not None:
+        jax.effects_barrier()
+    return out, time.perf_counter() - ts
+
+
 def fit(
     scene: Scene | Sequence[Scene],
     target,
@@ -148,89 +289,40 @@ def fit(
 
     **Returns:** a `FitResult`.
     """
-    # -- validate
-    scenes = list(scene) if isinstance(scene, (list, tuple)) else [scene]
-    if isinstance(target, (list, tuple)) and not isinstance(scene, (list, tuple)):
-        raise FitError("target: a list of targets needs a list of scenes (one per target)")
-    targets = _as_list(target, "target")
-    masks = list(mask) if isinstance(mask, (list, tuple)) else [mask] * len(scenes)
-    dtype = _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol, progress)
-    fs = parse_free(free, scenes)
-    if solver == "varpro" and fs.num_linear > 10:
-        raise FitError(
-            f"free: {fs.num_linear} linear unknowns are too many for the varpro solver's exact "
-            "non-negative solve (at most 10); use solver='lm'"
-        )
-    d_rtol, d_atol = _default_tols(dtype)
-    rtol = d_rtol if rtol is None else float(rtol)
-    atol = d_atol if atol is None else float(atol)
-
-    # -- prepare
-    t0 = time.perf_counter()
-    data, pixels, used_maps = [], [], []
-    for i, (sc, tg, mk) in enumerate(zip(scenes, targets, masks)):
-        what = "target" if len(scenes) == 1 else f"target[{i}]"
-        sd, counts, used = prepare(sc, tg, mask=mk, dtype=dtype, saturation=saturation, what=what)
-        if counts["used"] == 0:
-            raise FitError(f"{what}: no pixel is left to fit ({counts})")
-        data.append(sd)
-        pixels.append(counts)
-        used_maps.append(used)
-    data = tuple(data)
-    jax.block_until_ready(data)
-    raster_seconds = time.perf_counter() - t0
-    if sum(c["used"] for c in pixels) * 3 <= fs.size:
-        raise FitError(f"target: {sum(c['used'] for c in pixels)} pixels are too few for {fs.size} unknowns")
-    start = Params.of_scene(scenes[0])
-    base = jax.tree.map(lambda x: jnp.asarray(x, dtype), start)
-    v0_np = np.asarray(fs.ravel(start)[0], np.float64)
-    # Log-space solvers cannot start at 0.
-    v0 = jnp.asarray(np.maximum(v0_np, 1e-3), dtype)
-    truth_v = _truth_vector(fs, truth, scenes[0], start)
-
-    # -- compile (cached)
+    p = setup(scene, target, free=free, solver=solver, mask=mask, dtype=dtype, truth=truth, max_steps=max_steps,
+              rtol=rtol, atol=atol, saturation=saturation, progress=progress)
     live = progress is not None
-    key = (fs, solver, rtol, atol, max_steps, live, shape_key((data, base, v0)))
-    args = (data, base, v0) + ((jnp.asarray(0, jnp.int32),) if live else ())
+    (compiled, stats), compile_seconds = compile_program(p, live)
 
-    def build():
-        run = jax.jit(program(fs, solver, rtol, atol, max_steps, live)).lower(*args).compile()
-        stats = jax.jit(lambda v, b, d: statistics(fs, v, b, d)).lower(v0, base, data).compile()
-        return run, stats
-
-    (compiled, stats), compile_seconds = PROGRAMS.get(key, build)
-
-    # -- solve
     clock = _Clock(progress) if live else None
     token = REPORTERS.open(clock) if live else None
     try:
-        ts = time.perf_counter()
         if clock is not None:
-            clock.t0 = ts
-        out = compiled(data, base, v0, jnp.asarray(token, jnp.int32)) if live else compiled(data, base, v0)
-        v, n_iter, code, at_bound, (hist_v, hist_r) = jax.device_get(out)
-        if live:
-            jax.effects_barrier()
-        fit_seconds = time.perf_counter() - ts
+            clock.t0 = time.perf_counter()
+        out, fit_seconds = solve(compiled, p.args, token)
     finally:
         if token is not None:
             REPORTERS.close(token)
     if clock is not None and clock.error is not None:
         raise clock.error
-
-    # -- report
-    return _report(
-        fs, scenes, data, used_maps, pixels, base, start, stats, solver, dtype, max_steps,
-        v, int(n_iter), int(code), bool(at_bound), hist_v, hist_r, clock, truth_v,
-        fit_seconds, compile_seconds, raster_seconds, v0_np,
-    )
+    st = jax.device_get(stats(jnp.asarray(out[0], p.dtype), p.base, p.data))
+    return report(p, out, st, fit_seconds, compile_seconds, clock)
 
 
-def _report(fs, scenes, data, used_maps, pixels, base, start, stats, solver, dtype, max_steps,
-            v, n_iter, code, at_bound, hist_v, hist_r, clock, truth_v,
-            fit_seconds, compile_seconds, raster_seconds, v0_np) -> FitResult:
+def _material(fs: FreeSet, start: dict, v) -> dict:
+    """The material at free vector `v` in the scene file's form (host side)."""
+    values = fs.values(v)
+    return {k: values.get(k, start[k]) for k in MATERIAL}
+
+
+def report(p: Prepared, out, stats, fit_seconds: float, compile_seconds: float, clock=None) -> FitResult:
+    """The `FitResult` of `p` from its solve's outputs `(v, iterations, code, at_bound,
+    (history_v, history_rmse))` and `statistics` at the solution (host arrays)."""
+    fs, dtype, truth_v = p.fs, p.dtype, p.truth_v
+    v, n_iter, code, at_bound, (hist_v, hist_r) = out
+    n_iter, code, at_bound = int(n_iter), int(code), bool(at_bound)
     v = np.asarray(v, np.float64)
-    _, unravel = fs.ravel(start)
+    start = material_dict(p.start)
     n_hist = min(n_iter, len(hist_r))
     if clock is not None and len(clock.times) >= n_hist:
         times, timing = clock.times[:n_hist], "measured"
@@ -239,19 +331,19 @@ def _report(fs, scenes, data, used_maps, pixels, base, start, stats, solver, dty
     history = []
     for i in range(n_hist):
         vi = np.asarray(hist_v[i], np.float64)
-        entry = {"t": times[i], "rmse": float(hist_r[i]), "material": material_dict(unravel(vi))}
+        entry = {"t": times[i], "rmse": float(hist_r[i]), "material": _material(fs, start, vi)}
         if fs.lights_free:
             entry["lights"] = fs.values(vi)
         if truth_v is not None:
             entry["param_error"] = param_error(vi, truth_v)
         history.append(entry)
 
-    se, rmse, peak, n_weak, _ = (np.asarray(x) for x in stats(jnp.asarray(v, dtype), base, data))
+    se, rmse, peak, n_weak, _ = (np.asarray(x) for x in stats)
     se = np.asarray(se, np.float64)
     reason = REASONS[code]
     converged = code == 0
     if code == 1:
-        reason += f" (max_steps={max_steps})"
+        reason += f" (max_steps={p.max_steps})"
     if at_bound and converged:
         converged = False
         reason = "shininess at the bound of its range [1e-3, 1e5]"
@@ -259,33 +351,37 @@ def _report(fs, scenes, data, used_maps, pixels, base, start, stats, solver, dty
         converged, reason = False, REASONS[2]
     values = fs.values(v)
     warnings = warnings_for(fs, values, se, float(peak), int(n_weak))
-    fitted = unravel(v)
+    unravel = fs.ravel(p.start)[1] if fs.lights_free else None
     own = not fs.lights_free
 
     def model_fn(i):
-        return lambda: model_image(data[i], used_maps[i], scenes[i].background, jax.tree.map(
-            lambda x: jnp.asarray(x, dtype), fitted), own)
+        def image():
+            fitted = fs.ravel(p.start)[1](v)
+            params = jax.tree.map(lambda x: jnp.asarray(x, dtype), fitted)
+            return model_image(p.data[i], p.used_maps[i], p.scenes[i].background, params, own)
+
+        return image
 
     return FitResult(
-        material=material_dict(fitted),
+        material=_material(fs, start, v),
         converged=bool(converged),
         reason=reason,
         iterations=n_iter,
         fit_seconds=fit_seconds,
         compile_seconds=compile_seconds,
-        raster_seconds=raster_seconds,
+        raster_seconds=p.raster_seconds,
         rmse=float(rmse),
         history=history,
         history_timing=timing,
         standard_errors=jsonable(fs.values(se)),
         warnings=warnings,
-        pixels=pixels,
-        solver=solver,
+        pixels=p.pixels,
+        solver=p.solver,
         free=fs.names(),
         dtype=str(np.dtype(dtype)),
-        start=material_dict(unravel(v0_np)),
-        lights=lights_list(fitted) if fs.lights_free else None,
+        start=_material(fs, start, p.v0_np),
+        lights=lights_list(unravel(v)) if unravel is not None else None,
         truth=None if truth_v is None else jsonable(fs.values(truth_v)),
         param_error=None if truth_v is None else param_error(v, truth_v),
-        _model=[model_fn(i) for i in range(len(scenes))],
+        _model=[model_fn(i) for i in range(len(p.scenes))],
     )

@@ -24,10 +24,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._render import RenderSpec, mesh_raster, scene_parts, visibility_of
+from .._render import RenderSpec, mesh_raster, scene_parts, to_jax, visibility_of
 from .._scene_io import LIMITS
 from .._schemes import SCHEMES
-from .._shading import group_order, light_terms
+from .._shading import group_lights, group_order, light_terms
 from ._params import FitError, Params
 
 
@@ -200,8 +200,28 @@ def _used_pixels(tgt, cov, mask, saturation, H, W):
     return used, counts
 
 
-def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what="target"):
-    """Rasterize once and precompute the fitting model of one scene and its target.
+def point_factors(scene, dtype, lights=None):
+    """`_point_factors` of a concrete scene as numpy arrays, the lights in their order:
+    the scene's own, or `lights` (any lights, at the scene's shading points).
+
+    **Returns:** `(cosd, sw, logx, idx, w, covered)`, as `_point_factors` does.
+    """
+    dt = np.dtype(dtype)
+    lights = scene.lights if lights is None else tuple(lights)
+    parts = scene_parts(scene, dt)
+    if lights is not scene.lights:
+        parts = eqx.tree_at(lambda p: p.light_groups, parts, to_jax(group_lights(lights, np), dt))
+    out = _point_factors(parts, visibility_of(scene, dt), RenderSpec.of(scene))
+    cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in out)
+    if len(lights):  # back to the given order of lights
+        back = np.argsort(np.asarray(group_order(lights)))
+        cosd, sw, logx = cosd[back], sw[back], logx[back]
+    return cosd, sw, logx, idx, wts, smask
+
+
+def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what="target", factors=None):
+    """Rasterize once and precompute the fitting model of one scene and its target
+    (`factors`: the scene's `point_factors`, when already known).
 
     **Returns:** `(SceneData, counts, used)`: counts of the pixels left out (and why),
     and the (H, W) boolean image of the fitted pixels (top row first).
@@ -210,11 +230,7 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
     H, W = scene.camera.height, scene.camera.width
     k = scene.supersample
     dt = np.dtype(dtype)
-    out = _point_factors(scene_parts(scene, dt), visibility_of(scene, dt), RenderSpec.of(scene))
-    cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in out)
-    if len(scene.lights):  # back to the scene's order of lights
-        back = np.argsort(np.asarray(group_order(scene.lights)))
-        cosd, sw, logx = cosd[back], sw[back], logx[back]
+    cosd, sw, logx, idx, wts, smask = point_factors(scene, dt) if factors is None else factors
     # Top row first, then the k x k samples of each pixel side by side.
     kk = k * k
     K = idx.shape[-1]
