@@ -169,10 +169,12 @@ def setup(
     saturation: float | None = None,
     progress=None,
     factors=None,
+    host: bool = False,
 ) -> Prepared:
     """Validate a fit's arguments (as `fit` takes them) and prepare its model.
 
     `factors`: per scene, its `_model.point_factors` when already computed (or None).
+    `host`: keep the arrays in numpy (for a caller that stacks many fits first).
     Raises `FitError` with one line for a fit that cannot be set up.
     """
     scenes = list(scene) if isinstance(scene, (list, tuple)) else [scene]
@@ -196,22 +198,26 @@ def setup(
     data, pixels, used_maps = [], [], []
     for i, (sc, tg, mk, fc) in enumerate(zip(scenes, targets, masks, factors)):
         what = "target" if len(scenes) == 1 else f"target[{i}]"
-        sd, counts, used = prepare(sc, tg, mask=mk, dtype=dtype, saturation=saturation, what=what, factors=fc)
+        sd, counts, used = prepare(sc, tg, mask=mk, dtype=dtype, saturation=saturation, what=what, factors=fc,
+                                   xp=np if host else jnp)
         if counts["used"] == 0:
             raise FitError(f"{what}: no pixel is left to fit ({counts})")
         data.append(sd)
         pixels.append(counts)
         used_maps.append(used)
     data = tuple(data)
-    jax.block_until_ready(data)
+    if not host:
+        jax.block_until_ready(data)
     raster_seconds = time.perf_counter() - t0
     if sum(c["used"] for c in pixels) * 3 <= fs.size:
         raise FitError(f"target: {sum(c['used'] for c in pixels)} pixels are too few for {fs.size} unknowns")
     start = Params.of_scene(scenes[0])
-    base = jax.tree.map(lambda x: jnp.asarray(x, dtype), start)
-    v0_np = np.asarray(fs.ravel(start)[0], np.float64)
+    xp = np if host else jnp
+    base = jax.tree.map(lambda x: xp.asarray(x, dtype), start)
+    free_leaves = jax.tree_util.tree_leaves(fs.split(start)[0])  # fs.ravel's order, on the host
+    v0_np = np.concatenate([np.ravel(x) for x in free_leaves]).astype(np.float64)
     # Log-space solvers cannot start at 0.
-    v0 = jnp.asarray(np.maximum(v0_np, 1e-3), dtype)
+    v0 = xp.asarray(np.maximum(v0_np, 1e-3), dtype)
     truth_v = _truth_vector(fs, truth, scenes[0], start)
     return Prepared(fs, solver, dtype, rtol, atol, max_steps, scenes, data, pixels, used_maps,
                     start, base, v0, v0_np, truth_v, raster_seconds)

@@ -219,9 +219,10 @@ def point_factors(scene, dtype, lights=None):
     return cosd, sw, logx, idx, wts, smask
 
 
-def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what="target", factors=None):
+def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what="target", factors=None, xp=jnp):
     """Rasterize once and precompute the fitting model of one scene and its target
-    (`factors`: the scene's `point_factors`, when already known).
+    (`factors`: the scene's `point_factors`, when already known; `xp=numpy` keeps
+    the arrays on the host, for callers that stack many before one transfer).
 
     **Returns:** `(SceneData, counts, used)`: counts of the pixels left out (and why),
     and the (H, W) boolean image of the fitted pixels (top row first).
@@ -265,21 +266,21 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
     sw_q = np.pad(sw_q, ((0, 0), (0, q_pad)))
     logx_q = np.pad(logx_q, ((0, 0), (0, q_pad)))
     if idx_j is not None:
-        idx_j = jnp.asarray(np.pad(idx_j, ((0, n_pad), (0, 0))), jnp.int32)
-        w_j = jnp.asarray(np.pad(w_j, ((0, n_pad), (0, 0))), dt)
+        idx_j = xp.asarray(np.pad(idx_j, ((0, n_pad), (0, 0))), np.int32)
+        w_j = xp.asarray(np.pad(w_j, ((0, n_pad), (0, 0))), dt)
     sd = SceneData(
-        y=jnp.asarray(y, dt),
-        B0=jnp.asarray(B0, dt),
-        M=jnp.asarray(M, dt),
-        G0=jnp.asarray(B0 @ M, dt),
-        sw=jnp.asarray(sw_q, dt),
-        logx=jnp.asarray(logx_q, dt),
+        y=xp.asarray(y, dt),
+        B0=xp.asarray(B0, dt),
+        M=xp.asarray(M, dt),
+        G0=xp.asarray(B0 @ M, dt),
+        sw=xp.asarray(sw_q, dt),
+        logx=xp.asarray(logx_q, dt),
         idx=idx_j,
         w=w_j,
-        L_a=_colours(scene, "L_a", dt),
-        L_d=_colours(scene, "L_d", dt),
-        L_s=_colours(scene, "L_s", dt),
-        count=jnp.asarray(3 * len(sel), dt),
+        L_a=_colours(scene, "L_a", dt, xp),
+        L_d=_colours(scene, "L_d", dt, xp),
+        L_s=_colours(scene, "L_s", dt, xp),
+        count=xp.asarray(3 * len(sel), dt),
         ambient="ambient" in scene.components,
         diffuse="diffuse" in scene.components,
         specular="specular" in scene.components,
@@ -287,8 +288,8 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
     return sd, counts, used
 
 
-def _colours(scene, key, dt):
-    return jnp.asarray(np.reshape([np.asarray(getattr(l, key), np.float64) for l in scene.lights], (-1, 3)), dt)
+def _colours(scene, key, dt, xp=jnp):
+    return xp.asarray(np.reshape([np.asarray(getattr(l, key), np.float64) for l in scene.lights], (-1, 3)), dt)
 
 
 def model_image(sd: SceneData, used, background, params: Params, own_lights: bool = True) -> np.ndarray:

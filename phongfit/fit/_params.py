@@ -11,6 +11,7 @@ lights'.
 """
 
 import dataclasses
+import functools
 import re
 
 import equinox as eqx
@@ -108,11 +109,10 @@ class FreeSet:
 
     def names(self) -> list[str]:
         """The free parameters' names, in the solvers' order."""
-        return [n for n, free in zip(names_of(self.mask), jax.tree_util.tree_leaves(self.mask)) if free]
+        return list(_layout(self)[0])
 
     def sizes(self) -> list[int]:
-        sizes = list(self.rho_size) + [1] + [3] * (3 * self.num_lights)
-        return [m for m, free in zip(sizes, jax.tree_util.tree_leaves(self.mask)) if free]
+        return list(_layout(self)[1])
 
     @property
     def size(self) -> int:
@@ -147,6 +147,16 @@ class FreeSet:
             out[name] = float(piece[0]) if m == 1 else [float(t) for t in piece]
             off += m
         return out
+
+
+@functools.lru_cache(maxsize=1024)
+def _layout(fs: FreeSet) -> tuple:
+    """The free parameters' names and sizes (a FreeSet is immutable: computed once)."""
+    mask = fs.mask
+    leaves = jax.tree_util.tree_leaves(mask)
+    sizes = list(fs.rho_size) + [1] + [3] * (3 * fs.num_lights)
+    return (tuple(n for n, free in zip(names_of(mask), leaves) if free),
+            tuple(m for m, free in zip(sizes, leaves) if free))
 
 
 def parse_free(free, scenes) -> FreeSet:
