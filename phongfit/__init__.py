@@ -36,6 +36,7 @@ from ._scene_io import load_scene as load_scene
 from ._shading import light_factors as light_factors
 from ._shading import shade as shade
 from ._version import __version__ as __version__
+from .batch import fit_many as fit_many
 from .fit import FitError as FitError
 from .fit import FitResult as FitResult
 from .fit import fit as fit
@@ -64,6 +65,7 @@ __all__ = [
     "SceneError",
     "default_scene",
     "fit",
+    "fit_many",
     "fragment_count",
     "gather_faces",
     "interpolate",

@@ -1,4 +1,4 @@
-"""The `phongfit` command line: render, fit, demo.
+"""The `phongfit` command line: render, fit, fit-many, demo.
 
 Exit status: 0 on success; 2 for a bad input (a bad scene, image, option or path:
 one line `phongfit: error: <message>` on stderr, nothing written) and for
@@ -73,6 +73,8 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--plot", metavar="REPORT.png", help="also write a report figure (.png, .pdf or .svg)")
     f.add_argument("--max-steps", type=_positive_int, metavar="N", help="solver step limit")
     f.set_defaults(func=_fit)
+
+    _fit_many_parser(sub)
 
     d = sub.add_parser("demo", help="render and fit the built-in demo", description="Run the built-in demo.")
     d.add_argument("--out", default="phongfit-demo", metavar="DIR", help="output folder (default: ./phongfit-demo)")
@@ -304,6 +306,45 @@ def _fit_with_progress(fit, scene, target, kwargs):
             state["bar"].stop()
 
 
+def _fit_many_parser(sub) -> None:
+    m = sub.add_parser(
+        "fit-many",
+        help="fit many jobs (JSON lines), resumable, on worker processes or Dask",
+        description="Fit every job of JOBS.jsonl (one JSON object per line: id, scene, target, and "
+        "optionally free, solver, mask, max_steps) and append one result line per job to RESULTS.jsonl. "
+        "A rerun with the same --out skips the jobs already there.",
+    )
+    m.add_argument("jobs", metavar="JOBS.jsonl")
+    m.add_argument("--out", required=True, metavar="RESULTS.jsonl", help="results file (JSON lines), appended to")
+    m.add_argument("--executor", choices=("local", "dask"), default="local",
+                   help="local: worker processes on this machine (default); dask: Dask distributed")
+    m.add_argument("--workers", type=_nonneg_int, metavar="N",
+                   help="worker processes (default: the CPU count; 0 with local: this process)")
+    m.add_argument("--scheduler", metavar="ADDRESS", help="with --executor dask: a running scheduler (default: a local cluster)")
+    m.add_argument("--batch-size", type=_positive_int, default=32, metavar="N", help="jobs taken at a time, the largest stack solved at once (default: 32)")
+    m.add_argument("--mode", choices=("vmap", "map"), help="how a stack is solved on a device (default: map on CPUs, vmap on accelerators)")
+    m.set_defaults(func=_fit_many)
+
+
+def _fit_many(args) -> int:
+    """`phongfit fit-many`: the checks of `fit`'s --out, then `phongfit.batch.fit_many`."""
+    if args.scheduler is not None and args.executor != "dask":
+        raise InputError("--scheduler applies to --executor dask only")
+    if os.path.isdir(args.out):
+        raise InputError(f"--out: {args.out} is a folder")
+    if not os.path.exists(args.out):
+        _check_writable(args.out, "--out")
+    from .batch import fit_many
+
+    start = time.perf_counter()
+    lines = fit_many(args.jobs, out=args.out, executor=args.executor, workers=args.workers,
+                     scheduler=args.scheduler, batch_size=args.batch_size, mode=args.mode)
+    errors = sum("error" in line for line in lines)
+    print(f"{PROG}: {args.out}: {len(lines)} results ({len(lines) - errors} fitted, {errors} errors; "
+          f"{time.perf_counter() - start:.1f} s)")
+    return 0
+
+
 def _demo(args) -> int:
     run_demo = _import("phongfit._demo", "run_demo", "the demo")
     code = run_demo(args.out)
@@ -344,6 +385,8 @@ def _bad_input_types() -> tuple:
         ("phongfit.gl", "GLUnavailable"),
         ("phongfit.mitsuba", "MitsubaUnavailable"),
         ("phongfit.fit._params", "FitError"),
+        ("phongfit.batch", "JobFileError"),
+        ("phongfit.batch", "ResultsFileError"),
     ):
         t = getattr(sys.modules.get(module), name, None)
         if isinstance(t, type) and issubclass(t, BaseException):

@@ -1,0 +1,128 @@
+"""Jobs to result lines in one process: load, prepare, stack by static shape, solve.
+
+The jobs are taken `batch_size` at a time (a chunk). A chunk's jobs are loaded, the
+scenes among them that differ only in their lights are rasterized together
+(`fit._batch.shared_factors`), each is set up as `fit` sets it up, and those with
+one static shape are solved as one stack (`fit._batch.launch_batch`). The solve of
+a chunk is dispatched before the results of the previous chunk are reported, so
+that the host's work (loading, preparing, reporting) overlaps the device's.
+"""
+
+import itertools
+import json
+
+#: Errors that mean a bad job (its input or options), reported as their message.
+_BAD_INPUT = ("FitError", "SceneError", "ImageError", "MeshFileError", "JobError", "InputFileError",
+              "MissingExtra", "DatasetError")
+
+
+def one_line(err: BaseException) -> str:
+    lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+    text = " ".join(lines) if lines else type(err).__name__
+    if type(err).__name__ not in _BAD_INPUT:
+        text = f"unexpected {type(err).__name__}: {text}"
+    return text
+
+
+def error_line(job: dict, err: BaseException) -> dict:
+    return {"id": job["id"], "error": one_line(err)}
+
+
+def result_line(job: dict, result, launched) -> dict:
+    line = {"id": job["id"]}
+    line.update(result.to_dict())
+    line["batch"] = {"size": launched.n, "devices": launched.devices, "mode": launched.mode}
+    return line
+
+
+def _chunks(items, size: int):
+    it = iter(items)
+    while chunk := list(itertools.islice(it, size)):
+        yield chunk
+
+
+def _finish(pending):
+    for launched, jobs in pending:
+        try:
+            results = launched.results()
+        except Exception as err:  # noqa: BLE001 -- the stack's jobs get error lines, the run goes on
+            for job in jobs:
+                yield error_line(job, err)
+            continue
+        for job, result in zip(jobs, results):
+            yield result_line(job, result, launched)
+
+
+def run_jobs(jobs, *, batch_size: int = 32, mode: str | None = None, devices=None):
+    """Yield one result line per job (a dict: the id and the keys of RESULT.json, and
+    `"batch"`: the stack's size, devices and mode; or the id and `"error"`), in the
+    order they finish."""
+    from .._render import float_dtype
+    from ..fit._batch import launch_batch, shared_factors
+    from ..fit._fit import setup
+    from ._jobs import load_job
+
+    pending = []
+    for chunk in _chunks(jobs, batch_size):
+        scenes: dict = {}  # scene files loaded once per chunk
+        loaded = []
+        for job in chunk:
+            try:
+                loaded.append((job, *load_job(job, scenes)))
+            except Exception as err:  # noqa: BLE001 -- one error line, the run goes on
+                yield error_line(job, err)
+        try:
+            factors = shared_factors([sc for _, sc, _, _ in loaded], float_dtype())
+        except Exception:  # noqa: BLE001 -- each job then prepares alone and reports its own error
+            factors = [None] * len(loaded)
+        groups: dict = {}
+        for (job, scene, target, kwargs), fc in zip(loaded, factors):
+            try:
+                p = setup(scene, target, factors=[fc], host=True, **kwargs)
+            except Exception as err:  # noqa: BLE001
+                yield error_line(job, err)
+                continue
+            groups.setdefault(p.key, []).append((job, p))
+        launched = []
+        for members in groups.values():
+            try:
+                launched.append((launch_batch([p for _, p in members], devices, mode), [j for j, _ in members]))
+            except Exception as err:  # noqa: BLE001
+                for job, _ in members:
+                    yield error_line(job, err)
+        yield from _finish(pending)
+        pending = launched
+    yield from _finish(pending)
+
+
+def configure(config: dict) -> None:
+    """Apply the caller's JAX settings in a worker process (x64, dtype promotion)."""
+    import jax
+
+    if jax.config.jax_enable_x64 != config["x64"]:
+        jax.config.update("jax_enable_x64", config["x64"])
+    if jax.config.jax_numpy_dtype_promotion != config["promotion"]:
+        jax.config.update("jax_numpy_dtype_promotion", config["promotion"])
+
+
+def run_chunk(jobs: list, config: dict) -> list:
+    """What a worker runs: the result lines of `jobs` (a list, in any order)."""
+    import phongfit  # noqa: F401 -- the persistent compilation cache
+
+    configure(config)
+    return list(run_jobs(jobs, batch_size=config["batch_size"], mode=config["mode"]))
+
+
+def current_config(batch_size: int, mode) -> dict:
+    import jax
+
+    return {
+        "x64": bool(jax.config.jax_enable_x64),
+        "promotion": str(jax.config.jax_numpy_dtype_promotion),
+        "batch_size": int(batch_size),
+        "mode": mode,
+    }
+
+
+def job_key(job_id) -> str:
+    return json.dumps(job_id)
