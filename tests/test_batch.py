@@ -1,0 +1,273 @@
+"""Many fits: a stacked (mapped, vmapped, sharded) or Dask fit is the one-at-a-time
+fit, a bad job is one error line while the others finish, and a results file
+survives SIGKILL: a rerun loses no job and writes none twice."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import phongfit as pf
+from phongfit import _cli
+from phongfit.batch import fit_many
+from phongfit.batch._jobs import load_job, read_jobs
+
+SIZE = 24
+START = {"rho_a": 0.2, "rho_d": [0.5, 0.5, 0.5], "rho_s": 0.5, "shininess": 20.0}
+
+
+def _job_scene(rng, size=SIZE):
+    kind = rng.choice(["point", "directional"])
+    light = {"type": str(kind), "L_a": [0.2, 0.2, 0.2], "L_d": list(rng.uniform(0.5, 1, 3)), "L_s": [0.8, 0.8, 0.8]}
+    if kind == "point":
+        light["position"] = [float(rng.uniform(-2, 2)), float(rng.uniform(-2, 2)), 3.0]
+    else:
+        light["direction"] = [float(rng.uniform(-0.5, 0.5)), float(rng.uniform(-0.5, 0.5)), -1.0]
+    return pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 2}, camera={"width": size, "height": size},
+                            material=START, lights=[light])
+
+
+def _truth(rng):
+    return {"rho_a": float(rng.uniform(0.05, 0.4)), "rho_d": [float(x) for x in rng.uniform(0.2, 0.9, 3)],
+            "rho_s": float(rng.uniform(0.2, 0.8)), "shininess": float(rng.uniform(5, 80))}
+
+
+def memory_jobs(n, seed=0):
+    """n jobs of in-memory scenes and exact float64 targets, and their materials."""
+    rng = np.random.default_rng(seed)
+    jobs, truths = [], {}
+    for i in range(n):
+        scene, truth = _job_scene(rng), _truth(rng)
+        jobs.append({"id": f"job{i}", "scene": scene, "target": np.asarray(pf.render(scene.replace(material=truth)))})
+        truths[f"job{i}"] = truth
+    return jobs, truths
+
+
+def write_jobs(folder, n, seed=0, extra=()):
+    """n jobs as files (scene JSON, .npy target) and a jobs.jsonl; `extra` lines appended."""
+    jobs, truths = memory_jobs(n, seed)
+    lines = []
+    for job in jobs:
+        name = job["id"]
+        (folder / f"{name}.json").write_text(json.dumps(job["scene"].to_dict()))
+        np.save(folder / f"{name}.npy", job["target"])
+        lines.append({"id": name, "scene": f"{name}.json", "target": f"{name}.npy"})
+    lines += list(extra)
+    (folder / "jobs.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    return folder / "jobs.jsonl", jobs, truths
+
+
+def assert_same_fit(line, result, rel=1e-6):
+    """A result line equals a `pf.fit` result within the fit's tolerance (float64:
+    steps of 1e-8 in log s; 1e-6 relative leaves room for rounding)."""
+    assert "error" not in line, line
+    assert line["converged"] == result.converged
+    for k, want in result.material.items():
+        np.testing.assert_allclose(line["material"][k], want, rtol=rel, atol=1e-12, err_msg=k)
+    assert line["rmse"] == pytest.approx(result.rmse, rel=1e-6, abs=1e-12)
+
+
+@pytest.fixture(scope="module")
+def five():
+    jobs, truths = memory_jobs(5)
+    ref = {job["id"]: pf.fit(job["scene"], job["target"]) for job in jobs}
+    return jobs, truths, ref
+
+
+@pytest.mark.parametrize("mode", ["map", "vmap"])
+def test_stacked_fits_equal_one_at_a_time(five, mode):
+    """Five jobs of one static shape (point and directional lights: one stack) give
+    what `pf.fit` gives each, and recover the materials they were rendered with."""
+    jobs, truths, ref = five
+    lines = fit_many(jobs, workers=0, batch_size=8, mode=mode)
+    assert [line["id"] for line in lines] == [job["id"] for job in jobs]
+    for line in lines:
+        assert line["batch"] == {"size": 5, "devices": 1, "mode": mode}
+        assert_same_fit(line, ref[line["id"]], rel=1e-12 if mode == "map" else 1e-6)
+        truth = truths[line["id"]]
+        for k in truth:
+            np.testing.assert_allclose(line["material"][k], truth[k], rtol=1e-6)
+
+
+def test_stack_sizes_are_padded_to_few_programs():
+    from phongfit.fit._batch import padded_size
+
+    assert [padded_size(n) for n in (1, 2, 3, 5, 8, 9, 32)] == [1, 2, 4, 8, 8, 16, 32]
+    assert [padded_size(n, 2) for n in (1, 3)] == [2, 4]
+    assert padded_size(5, 3) == 9
+
+
+def test_bad_jobs_give_one_error_line_each_and_the_others_finish(tmp_path, capsys):
+    bad = [
+        {"id": "no-scene", "scene": "missing.json", "target": "job0.npy"},
+        {"id": "small-target", "scene": "job0.json", "target": "small.npy"},
+        {"id": "bad-free", "scene": "job0.json", "target": "job0.npy", "free": ["rho_q"]},
+        {"id": "typo", "scene": "job0.json", "target": "job0.npy", "solvr": "lm"},
+        {"id": "photo", "photometric_stereo": "folder", "images": [0]},
+    ]
+    path, jobs, truths = write_jobs(tmp_path, 3, extra=bad)
+    np.save(tmp_path / "small.npy", np.zeros((4, 4, 3)))
+    out = tmp_path / "results.jsonl"
+    code = _cli.main(["fit-many", str(path), "--out", str(out), "--workers", "0"])
+    stdout, stderr = capsys.readouterr()
+    assert code == 0, stderr
+    assert stderr == ""  # no progress bar: stderr is not a terminal
+    assert "8 results (3 fitted, 5 errors" in stdout
+    lines = [json.loads(t) for t in out.read_text().splitlines()]
+    by_id = {line["id"]: line for line in lines}
+    assert len(lines) == len(by_id) == 8
+    errors = {k: v["error"] for k, v in by_id.items() if "error" in v}
+    assert sorted(errors) == sorted(b["id"] for b in bad)
+    assert "missing.json" in errors["no-scene"] and "no such file" in errors["no-scene"]
+    assert "small.npy is 4x4 pixels" in errors["small-target"]
+    assert "rho_q" in errors["bad-free"]
+    assert "unknown key 'solvr'" in errors["typo"]
+    assert "photometric-stereo jobs are not supported yet" in errors["photo"]
+    for name, truth in truths.items():
+        for k in truth:
+            np.testing.assert_allclose(by_id[name]["material"][k], truth[k], rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "lines, words",
+    [
+        (['{"id": 1, "scene": "a"}', '{"id": 1, "scene": "b"}'], "line 2: id 1 is repeated (line 1)"),
+        (['{"scene": "a"}'], "line 1: the job has no \"id\""),
+        (["not json"], "line 1: not valid JSON"),
+        (['[1, 2]'], "line 1: a job must be a JSON object"),
+        (['{"id": 1.5}'], "\"id\" must be a string or an integer"),
+    ],
+)
+def test_a_bad_job_file_exits_2_and_writes_nothing(tmp_path, capsys, lines, words):
+    (tmp_path / "jobs.jsonl").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "results.jsonl"
+    code = _cli.main(["fit-many", str(tmp_path / "jobs.jsonl"), "--out", str(out), "--workers", "0"])
+    _, err = capsys.readouterr()
+    assert code == 2
+    assert err.count("\n") == 1 and words in err, err
+    assert not out.exists()
+
+
+def test_rerun_skips_done_ids_and_drops_a_cut_line(tmp_path, five):
+    jobs, _, ref = five
+    out = tmp_path / "results.jsonl"
+    first = fit_many(jobs[:2], out=out, workers=0)
+    text = out.read_text()
+    assert text.count("\n") == 2
+    # A crash inside a write would leave at most a line cut short: it is not a result.
+    out.write_text(text + '{"id": "job2", "mater')
+    lines = fit_many(jobs, out=out, workers=0)
+    written = [json.loads(t) for t in out.read_text().splitlines()]
+    assert [w["id"] for w in written] == ["job0", "job1", "job2", "job3", "job4"]
+    assert written[:2] == first  # kept, not fitted again
+    assert [line["id"] for line in lines] == [job["id"] for job in jobs]
+    for line in lines:
+        assert_same_fit(line, ref[line["id"]])
+    again = fit_many(jobs, out=out, workers=0)  # nothing left to do
+    assert again == lines and out.read_text().count("\n") == 5
+
+
+def test_results_file_that_is_not_ours_is_refused(tmp_path, five, capsys):
+    jobs, _, _ = five
+    (tmp_path / "r.jsonl").write_text("hello\n")
+    with pytest.raises(pf.batch.ResultsFileError, match="line 1 is not JSON"):
+        fit_many(jobs[:1], out=tmp_path / "r.jsonl", workers=0)
+
+
+def test_progress_bar_shows_rate_and_time_left(five, capsys):
+    jobs, _, _ = five
+    fit_many(jobs[:2], workers=0, progress=True)
+    err = capsys.readouterr().err
+    assert "fit-many" in err and "2/2" in err and "fits/s" in err and "left" in err
+
+
+def test_import_phongfit_does_not_import_dask():
+    code = "import sys, phongfit; print(any(m in sys.modules for m in ('dask', 'distributed', 'rich')))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def _env(**extra):
+    env = dict(os.environ)
+    env.update(JAX_ENABLE_X64="1", JAX_NUMPY_DTYPE_PROMOTION="strict", **extra)
+    return env
+
+
+SHARDED = r"""
+import json, sys
+import jax
+sys.path.insert(0, sys.argv[1])
+from test_batch import memory_jobs
+import phongfit as pf
+jobs, _ = memory_jobs(3)
+ref = [pf.fit(j["scene"], j["target"]) for j in jobs]
+out = {}
+for mode in ("map", "vmap"):
+    lines = pf.fit_many(jobs, workers=0, mode=mode)
+    out[mode] = {
+        "devices": [line["batch"]["devices"] for line in lines],
+        "diff": max(abs(l["material"][k] - r.material[k]) / abs(r.material[k])
+                    for l, r in zip(lines, ref) for k in ("rho_a", "rho_s", "shininess")),
+    }
+print(json.dumps({"n": jax.device_count(), **out}))
+"""
+
+
+@pytest.mark.slow
+def test_sharded_across_two_host_devices():
+    """With two (forced) host devices, a stack of 3 fits is padded to 4 and split
+    two ways; each result is still the one-at-a-time fit's."""
+    env = _env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    proc = subprocess.run([sys.executable, "-c", SHARDED, os.path.dirname(__file__)], capture_output=True,
+                          text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["n"] == 2
+    for mode in ("map", "vmap"):
+        assert got[mode]["devices"] == [2, 2, 2]
+        assert got[mode]["diff"] <= 1e-6
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("executor", ["local", "dask"])
+def test_kill_and_resume(tmp_path, executor):
+    """SIGKILL to the whole run (workers too) once some results are written, then the
+    same command again: every job appears exactly once, each equal to `pf.fit`'s."""
+    if executor == "dask":
+        pytest.importorskip("distributed")
+    n = 12
+    path, jobs, _ = write_jobs(tmp_path, n, seed=3)
+    out = tmp_path / "results.jsonl"
+    cmd = [sys.executable, "-m", "phongfit", "fit-many", str(path), "--out", str(out), "--executor", executor,
+           "--workers", "1", "--batch-size", "1"]
+    log = tmp_path / "stderr.txt"
+    with open(log, "wb") as err:
+        proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 400
+        while time.monotonic() < deadline and proc.poll() is None:
+            if out.exists() and out.read_bytes().count(b"\n") >= 2:
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, "the run ended before it could be killed: " + log.read_text()[-2000:]
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+    killed = out.read_bytes()
+    done_before = killed.count(b"\n")
+    assert 2 <= done_before < n
+    rerun = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    text = out.read_text()
+    assert text.startswith(killed[: killed.rfind(b"\n") + 1].decode())  # the lines before stay as they were
+    ids = [json.loads(t)["id"] for t in text.splitlines()]
+    assert sorted(ids) == sorted(job["id"] for job in jobs)  # none lost, none twice
+    by_id = {json.loads(t)["id"]: json.loads(t) for t in text.splitlines()}
+    for job in read_jobs(path):  # the same inputs, as `phongfit fit` loads them (a float32 .npy target)
+        scene, target, kwargs = load_job(job)
+        assert_same_fit(by_id[job["id"]], pf.fit(scene, target, **kwargs))
