@@ -5,6 +5,8 @@ with counter-clockwise (outward-facing) triangles and analytic unit normals
 where the surface has them.
 """
 
+import functools
+
 import numpy as np
 
 
@@ -140,6 +142,16 @@ def builtin_face_count(name: str, params: dict) -> int:
 
 def builtin_mesh(name: str, params: dict):
     """`(positions, faces, normals or None)` of a built-in mesh (parameters as
-    validated against `BUILTINS`)."""
+    validated against `BUILTINS`), read-only: made once per name and parameters
+    (scene files of one catalogue often share their mesh)."""
+    return _builtin_mesh(name, tuple(sorted(params.items())))
+
+
+@functools.lru_cache(maxsize=16)
+def _builtin_mesh(name: str, params: tuple):
     builder, _ = BUILTINS[name]
-    return builder(**params)
+    out = tuple(None if a is None else np.array(a) for a in builder(**dict(params)))
+    for a in out:
+        if a is not None:
+            a.flags.writeable = False
+    return out

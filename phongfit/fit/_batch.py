@@ -60,30 +60,37 @@ def geometry_key(scene, dtype):
 
 
 def shared_factors(scenes, dtype, max_lights: int = 256) -> list:
-    """`point_factors` of each scene, those with one `geometry_key` rasterized once and
-    their lights evaluated together (at most `max_lights` per program).
+    """`point_factors` of each scene, those with one `geometry_key` rasterized together:
+    their lights evaluated in one call per light type (at most `max_lights` at a
+    time, padded to a power of two so that few programs are compiled).
 
     **Returns:** per scene, its factors (the lights in its own order)."""
     groups: dict = {}
     for i, sc in enumerate(scenes):
         key = geometry_key(sc, dtype)
-        groups.setdefault(i if key is None else key, []).append(i)
+        groups.setdefault(("alone", i) if key is None or not len(sc.lights) else key, []).append(i)
     out = [None] * len(scenes)
     for members in groups.values():
-        start = 0
-        while start < len(members):
-            chunk, n = [], 0
-            while start < len(members) and (not chunk or n + len(scenes[members[start]].lights) <= max_lights):
-                chunk.append(members[start])
-                n += len(scenes[members[start]].lights)
-                start += 1
-            lights = tuple(l for i in chunk for l in scenes[i].lights)
-            cosd, sw, logx, idx, wts, covered = point_factors(scenes[chunk[0]], dtype, lights)
-            off = 0
-            for i in chunk:
-                rows = slice(off, off + len(scenes[i].lights))
-                off += len(scenes[i].lights)
-                out[i] = (cosd[rows], sw[rows], logx[rows], idx, wts, covered)
+        first = scenes[members[0]]
+        if len(members) == 1:
+            out[members[0]] = point_factors(first, dtype)
+            continue
+        by_type: dict = {}
+        for i in members:
+            for k, light in enumerate(scenes[i].lights):
+                by_type.setdefault(light.group_key, []).append((i, k))
+        rows, shared = {}, None
+        for entries in by_type.values():
+            for start in range(0, len(entries), max_lights):
+                chunk = entries[start : start + max_lights]
+                lights = [scenes[i].lights[k] for i, k in chunk]
+                lights += [lights[-1]] * (padded_size(len(lights)) - len(lights))
+                cosd, sw, logx, *shared = point_factors(first, dtype, lights)
+                for j, ik in enumerate(chunk):
+                    rows[ik] = (cosd[j], sw[j], logx[j])
+        for i in members:
+            cosd, sw, logx = (np.stack([rows[(i, k)][c] for k in range(len(scenes[i].lights))]) for c in range(3))
+            out[i] = (cosd, sw, logx, *shared)
     return out
 
 

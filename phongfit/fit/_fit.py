@@ -147,7 +147,11 @@ class Prepared:
 
     @property
     def key(self) -> tuple:
-        return (self.fs, self.solver, self.rtol, self.atol, self.max_steps, shape_key((self.data, self.base, self.v0)))
+        key = self.__dict__.get("_key")
+        if key is None:
+            key = (self.fs, self.solver, self.rtol, self.atol, self.max_steps, shape_key((self.data, self.base, self.v0)))
+            self.__dict__["_key"] = key
+        return key
 
     @property
     def args(self) -> tuple:
