@@ -52,7 +52,8 @@ def local(chunks, config, workers: int):
             yield from _bounded(lambda c: pool.submit(run_chunk, c, config), chunks, 2 * workers, wait_first)
     except BrokenProcessPool:
         raise ExecutorError(
-            "a worker process died (out of memory?); rerun with the same --out to go on where it stopped"
+            "a worker process died (its error is above: out of memory, or a script that calls fit_many "
+            "outside `if __name__ == '__main__':`); rerun with the same out file to go on where it stopped"
         ) from None
 
 
