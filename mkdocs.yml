@@ -102,11 +102,13 @@ nav:
       - The seed's figures, both renderers: seed_figures.md
       - Performance: performance.md
       - Fitting: fitting.md
+      - Many fits: scale.md
       - Mitsuba bridge: mitsuba.md
   - API reference:
       - Scenes: api/scene.md
       - Rendering: api/render.md
       - Fitting (phongfit.fit): api/fit.md
+      - Many fits (phongfit.batch): api/batch.md
       - Files (phongfit.io): api/io.md
       - Datasets (phongfit.datasets): api/datasets.md
       - GLSL reference (phongfit.gl): api/gl.md

@@ -334,11 +334,15 @@ def _fit_many(args) -> int:
         raise InputError(f"--out: {args.out} is a folder")
     if not os.path.exists(args.out):
         _check_writable(args.out, "--out")
-    from .batch import fit_many
+    from .batch import ExecutorError, fit_many
 
     start = time.perf_counter()
-    lines = fit_many(args.jobs, out=args.out, executor=args.executor, workers=args.workers,
-                     scheduler=args.scheduler, batch_size=args.batch_size, mode=args.mode)
+    try:
+        lines = fit_many(args.jobs, out=args.out, executor=args.executor, workers=args.workers,
+                         scheduler=args.scheduler, batch_size=args.batch_size, mode=args.mode)
+    except ExecutorError as err:  # no scheduler, a dead worker: the results so far are kept
+        _error(_one_line(err))
+        return 1
     errors = sum("error" in line for line in lines)
     print(f"{PROG}: {args.out}: {len(lines)} results ({len(lines) - errors} fitted, {errors} errors; "
           f"{time.perf_counter() - start:.1f} s)")

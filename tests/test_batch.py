@@ -94,6 +94,29 @@ def test_stacked_fits_equal_one_at_a_time(five, mode):
             np.testing.assert_allclose(line["material"][k], truth[k], rtol=1e-6)
 
 
+def test_shared_rasterization_equals_each_scene_alone():
+    """Scenes that differ only in their lights get, from one program per light type,
+    the factors each gets alone; a scene with another camera is prepared alone."""
+    from phongfit.fit._batch import geometry_key, shared_factors
+    from phongfit.fit._model import point_factors
+
+    rng = np.random.default_rng(5)
+    base = _job_scene(rng)
+    lights = [_job_scene(rng).lights[0] for _ in range(5)]
+    attenuated = pf.PointLight(position=[1.0, 2.0, 3.0], L_a=[0, 0, 0], L_d=[1, 1, 1], L_s=[1, 1, 1],
+                               attenuation=[1.0, 0.2, 0.1])
+    scenes = [base.replace(lights=lights[:2]), base.replace(lights=[lights[2]]),
+              base.replace(lights=[attenuated, *lights[3:]]), base.replace(lights=lights[:1])]
+    other = base.replace(camera={**base.to_dict()["camera"], "eye": [0.5, 0.5, 4.0]})
+    scenes.append(other.replace(lights=lights[:2]))
+    assert len({geometry_key(sc, np.float64) for sc in scenes}) == 2
+    for sc, got in zip(scenes, shared_factors(scenes, np.float64)):
+        want = point_factors(sc, np.float64)
+        assert got[0].shape == (len(sc.lights), SIZE * SIZE)
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(g, w, rtol=0, atol=1e-13)
+
+
 def test_stack_sizes_are_padded_to_few_programs():
     from phongfit.fit._batch import padded_size
 
@@ -271,3 +294,16 @@ def test_kill_and_resume(tmp_path, executor):
     for job in read_jobs(path):  # the same inputs, as `phongfit fit` loads them (a float32 .npy target)
         scene, target, kwargs = load_job(job)
         assert_same_fit(by_id[job["id"]], pf.fit(scene, target, **kwargs))
+
+
+@pytest.mark.slow
+def test_unreachable_scheduler_is_one_line(tmp_path):
+    pytest.importorskip("distributed")
+    path, _, _ = write_jobs(tmp_path, 1)
+    env = _env(PHONGFIT_DASK_CONNECT_TIMEOUT="2s")
+    proc = subprocess.run([sys.executable, "-m", "phongfit", "fit-many", str(path), "--out", str(tmp_path / "r.jsonl"),
+                           "--executor", "dask", "--scheduler", "tcp://127.0.0.1:9"],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 1
+    assert proc.stderr.count("\n") == 1 and "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in proc.stderr
+

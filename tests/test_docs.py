@@ -34,6 +34,7 @@ DOCS = os.path.join(ROOT, "docs")
 MODULES = [
     "phongfit",
     "phongfit.fit",
+    "phongfit.batch",
     "phongfit.io",
     "phongfit.datasets",
     "phongfit.gl",

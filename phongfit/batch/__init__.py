@@ -110,4 +110,4 @@ def _key(job_id) -> str:
     return json.dumps(job_id)
 
 
-__all__ = ["fit_many", "JobError", "JobFileError", "ResultsFileError", "ExecutorError", "EXECUTORS"]
+__all__ = ["fit_many", "JobError", "JobFileError", "ResultsFileError", "ExecutorError"]

@@ -7,7 +7,7 @@ chunks per worker are in flight, so that a long job file is not all sent at once
 
 import os
 
-from ._run import _chunks, current_config, run_chunk, run_jobs
+from ._run import _chunks, current_config, one_line, run_chunk, run_jobs
 
 EXECUTORS = ("local", "dask")
 
@@ -69,15 +69,15 @@ def dask(chunks, config, workers: int, scheduler: str | None = None):
     cluster = None
     try:
         if scheduler:
-            client = distributed.Client(scheduler, timeout="30s")
+            client = distributed.Client(scheduler, timeout=os.environ.get("PHONGFIT_DASK_CONNECT_TIMEOUT", "30s"))
         else:
             cluster = distributed.LocalCluster(
                 n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                 silence_logs=logging.ERROR,
             )
             client = distributed.Client(cluster)
-    except OSError as err:
-        raise ExecutorError(f"--scheduler: cannot reach the Dask scheduler at {scheduler} ({err})") from None
+    except (OSError, TimeoutError) as err:
+        raise ExecutorError(f"scheduler: cannot reach the Dask scheduler at {scheduler} ({one_line(err)})") from None
 
     def wait_first(fs):
         res = distributed.wait(list(fs), return_when="FIRST_COMPLETED")

@@ -53,16 +53,49 @@ def _finish(pending):
             yield result_line(job, result, launched)
 
 
+def _setup_chunk(loaded, factors):
+    """Each loaded job set up as `fit` sets it up, grouped by static shape: `(groups,
+    error lines)`."""
+    from ..fit._fit import setup
+
+    groups: dict = {}
+    errors = []
+    for (job, scene, target, kwargs), fc in zip(loaded, factors):
+        try:
+            p = setup(scene, target, factors=[fc], host=True, **kwargs)
+        except Exception as err:  # noqa: BLE001 -- one error line, the run goes on
+            errors.append(error_line(job, err))
+            continue
+        groups.setdefault(p.key, []).append((job, p))
+    return list(groups.values()), errors
+
+
+def _launch(groups, devices, mode):
+    """Dispatch the solve of each group (asynchronous): `(launched, error lines)`."""
+    from ..fit._batch import launch_batch
+
+    launched, errors = [], []
+    for members in groups:
+        try:
+            launched.append((launch_batch([p for _, p in members], devices, mode), [j for j, _ in members]))
+        except Exception as err:  # noqa: BLE001
+            errors += [error_line(job, err) for job, _ in members]
+    return launched, errors
+
+
 def run_jobs(jobs, *, batch_size: int = 32, mode: str | None = None, devices=None):
     """Yield one result line per job (a dict: the id and the keys of RESULT.json, and
     `"batch"`: the stack's size, devices and mode; or the id and `"error"`), in the
-    order they finish."""
+    order they finish.
+
+    A pipeline over chunks of `batch_size` jobs: chunk k+1 is loaded and its light
+    factors computed, then chunk k's stacks are dispatched, and while the device
+    solves them the host sets up chunk k+1 and reports chunk k-1."""
     from .._render import float_dtype
-    from ..fit._batch import launch_batch, shared_factors
-    from ..fit._fit import setup
+    from ..fit._batch import shared_factors
     from ._jobs import load_job
 
-    pending = []
+    ready, solving = [], []  # chunk k: set up, not dispatched; chunk k-1: dispatched
     for chunk in _chunks(jobs, batch_size):
         scenes: dict = {}  # scene files loaded once per chunk
         loaded = []
@@ -75,24 +108,16 @@ def run_jobs(jobs, *, batch_size: int = 32, mode: str | None = None, devices=Non
             factors = shared_factors([sc for _, sc, _, _ in loaded], float_dtype())
         except Exception:  # noqa: BLE001 -- each job then prepares alone and reports its own error
             factors = [None] * len(loaded)
-        groups: dict = {}
-        for (job, scene, target, kwargs), fc in zip(loaded, factors):
-            try:
-                p = setup(scene, target, factors=[fc], host=True, **kwargs)
-            except Exception as err:  # noqa: BLE001
-                yield error_line(job, err)
-                continue
-            groups.setdefault(p.key, []).append((job, p))
-        launched = []
-        for members in groups.values():
-            try:
-                launched.append((launch_batch([p for _, p in members], devices, mode), [j for j, _ in members]))
-            except Exception as err:  # noqa: BLE001
-                for job, _ in members:
-                    yield error_line(job, err)
-        yield from _finish(pending)
-        pending = launched
-    yield from _finish(pending)
+        launched, errors = _launch(ready, devices, mode)
+        yield from errors
+        ready, errors = _setup_chunk(loaded, factors)
+        yield from errors
+        yield from _finish(solving)
+        solving = launched
+    launched, errors = _launch(ready, devices, mode)
+    yield from errors
+    yield from _finish(solving)
+    yield from _finish(launched)
 
 
 def configure(config: dict) -> None:
