@@ -132,6 +132,7 @@ def test_bad_jobs_give_one_error_line_each_and_the_others_finish(tmp_path, capsy
         {"id": "bad-free", "scene": "job0.json", "target": "job0.npy", "free": ["rho_q"]},
         {"id": "typo", "scene": "job0.json", "target": "job0.npy", "solvr": "lm"},
         {"id": "photo", "photometric_stereo": "folder", "images": [0]},
+        {"id": "bad-saturation", "scene": "job0.json", "target": "job0.npy", "saturation": "high"},
     ]
     path, jobs, truths = write_jobs(tmp_path, 3, extra=bad)
     np.save(tmp_path / "small.npy", np.zeros((4, 4, 3)))
@@ -140,10 +141,10 @@ def test_bad_jobs_give_one_error_line_each_and_the_others_finish(tmp_path, capsy
     stdout, stderr = capsys.readouterr()
     assert code == 0, stderr
     assert stderr == ""  # no progress bar: stderr is not a terminal
-    assert "8 results (3 fitted, 5 errors" in stdout
+    assert "9 results (3 fitted, 6 errors" in stdout
     lines = [json.loads(t) for t in out.read_text().splitlines()]
     by_id = {line["id"]: line for line in lines}
-    assert len(lines) == len(by_id) == 8
+    assert len(lines) == len(by_id) == 9
     errors = {k: v["error"] for k, v in by_id.items() if "error" in v}
     assert sorted(errors) == sorted(b["id"] for b in bad)
     assert "missing.json" in errors["no-scene"] and "no such file" in errors["no-scene"]
@@ -151,6 +152,8 @@ def test_bad_jobs_give_one_error_line_each_and_the_others_finish(tmp_path, capsy
     assert "rho_q" in errors["bad-free"]
     assert "unknown key 'solvr'" in errors["typo"]
     assert "photometric-stereo jobs are not supported yet" in errors["photo"]
+    assert errors["bad-saturation"] == 'saturation: expected a finite number, got "high"'
+    assert not any(e.startswith("unexpected") for e in errors.values())
     for name, truth in truths.items():
         for k in truth:
             np.testing.assert_allclose(by_id[name]["material"][k], truth[k], rtol=1e-6)

@@ -87,6 +87,14 @@ def check_jobs(jobs) -> list[dict]:
     return out
 
 
+def _plain(x) -> bool:
+    try:
+        json.dumps(x)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
 def _path(job, key):
     value = job[key]
     if not isinstance(value, (str, os.PathLike)):
@@ -128,6 +136,9 @@ def load_job(job: dict, scenes: dict | None = None):
         if key not in job:
             raise JobError(f"the job has no {key!r}")
     kwargs = {k: job[k] for k in ("free", "solver", "max_steps", "rtol", "atol", "saturation") if k in job}
+    sat = kwargs.get("saturation")
+    if sat is not None and (isinstance(sat, bool) or not isinstance(sat, (int, float)) or not np.isfinite(sat)):
+        raise JobError(f"saturation: expected a finite number, got {json.dumps(sat) if _plain(sat) else type(sat).__name__}")
 
     scene = job["scene"]
     if not isinstance(scene, Scene):

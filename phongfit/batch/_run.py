@@ -11,15 +11,25 @@ that the host's work (loading, preparing, reporting) overlaps the device's.
 import itertools
 import json
 
-#: Errors that mean a bad job (its input or options), reported as their message.
-_BAD_INPUT = ("FitError", "SceneError", "ImageError", "MeshFileError", "JobError", "InputFileError",
-              "MissingExtra", "DatasetError")
+
+def _bad_input() -> tuple:
+    """The errors that mean a bad job (its files or options): reported as their
+    message; anything else is reported as unexpected, with its type."""
+    from .._files import InputFileError
+    from .._optional import MissingExtra
+    from .._scene import SceneError
+    from ..fit._params import FitError
+    from ..io import ImageError, MeshFileError
+    from ._executors import ExecutorError
+    from ._jobs import JobError
+
+    return (FitError, SceneError, ImageError, MeshFileError, JobError, InputFileError, MissingExtra, ExecutorError)
 
 
 def one_line(err: BaseException) -> str:
     lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
     text = " ".join(lines) if lines else type(err).__name__
-    if type(err).__name__ not in _BAD_INPUT:
+    if not isinstance(err, _bad_input()):
         text = f"unexpected {type(err).__name__}: {text}"
     return text
 
