@@ -3,18 +3,22 @@
 Exit status: 0 on success; 2 for a bad input (a bad scene, image, option or path:
 one line `phongfit: error: <message>` on stderr, nothing written) and for
 argparse usage errors; 1 for anything unexpected (one line too; set
-PHONGFIT_DEBUG=1 for the traceback).
+PHONGFIT_DEBUG=1 for the traceback); 130 / 143 when SIGINT / SIGTERM stopped the
+run (`phongfit: error: interrupted`, no file written).
+
+This module imports only the standard library at import time (and `phongfit`'s
+`__init__` is lazy), so that `main` installs its signal handlers before JAX is
+imported: see `phongfit._signals`.
 """
 
 import argparse
 import json
 import os
 import sys
-import tempfile
 import time
 
-from ._atomic import atomic_path
-from ._scene import SHADINGS, SceneError, check_components
+from . import _signals
+from ._atomic import atomic_path, probe_folder
 
 PROG = "phongfit"
 BACKENDS = ("jax", "glsl", "mitsuba")
@@ -37,6 +41,7 @@ class NotBuilt(Exception):
 
 def _parser() -> argparse.ArgumentParser:
     from . import __version__
+    from ._scene import SHADINGS
 
     p = argparse.ArgumentParser(
         prog=PROG,
@@ -61,6 +66,7 @@ def _parser() -> argparse.ArgumentParser:
         "default: the scene's material.bsdf, else gl_phong)",
     )
     r.add_argument("--supersample", type=_positive_int, metavar="K", help="k x k samples per pixel, box-filtered")
+    r.add_argument("--quiet", action="store_true", help="no progress bar (none is shown off a terminal anyway)")
     r.set_defaults(func=_render)
 
     f = sub.add_parser("fit", help="fit the material of a scene to a target image", description="Fit the scene's material to a target image.")
@@ -72,6 +78,7 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--mask", metavar="IMG", help="image of the target's size: pixels whose mean RGB is > 0.5 are fitted")
     f.add_argument("--plot", metavar="REPORT.png", help="also write a report figure (.png, .pdf or .svg)")
     f.add_argument("--max-steps", type=_positive_int, metavar="N", help="solver step limit")
+    f.add_argument("--quiet", action="store_true", help="no live progress (none is shown off a terminal anyway)")
     f.set_defaults(func=_fit)
 
     _fit_many_parser(sub)
@@ -103,6 +110,8 @@ _nonneg_int = _int_at_least(0)
 
 def _components(text: str) -> tuple:
     """--components: a comma-separated subset of ambient,diffuse,specular."""
+    from ._scene import SceneError, check_components
+
     items = [t.strip() for t in text.split(",") if t.strip()]
     if len(set(items)) != len(items):
         raise InputError(f"--components: a value is repeated in {text!r}")
@@ -142,11 +151,9 @@ def _check_writable(path: str, flag: str) -> None:
     if not os.path.isdir(folder):
         raise InputError(f"{flag}: {path}: the folder {folder} does not exist")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=".phongfit-probe.", dir=folder)
+        probe_folder(folder)
     except OSError as err:
         raise InputError(f"{flag}: {path}: cannot write in {folder} ({err.strerror or err})") from None
-    os.close(fd)
-    os.remove(tmp)
 
 
 def _load_scene(path: str):
@@ -222,7 +229,7 @@ def _render(args) -> int:
             from .mitsuba import parse_bsdf_option
 
             kwargs["bsdf"] = parse_bsdf_option(args.bsdf)
-        image = render_mitsuba(scene, **kwargs)
+        image = render_mitsuba(scene, quiet=args.quiet, **kwargs)
     save_image(args.out, np.asarray(image))
     print(f"{PROG}: wrote {args.out} ({scene.camera.width}x{scene.camera.height}, backend {args.backend})")
     return 0
@@ -262,7 +269,7 @@ def _fit(args) -> int:
     plot = _import("phongfit._fitplot", "plot_fit_report", "--plot") if args.plot is not None else None
 
     start = time.perf_counter()
-    result = _fit_with_progress(fit, scene, target, kwargs)
+    result = _fit_with_progress(fit, scene, target, kwargs, quiet=args.quiet)
     data = result.to_dict()
     _write_json(args.out, data)
     if plot is not None:
@@ -272,15 +279,21 @@ def _fit(args) -> int:
     return 0
 
 
-def _fit_with_progress(fit, scene, target, kwargs):
-    """Run `fit` with a live line on stderr (iteration, rmse, elapsed). The line
-    starts with the first iteration, so that an error raised before (a bad `free`
-    or solver) stays the only line; on a terminal a spinner shows the wait."""
+def _fit_with_progress(fit, scene, target, kwargs, quiet=False):
+    """Run `fit`, on a terminal with a live line on stderr (iteration, rmse,
+    elapsed) that starts with the first iteration, so that an error raised before
+    (a bad `free` or solver) stays the only line, and a spinner for the wait.
+    Elsewhere (or with --quiet) the fit runs without live progress, which keeps
+    its compiled program cacheable between processes."""
+    from ._bars import enabled
+
+    if not enabled(quiet):
+        return fit(scene, target, **kwargs)
     from rich.console import Console
     from rich.progress import Progress, TextColumn, TimeElapsedColumn
 
     console = Console(stderr=True)
-    spinner = console.status("fit: preparing and compiling") if console.is_terminal else None
+    spinner = console.status("fit: preparing and compiling")
     state = {}
 
     def progress(info: dict) -> None:
@@ -323,6 +336,7 @@ def _fit_many_parser(sub) -> None:
     m.add_argument("--scheduler", metavar="ADDRESS", help="with --executor dask: a running scheduler (default: a local cluster)")
     m.add_argument("--batch-size", type=_positive_int, default=32, metavar="N", help="jobs taken at a time, the largest stack solved at once (default: 32)")
     m.add_argument("--mode", choices=("vmap", "map"), help="how a stack is solved on a device (default: map on CPUs, vmap on accelerators)")
+    m.add_argument("--quiet", action="store_true", help="no progress bar (none is shown off a terminal anyway)")
     m.set_defaults(func=_fit_many)
 
 
@@ -339,7 +353,8 @@ def _fit_many(args) -> int:
     start = time.perf_counter()
     try:
         lines = fit_many(args.jobs, out=args.out, executor=args.executor, workers=args.workers,
-                         scheduler=args.scheduler, batch_size=args.batch_size, mode=args.mode)
+                         scheduler=args.scheduler, batch_size=args.batch_size, mode=args.mode,
+                         progress=False if args.quiet else None)
     except ExecutorError as err:  # no scheduler, a dead worker: the results so far are kept
         _error(_one_line(err))
         return 1
@@ -382,6 +397,7 @@ def _bad_input_types() -> tuple:
     optional backends count only where their module was imported (it is the
     only way they could have been raised)."""
     from ._optional import MissingExtra
+    from ._scene import SceneError
     from .io import ImageError, MeshFileError
 
     types = [InputError, SceneError, ImageError, MeshFileError, MissingExtra]
@@ -408,27 +424,63 @@ def _error(message: str) -> None:
 
 
 def main(argv=None) -> int:
-    """Run the command line; returns the exit status."""
+    """Run the command line; returns the exit status.
+
+    **Arguments:**
+
+    - `argv`: the arguments; None (the console script, `python -m phongfit`) reads
+      `sys.argv` and means that this call is the whole process: SIGINT and SIGTERM
+      then end it at once (within `phongfit._signals.GRACE` seconds when it is
+      inside XLA), with one line, status 130 / 143 and no file written (see
+      `phongfit._signals`). With a list (a call from Python) an interrupt raises
+      inside, unwinds and returns 130 / 143; the handlers are restored on return.
+    """
+    process = argv is None
+    with _signals.handled(process=process):
+        code, message = _run(argv)
+    if message is not None:
+        _error(message)
+    return code
+
+
+def _run(argv) -> tuple[int, str | None]:
+    """(exit status, error line or None); interrupts end the process in process mode."""
+    process = argv is None
     try:
-        args = _parser().parse_args(argv)
-    except SystemExit as stop:  # --help, --version, usage errors (status 2)
-        return stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 2)
-    try:
-        return args.func(args)
-    except KeyboardInterrupt:
-        _error("interrupted")
-        return 130
-    except Exception as err:  # noqa: BLE001 -- one line, never a traceback
+        _signals.check()
+        from . import _cache  # imports JAX: after the handlers
+
+        _cache.enable()
+        try:
+            args = _parser().parse_args(argv)
+        except SystemExit as stop:  # --help, --version, usage errors (status 2)
+            _signals.check()
+            return (stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 2)), None
+        code = args.func(args)
+        _signals.check()  # an interrupt swallowed on the way still counts
+        return code, None
+    except BaseException as err:  # noqa: BLE001 -- one line, never a traceback
+        signum = _signals.pending()
+        if signum is None and isinstance(err, _signals.Interrupted):
+            signum = err.signum
+        if signum is not None or isinstance(err, KeyboardInterrupt):
+            # An error raised while a signal is pending is the signal's doing (a
+            # C extension's import turns KeyboardInterrupt into ImportError).
+            # (In process mode the handler has already ended the process; this
+            # is for a KeyboardInterrupt from elsewhere.)
+            status = 128 + (signum if signum is not None else 2)
+            if process:
+                _signals.finish(status, f"{PROG}: error: interrupted")
+            return status, "interrupted"
+        if not isinstance(err, Exception):
+            raise
         if os.environ.get("PHONGFIT_DEBUG"):
             raise
         if isinstance(err, _bad_input_types()):
-            _error(_one_line(err))
-            return 2
+            return 2, _one_line(err)
         if isinstance(err, NotBuilt):
-            _error(_one_line(err))
-            return 1
-        _error(f"unexpected {type(err).__name__}: {_one_line(err)}")
-        return 1
+            return 1, _one_line(err)
+        return 1, f"unexpected {type(err).__name__}: {_one_line(err)}"
 
 
 if __name__ == "__main__":  # pragma: no cover

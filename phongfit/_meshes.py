@@ -6,6 +6,7 @@ where the surface has them.
 """
 
 import functools
+import os
 
 import numpy as np
 
@@ -143,15 +144,68 @@ def builtin_face_count(name: str, params: dict) -> int:
 def builtin_mesh(name: str, params: dict):
     """`(positions, faces, normals or None)` of a built-in mesh (parameters as
     validated against `BUILTINS`), read-only: made once per name and parameters
-    (scene files of one catalogue often share their mesh)."""
+    in a process (scene files of one catalogue often share their mesh).
+
+    The icosphere and the blob are built on trimesh, whose import alone takes
+    about 0.4 s; their arrays are kept in the persistent cache's folder
+    (`meshes/`, keyed by the name, the parameters and the trimesh version), so that
+    a later process reads them back instead.
+    """
     return _builtin_mesh(name, tuple(sorted(params.items())))
 
 
 @functools.lru_cache(maxsize=16)
-def _builtin_mesh(name: str, params: tuple):
-    builder, _ = BUILTINS[name]
-    out = tuple(None if a is None else np.array(a) for a in builder(**dict(params)))
+def _builtin_mesh(name: str, items: tuple):
+    out = tuple(None if a is None else np.array(a) for a in _build(name, dict(items)))
     for a in out:
         if a is not None:
             a.flags.writeable = False
     return out
+
+
+def _build(name: str, params: dict):
+    builder, _ = BUILTINS[name]
+    if name not in ("icosphere", "blob"):
+        return builder(**params)
+    path = _cache_path(name, params)
+    if path is not None and os.path.isfile(path):
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                normals = z["normals"] if z["normals"].size else None
+                return z["positions"], z["faces"], normals
+        except Exception:  # noqa: BLE001 -- a damaged entry is rebuilt
+            pass
+    positions, faces, normals = builder(**params)
+    if path is not None:
+        _store(path, positions, faces, normals)
+    return positions, faces, normals
+
+
+def _cache_path(name: str, params: dict) -> str | None:
+    import hashlib
+    import importlib.metadata
+    import json
+
+    from ._cache import cache_dir
+
+    folder = cache_dir()
+    if folder is None:
+        return None
+    try:
+        version = importlib.metadata.version("trimesh")
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    key = json.dumps([name, params, version, 1], sort_keys=True)
+    return os.path.join(folder, "meshes", hashlib.blake2b(key.encode(), digest_size=16).hexdigest() + ".npz")
+
+
+def _store(path: str, positions, faces, normals) -> None:
+    from ._atomic import atomic_path
+
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with atomic_path(path, ".npz") as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, positions=positions, faces=faces, normals=np.zeros(0) if normals is None else normals)
+    except OSError:
+        pass  # a read-only cache: build again next time

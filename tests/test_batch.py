@@ -152,7 +152,7 @@ def test_bad_jobs_give_one_error_line_each_and_the_others_finish(tmp_path, capsy
     assert "rho_q" in errors["bad-free"]
     assert "unknown key 'solvr'" in errors["typo"]
     assert "photometric-stereo jobs are not supported yet" in errors["photo"]
-    assert errors["bad-saturation"] == 'saturation: expected a finite number, got "high"'
+    assert errors["bad-saturation"].startswith("saturation: expected a finite number > 0")
     assert not any(e.startswith("unexpected") for e in errors.values())
     for name, truth in truths.items():
         for k in truth:

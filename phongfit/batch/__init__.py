@@ -55,7 +55,8 @@ def fit_many(
     - `batch_size`: the jobs taken at a time (and the largest stack solved at once).
     - `mode`: how a stack is solved on each device, `"vmap"` or `"map"` (default:
       `"map"` on CPUs, `"vmap"` on accelerators; see docs/scale.md).
-    - `progress`: show a progress bar on stderr (default: when stderr is a terminal).
+    - `progress`: show a progress bar on stderr (default: when stderr is a terminal
+      and `PHONGFIT_QUIET` is not set).
 
     **Returns:** one result line per job, in the jobs' order: `{"id", ...RESULT.json's
     keys, "batch": {"size", "devices", "mode"}}`, or `{"id", "error"}` for a job that

@@ -18,13 +18,16 @@ class _Rate(ProgressColumn):
 
 
 class Bar:
-    """A rich progress bar on stderr, or nothing (`enabled` False, or None and stderr
-    not a terminal). `advance()` counts one finished job."""
+    """A rich progress bar on stderr, or nothing (`enabled` False, or None where
+    `phongfit._bars` shows none: stderr not a terminal, or `PHONGFIT_QUIET`).
+    `advance()` counts one finished job; the jobs skipped as done start the bar."""
 
     def __init__(self, total: int, skipped: int, enabled: bool | None = None):
+        from .._bars import enabled as bars_enabled
+
         self.total, self.skipped, self.errors, self.seconds = total, skipped, 0, 0.0
         console = Console(file=sys.stderr)
-        self.enabled = console.is_terminal if enabled is None else bool(enabled)
+        self.enabled = bars_enabled(None, sys.stderr) if enabled is None else bool(enabled)
         self._progress = None
         if self.enabled:
             self._progress = Progress(

@@ -14,9 +14,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._render import check_dtype
+from .._render import check_dtype, to_device
 from .._scene import Scene, SceneError
-from ._model import model_image, prepare
+from ._model import _on_host, model_image, prepare
 from ._params import (
     COLOURS,
     DEFAULT_FREE,
@@ -45,7 +45,7 @@ def _as_list(x, what: str, n: int | None = None) -> list:
     return [x] * (n or 1)
 
 
-def _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol, progress):
+def _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol, saturation, progress):
     if not scenes or not all(isinstance(s, Scene) for s in scenes):
         raise FitError("scene: expected a phongfit Scene (or a list of them)")
     if len(targets) != len(scenes):
@@ -63,6 +63,11 @@ def _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol,
     for name, v in (("rtol", rtol), ("atol", atol)):
         if v is not None and not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
             raise FitError(f"{name}: expected a finite number >= 0, got {v!r}")
+    if saturation is not None and not (
+        isinstance(saturation, (int, float, np.integer, np.floating)) and not isinstance(saturation, bool)
+        and np.isfinite(saturation) and saturation > 0
+    ):
+        raise FitError(f"saturation: expected a finite number > 0 (or None), got {saturation!r}")
     if progress is not None and not callable(progress):
         raise FitError(f"progress: expected a callable, got {type(progress).__name__}")
     return dt
@@ -94,7 +99,7 @@ def _truth_vector(fs: FreeSet, truth, scene: Scene, base: Params) -> np.ndarray 
         )
     except (ValueError, TypeError, IndexError) as err:
         raise FitError(f"truth: cannot be read as the scene's material ({err})") from None
-    return np.asarray(fs.ravel(t)[0], np.float64)
+    return np.asarray(fs.ravel(t, np)[0], np.float64)
 
 
 class _Clock:
@@ -186,7 +191,7 @@ def setup(
         raise FitError("target: a list of targets needs a list of scenes (one per target)")
     targets = _as_list(target, "target")
     masks = list(mask) if isinstance(mask, (list, tuple)) else [mask] * len(scenes)
-    dtype = _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol, progress)
+    dtype = _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol, saturation, progress)
     fs = parse_free(free, scenes)
     if solver == "varpro" and fs.num_linear > 10:
         raise FitError(
@@ -203,7 +208,7 @@ def setup(
     for i, (sc, tg, mk, fc) in enumerate(zip(scenes, targets, masks, factors)):
         what = "target" if len(scenes) == 1 else f"target[{i}]"
         sd, counts, used = prepare(sc, tg, mask=mk, dtype=dtype, saturation=saturation, what=what, factors=fc,
-                                   xp=np if host else jnp)
+                                   host=host)
         if counts["used"] == 0:
             raise FitError(f"{what}: no pixel is left to fit ({counts})")
         data.append(sd)
@@ -216,12 +221,11 @@ def setup(
     if sum(c["used"] for c in pixels) * 3 <= fs.size:
         raise FitError(f"target: {sum(c['used'] for c in pixels)} pixels are too few for {fs.size} unknowns")
     start = Params.of_scene(scenes[0])
-    xp = np if host else jnp
-    base = jax.tree.map(lambda x: xp.asarray(x, dtype), start)
-    free_leaves = jax.tree_util.tree_leaves(fs.split(start)[0])  # fs.ravel's order, on the host
-    v0_np = np.concatenate([np.ravel(x) for x in free_leaves]).astype(np.float64)
+    put = _on_host if host else to_device
+    base = jax.tree.map(lambda x: put(x, dtype), start)
+    v0_np = np.asarray(fs.ravel(start, np)[0], np.float64)
     # Log-space solvers cannot start at 0.
-    v0 = xp.asarray(np.maximum(v0_np, 1e-3), dtype)
+    v0 = put(np.maximum(v0_np, 1e-3), dtype)
     truth_v = _truth_vector(fs, truth, scenes[0], start)
     return Prepared(fs, solver, dtype, rtol, atol, max_steps, scenes, data, pixels, used_maps,
                     start, base, v0, v0_np, truth_v, raster_seconds)
@@ -315,7 +319,7 @@ def fit(
             REPORTERS.close(token)
     if clock is not None and clock.error is not None:
         raise clock.error
-    st = jax.device_get(stats(jnp.asarray(out[0], p.dtype), p.base, p.data))
+    st = jax.device_get(stats(to_device(out[0], p.dtype), p.base, p.data))
     return report(p, out, st, fit_seconds, compile_seconds, clock)
 
 
@@ -361,12 +365,12 @@ def report(p: Prepared, out, stats, fit_seconds: float, compile_seconds: float, 
         converged, reason = False, REASONS[2]
     values = fs.values(v)
     warnings = warnings_for(fs, values, se, float(peak), int(n_weak))
-    unravel = fs.ravel(p.start)[1] if fs.lights_free else None
+    unravel = fs.ravel(p.start, np)[1] if fs.lights_free else None
     own = not fs.lights_free
 
     def model_fn(i):
         def image():
-            fitted = fs.ravel(p.start)[1](v)
+            fitted = fs.ravel(p.start, np)[1](v)
             params = jax.tree.map(lambda x: jnp.asarray(x, dtype), fitted)
             return model_image(p.data[i], p.used_maps[i], p.scenes[i].background, params, own)
 

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._render import RenderSpec, mesh_raster, scene_parts, to_jax, visibility_of
+from .._render import RenderSpec, mesh_raster, scene_parts, to_device, to_jax, visibility_of
 from .._scene_io import LIMITS
 from .._schemes import SCHEMES
 from .._shading import group_lights, group_order, light_terms
@@ -219,10 +219,10 @@ def point_factors(scene, dtype, lights=None):
     return cosd, sw, logx, idx, wts, smask
 
 
-def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what="target", factors=None, xp=jnp):
+def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what="target", factors=None, host=False):
     """Rasterize once and precompute the fitting model of one scene and its target
-    (`factors`: the scene's `point_factors`, when already known; `xp=numpy` keeps
-    the arrays on the host, for callers that stack many before one transfer).
+    (`factors`: the scene's `point_factors`, when already known; `host=True` keeps
+    the arrays in numpy, for callers that stack many before one transfer).
 
     **Returns:** `(SceneData, counts, used)`: counts of the pixels left out (and why),
     and the (H, W) boolean image of the fitted pixels (top row first).
@@ -231,6 +231,7 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
     H, W = scene.camera.height, scene.camera.width
     k = scene.supersample
     dt = np.dtype(dtype)
+    put = _on_host if host else to_device
     cosd, sw, logx, idx, wts, smask = point_factors(scene, dt) if factors is None else factors
     # Top row first, then the k x k samples of each pixel side by side.
     kk = k * k
@@ -266,21 +267,21 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
     sw_q = np.pad(sw_q, ((0, 0), (0, q_pad)))
     logx_q = np.pad(logx_q, ((0, 0), (0, q_pad)))
     if idx_j is not None:
-        idx_j = xp.asarray(np.pad(idx_j, ((0, n_pad), (0, 0))), np.int32)
-        w_j = xp.asarray(np.pad(w_j, ((0, n_pad), (0, 0))), dt)
+        idx_j = put(np.pad(idx_j, ((0, n_pad), (0, 0))), dt)
+        w_j = put(np.pad(w_j, ((0, n_pad), (0, 0))), dt)
     sd = SceneData(
-        y=xp.asarray(y, dt),
-        B0=xp.asarray(B0, dt),
-        M=xp.asarray(M, dt),
-        G0=xp.asarray(B0 @ M, dt),
-        sw=xp.asarray(sw_q, dt),
-        logx=xp.asarray(logx_q, dt),
+        y=put(y, dt),
+        B0=put(B0, dt),
+        M=put(M, dt),
+        G0=put(B0 @ M, dt),
+        sw=put(sw_q, dt),
+        logx=put(logx_q, dt),
         idx=idx_j,
         w=w_j,
-        L_a=_colours(scene, "L_a", dt, xp),
-        L_d=_colours(scene, "L_d", dt, xp),
-        L_s=_colours(scene, "L_s", dt, xp),
-        count=xp.asarray(3 * len(sel), dt),
+        L_a=_colours(scene, "L_a", dt, put),
+        L_d=_colours(scene, "L_d", dt, put),
+        L_s=_colours(scene, "L_s", dt, put),
+        count=put(float(3 * len(sel)), dt),
         ambient="ambient" in scene.components,
         diffuse="diffuse" in scene.components,
         specular="specular" in scene.components,
@@ -288,8 +289,14 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
     return sd, counts, used
 
 
-def _colours(scene, key, dt, xp=jnp):
-    return xp.asarray(np.reshape([np.asarray(getattr(l, key), np.float64) for l in scene.lights], (-1, 3)), dt)
+def _on_host(x, dtype):
+    """`to_device`'s cast (floats to `dtype`, ints to int32), kept in numpy."""
+    a = np.asarray(x)
+    return a.astype(np.int32 if np.issubdtype(a.dtype, np.integer) else dtype, copy=False)
+
+
+def _colours(scene, key, dt, put=to_device):
+    return put(np.reshape([np.asarray(getattr(l, key), np.float64) for l in scene.lights], (-1, 3)), dt)
 
 
 def model_image(sd: SceneData, used, background, params: Params, own_lights: bool = True) -> np.ndarray:
