@@ -310,3 +310,14 @@ def test_unreachable_scheduler_is_one_line(tmp_path):
     assert proc.returncode == 1
     assert proc.stderr.count("\n") == 1 and "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in proc.stderr
 
+
+
+def test_a_worker_loads_programs_from_the_persistent_cache(tmp_path):
+    """A worker process turns the compilation cache on (the lazy package does so only
+    on a public name's first use, which a worker never makes)."""
+    code = ("import jax; from phongfit.batch._run import run_chunk, current_config; "
+            "run_chunk([], current_config(4, None)); print(jax.config.jax_compilation_cache_dir)")
+    env = dict(os.environ, PHONGFIT_CACHE_DIR=str(tmp_path / "cache"))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == str(tmp_path / "cache")

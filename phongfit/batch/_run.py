@@ -142,8 +142,9 @@ def configure(config: dict) -> None:
 
 def run_chunk(jobs: list, config: dict) -> list:
     """What a worker runs: the result lines of `jobs` (a list, in any order)."""
-    import phongfit  # noqa: F401 -- the persistent compilation cache
+    from .. import _cache
 
+    _cache.enable()  # the programs the caller's process compiled are loaded, not compiled again
     configure(config)
     return list(run_jobs(jobs, batch_size=config["batch_size"], mode=config["mode"]))
 
