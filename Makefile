@@ -20,7 +20,7 @@ demo: setup
 # context or Mitsuba fails the suite instead of skipping it.
 test: setup lint
 	.venv/bin/mkdocs build --strict --quiet --site-dir site
-	PHONGFIT_REQUIRE_GL=1 PHONGFIT_REQUIRE_MITSUBA=1 .venv/bin/python -m pytest -q -n 2 --durations=15
+	PHONGFIT_REQUIRE_GL=1 PHONGFIT_REQUIRE_MITSUBA=1 PHONGFIT_REQUIRE_DASK=1 .venv/bin/python -m pytest -q -n 2 --durations=15
 
 test-fast: setup
 	.venv/bin/python -m pytest -q -n 2 -m "not slow and not gl and not mitsuba"

@@ -51,6 +51,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from ._scene_io import load_scene as load_scene
     from ._shading import light_factors as light_factors
     from ._shading import shade as shade
+    from .batch import fit_many as fit_many
     from .datasets import DatasetError as DatasetError
     from .datasets import load_photometric_stereo as load_photometric_stereo
     from .fit import FitError as FitError
@@ -73,6 +74,7 @@ _EXPORTS = {
     "._scene_io": ('default_scene', 'load_scene',),
     "._shading": ('light_factors', 'shade',),
     ".datasets": ('DatasetError', 'load_photometric_stereo',),
+    ".batch": ('fit_many',),
     ".fit": ('FitError', 'FitResult', 'fit',),
     ".io": ('ImageError', 'load_image', 'load_mask', 'load_normal_map', 'save_image',),
 }

@@ -5,6 +5,7 @@ with counter-clockwise (outward-facing) triangles and analytic unit normals
 where the surface has them.
 """
 
+import functools
 import os
 
 import numpy as np
@@ -142,13 +143,27 @@ def builtin_face_count(name: str, params: dict) -> int:
 
 def builtin_mesh(name: str, params: dict):
     """`(positions, faces, normals or None)` of a built-in mesh (parameters as
-    validated against `BUILTINS`).
+    validated against `BUILTINS`), read-only: made once per name and parameters
+    in a process (scene files of one catalogue often share their mesh).
 
     The icosphere and the blob are built on trimesh, whose import alone takes
     about 0.4 s; their arrays are kept in the persistent cache's folder
     (`meshes/`, keyed by the name, the parameters and the trimesh version), so that
     a later process reads them back instead.
     """
+    return _builtin_mesh(name, tuple(sorted(params.items())))
+
+
+@functools.lru_cache(maxsize=16)
+def _builtin_mesh(name: str, items: tuple):
+    out = tuple(None if a is None else np.array(a) for a in _build(name, dict(items)))
+    for a in out:
+        if a is not None:
+            a.flags.writeable = False
+    return out
+
+
+def _build(name: str, params: dict):
     builder, _ = BUILTINS[name]
     if name not in ("icosphere", "blob"):
         return builder(**params)

@@ -431,13 +431,37 @@ def _used_pixels(tgt, cov, mask, saturation, H, W):
     return used, counts
 
 
-def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what="target"):
-    """Rasterize once and precompute the fitting model of one scene and its target.
+def point_factors(scene, dtype, lights=None):
+    """`_point_factors` of a concrete scene as numpy arrays, the lights in their order:
+    the scene's own, or `lights` (any lights, at the scene's shading points).
+
+    **Returns:** `(cosd, sw, logx, idx, w, covered)`, as `_point_factors` does.
+    """
+    dt = np.dtype(dtype)
+    lights = scene.lights if lights is None else tuple(lights)
+    parts = scene_parts(scene, dt)
+    if lights is not scene.lights:
+        parts = eqx.tree_at(lambda p: p.light_groups, parts, to_jax(group_lights(lights, np), dt))
+    out = _point_factors(parts, visibility_of(scene, dt), RenderSpec.of(scene))
+    cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in out)
+    if len(lights):  # back to the given order of lights
+        back = np.argsort(np.asarray(group_order(lights)))
+        cosd, sw, logx = cosd[back], sw[back], logx[back]
+    return cosd, sw, logx, idx, wts, smask
+
+
+def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what="target", factors=None, host=False):
+    """Rasterize once and precompute the fitting model of one scene and its target
+    (`factors`: the scene's `point_factors`, when already known; `host=True` keeps
+    the arrays in numpy, for callers that stack many before one transfer).
 
     **Returns:** `(SceneData, counts, used)`: counts of the pixels left out (and why),
     and the (H, W) boolean image of the fitted pixels (top row first).
     """
-    return prepare_many([scene], [target], [mask], dtype=dtype, saturation=saturation, whats=[what])[0]
+    if factors is None:
+        return prepare_many([scene], [target], [mask], dtype=dtype, saturation=saturation, whats=[what])[0]
+    tgt = check_target(scene, target, what)
+    return _scene_data(scene, tgt, (*factors, None), mask, np.dtype(dtype), saturation, host)
 
 
 def _shared_key(scene) -> tuple:
@@ -498,10 +522,11 @@ def _group_factors(scenes, dt) -> list:
     return out
 
 
-def _scene_data(scene, tgt, factors, mask, dt, saturation):
+def _scene_data(scene, tgt, factors, mask, dt, saturation, host=False):
     cosd, sw, logx, idx, wts, smask, sel = factors
     H, W = scene.camera.height, scene.camera.width
     k = scene.supersample
+    put = _on_host if host else to_device
     # Top row first, then the k x k samples of each pixel side by side.
     kk = k * k
     K = idx.shape[-1]
@@ -538,21 +563,21 @@ def _scene_data(scene, tgt, factors, mask, dt, saturation):
     sw_q = np.pad(sw_q, ((0, 0), (0, q_pad)))
     logx_q = np.pad(logx_q, ((0, 0), (0, q_pad)))
     if idx_j is not None:
-        idx_j = to_device(np.pad(idx_j, ((0, n_pad), (0, 0))), dt)
-        w_j = to_device(np.pad(w_j, ((0, n_pad), (0, 0))), dt)
+        idx_j = put(np.pad(idx_j, ((0, n_pad), (0, 0))), dt)
+        w_j = put(np.pad(w_j, ((0, n_pad), (0, 0))), dt)
     sd = SceneData(
-        y=to_device(y, dt),
-        B0=to_device(B0, dt),
-        M=to_device(M, dt),
-        G0=to_device(B0 @ M, dt),
-        sw=to_device(sw_q, dt),
-        logx=to_device(logx_q, dt),
+        y=put(y, dt),
+        B0=put(B0, dt),
+        M=put(M, dt),
+        G0=put(B0 @ M, dt),
+        sw=put(sw_q, dt),
+        logx=put(logx_q, dt),
         idx=idx_j,
         w=w_j,
-        L_a=_colours(scene, "L_a", dt),
-        L_d=_colours(scene, "L_d", dt),
-        L_s=_colours(scene, "L_s", dt),
-        count=to_device(float(3 * len(sel_used)), dt),
+        L_a=_colours(scene, "L_a", dt, put),
+        L_d=_colours(scene, "L_d", dt, put),
+        L_s=_colours(scene, "L_s", dt, put),
+        count=put(float(3 * len(sel_used)), dt),
         ambient="ambient" in scene.components,
         diffuse="diffuse" in scene.components,
         specular="specular" in scene.components,
@@ -560,8 +585,14 @@ def _scene_data(scene, tgt, factors, mask, dt, saturation):
     return sd, counts, used
 
 
-def _colours(scene, key, dt):
-    return to_device(np.reshape([np.asarray(getattr(l, key), np.float64) for l in scene.lights], (-1, 3)), dt)
+def _on_host(x, dtype):
+    """`to_device`'s cast (floats to `dtype`, ints to int32), kept in numpy."""
+    a = np.asarray(x)
+    return a.astype(np.int32 if np.issubdtype(a.dtype, np.integer) else dtype, copy=False)
+
+
+def _colours(scene, key, dt, put=to_device):
+    return put(np.reshape([np.asarray(getattr(l, key), np.float64) for l in scene.lights], (-1, 3)), dt)
 
 
 def model_image(sd: SceneData, used, background, params: Params, own_lights: bool = True) -> np.ndarray:
