@@ -96,6 +96,7 @@ nav:
   - Tutorials:
       - The seed's figures: tutorials/seed_figures.md
       - Fitting a Mitsuba render: tutorials/fit_mitsuba.md
+      - Fitting photographs: tutorials/photographs.md
       - Your own gradient checks: tutorials/gradient_check.md
   - Results:
       - Validation against GLSL: validation.md
