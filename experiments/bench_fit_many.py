@@ -44,6 +44,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _machine import cpu_model
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "experiments" / "out" / "bench_fit_many"
@@ -214,14 +215,7 @@ def max_rel_diff(path, ref) -> float:
 def machine() -> dict:
     import jax
 
-    cpu = "unknown"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     versions = {}
     for name in ("jax", "jaxlib", "numpy", "dask", "distributed"):
         try:

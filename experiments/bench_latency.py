@@ -69,6 +69,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _machine import cpu_model
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "experiments" / "out" / "bench_latency"
@@ -426,14 +427,7 @@ def markdown(res) -> str:
 
 
 def machine():
-    cpu = "?"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     env = {k: os.environ.get(k) for k in ("XLA_FLAGS", "PYTHONDONTWRITEBYTECODE", "JAX_ENABLE_X64", "OMP_NUM_THREADS")}
     return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(), "env": env}
 

@@ -71,6 +71,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _machine import cpu_model
+from _machine import versions as _versions
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "experiments" / "out" / "bench_render"
@@ -382,20 +384,8 @@ def pooled(runs):
 
 
 def machine():
-    cpu = "?"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    versions = {}
-    for mod in ("jax", "jaxlib", "numpy", "moderngl"):
-        try:
-            versions[mod] = __import__(mod).__version__
-        except Exception:  # noqa: BLE001
-            versions[mod] = None
+    cpu = cpu_model()
+    versions = _versions(("jax", "jaxlib", "numpy", "moderngl"))
     return {
         "cpu": cpu,
         "cores": os.cpu_count(),

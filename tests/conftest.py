@@ -13,6 +13,18 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 import pytest  # noqa: E402
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="session")
+def diligent_folder():
+    """The shared DiLiGenT ball (`PHONGFIT_DILIGENT`, else ../shared/data/diligent_ball
+    beside the repository); the test is skipped where it is absent (its licence keeps
+    it out of the repository)."""
+    folder = os.path.normpath(os.environ.get("PHONGFIT_DILIGENT") or os.path.join(REPO, "..", "shared", "data", "diligent_ball"))
+    if not os.path.isfile(os.path.join(folder, "filenames.txt")):
+        pytest.skip(f"no DiLiGenT photographs at {folder} (set PHONGFIT_DILIGENT to the folder)")
+    return folder
 
 
 @pytest.fixture(scope="session")

@@ -9,20 +9,10 @@ import pytest
 
 from phongfit.datasets import DatasetError, PhotometricStereoData, read_photometric_stereo
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def _shared_folder():
-    folder = os.environ.get("PHONGFIT_DILIGENT") or os.path.join(REPO, "..", "shared", "data", "diligent_ball")
-    return os.path.normpath(folder)
-
 
 @pytest.fixture(scope="module")
-def ball():
-    folder = _shared_folder()
-    if not os.path.isfile(os.path.join(folder, "filenames.txt")):
-        pytest.skip(f"no DiLiGenT photographs at {folder} (set PHONGFIT_DILIGENT to the folder)")
-    return folder, read_photometric_stereo(folder)
+def ball(diligent_folder):
+    return diligent_folder, read_photometric_stereo(diligent_folder)
 
 
 # -- the shared photographs ------------------------------------------------------

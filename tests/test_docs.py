@@ -51,8 +51,6 @@ TUTORIALS = {
     "photographs": [pytest.mark.slow],
 }
 
-#: Where the photographs tutorial finds the DiLiGenT ball (it is skipped without it).
-DILIGENT = os.environ.get("PHONGFIT_DILIGENT") or os.path.join(ROOT, "..", "shared", "data", "diligent_ball")
 
 
 def public_names(module) -> list[str]:
@@ -168,10 +166,8 @@ def test_tutorial(name, request, tmp_path, monkeypatch):
     and run by pytest, as the user would."""
     if any(m.name == "mitsuba" for m in request.node.iter_markers()):
         request.getfixturevalue("mitsuba_available")
-    if name == "photographs":
-        if not os.path.isfile(os.path.join(DILIGENT, "filenames.txt")):
-            pytest.skip(f"no DiLiGenT photographs at {DILIGENT} (set PHONGFIT_DILIGENT to the folder)")
-        monkeypatch.setenv("PHONGFIT_DILIGENT", os.path.abspath(DILIGENT))
+    if name == "photographs":  # skipped without the data
+        monkeypatch.setenv("PHONGFIT_DILIGENT", request.getfixturevalue("diligent_folder"))
     path = os.path.join(DOCS, "tutorials", name + ".md")
     with open(path, encoding="utf-8") as f:
         blocks = python_blocks(f.read())

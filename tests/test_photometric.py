@@ -5,7 +5,6 @@ whose program does not grow with the number of photographs, and the shared
 DiLiGenT photographs when they are there."""
 
 import importlib
-import os
 
 import jax
 import jax.numpy as jnp
@@ -14,7 +13,6 @@ import pytest
 
 import phongfit as pf
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TRUTH = {"rho_d": [0.55, 0.45, 0.35], "rho_s": [0.6, 0.65, 0.7], "shininess": 40.0}
 
 _fit_mod = importlib.import_module("phongfit.fit._fit")
@@ -263,17 +261,9 @@ def test_float32_fit(folder):
 # -- the shared photographs -----------------------------------------------------------------
 
 
-def _shared_folder():
-    folder = os.environ.get("PHONGFIT_DILIGENT") or os.path.join(REPO, "..", "shared", "data", "diligent_ball")
-    return os.path.normpath(folder)
-
-
 @pytest.fixture(scope="module")
-def ball():
-    folder = _shared_folder()
-    if not os.path.isfile(os.path.join(folder, "filenames.txt")):
-        pytest.skip(f"no DiLiGenT photographs at {folder} (set PHONGFIT_DILIGENT to the folder)")
-    return pf.load_photometric_stereo(folder)
+def ball(diligent_folder):
+    return pf.load_photometric_stereo(diligent_folder)
 
 
 def _relative_rmse(scenes, targets, material):
