@@ -4,7 +4,8 @@ For every case of `stability_cases.py` (the sweep of issue 12, and the mirror
 planes that sample the specular lobe at its peak up to s = 1e7) and each dtype:
 
 - value: max |I - I_float64| of the image (RGB) over its largest value, and the
-  pixels where a render with a traced eye differs from the untraced one (> 1e-6);
+  pixels where a render with a traced eye differs from the untraced one (its
+  coverage, or a colour by more than 1e-6 of the image's largest value, or 1e-6);
 - gradients: the loss sum(I * W) (fixed random weights W) differentiated in rho_s,
   the shininess, the light's position (or direction) and the eye, reverse mode
   (`jax.grad`) and forward mode (`jax.jacfwd`), against central differences of the
@@ -134,7 +135,9 @@ def case_row(name, scene, length, weights):
         fwd = jax.jacfwd(f, argnums=tuple(range(len(names))))(*x0)
         cell = {
             "value": float(np.max(np.abs(img[..., :3] - img64[..., :3])) / max(np.max(np.abs(img64[..., :3])), 1e-300)),
-            "traced_px": int(np.sum(np.max(np.abs(traced - img), -1) > 1e-6)),
+            # coverage that differs, or a colour by more than 1e-6 of the image's largest
+            "traced_px": int(np.sum((traced[..., 3] != img[..., 3])
+                                    | (np.max(np.abs(traced - img)[..., :3], -1) > 1e-6 * max(np.max(np.abs(img[..., :3])), 1)))),
             "finite": bool(np.all(np.isfinite(img)) and all(np.all(np.isfinite(np.asarray(g))) for g in rev)),
         }
         for mode, grads in (("rev", rev), ("fwd", fwd)):
@@ -347,7 +350,8 @@ def document(res) -> str:
     add("")
     add("Per case and dtype. **value**: max |I - I_float64| over the image (RGB), relative to the image's "
         "largest value; **traced**: pixels where a render "
-        "with a traced eye (what eye gradients use) differs from the untraced one. **reverse / forward**: the "
+        "with a traced eye (what eye gradients use) differs from the untraced one (coverage, or colour by more than "
+        "1e-6 of the image's largest value). **reverse / forward**: the "
         "largest error over rho_s, s, the light and the eye of the gradient against central differences of the "
         "float64 render in each coordinate (per relative change; max |AD - FD| / max(max |FD|, 1e-6 |L|) per "
         "parameter); the worst parameter is named "
@@ -505,7 +509,9 @@ def guarantees(res) -> list:
         f"{_e(g32_ok)} in float32 (largest over the cases, parameters and both modes"
         + (f"; float32 except {', '.join(bad32)}, below" if bad32 else "") + ").",
         "- varpro keeps s in [1e-3, 1e5]. A fit whose s runs off to an end of the range (or onto a plateau "
-        "that reaches it), or that stops on its step limit, is not converged; lm (or any optimistix solver) "
+        "that reaches it) with rho_s significantly above 0, or that stops on its step limit, is not converged "
+        "(where rho_s is 0 or not determined, s means nothing: the fit converges on rho_s = 0 and warns that "
+        "shininess is not determined, as for s >= 1e5 on the blob, where no pixel sees the lobe); lm (or any optimistix solver) "
         "whose RSS lies above varpro's profile at parameters more than 5% away is reported as a local minimum, "
         "not converged.",
         f"- In the 10 noisy seeds of the s = 2000 case, {unflagged} of {len(res['noisy'])} fits (varpro and lm, "
