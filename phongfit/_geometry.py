@@ -11,6 +11,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._numerics import normalize, stack, unstack
+from ._typing import Leaf
 
 
 class Geometry(eqx.Module):
@@ -21,12 +22,12 @@ class Geometry(eqx.Module):
     pos_clip: Float[Array, "V 4"]
 
 
-def world_positions(model, positions, xp=jnp) -> Float[Array, "V 3"]:
+def world_positions(model: Float[Leaf, "4 4"], positions: Float[Leaf, "V 3"], xp=jnp) -> Float[Leaf, "V 3"]:
     """`M @ [p, 1]` for every vertex."""
     return positions @ model[:3, :3].T + model[:3, 3]
 
 
-def world_normals(model, normals, xp=jnp) -> Float[Array, "V 3"]:
+def world_normals(model: Float[Leaf, "4 4"], normals: Float[Leaf, "V 3"], xp=jnp) -> Float[Leaf, "V 3"]:
     """Normals through the inverse transpose of the model's 3x3, made unit."""
     n = normals @ xp.linalg.inv(model[:3, :3])
     if xp is np:

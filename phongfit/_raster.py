@@ -43,6 +43,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._numerics import Vec3, safe_div, stack
+from ._typing import Leaf
 
 
 class Fragments(eqx.Module):
@@ -272,7 +273,7 @@ def in_x64(fn, out: jax.ShapeDtypeStruct, *args):
     return jax.pure_callback(host, out, *args, vmap_method="sequential")
 
 
-def visibility(pos_clip: Float[Array, "V 4"], faces: Int[Array, "F 3"], resolution: tuple[int, int]) -> Int[Array, "H W"]:
+def visibility(pos_clip: Float[Array, "V 4"], faces: Int[Leaf, "F 3"], resolution: tuple[int, int]) -> Int[Array, "H W"]:
     """The visible triangle of every pixel (`-1` for none), bottom row first.
 
     Not differentiable (coverage is piecewise constant); always float64 (see the
@@ -284,7 +285,7 @@ def visibility(pos_clip: Float[Array, "V 4"], faces: Int[Array, "F 3"], resoluti
     return in_x64(fn, jax.ShapeDtypeStruct(resolution, jnp.int32), pos_clip, jnp.asarray(faces, jnp.int32))
 
 
-def fragment_count(pos_clip, faces, resolution: tuple[int, int]) -> int:
+def fragment_count(pos_clip: Float[Leaf, "V 4"], faces: Int[Leaf, "F 3"], resolution: tuple[int, int]) -> int:
     """The number of candidate fragments (bounding-box pixels) `rasterize` tests."""
     height, width = resolution
     with jax.enable_x64(True):
@@ -377,8 +378,8 @@ def _barycentrics_jit(pos_clip, faces, resolution, tri_id):
 
 
 def rasterize(
-    pos_clip: Float[Array, "V 4"],
-    faces: Int[Array, "F 3"],
+    pos_clip: Float[Leaf, "V 4"],
+    faces: Int[Leaf, "F 3"],
     resolution: tuple[int, int],
 ) -> Fragments:
     """Rasterize triangles given in clip space, with OpenGL's pixel rules.
@@ -402,9 +403,9 @@ def rasterize(
 
 
 def interpolate(
-    attr: Float[Array, "V C"],
+    attr: Float[Leaf, "V C"],
     frags: Fragments,
-    faces: Int[Array, "F 3"],
+    faces: Int[Leaf, "F 3"],
     mode: str = "smooth",
     provoking_vertex: str = "last",
 ) -> Float[Array, "H W C"]:
@@ -430,7 +431,7 @@ def interpolate(
     raise ValueError(f"interpolate: unknown mode {mode!r} (expected 'smooth' or 'flat')")
 
 
-def gather_faces(face_attr: Float[Array, "F C"], frags: Fragments) -> Float[Array, "H W C"]:
+def gather_faces(face_attr: Float[Leaf, "F C"], frags: Fragments) -> Float[Array, "H W C"]:
     """Per-face values spread over the pixels each face covers (0 elsewhere)."""
     face_attr = jnp.asarray(face_attr)
     return stack(gather_face_values(tuple(face_attr[:, c] for c in range(face_attr.shape[-1])), frags.tri_id))

@@ -32,10 +32,11 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import ArrayLike, Bool, Float, Int
 
 from ._geometry import unit_rows_np, vertex_normals_np
 from ._numerics import Vec3, normalize, sqrt_of_square, sub, unstack
+from ._typing import Coefficient, Leaf
 
 SHADINGS = ("gouraud", "phong", "flat", "flat_face")
 COMPONENTS = ("ambient", "diffuse", "specular")
@@ -118,9 +119,9 @@ class Mesh(eqx.Module):
     unchanged: `to_dict()` falls back to the arrays themselves after an edit.
     """
 
-    positions: Float[Array, "V 3"]
-    faces: Int[Array, "F 3"]
-    normals: Float[Array, "V 3"]
+    positions: Float[Leaf, "V 3"]
+    faces: Int[Leaf, "F 3"]
+    normals: Float[Leaf, "V 3"]
     origin: str | None = eqx.field(static=True, default=None)
     fingerprint: str | None = eqx.field(static=True, default=None)
     scene_key: ClassVar[str] = "mesh"
@@ -191,8 +192,8 @@ class NormalMap(eqx.Module):
     `normal_map` object, kept only while the arrays are unchanged.
     """
 
-    normals: Float[Array, "H W 3"]
-    mask: Bool[Array, "H W"]
+    normals: Float[Leaf, "H W 3"]
+    mask: Bool[Leaf, "H W"]
     origin: str | None = eqx.field(static=True, default=None)
     fingerprint: str | None = eqx.field(static=True, default=None)
     scene_key: ClassVar[str] = "normal_map"
@@ -248,23 +249,23 @@ class AbstractCamera(eqx.Module):
     """gluLookAt(eye, target, up) and a projection onto a `width` x `height` image,
     with the depth range [near, far]; subclasses add the projection's own size."""
 
-    eye: Float[Array, "3"]
-    target: Float[Array, "3"]
-    up: Float[Array, "3"]
-    near: Float[Array, ""]
-    far: Float[Array, ""]
+    eye: Float[Leaf, "3"]
+    target: Float[Leaf, "3"]
+    up: Float[Leaf, "3"]
+    near: Float[Leaf, ""]
+    far: Float[Leaf, ""]
     width: int = eqx.field(static=True)
     height: int = eqx.field(static=True)
     projection: ClassVar[str]
 
-    def view_matrix(self, xp=jnp) -> Float[Array, "4 4"]:
+    def view_matrix(self, xp=jnp) -> Float[Leaf, "4 4"]:
         """gluLookAt(eye, target, up); `xp=numpy` computes it on the host."""
         return look_at(self.eye, self.target, self.up, xp)
 
-    def projection_matrix(self, xp=jnp) -> Float[Array, "4 4"]:
+    def projection_matrix(self, xp=jnp) -> Float[Leaf, "4 4"]:
         raise NotImplementedError
 
-    def view_projection(self, xp=jnp) -> Float[Array, "4 4"]:
+    def view_projection(self, xp=jnp) -> Float[Leaf, "4 4"]:
         return self.projection_matrix(xp) @ self.view_matrix(xp)
 
     def view_direction(self) -> Vec3:
@@ -306,10 +307,10 @@ class AbstractCamera(eqx.Module):
 class PerspectiveCamera(AbstractCamera):
     """gluPerspective(fov_y in degrees, width / height, near, far)."""
 
-    fov_y: Float[Array, ""]
+    fov_y: Float[Leaf, ""]
     projection: ClassVar[str] = "perspective"
 
-    def projection_matrix(self, xp=jnp) -> Float[Array, "4 4"]:
+    def projection_matrix(self, xp=jnp) -> Float[Leaf, "4 4"]:
         return perspective(self.fov_y, self.width / self.height, self.near, self.far, xp)
 
     def eye_direction(self, p: Vec3) -> Vec3:
@@ -335,10 +336,10 @@ class OrthographicCamera(AbstractCamera):
     """glOrtho with a view volume `height_world` high and `height_world * width /
     height` wide, centred on the view axis; e is the view direction everywhere."""
 
-    height_world: Float[Array, ""]
+    height_world: Float[Leaf, ""]
     projection: ClassVar[str] = "orthographic"
 
-    def projection_matrix(self, xp=jnp) -> Float[Array, "4 4"]:
+    def projection_matrix(self, xp=jnp) -> Float[Leaf, "4 4"]:
         return orthographic(self.height_world, self.width / self.height, self.near, self.far, xp)
 
     def eye_direction(self, p: Vec3) -> Vec3:
@@ -376,7 +377,9 @@ def _unit(v, xp):
     return xp.where(sq > 0, v / xp.sqrt(xp.where(sq > 0, sq, 1)), 0)
 
 
-def look_at(eye, target, up, xp=jnp) -> Float[Array, "4 4"]:
+def look_at(
+    eye: Float[ArrayLike, "3"], target: Float[ArrayLike, "3"], up: Float[ArrayLike, "3"], xp=jnp
+) -> Float[Leaf, "4 4"]:
     """The view matrix of gluLookAt."""
     eye, target, up = (xp.asarray(x) for x in (eye, target, up))
     f = _unit(target - eye, xp)
@@ -387,7 +390,9 @@ def look_at(eye, target, up, xp=jnp) -> Float[Array, "4 4"]:
     return xp.concatenate([top, xp.asarray([[0, 0, 0, 1]], rot.dtype)], axis=0)
 
 
-def perspective(fov_y, aspect, near, far, xp=jnp) -> Float[Array, "4 4"]:
+def perspective(
+    fov_y: Float[ArrayLike, ""], aspect: Float[ArrayLike, ""], near: Float[ArrayLike, ""], far: Float[ArrayLike, ""], xp=jnp
+) -> Float[Leaf, "4 4"]:
     """The projection matrix of gluPerspective (fov_y in degrees)."""
     f = 1 / xp.tan(xp.deg2rad(xp.asarray(fov_y)) / 2)
     z = xp.zeros_like(f)
@@ -402,7 +407,13 @@ def perspective(fov_y, aspect, near, far, xp=jnp) -> Float[Array, "4 4"]:
     )
 
 
-def orthographic(height_world, aspect, near, far, xp=jnp) -> Float[Array, "4 4"]:
+def orthographic(
+    height_world: Float[ArrayLike, ""],
+    aspect: Float[ArrayLike, ""],
+    near: Float[ArrayLike, ""],
+    far: Float[ArrayLike, ""],
+    xp=jnp,
+) -> Float[Leaf, "4 4"]:
     """glOrtho(-w/2, w/2, -h/2, h/2, near, far) with h = height_world, w = h * aspect."""
     h = xp.asarray(height_world)
     z = xp.zeros_like(h)
@@ -429,9 +440,9 @@ class AbstractLight(eqx.Module):
     shaded in one loop.
     """
 
-    L_a: eqx.AbstractVar[Float[Array, "3"]]
-    L_d: eqx.AbstractVar[Float[Array, "3"]]
-    L_s: eqx.AbstractVar[Float[Array, "3"]]
+    L_a: eqx.AbstractVar[Float[Leaf, "3"]]
+    L_d: eqx.AbstractVar[Float[Leaf, "3"]]
+    L_s: eqx.AbstractVar[Float[Leaf, "3"]]
     kind: ClassVar[str]
 
     def incident(self, p: Vec3):
@@ -464,11 +475,11 @@ class PointLight(AbstractLight):
     diffuse and specular terms by `k_c + k_l d + k_q d^2`. `attenuated` is static:
     when False the division is not computed at all (the default (1, 0, 0))."""
 
-    position: Float[Array, "3"]
-    L_a: Float[Array, "3"]
-    L_d: Float[Array, "3"]
-    L_s: Float[Array, "3"]
-    attenuation: Float[Array, "3"]
+    position: Float[Leaf, "3"]
+    L_a: Float[Leaf, "3"]
+    L_d: Float[Leaf, "3"]
+    L_s: Float[Leaf, "3"]
+    attenuation: Float[Leaf, "3"]
     attenuated: bool = eqx.field(static=True, default=True)
     kind: ClassVar[str] = "point"
 
@@ -515,10 +526,10 @@ class PointLight(AbstractLight):
 class DirectionalLight(AbstractLight):
     """A light at infinity; `direction` is the way the light travels."""
 
-    direction: Float[Array, "3"]
-    L_a: Float[Array, "3"]
-    L_d: Float[Array, "3"]
-    L_s: Float[Array, "3"]
+    direction: Float[Leaf, "3"]
+    L_a: Float[Leaf, "3"]
+    L_d: Float[Leaf, "3"]
+    L_s: Float[Leaf, "3"]
     kind: ClassVar[str] = "directional"
 
     def incident(self, p: Vec3):
@@ -551,10 +562,10 @@ class Material(eqx.Module):
     `bsdf` (static, optional) names a Mitsuba BSDF for physically based targets:
     only the Mitsuba backend reads it."""
 
-    rho_a: Float[Array, "*c"]
-    rho_d: Float[Array, "*c"]
-    rho_s: Float[Array, "*c"]
-    shininess: Float[Array, ""]
+    rho_a: Coefficient
+    rho_d: Coefficient
+    rho_s: Coefficient
+    shininess: Float[Leaf, ""]
     bsdf_json: str | None = eqx.field(static=True, default=None)
 
     @property
@@ -601,11 +612,11 @@ class Scene(eqx.Module):
     same object under its general name."""
 
     mesh: Mesh | NormalMap
-    model: Float[Array, "4 4"]
+    model: Float[Leaf, "4 4"]
     camera: AbstractCamera
     lights: tuple
     material: Material
-    background: Float[Array, "3"]
+    background: Float[Leaf, "3"]
     shading: str = eqx.field(static=True, default="phong")
     components: tuple = eqx.field(static=True, default=COMPONENTS)
     specular_gate: bool = eqx.field(static=True, default=False)

@@ -13,9 +13,11 @@ from collections.abc import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Float, Float64
 
 from .._render import check_dtype, to_device
 from .._scene import Scene, SceneError
+from .._typing import AnyMask, AnyTarget, Leaf, Mask, Target
 from ._model import _on_host, model_image, prepare, prepare_many, scene_item, stack_scenes
 from ._params import (
     COLOURS,
@@ -146,9 +148,10 @@ class Prepared:
     used_maps: list
     start: Params
     base: Params
-    v0: jax.Array
-    v0_np: np.ndarray
-    truth_v: np.ndarray | None
+    # the free vector (P values), on the device (or the host, `host=True`)
+    v0: Float[Leaf, "P"]  # noqa: F821 -- a shape, not a name
+    v0_np: Float64[np.ndarray, "P"]  # noqa: F821
+    truth_v: Float[np.ndarray, "P"] | None  # noqa: F821
     raster_seconds: float
 
     @property
@@ -168,15 +171,17 @@ def setup(
     scene: Scene | Sequence[Scene],
     target,
     *,
+    # The options as given (fit_many passes a job file's values): `_check_options`
+    # refuses a wrong type with FitError's one line.
     free=None,
-    solver: str = "varpro",
+    solver="varpro",
     mask=None,
     dtype=None,
     truth=None,
-    max_steps: int = 200,
-    rtol: float | None = None,
-    atol: float | None = None,
-    saturation: float | None = None,
+    max_steps=200,
+    rtol=None,
+    atol=None,
+    saturation=None,
     progress=None,
     factors=None,
     host: bool = False,
@@ -276,11 +281,11 @@ def solve(compiled, args, token=None):
 
 def fit(
     scene: Scene | Sequence[Scene],
-    target,
+    target: Target | Sequence[AnyTarget],
     *,
     free=None,
     solver: str = "varpro",
-    mask=None,
+    mask: Mask | Sequence[AnyMask | None] | None = None,
     dtype=None,
     truth=None,
     max_steps: int = 200,

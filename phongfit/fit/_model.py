@@ -28,24 +28,25 @@ import numpy as np
 from .._render import RenderSpec, _pack, scene_parts, to_device, to_jax, visibility_of
 from .._scene_io import LIMITS
 from .._shading import group_lights, group_order, light_terms
+from .._typing import Leaf
 from ._params import FitError, Params
 
 
 class SceneData(eqx.Module):
     """One scene and its target, reduced to the pixels that are fitted (N of them)."""
 
-    y: jax.Array  # (N, 3) target minus the background's share
-    B0: jax.Array  # (1 + L, N): coverage, then the diffuse factor of each light
-    M: jax.Array  # (N, 1 + L + 3): B0's rows and the target side by side
-    G0: jax.Array  # (1 + L, 1 + L + 3): B0 M
-    sw: jax.Array  # (L, Q) specular weight at the shading points (0 where x_s = 0)
-    logx: jax.Array  # (L, Q) log x_s (0 where x_s = 0)
-    idx: jax.Array | None  # (N, M) shading point of each pixel entry, None: Q = pixels
-    w: jax.Array | None  # (N, M) interpolation and box-filter weights
-    L_a: jax.Array  # (L, 3) the scene's light colours
-    L_d: jax.Array
-    L_s: jax.Array
-    count: jax.Array  # the number of fitted values, 3 N (the arrays are zero-padded beyond N)
+    y: Leaf  # (N, 3) target minus the background's share
+    B0: Leaf  # (1 + L, N): coverage, then the diffuse factor of each light
+    M: Leaf  # (N, 1 + L + 3): B0's rows and the target side by side
+    G0: Leaf  # (1 + L, 1 + L + 3): B0 M
+    sw: Leaf  # (L, Q) specular weight at the shading points (0 where x_s = 0)
+    logx: Leaf  # (L, Q) log x_s (0 where x_s = 0)
+    idx: Leaf | None  # (N, M) shading point of each pixel entry, None: Q = pixels
+    w: Leaf | None  # (N, M) interpolation and box-filter weights
+    L_a: Leaf  # (L, 3) the scene's light colours
+    L_d: Leaf
+    L_s: Leaf
+    count: Leaf  # the number of fitted values, 3 N (the arrays are zero-padded beyond N)
     ambient: bool = eqx.field(static=True)
     diffuse: bool = eqx.field(static=True)
     specular: bool = eqx.field(static=True)
@@ -88,9 +89,9 @@ class SceneBatch(eqx.Module):
     infinity, half of a sphere's pixels), so the specular work halves."""
 
     items: SceneData
-    MT: jax.Array  # (B, n0 + 3, Ns): items.M transposed, pixels last, the specular columns
-    yT: jax.Array  # (B, 3, N): items.y transposed, pixels last
-    order: jax.Array | None  # (B, N) int32, or None when the pixels keep their order
+    MT: Leaf  # (B, n0 + 3, Ns): items.M transposed, pixels last, the specular columns
+    yT: Leaf  # (B, 3, N): items.y transposed, pixels last
+    order: Leaf | None  # (B, N) int32, or None when the pixels keep their order
 
     @property
     def y(self) -> jax.Array:
@@ -131,7 +132,7 @@ class SceneBatch(eqx.Module):
         )
 
 
-def specular_basis(sd: SceneData, s) -> jax.Array:
+def specular_basis(sd: SceneData | SceneBatch, s) -> jax.Array:
     """$S_{lp}(s)$, (L, N): the only part of the image that costs anything per iteration."""
     if isinstance(sd, SceneBatch):
         return jax.vmap(lambda one: specular_basis(one, s))(sd.items)
@@ -141,7 +142,7 @@ def specular_basis(sd: SceneData, s) -> jax.Array:
     return jnp.sum(e[:, sd.idx] * sd.w, axis=-1)
 
 
-def coefficients(sd: SceneData, params: Params, own_lights: bool = True) -> jax.Array:
+def coefficients(sd: SceneData | SceneBatch, params: Params, own_lights: bool = True) -> jax.Array:
     """The (1 + 2L, 3) coefficients of the basis rows [cov, D_l..., S_l...]; the
     lights' colours are the scene's own (`own_lights`) or those of `params`."""
     if isinstance(sd, SceneBatch):
@@ -158,7 +159,7 @@ def coefficients(sd: SceneData, params: Params, own_lights: bool = True) -> jax.
     return jnp.concatenate([ca[None], cd, cs], 0)
 
 
-def model_residual(sd: SceneData, S, C) -> jax.Array:
+def model_residual(sd: SceneData | SceneBatch, S, C) -> jax.Array:
     """Model minus target at the fitted pixels, (N, 3) ((B, 3, N) for a batch)."""
     if isinstance(sd, SceneBatch):
         # (B, 3, N), the pixels last (the solvers only sum over the residual, so its
@@ -177,13 +178,13 @@ def model_residual(sd: SceneData, S, C) -> jax.Array:
     return sd.B0.T @ C[:n0] + S.T @ C[n0:] - sd.y
 
 
-def residual(sd: SceneData, params: Params, own_lights: bool = True) -> jax.Array:
+def residual(sd: SceneData | SceneBatch, params: Params, own_lights: bool = True) -> jax.Array:
     """Model minus target at the fitted pixels of one scene (or batch), flattened."""
     C = coefficients(sd, params, own_lights)
     return model_residual(sd, specular_basis(sd, params.shininess), C).ravel()
 
 
-def gram(sd: SceneData, S):
+def gram(sd: SceneData | SceneBatch, S):
     """Gram matrix of the basis rows [B0; S], (nb, nb), and their products with the
     target, (nb, 3). The rows of B0 are fixed: their part is precomputed (`sd.G0`)."""
     if isinstance(sd, SceneBatch):
@@ -206,7 +207,7 @@ def gram(sd: SceneData, S):
     return GB, By
 
 
-def lobe_peak(sd: SceneData, s) -> jax.Array:
+def lobe_peak(sd: SceneData | SceneBatch, s) -> jax.Array:
     """The largest value of the specular lobe over the fitted shading points."""
     if isinstance(sd, SceneBatch):
         sd = sd.items  # the same maximum over every scene's points

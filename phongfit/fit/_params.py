@@ -19,6 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
+from jaxtyping import Float
+
+from .._typing import Coefficient, Leaf
 
 RHOS = ("rho_a", "rho_d", "rho_s")
 COLOURS = ("L_a", "L_d", "L_s")
@@ -34,19 +37,21 @@ class FitError(ValueError):
 
 
 class LightColours(eqx.Module):
-    L_a: jax.Array
-    L_d: jax.Array
-    L_s: jax.Array
+    # A light's colours; in a `FreeSet.mask` (and so in `Params`), a bool each.
+    L_a: Float[Leaf, "3"] | bool
+    L_d: Float[Leaf, "3"] | bool
+    L_s: Float[Leaf, "3"] | bool
 
 
 class Params(eqx.Module):
     """The parameters a fit can change (natural units: rho >= 0, s > 0)."""
 
-    rho_a: jax.Array
-    rho_d: jax.Array
-    rho_s: jax.Array
-    shininess: jax.Array
-    lights: tuple
+    # Arrays (numpy on the host, JAX or traced in programs), or bools in a `FreeSet.mask`.
+    rho_a: Coefficient | bool
+    rho_d: Coefficient | bool
+    rho_s: Coefficient | bool
+    shininess: Float[Leaf, ""] | bool
+    lights: tuple[LightColours, ...]
 
     @classmethod
     def of_scene(cls, scene, dtype=np.float64) -> "Params":

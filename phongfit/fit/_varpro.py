@@ -29,6 +29,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from ._model import (
+    SceneBatch,
     SceneData,
     coefficients,
     gram,
@@ -216,7 +217,7 @@ class Projected(eqx.Module):
         return (sum(int(sd.y.size) for sd in self.data),)
 
 
-def _coefficients_theta(fs: FreeSet, theta, base: Params, sd: SceneData):
+def _coefficients_theta(fs: FreeSet, theta, base: Params, sd: SceneData | SceneBatch):
     """The coefficient matrix from the linear unknowns theta (affine in theta)."""
     free, fixed = eqx.partition(base, _linear_mask(fs), is_leaf=lambda x: x is None)
     _, unravel = ravel_pytree(free)
