@@ -1,10 +1,13 @@
 """The fit report: target | fit | difference heat map, beside the error-against-time curve."""
 
 import os
+from collections.abc import Sequence
 
 import numpy as np
 
 from ._atomic import atomic_path
+from ._scene import Scene
+from ._typing import AnyTarget, Target
 
 #: The formats a report is written in, by file extension.
 FORMATS = {".png": "png", ".pdf": "pdf", ".svg": "svg"}
@@ -16,7 +19,15 @@ def _preview(rgb):
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
-def plot_fit_report(scene, target, result, path, *, index: int = 0, title: str | None = None) -> str:
+def plot_fit_report(
+    scene: Scene | Sequence[Scene] | None,
+    target: Target | Sequence[AnyTarget],
+    result,
+    path,
+    *,
+    index: int = 0,
+    title: str | None = None,
+) -> str:
     """Write the report figure of `result` for target `index`, whole or not at all.
 
     **Arguments:**

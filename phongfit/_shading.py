@@ -18,10 +18,15 @@ more than `UNROLL` lights runs as one loop, so compile time does not grow with
 the number of lights.
 """
 
+from collections.abc import Sequence
+
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Float
 
 from ._numerics import Vec3, dot, normalize, reflect_vec, sub, unstack
+from ._scene import AbstractLight, Material
+from ._typing import Leaf
 
 #: Groups of more lights than this are shaded in a loop rather than unrolled.
 UNROLL = 4
@@ -153,7 +158,16 @@ def _eye_dirs(p: Vec3, eye) -> Vec3:
     return normalize(sub(p, unstack(jnp.asarray(eye))))[0]
 
 
-def light_factors(p, n, eye, light, *, specular=True, diffuse=True, specular_gate=False):
+def light_factors(
+    p: Float[Leaf, "*#batch 3"],
+    n: Float[Leaf, "*#batch 3"],
+    eye: Float[Leaf, "3"],
+    light: AbstractLight,
+    *,
+    specular: bool = True,
+    diffuse: bool = True,
+    specular_gate: bool = False,
+) -> tuple[Float[Array, "*#batch"] | None, Float[Array, "*#batch"] | None, Float[Array, "*#batch"] | None]:
     """Geometric factors of one light at points `p` (..., 3) with unit normals `n`,
     seen from `eye`.
 
@@ -170,7 +184,15 @@ def light_factors(p, n, eye, light, *, specular=True, diffuse=True, specular_gat
     return tuple(None if v is None else jnp.broadcast_to(v, shape) for v in (cos_d, x_s, att))
 
 
-def shade(p, n, eye, lights, material, components=("ambient", "diffuse", "specular"), specular_gate=False):
+def shade(
+    p: Float[Leaf, "*#batch 3"],
+    n: Float[Leaf, "*#batch 3"],
+    eye: Float[Leaf, "3"],
+    lights: Sequence[AbstractLight],
+    material: Material,
+    components: Sequence[str] = ("ambient", "diffuse", "specular"),
+    specular_gate: bool = False,
+) -> Float[Array, "*#batch 3"]:
     """L_f at points `p` (..., 3) with unit normals `n`, seen from `eye`: (..., 3).
 
     Only the terms named in `components` are computed.

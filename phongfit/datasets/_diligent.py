@@ -13,6 +13,7 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
+from jaxtyping import Bool, Float64
 
 from .._files import InputFileError, read_input
 from ..io._image import ImageError, load_mask, load_normal_map, read_image_codes
@@ -53,11 +54,11 @@ class PhotometricStereoData:
     folder: str
     names: tuple[str, ...]
     indices: tuple[int, ...]
-    normals: np.ndarray
-    mask: np.ndarray
-    light_directions: np.ndarray
-    light_intensities: np.ndarray
-    targets: np.ndarray
+    normals: Float64[np.ndarray, "H W 3"]
+    mask: Bool[np.ndarray, "H W"]
+    light_directions: Float64[np.ndarray, "K 3"]
+    light_intensities: Float64[np.ndarray, "K 3"]
+    targets: Float64[np.ndarray, "K H W 4"]
 
 
 def _fail(path: str, message: str):

@@ -3,6 +3,7 @@
 import os
 
 import numpy as np
+from jaxtyping import Float64
 
 from .._scene import DirectionalLight, Material, NormalMap, OrthographicCamera, Scene
 from ._diligent import read_photometric_stereo
@@ -57,7 +58,7 @@ def photometric_scenes(data) -> list:
     return scenes
 
 
-def load_photometric_stereo(folder, images=None) -> tuple[list, list]:
+def load_photometric_stereo(folder, images=None) -> tuple[list[Scene], list[Float64[np.ndarray, "H W 4"]]]:
     r"""Read a photometric-stereo folder (DiLiGenT layout) as scenes and targets.
 
     **Arguments:**

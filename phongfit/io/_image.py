@@ -24,6 +24,7 @@ import struct
 import warnings
 
 import numpy as np
+from jaxtyping import Bool, Float, Float64
 
 from .._atomic import atomic_path
 from .._files import InputFileError, read_input
@@ -88,7 +89,7 @@ def _check_image(image, path) -> np.ndarray:
     return a.astype(np.float32)
 
 
-def save_image(path, image) -> None:
+def save_image(path, image) -> None:  # image: numpy or JAX; this module imports no JAX
     """Write an image, whole or not at all.
 
     **Arguments:**
@@ -282,7 +283,7 @@ def _decode_jpeg(path: str, data: bytes) -> np.ndarray:
             return np.asarray(im)
 
 
-def load_image(path, encoding=None) -> np.ndarray:
+def load_image(path, encoding=None) -> Float[np.ndarray, "H W C"]:
     """Read an image as linear float32, top row first.
 
     **Arguments:**
@@ -414,7 +415,7 @@ def _read_npy(path: str) -> np.ndarray:
 # -- normal maps and masks -------------------------------------------------------
 
 
-def load_normal_map(path, variable=None) -> np.ndarray:
+def load_normal_map(path, variable=None) -> Float64[np.ndarray, "H W 3"]:
     """Read a per-pixel normal map, top row first.
 
     **Arguments:**
@@ -508,7 +509,7 @@ def _read_mat(path: str, variable) -> np.ndarray:
     return np.asarray(a)
 
 
-def load_mask(path) -> np.ndarray:
+def load_mask(path) -> Bool[np.ndarray, "H W"]:
     """Read a mask: the pixels where any colour channel is non-zero.
 
     **Arguments:**

@@ -32,6 +32,7 @@ import struct
 import warnings
 
 import numpy as np
+from jaxtyping import Float64, Int32
 
 from .._files import InputFileError, read_input
 from .._geometry import vertex_normals_np
@@ -53,7 +54,7 @@ class MeshFileError(ValueError):
         self.path, self.reason = (None, path) if reason is None else (path, reason)
 
 
-def load_mesh_file(path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def load_mesh_file(path) -> tuple[Float64[np.ndarray, "V 3"], Int32[np.ndarray, "F 3"], Float64[np.ndarray, "V 3"] | None]:
     """Read a mesh file.
 
     **Arguments:**

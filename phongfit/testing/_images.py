@@ -3,6 +3,7 @@ assertion for users' tests."""
 
 import numpy as np
 
+from .._typing import Image
 from ..gl._parity import FLAT_TOL, compare, erode8
 
 
@@ -15,7 +16,7 @@ def _rgba(img, name: str) -> np.ndarray:
     return a
 
 
-def assert_images_close(actual, expected, *, coverage: float = 1e-3, p999: float = 1e-3, flat_ties: float | None = None) -> dict:
+def assert_images_close(actual: Image, expected: Image, *, coverage: float = 1e-3, p999: float = 1e-3, flat_ties: float | None = None) -> dict:
     r"""Assert that two renders agree by the metric phongfit holds itself to
     against GLSL ([validation.md](../validation.md)).
 
