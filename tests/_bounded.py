@@ -22,6 +22,7 @@ import time
 import traceback
 
 import numpy as np
+from _typecheck import annotations_unchecked, refused_by_annotation
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -43,11 +44,20 @@ def library_errors() -> tuple:
 
 def outcome_of(fn, *args, **kwargs) -> dict:
     """Run `fn`: {"kind": "ok", "value": ..., "seconds"} or {"kind": "raised",
-    "type", "message", "library": bool, "seconds", "where"}."""
+    "type", "message", "library": bool, "seconds", "where"}.
+
+    Where the test suite's type check refuses an argument at the call into
+    phongfit (`refused_by_annotation`), the input breaks a public annotation, and
+    what counts is what a user's code (unchecked) gets: `fn` runs again without
+    the check, and its outcome carries the refusal under "annotation"."""
     start = time.perf_counter()
     try:
         value = fn(*args, **kwargs)
     except Exception as err:  # noqa: BLE001
+        if refused_by_annotation(err):
+            with annotations_unchecked():
+                outcome = outcome_of(fn, *args, **kwargs)
+            return {**outcome, "annotation": str(err).splitlines()[0]}
         return {
             "kind": "raised",
             "type": type(err).__name__,

@@ -112,8 +112,8 @@ def test_shared_rasterization_equals_each_scene_alone():
     rng = np.random.default_rng(5)
     base = _job_scene(rng)
     lights = [_job_scene(rng).lights[0] for _ in range(5)]
-    attenuated = pf.PointLight(position=[1.0, 2.0, 3.0], L_a=[0, 0, 0], L_d=[1, 1, 1], L_s=[1, 1, 1],
-                               attenuation=[1.0, 0.2, 0.1])
+    attenuated = pf.PointLight(position=np.array([1.0, 2.0, 3.0]), L_a=np.zeros(3), L_d=np.ones(3), L_s=np.ones(3),
+                               attenuation=np.array([1.0, 0.2, 0.1]))
     scenes = [base.replace(lights=lights[:2]), base.replace(lights=[lights[2]]),
               base.replace(lights=[attenuated, *lights[3:]]), base.replace(lights=lights[:1])]
     other = base.replace(camera={**base.to_dict()["camera"], "eye": [0.5, 0.5, 4.0]})

@@ -286,7 +286,9 @@ def test_reader_uses_no_jax():
         names = {a.name.split(".")[0] for n in top if isinstance(n, ast.Import) for a in n.names}
         names |= {n.module.split(".")[0] for n in top if isinstance(n, ast.ImportFrom) and n.level == 0}
         stdlib = {"os", "io", "stat", "struct", "warnings", "contextlib", "tempfile", "dataclasses", "select", "signal", "sys", "threading", "time"}
-        assert names <= stdlib | {"numpy"}, (mod.__name__, names)
+        # jaxtyping's dtype classes (Float64[np.ndarray, ...]) import no JAX; only its Array does.
+        assert names <= stdlib | {"numpy", "jaxtyping"}, (mod.__name__, names)
+        assert all(a.name != "Array" for n in top if isinstance(n, ast.ImportFrom) and n.module == "jaxtyping" for a in n.names)
         # `from .x import y` names x; `from . import y` names y.
         relative = {n.module or a.name for n in top if isinstance(n, ast.ImportFrom) and n.level > 0 for a in n.names}
         assert relative <= {"_files", "_atomic", "_signals", "io._image"}, (mod.__name__, relative)

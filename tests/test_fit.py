@@ -1,11 +1,13 @@
 """Material fitting: the fast model equals `render`, exact targets are recovered to
 rounding, noisy ones within their standard errors, and bad inputs are refused."""
 
+import contextlib
 import json
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _typecheck import annotations_unchecked
 
 import phongfit as pf
 from phongfit.fit import FitError, fit
@@ -183,8 +185,10 @@ def test_pixels_left_out_are_counted():
 
 @pytest.mark.parametrize("bad", [np.zeros((32, 64, 4)), np.zeros((64, 64, 2)), np.zeros((64, 64))])
 def test_bad_target_is_refused(bad):
-    with pytest.raises(FitError, match="expected 64x64 pixels"):
-        fit(small(), bad)
+    # a 2-D target breaks fit's annotation: the fit's own check, as a user's code meets it
+    with annotations_unchecked() if bad.ndim != 3 else contextlib.nullcontext():
+        with pytest.raises(FitError, match="expected 64x64 pixels"):
+            fit(small(), bad)
 
 
 def test_result_dict_is_json_and_complete():

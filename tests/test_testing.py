@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _typecheck import annotations_unchecked
 
 import phongfit as pf
 from phongfit.gl._parity import erode8
@@ -189,7 +190,8 @@ def test_non_finite_fails(image):
     bad[3, 4, 1] = np.nan
     with pytest.raises(AssertionError, match="actual has 1 pixel"):
         assert_images_close(bad, image)
-    with pytest.raises(ValueError, match=r"expected an \(H, W, 4\)"):
+    # an (H, W) image breaks the annotation: the function's own check, as a user meets it
+    with annotations_unchecked(), pytest.raises(ValueError, match=r"expected an \(H, W, 4\)"):
         assert_images_close(image[..., 0], image[..., 0])
 
 
