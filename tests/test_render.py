@@ -292,6 +292,7 @@ def test_supersample_box_filter():
 
 def test_new_values_do_not_recompile():
     scene = pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 1}, camera={**pf._scene_io.DEFAULT_SCENE["camera"], "width": 20, "height": 20})
+    _render_packed.clear_cache()  # what other tests in this process compiled does not count
     pf.render(scene)
     n = _render_packed._cache_size()
     pf.render(scene.replace(camera={"eye": [0.1, 0.2, 3.5]}, material={"rho_s": 0.3, "shininess": 3.0}))
