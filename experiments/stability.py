@@ -54,6 +54,8 @@ ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 import stability_cases as cases  # noqa: E402
 
+from phongfit._bars import progress  # noqa: E402
+
 DTYPES = ("float32", "float64")
 SOLVERS = ("varpro", "lm")
 FREE = ("rho_a", "rho_d", "rho_s", "shininess")
@@ -564,18 +566,21 @@ def main(argv=None):
             NOISY_SEEDS = range(104, 106)
         weights = {}
         res = {"jax": jax.__version__, "matrix": [], "fits": {}}
-        for name, (scene, length) in all_cases.items():
-            t = time.perf_counter()
-            shape = (scene.camera.height, scene.camera.width, 4)
-            w = weights.setdefault(shape, np.random.default_rng(0).uniform(0.5, 1.5, shape))
-            res["matrix"].append(case_row(name, scene, length, w))
-            res["fits"][name] = fit_cells(name, scene)
-            print(f"{name}: {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
-        for key, fn in (("near_far", near_far_without_x64), ("mirror", mirror_peaks), ("noisy", noisy_seeds),
-                        ("conditioning", conditioning), ("light_on_vertex", light_on_vertex)):
-            t = time.perf_counter()
-            res[key] = fn()
-            print(f"{key}: {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
+        with progress("stability cases", total=len(all_cases) + 5) as advance:
+            for name, (scene, length) in all_cases.items():
+                t = time.perf_counter()
+                shape = (scene.camera.height, scene.camera.width, 4)
+                w = weights.setdefault(shape, np.random.default_rng(0).uniform(0.5, 1.5, shape))
+                res["matrix"].append(case_row(name, scene, length, w))
+                res["fits"][name] = fit_cells(name, scene)
+                print(f"{name}: {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
+                advance()
+            for key, fn in (("near_far", near_far_without_x64), ("mirror", mirror_peaks), ("noisy", noisy_seeds),
+                            ("conditioning", conditioning), ("light_on_vertex", light_on_vertex)):
+                t = time.perf_counter()
+                res[key] = fn()
+                print(f"{key}: {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
+                advance()
         res["seconds"] = time.perf_counter() - t0
         with open(path, "w") as f:
             json.dump(res, f, indent=1, default=float)
