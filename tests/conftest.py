@@ -2,6 +2,7 @@
 and session-wide fixtures for the optional backends."""
 
 import os
+import signal
 
 import jax
 
@@ -25,6 +26,14 @@ def diligent_folder():
     if not os.path.isfile(os.path.join(folder, "filenames.txt")):
         pytest.skip(f"no DiLiGenT photographs at {folder} (set PHONGFIT_DILIGENT to the folder)")
     return folder
+
+
+# A suite started in the background of a non-interactive shell (`make test &`)
+# inherits SIGINT ignored, and so would every child it starts: the tests that
+# interrupt a `phongfit` child with SIGINT would then wait for nothing. A handled
+# SIGINT is reset to the default in a child (an ignored one stays ignored).
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")
