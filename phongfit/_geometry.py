@@ -63,13 +63,20 @@ def unit_rows_np(v: np.ndarray) -> np.ndarray:
     return np.where(norm > 0, v / np.where(norm > 0, norm, 1), 0.0)
 
 
+def _transform(model, positions, normals, camera) -> Geometry:
+    pos_world = world_positions(model, positions)
+    n_world = world_normals(model, normals)
+    return Geometry(pos_world, n_world, to_clip(camera.view_projection(), pos_world))
+
+
+# One compiled program (kept by the persistent cache), not an eager program per op.
+_transform_jit = eqx.filter_jit(_transform)
+
+
 def transform(scene) -> Geometry:
     """Model and view-projection transforms of the scene's mesh (JAX)."""
     mesh = scene.mesh
-    pos_world = world_positions(scene.model, mesh.positions)
-    n_world = world_normals(scene.model, mesh.normals)
-    pos_clip = to_clip(scene.camera.view_projection(), pos_world)
-    return Geometry(pos_world, n_world, pos_clip)
+    return _transform_jit(scene.model, jnp.asarray(mesh.positions), jnp.asarray(mesh.normals), scene.camera)
 
 
 def world_mesh_np(scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
