@@ -102,6 +102,7 @@ nav:
       - Validation against GLSL: validation.md
       - The seed's figures, both renderers: seed_figures.md
       - Performance: performance.md
+      - Time to answer: latency.md
       - Fitting: fitting.md
       - Many fits: scale.md
       - Mitsuba bridge: mitsuba.md
