@@ -242,12 +242,14 @@ def map_logx(sd, f):
 
 
 def scan_batch_size(data) -> int:
-    """How many shininess values a coarse scan evaluates at once: 16 for small
-    problems (vectorised over the grid), 1 once the specular arrays of 16 values
-    would not stay in cache (above 2^21 entries; 48 DiLiGenT photographs: 24x that),
-    where one value at a time runs 2-3x faster."""
+    """How many shininess values a coarse scan evaluates at once: as many as keep the
+    specular arrays of the values together within 2^21 entries (16, 4 or 1). Beyond
+    that they no longer stay in cache: a 512x512 fit's scan (133k points) runs in
+    30 ms four at a time, 37 ms sixteen at a time and 48 ms one at a time; 48
+    DiLiGenT photographs (24x the bound) run 2-3x faster one at a time than sixteen."""
     points = sum(int(np.prod(sd.items.sw.shape if isinstance(sd, SceneBatch) else sd.sw.shape)) for sd in data)
-    return 16 if 16 * points <= 1 << 21 else 1
+    room = (1 << 21) // max(points, 1)
+    return 16 if room >= 16 else 4 if room >= 4 else 1
 
 
 def _batch_key(sd: SceneData) -> tuple:
