@@ -63,14 +63,15 @@ def unit_rows_np(v: np.ndarray) -> np.ndarray:
     return np.where(norm > 0, v / np.where(norm > 0, norm, 1), 0.0)
 
 
-def _transform(model, positions, normals, camera) -> Geometry:
+def transform_mesh(model, positions, normals, camera) -> Geometry:
+    """World positions and normals, and clip positions, of a mesh's vertices."""
     pos_world = world_positions(model, positions)
     n_world = world_normals(model, normals)
     return Geometry(pos_world, n_world, to_clip(camera.view_projection(), pos_world))
 
 
 # One compiled program (kept by the persistent cache), not an eager program per op.
-_transform_jit = eqx.filter_jit(_transform)
+_transform_jit = eqx.filter_jit(transform_mesh)
 
 
 def transform(scene) -> Geometry:

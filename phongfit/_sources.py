@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._geometry import Geometry, to_clip, world_normals, world_positions
+from ._geometry import to_clip, transform_mesh, world_positions
 from ._numerics import normalize, unstack
 from ._raster import _visibility64, in_x64
 from ._scene import Mesh, NormalMap, OrthographicCamera, SceneError, fail
@@ -101,8 +101,7 @@ class MeshSource(AbstractSource):
         k = spec.supersample
         if vis is None:
             vis = self.visibility(model, camera, (camera.height * k, camera.width * k))
-        pos_world = world_positions(model, self.positions)
-        geom = Geometry(pos_world, world_normals(model, self.normals), to_clip(camera.view_projection(), pos_world))
+        geom = transform_mesh(model, self.positions, self.normals, camera)
         return MeshRaster(geom, self.faces, vis, spec.provoking_vertex)
 
 

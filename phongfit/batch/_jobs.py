@@ -59,30 +59,32 @@ def read_jobs(path) -> list[dict]:
             raise JobFileError(f"{where}: not valid JSON ({getattr(err, 'msg', err)})") from None
         if not isinstance(job, dict):
             raise JobFileError(f"{where}: a job must be a JSON object")
-        if "id" not in job:
-            raise JobFileError(f"{where}: the job has no \"id\"")
-        job_id = check_id(job["id"], where)
-        if job_id in seen:
-            raise JobFileError(f"{where}: id {json.dumps(job_id)} is repeated (line {seen[job_id]})")
-        seen[job_id] = n
+        seen[_new_id(job, where, seen, "line")] = n
         job["_dir"] = folder
         jobs.append(job)
     return jobs
 
 
+def _new_id(job: dict, where: str, seen: dict, place: str | None):
+    """The job's checked id, refused when missing or already in `seen` (id -> where
+    it was: a line number when `place` is "line")."""
+    if "id" not in job:
+        raise JobFileError(f"{where}: the job has no \"id\"")
+    job_id = check_id(job["id"], where)
+    if job_id in seen:
+        first = f" ({place} {seen[job_id]})" if place else ""
+        raise JobFileError(f"{where}: id {json.dumps(job_id)} is repeated{first}")
+    return job_id
+
+
 def check_jobs(jobs) -> list[dict]:
     """In-memory jobs (dicts with an `"id"`), checked as `read_jobs` checks a file."""
-    out, seen = [], set()
+    out, seen = [], {}
     for n, job in enumerate(jobs):
         where = f"jobs[{n}]"
         if not isinstance(job, dict):
             raise JobFileError(f"{where}: a job must be a dict, got {type(job).__name__}")
-        if "id" not in job:
-            raise JobFileError(f"{where}: the job has no \"id\"")
-        job_id = check_id(job["id"], where)
-        if job_id in seen:
-            raise JobFileError(f"{where}: id {json.dumps(job_id)} is repeated")
-        seen.add(job_id)
+        seen[_new_id(job, where, seen, None)] = n
         out.append(job)
     return out
 
