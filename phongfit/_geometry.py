@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._cache import Program
 from ._numerics import normalize, stack, unstack
 from ._typing import Leaf
 
@@ -27,9 +28,17 @@ def world_positions(model: Float[Leaf, "4 4"], positions: Float[Leaf, "V 3"], xp
     return positions @ model[:3, :3].T + model[:3, 3]
 
 
+def _inverse3(m):
+    """The inverse of a 3x3 matrix by its cofactors (no LAPACK call in the program:
+    a stored program that calls LAPACK needs it loaded first, 0.08 s)."""
+    c0, c1, c2 = m[:, 0], m[:, 1], m[:, 2]
+    rows = jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)])
+    return rows / jnp.dot(c0, rows[0])
+
+
 def world_normals(model: Float[Leaf, "4 4"], normals: Float[Leaf, "V 3"], xp=jnp) -> Float[Leaf, "V 3"]:
     """Normals through the inverse transpose of the model's 3x3, made unit."""
-    n = normals @ xp.linalg.inv(model[:3, :3])
+    n = normals @ (np.linalg.inv(model[:3, :3]) if xp is np else _inverse3(model[:3, :3]))
     if xp is np:
         norm = np.linalg.norm(n, axis=-1, keepdims=True)
         return np.where(norm > 0, n / np.where(norm > 0, norm, 1), 0.0)
@@ -71,7 +80,7 @@ def transform_mesh(model, positions, normals, camera) -> Geometry:
 
 
 # One compiled program (kept by the persistent cache), not an eager program per op.
-_transform_jit = eqx.filter_jit(transform_mesh)
+_transform_jit = Program(transform_mesh, jitted=eqx.filter_jit(transform_mesh))
 
 
 def transform(scene) -> Geometry:

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._cache import program
 from ._numerics import Vec3, safe_div, stack
 from ._typing import Leaf
 
@@ -240,7 +241,7 @@ def _visibility64(pos_clip, faces, width: int, height: int):
     return ids.reshape(height, width), jnp.sum(count.astype(jnp.int64)), num_tiles
 
 
-@functools.partial(jax.jit, static_argnames=("resolution",))
+@program(static_argnames=("resolution",))
 def _visibility_jit(pos_clip, faces, *, resolution):
     h, w = resolution
     return _visibility64(pos_clip.astype(jnp.float64), faces, w, h)[0]
@@ -372,8 +373,8 @@ def gather_face_values(values: tuple, tri_id) -> tuple:
 # -- the public stages ----------------------------------------------------------------
 
 
-@functools.partial(jax.jit, static_argnums=(2,))
-def _barycentrics_jit(pos_clip, faces, resolution, tri_id):
+@program(static_argnames=("resolution",))
+def _barycentrics_jit(pos_clip, faces, tri_id, *, resolution):
     return barycentrics(pos_clip, faces, tri_id, resolution)[0]
 
 
@@ -399,7 +400,7 @@ def rasterize(
     tri_id = visibility(pos_clip, faces, resolution)
     if _is_traced(pos_clip):
         return barycentrics(pos_clip, faces, tri_id, resolution)[0]
-    return _barycentrics_jit(pos_clip, faces, resolution, tri_id)
+    return _barycentrics_jit(pos_clip, faces, tri_id, resolution=resolution)
 
 
 def interpolate(

@@ -18,7 +18,6 @@ Python work per call stays small. A call inside the user's `jit`/`grad` is
 traced inline.
 """
 
-import functools
 import warnings
 from typing import NamedTuple
 
@@ -28,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._cache import program
 from ._geometry import Geometry, transform
 from ._raster import _visibility64
 from ._scene import Scene, SceneError, check_components, check_shading
@@ -178,14 +178,14 @@ def _unpack(flat, layout):
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
-@functools.partial(jax.jit, static_argnames=("cam_layout", "resolution"))
+@program(static_argnames=("cam_layout", "resolution"))
 def _visibility_packed(positions, faces, cam_flat, *, cam_layout, resolution):
     model, camera = _unpack(cam_flat, cam_layout)
     h, w = resolution
     return _visibility64(_clip64(positions, model, camera), faces, w, h)[0]
 
 
-@functools.partial(jax.jit, static_argnames=("cam_layout", "layout", "spec"))
+@program(static_argnames=("cam_layout", "layout", "spec"))
 def _render_packed(source, cam_flat, flat, vis, *, cam_layout, layout, spec):
     model, camera = _unpack(cam_flat, cam_layout)
     light_groups, material, background = _unpack(flat, layout)

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ._cache import program
 from ._geometry import to_clip, transform_mesh, world_positions
 from ._numerics import normalize, unstack
 from ._raster import _visibility64, in_x64
@@ -48,7 +49,7 @@ def _clip64(positions, model, camera):
     return to_clip(cam.view_projection(), world_positions(up(model), up(positions)))
 
 
-@functools.partial(jax.jit, static_argnames=("resolution",))
+@program(static_argnames=("resolution",))
 def _scene_visibility_jit(positions, faces, model, camera, *, resolution):
     h, w = resolution
     return _visibility64(_clip64(positions, model, camera), faces, w, h)[0]

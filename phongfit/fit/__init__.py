@@ -5,8 +5,8 @@ pytree), `_model` (the precomputed image model, through the same shading-point
 recipes as `render`), `_varpro` (variable projection: exact NNLS for the linear
 unknowns and a bounded 1-D refinement of log s; its scan is the profile that
 certifies every solver), `_lm` (Levenberg-Marquardt with Moré's scaling, an
-optimistix solver), `_solve` (the compiled programs, optimistix's solvers with a
-recorded history), `_report` (statistics, the verdict and warnings judged from the
+optimistix solver), `_solve` (the compiled programs), `_optimistix` (optimistix's
+solvers with a recorded history, imported when one is used), `_report` (statistics, the verdict and warnings judged from the
 fit, `FitResult`) and `_fit` (`fit` itself).
 """
 

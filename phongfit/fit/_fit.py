@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float, Float64
 
+from .._cache import load_or_compile
 from .._render import check_dtype, to_device
 from .._scene import Scene, SceneError
 from .._typing import AnyMask, AnyTarget, Leaf, Mask, Target
@@ -31,7 +32,7 @@ from ._params import (
     parse_free,
 )
 from ._progress import REPORTERS
-from ._report import FitResult, jsonable, param_error, statistics, verdict
+from ._report import FitResult, jsonable, param_error, statistics, summary, verdict
 from ._solve import PROGRAMS, SOLVERS, program, shape_key
 
 
@@ -261,10 +262,13 @@ def compile_program(p: Prepared, live: bool = False, args=None, wrap=None, tag=(
     run_args = args + ((jnp.asarray(0, jnp.int32),) if live else ())
 
     def build():
-        run = jax.jit(wrap(program(fs, p.solver, p.rtol, p.atol, p.max_steps, live))).lower(*run_args).compile()
         data, base, v0 = args
-        stats = jax.jit(wrap(lambda v, b, d: statistics(fs, v, b, d))).lower(v0, base, data).compile()
-        return run, stats
+        lower_run = lambda: jax.jit(wrap(program(fs, p.solver, p.rtol, p.atol, p.max_steps, live))).lower(*run_args)  # noqa: E731
+        lower_stats = lambda: jax.jit(wrap(lambda v, b, d: statistics(fs, v, b, d))).lower(v0, base, data)  # noqa: E731
+        if live:  # host callbacks: not kept between processes
+            return lower_run().compile(), lower_stats().compile()
+        name = ("phongfit.fit.compile_program", p.key, tuple(tag))
+        return load_or_compile(name + ("run",), lower_run), load_or_compile(name + ("stats",), lower_stats)
 
     return PROGRAMS.get(p.key + (live,) + tuple(tag), build)
 
@@ -348,6 +352,7 @@ def report(p: Prepared, out, stats, fit_seconds: float, compile_seconds: float, 
     """The `FitResult` of `p` from its solve's outputs `(v, iterations, code, at_bound,
     (history_v, history_rmse), profile)` and `statistics` at the solution (host arrays)."""
     fs, dtype, truth_v = p.fs, p.dtype, p.truth_v
+    stats = summary(stats, dtype)
     v, n_iter, code, at_bound, (hist_v, hist_r), profile = out
     n_iter, code, at_bound = int(n_iter), int(code), bool(at_bound)
     v = np.asarray(v, np.float64)

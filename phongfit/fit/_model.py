@@ -17,7 +17,6 @@ weights $w_{pm}$: barycentrics and the box filter). `prepare` evaluates the ligh
 factors at the same shading points `render` shades (through `_schemes`), once per fit.
 """
 
-import functools
 import math
 
 import equinox as eqx
@@ -25,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._cache import program
 from .._render import RenderSpec, _pack, scene_parts, to_device, to_jax, visibility_of
 from .._scene_io import LIMITS
 from .._shading import group_lights, group_order, light_terms
@@ -343,7 +343,7 @@ def scene_item(data, loc) -> SceneData:
 # -- preparation -----------------------------------------------------------------
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
+@program(static_argnames=("spec",))
 def _point_factors(parts, tri_id, spec: RenderSpec, sel=None):
     """The lights' factors at the scheme's shading points and the scheme's pixel map.
 
@@ -510,7 +510,7 @@ def _group_factors(scenes, dt) -> list:
     parts = eqx.tree_at(lambda p: p.light_groups, scene_parts(first, dt), groups)
     sel = sel_pad = None
     if spec.shading == "phong" and spec.supersample == 1:
-        covered = np.asarray(parts.source.covered(vis))
+        covered = np.asarray(parts.source.covered(np.asarray(vis)))
         sel = np.flatnonzero(covered.ravel()).astype(np.int32)
         sel_pad = to_device(np.pad(sel, (0, bucket(len(sel)) - len(sel))), dt)
     cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in _point_factors(parts, vis, spec, sel_pad))

@@ -41,30 +41,42 @@ PROFILE_MIN_SPREAD = 0.05
 
 
 def statistics(fs: FreeSet, v, base, data):
-    """`(standard errors, RSS, number of fitted values, largest |target|, number of
-    unseen directions, condition number of the Jacobi-scaled J^T J)`."""
+    """What the report needs from the data at the solution, in the compiled program:
+    `(J^T J, RSS, number of fitted values, largest |target|)`. `summary` turns it
+    into standard errors on the host (its eigendecomposition of a p x p matrix needs
+    no pass over the pixels, and keeps LAPACK out of the program)."""
     r = natural_residual(fs, v, base, data)
     J = jax.jacfwd(lambda vv: natural_residual(fs, vv, base, data))(v)
-    p = J.shape[1]
     n = sum(sd.count for sd in data)
-    rss = jnp.sum(r * r)
-    sigma2 = rss / jnp.maximum(n - p, 1)
-    JTJ = J.T @ J
-    d = jnp.sqrt(jnp.diagonal(JTJ))
-    ds = jnp.where(d > 0, d, 1)
-    A = JTJ / (ds[:, None] * ds[None, :])
-    evals, evecs = jnp.linalg.eigh(A)
-    tol = jnp.finfo(A.dtype).eps * p * 1e3 * jnp.max(evals)
-    good = evals > tol
-    inv = (evecs * jnp.where(good, 1 / jnp.where(good, evals, 1), 0)) @ evecs.T
-    var = sigma2 * jnp.diagonal(inv) / (ds * ds)
-    # A parameter is in an unseen direction when it has a share of it above rounding.
-    share = max(1e-6, math.sqrt(float(jnp.finfo(A.dtype).eps)))
-    weak = jnp.any((~good)[None, :] & (jnp.abs(evecs) > share), axis=1) | (d == 0)
-    se = jnp.where(weak, jnp.inf, jnp.sqrt(jnp.maximum(var, 0)))
-    cond = jnp.max(evals) / jnp.maximum(jnp.min(evals), jnp.finfo(A.dtype).tiny)
     ymax = jnp.max(jnp.stack([jnp.max(jnp.abs(sd.y)) for sd in data]))
-    return se, rss, n, ymax, jnp.sum(~good), cond
+    return J.T @ J, jnp.sum(r * r), n, ymax
+
+
+def summary(stats, dtype):
+    """`statistics`' output (host arrays) -> `(standard errors, RSS, number of fitted
+    values, largest |target|, number of unseen directions, condition number of the
+    Jacobi-scaled J^T J)`; the rounding thresholds are those of the fit's `dtype`."""
+    JTJ, rss, n, ymax = (np.asarray(x, np.float64) for x in stats)
+    p = JTJ.shape[0]
+    eps = float(np.finfo(dtype).eps)
+    sigma2 = rss / max(float(n) - p, 1)
+    d = np.sqrt(np.maximum(np.diagonal(JTJ), 0))
+    ds = np.where(d > 0, d, 1)
+    A = JTJ / (ds[:, None] * ds[None, :])
+    if p and np.all(np.isfinite(A)):
+        evals, evecs = np.linalg.eigh(A)
+    else:
+        evals, evecs = np.full(p, np.nan), np.full((p, p), np.nan)
+    tol = eps * p * 1e3 * np.max(evals, initial=-np.inf)
+    good = evals > tol
+    inv = (evecs * np.where(good, 1 / np.where(good, evals, 1), 0)) @ evecs.T
+    var = sigma2 * np.diagonal(inv) / (ds * ds)
+    # A parameter is in an unseen direction when it has a share of it above rounding.
+    share = max(1e-6, math.sqrt(eps))
+    weak = np.any((~good)[None, :] & (np.abs(evecs) > share), axis=1) | (d == 0)
+    se = np.where(weak, np.inf, np.sqrt(np.maximum(var, 0)))
+    cond = np.max(evals, initial=np.nan) / max(np.min(evals, initial=np.nan), float(np.finfo(dtype).tiny))
+    return se, rss, n, ymax, np.sum(~good), cond
 
 
 def jsonable(x):
