@@ -260,6 +260,39 @@ def _aval(x):
     return (tuple(shape), str(dtype), bool(getattr(x, "weak_type", False)))
 
 
+class ProgramCache:
+    """Compiled programs in memory, keyed by everything static (thread-safe; the
+    oldest is dropped beyond `maxsize`): the fit's (`fit._solve.PROGRAMS`) and each
+    `Program`'s."""
+
+    def __init__(self, maxsize: int = 64):
+        self._lock = threading.Lock()
+        self._items: dict = {}
+        self._maxsize = maxsize
+
+    def get(self, key, build):
+        """`(compiled, seconds spent compiling now)`: built on the first use of `key`."""
+        with self._lock:
+            hit = self._items.get(key)
+        if hit is not None:
+            return hit, 0.0
+        t0 = time.perf_counter()
+        compiled = build()
+        seconds = time.perf_counter() - t0
+        with self._lock:
+            if len(self._items) >= self._maxsize:
+                self._items.pop(next(iter(self._items)))
+            self._items[key] = compiled
+        return compiled, seconds
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+
+
 class Program:
     """A jitted function (`static_argnames` as `jax.jit` takes them) whose concrete
     calls run ahead-of-time compiled programs, one per set of static arguments and
@@ -276,7 +309,7 @@ class Program:
         self._params = list(inspect.signature(fn).parameters)
         # The first position a static argument may be given at (as jax.jit allows).
         self._first_static = min((self._params.index(k) for k in static_argnames if k in self._params), default=None)
-        self._items: dict = {}
+        self._items = ProgramCache()
         functools.update_wrapper(self, fn)
 
     def __call__(self, *args, **kwargs):
@@ -293,11 +326,8 @@ class Program:
         if settings is None or None in avals:
             return self.jitted(*args, **kwargs, **statics)
         key = (tuple(sorted(statics.items())), treedef, avals, settings)
-        compiled = self._items.get(key)
-        if compiled is None:
-            lower = lambda: self._jit.lower(*args, **kwargs, **statics)  # noqa: E731
-            compiled = load_or_compile((self.name, str(treedef), key[0], avals), lower)
-            self._items[key] = compiled
+        lower = lambda: self._jit.lower(*args, **kwargs, **statics)  # noqa: E731
+        compiled, _ = self._items.get(key, lambda: load_or_compile((self.name, str(treedef), key[0], avals), lower))
         return compiled(*args, **kwargs)
 
     def lower(self, *args, **kwargs):

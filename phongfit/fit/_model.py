@@ -543,10 +543,11 @@ def _scene_data(scene, tgt, factors, mask, dt, saturation, host=False):
     cov_u = cov.ravel()[sel_used]
     bg = np.asarray(scene.background, np.float64)
     y = tgt[..., :3].reshape(H * W, 3)[sel_used] - bg * (1 - cov_u)[:, None]
-    if sel is not None:
-        # The factors' columns are the covered samples `sel` (sorted); a fitted
-        # pixel is covered, so it is among them.
-        q = np.searchsorted(sel, idx_u[:, 0])
+    if sel is not None or (K == 1 and kk == 1 and scene.shading == "phong"):
+        # Each pixel is one shading point (the per-pixel scheme). The factors'
+        # columns are the covered samples `sel` (sorted; a fitted pixel is covered,
+        # so it is among them), or every sample (`sel` None: `point_factors`).
+        q = idx_u[:, 0] if sel is None else np.searchsorted(sel, idx_u[:, 0])
         sw_q, logx_q = sw[:, q] * w_u[:, 0], logx[:, q]
         D = cosd[:, q] * w_u[:, 0]
         idx_j = w_j = None

@@ -32,16 +32,13 @@ everything static; nothing about a running fit lives at module level, so fits in
 two threads do not interfere.
 """
 
-import threading
-import time
-from collections.abc import Callable
-from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._cache import ProgramCache
 from ._model import map_logx, residual
 from ._params import FreeSet, Params
 from ._varpro import S_BOUNDS, log_peak, varpro
@@ -172,30 +169,6 @@ def program(fs: FreeSet, solver: str, rtol: float, atol: float, max_steps: int, 
 def shape_key(tree):
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     return treedef, tuple((l.shape, str(l.dtype)) for l in leaves)
-
-
-class ProgramCache:
-    """Compiled fit programs, keyed by everything static (thread-safe)."""
-
-    def __init__(self, maxsize: int = 64):
-        self._lock = threading.Lock()
-        self._items: dict = {}
-        self._maxsize = maxsize
-
-    def get(self, key, build: Callable[[], Any]):
-        """`(compiled, seconds spent compiling now)`: built on the first use of `key`."""
-        with self._lock:
-            hit = self._items.get(key)
-        if hit is not None:
-            return hit, 0.0
-        t0 = time.perf_counter()
-        compiled = build()
-        seconds = time.perf_counter() - t0
-        with self._lock:
-            if len(self._items) >= self._maxsize:
-                self._items.pop(next(iter(self._items)))
-            self._items[key] = compiled
-        return compiled, seconds
 
 
 PROGRAMS = ProgramCache()
