@@ -11,6 +11,7 @@ from _typecheck import annotations_unchecked
 
 import phongfit as pf
 from phongfit.fit import FitError, fit
+from phongfit.fit._fit import setup
 from phongfit.fit._model import model_image, prepare
 from phongfit.fit._params import Params
 
@@ -52,6 +53,35 @@ def test_fast_model_equals_render(shading, supersample):
     mi = model_image(sd, used, scene.background, Params.of_scene(scene))
     assert counts["used"] == int(np.sum(img[..., 3] > 0)) > 500
     np.testing.assert_allclose(mi[used], img[..., :3][used], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "shading, supersample, free",
+    [
+        ("phong", 1, FREE),
+        ("phong", 2, ("rho_d", "shininess")),
+        ("gouraud", 1, FREE),
+        ("flat", 2, ("rho_a", "rho_s")),
+        ("phong", 1, ("rho_d", "rho_s", "shininess", "lights[1].L_d", "lights[0].L_s")),
+    ],
+)
+def test_gram_jtj_equals_the_jacobians(shading, supersample, free):
+    """The report's J^T J from the Gram matrix of [B0; S; dS/ds] is J^T J of the
+    residual's Jacobian (two lights, RGB rho_d, free light colours)."""
+    from phongfit.fit._report import _dense_jtj, _gram_jtj
+
+    scene = small(shading, 32, supersample=supersample, lights=TWO_LIGHTS,
+                  material={"rho_a": 0.3, "rho_d": [0.7, 0.5, 0.2], "rho_s": 0.5, "shininess": 40.0})
+    p = setup(scene, target_of(scene, TRUTH), free=free)
+    fs, (sd,), base = p.fs, p.data, p.base
+    _, unravel = fs.ravel(base)
+    v = p.v0 * 1.1
+    own = not fs.lights_free
+    dense, r_dense = _dense_jtj(sd, unravel, v, own)
+    gram, r_gram = _gram_jtj(sd, unravel, v, own)
+    np.testing.assert_array_equal(r_gram, r_dense)
+    assert np.all(np.diagonal(dense) > 0)
+    np.testing.assert_allclose(gram, dense, rtol=1e-11, atol=1e-11 * np.max(np.abs(dense)))
 
 
 @pytest.mark.parametrize(

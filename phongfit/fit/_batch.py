@@ -27,7 +27,7 @@ import time
 import jax
 import numpy as np
 
-from .._render import RenderSpec, _pack
+from .._render import RenderSpec, _pack, visibility_of
 from ._fit import Prepared, compile_program, report
 from ._model import point_factors
 
@@ -80,12 +80,13 @@ def shared_factors(scenes, dtype, max_lights: int = 256) -> list:
             for k, light in enumerate(scenes[i].lights):
                 by_type.setdefault(light.group_key, []).append((i, k))
         rows, shared = {}, None
+        vis = visibility_of(first, dtype)  # rasterized once for all the lights
         for entries in by_type.values():
             for start in range(0, len(entries), max_lights):
                 chunk = entries[start : start + max_lights]
                 lights = [scenes[i].lights[k] for i, k in chunk]
                 lights += [lights[-1]] * (padded_size(len(lights)) - len(lights))
-                cosd, sw, logx, *shared = point_factors(first, dtype, lights)
+                cosd, sw, logx, *shared = point_factors(first, dtype, lights, vis)
                 for j, ik in enumerate(chunk):
                     rows[ik] = (cosd[j], sw[j], logx[j])
         for i in members:

@@ -17,7 +17,9 @@ weights $w_{pm}$: barycentrics and the box filter). `prepare` evaluates the ligh
 factors at the same shading points `render` shades (through `_schemes`), once per fit.
 """
 
+import functools
 import math
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -241,15 +243,17 @@ def map_logx(sd, f):
     return eqx.tree_at(lambda t: t.logx, sd, f(sd.sw, sd.logx))
 
 
-def scan_batch_size(data) -> int:
-    """How many shininess values a coarse scan evaluates at once: as many as keep the
-    specular arrays of the values together within 2^21 entries (16, 4 or 1). Beyond
-    that they no longer stay in cache: a 512x512 fit's scan (133k points) runs in
-    30 ms four at a time, 37 ms sixteen at a time and 48 ms one at a time; 48
-    DiLiGenT photographs (24x the bound) run 2-3x faster one at a time than sixteen."""
+def scan_batch_size(data, values: int) -> int:
+    """How many of the `values` shininess values of a coarse scan to evaluate at
+    once: as many as keep their specular arrays together within 2^21 entries (all
+    of them, 16, 4 or 1). Beyond that they no longer stay in cache: a 512x512 fit's
+    scan (133k points) runs in 30 ms four at a time, 37 ms sixteen at a time and
+    48 ms one at a time; 48 DiLiGenT photographs (24x the bound) run 2-3x faster
+    one at a time than sixteen. A 128x128 fit's 48 values (9k points) take 1.06 ms
+    all at once and 1.19 ms sixteen at a time."""
     points = sum(int(np.prod(sd.items.sw.shape if isinstance(sd, SceneBatch) else sd.sw.shape)) for sd in data)
     room = (1 << 21) // max(points, 1)
-    return 16 if room >= 16 else 4 if room >= 4 else 1
+    return values if room >= values else 16 if room >= 16 else 4 if room >= 4 else 1
 
 
 def _batch_key(sd: SceneData) -> tuple:
@@ -400,43 +404,51 @@ def check_target(scene, target, what="target") -> np.ndarray:
     if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)) or arr.dtype == bool:
         raise FitError(f"{what}: expected numbers, got dtype {arr.dtype}")
     arr = arr.astype(np.float64)
-    big = np.max(np.abs(np.where(np.isfinite(arr), arr, 0)), initial=0)
+    finite = arr if np.isfinite(arr).all() else np.where(np.isfinite(arr), arr, 0)
+    big = max(float(np.max(finite, initial=0)), -float(np.min(finite, initial=0)))
     if big > LIMITS["max_abs"]:
         raise FitError(f"{what}: values must be at most {LIMITS['max_abs']:g} in magnitude (float32 arithmetic), got {big:g}")
     return arr
 
 
 def _used_pixels(tgt, cov, mask, saturation, H, W):
-    """Which pixels are fitted, and the counts of those left out (and why)."""
-    rgb = tgt[..., :3]
-    finite = np.all(np.isfinite(tgt), axis=-1)
-    counts = {"total": H * W, "nonfinite": int(np.sum(~finite))}
-    used = finite.copy()
-    if tgt.shape[2] == 4:
-        opaque = np.where(finite, tgt[..., 3], 0) >= 1
-        counts["alpha_below_1"] = int(np.sum(~opaque))
-        used &= opaque
+    """Which pixels are fitted, and the counts of those left out (and why).
+
+    (Channel by channel: numpy reduces over a last axis of 3 or 4 ten times slower.)"""
+    chans = [tgt[..., c] for c in range(tgt.shape[2])]
+    if np.isfinite(tgt).all():
+        finite = np.ones((H, W), bool)
+    else:
+        finite = np.logical_and.reduce([np.isfinite(ch) for ch in chans])
+    counts = {"total": H * W, "nonfinite": H * W - int(np.count_nonzero(finite))}
+    used = finite
+    if len(chans) == 4:
+        opaque = finite & (chans[3] >= 1)
+        counts["alpha_below_1"] = H * W - int(np.count_nonzero(opaque))
+        used = used & opaque
     if saturation is not None:
-        sat = np.any(np.where(np.isfinite(rgb), rgb, 0) >= saturation, axis=-1)
-        counts["saturated"] = int(np.sum(sat))
-        used &= ~sat
+        # A channel at or above `saturation` (and finite) saturates its pixel.
+        sat = np.logical_or.reduce([(ch >= saturation) & (ch < np.inf) for ch in chans[:3]])
+        counts["saturated"] = int(np.count_nonzero(sat))
+        used = used & ~sat
     if mask is not None:
         m = np.asarray(mask)
         if m.shape != (H, W):
             raise FitError(f"mask: expected {H}x{W} (the camera's size), got shape {tuple(m.shape)}")
         m = m.astype(bool)
-        counts["masked_out"] = int(np.sum(~m))
-        used &= m
+        counts["masked_out"] = H * W - int(np.count_nonzero(m))
+        used = used & m
     covered = cov > 0
-    counts["not_covered"] = int(np.sum(~covered))
-    used &= covered
-    counts["used"] = int(np.sum(used))
+    counts["not_covered"] = H * W - int(np.count_nonzero(covered))
+    used = used & covered
+    counts["used"] = int(np.count_nonzero(used))
     return used, counts
 
 
-def point_factors(scene, dtype, lights=None):
+def point_factors(scene, dtype, lights=None, vis=None):
     """`_point_factors` of a concrete scene as numpy arrays, the lights in their order:
-    the scene's own, or `lights` (any lights, at the scene's shading points).
+    the scene's own, or `lights` (any lights, at the scene's shading points);
+    `vis`: the scene's `visibility_of`, when already known.
 
     **Returns:** `(cosd, sw, logx, idx, w, covered)`, as `_point_factors` does.
     """
@@ -445,7 +457,7 @@ def point_factors(scene, dtype, lights=None):
     parts = scene_parts(scene, dt)
     if lights is not scene.lights:
         parts = eqx.tree_at(lambda p: p.light_groups, parts, to_jax(group_lights(lights, np), dt))
-    out = _point_factors(parts, visibility_of(scene, dt), RenderSpec.of(scene))
+    out = _point_factors(parts, visibility_of(scene, dt) if vis is None else vis, RenderSpec.of(scene))
     cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in out)
     if len(lights):  # back to the given order of lights
         back = np.argsort(np.asarray(group_order(lights)))
@@ -512,6 +524,7 @@ def _group_factors(scenes, dt) -> list:
     if spec.shading == "phong" and spec.supersample == 1:
         covered = np.asarray(parts.source.covered(np.asarray(vis)))
         sel = np.flatnonzero(covered.ravel()).astype(np.int32)
+        sel.flags.writeable = False  # shared by the scenes' layouts (`_layout`)
         sel_pad = to_device(np.pad(sel, (0, bucket(len(sel)) - len(sel))), dt)
     cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in _point_factors(parts, vis, spec, sel_pad))
     if lights:  # back to the scenes' order of lights
@@ -525,68 +538,117 @@ def _group_factors(scenes, dt) -> list:
     return out
 
 
-def _scene_data(scene, tgt, factors, mask, dt, saturation, host=False):
-    cosd, sw, logx, idx, wts, smask, sel = factors
-    H, W = scene.camera.height, scene.camera.width
-    k = scene.supersample
-    put = _on_host if host else to_device
-    # Top row first, then the k x k samples of each pixel side by side.
+class _Layout(NamedTuple):
+    """Where each pixel's model comes from, whatever its target: the pixels top row
+    first, each as `kk * K` entries (its k x k samples side by side)."""
+
+    idx: np.ndarray  # (H W, kk K) shading point of each entry
+    w: np.ndarray  # (H W, kk K) its weight (float64, the box filter included)
+    cov: np.ndarray  # (H W,) covered fraction of the pixel's samples
+    column: np.ndarray | None  # (H W,) the factors' column of a pixel that is one shading point
+
+
+_LAYOUTS: list = []  # the last few layouts, with the arrays they were made from
+
+
+def _layout(idx, wts, smask, sel, H, W, k, per_pixel) -> _Layout:
+    """The `_Layout` of a scheme's pixel map (`idx`, `wts`, coverage `smask`, bottom
+    row first). Fits that share their shading points (`fit_many`'s stacks, one
+    object under many lights) are handed the same arrays, so the layout of the last
+    few is kept (the arrays, read-only, kept with it: the same objects, not equal
+    ones)."""
+    args = (idx, wts, smask, sel)
+    frozen = all(a is None or (isinstance(a, np.ndarray) and not a.flags.writeable) for a in args)
+    for key, lay in _LAYOUTS:
+        if all(a is b for a, b in zip(key[:4], args)) and key[4:] == (H, W, k, per_pixel):
+            return lay
     kk = k * k
     K = idx.shape[-1]
-    idx_px = idx[::-1].reshape(H, k, W, k, K).swapaxes(1, 2).reshape(H, W, kk * K)
-    w_px = wts[::-1].reshape(H, k, W, k, K).swapaxes(1, 2).reshape(H, W, kk * K) / kk
-    cov = smask[::-1].reshape(H, k, W, k).mean(axis=(1, 3))
-    used, counts = _used_pixels(tgt, cov, mask, saturation, H, W)
-    sel_used = np.flatnonzero(used.ravel())
-    idx_u = idx_px.reshape(H * W, -1)[sel_used]
-    w_u = w_px.reshape(H * W, -1)[sel_used].astype(np.float64)
-    cov_u = cov.ravel()[sel_used]
-    bg = np.asarray(scene.background, np.float64)
-    y = tgt[..., :3].reshape(H * W, 3)[sel_used] - bg * (1 - cov_u)[:, None]
-    if sel is not None or (K == 1 and kk == 1 and scene.shading == "phong"):
+    flat = lambda a: a[::-1].reshape(H, k, W, k, K).swapaxes(1, 2).reshape(H * W, kk * K)  # noqa: E731
+    idx_px = flat(idx)
+    w_px = (flat(wts) / kk).astype(np.float64)
+    cov = smask[::-1].reshape(H, k, W, k).mean(axis=(1, 3)).ravel()
+    column = None
+    if sel is not None or (K == 1 and kk == 1 and per_pixel):
         # Each pixel is one shading point (the per-pixel scheme). The factors'
         # columns are the covered samples `sel` (sorted; a fitted pixel is covered,
         # so it is among them), or every sample (`sel` None: `point_factors`).
-        q = idx_u[:, 0] if sel is None else np.searchsorted(sel, idx_u[:, 0])
-        sw_q, logx_q = sw[:, q] * w_u[:, 0], logx[:, q]
-        D = cosd[:, q] * w_u[:, 0]
+        column = idx_px[:, 0] if sel is None else np.searchsorted(sel, idx_px[:, 0])
+    lay = _Layout(idx_px, w_px, cov, column)
+    if frozen:
+        _LAYOUTS.insert(0, ((*args, H, W, k, per_pixel), lay))
+        del _LAYOUTS[4:]
+    return lay
+
+
+def _scene_data(scene, tgt, factors, mask, dt, saturation, host=False):
+    cosd, sw, logx, idx, wts, smask, sel = factors
+    H, W = scene.camera.height, scene.camera.width
+    put = _on_host if host else to_device
+    lay = _layout(idx, wts, smask, sel, H, W, scene.supersample, scene.shading == "phong")
+    used, counts = _used_pixels(tgt, lay.cov.reshape(H, W), mask, saturation, H, W)
+    sel_used = np.flatnonzero(used.ravel())
+    n = len(sel_used)
+    L = len(scene.lights)
+    n_pad = bucket(n) - n  # zero-padded to a few sizes, so that fits of similar targets share a program
+    cov_u = lay.cov[sel_used]
+    # [B0^T | y], (n + n_pad, 1 + L + 3): coverage, the diffuse factors, the target
+    # minus the background's share.
+    M = np.zeros((n + n_pad, 1 + L + 3))
+    M[:n, 0] = cov_u
+    bg = np.asarray(scene.background, np.float64)
+    for c in range(3):  # (gathered channel by channel: 2x faster than rows of 3)
+        M[:n, 1 + L + c] = tgt[..., c].reshape(H * W)[sel_used] - bg[c] * (1 - cov_u)
+    if lay.column is not None:
+        q = lay.column[sel_used]
+        w0 = lay.w[sel_used, 0]
+        M[:n, 1 : 1 + L] = (cosd[:, q] * w0).T
+        Q = n
+        sw_q, logx_q = sw[:, q] * w0, logx[:, q]
         idx_j = w_j = None
     else:
+        idx_u, w_u = lay.idx[sel_used], lay.w[sel_used]
         uq, inv = np.unique(idx_u, return_inverse=True)
         inv = inv.reshape(idx_u.shape)
+        Q = len(uq)
         sw_q, logx_q = sw[:, uq], logx[:, uq]
-        D = np.sum(cosd[:, uq][:, inv] * w_u, axis=-1)
-        idx_j, w_j = inv, w_u
-    B0 = np.concatenate([cov_u[None], D.reshape(len(scene.lights), -1)], 0)
-    # Zero-padded to a few sizes, so that fits of similar targets share a compiled program.
-    n_pad = bucket(len(sel_used)) - len(sel_used)
-    B0 = np.pad(B0, ((0, 0), (0, n_pad)))
-    y = np.pad(y, ((0, n_pad), (0, 0)))
-    M = np.concatenate([B0.T, y], 1)
-    q_pad = bucket(sw_q.shape[1]) - sw_q.shape[1]
-    sw_q = np.pad(sw_q, ((0, 0), (0, q_pad)))
-    logx_q = np.pad(logx_q, ((0, 0), (0, q_pad)))
-    if idx_j is not None:
-        idx_j = put(np.pad(idx_j, ((0, n_pad), (0, 0))), dt)
-        w_j = put(np.pad(w_j, ((0, n_pad), (0, 0))), dt)
-    sd = SceneData(
-        y=put(y, dt),
-        B0=put(B0, dt),
-        M=put(M, dt),
-        G0=put(B0 @ M, dt),
-        sw=put(sw_q, dt),
-        logx=put(logx_q, dt),
-        idx=idx_j,
-        w=w_j,
-        L_a=_colours(scene, "L_a", dt, put),
-        L_d=_colours(scene, "L_d", dt, put),
-        L_s=_colours(scene, "L_s", dt, put),
-        count=put(float(3 * len(sel_used)), dt),
-        ambient="ambient" in scene.components,
-        diffuse="diffuse" in scene.components,
-        specular="specular" in scene.components,
-    )
+        M[:n, 1 : 1 + L] = np.sum(cosd[:, uq][:, inv] * w_u, axis=-1).T
+        idx_j = put(np.pad(inv, ((0, n_pad), (0, 0))), dt)
+        w_j = put(np.pad(w_u, ((0, n_pad), (0, 0))), dt)
+    Qp = bucket(Q)
+    sw_p, logx_p = np.zeros((L, Qp), dt), np.zeros((L, Qp), dt)
+    sw_p[:, :Q], logx_p[:, :Q] = sw_q, logx_q
+    B0 = np.ascontiguousarray(M[:, : 1 + L].T)
+    leaves = [
+        put(M[:, 1 + L :], dt),  # y
+        put(B0, dt),
+        put(M, dt),
+        put(B0 @ M, dt),  # G0
+        put(sw_p, dt),
+        put(logx_p, dt),
+        idx_j,
+        w_j,
+        _colours(scene, "L_a", dt, put),
+        _colours(scene, "L_d", dt, put),
+        _colours(scene, "L_s", dt, put),
+        put(float(3 * n), dt),  # count
+    ]
+    treedef = _scene_data_def(*(c in scene.components for c in COMPONENTS), idx_j is None)
+    sd = jax.tree_util.tree_unflatten(treedef, [x for x in leaves if x is not None])  # None: no leaf
     return sd, counts, used
+
+
+COMPONENTS = ("ambient", "diffuse", "specular")
+
+
+@functools.lru_cache(maxsize=16)
+def _scene_data_def(ambient: bool, diffuse: bool, specular: bool, direct: bool):
+    """The tree structure of a `SceneData` (its leaves in field order; `direct`: no
+    `idx` and `w`), so that `_scene_data` builds one from its leaves without
+    equinox's checks (35 us of a 1 ms set-up)."""
+    z = np.zeros(0)
+    sd = SceneData(*([z] * 6), None if direct else z, None if direct else z, *([z] * 4), ambient, diffuse, specular)
+    return jax.tree_util.tree_structure(sd)
 
 
 def _on_host(x, dtype):

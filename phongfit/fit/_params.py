@@ -107,10 +107,7 @@ class FreeSet:
     @property
     def mask(self) -> Params:
         """A `Params` of bools: True where the leaf is free."""
-        lights = tuple(
-            LightColours(*((x, l) in self.lights_free for x in range(3))) for l in range(self.num_lights)
-        )
-        return Params(*self.rho_free, self.s_free, lights)
+        return _mask(self)
 
     def names(self) -> list[str]:
         """The free parameters' names, in the solvers' order."""
@@ -185,6 +182,13 @@ def default_free(scenes) -> tuple:
     if lit and "specular" in comps:
         out += ["rho_s", "shininess"]
     return tuple(out) or DEFAULT_FREE  # nothing enters: parse_free says why
+
+
+@functools.lru_cache(maxsize=1024)
+def _mask(fs: FreeSet) -> Params:
+    """`fs.mask`, made once per free set (an immutable module: fits share it)."""
+    lights = tuple(LightColours(*((x, l) in fs.lights_free for x in range(3))) for l in range(fs.num_lights))
+    return Params(*fs.rho_free, fs.s_free, lights)
 
 
 @functools.lru_cache(maxsize=1024)

@@ -26,8 +26,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._model import SceneBatch, coefficients, model_residual, residual, specular_basis
 from ._params import FreeSet
-from ._solve import REASONS, natural_residual
+from ._solve import REASONS
 from ._varpro import S_BOUNDS, SCAN_RANGE
 
 #: A profile point whose RSS is within this many sigma^2 of the fit's fits the data
@@ -44,12 +45,51 @@ def statistics(fs: FreeSet, v, base, data):
     """What the report needs from the data at the solution, in the compiled program:
     `(J^T J, RSS, number of fitted values, largest |target|)`. `summary` turns it
     into standard errors on the host (its eigendecomposition of a p x p matrix needs
-    no pass over the pixels, and keeps LAPACK out of the program)."""
-    r = natural_residual(fs, v, base, data)
-    J = jax.jacfwd(lambda vv: natural_residual(fs, vv, base, data))(v)
+    no pass over the pixels, and keeps LAPACK out of the program).
+
+    $J^T J$ of a scene is taken from the Gram matrix of its basis rows (`_gram_jtj`),
+    a stack of scenes' (`SceneBatch`) from the Jacobian itself (`_dense_jtj`)."""
+    _, unravel = fs.ravel(base)
+    own = not fs.lights_free
+    p = v.shape[0]
+    JTJ = jnp.zeros((p, p), v.dtype)
+    rss = jnp.zeros((), v.dtype)
+    for sd in data:
+        jtj, r = (_dense_jtj if isinstance(sd, SceneBatch) else _gram_jtj)(sd, unravel, v, own)
+        JTJ = JTJ + jtj
+        rss = rss + jnp.sum(r * r)
     n = sum(sd.count for sd in data)
     ymax = jnp.max(jnp.stack([jnp.max(jnp.abs(sd.y)) for sd in data]))
-    return J.T @ J, jnp.sum(r * r), n, ymax
+    return JTJ, rss, n, ymax
+
+
+def _dense_jtj(sd, unravel, v, own):
+    """`(J^T J, residual)` of one scene (or stack) from its Jacobian, one column per free value."""
+    r, lin = jax.linearize(lambda vv: residual(sd, unravel(vv), own), v)
+    Jt = jax.vmap(lin)(jnp.eye(v.shape[0], dtype=v.dtype))  # (p, 3 N): the pixels minor
+    return Jt @ Jt.T, r
+
+
+def _gram_jtj(sd, unravel, v, own):
+    r"""`(J^T J, residual)` of one scene without forming J (3 N x p).
+
+    The residual is $B^T C(v) - y$, with B the basis rows [B0; S(s)] and C the
+    coefficients (`_model.coefficients`). Its derivative in $v_j$ is
+    $B_{ext}^T D_j$, with $B_{ext} = [B_0; S; \partial S / \partial s]$ and $D_j$ the
+    derivative of C, stacked on the specular rows of C times $\partial s / \partial v_j$.
+    So $J^T J_{ij} = \sum_c D_{i,c}^T (B_{ext} B_{ext}^T) D_{j,c}$: one Gram matrix of
+    1 + 3L rows, one pass over the pixels (the Jacobian took p of them)."""
+    params = unravel(v)
+    S, dS = jax.jvp(lambda s: specular_basis(sd, s), (params.shininess,), (jnp.ones_like(params.shininess),))
+    C = coefficients(sd, params, own)  # (1 + 2L, 3)
+    r = model_residual(sd, S, C).ravel()
+    n0 = sd.B0.shape[0]
+    dC = jax.jacfwd(lambda vv: coefficients(sd, unravel(vv), own))(v)  # (1 + 2L, 3, p)
+    ds = jax.jacfwd(lambda vv: unravel(vv).shininess)(v)  # (p,)
+    D = jnp.concatenate([dC, C[n0:, :, None] * ds[None, None, :]], 0)  # (1 + 3L, 3, p)
+    B = jnp.concatenate([sd.B0, S, dS], 0)  # (1 + 3L, N)
+    G = B @ B.T
+    return jnp.einsum("kci,km,mcj->ij", D, G, D), r
 
 
 def summary(stats, dtype):

@@ -56,44 +56,45 @@ def _subsets(p: int) -> np.ndarray:
     return ((np.arange(2**p)[:, None] >> np.arange(p)[None]) & 1).astype(bool)
 
 
-def _spd_solve(A, b):
-    """Gaussian elimination without pivoting, unrolled (A is symmetric positive
-    definite after Jacobi scaling; a singular one gives non-finite values)."""
-    p = b.shape[0]
-    rows = jnp.arange(p)
-    for k in range(p):
-        below = rows > k
-        f = jnp.where(below, A[:, k] / A[k, k], 0)
-        A = A - f[:, None] * A[k][None, :]
-        b = b - f * b[k]
-    x = jnp.zeros_like(b)
-    for k in reversed(range(p)):
-        x = x.at[k].set((b[k] - A[k] @ x) / A[k, k])
-    return x
-
-
 def nnls(G, b, lo=None):
     """argmin_{x >= lo} x^T G x - 2 b^T x (lo = 0 by default) for p <= 10 unknowns, by
     trying every active set: the feasible candidate with the least objective is the
-    exact optimum."""
+    exact optimum.
+
+    The 2^p candidates are solved side by side, one lane each: every entry of the
+    (Jacobi-scaled) system is an array over the candidates, and the elimination
+    (without pivoting: the scaled system is symmetric positive definite; a singular
+    one gives non-finite values, and that candidate is dropped) is unrolled on those
+    arrays, so that XLA fuses it into a few element-wise loops instead of many small
+    matrix operations (4x faster for p = 5, its derivative too)."""
     p = b.shape[0]
     d = jnp.sqrt(jnp.diagonal(G))
     d = jnp.where(d > 0, d, 1)
     Gs = G / (d[:, None] * d[None, :])
     bs = b / d
     ls = jnp.zeros_like(b) if lo is None else lo * d
-    eye = jnp.eye(p, dtype=G.dtype)
-
-    def one(m):
-        A = jnp.where(m[:, None] & m[None, :], Gs, eye)
-        rhs = bs - Gs @ jnp.where(m, 0, ls)
-        x = jnp.where(m, _spd_solve(A, jnp.where(m, rhs, 0)), ls)
-        ok = jnp.all(x >= ls) & jnp.all(jnp.isfinite(x))
-        obj = x @ (Gs @ x) - 2 * bs @ x
-        return x, jnp.where(ok, obj, jnp.inf)
-
-    xs, objs = jax.vmap(one)(jnp.asarray(_subsets(p)))
-    return xs[jnp.argmin(objs)] / d
+    subsets = _subsets(p)  # (2^p, p): which unknowns are free (not on their bound)
+    m = [jnp.asarray(subsets[:, i]) for i in range(p)]
+    g = [[Gs[i, j] for j in range(p)] for i in range(p)]
+    fixed = [jnp.where(m[j], 0, ls[j]) for j in range(p)]
+    A = [[jnp.where(m[i] & m[j], g[i][j], float(i == j)) for j in range(p)] for i in range(p)]
+    r = [jnp.where(m[i], bs[i] - sum(g[i][j] * fixed[j] for j in range(p)), 0) for i in range(p)]
+    for k in range(p):
+        for i in range(k + 1, p):
+            f = A[i][k] / A[k][k]
+            for j in range(k + 1, p):
+                A[i][j] = A[i][j] - f * A[k][j]
+            r[i] = r[i] - f * r[k]
+    x = [None] * p
+    for k in reversed(range(p)):
+        x[k] = (r[k] - sum((A[k][j] * x[j] for j in range(k + 1, p)), 0)) / A[k][k]
+    x = [jnp.where(m[i], x[i], ls[i]) for i in range(p)]
+    ok = jnp.ones(len(subsets), bool)
+    for i in range(p):
+        ok = ok & (x[i] >= ls[i]) & jnp.isfinite(x[i])
+    obj = sum(x[i] * sum(g[i][j] * x[j] for j in range(p)) for i in range(p)) - 2 * sum(bs[i] * x[i] for i in range(p))
+    best = jnp.argmin(jnp.where(ok, obj, jnp.inf))
+    return jnp.stack([xi[best] for xi in x]) / d
 
 
 def log_peak(data) -> jax.Array:
@@ -285,9 +286,10 @@ def refine(prob: Projected, u0, max_steps: int, rtol: float, atol: float, bounds
     RSS by no more than its rounding (nothing is left to gain: a minimum at the
     rounding floor, or a plateau, which the report then judges from the profile).
 
-    **Returns:** `(u, v, iterations, code, at_bound, history)` with `history` the
-    natural vector and RMSE of the accepted point after each iteration
-    (`(max_steps + 1, p)` and `(max_steps + 1,)`, valid up to `iterations`).
+    **Returns:** `(u, v, iterations, code, at_bound, history, rss)` with `history`
+    the natural vector and RMSE of the accepted point after each iteration
+    (`(max_steps + 1, p)` and `(max_steps + 1,)`, valid up to `iterations`), and
+    `rss` the least RSS at u (inf if no point was finite).
     """
     dt = jnp.result_type(u0)
     lo, hi = (jnp.asarray(math.log(b), dt) for b in bounds)
@@ -339,7 +341,7 @@ def refine(prob: Projected, u0, max_steps: int, rtol: float, atol: float, bounds
     finite = jnp.all(jnp.isfinite(v)) & jnp.isfinite(u)
     code = jnp.where(~finite, 2, jnp.where(done, 0, 1))
     at_bound = (u <= lo) | (u >= hi)
-    return u, v, k, code, at_bound, (hv, hr)
+    return u, v, k, code, at_bound, (hv, hr), f * prob.n
 
 
 class Profile(eqx.Module):
@@ -371,17 +373,19 @@ def varpro(fs: FreeSet, data, base: Params, max_steps: int, rtol: float, atol: f
         profile = Profile(jnp.zeros(1, dt), (rss * prob.n)[None], v[None])
         return v, jnp.array(1), jnp.array(0), jnp.array(False), (v[None], jnp.sqrt(rss)[None]), profile
     grid = scan_grid(dt)
-    rss, bound, vs = jax.lax.map(prob.quick_point, grid, batch_size=scan_batch_size(data))
+    rss, bound, vs = jax.lax.map(prob.quick_point, grid, batch_size=scan_batch_size(data, SCAN_POINTS))
     # The profile's RSS from the residuals themselves wherever the verdict reads it:
     # at the points that may lie within 10x of the least (an answer there may be
     # "as low", or lower); far above, the normal equations' value is good enough.
     floor = jnp.min(jnp.where(jnp.isfinite(rss), rss + bound, jnp.inf))
     near = jnp.isfinite(rss) & (rss - bound <= 10 * floor)
-    rss = jax.lax.map(lambda a: jax.lax.cond(a[1], lambda u: prob.rss(u), lambda _: a[2], a[0]), (grid, near, rss))
+    # (A loop over those points alone: a map over all of them with a `cond` each
+    # costs a step per grid point.)
+    at = jnp.nonzero(near, size=SCAN_POINTS, fill_value=0)[0]
+    rss = jax.lax.fori_loop(0, jnp.sum(near), lambda i, r: r.at[at[i]].set(prob.rss(grid[at[i]])), rss)
     rss = jnp.where(jnp.isfinite(rss), rss, jnp.inf)
     u0 = grid[jnp.argmin(rss)]
-    u, v, n, code, at_bound, hist = refine(prob, u0, max_steps - 1, rtol, atol, token=token)
-    rss_u, _ = prob.point(u)
+    u, v, n, code, at_bound, hist, rss_u = refine(prob, u0, max_steps - 1, rtol, atol, token=token)
     profile = Profile(jnp.append(grid, u), jnp.append(rss, rss_u), jnp.concatenate([vs, v[None]]))
     return v, n, code, at_bound, hist, profile
 
