@@ -254,3 +254,23 @@ def test_optimistix_solvers_in_float32_with_x64_on(solver):
     r = fit(scene, target, solver=solver, dtype=jnp.float32, free=["rho_d", "shininess"])
     assert r.converged and r.dtype == "float32", r.reason
     assert abs(r.material["rho_d"] - 0.6) < 1e-3 and abs(r.material["shininess"] - 30.0) < 0.05
+
+
+def test_stacked_summary_equals_each_fit():
+    """`summary` of a stack's statistics (fit_many's) is the summary of each fit: standard
+    errors, unseen directions (a zero column, a repeated one) and non-finite J^T J alike."""
+    from phongfit.fit._report import summary
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(5, 40, 6))
+    JTJ = np.einsum("bni,bnj->bij", X, X)
+    JTJ[2, :, 3] = JTJ[2, 3, :] = 0
+    JTJ[3] = np.nan
+    JTJ[4, :, 0], JTJ[4, 0, :] = JTJ[4, :, 1], JTJ[4, 1, :]
+    stats = (JTJ, rng.uniform(1, 2, 5), np.full(5, 100.0), np.ones(5))
+    for dtype in (np.float32, np.float64):
+        stacked = summary(stats, dtype)
+        np.testing.assert_array_equal(stacked[4], [0, 0, 1, 6, 1])
+        for b in range(5):
+            for one, many in zip(summary(tuple(x[b] for x in stats), dtype), stacked):
+                np.testing.assert_array_equal(np.asarray(one, float), np.asarray(many[b], float))

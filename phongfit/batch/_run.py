@@ -5,7 +5,9 @@ scenes among them that differ only in their lights are rasterized together
 (`fit._batch.shared_factors`), each is set up as `fit` sets it up, and those with
 one static shape are solved as one stack (`fit._batch.launch_batch`). The solve of
 a chunk is dispatched before the results of the previous chunk are reported, so
-that the host's work (loading, preparing, reporting) overlaps the device's.
+that the host's work (loading, preparing, reporting) overlaps the device's, and
+the next chunk's light factors are dispatched before the previous chunk is
+reported.
 """
 
 import itertools
@@ -98,14 +100,15 @@ def run_jobs(jobs, *, batch_size: int = 32, mode: str | None = None, devices=Non
     `"batch"`: the stack's size, devices and mode; or the id and `"error"`), in the
     order they finish.
 
-    A pipeline over chunks of `batch_size` jobs: chunk k+1 is loaded and its light
-    factors computed, then chunk k's stacks are dispatched, and while the device
-    solves them the host sets up chunk k+1 and reports chunk k-1."""
+    A pipeline over chunks of `batch_size` jobs. For chunk k: its jobs are loaded
+    and its light factors dispatched; chunk k-1's stacks are dispatched after them;
+    while the device computes both, the host reports chunk k-2, then takes chunk
+    k's factors and sets it up (while the device solves chunk k-1)."""
     from .._render import float_dtype
-    from ..fit._batch import shared_factors
+    from ..fit._batch import dispatch_shared_factors
     from ._jobs import load_job
 
-    ready, solving = [], []  # chunk k: set up, not dispatched; chunk k-1: dispatched
+    ready, solving = [], []  # chunk k-1: set up, not dispatched; chunk k-2: dispatched
     for chunk in _chunks(jobs, batch_size):
         scenes: dict = {}  # scene files loaded once per chunk
         loaded = []
@@ -115,14 +118,18 @@ def run_jobs(jobs, *, batch_size: int = 32, mode: str | None = None, devices=Non
             except Exception as err:  # noqa: BLE001 -- one error line, the run goes on
                 yield error_line(job, err)
         try:
-            factors = shared_factors([sc for _, sc, _, _ in loaded], float_dtype())
+            factors = dispatch_shared_factors([sc for _, sc, _, _ in loaded], float_dtype())
         except Exception:  # noqa: BLE001 -- each job then prepares alone and reports its own error
-            factors = [None] * len(loaded)
+            factors = None
         launched, errors = _launch(ready, devices, mode)
         yield from errors
+        yield from _finish(solving)
+        try:
+            factors = factors() if factors is not None else [None] * len(loaded)
+        except Exception:  # noqa: BLE001
+            factors = [None] * len(loaded)
         ready, errors = _setup_chunk(loaded, factors)
         yield from errors
-        yield from _finish(solving)
         solving = launched
     launched, errors = _launch(ready, devices, mode)
     yield from errors

@@ -29,7 +29,8 @@ import numpy as np
 
 from .._render import RenderSpec, _pack, visibility_of
 from ._fit import Prepared, compile_program, report
-from ._model import point_factors
+from ._model import dispatch_point_factors
+from ._report import summary
 
 
 def _mesh_digest(mesh) -> bytes:
@@ -65,34 +66,54 @@ def shared_factors(scenes, dtype, max_lights: int = 256) -> list:
     time, padded to a power of two so that few programs are compiled).
 
     **Returns:** per scene, its factors (the lights in its own order)."""
+    return dispatch_shared_factors(scenes, dtype, max_lights)()
+
+
+def dispatch_shared_factors(scenes, dtype, max_lights: int = 256):
+    """`shared_factors`, dispatched (JAX runs its programs asynchronously): returns
+    the function that waits for them and returns the list, so that the host can do
+    other work meanwhile (`fit_many` reports the chunk before)."""
     groups: dict = {}
     for i, sc in enumerate(scenes):
         key = geometry_key(sc, dtype)
         groups.setdefault(("alone", i) if key is None or not len(sc.lights) else key, []).append(i)
-    out = [None] * len(scenes)
+    pending = []  # (members, [(chunk, fetch), ...]) or (members, fetch) for a scene alone
     for members in groups.values():
         first = scenes[members[0]]
         if len(members) == 1:
-            out[members[0]] = point_factors(first, dtype)
+            pending.append((members, dispatch_point_factors(first, dtype)))
             continue
         by_type: dict = {}
         for i in members:
             for k, light in enumerate(scenes[i].lights):
                 by_type.setdefault(light.group_key, []).append((i, k))
-        rows, shared = {}, None
         vis = visibility_of(first, dtype)  # rasterized once for all the lights
+        calls = []
         for entries in by_type.values():
             for start in range(0, len(entries), max_lights):
                 chunk = entries[start : start + max_lights]
                 lights = [scenes[i].lights[k] for i, k in chunk]
                 lights += [lights[-1]] * (padded_size(len(lights)) - len(lights))
-                cosd, sw, logx, *shared = point_factors(first, dtype, lights, vis)
+                calls.append((chunk, dispatch_point_factors(first, dtype, lights, vis)))
+        pending.append((members, calls))
+
+    def fetch() -> list:
+        out = [None] * len(scenes)
+        for members, calls in pending:
+            if callable(calls):
+                out[members[0]] = calls()
+                continue
+            rows, shared = {}, None
+            for chunk, got in calls:
+                cosd, sw, logx, *shared = got()
                 for j, ik in enumerate(chunk):
                     rows[ik] = (cosd[j], sw[j], logx[j])
-        for i in members:
-            cosd, sw, logx = (np.stack([rows[(i, k)][c] for k in range(len(scenes[i].lights))]) for c in range(3))
-            out[i] = (cosd, sw, logx, *shared)
-    return out
+            for i in members:
+                cosd, sw, logx = (np.stack([rows[(i, k)][c] for k in range(len(scenes[i].lights))]) for c in range(3))
+                out[i] = (cosd, sw, logx, *shared)
+        return out
+
+    return fetch
 
 
 def padded_size(n: int, devices: int = 1) -> int:
@@ -149,9 +170,10 @@ class Launched:
         out, st = jax.device_get((self._out, self._stats))
         fit_seconds = (self._done - self._t0) / self.n
         compile_seconds = self.compile_seconds / self.n
+        summaries = summary(st, self.preps[0].dtype)  # the stack's, in one batched call
         return [
             report(p, jax.tree.map(lambda x, j=j: x[j], out), jax.tree.map(lambda x, j=j: x[j], st),
-                   fit_seconds, compile_seconds)
+                   fit_seconds, compile_seconds, summarized=tuple(x[j] for x in summaries))
             for j, p in enumerate(self.preps)
         ]
 

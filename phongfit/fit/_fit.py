@@ -102,7 +102,7 @@ def _truth_vector(fs: FreeSet, truth, scene: Scene, base: Params) -> np.ndarray 
         )
     except (ValueError, TypeError, IndexError) as err:
         raise FitError(f"truth: cannot be read as the scene's material ({err})") from None
-    return np.asarray(fs.ravel(t, np)[0], np.float64)
+    return np.asarray(fs.vector(t), np.float64)
 
 
 class _Clock:
@@ -239,7 +239,7 @@ def setup(
     start = Params.of_scene(scenes[0])
     put = _on_host if host else to_device
     base = jax.tree.map(lambda x: put(x, dtype), start)
-    v0_np = np.asarray(fs.ravel(start, np)[0], np.float64)
+    v0_np = np.asarray(fs.vector(start), np.float64)
     # Log-space solvers cannot start at 0.
     v0 = put(np.maximum(v0_np, 1e-3), dtype)
     truth_v = _truth_vector(fs, truth, scenes[0], start)
@@ -348,11 +348,12 @@ def _material(fs: FreeSet, start: dict, v) -> dict:
     return {k: values.get(k, start[k]) for k in MATERIAL}
 
 
-def report(p: Prepared, out, stats, fit_seconds: float, compile_seconds: float, clock=None) -> FitResult:
+def report(p: Prepared, out, stats, fit_seconds: float, compile_seconds: float, clock=None, summarized=None) -> FitResult:
     """The `FitResult` of `p` from its solve's outputs `(v, iterations, code, at_bound,
-    (history_v, history_rmse), profile)` and `statistics` at the solution (host arrays)."""
+    (history_v, history_rmse), profile)` and `statistics` at the solution (host
+    arrays); `summarized`: its `summary`, when already made (a stack's, at once)."""
     fs, dtype, truth_v = p.fs, p.dtype, p.truth_v
-    stats = summary(stats, dtype)
+    stats = summary(stats, dtype) if summarized is None else summarized
     v, n_iter, code, at_bound, (hist_v, hist_r), profile = out
     n_iter, code, at_bound = int(n_iter), int(code), bool(at_bound)
     v = np.asarray(v, np.float64)

@@ -186,9 +186,12 @@ def residual(sd: SceneData | SceneBatch, params: Params, own_lights: bool = True
     return model_residual(sd, specular_basis(sd, params.shininess), C).ravel()
 
 
-def gram(sd: SceneData | SceneBatch, S):
+def gram(sd: SceneData | SceneBatch, S, MT=None):
     """Gram matrix of the basis rows [B0; S], (nb, nb), and their products with the
-    target, (nb, 3). The rows of B0 are fixed: their part is precomputed (`sd.G0`)."""
+    target, (nb, 3). The rows of B0 are fixed: their part is precomputed (`sd.G0`).
+    `MT`: a scene's `M` transposed, made once by a caller that calls this in a loop
+    (the contraction over the pixels as the minor axis of both operands runs 4x
+    faster on CPU: 7 against 29 us for a 128x128 fit)."""
     if isinstance(sd, SceneBatch):
         G0 = sd.items.G0
         n0 = G0.shape[1]
@@ -200,7 +203,8 @@ def gram(sd: SceneData | SceneBatch, S):
         )
         return GB, jnp.concatenate([G0[:, :, n0:], P[:, :, n0:]], 1)
     n0 = sd.B0.shape[0]
-    P = S @ sd.M  # (L, n0 + 3): S against B0's rows and the target, in one pass
+    # (L, n0 + 3): S against B0's rows and the target, in one pass
+    P = S @ sd.M if MT is None else jnp.einsum("ln,kn->lk", S, MT)
     GSS = S @ S.T
     GB = jnp.concatenate(
         [jnp.concatenate([sd.G0[:, :n0], P[:, :n0].T], 1), jnp.concatenate([P[:, :n0], GSS], 1)], 0
@@ -390,7 +394,9 @@ def bucket(n: int) -> int:
 
 
 def check_target(scene, target, what="target") -> np.ndarray:
-    """The target as an (H, W, 3 or 4) float64 array, or a FitError naming the mismatch."""
+    """The target as an (H, W, 3 or 4) array of floats (float32 or float64 as given,
+    integers as float64: the fitted pixels are taken to float64 as they are
+    gathered, not the whole image), or a FitError naming the mismatch."""
     h, w = scene.camera.height, scene.camera.width
     try:
         arr = np.asarray(target)
@@ -403,7 +409,8 @@ def check_target(scene, target, what="target") -> np.ndarray:
         )
     if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)) or arr.dtype == bool:
         raise FitError(f"{what}: expected numbers, got dtype {arr.dtype}")
-    arr = arr.astype(np.float64)
+    if arr.dtype not in (np.float32, np.float64):
+        arr = arr.astype(np.float64)
     finite = arr if np.isfinite(arr).all() else np.where(np.isfinite(arr), arr, 0)
     big = max(float(np.max(finite, initial=0)), -float(np.min(finite, initial=0)))
     if big > LIMITS["max_abs"]:
@@ -427,8 +434,10 @@ def _used_pixels(tgt, cov, mask, saturation, H, W):
         counts["alpha_below_1"] = H * W - int(np.count_nonzero(opaque))
         used = used & opaque
     if saturation is not None:
-        # A channel at or above `saturation` (and finite) saturates its pixel.
-        sat = np.logical_or.reduce([(ch >= saturation) & (ch < np.inf) for ch in chans[:3]])
+        # A channel at or above `saturation` (and finite) saturates its pixel (compared
+        # in float64, whatever the target's type).
+        level = np.float64(saturation)
+        sat = np.logical_or.reduce([(ch >= level) & (ch < np.inf) for ch in chans[:3]])
         counts["saturated"] = int(np.count_nonzero(sat))
         used = used & ~sat
     if mask is not None:
@@ -452,17 +461,27 @@ def point_factors(scene, dtype, lights=None, vis=None):
 
     **Returns:** `(cosd, sw, logx, idx, w, covered)`, as `_point_factors` does.
     """
+    return dispatch_point_factors(scene, dtype, lights, vis)()
+
+
+def dispatch_point_factors(scene, dtype, lights=None, vis=None):
+    """`point_factors`, dispatched (JAX runs it asynchronously): returns the function
+    that waits for it and returns its arrays."""
     dt = np.dtype(dtype)
     lights = scene.lights if lights is None else tuple(lights)
     parts = scene_parts(scene, dt)
     if lights is not scene.lights:
         parts = eqx.tree_at(lambda p: p.light_groups, parts, to_jax(group_lights(lights, np), dt))
     out = _point_factors(parts, visibility_of(scene, dt) if vis is None else vis, RenderSpec.of(scene))
-    cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in out)
-    if len(lights):  # back to the given order of lights
-        back = np.argsort(np.asarray(group_order(lights)))
-        cosd, sw, logx = cosd[back], sw[back], logx[back]
-    return cosd, sw, logx, idx, wts, smask
+
+    def fetch():
+        cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in out)
+        if len(lights):  # back to the given order of lights
+            back = np.argsort(np.asarray(group_order(lights)))
+            cosd, sw, logx = cosd[back], sw[back], logx[back]
+        return cosd, sw, logx, idx, wts, smask
+
+    return fetch
 
 
 def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what="target", factors=None, host=False):
@@ -591,20 +610,22 @@ def _scene_data(scene, tgt, factors, mask, dt, saturation, host=False):
     n = len(sel_used)
     L = len(scene.lights)
     n_pad = bucket(n) - n  # zero-padded to a few sizes, so that fits of similar targets share a program
-    cov_u = lay.cov[sel_used]
+    # (The gathers by `take`: 3x faster than numpy's fancy indexing.)
+    cov_u = lay.cov.take(sel_used)
     # [B0^T | y], (n + n_pad, 1 + L + 3): coverage, the diffuse factors, the target
     # minus the background's share.
     M = np.zeros((n + n_pad, 1 + L + 3))
     M[:n, 0] = cov_u
     bg = np.asarray(scene.background, np.float64)
-    for c in range(3):  # (gathered channel by channel: 2x faster than rows of 3)
-        M[:n, 1 + L + c] = tgt[..., c].reshape(H * W)[sel_used] - bg[c] * (1 - cov_u)
+    rows = tgt.reshape(H * W, tgt.shape[2]).take(sel_used, axis=0)
+    for c in range(3):
+        M[:n, 1 + L + c] = rows[:, c] - bg[c] * (1 - cov_u)
     if lay.column is not None:
-        q = lay.column[sel_used]
-        w0 = lay.w[sel_used, 0]
-        M[:n, 1 : 1 + L] = (cosd[:, q] * w0).T
+        q = lay.column.take(sel_used)
+        w0 = lay.w[:, 0].take(sel_used)
+        M[:n, 1 : 1 + L] = (cosd.take(q, axis=1) * w0).T
         Q = n
-        sw_q, logx_q = sw[:, q] * w0, logx[:, q]
+        sw_q, logx_q = sw.take(q, axis=1) * w0, logx.take(q, axis=1)
         idx_j = w_j = None
     else:
         idx_u, w_u = lay.idx[sel_used], lay.w[sel_used]
@@ -618,12 +639,12 @@ def _scene_data(scene, tgt, factors, mask, dt, saturation, host=False):
     Qp = bucket(Q)
     sw_p, logx_p = np.zeros((L, Qp), dt), np.zeros((L, Qp), dt)
     sw_p[:, :Q], logx_p[:, :Q] = sw_q, logx_q
-    B0 = np.ascontiguousarray(M[:, : 1 + L].T)
+    M_dt = _on_host(M, dt)  # on the host, y and B0 are views of it
     leaves = [
-        put(M[:, 1 + L :], dt),  # y
-        put(B0, dt),
-        put(M, dt),
-        put(B0 @ M, dt),  # G0
+        put(M_dt[:, 1 + L :], dt),  # y
+        put(M_dt[:, : 1 + L].T, dt),  # B0
+        put(M_dt, dt),
+        put(M[:, : 1 + L].T @ M, dt),  # G0, from the float64 values
         put(sw_p, dt),
         put(logx_p, dt),
         idx_j,

@@ -57,10 +57,17 @@ class Params(eqx.Module):
     def of_scene(cls, scene, dtype=np.float64) -> "Params":
         m = scene.material
         as_ = lambda x: np.asarray(x, dtype)  # noqa: E731
-        return cls(
-            as_(m.rho_a), as_(m.rho_d), as_(m.rho_s), as_(m.shininess),
-            tuple(LightColours(as_(l.L_a), as_(l.L_d), as_(l.L_s)) for l in scene.lights),
-        )
+        leaves = [as_(m.rho_a), as_(m.rho_d), as_(m.rho_s), as_(m.shininess)]
+        leaves += [as_(getattr(l, k)) for l in scene.lights for k in ("L_a", "L_d", "L_s")]
+        return jax.tree_util.tree_unflatten(_params_def(len(scene.lights)), leaves)
+
+
+@functools.lru_cache(maxsize=64)
+def _params_def(num_lights: int):
+    """The tree structure of a `Params` of `num_lights` lights (`of_scene` builds one
+    from its leaves, without equinox's checks: 30 us a module)."""
+    z, z3 = np.zeros(()), np.zeros(3)
+    return jax.tree_util.tree_structure(Params(z, z, z, z, tuple(LightColours(z3, z3, z3) for _ in range(num_lights))))
 
 
 def names_of(tree) -> list[str]:
@@ -157,6 +164,12 @@ class FreeSet:
             return eqx.combine(jax.tree_util.tree_unflatten(treedef, out), fixed)
 
         return vec, unravel_np
+
+    def vector(self, params: Params) -> np.ndarray:
+        """`ravel(params, numpy)[0]`, the free leaves as one vector, without the
+        function that puts it back (a job's start, in `fit`'s set-up)."""
+        leaves = [np.ravel(x) for x, free in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(self.mask)) if free]
+        return np.concatenate(leaves) if leaves else np.zeros(0)
 
     def values(self, v) -> dict:
         """A free vector as `{name: float or [r, g, b]}` (host side)."""

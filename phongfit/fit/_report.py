@@ -95,28 +95,35 @@ def _gram_jtj(sd, unravel, v, own):
 def summary(stats, dtype):
     """`statistics`' output (host arrays) -> `(standard errors, RSS, number of fitted
     values, largest |target|, number of unseen directions, condition number of the
-    Jacobi-scaled J^T J)`; the rounding thresholds are those of the fit's `dtype`."""
+    Jacobi-scaled J^T J)`; the rounding thresholds are those of the fit's `dtype`.
+    Stacked statistics (a leading axis: `fit_many`'s stacks) give stacked outputs,
+    in one batched eigendecomposition."""
     JTJ, rss, n, ymax = (np.asarray(x, np.float64) for x in stats)
-    p = JTJ.shape[0]
+    p = JTJ.shape[-1]
     eps = float(np.finfo(dtype).eps)
-    sigma2 = rss / max(float(n) - p, 1)
-    d = np.sqrt(np.maximum(np.diagonal(JTJ), 0))
+    sigma2 = rss / np.maximum(n - p, 1)
+    d = np.sqrt(np.maximum(np.diagonal(JTJ, axis1=-2, axis2=-1), 0))
     ds = np.where(d > 0, d, 1)
-    A = JTJ / (ds[:, None] * ds[None, :])
-    if p and np.all(np.isfinite(A)):
-        evals, evecs = np.linalg.eigh(A)
+    A = JTJ / (ds[..., :, None] * ds[..., None, :])
+    finite = np.all(np.isfinite(A), axis=(-2, -1))
+    if p:
+        evals, evecs = np.linalg.eigh(np.where(finite[..., None, None], A, np.eye(p)))
     else:
-        evals, evecs = np.full(p, np.nan), np.full((p, p), np.nan)
-    tol = eps * p * 1e3 * np.max(evals, initial=-np.inf)
-    good = evals > tol
-    inv = (evecs * np.where(good, 1 / np.where(good, evals, 1), 0)) @ evecs.T
-    var = sigma2 * np.diagonal(inv) / (ds * ds)
+        evals, evecs = np.zeros(A.shape[:-1]), np.zeros(A.shape)
+    evals = np.where(finite[..., None], evals, np.nan)
+    evecs = np.where(finite[..., None, None], evecs, np.nan)
+    top = np.max(evals, axis=-1, initial=-np.inf)
+    tol = eps * p * 1e3 * top
+    good = evals > tol[..., None]
+    inv = (evecs * np.where(good, 1 / np.where(good, evals, 1), 0)[..., None, :]) @ np.swapaxes(evecs, -1, -2)
+    var = sigma2[..., None] * np.diagonal(inv, axis1=-2, axis2=-1) / (ds * ds)
     # A parameter is in an unseen direction when it has a share of it above rounding.
     share = max(1e-6, math.sqrt(eps))
-    weak = np.any((~good)[None, :] & (np.abs(evecs) > share), axis=1) | (d == 0)
+    weak = np.any((~good)[..., None, :] & (np.abs(evecs) > share), axis=-1) | (d == 0)
     se = np.where(weak, np.inf, np.sqrt(np.maximum(var, 0)))
-    cond = np.max(evals, initial=np.nan) / max(np.min(evals, initial=np.nan), float(np.finfo(dtype).tiny))
-    return se, rss, n, ymax, np.sum(~good), cond
+    low = np.min(evals, axis=-1, initial=np.inf)
+    cond = top / np.maximum(low, float(np.finfo(dtype).tiny))
+    return se, rss, n, ymax, np.sum(~good, axis=-1), cond
 
 
 def jsonable(x):

@@ -134,6 +134,7 @@ class Projected(eqx.Module):
     theta_ref: jax.Array
     yy: jax.Array
     n: jax.Array
+    MT: tuple  # per scene, its M transposed (None for a SceneBatch, which has its own)
 
     @classmethod
     def build(cls, fs: FreeSet, data, base: Params):
@@ -165,7 +166,8 @@ class Projected(eqx.Module):
         shifted = [map_logx(sd, lambda sw, logx: jnp.where(sw > 0, logx - m, 0)) for sd in shifted]
         yy = sum(jnp.sum(sd.y * sd.y) for sd in shifted)
         n = sum(sd.count for sd in data)
-        return cls(fs, tuple(shifted), m, base, tuple(C_ref), tuple(K), theta_ref, yy, n)
+        MT = tuple(None if isinstance(sd, SceneBatch) else sd.M.T for sd in shifted)  # once, not per solve
+        return cls(fs, tuple(shifted), m, base, tuple(C_ref), tuple(K), theta_ref, yy, n, MT)
 
     @property
     def specular_unknowns(self) -> np.ndarray:
@@ -186,10 +188,10 @@ class Projected(eqx.Module):
         b = jnp.zeros(p, dt)
         parts = []
         f = jnp.exp(s * self.log_peak)  # the lobe at the brightest point
-        for sd, C0, K in zip(self.data, self.C0, self.K):
+        for sd, C0, K, MT in zip(self.data, self.C0, self.K, self.MT):
             S = specular_basis(sd, s)  # relative to the brightest point
             C0 = C0.at[..., sd.B0.shape[-2] :, :].multiply(f)  # fixed specular terms, in the same units
-            GB, By = gram(sd, S)
+            GB, By = gram(sd, S, MT)
             # A leading axis (a SceneBatch: many scenes of one shape) is summed over.
             G = G + jnp.einsum("...bcj,...be,...eck->jk", K, GB, K)
             b = b + jnp.einsum("...bcj,...bc->j", K, By - GB @ C0)
