@@ -178,6 +178,12 @@ class Projected(eqx.Module):
     def s_of(self, u):
         return jnp.exp(u) if self.fs.s_free else self.base.shininess
 
+    def _bases(self, s) -> list:
+        """Per scene, its specular bases at s (relative to the brightest point) and
+        its fixed coefficients with their specular rows in the same units."""
+        f = jnp.exp(s * self.log_peak)  # the lobe at the brightest point
+        return [(specular_basis(sd, s), C0.at[..., sd.B0.shape[-2] :, :].multiply(f)) for sd, C0 in zip(self.data, self.C0)]
+
     def solve(self, u):
         """Exact non-negative linear coefficients at u, their offsets from the
         reference, s and the specular bases."""
@@ -187,10 +193,7 @@ class Projected(eqx.Module):
         G = jnp.zeros((p, p), dt)
         b = jnp.zeros(p, dt)
         parts = []
-        f = jnp.exp(s * self.log_peak)  # the lobe at the brightest point
-        for sd, C0, K, MT in zip(self.data, self.C0, self.K, self.MT):
-            S = specular_basis(sd, s)  # relative to the brightest point
-            C0 = C0.at[..., sd.B0.shape[-2] :, :].multiply(f)  # fixed specular terms, in the same units
+        for sd, (S, C0), K, MT in zip(self.data, self._bases(s), self.K, self.MT):
             GB, By = gram(sd, S, MT)
             # A leading axis (a SceneBatch: many scenes of one shape) is summed over.
             G = G + jnp.einsum("...bcj,...be,...eck->jk", K, GB, K)
@@ -214,17 +217,25 @@ class Projected(eqx.Module):
         """The least RSS at u, from the residuals themselves (accurate in float32)."""
         return self.point(u)[0]
 
+    def rss_at(self, u, delta):
+        """`rss(u)` with the linear offsets `delta` that `solve(u)` finds, already
+        known (`quick_point`'s): one pass over the pixels, no Gram matrix or solve."""
+        s = self.s_of(jnp.asarray(u, self.yy.dtype))
+        rs = [model_residual(sd, S, C0 + K @ delta).ravel() for sd, (S, C0), K in zip(self.data, self._bases(s), self.K)]
+        r = jnp.concatenate(rs) / jnp.sqrt(self.n)
+        return jnp.sum(r * r) * self.n
+
     def point(self, u):
         """`(rss, natural free vector)` at u."""
         r, v = self.residual(u)
         return jnp.sum(r * r) * self.n, v
 
     def quick_point(self, u):
-        r"""`(rss, bound, natural free vector)` at u with the RSS from the normal
+        r"""`(rss, bound, natural free vector, delta)` at u with the RSS from the normal
         equations, $y^T y - 2 C \cdot By + C \cdot G C$ on the shifted target: no pass
         over the pixels beyond the Gram matrix's. `bound` bounds its rounding error
         (the expansion cancels: where the RSS is small against its terms, only
-        `rss` from the residuals is accurate)."""
+        `rss` from the residuals is accurate; `rss_at(u, delta)` gives it)."""
         theta, delta, s, parts = self.solve(u)
         rss = self.yy
         size = jnp.abs(self.yy)
@@ -234,7 +245,7 @@ class Projected(eqx.Module):
             rss = rss - 2 * cb + cgc
             size = size + 2 * jnp.abs(cb) + jnp.abs(cgc)
         bound = 64 * jnp.finfo(rss.dtype).eps * size
-        return rss, bound, theta_to_natural(self.fs, theta, s, self.base)
+        return rss, bound, theta_to_natural(self.fs, theta, s, self.base), delta
 
     def residual_shape(self):
         return (sum(int(sd.y.size) for sd in self.data),)
@@ -375,7 +386,7 @@ def varpro(fs: FreeSet, data, base: Params, max_steps: int, rtol: float, atol: f
         profile = Profile(jnp.zeros(1, dt), (rss * prob.n)[None], v[None])
         return v, jnp.array(1), jnp.array(0), jnp.array(False), (v[None], jnp.sqrt(rss)[None]), profile
     grid = scan_grid(dt)
-    rss, bound, vs = jax.lax.map(prob.quick_point, grid, batch_size=scan_batch_size(data, SCAN_POINTS))
+    rss, bound, vs, deltas = jax.lax.map(prob.quick_point, grid, batch_size=scan_batch_size(data, SCAN_POINTS))
     # The profile's RSS from the residuals themselves wherever the verdict reads it:
     # at the points that may lie within 10x of the least (an answer there may be
     # "as low", or lower); far above, the normal equations' value is good enough.
@@ -384,7 +395,7 @@ def varpro(fs: FreeSet, data, base: Params, max_steps: int, rtol: float, atol: f
     # (A loop over those points alone: a map over all of them with a `cond` each
     # costs a step per grid point.)
     at = jnp.nonzero(near, size=SCAN_POINTS, fill_value=0)[0]
-    rss = jax.lax.fori_loop(0, jnp.sum(near), lambda i, r: r.at[at[i]].set(prob.rss(grid[at[i]])), rss)
+    rss = jax.lax.fori_loop(0, jnp.sum(near), lambda i, r: r.at[at[i]].set(prob.rss_at(grid[at[i]], deltas[at[i]])), rss)
     rss = jnp.where(jnp.isfinite(rss), rss, jnp.inf)
     u0 = grid[jnp.argmin(rss)]
     u, v, n, code, at_bound, hist, rss_u = refine(prob, u0, max_steps - 1, rtol, atol, token=token)
