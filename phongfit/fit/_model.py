@@ -543,7 +543,6 @@ def _group_factors(scenes, dt) -> list:
     if spec.shading == "phong" and spec.supersample == 1:
         covered = np.asarray(parts.source.covered(np.asarray(vis)))
         sel = np.flatnonzero(covered.ravel()).astype(np.int32)
-        sel.flags.writeable = False  # shared by the scenes' layouts (`_layout`)
         sel_pad = to_device(np.pad(sel, (0, bucket(len(sel)) - len(sel))), dt)
     cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in _point_factors(parts, vis, spec, sel_pad))
     if lights:  # back to the scenes' order of lights
@@ -567,20 +566,9 @@ class _Layout(NamedTuple):
     column: np.ndarray | None  # (H W,) the factors' column of a pixel that is one shading point
 
 
-_LAYOUTS: list = []  # the last few layouts, with the arrays they were made from
-
-
 def _layout(idx, wts, smask, sel, H, W, k, per_pixel) -> _Layout:
     """The `_Layout` of a scheme's pixel map (`idx`, `wts`, coverage `smask`, bottom
-    row first). Fits that share their shading points (`fit_many`'s stacks, one
-    object under many lights) are handed the same arrays, so the layout of the last
-    few is kept (the arrays, read-only, kept with it: the same objects, not equal
-    ones)."""
-    args = (idx, wts, smask, sel)
-    frozen = all(a is None or (isinstance(a, np.ndarray) and not a.flags.writeable) for a in args)
-    for key, lay in _LAYOUTS:
-        if all(a is b for a, b in zip(key[:4], args)) and key[4:] == (H, W, k, per_pixel):
-            return lay
+    row first; `sel`: the raster-order samples the factors' columns stand for)."""
     kk = k * k
     K = idx.shape[-1]
     flat = lambda a: a[::-1].reshape(H, k, W, k, K).swapaxes(1, 2).reshape(H * W, kk * K)  # noqa: E731
@@ -593,11 +581,7 @@ def _layout(idx, wts, smask, sel, H, W, k, per_pixel) -> _Layout:
         # columns are the covered samples `sel` (sorted; a fitted pixel is covered,
         # so it is among them), or every sample (`sel` None: `point_factors`).
         column = idx_px[:, 0] if sel is None else np.searchsorted(sel, idx_px[:, 0])
-    lay = _Layout(idx_px, w_px, cov, column)
-    if frozen:
-        _LAYOUTS.insert(0, ((*args, H, W, k, per_pixel), lay))
-        del _LAYOUTS[4:]
-    return lay
+    return _Layout(idx_px, w_px, cov, column)
 
 
 def _scene_data(scene, tgt, factors, mask, dt, saturation, host=False):

@@ -153,7 +153,7 @@ class FreeSet:
             return vec, lambda v: eqx.combine(unravel(v), fixed)
         leaves, treedef = jax.tree_util.tree_flatten(free)
         shapes = [np.shape(x) for x in leaves]
-        vec = np.concatenate([np.ravel(x) for x in leaves]) if leaves else np.zeros(0)
+        vec = self.vector(params)
 
         def unravel_np(v):
             out, off = [], 0

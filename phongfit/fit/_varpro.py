@@ -206,23 +206,24 @@ class Projected(eqx.Module):
         theta = jnp.maximum(self.theta_ref + jnp.where(spec, natural, delta), 0)
         return theta, delta, s, parts
 
+    def _scaled_residual(self, delta, bases):
+        """The residual (scaled by 1/sqrt(n)) at the linear offsets `delta`, with each
+        scene's `(S, C0)` of `_bases`."""
+        rs = [model_residual(sd, S, C0 + K @ delta).ravel() for sd, (S, C0), K in zip(self.data, bases, self.K)]
+        return jnp.concatenate(rs) / jnp.sqrt(self.n)
+
     def residual(self, u, args=None):
         """The projected residual at u (scaled by 1/sqrt(n)), and the natural free vector."""
         theta, delta, s, parts = self.solve(u)
-        rs = [model_residual(sd, S, C0 + K @ delta).ravel() for sd, (S, C0, _, _), K in zip(self.data, parts, self.K)]
-        r = jnp.concatenate(rs) / jnp.sqrt(self.n)
+        r = self._scaled_residual(delta, [(S, C0) for S, C0, _, _ in parts])
         return r, theta_to_natural(self.fs, theta, s, self.base)
 
-    def rss(self, u):
-        """The least RSS at u, from the residuals themselves (accurate in float32)."""
-        return self.point(u)[0]
-
     def rss_at(self, u, delta):
-        """`rss(u)` with the linear offsets `delta` that `solve(u)` finds, already
-        known (`quick_point`'s): one pass over the pixels, no Gram matrix or solve."""
+        """The least RSS at u, from the residuals themselves (accurate in float32),
+        with the linear offsets `delta` that `solve(u)` finds already known
+        (`quick_point`'s): one pass over the pixels, no Gram matrix or solve."""
         s = self.s_of(jnp.asarray(u, self.yy.dtype))
-        rs = [model_residual(sd, S, C0 + K @ delta).ravel() for sd, (S, C0), K in zip(self.data, self._bases(s), self.K)]
-        r = jnp.concatenate(rs) / jnp.sqrt(self.n)
+        r = self._scaled_residual(delta, self._bases(s))
         return jnp.sum(r * r) * self.n
 
     def point(self, u):
