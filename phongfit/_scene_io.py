@@ -131,15 +131,25 @@ def _coefficient(v, field):
     return np.array(_number(v, field, nonneg=True))
 
 
+def _show_int(v: int) -> str:
+    """An integer for a one-line message: as it is up to 15 digits, else its sign
+    and length (a 401-digit integer converts to no float, and fills no line)."""
+    if abs(v) < 10**15:
+        return str(v)
+    return f"{'-' if v < 0 else ''}an integer of {len(str(abs(v)))} digits"
+
+
 def _integer(v, field, lo=None, hi=None):
+    """Every integer field of a scene file is read here: Python ints of any size
+    (JSON allows 4,300 digits) are compared as ints, never converted to float."""
     integral = isinstance(v, (int, np.integer)) or (isinstance(v, float) and math.isfinite(v) and v.is_integer())
     if isinstance(v, bool) or not integral:
         fail(field, f"expected an integer, got {_show(v)}")
     v = int(v)
     if lo is not None and v < lo:
-        fail(field, f"must be >= {lo}, got {v}")
+        fail(field, f"must be >= {lo}, got {_show_int(v)}")
     if hi is not None and v > hi:
-        fail(field, f"must be <= {hi}, got {v if abs(v) < 10**12 else f'{v:.3g}'}")
+        fail(field, f"must be <= {hi}, got {_show_int(v)}")
     return v
 
 

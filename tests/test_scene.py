@@ -249,3 +249,69 @@ def test_default_scene_fields():
     np.testing.assert_array_equal(s.background, [0, 0, 0])
     assert s.to_dict()["mesh"] == {"builtin": "blob", "subdivisions": 4, "seed": 0}
     assert pf.default_scene(camera={"width": 32}).camera.width == 32
+
+
+# -- huge integers -------------------------------------------------------------------
+
+# (builtin or None, dotted path) for every integer field of a scene file: the mesh
+# builtins' integer parameters from BUILTINS, then the camera's and the options'.
+def _integer_fields():
+    from phongfit._meshes import BUILTINS
+
+    fields = [(name, f"mesh.{k}") for name, (_, spec) in BUILTINS.items() for k, (typ, *_) in spec.items() if typ is int]
+    for projection in ("perspective", "orthographic"):
+        fields += [(projection, "camera.width"), (projection, "camera.height")]
+    return fields + [(None, "supersample")]
+
+
+INTEGER_FIELDS = _integer_fields()
+
+
+def _with_integer(where, dotted, value):
+    d = _base()
+    if dotted.startswith("mesh."):
+        d["mesh"] = {"builtin": where}
+    if where == "orthographic":
+        d["camera"].update(projection="orthographic", height_world=2.0)
+        del d["camera"]["fov_y"]
+    return _set(d, dotted, value)
+
+
+def test_the_integer_fields_are_all_enumerated(monkeypatch):
+    """Every field the reader takes through `_integer` is in INTEGER_FIELDS (a new
+    integer field that the list forgets fails here)."""
+    from phongfit import _scene_io
+
+    seen = set()
+    real = _scene_io._integer
+
+    def spy(v, field, *args, **kwargs):
+        seen.add(field)
+        return real(v, field, *args, **kwargs)
+
+    monkeypatch.setattr(_scene_io, "_integer", spy)
+    for where, dotted in INTEGER_FIELDS:
+        pf.Scene.from_dict(_with_integer(where, dotted, 3))
+    assert seen == {dotted for _, dotted in INTEGER_FIELDS}
+
+
+@pytest.mark.parametrize("sign", [1, -1], ids=["positive", "negative"])
+@pytest.mark.parametrize("where, dotted", INTEGER_FIELDS, ids=[f"{w}:{f}" for w, f in INTEGER_FIELDS])
+def test_a_401_digit_integer_is_refused_naming_the_field(tmp_path, capsys, where, dotted, sign):
+    """0.2 crashed with OverflowError (the message formatted the integer as a float)."""
+    from phongfit import _cli
+
+    big = sign * 10**400
+    text = json.dumps(_with_integer(where, dotted, big))
+    assert str(10**400) in text  # a 401-digit literal in the file
+    with pytest.raises(pf.SceneError) as info:
+        _load_text(tmp_path, text)
+    msg = str(info.value)
+    assert msg.startswith(f"{dotted}: must be {'<=' if sign > 0 else '>='} "), msg
+    assert msg.endswith("an integer of 401 digits") and "\n" not in msg and len(msg) < 100, msg
+
+    out = tmp_path / "out.png"
+    code = _cli.main(["render", str(tmp_path / "scene.json"), "--out", str(out)])
+    stdout, err = capsys.readouterr()
+    assert code == 2 and stdout == "" and not out.exists()
+    assert err == f"phongfit: error: {msg}\n"
