@@ -19,6 +19,8 @@ eats the machine's memory.
   to someone else and is not in yet are `xfail(strict=True)` with the owner
   (`OPEN`): when the fix lands they XPASS, which fails, and the mark (and the
   `OPEN` entry, which also keeps the fuzzer off that class of input) goes.
+  `test_no_finding_is_open` fails while any entry is left in `OPEN` or
+  `CLI_OPEN`: an open finding is a red suite, not a quiet xfail.
 - `test_cli_hostile_command_line`: 81 command lines (bad flags, missing files,
   FIFOs, /dev/zero, folders as paths, unwritable --out, ...): exit status 2,
   one line, no file written.
@@ -1175,8 +1177,29 @@ def test_issue_13(case_id, files, fit_case, tmp_path):
         _CASE["open"] = False
 
 
-def test_every_open_item_has_a_case():
-    assert set(OPEN) <= set(ISSUE_CASES), set(OPEN) - set(ISSUE_CASES)
+def _open_findings(open_items: dict, cli_open: dict) -> list[str]:
+    """One line per finding still open (or naming no case): what
+    `test_no_finding_is_open` reports."""
+    lines = [f"{k}: open ({why})" for k, why in open_items.items()]
+    lines += [f"{k}: open on the command line ({why})" for k, why in cli_open.items()]
+    lines += [f"{k}: names no case of test_issue_13" for k in open_items if k not in ISSUE_CASES]
+    lines += [f"{k}: names no case of test_cli_hostile_command_line" for k in cli_open if k not in {c[0] for c in CLI_CASES}]
+    return lines
+
+
+def test_no_finding_is_open():
+    """Every finding of the fuzzing run is fixed: an id left in `OPEN` or
+    `CLI_OPEN` (its case xfails, and the fuzzers stay off its class of input)
+    fails here until the fix lands and the entry goes."""
+    assert _open_findings(OPEN, CLI_OPEN) == []
+
+
+def test_an_open_finding_fails_the_check():
+    """The check above can fail: a planted open item (real or misspelt) is reported."""
+    assert _open_findings({"int-literal-too-large-for-float": LEAD_SCENE}, {}) == [
+        f"int-literal-too-large-for-float: open ({LEAD_SCENE})"
+    ]
+    assert len(_open_findings({"no-such-case": LEAD_SCENE}, {"scene-bigint": IO})) == 3
 
 
 # -- the command line: 81 hostile command lines --------------------------------------
