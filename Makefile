@@ -7,7 +7,9 @@
 #   make docs        serve the documentation site (mkdocs serve, http://127.0.0.1:8000)
 .PHONY: setup demo test test-fast lint bench docs
 
-# mkdocs-material's banner about its successor, printed on every build.
+# mkdocs-material's banner about its successor, printed on every build. (The
+# docs build below must not take --quiet instead: it hides the warnings that
+# --strict turns into a failure; tests/test_docs.py checks this line.)
 export NO_MKDOCS_2_WARNING := 1
 
 setup:
@@ -19,7 +21,7 @@ demo: setup
 # The optional backends are installed by the set-up, so here a missing OpenGL
 # context or Mitsuba fails the suite instead of skipping it.
 test: setup lint
-	.venv/bin/mkdocs build --strict --quiet --site-dir site
+	.venv/bin/mkdocs build --strict --site-dir site
 	PHONGFIT_REQUIRE_GL=1 PHONGFIT_REQUIRE_MITSUBA=1 PHONGFIT_REQUIRE_DASK=1 .venv/bin/python -m pytest -q -n 2 --durations=15
 
 test-fast: setup

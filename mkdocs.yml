@@ -104,6 +104,8 @@ nav:
       - Performance: performance.md
       - Time to answer: latency.md
       - Fitting: fitting.md
+      - Fitting photographs: photos.md
+      - Numerical stability: stability.md
       - Many fits: scale.md
       - Mitsuba bridge: mitsuba.md
   - API reference:

@@ -137,6 +137,95 @@ def test_every_public_subpackage_is_listed():
     assert not unlisted, f"public subpackages missing from MODULES in tests/test_docs.py: {unlisted}"
 
 
+# -- the site's nav and its strict build --------------------------------------------
+
+
+def _config() -> dict:
+    import yaml
+
+    with open(os.path.join(ROOT, "mkdocs.yml"), encoding="utf-8") as f:
+        return yaml.safe_load(f)
+
+
+def nav_pages(nav) -> list[str]:
+    """The pages (paths relative to docs/) that mkdocs.yml's nav lists, in order."""
+    if isinstance(nav, str):
+        return [nav]
+    if isinstance(nav, dict):
+        return [p for v in nav.values() for p in nav_pages(v)]
+    return [p for item in nav for p in nav_pages(item)]
+
+
+def _without(nav, page):
+    """The nav with `page` left out (and any section it leaves empty)."""
+    if isinstance(nav, list):
+        kept = [_without(item, page) for item in nav]
+        return [item for item in kept if item not in (None, [], {})]
+    if isinstance(nav, dict):
+        kept = {k: _without(v, page) for k, v in nav.items()}
+        return {k: v for k, v in kept.items() if v not in (None, [], {})} or None
+    return None if nav == page else nav
+
+
+def _make_test_docs_command() -> list[str]:
+    """`make test`'s `mkdocs build ...` line of the Makefile, as argv (without
+    its --site-dir)."""
+    with open(os.path.join(ROOT, "Makefile"), encoding="utf-8") as f:
+        lines = [line.split() for line in f if re.match(r"\s+\S*mkdocs build\b", line)]
+    assert len(lines) == 1, "expected one `mkdocs build` line in the Makefile"
+    argv = lines[0][1:]
+    if "--site-dir" in argv:
+        i = argv.index("--site-dir")
+        del argv[i : i + 2]
+    return argv
+
+
+def test_every_docs_page_is_in_the_nav():
+    pages = sorted(
+        os.path.relpath(os.path.join(folder, f), DOCS).replace(os.sep, "/")
+        for folder, _, files in os.walk(DOCS)
+        for f in files
+        if f.endswith(".md")
+    )
+    listed = nav_pages(_config()["nav"])
+    assert sorted(set(listed)) == sorted(listed), "a page is listed twice in mkdocs.yml's nav"
+    assert [p for p in pages if p not in listed] == [], "docs pages missing from mkdocs.yml's nav"
+    assert [p for p in listed if p not in pages] == [], "mkdocs.yml's nav lists pages that do not exist"
+
+
+def test_make_test_docs_build_fails_on_a_page_missing_from_the_nav(tmp_path):
+    """`make test`'s own docs build (the Makefile's flags: --strict, and no
+    --quiet, which hid the warnings that --strict counts) fails when a page is
+    left out of the nav. The site is the real one (docs/ and the API pages);
+    only the nav lacks docs/stability.md."""
+    import subprocess
+    import sys
+
+    import yaml
+
+    argv = _make_test_docs_command()
+    assert argv[:2] == ["build", "--strict"] and "--quiet" not in argv and "-q" not in argv, argv
+    config = _config()
+    assert "stability.md" in nav_pages(config["nav"])
+    config["nav"] = _without(config["nav"], "stability.md")
+    assert "stability.md" not in nav_pages(config["nav"])
+    config["docs_dir"] = DOCS
+    config.pop("watch", None)
+    config["plugins"][[i for i, p in enumerate(config["plugins"]) if "mkdocstrings" in str(p)][0]][
+        "mkdocstrings"]["handlers"]["python"]["paths"] = [ROOT]
+    path = tmp_path / "mkdocs.yml"
+    path.write_text(yaml.safe_dump(config, sort_keys=False), encoding="utf-8")
+    env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "mkdocs", *argv, "-f", str(path), "--site-dir", str(tmp_path / "site")],
+        capture_output=True, text=True, env=env, timeout=300,
+    )
+    log = proc.stdout + proc.stderr
+    assert proc.returncode != 0, log
+    assert re.search(r"not included in the \"nav\" configuration:\s*- stability\.md\s", log), log
+    assert "Aborted with 1 warnings in strict mode" in log, log  # that one, nothing else
+
+
 # -- the tutorials ---------------------------------------------------------------
 
 FENCE = re.compile(r"^```(\w+)([^\n]*)\n(.*?)^```\s*$", re.M | re.S)
