@@ -110,6 +110,7 @@ nav:
       - Mitsuba bridge: mitsuba.md
   - API reference:
       - Scenes: api/scene.md
+      - Errors: api/errors.md
       - Rendering: api/render.md
       - Fitting (phongfit.fit): api/fit.md
       - Many fits (phongfit.batch): api/batch.md

@@ -20,6 +20,7 @@ import time
 
 from . import _signals
 from ._atomic import atomic_path, probe_folder
+from ._errors import PhongfitError
 
 PROG = "phongfit"
 BACKENDS = ("jax", "glsl", "mitsuba")
@@ -30,11 +31,11 @@ PLOT_OUT = (".png", ".pdf", ".svg")
 ENCODINGS = ("srgb", "linear")
 
 
-class InputError(Exception):
+class InputError(PhongfitError, ValueError):
     """A bad input found by the command line itself (exit status 2)."""
 
 
-class NotBuilt(Exception):
+class NotBuilt(PhongfitError, RuntimeError):
     """A feature whose module is not there (exit status 1)."""
 
 

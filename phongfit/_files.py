@@ -11,6 +11,8 @@ Callers turn `InputFileError` into their own one-line error that names the field
 import os
 import stat
 
+from ._errors import PhongfitError
+
 MiB = 1 << 20
 GiB = 1 << 30
 
@@ -23,7 +25,7 @@ MAX_BYTES = {
 }
 
 
-class InputFileError(ValueError):
+class InputFileError(PhongfitError, ValueError):
     """An input path is not a readable regular file within its size cap (one line)."""
 
 

@@ -8,6 +8,7 @@ import numpy as np
 from ._atomic import atomic_path
 from ._scene import Scene
 from ._typing import AnyTarget, Target
+from .io._image import ImageError
 
 #: The formats a report is written in, by file extension.
 FORMATS = {".png": "png", ".pdf": "pdf", ".svg": "svg"}
@@ -43,7 +44,7 @@ def plot_fit_report(
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
     if ext not in FORMATS:
-        raise ValueError(f"{path}: unsupported extension {ext or '(none)'!r} for a report (use one of: {', '.join(FORMATS)})")
+        raise ImageError(f"{path}: unsupported extension {ext or '(none)'!r} for a report (use one of: {', '.join(FORMATS)})")
     import matplotlib
 
     matplotlib.use("Agg", force=False)

@@ -2,8 +2,10 @@
 
 import importlib
 
+from ._errors import PhongfitError
 
-class MissingExtra(ImportError):
+
+class MissingExtra(PhongfitError, ImportError):
     """An optional dependency is missing; the message says which extra to install."""
 
 

@@ -43,6 +43,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._cache import program
+from ._errors import SceneError
 from ._numerics import Vec3, safe_div, stack
 from ._typing import Leaf
 
@@ -429,7 +430,7 @@ def interpolate(
     if mode == "flat":
         v = faces[:, 2 if provoking_vertex == "last" else 0]
         return gather_faces(attr[v], frags)
-    raise ValueError(f"interpolate: unknown mode {mode!r} (expected 'smooth' or 'flat')")
+    raise SceneError(f"interpolate: unknown mode {mode!r} (expected 'smooth' or 'flat')")
 
 
 def gather_faces(face_attr: Float[Leaf, "F C"], frags: Fragments) -> Float[Array, "H W C"]:

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Bool, Float, Int
 
+from ._errors import SceneError as SceneError
 from ._geometry import unit_rows_np, vertex_normals_np
 from ._numerics import Vec3, normalize, sqrt_of_square, sub, unstack
 from ._typing import Coefficient, Leaf
@@ -43,10 +44,6 @@ COMPONENTS = ("ambient", "diffuse", "specular")
 PROVOKING = ("last", "first")
 PROJECTIONS = ("perspective", "orthographic")
 MAX_SUPERSAMPLE = 16
-
-
-class SceneError(ValueError):
-    """A scene (file, dict or option) is invalid; the message names the field."""
 
 
 def fail(field: str, msg: str):

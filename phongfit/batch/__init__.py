@@ -71,9 +71,9 @@ def fit_many(
     if executor not in EXECUTORS:
         raise ExecutorError(f"executor: expected one of {', '.join(EXECUTORS)}, got {executor!r}")
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ValueError(f"batch_size: expected an integer >= 1, got {batch_size!r}")
+        raise _fit_error(f"batch_size: expected an integer >= 1, got {batch_size!r}")
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
-        raise ValueError(f"workers: expected an integer >= 0, got {workers!r}")
+        raise _fit_error(f"workers: expected an integer >= 0, got {workers!r}")
     results = ResultsFile(out) if out is not None else None
     lines: dict = {}
     try:
@@ -112,3 +112,10 @@ def _key(job_id) -> str:
 
 
 __all__ = ["fit_many", "JobError", "JobFileError", "ResultsFileError", "ExecutorError"]
+
+
+def _fit_error(message: str):
+    """A `phongfit.FitError` for a bad option (imported here only: phongfit.fit imports JAX)."""
+    from ..fit._params import FitError
+
+    return FitError(message)

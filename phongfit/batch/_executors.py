@@ -7,12 +7,13 @@ chunks per worker are in flight, so that a long job file is not all sent at once
 
 import os
 
+from .._errors import PhongfitError
 from ._run import _chunks, current_config, one_line, run_chunk, run_jobs
 
 EXECUTORS = ("local", "dask")
 
 
-class ExecutorError(RuntimeError):
+class ExecutorError(PhongfitError, RuntimeError):
     """The executor cannot go on (a worker died, no scheduler); one line."""
 
 

@@ -12,6 +12,7 @@ a `Scene` and an image array in place of the paths.
 import json
 import os
 
+from .._errors import PhongfitError
 from .._files import InputFileError, read_input
 
 #: The keys a job may have, besides "id".
@@ -20,11 +21,11 @@ JOB_KEYS = ("scene", "target", "mask", "free", "solver", "max_steps", "rtol", "a
 IMAGE_IN = (".exr", ".png", ".jpg", ".jpeg", ".npy")
 
 
-class JobFileError(ValueError):
+class JobFileError(PhongfitError, ValueError):
     """A job file that cannot be run at all (not JSON lines, ids missing or repeated)."""
 
 
-class JobError(ValueError):
+class JobError(PhongfitError, ValueError):
     """One job cannot run (its result is an error line; the other jobs go on)."""
 
 

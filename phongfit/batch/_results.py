@@ -9,8 +9,10 @@ import json
 import math
 import os
 
+from .._errors import PhongfitError
 
-class ResultsFileError(ValueError):
+
+class ResultsFileError(PhongfitError, ValueError):
     """A results file that is not one phongfit wrote (one line)."""
 
 

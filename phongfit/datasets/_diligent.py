@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from jaxtyping import Bool, Float64
 
+from .._errors import PhongfitError
 from .._files import InputFileError, read_input
 from ..io._image import ImageError, load_mask, load_normal_map, read_image_codes
 
@@ -27,7 +28,7 @@ LIGHT_TOLERANCE = 1e-3
 SATURATED = 65535
 
 
-class DatasetError(ValueError):
+class DatasetError(PhongfitError, ValueError):
     """A dataset folder is incomplete or inconsistent (one line naming the file)."""
 
 

@@ -30,6 +30,7 @@ import numpy as np
 from .._render import RenderSpec, _pack, visibility_of
 from ._fit import Prepared, compile_program, report
 from ._model import dispatch_point_factors
+from ._params import FitError
 from ._report import summary
 
 
@@ -194,7 +195,7 @@ def launch_batch(preps: list[Prepared], devices=None, mode: str | None = None) -
     devices = list(jax.devices() if devices is None else devices)
     mode = default_mode(devices) if mode is None else mode
     if mode not in MODES:
-        raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
+        raise FitError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
     n = len(preps)
     size = padded_size(n, len(devices))
     items = preps + [preps[-1]] * (size - n)

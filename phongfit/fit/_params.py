@@ -21,6 +21,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Float
 
+from .._errors import PhongfitError
 from .._typing import Coefficient, Leaf
 
 RHOS = ("rho_a", "rho_d", "rho_s")
@@ -32,7 +33,7 @@ _LIGHT_RE = re.compile(r"^lights\[(\d+)\]\.(L_a|L_d|L_s)$")
 _FREE_NAME_RE = re.compile(r"^(rho_a|rho_d|rho_s|shininess|L_a|L_d|L_s|lights\[\d+\]\.L_[ads])$")
 
 
-class FitError(ValueError):
+class FitError(PhongfitError, ValueError):
     """A fit cannot be set up (bad target, bad `free`, nothing to fit); one line."""
 
 

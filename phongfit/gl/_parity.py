@@ -14,6 +14,8 @@ import os
 
 import numpy as np
 
+from ..io._image import ImageError
+
 #: Pass thresholds (tests/test_gl_parity.py, docs/validation.md).
 MAX_COVERAGE_MISMATCH = 1e-3  # fraction of all pixels
 MAX_P999 = 1e-3  # gouraud, phong: 99.9th percentile of |difference|
@@ -39,7 +41,7 @@ def compare(img_jax, img_gl) -> dict:
     a = np.asarray(img_jax, np.float64)
     b = np.asarray(img_gl, np.float64)
     if a.shape != b.shape:
-        raise ValueError(f"compare: shapes differ: {a.shape} vs {b.shape}")
+        raise ImageError(f"compare: shapes differ: {a.shape} vs {b.shape}")
     cov_a, cov_b = a[..., 3] > 0.5, b[..., 3] > 0.5
     mismatch = cov_a != cov_b
     inner = erode8(cov_a & cov_b)

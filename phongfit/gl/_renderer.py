@@ -34,6 +34,7 @@ import re
 
 import numpy as np
 
+from .._errors import PhongfitError, SceneError
 from .._geometry import view_projection_np
 from .._optional import MissingExtra, require
 
@@ -51,7 +52,7 @@ _PROGRAMS = {
 _EGL_HINT = "install Mesa's EGL and GL drivers, e.g. apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri"
 
 
-class GLUnavailable(RuntimeError):
+class GLUnavailable(PhongfitError, RuntimeError):
     """No OpenGL 3.3 context can be had here (no moderngl, no EGL, no driver)."""
 
 
@@ -130,7 +131,7 @@ class GLRenderer:
         """The compiled program of a shading scheme (compiled once, then cached)."""
         if shading not in self._programs:
             if shading not in _PROGRAMS:
-                raise ValueError(f"shading: unknown value {shading!r} (expected one of: {', '.join(_PROGRAMS)})")
+                raise SceneError(f"shading: unknown value {shading!r} (expected one of: {', '.join(_PROGRAMS)})")
             vs, gs, fs = _PROGRAMS[shading]
             self._programs[shading] = self.ctx.program(
                 vertex_shader=read_shader(vs),
@@ -147,7 +148,7 @@ class GLRenderer:
         normals = np.ascontiguousarray(np.asarray(mesh.normals, np.float64).astype("f4"))
         faces = np.ascontiguousarray(np.asarray(mesh.faces).astype("i4"))
         if faces.size and (faces.min() < 0 or faces.max() >= len(positions)):
-            raise ValueError("mesh.faces: vertex index out of range")
+            raise SceneError("mesh.faces: vertex index out of range")
         self._buffers = (
             self.ctx.buffer(positions.tobytes()),
             self.ctx.buffer(normals.tobytes()),
@@ -225,7 +226,7 @@ class GLRenderer:
         self._set(prog, "shininess", float(m.shininess))
         lights = scene.lights
         if len(lights) > MAX_LIGHTS:
-            raise ValueError(f"lights: the GLSL renderer takes at most {MAX_LIGHTS} lights, got {len(lights)}")
+            raise SceneError(f"lights: the GLSL renderer takes at most {MAX_LIGHTS} lights, got {len(lights)}")
         uniforms = [light.gl_uniforms() for light in lights]
         column = lambda key: [u[key] for u in uniforms]  # noqa: E731
         self._set(prog, "num_lights", len(lights))

@@ -27,6 +27,7 @@ import numpy as np
 from jaxtyping import Bool, Float, Float64
 
 from .._atomic import atomic_path
+from .._errors import PhongfitError
 from .._files import InputFileError, read_input
 
 __all__ = ["ImageError", "save_image", "load_image", "load_normal_map", "load_mask", "read_image_codes"]
@@ -42,7 +43,7 @@ ENCODINGS = ("srgb", "linear")
 MAX_PIXELS = 1 << 26
 
 
-class ImageError(ValueError):
+class ImageError(PhongfitError, ValueError):
     """An image cannot be written or read (one line)."""
 
 

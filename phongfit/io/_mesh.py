@@ -34,6 +34,7 @@ import warnings
 import numpy as np
 from jaxtyping import Float64, Int32
 
+from .._errors import PhongfitError
 from .._files import InputFileError, read_input
 from .._geometry import vertex_normals_np
 
@@ -45,7 +46,7 @@ FORMATS = (".obj", ".ply", ".off", ".stl")
 MAX_ELEMENTS = (1 << 31) - 1
 
 
-class MeshFileError(ValueError):
+class MeshFileError(PhongfitError, ValueError):
     """A mesh file is missing, unreadable, empty or malformed: one line that
     begins with the file's path (`path`); `reason` is the rest of the line."""
 

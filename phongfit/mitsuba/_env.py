@@ -10,6 +10,7 @@ import glob
 import os
 import re
 
+from .._errors import PhongfitError
 from .._optional import require
 
 VARIANT = "llvm_ad_rgb"
@@ -30,7 +31,7 @@ _LIBLLVM_GLOBS = (
 _state = {"mi": None}
 
 
-class MitsubaUnavailable(RuntimeError):
+class MitsubaUnavailable(PhongfitError, RuntimeError):
     """Mitsuba is installed but cannot run here (no working LLVM, variant missing)."""
 
 

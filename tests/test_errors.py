@@ -1,0 +1,115 @@
+"""One base for every error phongfit raises: `except pf.PhongfitError` catches
+"phongfit refused this input", and each error keeps the builtin class it always
+had, so `except ValueError` (or `ImportError`, `RuntimeError`) still works.
+
+The classes are found by walking the package, so a new error class that forgets
+the base (or its builtin side) fails here."""
+
+import importlib
+import inspect
+import pkgutil
+
+import pytest
+
+import phongfit as pf
+
+#: Each error -> the builtin class it keeps (a new one must be added here).
+BUILTIN_SIDE = {
+    "phongfit._errors.SceneError": ValueError,
+    "phongfit._files.InputFileError": ValueError,
+    "phongfit._optional.MissingExtra": ImportError,
+    "phongfit._cli.InputError": ValueError,
+    "phongfit._cli.NotBuilt": RuntimeError,
+    "phongfit.io._image.ImageError": ValueError,
+    "phongfit.io._mesh.MeshFileError": ValueError,
+    "phongfit.fit._params.FitError": ValueError,
+    "phongfit.datasets._diligent.DatasetError": ValueError,
+    "phongfit.batch._jobs.JobFileError": ValueError,
+    "phongfit.batch._jobs.JobError": ValueError,
+    "phongfit.batch._results.ResultsFileError": ValueError,
+    "phongfit.batch._executors.ExecutorError": RuntimeError,
+    "phongfit.gl._renderer.GLUnavailable": RuntimeError,
+    "phongfit.mitsuba._env.MitsubaUnavailable": RuntimeError,
+}
+
+
+def error_classes(package) -> dict[str, type]:
+    """Every exception class defined in `package` and its modules (imported
+    here), by qualified name, leaving out private ones (`_Name`: raised and
+    caught inside one module) and those that are not an `Exception`
+    (`phongfit._signals.Interrupted` is a `KeyboardInterrupt` on purpose:
+    `except Exception` must not catch an interrupt)."""
+    modules = [package] + [
+        importlib.import_module(info.name)
+        for info in pkgutil.walk_packages(package.__path__, package.__name__ + ".")
+        if not info.name.endswith("__main__")
+    ]
+    found = {}
+    for module in modules:
+        for name, obj in vars(module).items():
+            if (
+                inspect.isclass(obj)
+                and issubclass(obj, Exception)
+                and obj.__module__.startswith(package.__name__ + ".")
+                and not name.startswith("_")
+            ):
+                found[f"{obj.__module__}.{obj.__qualname__}"] = obj
+    return found
+
+
+def test_every_error_derives_from_phongfit_error_and_keeps_its_builtin_side():
+    found = error_classes(pf)
+    assert found.pop("phongfit._errors.PhongfitError") is pf.PhongfitError
+    assert set(found) == set(BUILTIN_SIDE), "error classes not in BUILTIN_SIDE (or gone): " + ", ".join(
+        sorted(set(found) ^ set(BUILTIN_SIDE))
+    )
+    wrong = [
+        name for name, cls in found.items() if not (issubclass(cls, pf.PhongfitError) and issubclass(cls, BUILTIN_SIDE[name]))
+    ]
+    assert wrong == [], f"not a PhongfitError and a {{its builtin}}: {wrong}"
+
+
+def test_phongfit_error_is_public_and_plain():
+    assert "PhongfitError" in pf.__all__
+    assert pf.PhongfitError.__mro__ == (pf.PhongfitError, Exception, BaseException, object)
+    assert issubclass(pf.SceneError, pf.PhongfitError) and issubclass(pf.SceneError, ValueError)
+    for cls in (pf.FitError, pf.ImageError, pf.DatasetError):
+        assert issubclass(cls, pf.PhongfitError) and issubclass(cls, ValueError)
+
+
+def test_the_walk_finds_a_class_that_forgets_the_base(tmp_path, monkeypatch):
+    """The check can fail: a planted package whose error derives from ValueError
+    only is found, and is not a PhongfitError."""
+    pkg = tmp_path / "planted"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "_sub.py").write_text("class OopsError(ValueError):\n    pass\n\nclass _Private(Exception):\n    pass\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    found = error_classes(importlib.import_module("planted"))
+    assert list(found) == ["planted._sub.OopsError"]
+    assert not issubclass(found["planted._sub.OopsError"], pf.PhongfitError)
+
+
+def _interpolate(mode):
+    import jax.numpy as jnp
+
+    pos_clip = jnp.array([[-1.0, -1, 0, 1], [1, -1, 0, 1], [0, 1, 0, 1]])
+    faces = jnp.array([[0, 1, 2]], jnp.int32)
+    return pf.interpolate(jnp.zeros((3, 3)), pf.rasterize(pos_clip, faces, (4, 4)), faces, mode=mode)
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda: pf.default_scene(shading="toon"),
+        lambda: pf.load_scene("/nonexistent/scene.json"),
+        lambda: pf.load_image("/nonexistent/image.png"),
+        lambda: _interpolate(mode="sideways"),
+    ],
+    ids=["scene", "scene-file", "image-file", "interpolate-mode"],
+)
+def test_one_except_catches_refused_input(call):
+    with pytest.raises(pf.PhongfitError) as info:
+        call()
+    assert isinstance(info.value, ValueError)
+    assert "\n" not in str(info.value)
