@@ -36,7 +36,7 @@ def base(**ch):
 
 
 def with_mesh(scene, positions, normals, faces):
-    mesh = pf.Mesh(np.asarray(positions, np.float64), np.asarray(normals, np.float64), np.asarray(faces, np.int32))
+    mesh = pf.Mesh(np.asarray(positions, np.float64), np.asarray(faces, np.int32), np.asarray(normals, np.float64))
     return pf.Scene(**{**{k: getattr(scene, k) for k in scene.__dataclass_fields__}, "mesh": mesh})
 
 

@@ -35,7 +35,6 @@ if TYPE_CHECKING:  # pragma: no cover
     from ._render import to_jax as to_jax
     from ._scene import AbstractCamera as AbstractCamera
     from ._scene import AbstractLight as AbstractLight
-    from ._scene import Camera as Camera
     from ._scene import DirectionalLight as DirectionalLight
     from ._scene import Material as Material
     from ._scene import Mesh as Mesh
@@ -72,7 +71,7 @@ _EXPORTS = {
     "._numerics": ('reflect', 'safe_normalize', 'safe_pow',),
     "._raster": ('Fragments', 'fragment_count', 'gather_faces', 'interpolate', 'rasterize',),
     "._render": ('render', 'scene_capacity', 'to_jax',),
-    "._scene": ('AbstractCamera', 'AbstractLight', 'Camera', 'DirectionalLight', 'Material', 'Mesh', 'NormalMap', 'OrthographicCamera', 'PerspectiveCamera', 'PointLight', 'Scene', 'SceneError', 'look_at', 'orthographic', 'perspective',),
+    "._scene": ('AbstractCamera', 'AbstractLight', 'DirectionalLight', 'Material', 'Mesh', 'NormalMap', 'OrthographicCamera', 'PerspectiveCamera', 'PointLight', 'Scene', 'SceneError', 'look_at', 'orthographic', 'perspective',),
     "._scene_io": ('default_scene', 'load_scene',),
     "._shading": ('light_factors', 'shade',),
     ".datasets": ('DatasetError', 'load_photometric_stereo',),

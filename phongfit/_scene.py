@@ -126,11 +126,6 @@ class Mesh(eqx.Module):
     def __init__(self, positions, faces, normals=None, *, origin: dict | None = None):
         positions = np.asarray(positions, np.float64)
         faces = np.asarray(faces)
-        if normals is not None:
-            normals = np.asarray(normals)
-            if np.issubdtype(normals.dtype, np.integer) and np.issubdtype(faces.dtype, np.floating):
-                # phongfit 0.1's order, Mesh(positions, normals, faces).
-                faces, normals = normals, faces
         if positions.ndim != 2 or positions.shape[1] != 3:
             fail("mesh.positions", f"expected a (V, 3) array, got shape {positions.shape}")
         if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
@@ -359,10 +354,6 @@ class OrthographicCamera(AbstractCamera):
         d["projection"] = "orthographic"
         d["height_world"] = float(_tolist(self.height_world))
         return d
-
-
-#: phongfit 0.1's name of the perspective camera.
-Camera = PerspectiveCamera
 
 
 # The matrices, written once for JAX (differentiable) and numpy (the host side of
@@ -694,6 +685,5 @@ __all__ = [
     "AbstractCamera",
     "PerspectiveCamera",
     "OrthographicCamera",
-    "Camera",
     "SceneError",
 ]

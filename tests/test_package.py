@@ -19,7 +19,7 @@ def test_public_names():
     for name in (
         "render", "rasterize", "interpolate", "shade", "transform", "load_scene", "Scene",
         "SceneError", "default_scene", "save_image", "load_image", "Material", "PointLight",
-        "DirectionalLight", "Camera", "Fragments", "fit", "FitResult",
+        "DirectionalLight", "PerspectiveCamera", "Fragments", "fit", "FitResult",
     ):
         assert hasattr(pf, name), name
     assert isinstance(pf.__version__, str) and pf.__version__.count(".") == 2

@@ -315,3 +315,19 @@ def test_a_401_digit_integer_is_refused_naming_the_field(tmp_path, capsys, where
     stdout, err = capsys.readouterr()
     assert code == 2 and stdout == "" and not out.exists()
     assert err == f"phongfit: error: {msg}\n"
+
+
+# -- phongfit 0.1's shims are gone -----------------------------------------------------
+
+
+def test_the_0_1_camera_alias_is_gone():
+    assert not hasattr(pf, "Camera") and "Camera" not in pf.__all__
+    assert pf.default_scene().camera.__class__ is pf.PerspectiveCamera
+
+
+def test_mesh_takes_positions_faces_normals_and_refuses_0_1s_order():
+    m = pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 0}).mesh
+    again = pf.Mesh(m.positions, m.faces, m.normals)
+    np.testing.assert_array_equal(again.faces, m.faces)
+    with pytest.raises(pf.SceneError, match=r"^mesh\.faces: expected a \(F, 3\) integer array"):
+        pf.Mesh(m.positions, m.normals, m.faces)  # phongfit 0.1's order, no longer sniffed
