@@ -19,10 +19,12 @@ $$L_f = \rho_a L_a + \frac{\rho_d L_d \max(-n\cdot l, 0)
 $l$ points from the light to $p$, $e$ from the eye to $p$ (the seed's minus signs
 only hold that way, see docs/conventions.md). Several lights add up.
 
-Lights and cameras answer for themselves: a light gives its direction and
-attenuation at a point (`incident`), its GLSL uniforms and its Mitsuba emitter; a
-camera gives its matrices and the eye direction at a point. The renderer, the
-GLSL reference and the Mitsuba bridge never ask what type they are.
+Lights and cameras answer for themselves what the model needs: a light gives its
+direction and attenuation at a point (`incident`), a camera its matrices and the
+eye direction at a point, so the renderer never asks what type they are. They
+carry no backend method: the GLSL reference (`phongfit/gl/_uniforms.py`) and the
+Mitsuba bridge (`phongfit/mitsuba/_translate.py`) translate them with functions
+of their own, dispatched on the type, so a new backend edits nothing here.
 """
 
 import hashlib
@@ -268,22 +270,6 @@ class AbstractCamera(eqx.Module):
         """e at world points `p`: the unit direction from the eye to each point."""
         raise NotImplementedError
 
-    def gl_uniforms(self) -> dict:
-        """The shaders' camera uniforms: `eye` (c), `orthographic` (0 or 1) and
-        `view_dir` (the unit view direction, e of an orthographic camera)."""
-        eye, target = (np.asarray(_tolist(x), np.float64) for x in (self.eye, self.target))
-        f = target - eye
-        return {
-            "eye": tuple(float(x) for x in eye),
-            "orthographic": int(self.projection == "orthographic"),
-            "view_dir": tuple(float(x) for x in f / np.linalg.norm(f)),
-        }
-
-    def mitsuba_sensor(self, look_at) -> dict:
-        """The Mitsuba sensor's own keys (no film, no sampler), given `look_at`, the
-        `mi.ScalarTransform4f` of gluLookAt(eye, target, up) in Mitsuba's form."""
-        raise NotImplementedError
-
     def _common_dict(self) -> dict:
         return {
             "eye": _tolist(self.eye),
@@ -308,16 +294,6 @@ class PerspectiveCamera(AbstractCamera):
     def eye_direction(self, p: Vec3) -> Vec3:
         return normalize(sub(p, unstack(jnp.asarray(self.eye))))[0]
 
-    def mitsuba_sensor(self, look_at) -> dict:
-        return {
-            "type": "perspective",
-            "fov_axis": "y",
-            "fov": float(_tolist(self.fov_y)),
-            "near_clip": float(_tolist(self.near)),
-            "far_clip": float(_tolist(self.far)),
-            "to_world": look_at,
-        }
-
     def to_dict(self) -> dict:
         d = self._common_dict()
         d["fov_y"] = float(_tolist(self.fov_y))
@@ -336,18 +312,6 @@ class OrthographicCamera(AbstractCamera):
 
     def eye_direction(self, p: Vec3) -> Vec3:
         return self.view_direction()
-
-    def mitsuba_sensor(self, look_at) -> dict:
-        # Mitsuba's orthographic sensor sees [-1, 1] across the film's width (and
-        # [-1, 1] / aspect across its height) in camera space: scaling x and y by
-        # half the view volume's width gives glOrtho's volume.
-        half_width = 0.5 * float(_tolist(self.height_world)) * self.width / self.height
-        return {
-            "type": "orthographic",
-            "near_clip": float(_tolist(self.near)),
-            "far_clip": float(_tolist(self.far)),
-            "to_world": look_at.scale([half_width, half_width, 1.0]),
-        }
 
     def to_dict(self) -> dict:
         d = self._common_dict()
@@ -422,10 +386,10 @@ def orthographic(
 class AbstractLight(eqx.Module):
     """A light with ambient, diffuse and specular RGB colours.
 
-    Subclasses say where light comes from (`incident`), and how the GLSL shaders
-    (`gl_uniforms`), Mitsuba (`mitsuba_emitter`) and the scene file (`to_dict`)
-    spell them. `group_key` (static) tells which lights can be stacked and
-    shaded in one loop.
+    Subclasses say where light comes from (`incident`) and how the scene file
+    spells them (`to_dict`); the backends translate them with their own
+    functions (`phongfit.gl`, `phongfit.mitsuba`). `group_key` (static) tells
+    which lights can be stacked and shaded in one loop.
     """
 
     L_a: eqx.AbstractVar[Float[Leaf, "3"]]
@@ -441,18 +405,6 @@ class AbstractLight(eqx.Module):
     @property
     def group_key(self) -> tuple:
         return (type(self),)
-
-    def gl_uniforms(self) -> dict:
-        raise NotImplementedError
-
-    def mitsuba_emitter(self, intensity) -> dict:
-        raise NotImplementedError
-
-    def mitsuba_correction(self) -> dict | None:
-        """What Mitsuba's `gl_phong` BSDF must add so that the emitter's own falloff
-        (1/d^2 for a point light, none for a directional one) becomes this light's
-        attenuation; None where they agree."""
-        return None
 
     def _colours(self) -> dict:
         return {k: _tolist(getattr(self, k)) for k in ("L_a", "L_d", "L_s")}
@@ -487,25 +439,6 @@ class PointLight(AbstractLight):
     def group_key(self) -> tuple:
         return (type(self), self.attenuated)
 
-    def gl_uniforms(self) -> dict:
-        return {
-            "light_type": 0,
-            "light_position": _tolist(self.position),
-            "light_direction": [0.0, 0.0, 0.0],
-            "attenuation": _tolist(self.attenuation),
-            "attenuated": int(self.attenuated),
-        }
-
-    def mitsuba_emitter(self, intensity) -> dict:
-        value = {"type": "rgb", "value": [float(x) for x in intensity]}
-        return {"type": "point", "position": _tolist(self.position), "intensity": value}
-
-    def mitsuba_correction(self) -> dict | None:
-        k = _tolist(self.attenuation)
-        if np.allclose(k, [0, 0, 1]):
-            return None
-        return {"light_position": _tolist(self.position), "attenuation": k}
-
     def to_dict(self) -> dict:
         return {"type": "point", "position": _tolist(self.position), **self._colours(),
                 "attenuation": _tolist(self.attenuation)}
@@ -523,19 +456,6 @@ class DirectionalLight(AbstractLight):
     def incident(self, p: Vec3):
         # The same direction at every point: three scalars, no per-point vector.
         return normalize(unstack(jnp.asarray(self.direction)))[0], None
-
-    def gl_uniforms(self) -> dict:
-        return {
-            "light_type": 1,
-            "light_position": [0.0, 0.0, 0.0],
-            "light_direction": _tolist(self.direction),
-            "attenuation": [1.0, 0.0, 0.0],
-            "attenuated": 0,
-        }
-
-    def mitsuba_emitter(self, intensity) -> dict:
-        value = {"type": "rgb", "value": [float(x) for x in intensity]}
-        return {"type": "directional", "direction": _tolist(self.direction), "irradiance": value}
 
     def to_dict(self) -> dict:
         return {"type": "directional", "direction": _tolist(self.direction), **self._colours()}

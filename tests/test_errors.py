@@ -13,30 +13,32 @@ import pytest
 
 import phongfit as pf
 
-#: Each error -> the builtin class it keeps (a new one must be added here).
+#: Each error (by class name: it may move between modules) -> the builtin class it
+#: keeps (a new one must be added here).
 BUILTIN_SIDE = {
-    "phongfit._errors.SceneError": ValueError,
-    "phongfit._files.InputFileError": ValueError,
-    "phongfit._optional.MissingExtra": ImportError,
-    "phongfit._cli.InputError": ValueError,
-    "phongfit._cli.NotBuilt": RuntimeError,
-    "phongfit.io._image.ImageError": ValueError,
-    "phongfit.io._mesh.MeshFileError": ValueError,
-    "phongfit.fit._params.FitError": ValueError,
-    "phongfit.datasets._diligent.DatasetError": ValueError,
-    "phongfit.batch._jobs.JobFileError": ValueError,
-    "phongfit.batch._jobs.JobError": ValueError,
-    "phongfit.batch._results.ResultsFileError": ValueError,
-    "phongfit.batch._executors.ExecutorError": RuntimeError,
-    "phongfit.gl._renderer.GLUnavailable": RuntimeError,
-    "phongfit.mitsuba._env.MitsubaUnavailable": RuntimeError,
+    "SceneError": ValueError,
+    "InputFileError": ValueError,
+    "MissingExtra": ImportError,
+    "InputError": ValueError,
+    "NotBuilt": RuntimeError,
+    "ImageError": ValueError,
+    "MeshFileError": ValueError,
+    "FitError": ValueError,
+    "DatasetError": ValueError,
+    "JobFileError": ValueError,
+    "JobError": ValueError,
+    "ResultsFileError": ValueError,
+    "ExecutorError": RuntimeError,
+    "GLUnavailable": RuntimeError,
+    "MitsubaUnavailable": RuntimeError,
 }
 
 
 def error_classes(package) -> dict[str, type]:
     """Every exception class defined in `package` and its modules (imported
-    here), by qualified name, leaving out private ones (`_Name`: raised and
-    caught inside one module) and those that are not an `Exception`
+    here), by class name (two classes of one name would be an error), leaving
+    out private ones (`_Name`: raised and caught inside one module) and those
+    that are not an `Exception`
     (`phongfit._signals.Interrupted` is a `KeyboardInterrupt` on purpose:
     `except Exception` must not catch an interrupt)."""
     modules = [package] + [
@@ -53,13 +55,14 @@ def error_classes(package) -> dict[str, type]:
                 and obj.__module__.startswith(package.__name__ + ".")
                 and not name.startswith("_")
             ):
-                found[f"{obj.__module__}.{obj.__qualname__}"] = obj
-    return found
+                found.setdefault(obj.__qualname__, set()).add(obj)
+    assert all(len(v) == 1 for v in found.values()), {k: v for k, v in found.items() if len(v) > 1}
+    return {k: v.pop() for k, v in found.items()}
 
 
 def test_every_error_derives_from_phongfit_error_and_keeps_its_builtin_side():
     found = error_classes(pf)
-    assert found.pop("phongfit._errors.PhongfitError") is pf.PhongfitError
+    assert found.pop("PhongfitError") is pf.PhongfitError
     assert set(found) == set(BUILTIN_SIDE), "error classes not in BUILTIN_SIDE (or gone): " + ", ".join(
         sorted(set(found) ^ set(BUILTIN_SIDE))
     )
@@ -86,8 +89,8 @@ def test_the_walk_finds_a_class_that_forgets_the_base(tmp_path, monkeypatch):
     (pkg / "_sub.py").write_text("class OopsError(ValueError):\n    pass\n\nclass _Private(Exception):\n    pass\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     found = error_classes(importlib.import_module("planted"))
-    assert list(found) == ["planted._sub.OopsError"]
-    assert not issubclass(found["planted._sub.OopsError"], pf.PhongfitError)
+    assert list(found) == ["OopsError"]
+    assert not issubclass(found["OopsError"], pf.PhongfitError)
 
 
 def _interpolate(mode):

@@ -15,7 +15,8 @@ What the shaders get:
   uniforms only, never a buffer upload.
 - `view_projection` = gluPerspective (or glOrtho) @ gluLookAt, computed here in
   float64; the camera's uniforms (`eye`, and `orthographic`, `view_dir`: an
-  orthographic camera's e is its view direction) from `camera.gl_uniforms()`.
+  orthographic camera's e is its view direction) from `camera_uniforms(camera)`
+  (phongfit/gl/_uniforms.py: the scene's types carry no backend method).
 - the material (`rho_a`, `rho_d`, `rho_s` as vec3, `shininess`), up to
   `MAX_LIGHTS` lights as uniform arrays (`light_type`, `light_position`,
   `light_direction`, `L_a`, `L_d`, `L_s`, `attenuation`, `attenuated`), the
@@ -37,6 +38,7 @@ import numpy as np
 from .._errors import PhongfitError, SceneError
 from .._geometry import view_projection_np
 from .._optional import MissingExtra, require
+from ._uniforms import camera_uniforms, light_uniforms
 
 MAX_LIGHTS = 8
 SHADER_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "shaders")
@@ -216,7 +218,7 @@ class GLRenderer:
         if "normal_matrix" in prog:
             prog["normal_matrix"].write(_mat(np.linalg.inv(model[:3, :3]).T))
         prog["view_projection"].write(_mat(view_projection_np(scene.camera)))
-        for name, value in scene.camera.gl_uniforms().items():
+        for name, value in camera_uniforms(scene.camera).items():
             self._set(prog, name, value)
         self._set(prog, "provoking_last", int(scene.provoking_vertex == "last"))
         m = scene.material
@@ -227,7 +229,7 @@ class GLRenderer:
         lights = scene.lights
         if len(lights) > MAX_LIGHTS:
             raise SceneError(f"lights: the GLSL renderer takes at most {MAX_LIGHTS} lights, got {len(lights)}")
-        uniforms = [light.gl_uniforms() for light in lights]
+        uniforms = [light_uniforms(light) for light in lights]
         column = lambda key: [u[key] for u in uniforms]  # noqa: E731
         self._set(prog, "num_lights", len(lights))
         for name in ("light_type", "attenuated"):

@@ -6,7 +6,7 @@ The mapping (docs/mitsuba.md has the table):
   model matrix applied as phongfit applies it: positions by M, normals by the
   inverse transpose of M's 3x3, made unit per vertex); Mitsuba interpolates the
   normals barycentrically at the hit point and renormalises, as the Phong scheme does.
-- sensor: the camera's own (`AbstractCamera.mitsuba_sensor`): `perspective`
+- sensor: per camera type (`phongfit.mitsuba._translate.sensor`): `perspective`
   (`fov_axis: "y"`) or `orthographic` (its to_world scaled to glOrtho's view
   volume), the camera's look_at, near and far, an `hdrfilm` of the camera's size
   (rgba, float32) with a `box` filter.
@@ -29,6 +29,7 @@ from .._geometry import world_mesh_np
 from .._scene import Mesh, Scene, SceneError, check_components, check_shading
 from .._scene_io import BSDF_TYPES
 from ._env import require_mitsuba
+from ._translate import correction, emitter, sensor
 
 #: Defaults for the physically based BSDFs (Mitsuba's own names).
 PBR_DEFAULTS = {
@@ -129,7 +130,7 @@ def _sensor(scene: Scene, spp: int) -> dict:
         origin=[float(x) for x in cam.eye], target=[float(x) for x in cam.target], up=[float(x) for x in cam.up]
     )
     return {
-        **cam.mitsuba_sensor(look_at),
+        **sensor(cam, look_at),
         "film": {
             "type": "hdrfilm",
             "width": int(cam.width),
@@ -173,7 +174,7 @@ def _gl_phong_dict(scene: Scene, bsdf: dict, light, components, *, fold=True) ->
         safe = np.where(i > 0, i, 1.0)
         rho_d = rho_d * np.where(i > 0, np.asarray(light.L_d) / safe, 0)
         rho_s = rho_s * np.where(i > 0, np.asarray(light.L_s) / safe, 0)
-        out.update(light.mitsuba_correction() or {})
+        out.update(correction(light) or {})
     out["rho_d"] = [float(x) for x in rho_d]
     out["rho_s"] = [float(x) for x in rho_s]
     return out
@@ -221,7 +222,7 @@ def _build(mi, scene, spp, bsdf, lights, components, ambient, *, fold=True):
         "mesh": _mitsuba_mesh(mi, scene, bsdf_obj, ambient, sampled=not lights),
     }
     for i, light in enumerate(lights):
-        d[f"light_{i}"] = light.mitsuba_emitter(intensity(light))
+        d[f"light_{i}"] = emitter(light, intensity(light))
     return d
 
 
@@ -250,7 +251,7 @@ def to_mitsuba_dict(scene: Scene, *, spp: int, bsdf=None, components=None) -> di
     lights = tuple(scene.lights)
     if bsdf["type"] == "gl_phong" and len(lights) > 1:
         for i, light in enumerate(lights):
-            if not np.allclose(light.L_d, light.L_s) or light.mitsuba_correction() is not None:
+            if not np.allclose(light.L_d, light.L_s) or correction(light) is not None:
                 raise SceneError(
                     f"lights[{i}]: with several lights in one Mitsuba scene, gl_phong needs L_s == L_d and "
                     "attenuation [0, 0, 1]; render_mitsuba renders one light at a time instead"
