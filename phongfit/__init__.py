@@ -42,11 +42,11 @@ if TYPE_CHECKING:  # pragma: no cover
     from ._scene import OrthographicCamera as OrthographicCamera
     from ._scene import PerspectiveCamera as PerspectiveCamera
     from ._scene import PointLight as PointLight
-    from ._scene import Scene as Scene
     from ._scene import SceneError as SceneError
     from ._scene import look_at as look_at
     from ._scene import orthographic as orthographic
     from ._scene import perspective as perspective
+    from ._scene_io import Scene as Scene
     from ._scene_io import default_scene as default_scene
     from ._scene_io import load_scene as load_scene
     from ._shading import light_factors as light_factors
@@ -71,8 +71,8 @@ _EXPORTS = {
     "._numerics": ('reflect', 'safe_normalize', 'safe_pow',),
     "._raster": ('Fragments', 'fragment_count', 'gather_faces', 'interpolate', 'rasterize',),
     "._render": ('render', 'scene_capacity', 'to_jax',),
-    "._scene": ('AbstractCamera', 'AbstractLight', 'DirectionalLight', 'Material', 'Mesh', 'NormalMap', 'OrthographicCamera', 'PerspectiveCamera', 'PointLight', 'Scene', 'SceneError', 'look_at', 'orthographic', 'perspective',),
-    "._scene_io": ('default_scene', 'load_scene',),
+    "._scene": ('AbstractCamera', 'AbstractLight', 'DirectionalLight', 'Material', 'Mesh', 'NormalMap', 'OrthographicCamera', 'PerspectiveCamera', 'PointLight', 'SceneError', 'look_at', 'orthographic', 'perspective',),
+    "._scene_io": ('Scene', 'default_scene', 'load_scene',),
     "._shading": ('light_factors', 'shade',),
     ".datasets": ('DatasetError', 'load_photometric_stereo',),
     ".batch": ('fit_many',),

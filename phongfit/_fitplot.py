@@ -6,7 +6,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ._atomic import atomic_path
-from ._scene import Scene
+from ._scene_io import Scene
 from ._typing import AnyTarget, Target
 from .io._image import ImageError
 

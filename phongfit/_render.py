@@ -30,7 +30,8 @@ from jaxtyping import Array, Float
 from ._cache import program
 from ._geometry import Geometry, transform
 from ._raster import _visibility64
-from ._scene import Scene, SceneError, check_components, check_shading
+from ._scene import SceneError, check_components, check_shading
+from ._scene_io import Scene
 from ._schemes import MeshRaster
 from ._shading import group_lights, shade_points
 from ._sources import AbstractSource, MeshSource, _clip64, scene_visibility, source_of

@@ -1,4 +1,7 @@
-r"""The scene as pure pytrees: mesh, camera, lights, material and the static options.
+r"""The parts of a scene as pure pytrees: mesh, camera, lights, material, and the
+checks of the static options. `Scene`, which holds them, is defined beside its
+reader in `phongfit._scene_io` (its `from_dict` and `replace` validate through
+it); nothing here imports that module.
 
 Every float array is a leaf, so `jax.grad` flows into the camera, the lights, the
 material, the model matrix and the vertices; the options that decide what is
@@ -487,7 +490,7 @@ class Material(eqx.Module):
         return d
 
 
-# -- the scene ---------------------------------------------------------------------
+# -- what a scene of these parts needs ----------------------------------------------
 
 
 def check_pixel_shading(shading, field: str = "shading") -> str:
@@ -510,92 +513,7 @@ def check_normal_map_scene(geometry: NormalMap, camera, shading: str, supersampl
         fail("supersample", "a normal map has one normal per pixel: supersample must be 1")
 
 
-class Scene(eqx.Module):
-    """A validated scene. Build one with `load_scene`, `Scene.from_dict`,
-    `default_scene` or directly from its parts; change one with `replace(...)` or
-    `eqx.tree_at`. The static options are checked when it is built.
-
-    `mesh` holds the geometry: a `Mesh`, or a `NormalMap` (per-pixel normals seen
-    by an orthographic camera; the scene file's `normal_map`); `geometry` is the
-    same object under its general name."""
-
-    mesh: Mesh | NormalMap
-    model: Float[Leaf, "4 4"]
-    camera: AbstractCamera
-    lights: tuple
-    material: Material
-    background: Float[Leaf, "3"]
-    shading: str = eqx.field(static=True, default="phong")
-    components: tuple = eqx.field(static=True, default=COMPONENTS)
-    specular_gate: bool = eqx.field(static=True, default=False)
-    provoking_vertex: str = eqx.field(static=True, default="last")
-    supersample: int = eqx.field(static=True, default=1)
-    base_dir: str = eqx.field(static=True, default=".")
-
-    def __check_init__(self):
-        check_shading(self.shading)
-        if check_components(self.components) != tuple(self.components):
-            fail("components", f"expected canonical order ambient, diffuse, specular, got {self.components}")
-        if not isinstance(self.specular_gate, bool):
-            fail("specular_gate", f"expected true or false, got {_show(self.specular_gate)}")
-        if self.provoking_vertex not in PROVOKING:
-            fail("provoking_vertex", f"unknown value {_show(self.provoking_vertex)} (expected one of: last, first)")
-        if not isinstance(self.supersample, int) or not 1 <= self.supersample <= MAX_SUPERSAMPLE:
-            fail("supersample", f"expected an integer in 1..{MAX_SUPERSAMPLE}, got {_show(self.supersample)}")
-        if not isinstance(self.lights, tuple) or not all(isinstance(x, AbstractLight) for x in self.lights):
-            fail("lights", "expected a tuple of lights")
-        if not isinstance(self.mesh, (Mesh, NormalMap)):
-            fail("mesh", f"expected a Mesh or a NormalMap, got {type(self.mesh).__name__}")
-        if isinstance(self.mesh, NormalMap):
-            check_normal_map_scene(self.mesh, self.camera, self.shading, self.supersample)
-
-    @property
-    def geometry(self) -> "Mesh | NormalMap":
-        """The scene's geometry (the `mesh` field): a `Mesh` or a `NormalMap`."""
-        return self.mesh
-
-    @property
-    def bsdf(self) -> dict | None:
-        """material.bsdf, the Mitsuba BSDF for physically based targets, or None."""
-        return self.material.bsdf
-
-    @classmethod
-    def from_dict(cls, d: dict, base_dir: str | None = None, *, mesh: Mesh | None = None) -> "Scene":
-        """Validate a scene dict (the scene file's content). Relative mesh paths are
-        taken relative to `base_dir` (default: the current directory); `mesh`, when
-        given, is used instead of loading `d["mesh"]`."""
-        from ._scene_io import scene_from_dict
-
-        return scene_from_dict(d, base_dir, mesh=mesh)
-
-    def to_dict(self) -> dict:
-        """The scene file's dict, derived from the leaves (`eqx.tree_at` edits included)."""
-        return {
-            self.mesh.scene_key: self.mesh.to_dict(),
-            "model": _tolist(self.model),
-            "camera": self.camera.to_dict(),
-            "lights": [light.to_dict() for light in self.lights],
-            "material": self.material.to_dict(),
-            "shading": self.shading,
-            "components": list(self.components),
-            "background": _tolist(self.background),
-            "specular_gate": self.specular_gate,
-            "provoking_vertex": self.provoking_vertex,
-            "supersample": self.supersample,
-        }
-
-    def replace(self, **changes) -> "Scene":
-        """A new scene with some of the scene file's keys changed, partially for
-        `camera` and `material` (dicts are merged one level deep). `mesh` may be a
-        `Mesh`; lights and materials may be given as objects. The mesh is not
-        reloaded unless `mesh` changes. The old scene is unchanged."""
-        from ._scene_io import replace_scene
-
-        return replace_scene(self, changes)
-
-
 __all__ = [
-    "Scene",
     "Mesh",
     "NormalMap",
     "Material",

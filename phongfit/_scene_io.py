@@ -1,4 +1,9 @@
-"""Scene files: JSON <-> `Scene`, validated, with one-line errors that name the field.
+"""The scene and its files: `Scene` (the parts of `phongfit._scene` and the static
+options), JSON <-> `Scene`, validated, with one-line errors that name the field.
+
+`Scene` lives here, beside its reader, because `Scene.from_dict` and
+`Scene.replace` validate through it: the parts (`phongfit._scene`) know nothing
+of files, and nothing imports back up (no `_scene` <-> `_scene_io` circle).
 
 `scene_from_dict` is the one place a scene's values and options are checked
 against docs/conventions.md section 4 and against what the renderer can hold
@@ -11,7 +16,9 @@ import math
 import os
 from typing import Any
 
+import equinox as eqx
 import numpy as np
+from jaxtyping import Float
 
 from ._files import InputFileError, check_input
 from ._meshes import BUILTINS, builtin_face_count, builtin_mesh
@@ -20,6 +27,8 @@ from ._scene import (
     MAX_SUPERSAMPLE,
     PROJECTIONS,
     PROVOKING,
+    AbstractCamera,
+    AbstractLight,
     DirectionalLight,
     Material,
     Mesh,
@@ -27,14 +36,16 @@ from ._scene import (
     OrthographicCamera,
     PerspectiveCamera,
     PointLight,
-    Scene,
     SceneError,
     _show,
+    _tolist,
     check_components,
+    check_normal_map_scene,
     check_pixel_shading,
     check_shading,
     fail,
 )
+from ._typing import Leaf
 
 #: What the renderer can hold (docs/scene_format.md).
 LIMITS = {
@@ -428,6 +439,88 @@ def _options(d) -> dict:
 
 
 # -- scenes -------------------------------------------------------------------------
+
+
+class Scene(eqx.Module):
+    """A validated scene. Build one with `load_scene`, `Scene.from_dict`,
+    `default_scene` or directly from its parts; change one with `replace(...)` or
+    `eqx.tree_at`. The static options are checked when it is built.
+
+    `mesh` holds the geometry: a `Mesh`, or a `NormalMap` (per-pixel normals seen
+    by an orthographic camera; the scene file's `normal_map`); `geometry` is the
+    same object under its general name."""
+
+    mesh: Mesh | NormalMap
+    model: Float[Leaf, "4 4"]
+    camera: AbstractCamera
+    lights: tuple
+    material: Material
+    background: Float[Leaf, "3"]
+    shading: str = eqx.field(static=True, default="phong")
+    components: tuple = eqx.field(static=True, default=COMPONENTS)
+    specular_gate: bool = eqx.field(static=True, default=False)
+    provoking_vertex: str = eqx.field(static=True, default="last")
+    supersample: int = eqx.field(static=True, default=1)
+    base_dir: str = eqx.field(static=True, default=".")
+
+    def __check_init__(self):
+        check_shading(self.shading)
+        if check_components(self.components) != tuple(self.components):
+            fail("components", f"expected canonical order ambient, diffuse, specular, got {self.components}")
+        if not isinstance(self.specular_gate, bool):
+            fail("specular_gate", f"expected true or false, got {_show(self.specular_gate)}")
+        if self.provoking_vertex not in PROVOKING:
+            fail("provoking_vertex", f"unknown value {_show(self.provoking_vertex)} (expected one of: last, first)")
+        if not isinstance(self.supersample, int) or not 1 <= self.supersample <= MAX_SUPERSAMPLE:
+            fail("supersample", f"expected an integer in 1..{MAX_SUPERSAMPLE}, got {_show(self.supersample)}")
+        if not isinstance(self.lights, tuple) or not all(isinstance(x, AbstractLight) for x in self.lights):
+            fail("lights", "expected a tuple of lights")
+        if not isinstance(self.mesh, (Mesh, NormalMap)):
+            fail("mesh", f"expected a Mesh or a NormalMap, got {type(self.mesh).__name__}")
+        if isinstance(self.mesh, NormalMap):
+            check_normal_map_scene(self.mesh, self.camera, self.shading, self.supersample)
+
+    @property
+    def geometry(self) -> "Mesh | NormalMap":
+        """The scene's geometry (the `mesh` field): a `Mesh` or a `NormalMap`."""
+        return self.mesh
+
+    @property
+    def bsdf(self) -> dict | None:
+        """material.bsdf, the Mitsuba BSDF for physically based targets, or None."""
+        return self.material.bsdf
+
+    @classmethod
+    def from_dict(cls, d: dict, base_dir: str | None = None, *, mesh: Mesh | None = None) -> "Scene":
+        """Validate a scene dict (the scene file's content). Relative mesh paths are
+        taken relative to `base_dir` (default: the current directory); `mesh`, when
+        given, is used instead of loading `d["mesh"]`."""
+        return scene_from_dict(d, base_dir, mesh=mesh)
+
+    def to_dict(self) -> dict:
+        """The scene file's dict, derived from the leaves (`eqx.tree_at` edits included)."""
+        return {
+            self.mesh.scene_key: self.mesh.to_dict(),
+            "model": _tolist(self.model),
+            "camera": self.camera.to_dict(),
+            "lights": [light.to_dict() for light in self.lights],
+            "material": self.material.to_dict(),
+            "shading": self.shading,
+            "components": list(self.components),
+            "background": _tolist(self.background),
+            "specular_gate": self.specular_gate,
+            "provoking_vertex": self.provoking_vertex,
+            "supersample": self.supersample,
+        }
+
+    def replace(self, **changes) -> "Scene":
+        """A new scene with some of the scene file's keys changed, partially for
+        `camera` and `material` (dicts are merged one level deep). `mesh` may be a
+        `Mesh`; lights and materials may be given as objects. The mesh is not
+        reloaded unless `mesh` changes. The old scene is unchanged."""
+        return replace_scene(self, changes)
+
+
 
 
 def scene_from_dict(d, base_dir: str | None = None, *, mesh: Mesh | NormalMap | None = None) -> Scene:

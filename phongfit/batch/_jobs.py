@@ -115,8 +115,7 @@ def load_job(job: dict, scenes: dict | None = None):
     Raises `JobError` (or the loaders' own errors) with one line for a bad job."""
     import numpy as np
 
-    from .._scene import Scene
-    from .._scene_io import load_scene
+    from .._scene_io import Scene, load_scene
     from ..io import load_image
 
     unknown = sorted(set(job) - set(JOB_KEYS) - {"id", "_dir"})

@@ -5,7 +5,8 @@ import os
 import numpy as np
 from jaxtyping import Float64
 
-from .._scene import DirectionalLight, Material, NormalMap, OrthographicCamera, Scene
+from .._scene import DirectionalLight, Material, NormalMap, OrthographicCamera
+from .._scene_io import Scene
 from ._diligent import read_photometric_stereo
 
 __all__ = ["load_photometric_stereo", "photometric_scenes"]

@@ -17,7 +17,8 @@ from jaxtyping import Float, Float64
 
 from .._cache import load_or_compile
 from .._render import check_dtype, to_device
-from .._scene import Scene, SceneError
+from .._scene import SceneError
+from .._scene_io import Scene
 from .._typing import AnyMask, AnyTarget, Leaf, Mask, Target
 from ._model import _on_host, model_image, prepare, prepare_many, scene_item, stack_scenes
 from ._params import (

@@ -12,10 +12,10 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
+from ._coordinates import SOLVERS, Coordinates, natural_residual
 from ._lm import MoreLevenbergMarquardt, ScaledDampedNewton
 from ._params import FitError
 from ._progress import report
-from ._solve import SOLVERS, Coordinates, natural_residual
 from ._varpro import profile_of
 
 

@@ -236,6 +236,6 @@ def parity_scene_dicts(tmp_dir: str) -> dict:
 
 def parity_scenes(tmp_dir: str) -> dict:
     """name -> (Scene, description)."""
-    from .._scene import Scene
+    from .._scene_io import Scene
 
     return {name: (Scene.from_dict(d, base), text) for name, (d, base, text) in parity_scene_dicts(tmp_dir).items()}

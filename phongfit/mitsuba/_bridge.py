@@ -26,8 +26,8 @@ import numpy as np
 
 from .._bars import progress
 from .._geometry import world_mesh_np
-from .._scene import Mesh, Scene, SceneError, check_components, check_shading
-from .._scene_io import BSDF_TYPES
+from .._scene import Mesh, SceneError, check_components, check_shading
+from .._scene_io import BSDF_TYPES, Scene
 from ._env import require_mitsuba
 from ._translate import correction, emitter, sensor
 

@@ -1,6 +1,6 @@
 """A tiny scene to build test cases from (the `phongfit_scene` fixture)."""
 
-from .._scene import Scene
+from .._scene_io import Scene
 
 #: The scene dict of `small_scene()`: an icosphere with 42 vertices and 80
 #: triangles covering 152 of the 256 pixels of a 16x16 image, one attenuated
