@@ -264,12 +264,14 @@ def test_reader_uses_no_jax():
     import ast
 
     import phongfit._atomic
+    import phongfit._errors
     import phongfit._files
     import phongfit._signals
     import phongfit.datasets._diligent
     import phongfit.io._image
 
-    for mod in (phongfit.datasets._diligent, phongfit.io._image, phongfit._files, phongfit._atomic, phongfit._signals):
+    for mod in (phongfit.datasets._diligent, phongfit.io._image, phongfit._files, phongfit._atomic, phongfit._signals,
+                phongfit._errors):
         with open(mod.__file__) as f:
             tree = ast.parse(f.read())
         top = [n for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom))]
@@ -281,4 +283,4 @@ def test_reader_uses_no_jax():
         assert all(a.name != "Array" for n in top if isinstance(n, ast.ImportFrom) and n.module == "jaxtyping" for a in n.names)
         # `from .x import y` names x; `from . import y` names y.
         relative = {n.module or a.name for n in top if isinstance(n, ast.ImportFrom) and n.level > 0 for a in n.names}
-        assert relative <= {"_files", "_atomic", "_signals", "io._image"}, (mod.__name__, relative)
+        assert relative <= {"_errors", "_files", "_atomic", "_signals", "io._image"}, (mod.__name__, relative)
