@@ -13,8 +13,8 @@ import pytest
 
 import phongfit as pf
 
-#: Each error (by class name: it may move between modules) -> the builtin class it
-#: keeps (a new one must be added here).
+#: Each error phongfit had when the base came (by class name: it may move between
+#: modules) -> the builtin class it always had, and keeps.
 BUILTIN_SIDE = {
     "SceneError": ValueError,
     "InputFileError": ValueError,
@@ -52,7 +52,7 @@ def error_classes(package) -> dict[str, type]:
             if (
                 inspect.isclass(obj)
                 and issubclass(obj, Exception)
-                and obj.__module__.startswith(package.__name__ + ".")
+                and (obj.__module__ + ".").startswith(package.__name__ + ".")
                 and not name.startswith("_")
             ):
                 found.setdefault(obj.__qualname__, set()).add(obj)
@@ -60,16 +60,21 @@ def error_classes(package) -> dict[str, type]:
     return {k: v.pop() for k, v in found.items()}
 
 
+#: The builtin classes an error may keep (a new error derives from one of them).
+BUILTINS = (ValueError, TypeError, LookupError, ImportError, RuntimeError, OSError)
+
+
 def test_every_error_derives_from_phongfit_error_and_keeps_its_builtin_side():
     found = error_classes(pf)
     assert found.pop("PhongfitError") is pf.PhongfitError
-    assert set(found) == set(BUILTIN_SIDE), "error classes not in BUILTIN_SIDE (or gone): " + ", ".join(
-        sorted(set(found) ^ set(BUILTIN_SIDE))
-    )
-    wrong = [
-        name for name, cls in found.items() if not (issubclass(cls, pf.PhongfitError) and issubclass(cls, BUILTIN_SIDE[name]))
-    ]
-    assert wrong == [], f"not a PhongfitError and a {{its builtin}}: {wrong}"
+    gone = sorted(set(BUILTIN_SIDE) - set(found))
+    assert gone == [], f"errors listed in BUILTIN_SIDE that phongfit no longer defines: {gone}"
+    wrong = []
+    for name, cls in sorted(found.items()):
+        side = BUILTIN_SIDE.get(name, BUILTINS)  # a new error: any builtin side, but one
+        if not (issubclass(cls, pf.PhongfitError) and issubclass(cls, side)):
+            wrong.append(f"{cls.__module__}.{name}")
+    assert wrong == [], f"not a PhongfitError keeping its builtin side ({', '.join(c.__name__ for c in BUILTINS)}): {wrong}"
 
 
 def test_phongfit_error_is_public_and_plain():
@@ -116,3 +121,19 @@ def test_one_except_catches_refused_input(call):
         call()
     assert isinstance(info.value, ValueError)
     assert "\n" not in str(info.value)
+
+
+def test_a_new_error_without_the_base_or_a_builtin_side_fails(tmp_path, monkeypatch):
+    """What the walk reports for a new class: the base is needed, and a builtin side."""
+    pkg = tmp_path / "planted2"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text(
+        "import phongfit as pf\n"
+        "class GoodError(pf.SceneError):\n    pass\n"
+        "class NoBaseError(ValueError):\n    pass\n"
+        "class NoSideError(pf.PhongfitError):\n    pass\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    found = error_classes(importlib.import_module("planted2"))
+    ok = {name for name, cls in found.items() if issubclass(cls, pf.PhongfitError) and issubclass(cls, BUILTINS)}
+    assert set(found) == {"GoodError", "NoBaseError", "NoSideError"} and ok == {"GoodError"}
