@@ -2,7 +2,20 @@
 
 Each builder returns `(positions (V, 3) float64, faces (F, 3) int32, normals)`,
 with counter-clockwise (outward-facing) triangles and analytic unit normals
-where the surface has them.
+where the surface has them; `uv_sphere`, `plane` and `torus` add texture
+coordinates `uv (V, 2)` (`builtin_uv`), laid out so that a texture seen from
+outside is not mirrored (every triangle is counter-clockwise in uv too), with
+the seams' vertices duplicated (one copy at u = 0, one at u = 1):
+
+- `uv_sphere`: u = phi / (2 pi), phi the angle around +y from +z towards +x
+  (the seam faces +z); v = 1 - theta / pi, from the south pole (v = 0, -y) to
+  the north pole (v = 1, +y). The pole vertices are repeated per segment, each
+  with its column's u.
+- `plane`: u = (x + size/2) / size, v = (y + size/2) / size: the texture lies on
+  the square as an image on the screen, seen from +z (v = 0 at the bottom, y = -size/2).
+- `torus`: u = 1 - a / (2 pi), a the angle around +y from +x towards +z (so that
+  u runs counter-clockwise seen from outside); v = b / (2 pi), b the angle
+  around the tube from the outer equator, upwards first (v = 0.25 on top).
 """
 
 import functools
@@ -37,7 +50,9 @@ def _uv_sphere(rings: int = 16, segments: int = 32, radius: float = 1.0):
     keep_lower = np.broadcast_to((np.arange(rings) != rings - 1)[:, None], (rings, segments))
     tris = np.stack([upper, lower], 2).reshape(-1, 3)
     keep = np.stack([keep_upper, keep_lower], 2).reshape(-1)
-    return n * radius, tris[keep].astype(np.int32), n.copy()
+    gi, gj = np.meshgrid(np.arange(rings + 1), np.arange(segments + 1), indexing="ij")
+    uv = np.stack([gj / segments, 1 - gi / rings], -1).reshape(-1, 2)
+    return n * radius, tris[keep].astype(np.int32), n.copy(), uv
 
 
 def _blob(subdivisions: int = 4, seed: int = 0, amplitude: float = 0.2, octaves: int = 3):
@@ -68,23 +83,28 @@ def _torus(
     major_segments: int = 48,
     minor_segments: int = 24,
 ):
-    u = np.linspace(0, 2 * np.pi, major_segments, endpoint=False)
-    w = np.linspace(0, 2 * np.pi, minor_segments, endpoint=False)
+    # A (major + 1) x (minor + 1) grid: the seams' vertices are duplicated (the
+    # last row and column copy the first exactly), so that u and v can run to 1.
+    M, N = major_segments, minor_segments
+    u = np.linspace(0, 2 * np.pi, M, endpoint=False)
+    w = np.linspace(0, 2 * np.pi, N, endpoint=False)
     uu, ww = np.meshgrid(u, w, indexing="ij")
     centre = np.stack([np.cos(uu), np.zeros_like(uu), np.sin(uu)], -1) * major_radius
     n = np.stack([np.cos(ww) * np.cos(uu), np.sin(ww), np.cos(ww) * np.sin(uu)], -1)
-    v = (centre + minor_radius * n).reshape(-1, 3)
-    n = n.reshape(-1, 3)
-    i, j = np.meshgrid(np.arange(major_segments), np.arange(minor_segments), indexing="ij")
-    i1, j1 = (i + 1) % major_segments, (j + 1) % minor_segments
-    a = i * minor_segments + j
-    b = i1 * minor_segments + j
-    c = i * minor_segments + j1
-    d = i1 * minor_segments + j1
+    v = centre + minor_radius * n
+    wrap = np.r_[np.arange(M), 0][:, None], np.r_[np.arange(N), 0][None, :]
+    v, n = v[wrap].reshape(-1, 3), n[wrap].reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(M), np.arange(N), indexing="ij")
+    a = i * (N + 1) + j
+    b = (i + 1) * (N + 1) + j
+    c = i * (N + 1) + j + 1
+    d = (i + 1) * (N + 1) + j + 1
     faces = np.concatenate(
         [np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)]
     )
-    return v, faces.astype(np.int32), n
+    gi, gj = np.meshgrid(np.arange(M + 1), np.arange(N + 1), indexing="ij")
+    uv = np.stack([1 - gi / M, gj / N], -1).reshape(-1, 2)
+    return v, faces.astype(np.int32), n, uv
 
 
 def _plane(size: float = 2.0, subdivisions: int = 1):
@@ -97,7 +117,8 @@ def _plane(size: float = 2.0, subdivisions: int = 1):
     c, d = idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
     faces = np.concatenate([np.stack([a, b, d], -1), np.stack([a, d, c], -1)])
     n = np.tile([0.0, 0.0, 1.0], (len(v), 1))
-    return v, faces.astype(np.int32), n
+    uv = (v[:, :2] + size / 2) / size
+    return v, faces.astype(np.int32), n, uv
 
 
 #: name -> (builder, {parameter: (type, default, lower bound, upper bound)})
@@ -151,7 +172,14 @@ def builtin_mesh(name: str, params: dict):
     (`meshes/`, keyed by the name, the parameters and the trimesh version), so that
     a later process reads them back instead.
     """
-    return _builtin_mesh(name, tuple(sorted(params.items())))
+    return _builtin_mesh(name, tuple(sorted(params.items())))[:3]
+
+
+def builtin_uv(name: str, params: dict):
+    """The texture coordinates `(V, 2)` of a built-in mesh (read-only), or None for
+    the ones that have none (icosphere, blob); the layouts are in this module's
+    docstring and docs/textures.md."""
+    return _builtin_mesh(name, tuple(sorted(params.items())))[3]
 
 
 @functools.lru_cache(maxsize=16)
@@ -166,19 +194,19 @@ def _builtin_mesh(name: str, items: tuple):
 def _build(name: str, params: dict):
     builder, _ = BUILTINS[name]
     if name not in ("icosphere", "blob"):
-        return builder(**params)
+        return builder(**params)  # with uv
     path = _cache_path(name, params)
     if path is not None and os.path.isfile(path):
         try:
             with np.load(path, allow_pickle=False) as z:
                 normals = z["normals"] if z["normals"].size else None
-                return z["positions"], z["faces"], normals
+                return z["positions"], z["faces"], normals, None
         except Exception:  # noqa: BLE001 -- a damaged entry is rebuilt
             pass
     positions, faces, normals = builder(**params)
     if path is not None:
         _store(path, positions, faces, normals)
-    return positions, faces, normals
+    return positions, faces, normals, None
 
 
 def _cache_path(name: str, params: dict) -> str | None:

@@ -42,6 +42,7 @@ from jaxtyping import ArrayLike, Bool, Float, Int
 from ._errors import SceneError as SceneError
 from ._geometry import unit_rows_np, vertex_normals_np
 from ._numerics import Vec3, normalize, sqrt_of_square, sub, unstack
+from ._texture import Texture
 from ._typing import Coefficient, Leaf
 
 SHADINGS = ("gouraud", "phong", "flat", "flat_face")
@@ -60,6 +61,8 @@ def _tolist(x):
     """A leaf as plain JSON data (refusing tracers: a traced scene has no file form)."""
     try:
         a = np.asarray(x, np.float64)
+    except SceneError:
+        raise  # a texture where a value goes
     except Exception as err:  # noqa: BLE001 -- jax raises a TracerArrayConversionError
         raise SceneError(f"to_dict: a leaf is not concrete ({type(err).__name__}); call it outside jit/grad") from None
     return a.tolist()
@@ -112,23 +115,30 @@ def _fingerprint(*arrays) -> str:
 
 
 class Mesh(eqx.Module):
-    """Triangles: vertex positions, faces and unit vertex normals.
+    """Triangles: vertex positions, faces and unit vertex normals, and optionally
+    texture coordinates and a tangent-space normal map.
 
-    `Mesh(positions, faces, normals=None)`: without normals, each vertex gets the
-    normalised sum of the area-weighted normals of its faces; given normals are
-    made unit. `origin` (static) is the scene file's description of the mesh
-    (`{"builtin": ...}` or `{"path": ...}`), kept only while the arrays are
-    unchanged: `to_dict()` falls back to the arrays themselves after an edit.
+    `Mesh(positions, faces, normals=None, *, uv=None, normal_map=None)`: without
+    normals, each vertex gets the normalised sum of the area-weighted normals of its
+    faces; given normals are made unit. `uv` is `(V, 2)`, one `(u, v)` per vertex in
+    OpenGL's convention (`v = 0` at the bottom row of a texture image; see
+    docs/textures.md); `normal_map` a 3-channel `Texture` of tangent-space unit
+    normals (OpenGL's +Y up), which needs `uv`. `origin` (static) is the scene
+    file's description of the mesh (`{"builtin": ...}` or `{"path": ...}`), kept
+    only while the arrays are unchanged: `to_dict()` falls back to the arrays
+    themselves after an edit.
     """
 
     positions: Float[Leaf, "V 3"]
     faces: Int[Leaf, "F 3"]
     normals: Float[Leaf, "V 3"]
+    uv: Float[Leaf, "V 2"] | None = None
+    normal_map: Texture | None = None
     origin: str | None = eqx.field(static=True, default=None)
     fingerprint: str | None = eqx.field(static=True, default=None)
     scene_key: ClassVar[str] = "mesh"
 
-    def __init__(self, positions, faces, normals=None, *, origin: dict | None = None):
+    def __init__(self, positions, faces, normals=None, *, uv=None, normal_map=None, origin: dict | None = None):
         positions = np.asarray(positions, np.float64)
         faces = np.asarray(faces)
         if positions.ndim != 2 or positions.shape[1] != 3:
@@ -149,11 +159,34 @@ class Mesh(eqx.Module):
             normals = unit_rows_np(normals)
         if not (np.all(np.isfinite(positions)) and np.all(np.isfinite(normals))):
             fail("mesh.positions", "must be finite")
+        if uv is not None:
+            try:
+                uv = np.asarray(uv, np.float64)
+            except (TypeError, ValueError, OverflowError):
+                fail("mesh.uv", "expected a (V, 2) array of numbers")
+            if uv.shape != (len(positions), 2):
+                fail("mesh.uv", f"expected shape ({len(positions)}, 2) (one (u, v) per vertex), got {uv.shape}")
+            if not np.all(np.isfinite(uv)):
+                fail("mesh.uv", "must be finite")
+            uv = _readonly(uv)
+        if normal_map is not None:
+            if not isinstance(normal_map, Texture):
+                fail("mesh.normal_map", f"expected a Texture, got {type(normal_map).__name__}")
+            if uv is None:
+                fail("mesh.normal_map", "a texture needs texture coordinates: the mesh has no uv (OBJ vt, PLY u v)")
+            if normal_map.channels != 3:
+                fail("mesh.normal_map", f"a normal map has 3 channels (x, y, z), this texture has {normal_map.channels}")
         self.positions = _readonly(positions)
         self.faces = _readonly(faces)
         self.normals = _readonly(normals)
+        self.uv = uv
+        self.normal_map = normal_map
         self.origin = None if origin is None else json.dumps(origin, sort_keys=True)
-        self.fingerprint = None if origin is None else _fingerprint(positions, faces, normals)
+        self.fingerprint = None if origin is None else _fingerprint(*self._arrays())
+
+    def _arrays(self) -> tuple:
+        arrays = (self.positions, self.faces, self.normals)
+        return arrays if self.uv is None else (*arrays, self.uv)
 
     @property
     def num_vertices(self) -> int:
@@ -165,15 +198,23 @@ class Mesh(eqx.Module):
 
     def to_dict(self) -> dict:
         """The scene file's `mesh`: its origin while the arrays are the ones loaded
-        from it, else the arrays inline (`positions`, `faces`, `normals`)."""
-        if self.origin is not None and isinstance(self.positions, np.ndarray):
-            if _fingerprint(self.positions, self.faces, self.normals) == self.fingerprint:
-                return json.loads(self.origin)
-        return {
-            "positions": _tolist(self.positions),
-            "faces": np.asarray(self.faces).tolist(),
-            "normals": _tolist(self.normals),
-        }
+        from it, else the arrays inline (`positions`, `faces`, `normals`, `uv`);
+        with `normal_map` when it has one."""
+        d = None
+        if self.origin is not None and isinstance(self.positions, np.ndarray) and isinstance(self.uv, (np.ndarray, type(None))):
+            if _fingerprint(*self._arrays()) == self.fingerprint:
+                d = json.loads(self.origin)
+        if d is None:
+            d = {
+                "positions": _tolist(self.positions),
+                "faces": np.asarray(self.faces).tolist(),
+                "normals": _tolist(self.normals),
+            }
+            if self.uv is not None:
+                d["uv"] = _tolist(self.uv)
+        if self.normal_map is not None:
+            d["normal_map"] = self.normal_map.to_dict()
+        return d
 
 
 class NormalMap(eqx.Module):
@@ -468,26 +509,52 @@ class DirectionalLight(AbstractLight):
 
 
 class Material(eqx.Module):
-    """Phong material. Each `rho` is a scalar or an RGB triple (shape `()` or `(3,)`).
+    """Phong material. Each `rho` is a scalar or an RGB triple (shape `()` or `(3,)`),
+    `shininess` a scalar; any of the four may instead be a `Texture` (1 or 3
+    channels for a `rho`, 1 for `shininess`), looked up at the mesh's texture
+    coordinates (docs/textures.md; the renderer does not sample textures yet).
 
     `bsdf` (static, optional) names a Mitsuba BSDF for physically based targets:
     only the Mitsuba backend reads it."""
 
-    rho_a: Coefficient
-    rho_d: Coefficient
-    rho_s: Coefficient
-    shininess: Float[Leaf, ""]
+    rho_a: Coefficient | Texture
+    rho_d: Coefficient | Texture
+    rho_s: Coefficient | Texture
+    shininess: Float[Leaf, ""] | Texture
     bsdf_json: str | None = eqx.field(static=True, default=None)
 
     @property
     def bsdf(self) -> dict | None:
         return None if self.bsdf_json is None else json.loads(self.bsdf_json)
 
+    @property
+    def textures(self) -> dict:
+        """The parameters that are textures: `{name: Texture}` (empty when none)."""
+        return {k: v for k in MATERIAL_PARAMETERS if isinstance(v := getattr(self, k), Texture)}
+
     def to_dict(self) -> dict:
-        d = {k: _tolist(getattr(self, k)) for k in ("rho_a", "rho_d", "rho_s", "shininess")}
+        d = {}
+        for k in MATERIAL_PARAMETERS:
+            v = getattr(self, k)
+            d[k] = v.to_dict() if isinstance(v, Texture) else _tolist(v)
         if self.bsdf_json is not None:
             d["bsdf"] = json.loads(self.bsdf_json)
         return d
+
+
+MATERIAL_PARAMETERS = ("rho_a", "rho_d", "rho_s", "shininess")
+
+
+def check_material_textures(material: Material, geometry) -> None:
+    """A textured material needs a mesh with texture coordinates."""
+    textures = material.textures
+    if not textures:
+        return
+    name = next(iter(textures))
+    if not isinstance(geometry, Mesh):
+        fail(f"material.{name}", "a texture needs a mesh with texture coordinates, not normal-map geometry")
+    if geometry.uv is None:
+        fail(f"material.{name}", "a texture needs texture coordinates: the mesh has no uv (OBJ vt, PLY u v, or a builtin uv_sphere, plane, torus)")
 
 
 # -- what a scene of these parts needs ----------------------------------------------
@@ -517,6 +584,7 @@ __all__ = [
     "Mesh",
     "NormalMap",
     "Material",
+    "Texture",
     "AbstractLight",
     "PointLight",
     "DirectionalLight",

@@ -21,7 +21,7 @@ import numpy as np
 from jaxtyping import Float
 
 from ._files import InputFileError, check_input
-from ._meshes import BUILTINS, builtin_face_count, builtin_mesh
+from ._meshes import BUILTINS, builtin_face_count, builtin_mesh, builtin_uv
 from ._scene import (
     COMPONENTS,
     MAX_SUPERSAMPLE,
@@ -37,9 +37,11 @@ from ._scene import (
     PerspectiveCamera,
     PointLight,
     SceneError,
+    Texture,
     _show,
     _tolist,
     check_components,
+    check_material_textures,
     check_normal_map_scene,
     check_pixel_shading,
     check_shading,
@@ -187,6 +189,8 @@ def plain(x, field="scene", depth=0, seen=None):
     through their `to_dict`), refusing cycles and nesting beyond the limit."""
     if depth > LIMITS["max_depth"]:
         fail(field, f"nested more than {LIMITS['max_depth']} levels deep")
+    if isinstance(x, Texture):
+        return x  # taken as it is (Scene.replace does not read its file again)
     if hasattr(x, "to_dict") and not isinstance(x, dict):
         x = x.to_dict()
     if isinstance(x, np.ndarray):
@@ -213,8 +217,11 @@ def _load_mesh(d, base_dir) -> Mesh:
     forms = [k for k in ("builtin", "path", "positions") if k in d]
     if len(forms) != 1:
         fail("mesh", 'give exactly one of "builtin", "path" and "positions"')
+    normal_map = d.get("normal_map")
+    d = {k: v for k, v in d.items() if k != "normal_map"}
+    uv = None
     if "path" in d:
-        _keys(d, "mesh", {"path"})
+        _keys(d, "mesh", {"path", "normal_map"})
         path = d["path"]
         if not isinstance(path, str) or not path:
             fail("mesh.path", "expected a file name")
@@ -223,7 +230,7 @@ def _load_mesh(d, base_dir) -> Mesh:
 
         try:
             check_input(full, "mesh")
-            positions, faces, normals = load_mesh_file(full)
+            positions, faces, normals, uv = load_mesh_file(full, uv=True)
         except MeshFileError as err:
             fail("mesh.path", f"{path}: {err.reason}")
         except InputFileError as err:
@@ -232,7 +239,7 @@ def _load_mesh(d, base_dir) -> Mesh:
     elif "builtin" in d:
         name = _enum(d["builtin"], "mesh.builtin", tuple(BUILTINS))
         _, spec = BUILTINS[name]
-        _keys(d, "mesh", {"builtin", *spec})
+        _keys(d, "mesh", {"builtin", "normal_map", *spec})
         params = {}
         for k, (typ, default, lo, hi) in spec.items():
             v = d.get(k, default)
@@ -242,18 +249,24 @@ def _load_mesh(d, base_dir) -> Mesh:
         if count > LIMITS["max_faces"]:
             fail("mesh", f"{name} with these parameters has {count} triangles, more than {LIMITS['max_faces']}")
         positions, faces, normals = builtin_mesh(name, params)
+        uv = builtin_uv(name, params)
         origin = dict(d)
     else:
-        _keys(d, "mesh", {"positions", "faces", "normals"}, ("faces",))
+        _keys(d, "mesh", {"positions", "faces", "normals", "uv", "normal_map"}, ("faces",))
         positions = _array(d["positions"], "mesh.positions", float)
         faces = _array(d["faces"], "mesh.faces", int)
         normals = None if d.get("normals") is None else _array(d["normals"], "mesh.normals", float)
+        uv = None if d.get("uv") is None else _array(d["uv"], "mesh.uv", float, 2)
         origin = None
     if len(positions) > LIMITS["max_vertices"]:
         fail("mesh", f"{len(positions)} vertices, more than {LIMITS['max_vertices']}")
     if len(faces) > LIMITS["max_faces"]:
         fail("mesh", f"{len(faces)} triangles, more than {LIMITS['max_faces']}")
-    return Mesh(positions, faces, normals, origin=origin)
+    if normal_map is not None:
+        if uv is None:
+            fail("mesh.normal_map", "a texture needs texture coordinates: the mesh has no uv (OBJ vt, PLY u v, or a builtin uv_sphere, plane, torus)")
+        normal_map = load_texture(normal_map, "mesh.normal_map", base_dir, "normal")
+    return Mesh(positions, faces, normals, uv=uv, normal_map=normal_map, origin=origin)
 
 
 def _load_normal_map(d, base_dir) -> NormalMap:
@@ -306,13 +319,13 @@ def _load_normal_map(d, base_dir) -> NormalMap:
     return NormalMap(normals, mask, origin=origin)
 
 
-def _array(v, field, kind):
+def _array(v, field, kind, width=3):
     try:
         a = np.asarray(v, np.float64 if kind is float else np.int64)
     except (ValueError, TypeError, OverflowError):
-        fail(field, "expected a list of rows of 3 numbers")
-    if a.ndim != 2 or a.shape[1] != 3:
-        fail(field, f"expected a list of rows of 3 numbers, got shape {a.shape}")
+        fail(field, f"expected a list of rows of {width} numbers")
+    if a.ndim != 2 or a.shape[1] != width:
+        fail(field, f"expected a list of rows of {width} numbers, got shape {a.shape}")
     if kind is float and not np.all(np.isfinite(a)):
         fail(field, "must be finite")
     if kind is float and a.size and np.max(np.abs(a)) > LIMITS["max_abs"]:
@@ -395,17 +408,105 @@ def check_bsdf(d, field="material.bsdf") -> dict:
     return d
 
 
-def _load_material(d):
+def _load_material(d, base_dir=None):
     _keys(d, "material", set(_MATERIAL_KEYS))
     bsdf = check_bsdf(d["bsdf"]) if "bsdf" in d else None
     d = {**DEFAULT_SCENE["material"], **d}
+
+    def rho(k):
+        v, field = d[k], f"material.{k}"
+        return load_texture(v, field, base_dir, "colour") if _is_texture(v) else _coefficient(v, field)
+
+    s = d["shininess"]
     return Material(
-        rho_a=_coefficient(d["rho_a"], "material.rho_a"),
-        rho_d=_coefficient(d["rho_d"], "material.rho_d"),
-        rho_s=_coefficient(d["rho_s"], "material.rho_s"),
-        shininess=np.array(_number(d["shininess"], "material.shininess", positive=True)),
+        rho_a=rho("rho_a"),
+        rho_d=rho("rho_d"),
+        rho_s=rho("rho_s"),
+        shininess=load_texture(s, "material.shininess", base_dir, "scalar") if _is_texture(s)
+        else np.array(_number(s, "material.shininess", positive=True)),
         bsdf_json=None if bsdf is None else json.dumps(bsdf, sort_keys=True),
     )
+
+
+# -- textures -----------------------------------------------------------------------
+
+_TEXTURE_KINDS = {
+    # kind: (channels allowed, default colorspace of 8/16-bit files, what the values are)
+    "colour": ((1, 3), "srgb", "a reflectance"),
+    "scalar": ((1,), "linear", "the exponent s"),
+    "normal": ((3,), "linear", "a tangent-space normal"),
+}
+
+
+def _is_texture(v) -> bool:
+    return isinstance(v, Texture) or (isinstance(v, dict) and ("texture" in v or "texels" in v))
+
+
+def load_texture(d, field: str, base_dir, kind: str) -> Texture:
+    """A texture-valued parameter: `{"texture": FILE, "colorspace": ..., "wrap": ...}`
+    (FILE relative to the scene file), `{"texels": [...], "wrap": ...}` inline
+    (linear values, image order), or a `Texture`. `kind` says what it holds:
+    `"colour"` (rho: 1 or 3 channels, >= 0; 8/16-bit files sRGB unless said),
+    `"scalar"` (shininess: 1 channel, > 0; files linear unless said) or `"normal"`
+    (3 channels; a file holds (n + 1) / 2, linear unless said; the texels hold n)."""
+    channels, default_cs, what = _TEXTURE_KINDS[kind]
+    if isinstance(d, Texture):
+        tex = d
+    elif not isinstance(d, dict):
+        fail(field, f'expected {{"texture": FILE}} or {{"texels": [...]}}, got {_show(d)}')
+    elif ("texture" in d) == ("texels" in d):
+        fail(field, 'give exactly one of "texture" (a file) and "texels" (the values inline)')
+    else:
+        wrap = _enum(d.get("wrap", "repeat"), f"{field}.wrap", ("repeat", "clamp"))
+        if "texels" in d:
+            _keys(d, field, {"texels", "wrap"})
+            tex = Texture(d["texels"], wrap, field=f"{field}.texels")
+            if np.max(np.abs(tex.texels)) > LIMITS["max_abs"]:
+                fail(f"{field}.texels", f"must be at most {LIMITS['max_abs']:g} in magnitude")
+        else:
+            _keys(d, field, {"texture", "colorspace", "wrap"})
+            tex = _read_texture(d, field, base_dir, kind, wrap, default_cs)
+    if not isinstance(tex.texels, np.ndarray):
+        return tex  # on the device or traced: checked where it was made
+    a = tex.texels
+    if a.shape[2] not in channels:
+        want = " or ".join(str(c) for c in channels)
+        fail(field, f"a texture of {what} has {want} channel{'s' if channels != (1,) else ''}, this one has {a.shape[2]}")
+    if kind == "colour" and np.any(a < 0):
+        r, c, _ = np.argwhere(a < 0)[0]
+        fail(field, f"a reflectance must be >= 0: {int((a < 0).any(axis=2).sum())} texels are negative (first at row {r}, column {c})")
+    if kind == "scalar" and np.any(a <= 0):
+        r, c, _ = np.argwhere(a <= 0)[0]
+        fail(field, f"the shininess must be > 0: {int((a <= 0).any(axis=2).sum())} texels are not (first at row {r}, column {c})")
+    if kind == "normal":
+        zero = ~np.any(a != 0, axis=2)
+        if zero.any():
+            r, c = np.argwhere(zero)[0]
+            fail(field, f"{int(zero.sum())} texels of the normal map are the zero vector (first at row {r}, column {c})")
+    return tex
+
+
+def _read_texture(d, field, base_dir, kind, wrap, default_cs) -> Texture:
+    path = d["texture"]
+    if not isinstance(path, str) or not path:
+        fail(f"{field}.texture", f"expected a file name, got {_show(path)}")
+    colorspace = _enum(d.get("colorspace", default_cs), f"{field}.colorspace", ("srgb", "linear"))
+    full = path if os.path.isabs(path) else os.path.join(base_dir or ".", path)
+    from .io._image import ImageError
+    from .io._texture import load_texture_file
+
+    if os.path.splitext(full)[1].lower() in (".exr", ".npy") and "colorspace" not in d:
+        colorspace = "linear"
+    try:
+        texels = load_texture_file(full, colorspace)
+    except ImageError as err:
+        fail(f"{field}.texture", str(err))
+    if kind == "normal":
+        texels = 2 * texels - 1  # stored (n + 1) / 2
+    origin = {"texture": os.path.abspath(full), "wrap": wrap}
+    if "colorspace" in d:
+        origin["colorspace"] = colorspace
+    return Texture(texels, wrap, origin=origin, field=f"{field}.texture")
 
 
 def _load_model(v):
@@ -479,6 +580,7 @@ class Scene(eqx.Module):
             fail("mesh", f"expected a Mesh or a NormalMap, got {type(self.mesh).__name__}")
         if isinstance(self.mesh, NormalMap):
             check_normal_map_scene(self.mesh, self.camera, self.shading, self.supersample)
+        check_material_textures(self.material, self.mesh)
 
     @property
     def geometry(self) -> "Mesh | NormalMap":
@@ -546,7 +648,7 @@ def scene_from_dict(d, base_dir: str | None = None, *, mesh: Mesh | NormalMap | 
     if len(d["lights"]) > LIMITS["max_lights"]:
         fail("lights", f"{len(d['lights'])} lights, more than {LIMITS['max_lights']}")
     lights = tuple(_load_light(x, i) for i, x in enumerate(d["lights"]))
-    material = _load_material(d["material"])
+    material = _load_material(d["material"], base_dir)
     background = _vector(d.get("background", [0, 0, 0]), "background")
     model = _load_model(d.get("model", DEFAULT_SCENE["model"]))
     if mesh is None and "normal_map" in d:
@@ -578,6 +680,7 @@ def replace_scene(scene: Scene, changes: dict) -> Scene:
     geometry = scene.mesh
     d = scene.to_dict()
     d.pop(scene.mesh.scene_key)  # not loaded again: the object is passed on
+    d["material"].update(scene.material.textures)  # nor are the textures
     for key in ("mesh", "normal_map"):
         if key in changes:
             v = changes[key]

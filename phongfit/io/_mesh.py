@@ -55,17 +55,30 @@ class MeshFileError(PhongfitError, ValueError):
         self.path, self.reason = (None, path) if reason is None else (path, reason)
 
 
-def load_mesh_file(path) -> tuple[Float64[np.ndarray, "V 3"], Int32[np.ndarray, "F 3"], Float64[np.ndarray, "V 3"] | None]:
+_Arrays = tuple[Float64[np.ndarray, "V 3"], Int32[np.ndarray, "F 3"], Float64[np.ndarray, "V 3"] | None]
+_ArraysUV = tuple[
+    Float64[np.ndarray, "V 3"], Int32[np.ndarray, "F 3"], Float64[np.ndarray, "V 3"] | None, Float64[np.ndarray, "V 2"] | None
+]
+
+
+def load_mesh_file(path, *, uv: bool = False) -> _Arrays | _ArraysUV:
     """Read a mesh file.
 
     **Arguments:**
 
     - `path`: an `.obj`, `.ply`, `.off` or `.stl` file.
+    - `uv`: also return the texture coordinates (OBJ `vt`, PLY `u v`, `s t` or
+      `texture_u texture_v`). An OBJ file is then split per distinct
+      `v/vt/vn` corner, not per `v/vn` pair.
 
     **Returns:**
 
     `(positions, faces, normals)`: `(V, 3)` float64, `(F, 3)` int32, and `(V, 3)`
-    float64 or `None` when the file has no normals.
+    float64 or `None` when the file has no normals; with `uv=True`,
+    `(positions, faces, normals, uv)`, `uv` `(V, 2)` float64 (OpenGL's
+    convention, v = 0 at the bottom of the image, as OBJ and PLY store it) or
+    `None` when the file has none. OBJ corners without a `vt` in a file that has
+    some get (0, 0).
 
     Raises `MeshFileError` with one line that begins with the path, for a
     missing, unreadable, oversized, empty or unparseable file, a header whose
@@ -83,13 +96,14 @@ def load_mesh_file(path) -> tuple[Float64[np.ndarray, "V 3"], Int32[np.ndarray, 
         raise MeshFileError(path, str(err).removeprefix(f"{path}: ")) from None
     if not data.strip():
         raise MeshFileError(path, "the file is empty")
+    tex = None
     try:
         if ext == ".obj":
-            positions, faces, normals = _parse_obj(path, data)
+            positions, faces, normals, tex = _parse_obj(path, data, uv)
         elif ext == ".off":
             positions, faces, normals = _parse_off(path, _text(data))
         elif ext == ".ply":
-            positions, faces, normals = _load_ply(path, data)
+            positions, faces, normals, tex = _load_ply(path, data)
         else:
             positions, faces, normals = _load_stl(path, data)
     except MeshFileError:
@@ -97,7 +111,16 @@ def load_mesh_file(path) -> tuple[Float64[np.ndarray, "V 3"], Int32[np.ndarray, 
     except Exception as err:  # noqa: BLE001 -- any parser failure is a bad file
         lines = str(err).strip().splitlines()
         raise MeshFileError(path, f"cannot parse the {ext[1:].upper()} file ({lines[0] if lines else type(err).__name__})") from None
-    return _check(path, positions, faces, normals)
+    positions, faces, normals = _check(path, positions, faces, normals)
+    if not uv:
+        return positions, faces, normals
+    if tex is not None:
+        tex = np.asarray(tex, np.float64).reshape(-1, 2)
+        if len(tex) != len(positions):
+            raise MeshFileError(path, f"{len(tex)} texture coordinates for {len(positions)} vertices")
+        if not np.all(np.isfinite(tex)):
+            raise MeshFileError(path, "a texture coordinate is not finite")
+    return positions, faces, normals, tex
 
 
 def _text(data: bytes) -> str:
@@ -173,30 +196,33 @@ def _first_bad_line(path, data, starts, ends, lines, what, parse):
     return MeshFileError(path, f"bad {what}")
 
 
-def _obj_rows(path, data, buf, starts, ends, kind, counts, k, what):
-    """The first three numbers of every line of kind `k` (`v` may add w or a
-    colour) -> (N, 3) float64."""
+def _obj_rows(path, data, buf, starts, ends, kind, counts, k, what, width=3, least=3):
+    """The first `width` numbers of every line of kind `k` (`v` may add w or a
+    colour, `vt` a w) -> (N, width) float64; a line with `least` to `width`
+    numbers is padded with zeros (`vt u` means v = 0)."""
     lines = np.flatnonzero(kind == k)
     n = counts[lines]
     if not len(lines):
-        return np.zeros((0, 3))
-    if np.any(n < 3):
-        raise MeshFileError(path, f"line {lines[np.argmax(n < 3)] + 1}: a {what} needs 3 coordinates")
+        return np.zeros((0, width))
+    if np.any(n < least):
+        need = f"{least} coordinate{'s' if least > 1 else ''}"
+        raise MeshFileError(path, f"line {lines[np.argmax(n < least)] + 1}: a {what} needs {need}")
     try:
         values = _numbers(buf[np.repeat(kind, ends - starts + 1)[: len(buf)] == k].tobytes(), np.float64)
     except ValueError:
-        raise _first_bad_line(path, data, starts, ends, lines, f"{what} coordinates", lambda f: [float(x) for x in f[:3]]) from None
+        raise _first_bad_line(path, data, starts, ends, lines, f"{what} coordinates", lambda f: [float(x) for x in f[:width]]) from None
     if len(values) != int(n.sum()):
         raise _first_bad_line(path, data, starts, ends, lines, f"{what} coordinates", lambda f: [float(x) for x in f])
-    if np.all(n == 3):
-        return values.reshape(-1, 3)
+    if np.all(n == width):
+        return values.reshape(-1, width)
     first = np.cumsum(n) - n
-    return values[first[:, None] + np.arange(3)]
+    idx = first[:, None] + np.arange(width)
+    return np.where(np.arange(width) < n[:, None], values[np.minimum(idx, len(values) - 1)], 0.0)
 
 
 def _obj_corners(path, data, text, ncorners, f_lines, corner_face):
-    """The v and vn index of each face corner, as written (1-based, negative =
-    relative); `has_n` False where a corner gives no vn."""
+    """The v, vn and vt index of each face corner, as written (1-based, negative =
+    relative); `has_n` (`has_t`) False where a corner gives no vn (vt)."""
     fb = np.frombuffer(text, np.uint8)
     space = _SPACE[fb]
     tok_start = np.flatnonzero(~space & np.concatenate([[True], space[:-1]]))
@@ -214,11 +240,15 @@ def _obj_corners(path, data, text, ncorners, f_lines, corner_face):
             raw = raw.reshape(ncorners, k + 1)
             vi = raw[:, 0]
             ni = raw[:, 2] if k == 2 else np.zeros(ncorners, np.int64)
-            return vi, ni, np.full(ncorners, k == 2)
+            ti = raw[:, 1] if k >= 1 else np.zeros(ncorners, np.int64)
+            has_t = np.full(ncorners, k >= 1) & ((ti != 0) if k == 2 else True)  # "v//vn": no vt
+            return vi, ni, np.full(ncorners, k == 2), ti, has_t
     # mixed forms, or empty fields: corner by corner
     vi = np.zeros(ncorners, np.int64)
     ni = np.zeros(ncorners, np.int64)
+    ti = np.zeros(ncorners, np.int64)
     has_n = np.zeros(ncorners, bool)
+    has_t = np.zeros(ncorners, bool)
     for c, corner in enumerate(text.split()):
         fields = corner.split(b"/")
         try:
@@ -226,10 +256,13 @@ def _obj_corners(path, data, text, ncorners, f_lines, corner_face):
             if len(fields) >= 3 and fields[2]:
                 ni[c] = int(fields[2])
                 has_n[c] = True
+            if len(fields) >= 2 and fields[1]:
+                ti[c] = int(fields[1])
+                has_t[c] = True
         except (ValueError, OverflowError):
-            what = "vertex" if not _is_int(fields[0]) else "normal"
+            what = "vertex" if not _is_int(fields[0]) else "texture coordinate" if len(fields) >= 2 and not _is_int(fields[1] or b"0") else "normal"
             raise MeshFileError(path, f"line {f_lines[corner_face[c]] + 1}: bad {what} index {corner.decode('latin-1')!r}") from None
-    return vi, ni, has_n
+    return vi, ni, has_n, ti, has_t
 
 
 def _is_int(s) -> bool:
@@ -264,9 +297,10 @@ def _lines(data: bytes):
     return buf, starts, ends, np.concatenate([buf, np.full(3, 10, np.uint8)])
 
 
-def _parse_obj(path, data: bytes):
-    """Wavefront OBJ: `v`, `vn` and `f` (other statements are not needed for
-    shading and are skipped).
+def _parse_obj(path, data: bytes, uv: bool = False):
+    """Wavefront OBJ: `v`, `vn`, `vt` and `f` (other statements are not needed for
+    shading and are skipped); `vt` only with `uv` (then a corner is a
+    (v, vt, vn) triple below, where the text says pair).
 
     Written here because no maintained reader keeps the contract's vertices:
     trimesh's OBJ loader merges and reorders vertices and splits them on
@@ -292,20 +326,23 @@ def _parse_obj(path, data: bytes):
         buf, starts, ends, pad = _lines(re.sub(rb"(?m)^[ \t]+", b"", data))
         data = buf.tobytes()
     c0, c1, c2 = pad[starts], pad[starts + 1], pad[starts + 2]
-    kind = np.zeros(len(starts), np.int8)  # 1: v, 2: vn, 3: f, 0: anything else
+    kind = np.zeros(len(starts), np.int8)  # 1: v, 2: vn, 3: f, 4: vt, 0: anything else
     kind[(c0 == ord("v")) & _SPACE[c1]] = 1
     kind[(c0 == ord("v")) & (c1 == ord("n")) & _SPACE[c2]] = 2
     kind[(c0 == ord("f")) & _SPACE[c1]] = 3
+    if uv:
+        kind[(c0 == ord("v")) & (c1 == ord("t")) & _SPACE[c2]] = 4
     # blank the tags, then count each line's tokens
     work = buf.copy()
     work[starts[kind >= 1]] = 32
-    work[starts[kind == 2] + 1] = 32
+    work[starts[(kind == 2) | (kind == 4)] + 1] = 32
     space = _SPACE[np.concatenate([work, [10]])]
     tok = ~space & np.concatenate([[True], space[:-1]])  # where a token starts
     counts = np.add.reduceat(tok, starts, dtype=np.int64)  # tokens per line
 
     positions = _obj_rows(path, data, work, starts, ends, kind, counts, 1, "vertex")
     normals_in = _obj_rows(path, data, work, starts, ends, kind, counts, 2, "normal")
+    uv_in = _obj_rows(path, data, work, starts, ends, kind, counts, 4, "texture coordinate", 2, 1)
     if not len(positions):
         raise MeshFileError(path, "the file has no vertices")
     f_lines = np.flatnonzero(kind == 3)
@@ -316,25 +353,35 @@ def _parse_obj(path, data: bytes):
         raise MeshFileError(path, f"line {f_lines[np.argmax(ncorner < 3)] + 1}: a face needs at least 3 corners")
     corner_face = np.repeat(np.arange(len(f_lines)), ncorner)
     text = work[np.repeat(kind, ends - starts + 1)[: len(buf)] == 3].tobytes()
-    v_raw, n_raw, has_n = _obj_corners(path, data, text, int(ncorner.sum()), f_lines, corner_face)
+    v_raw, n_raw, has_n, t_raw, has_t = _obj_corners(path, data, text, int(ncorner.sum()), f_lines, corner_face)
     nv = np.cumsum(kind == 1)[f_lines][corner_face]  # defined before the face
     nvn = np.cumsum(kind == 2)[f_lines][corner_face]
     vi = _obj_index(path, v_raw, nv, np.ones(len(v_raw), bool), corner_face, f_lines, "vertex")
     ni = _obj_index(path, n_raw, nvn, has_n, corner_face, f_lines, "normal")
+    if uv and len(uv_in):
+        nvt = np.cumsum(kind == 4)[f_lines][corner_face]
+        ti = _obj_index(path, t_raw, nvt, has_t, corner_face, f_lines, "texture coordinate")
+    else:
+        ti = np.full(len(vi), -1, np.int64)
     tri = _fan(ncorner, np.arange(len(vi)))  # (T, 3) corner numbers
-    tri_v, tri_n = vi[tri], ni[tri]
-    if not np.any(tri_n >= 0):
-        return positions, tri_v, None
+    tri_v, tri_n, tri_t = vi[tri], ni[tri], ti[tri]
+    has_uv = bool(np.any(tri_t >= 0))
+    if not np.any(tri_n >= 0) and not has_uv:
+        return positions, tri_v, None, None
 
-    # One vertex per distinct (v, vn) pair: the first pair met for a position
-    # keeps its slot, the others are appended in the order they are met.
+    # One vertex per distinct (v, vt, vn) triple: the first triple met for a
+    # position keeps its slot, the others are appended in the order they are met.
     V = len(positions)
     smooth = vertex_normals_np(positions, tri_v.astype(np.int32))
-    key = tri_v.ravel() * (len(normals_in) + 1) + (tri_n.ravel() + 1)
+    key = tri_v.ravel() * (len(uv_in) + 1) + (tri_t.ravel() + 1)
+    if has_uv:  # (v, vt) pairs numbered first, so that the key stays far from int64's range
+        key = np.unique(key, return_inverse=True)[1].ravel()
+    key = key * (len(normals_in) + 1) + (tri_n.ravel() + 1)
     _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
     order = np.argsort(first, kind="stable")  # distinct pairs in the order met
     pair_v = tri_v.ravel()[first[order]]
     pair_n = tri_n.ravel()[first[order]]
+    pair_t = tri_t.ravel()[first[order]]
     _, owner = np.unique(pair_v, return_index=True)  # first pair of each position
     is_owner = np.zeros(len(order), bool)
     is_owner[owner] = True
@@ -347,7 +394,13 @@ def _parse_obj(path, data: bytes):
     out_n = np.concatenate([smooth, smooth[pair_v[extra]]])
     given = pair_n >= 0
     out_n[slot[given]] = normals_in[pair_n[given]]
-    return out_pos, faces, out_n
+    # (a file with vt and no vn: every copy of a position gets the area-weighted
+    # normal of the position, as before the split, so a UV seam is no shading crease)
+    out_uv = None
+    if has_uv:
+        out_uv = np.zeros((len(out_pos), 2))
+        out_uv[slot] = np.where(pair_t[:, None] >= 0, uv_in[np.maximum(pair_t, 0)], 0.0)
+    return out_pos, faces, out_n, out_uv
 
 
 # -- OFF ---------------------------------------------------------------------
@@ -479,7 +532,25 @@ def _load_ply(path, data: bytes):
             raise MeshFileError(path, "the file has no faces")
     else:
         faces = _fan_lists(path, lists)
-    return np.asarray(kw["vertices"], np.float64), faces, kw.get("vertex_normals")
+    uv = _ply_uv(raw.get("vertex", {}).get("data") if isinstance(raw.get("vertex"), dict) else None)
+    return np.asarray(kw["vertices"], np.float64), faces, kw.get("vertex_normals"), uv
+
+
+#: The names PLY writers give texture coordinates (Blender and Meshlab: s t or
+#: u v; Assimp and others: texture_u texture_v), in the order they are looked for.
+PLY_UV_NAMES = (("u", "v"), ("s", "t"), ("texture_u", "texture_v"))
+
+
+def _ply_uv(data):
+    """The (V, 2) texture coordinates of a PLY vertex element's data (a dict of
+    arrays or a structured array), or None."""
+    if data is None:
+        return None
+    names = set(data) if isinstance(data, dict) else set(getattr(data.dtype, "names", None) or ())
+    for a, b in PLY_UV_NAMES:
+        if a in names and b in names:
+            return np.stack([np.asarray(data[a], np.float64).ravel(), np.asarray(data[b], np.float64).ravel()], axis=1)
+    return None
 
 
 def _face_lists(elements):
@@ -530,7 +601,7 @@ def _read_plyfile(path, data: bytes):
     key = next((k for k in ("vertex_indices", "vertex_index") if k in f.dtype.names), None)
     if key is None:
         raise MeshFileError(path, "the face element has no vertex_indices list")
-    return positions, _fan_lists(path, f[key]), normals
+    return positions, _fan_lists(path, f[key]), normals, _ply_uv(v)
 
 
 # -- STL (trimesh) ---------------------------------------------------------------

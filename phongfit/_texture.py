@@ -1,0 +1,200 @@
+r"""UV textures: `Texture` (texels, wrap mode) and the bilinear sampler, in OpenGL's
+conventions (docs/textures.md).
+
+- `texels` is `(H, W, C)` linear float in **image order**: row 0 is the top row
+  of the image file, as every image phongfit reads or returns.
+- Texture coordinates $(u, v)$: $u = 0$ is the left edge, $v = 0$ the **bottom**
+  edge of the image, $(1, 1)$ its top-right corner. Texel $(i, j)$ (column $i$
+  from the left, row $j$ from the bottom, i.e. image row $H - 1 - j$) has its
+  centre at $((i + \frac12) / W, (j + \frac12) / H)$.
+- Filtering is bilinear (`GL_LINEAR`) between the four nearest texel centres; no
+  mipmaps. `wrap="repeat"` (`GL_REPEAT`, the default) takes texel indices modulo
+  the size, so the left and right columns (and top and bottom rows) blend across
+  the edge; `wrap="clamp"` (`GL_CLAMP_TO_EDGE`) holds the edge texels beyond the
+  outermost centres.
+
+`sample` is pure JAX, differentiable in the texels and in `uv` (the weights are
+affine in $u, v$ between texel centres; `floor` is piecewise constant, so the
+gradient at a texel centre or an edge is the one-sided one from the cell the
+point falls in: finite, never NaN). Nothing here knows about files: the scene
+reader (`phongfit._scene_io`, `phongfit.io._texture`) builds textures.
+"""
+
+import hashlib
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._errors import SceneError
+from ._typing import Leaf
+
+WRAPS = ("repeat", "clamp")
+
+#: The largest texture side in texels (both sides: 8192 x 8192 at most).
+MAX_TEXTURE_SIDE = 8192
+
+
+def _fingerprint(a: np.ndarray) -> str:
+    a = np.ascontiguousarray(a)
+    h = hashlib.blake2b(digest_size=16)
+    h.update(str((a.shape, a.dtype.str)).encode())
+    h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _fail(field: str, msg: str):
+    raise SceneError(f"{field}: {msg}" if field else msg)
+
+
+class Texture(eqx.Module):
+    """A UV texture: `(H, W, C)` linear texels, image order (row 0 = the top row of
+    the file), and how coordinates outside $[0, 1]$ wrap.
+
+    `Texture(texels, wrap="repeat")`: `texels` is `(H, W, C)` (or `(H, W)`, one
+    channel), finite, each side 1..`MAX_TEXTURE_SIDE`; `wrap` is `"repeat"` or
+    `"clamp"` (static). `origin` (static) is the scene file's texture object
+    (`{"texture": PATH, ...}`), kept only while the texels are the ones read from
+    it: `to_dict()` falls back to the texels inline after an edit.
+
+    A texel holds the parameter's own value: a reflectance for `rho_*`, the
+    exponent for `shininess`, the tangent-space unit normal $n$ (decoded from the
+    file's $(n + 1) / 2$) for a normal map.
+    """
+
+    texels: Float[Leaf, "H W C"]
+    wrap: str = eqx.field(static=True, default="repeat")
+    origin: str | None = eqx.field(static=True, default=None)
+    fingerprint: str | None = eqx.field(static=True, default=None)
+
+    def __init__(self, texels, wrap: str = "repeat", *, origin: dict | None = None, field: str = "texture"):
+        if not isinstance(wrap, str) or wrap not in WRAPS:
+            _fail(f"{field}.wrap", f"unknown value {wrap!r} (expected one of: {', '.join(WRAPS)})")
+        if isinstance(texels, jax.Array):  # traced or on the device: kept as it is
+            if texels.ndim == 2:
+                texels = texels[:, :, None]
+            if texels.ndim != 3:
+                _fail(field, f"expected (H, W, C) texels, got shape {texels.shape}")
+            self.texels = texels
+            self.wrap = wrap
+            self.origin = self.fingerprint = None
+            return
+        try:
+            a = np.asarray(texels, np.float64)
+        except (TypeError, ValueError, OverflowError):
+            _fail(field, "expected (H, W, C) texels: nested lists of numbers")
+        if a.ndim == 2:
+            a = a[:, :, None]
+        if a.ndim != 3 or 0 in a.shape:
+            _fail(field, f"expected (H, W, C) texels, got shape {a.shape}")
+        h, w, _ = a.shape
+        if h > MAX_TEXTURE_SIDE or w > MAX_TEXTURE_SIDE:
+            _fail(field, f"a {w} x {h} texture, larger than the limit of {MAX_TEXTURE_SIDE} x {MAX_TEXTURE_SIDE} texels")
+        bad = ~np.isfinite(a)
+        if bad.any():
+            r, c, _ = np.argwhere(bad)[0]
+            _fail(field, f"{int(bad.any(axis=2).sum())} texels are not finite (first at row {r}, column {c})")
+        a.flags.writeable = False
+        self.texels = a
+        self.wrap = wrap
+        self.origin = None if origin is None else json.dumps(origin, sort_keys=True)
+        self.fingerprint = None if origin is None else _fingerprint(a)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """`(H, W, C)`."""
+        return tuple(int(x) for x in self.texels.shape)
+
+    @property
+    def channels(self) -> int:
+        return int(self.texels.shape[2])
+
+    def to_dict(self) -> dict:
+        """The scene file's texture object: its origin (`{"texture": PATH, ...}`)
+        while the texels are the ones read from it, else the texels inline
+        (`{"texels": [...], "wrap": ...}`, linear, image order)."""
+        if self.origin is not None and isinstance(self.texels, np.ndarray):
+            if _fingerprint(self.texels) == self.fingerprint:
+                return json.loads(self.origin)
+        try:
+            texels = np.asarray(self.texels, np.float64)
+        except Exception as err:  # noqa: BLE001 -- a tracer
+            raise SceneError(f"to_dict: a texture is not concrete ({type(err).__name__}); call it outside jit/grad") from None
+        return {"texels": texels.tolist(), "wrap": self.wrap}
+
+    # A texture is not a number: until the renderer samples textures (docs/textures.md),
+    # using one where a value goes says so in one line instead of failing deep inside JAX.
+    def _not_a_value(self, *_):
+        raise SceneError(
+            "a texture is not a value: sample it at texture coordinates with phongfit._texture.sample; "
+            "render and fit do not take textured materials yet (docs/textures.md)"
+        )
+
+    __mul__ = __rmul__ = __add__ = __radd__ = __sub__ = __rsub__ = __truediv__ = __rtruediv__ = _not_a_value
+    __pow__ = __rpow__ = __neg__ = __array__ = __jax_array__ = __float__ = _not_a_value
+
+
+def _indices(x, size: int, wrap: str):
+    """The two texel indices around texture-space coordinate `x` (texel centres at
+    integers) and the weight of the second."""
+    x0 = jnp.floor(x)
+    f = x - x0
+    i0 = x0.astype(jnp.int32)
+    i1 = i0 + 1
+    if wrap == "repeat":
+        i0, i1 = jnp.mod(i0, size), jnp.mod(i1, size)
+    else:
+        i0, i1 = jnp.clip(i0, 0, size - 1), jnp.clip(i1, 0, size - 1)
+    return i0, i1, f
+
+
+def bilinear(
+    texels: Float[ArrayLike, "H W C"], uv: Float[ArrayLike, "*batch 2"], wrap: str = "repeat"
+) -> Float[Array, "*batch C"]:
+    r"""Bilinear lookup of `(H, W, C)` texels (image order) at texture coordinates
+    `uv` (`v = 0` at the bottom row), OpenGL's `GL_LINEAR` without mipmaps.
+
+    **Arguments:**
+
+    - `texels`: `(H, W, C)` linear values, row 0 = the top row of the image.
+    - `uv`: `(..., 2)` texture coordinates; any real values (outside $[0, 1]$ they
+      wrap as `wrap` says).
+    - `wrap`: `"repeat"` or `"clamp"` (clamp to edge).
+
+    **Returns:** `(..., C)`: with $x = uW - \frac12$, $y = vH - \frac12$ (texel
+    centres at integers, $y$ counted from the bottom row), the weights
+    $x - \lfloor x\rfloor$ and $y - \lfloor y\rfloor$ between the four texels around
+    $(x, y)$.
+    """
+    if wrap not in WRAPS:
+        raise SceneError(f"wrap: unknown value {wrap!r} (expected one of: {', '.join(WRAPS)})")
+    texels = jnp.asarray(texels)
+    uv = jnp.asarray(uv)
+    h, w = texels.shape[0], texels.shape[1]
+    x = uv[..., 0] * w - 0.5
+    y = uv[..., 1] * h - 0.5
+    i0, i1, fx = _indices(x, w, wrap)
+    j0, j1, fy = _indices(y, h, wrap)
+    # rows from the bottom -> image rows from the top
+    r0, r1 = (h - 1) - j0, (h - 1) - j1
+    fx, fy = fx[..., None].astype(texels.dtype), fy[..., None].astype(texels.dtype)
+    t00, t10 = texels[r0, i0], texels[r0, i1]
+    t01, t11 = texels[r1, i0], texels[r1, i1]
+    bottom = t00 + fx * (t10 - t00)
+    top = t01 + fx * (t11 - t01)
+    return bottom + fy * (top - bottom)
+
+
+def sample(texture: Texture, uv: Float[ArrayLike, "*batch 2"]) -> Float[Array, "*batch C"]:
+    """The texture's values at texture coordinates `uv` (`(..., 2)`): `bilinear`
+    with the texture's own wrap mode.
+
+    **Returns:** `(..., C)`, in the texels' dtype.
+    """
+    return bilinear(texture.texels, uv, texture.wrap)
+
+
+__all__ = ["MAX_TEXTURE_SIDE", "WRAPS", "Texture", "bilinear", "sample"]
