@@ -67,8 +67,8 @@ class Texture(eqx.Module):
 
     texels: Float[Leaf, "H W C"]
     wrap: str = eqx.field(static=True, default="repeat")
-    origin: str | None = eqx.field(static=True, default=None)
-    fingerprint: str | None = eqx.field(static=True, default=None)
+    origin: str | None = eqx.field(static=True, default=None, repr=False)
+    fingerprint: str | None = eqx.field(static=True, default=None, repr=False)
 
     def __init__(self, texels, wrap: str = "repeat", *, origin: dict | None = None, field: str = "texture"):
         if not isinstance(wrap, str) or wrap not in WRAPS:
