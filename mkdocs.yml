@@ -92,6 +92,7 @@ nav:
   - Overview: index.md
   - Conventions: conventions.md
   - Scene file: scene_format.md
+  - Textures: textures.md
   - Command line: cli.md
   - Tutorials:
       - The seed's figures: tutorials/seed_figures.md

@@ -51,6 +51,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from ._scene_io import load_scene as load_scene
     from ._shading import light_factors as light_factors
     from ._shading import shade as shade
+    from ._texture import Texture as Texture
     from .batch import fit_many as fit_many
     from .datasets import DatasetError as DatasetError
     from .datasets import load_photometric_stereo as load_photometric_stereo
@@ -74,6 +75,7 @@ _EXPORTS = {
     "._scene": ('AbstractCamera', 'AbstractLight', 'DirectionalLight', 'Material', 'Mesh', 'NormalMap', 'OrthographicCamera', 'PerspectiveCamera', 'PointLight', 'SceneError', 'look_at', 'orthographic', 'perspective',),
     "._scene_io": ('Scene', 'default_scene', 'load_scene',),
     "._shading": ('light_factors', 'shade',),
+    "._texture": ('Texture',),
     ".datasets": ('DatasetError', 'load_photometric_stereo',),
     ".batch": ('fit_many',),
     ".fit": ('FitError', 'FitResult', 'fit',),
