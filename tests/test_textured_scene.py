@@ -420,3 +420,52 @@ def test_render_and_fit_refuse_a_textured_material_in_one_line(tmp_path):
     scene = pf.Scene.from_dict(_scene_dict(material={"rho_d": {"texels": [[[0.5, 0.5, 0.5]]]}}))
     with pytest.raises(pf.SceneError, match="render and fit do not take textured materials yet"):
         pf.render(scene)
+
+
+# -- tangent frames ------------------------------------------------------------------
+
+
+def test_tangents_on_a_plane_follow_u_and_flip_with_mirrored_uvs():
+    from phongfit._tangents import tangents
+
+    mesh = pf.default_scene(mesh={"builtin": "plane", "subdivisions": 3}).mesh
+    t = tangents(mesh)
+    np.testing.assert_allclose(t, np.tile([1.0, 0, 0, 1], (mesh.num_vertices, 1)), atol=1e-15)
+    # b = w (n x t) = +y: the direction in which v grows
+    np.testing.assert_allclose(t[:, 3:] * np.cross(mesh.normals, t[:, :3]), np.tile([0, 1.0, 0], (mesh.num_vertices, 1)), atol=1e-15)
+    # u mirrored: t = -x and a left-handed frame (w = -1), b still +y
+    flipped = pf.Mesh(mesh.positions, mesh.faces, mesh.normals, uv=np.c_[1 - mesh.uv[:, 0], mesh.uv[:, 1]])
+    t = tangents(flipped)
+    np.testing.assert_allclose(t, np.tile([-1.0, 0, 0, -1], (mesh.num_vertices, 1)), atol=1e-15)
+    np.testing.assert_allclose(t[:, 3:] * np.cross(mesh.normals, t[:, :3]), np.tile([0, 1.0, 0], (mesh.num_vertices, 1)), atol=1e-15)
+    with pytest.raises(pf.SceneError, match=r"^mesh.uv: tangents need texture coordinates"):
+        tangents(pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 0}).mesh)
+
+
+def test_tangents_on_a_sphere_and_a_torus_are_the_analytic_ones():
+    from phongfit._tangents import tangents
+
+    mesh = pf.default_scene(mesh={"builtin": "uv_sphere", "rings": 24, "segments": 48}).mesh
+    t = tangents(mesh)
+    x, y, z = mesh.positions.T
+    # off the poles and the seam (whose copies see the faces of one side only, as
+    # in MikkTSpace, which does not weld vertices whose uv differ), d p / d phi is
+    # (cos phi, 0, -sin phi) = (z, 0, -x) / r_xz
+    inside = (np.abs(y) < 0.999) & (mesh.uv[:, 0] > 0) & (mesh.uv[:, 0] < 1)
+    r = np.hypot(x, z)
+    want = np.stack([z, np.zeros_like(z), -x], 1)[inside] / r[inside, None]
+    np.testing.assert_allclose(t[inside, :3], want, atol=1e-12)
+    assert np.all(t[:, 3] == 1.0)  # the builtin's layout is not mirrored
+    np.testing.assert_allclose(np.sum(t[:, :3] * mesh.normals, axis=1), 0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(t[:, :3], axis=1), 1, atol=1e-12)
+    # on the seam: close to it still (the one-sided fan leans towards its faces)
+    seam = (np.abs(y) < 0.999) & ~inside
+    np.testing.assert_allclose(t[seam, :3], np.stack([z, 0 * z, -x], 1)[seam] / r[seam, None], atol=0.07)
+    # the torus: u = 1 - a / (2 pi), so t = -d(centre)/da = (sin a, 0, -cos a)
+    torus = pf.default_scene(mesh={"builtin": "torus", "major_segments": 32, "minor_segments": 16}).mesh
+    t = tangents(torus)
+    a = np.arctan2(torus.positions[:, 2], torus.positions[:, 0])
+    inside = np.all((torus.uv > 0) & (torus.uv < 1), axis=1)  # off both seams
+    np.testing.assert_allclose(t[inside, :3], np.stack([np.sin(a), 0 * a, -np.cos(a)], 1)[inside], atol=1e-12)
+    np.testing.assert_allclose(t[~inside, :3], np.stack([np.sin(a), 0 * a, -np.cos(a)], 1)[~inside], atol=0.1)
+    assert np.all(t[:, 3] == 1.0)
