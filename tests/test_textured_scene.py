@@ -362,6 +362,13 @@ def test_a_texture_needs_uvs(tmp_path):
     scene = pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 0})
     with pytest.raises(pf.SceneError, match=r"^material.rho_s: a texture needs texture coordinates"):
         scene.replace(material={"rho_s": Texture(np.ones((1, 1)))})
+    # normal-map geometry has pixels, not texture coordinates
+    d = _scene_dict(material={"rho_d": {"texels": [[[0.5]]]}})
+    del d["mesh"]
+    d["normal_map"] = {"normals": [[[0, 0, 1]]]}
+    d["camera"] = {"projection": "orthographic", "eye": [0, 0, 1], "target": [0, 0, 0], "up": [0, 1, 0], "width": 1, "height": 1}
+    with pytest.raises(pf.SceneError, match=r"^material.rho_d: a texture needs a mesh with texture coordinates, not normal-map geometry$"):
+        pf.Scene.from_dict(d)
 
 
 def test_bad_texture_files_are_refused_in_one_line_naming_the_field(tmp_path):
