@@ -476,3 +476,15 @@ def test_tangents_on_a_sphere_and_a_torus_are_the_analytic_ones():
     np.testing.assert_allclose(t[inside, :3], np.stack([np.sin(a), 0 * a, -np.cos(a)], 1)[inside], atol=1e-12)
     np.testing.assert_allclose(t[~inside, :3], np.stack([np.sin(a), 0 * a, -np.cos(a)], 1)[~inside], atol=0.1)
     assert np.all(t[:, 3] == 1.0)
+
+
+def test_mesh_normal_map_must_be_a_three_channel_texture():
+    uv = [[0, 0], [1, 0], [0, 1]]
+    with pytest.raises(pf.SceneError, match=r"^mesh.normal_map: a normal map has 3 channels \(x, y, z\), this texture has 1$"):
+        pf.Mesh(np.eye(3), [[0, 1, 2]], uv=uv, normal_map=Texture(np.ones((1, 1))))
+    with pytest.raises(pf.SceneError, match=r"^mesh.normal_map: expected a Texture, got ndarray$"):
+        pf.Mesh(np.eye(3), [[0, 1, 2]], uv=uv, normal_map=np.ones((1, 1, 3)))
+    m = pf.Mesh(np.eye(3), [[0, 1, 2]], uv=uv, normal_map=Texture(np.tile([0.0, 0, 1], (2, 2, 1))))
+    assert m.to_dict()["normal_map"] == {"texels": np.tile([0.0, 0, 1], (2, 2, 1)).tolist(), "wrap": "repeat"}
+    again = pf.Scene.from_dict(pf.default_scene(mesh=m).to_dict()).mesh
+    np.testing.assert_array_equal(again.normal_map.texels, m.normal_map.texels)
