@@ -1,53 +1,98 @@
 """Compiled programs kept between processes (docs/conventions.md section 9).
 
-Two stores, both in `$PHONGFIT_CACHE_DIR` (default `~/.cache/phongfit`):
+Everything lives in `$PHONGFIT_CACHE_DIR` (default `~/.cache/phongfit`;
+`PHONGFIT_CACHE_DIR=off` turns it off), built on public JAX mechanisms only:
 
-- **phongfit's own programs** (the render, its visibility pass, the fit's
-  precomputation, solve and statistics, `transform` and `rasterize`) are kept as
-  serialized executables in `programs/<environment>/`, keyed by what decides them:
-  the function, its static arguments, the pytree structure and avals of its
+- `programs/<environment>/*.pfx`: phongfit's own programs (the render, its
+  visibility pass, the fit's precomputation, solve and statistics, `transform`,
+  `rasterize`) as **`jax.export` serialized StableHLO**, keyed by what decides
+  them: the function, its static arguments, the pytree structure and avals of its
   arguments, the JAX settings a trace reads (x64, dtype promotion, matmul
   precision), and the environment (phongfit's source files, JAX's and jaxlib's
-  versions, the backend, the CPU's features, `XLA_FLAGS`). A second process loads
-  them **without tracing or lowering them** (`Program`, `load_or_compile`): JAX's
-  own cache, keyed by the lowered module, saves the compile only, and a warm
-  README example spent 1.3 s tracing and lowering. A folder of another environment
-  (an older phongfit) is removed once it has been unused for a week.
-- **JAX's persistent compilation cache** is pointed at the same folder, with no
-  minimum compile time, for every other program (the user's own `jit`s, calls
-  under a trace).
+  versions, the backend, the CPU's features, `XLA_FLAGS`). A second process
+  deserializes them instead of tracing and lowering the Python code (a warm
+  README example spent 1.3 s on that). A folder of another environment (an older
+  phongfit or JAX) is removed once it has been unused for a week.
+- `xla/`: **JAX's persistent compilation cache** (`jax_compilation_cache_dir`,
+  with no minimum compile time or entry size), which keeps the compiled code of
+  those programs and of every other program (the user's own `jit`s).
+- `xla-digests/`: one small JSON file per entry of `xla/` that a phongfit
+  process saw JAX write, with the entry's SHA-256.
 
-`PHONGFIT_CACHE_DIR=off` (or an empty value) turns both off and leaves JAX's
-configuration alone; a cache directory the user has already configured
-(`jax_compilation_cache_dir`) is used for both.
+Nothing is unpickled; what is read is checked before use:
+
+- The folder is created `0o700`. A folder that another user owns, or that group
+  or others can write, is not used: one line is logged (logger `phongfit.cache`,
+  on stderr when logging is not configured) naming the folder and why, and the
+  process runs uncached.
+- Every file is written whole or not at all (a temporary file, then a rename).
+- A program entry carries a header (format, the environment's digest, JAX's and
+  jaxlib's versions, its key) and the SHA-256 of its payload; an entry that does
+  not check out (corrupt, truncated, another format, tampered) is compiled again
+  and replaced; it is never deserialized.
+- JAX loads `xla/` entries as compiled code, so before JAX is pointed at the
+  folder each entry is compared with its digest file, and an entry without one,
+  or whose bytes do not match it, is removed (JAX then compiles that program
+  again). The digests of entries JAX writes later are recorded after each of
+  phongfit's compiles and at exit.
+
+The digests guard against corruption and against files that are not the user's;
+they are not a signature: someone who can already write as the user can change
+an entry and its digest together (as they could change the user's code).
 
 Programs with host callbacks are not stored: phongfit's have none, except a
 render traced in float32 with a traced camera (its visibility pass runs on the
 host) and a fit asked for live progress (`progress=`). Stored programs are not
 used where JAX runs with `jax_debug_nans`, `jax_debug_infs` or `jax_disable_jit`,
-or with more than one device (`jax.jit` applies there as usual).
-
-The stored files are pickles that load compiled code: like JAX's cache, the
-folder must be the user's own.
+or with more than one device (`jax.jit` applies there as usual). A folder the
+user has configured JAX with (`jax_compilation_cache_dir`) is left to JAX as
+configured: phongfit neither checks nor sweeps it.
 """
 
-import copyreg
+import atexit
+import dataclasses
 import functools
 import hashlib
+import importlib
 import inspect
+import json
+import logging
 import os
-import pickle
+import stat
 import threading
 import time
+import warnings
 
 import jax
 import numpy as np
 
 OFF = ("off", "0", "false", "no", "")
 
+LOG = logging.getLogger("phongfit.cache")
 
-def cache_dir() -> str | None:
-    """The folder phongfit asks JAX to keep compiled programs in, or None (off)."""
+_LOCK = threading.RLock()
+_PROGRAMS_DIR = "programs"
+_XLA_DIR = "xla"
+_DIGESTS_DIR = "xla-digests"
+#: Bump when the stored format changes.
+_FORMAT = 2
+_MAGIC = b"phongfit-cache-entry\n"
+_SUBFOLDERS = (_PROGRAMS_DIR, _XLA_DIR, _DIGESTS_DIR, "meshes")
+_SUFFIX = ".pfx"
+#: A folder of another environment unused for this long is removed.
+_PRUNE_SECONDS = 7 * 24 * 3600
+#: What JAX warns when it cannot read one of its own entries (a cache miss).
+_JAX_CACHE_WARNINGS = r"Error (reading|writing) persistent compilation cache entry"
+
+# The verdict on each folder (None: usable, else why not), so that the line is
+# logged once per process.
+_VERDICTS: dict[str, str | None] = {}
+# Entries of `xla/` that this process checked or recorded.
+_KNOWN: set[str] = set()
+_STATE = {"xla": None}
+
+
+def _configured() -> str | None:
     value = os.environ.get("PHONGFIT_CACHE_DIR")
     if value is None:
         return os.path.join(os.path.expanduser("~"), ".cache", "phongfit")
@@ -56,61 +101,242 @@ def cache_dir() -> str | None:
     return os.path.abspath(os.path.expanduser(value))
 
 
-def enable() -> str | None:
-    """Turn the persistent cache on (idempotent); returns the folder in use, or None."""
-    current = jax.config.jax_compilation_cache_dir
-    if current:
-        return current
-    folder = cache_dir()
-    if folder is None:
-        return None
+def _refusal(folder: str) -> str | None:
+    """Why `folder` must not be used (None: it is this user's own)."""
     try:
-        os.makedirs(folder, exist_ok=True)
+        st = os.stat(folder)
+    except OSError as err:
+        return f"it cannot be read ({err.strerror})"
+    if not stat.S_ISDIR(st.st_mode):
+        return "it is not a folder"
+    if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
+        return f"it is owned by another user (uid {st.st_uid}, this process runs as uid {os.geteuid()})"
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        return f"group or others can write it (mode {stat.S_IMODE(st.st_mode):04o})"
+    return None
+
+
+def _make(folder: str) -> None:
+    """Create `folder` (and missing parents) as the user's own, `0o700`."""
+    if not os.path.isdir(folder):
+        parent = os.path.dirname(folder)
+        if parent and not os.path.isdir(parent):
+            os.makedirs(parent, exist_ok=True)
+        try:
+            os.mkdir(folder, 0o700)
+        except FileExistsError:  # another process made it: checked like any other
+            return
+        os.chmod(folder, 0o700)  # whatever the umask
+
+
+def _verdict(root: str) -> tuple[str, str | None]:
+    """`(folder, why it must not be used)` for the cache folder `root` and the
+    subfolders phongfit keeps in it (created `0o700`); `(root, None)` when all are
+    this user's own."""
+    try:
+        _make(root)
+    except OSError as err:
+        return root, f"it cannot be created ({err.strerror})"
+    reason = _refusal(root)
+    if reason is not None:
+        return root, reason
+    folders = [os.path.join(root, name) for name in _SUBFOLDERS]
+    programs = os.path.join(root, _PROGRAMS_DIR)
+    try:
+        folders += [os.path.join(programs, name) for name in sorted(os.listdir(programs))]
     except OSError:
-        return None  # a read-only home: run without the cache rather than fail
-    jax.config.update("jax_compilation_cache_dir", folder)
-    # Cache every program, not only those that took more than a second to compile:
-    # loading a small program costs milliseconds, compiling it a good part of a second.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return folder
+        pass
+    for folder in folders:
+        try:
+            _make(folder)
+        except OSError as err:
+            return folder, f"it cannot be created ({err.strerror})"
+        reason = _refusal(folder)
+        if reason is not None:
+            return folder, reason
+    return root, None
 
 
-# -- phongfit's programs, stored as executables ------------------------------------------
-#
-# They are compiled with JAX's persistent cache off: an executable that JAX loaded
-# from its cache serializes without its code (jaxlib 0.10 on CPU: "Function ... not
-# found", or a crash, when the reloaded copy runs).
-
-_LOCK = threading.RLock()
-_PROGRAMS_DIR = "programs"
-#: Bump when the stored format changes.
-_FORMAT = 1
-#: A folder of another environment unused for this long is removed.
-_PRUNE_SECONDS = 7 * 24 * 3600
-
-
-def _equinox_missing():
-    from equinox._module._flatten import MISSING
-
-    return MISSING
+def cache_dir() -> str | None:
+    """phongfit's cache folder, or None where the cache is off or the folder is
+    not safe to use (see the module docstring; the first refusal logs one line)."""
+    root = _configured()
+    if root is None:
+        return None
+    with _LOCK:
+        if root not in _VERDICTS:
+            folder, reason = _verdict(root)
+            _VERDICTS[root] = reason
+            if reason is not None:
+                where = "" if folder == root else f"{folder}: "
+                LOG.warning("phongfit: not using the cache folder %s (%s%s); running without a cache", root, where, reason)
+        return None if _VERDICTS[root] else root
 
 
-def _register_pickling() -> bool:
-    """Equinox's flattening uses a sentinel that must unpickle as itself."""
+def _subfolder(name: str) -> str | None:
+    """A folder inside the cache (checked with it), or None where it is unusable."""
+    root = cache_dir()
+    return None if root is None else os.path.join(root, name)
+
+
+def _write(path: str, data: bytes) -> None:
+    """`data` to `path`, whole or not at all."""
+    from ._atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+
+
+def _remove(path: str) -> None:
     try:
-        from equinox._module._flatten import _Missing
-    except ImportError:  # another equinox: programs are then kept in memory only
-        return False
-    copyreg.pickle(_Missing, lambda _: (_equinox_missing, ()))
-    return True
+        os.remove(path)
+    except FileNotFoundError:
+        pass
+
+
+# -- JAX's own cache: its entries checked against their digests ----------------------------
+
+
+def _jaxlib_version() -> str:
+    import jaxlib
+
+    return jaxlib.__version__
+
+
+def _digest_of(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _digest_record(digests: str, name: str) -> dict | None:
+    try:
+        with open(os.path.join(digests, name + ".json"), "rb") as f:
+            record = json.loads(f.read(4096))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or record.get("format") != 1 or not isinstance(record.get("sha256"), str):
+        return None
+    return record
+
+
+def _sweep(xla: str, digests: str) -> None:
+    """Remove every entry of JAX's cache folder that phongfit did not see written, or
+    whose bytes changed since; and every digest file without its entry. Entries of
+    another jaxlib are removed a week after they were written."""
+    now = time.time()
+    try:
+        names = os.listdir(xla)
+    except OSError:
+        return
+    for name in names:
+        path = os.path.join(xla, name)
+        record = _digest_record(digests, name)
+        ok = False
+        try:
+            if record is not None and os.path.isfile(path) and not os.path.islink(path):
+                ok = os.path.getsize(path) == record.get("size") and _digest_of(path) == record["sha256"]
+                if ok and record.get("jaxlib") != _jaxlib_version():
+                    ok = now - os.path.getmtime(path) < _PRUNE_SECONDS
+            if not ok:
+                if os.path.isdir(path) and not os.path.islink(path):
+                    import shutil
+
+                    shutil.rmtree(path, ignore_errors=True)
+                else:
+                    _remove(path)
+                _remove(os.path.join(digests, name + ".json"))
+            else:
+                _KNOWN.add(name)
+        except OSError:
+            pass
+    try:
+        for entry in os.listdir(digests):
+            if not entry.endswith(".json") or entry[: -len(".json")] not in _KNOWN:
+                _remove(os.path.join(digests, entry))
+    except OSError:
+        pass
+
+
+def record_new_entries() -> None:
+    """Record the digest of each entry JAX wrote into its cache folder since the
+    sweep (by this process or another of this user's)."""
+    xla = _STATE["xla"]
+    if xla is None:
+        return
+    digests = os.path.join(os.path.dirname(xla), _DIGESTS_DIR)
+    with _LOCK:
+        try:
+            names = [n for n in os.listdir(xla) if n not in _KNOWN]
+        except OSError:
+            return
+        for name in names:
+            path = os.path.join(xla, name)
+            try:
+                if not os.path.isfile(path) or os.path.islink(path):
+                    continue
+                if _digest_record(digests, name) is None:
+                    record = {"format": 1, "sha256": _digest_of(path), "size": os.path.getsize(path),
+                              "jaxlib": _jaxlib_version()}
+                    _write(os.path.join(digests, name + ".json"), json.dumps(record).encode())
+                _KNOWN.add(name)
+            except OSError:
+                pass
+
+
+def _forget_legacy(root: str) -> None:
+    """phongfit 0.2 kept JAX's entries at the top of the folder and its programs as
+    pickles (`*.bin`): remove them, unread."""
+    try:
+        for name in os.listdir(root):
+            if name.endswith(("-cache", "-atime")) and os.path.isfile(os.path.join(root, name)):
+                _remove(os.path.join(root, name))
+        programs = os.path.join(root, _PROGRAMS_DIR)
+        for env in os.listdir(programs) if os.path.isdir(programs) else ():
+            folder = os.path.join(programs, env)
+            for name in os.listdir(folder) if os.path.isdir(folder) else ():
+                if name.endswith(".bin"):
+                    _remove(os.path.join(folder, name))
+    except OSError:
+        pass
+
+
+def enable() -> str | None:
+    """Turn the persistent cache on (idempotent); returns JAX's cache folder in
+    use, or None (off, or the folder is not safe to use)."""
+    with _LOCK:
+        current = jax.config.jax_compilation_cache_dir
+        if current:
+            return current
+        root = cache_dir()
+        if root is None:
+            return None
+        xla, digests = _subfolder(_XLA_DIR), _subfolder(_DIGESTS_DIR)
+        if xla is None or digests is None:
+            return None
+        _forget_legacy(root)
+        _sweep(xla, digests)  # before JAX may read any of them
+        _STATE["xla"] = xla
+        jax.config.update("jax_compilation_cache_dir", xla)
+        # Cache every program, not only those that took more than a second to compile:
+        # loading a small program costs milliseconds, compiling it a good part of a second.
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+        # XLA's own caches (GPU autotuning) would be files that nothing checks.
+        jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
+        atexit.register(record_new_entries)
+        return xla
+
+
+# -- phongfit's programs, stored as serialized StableHLO --------------------------------
 
 
 @functools.lru_cache(maxsize=1)
 def _environment() -> str:
     """What else decides a compiled program: phongfit's source, JAX, the machine."""
-    import jaxlib
-
     h = hashlib.sha256()
     root = os.path.dirname(os.path.abspath(__file__))
     for folder, dirs, files in os.walk(root):
@@ -128,7 +354,7 @@ def _environment() -> str:
             cpu = next((ln for ln in f if ln.startswith(("flags", "Features"))), "")
     except OSError:
         pass
-    parts = (_FORMAT, jax.__version__, jaxlib.__version__, backend.platform, backend.platform_version,
+    parts = (jax.__version__, _jaxlib_version(), backend.platform, backend.platform_version,
              jax.devices()[0].device_kind, len(jax.devices()), cpu, os.environ.get("XLA_FLAGS", ""))
     h.update(repr(parts).encode())
     return h.hexdigest()
@@ -144,16 +370,15 @@ def _settings() -> tuple | None:
     return (x64, cfg.jax_numpy_dtype_promotion, str(cfg.jax_default_matmul_precision), cfg.jax_numpy_rank_promotion)
 
 
-def _program_file(key) -> str | None:
-    folder = jax.config.jax_compilation_cache_dir
-    if not folder or _PICKLING is False:
-        return None
-    text = repr(key)
+def _program_file(text: str) -> str | None:
     if " at 0x" in text:  # a static value without a stable repr: not comparable across processes
+        return None
+    root = cache_dir()
+    if root is None:
         return None
     env = _environment()
     digest = hashlib.sha256((env + text).encode()).hexdigest()
-    return os.path.join(folder, _PROGRAMS_DIR, env[:24], digest[:40] + ".bin")
+    return os.path.join(root, _PROGRAMS_DIR, env[:24], digest[:40] + _SUFFIX)
 
 
 def _prune(folder: str) -> None:
@@ -171,85 +396,243 @@ def _prune(folder: str) -> None:
         pass
 
 
-@functools.lru_cache(maxsize=1)
-def _custom_calls() -> None:
-    """Register LAPACK's kernels, which a program that calls them needs (tracing one
-    registers them; loading one does not; registering imports scipy, 0.08 s)."""
-    try:
-        from jax._src.lax import linalg
+# The pytree structure of a program's outputs, as JSON: tuples, lists, dicts with
+# string keys, None, array leaves, and phongfit's own equinox Modules (by their
+# dataclass fields; static fields must be JSON values). Anything else: the program
+# is kept in memory only.
 
-        linalg.initialize_lapack()
-    except Exception:  # noqa: BLE001 -- another jax: its own loading then applies
-        pass
+_LEAF = {"t": "leaf"}
 
 
-def _load(path: str):
-    from jax.experimental import serialize_executable as se
+class _Unstorable(Exception):
+    pass
 
+
+def _static_json(value):
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, tuple):
+        return {"tuple": [_static_json(v) for v in value]}
+    raise _Unstorable(type(value).__name__)
+
+
+def _static_value(data):
+    if isinstance(data, dict):
+        return tuple(_static_value(v) for v in data["tuple"])
+    return data
+
+
+def _encode(obj):
+    import equinox as eqx
+
+    if obj is None:
+        return {"t": "none"}
+    if isinstance(obj, (jax.Array, np.ndarray, jax.ShapeDtypeStruct)):
+        return _LEAF
+    if type(obj) is tuple or type(obj) is list:
+        return {"t": type(obj).__name__, "c": [_encode(v) for v in obj]}
+    if type(obj) is dict and all(isinstance(k, str) for k in obj):
+        return {"t": "dict", "c": {k: _encode(v) for k, v in obj.items()}}
+    cls = type(obj)
+    if isinstance(obj, eqx.Module) and cls.__module__.split(".")[0] == "phongfit" and "<" not in cls.__qualname__:
+        fields, statics = {}, {}
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            if f.metadata.get("static", False):
+                statics[f.name] = _static_json(value)
+            else:
+                fields[f.name] = _encode(value)
+        return {"t": "module", "m": cls.__module__, "q": cls.__qualname__, "c": fields, "s": statics}
+    raise _Unstorable(cls.__name__)
+
+
+def _decode(data, leaves):
+    """The object `data` describes, its leaves taken in order from the iterator `leaves`."""
+    import equinox as eqx
+
+    kind = data["t"]
+    if kind == "leaf":
+        return next(leaves)
+    if kind == "none":
+        return None
+    if kind in ("tuple", "list"):
+        items = [_decode(v, leaves) for v in data["c"]]
+        return tuple(items) if kind == "tuple" else items
+    if kind == "dict":
+        return {k: _decode(v, leaves) for k, v in data["c"].items()}
+    if kind == "module":
+        module = data["m"]
+        if module.split(".")[0] != "phongfit":
+            raise ValueError("a class from outside phongfit")
+        cls = importlib.import_module(module)
+        for part in data["q"].split("."):
+            cls = getattr(cls, part)
+        if not (isinstance(cls, type) and issubclass(cls, eqx.Module)):
+            raise ValueError("not an equinox Module")
+        obj = object.__new__(cls)  # as equinox's own unflattening builds a Module
+        names = {f.name for f in dataclasses.fields(cls)}
+        if set(data["c"]) | set(data["s"]) != names:
+            raise ValueError("the fields differ")
+        for f in dataclasses.fields(cls):
+            if f.name in data["c"]:
+                value = _decode(data["c"][f.name], leaves)
+            else:
+                value = _static_value(data["s"][f.name])
+            object.__setattr__(obj, f.name, value)
+        return obj
+    raise ValueError(f"unknown node {kind!r}")
+
+
+def _structure(data, num_leaves: int):
+    """The treedef `data` describes (checked to have `num_leaves` leaves)."""
+    example = _decode(data, iter(range(num_leaves)))
+    treedef = jax.tree_util.tree_structure(example)
+    if treedef.num_leaves != num_leaves:
+        raise ValueError("another number of outputs")
+    return treedef
+
+
+def _versions() -> dict:
+    return {"format": _FORMAT, "jax": jax.__version__, "jaxlib": _jaxlib_version()}
+
+
+def _digest(header: dict, payload: bytes) -> str:
+    """SHA-256 of an entry's header (less its digest) and payload."""
+    h = hashlib.sha256(json.dumps({k: v for k, v in header.items() if k != "sha256"}, sort_keys=True).encode())
+    h.update(b"\n")
+    h.update(payload)
+    return h.hexdigest()
+
+
+def write_entry(path: str, kind: str, key_text: str, payload: bytes, **extra) -> None:
+    """Store `payload` at `path` (whole or not at all) behind a header: the entry's
+    kind, the format, JAX's and jaxlib's versions, the SHA-256 of its key text, what
+    `extra` adds (JSON values), and a SHA-256 of all that and the payload."""
+    header = {"kind": kind, **_versions(), "key": hashlib.sha256(key_text.encode()).hexdigest(),
+              "size": len(payload), **extra}
+    header["sha256"] = _digest(header, payload)
+    _write(path, _MAGIC + json.dumps(header, sort_keys=True, separators=(",", ":")).encode() + b"\n" + payload)
+
+
+def read_entry(path: str, kind: str, key_text: str) -> tuple[bytes, dict]:
+    """`(payload, header)` of an entry `write_entry` stored, checked: ValueError (or
+    OSError) where it is not one, is of another kind, format, version or key, or where
+    its bytes do not match its digest (truncated, corrupt, tampered)."""
     with open(path, "rb") as f:
-        fmt, lapack, payload, in_tree, out_tree = pickle.load(f)
-    if fmt != _FORMAT:
-        raise ValueError("another format")
-    if lapack:
-        _custom_calls()
-    compiled = se.deserialize_and_load(payload, in_tree, out_tree)
-    os.utime(os.path.dirname(path))  # this environment's folder is in use
-    return compiled
+        data = f.read()
+    if not data.startswith(_MAGIC):
+        raise ValueError("not a phongfit cache entry")
+    end = data.find(b"\n", len(_MAGIC))
+    if end < 0:
+        raise ValueError("truncated")
+    header = json.loads(data[len(_MAGIC) : end])
+    payload = data[end + 1 :]
+    if not isinstance(header, dict):
+        raise ValueError("no header")
+    expected = {"kind": kind, **_versions(), "key": hashlib.sha256(key_text.encode()).hexdigest()}
+    for name, value in expected.items():
+        if header.get(name) != value:
+            raise ValueError(f"another {name}")
+    if header.get("size") != len(payload) or header.get("sha256") != _digest(header, payload):
+        raise ValueError("the entry does not match its digest")
+    return payload, header
 
 
-def _save(path: str, compiled) -> None:
-    from jax.experimental import serialize_executable as se
-
-    lapack = "lapack" in compiled.as_text()
-    data = pickle.dumps((_FORMAT, lapack, *se.serialize(compiled)), protocol=pickle.HIGHEST_PROTOCOL)
+def _entry_folder(path: str) -> None:
+    """Create a program's environment folder (`0o700`); prune the others."""
     folder = os.path.dirname(path)
     if not os.path.isdir(folder):
-        os.makedirs(folder, exist_ok=True)
+        _make(os.path.dirname(folder))
+        _make(folder)
         _prune(folder)
-    tmp = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
-def _compile_fresh(lower):
-    """`lower().compile()` with JAX's persistent cache off (see above)."""
-    from jax.experimental.compilation_cache import compilation_cache as cc
+class _Loaded:
+    """A compiled flat program called with the original pytree arguments."""
 
+    def __init__(self, compiled, out_tree):
+        self._compiled = compiled
+        self._out_tree = out_tree
+
+    def __call__(self, *args, **kwargs):
+        out = self._compiled(*jax.tree_util.tree_leaves((args, kwargs)))
+        return jax.tree_util.tree_unflatten(self._out_tree, out)
+
+
+def _compile_exported(exported, leaves):
+    """Compile a deserialized (or just exported) program: JAX's persistent cache
+    supplies the code when an earlier process compiled the same module."""
+    with warnings.catch_warnings():
+        # JAX warns (and compiles) where one of its entries cannot be read: a cache
+        # miss, which must not stop a job run with warnings as errors.
+        warnings.filterwarnings("ignore", message=_JAX_CACHE_WARNINGS)
+        return jax.jit(exported.call).lower(*leaves).compile()
+
+
+def _export(flat, leaves):
+    """`jax.export` of `flat` on `leaves`, its MLIR locations without Python
+    tracebacks: a module a third the size, which a later process parses faster."""
     with _LOCK:
-        previous = jax.config.jax_enable_compilation_cache
-        jax.config.update("jax_enable_compilation_cache", False)
-        cc.reset_cache()
+        previous = jax.config.jax_include_full_tracebacks_in_locations
+        jax.config.update("jax_include_full_tracebacks_in_locations", False)
         try:
-            return lower().compile()
+            return jax.export.export(jax.jit(flat))(*leaves)
         finally:
-            jax.config.update("jax_enable_compilation_cache", previous)
-            cc.reset_cache()
+            jax.config.update("jax_include_full_tracebacks_in_locations", previous)
 
 
-def load_or_compile(key, lower):
-    """The compiled program of `key` (a tuple with a stable repr: everything static):
-    loaded from `$PHONGFIT_CACHE_DIR/programs` when an earlier process stored it,
-    else `lower().compile()`, stored for the next process. Without a cache folder (or
-    for a key without a stable repr), `lower().compile()`."""
+def load_or_compile(key, fn, args=(), kwargs=None):
+    """The compiled program of `fn` (a function JAX can trace, e.g. a `jax.jit`) on
+    `args` and `kwargs` (pytrees of arrays), called as `compiled(*args, **kwargs)`.
+    `key` is a tuple with a stable repr that says everything static about it.
+
+    Where the cache is on, the program is loaded from `$PHONGFIT_CACHE_DIR/programs`
+    when an earlier process stored it (checked: see the module docstring), else
+    exported (`jax.export`), stored for the next process and compiled; JAX's
+    persistent cache then keeps its compiled code. Without a cache (or for a key
+    without a stable repr), `jax.jit(fn).lower(...).compile()`."""
+    kwargs = {} if kwargs is None else kwargs
     settings = _settings()
-    path = None if settings is None else _program_file((key, settings))
+    text = repr((key, settings))
+    path = None if settings is None else _program_file(text)
     if path is None:
-        return lower().compile()
+        return jax.jit(fn).lower(*args, **kwargs).compile()
+    leaves, in_tree = jax.tree_util.tree_flatten((args, kwargs))
     if os.path.exists(path):
         try:
-            return _load(path)
-        except Exception:  # noqa: BLE001 -- unreadable or from another build: compiled again
+            payload, header = read_entry(path, "program", text)
+            if header.get("environment") != _environment():
+                raise ValueError("another environment")
+            exported = jax.export.deserialize(bytearray(payload))
+            out_tree = _structure(header["out"], len(exported.out_avals))
+            loaded = _Loaded(_compile_exported(exported, leaves), out_tree)
+            os.utime(os.path.dirname(path))  # this environment's folder is in use
+            return loaded
+        except Exception:  # noqa: BLE001 -- unreadable, tampered, another build: compiled again
             pass
-    compiled = _compile_fresh(lower)
+    box = {}
+
+    def flat(*xs):
+        a, k = jax.tree_util.tree_unflatten(in_tree, xs)
+        out = fn(*a, **k)
+        ys, box["tree"] = jax.tree_util.tree_flatten(out)
+        box["example"] = out
+        return ys
+
     try:
-        _save(path, compiled)
-    except Exception:  # noqa: BLE001 -- a read-only folder, a program that cannot be serialized
+        exported = _export(flat, leaves)
+        out_data = _encode(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), box["example"]))
+        if _structure(out_data, box["tree"].num_leaves) != box["tree"]:
+            raise _Unstorable("the structure does not round-trip")
+    except Exception:  # noqa: BLE001 -- not exportable (a host callback, a custom call): not stored
+        return jax.jit(fn).lower(*args, **kwargs).compile()
+    compiled = _Loaded(_compile_exported(exported, leaves), box["tree"])
+    try:
+        _entry_folder(path)
+        write_entry(path, "program", text, bytes(exported.serialize()), environment=_environment(), out=out_data)
+    except Exception:  # noqa: BLE001 -- a full disk, no flatbuffers: compiled again next time
         pass
+    record_new_entries()
     return compiled
 
 
@@ -303,7 +686,7 @@ class Program:
     def __init__(self, fn, static_argnames=(), jitted=None):
         self.fn = fn
         self.name = f"{fn.__module__}.{fn.__qualname__}"
-        self._jit = jax.jit(fn, static_argnames=static_argnames)  # what is stored
+        self._jit = jax.jit(fn, static_argnames=static_argnames)
         self.jitted = self._jit if jitted is None else jitted
         self.static_argnames = tuple(static_argnames)
         self._params = list(inspect.signature(fn).parameters)
@@ -326,8 +709,9 @@ class Program:
         if settings is None or None in avals:
             return self.jitted(*args, **kwargs, **statics)
         key = (tuple(sorted(statics.items())), treedef, avals, settings)
-        lower = lambda: self._jit.lower(*args, **kwargs, **statics)  # noqa: E731
-        compiled, _ = self._items.get(key, lambda: load_or_compile((self.name, str(treedef), key[0], avals), lower))
+        fn = functools.partial(self.fn, **statics)
+        name = (self.name, str(treedef), key[0], avals)
+        compiled, _ = self._items.get(key, lambda: load_or_compile(name, fn, args, kwargs))
         return compiled(*args, **kwargs)
 
     def lower(self, *args, **kwargs):
@@ -346,6 +730,3 @@ def program(fn=None, *, static_argnames=()):
     if fn is None:
         return functools.partial(program, static_argnames=static_argnames)
     return Program(fn, static_argnames)
-
-
-_PICKLING = _register_pickling()

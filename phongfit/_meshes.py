@@ -6,6 +6,7 @@ where the surface has them.
 """
 
 import functools
+import io
 import os
 
 import numpy as np
@@ -167,21 +168,24 @@ def _build(name: str, params: dict):
     builder, _ = BUILTINS[name]
     if name not in ("icosphere", "blob"):
         return builder(**params)
-    path = _cache_path(name, params)
+    path, key = _cache_path(name, params)
     if path is not None and os.path.isfile(path):
         try:
-            with np.load(path, allow_pickle=False) as z:
+            from ._cache import read_entry
+
+            payload, _ = read_entry(path, "mesh", key)  # checked: kind, versions, digest
+            with np.load(io.BytesIO(payload), allow_pickle=False) as z:
                 normals = z["normals"] if z["normals"].size else None
                 return z["positions"], z["faces"], normals
-        except Exception:  # noqa: BLE001 -- a damaged entry is rebuilt
+        except Exception:  # noqa: BLE001 -- a damaged or foreign entry is rebuilt
             pass
     positions, faces, normals = builder(**params)
     if path is not None:
-        _store(path, positions, faces, normals)
+        _store(path, key, positions, faces, normals)
     return positions, faces, normals
 
 
-def _cache_path(name: str, params: dict) -> str | None:
+def _cache_path(name: str, params: dict) -> tuple[str | None, str]:
     import hashlib
     import importlib.metadata
     import json
@@ -190,22 +194,21 @@ def _cache_path(name: str, params: dict) -> str | None:
 
     folder = cache_dir()
     if folder is None:
-        return None
+        return None, ""
     try:
         version = importlib.metadata.version("trimesh")
     except importlib.metadata.PackageNotFoundError:
-        return None
-    key = json.dumps([name, params, version, 1], sort_keys=True)
-    return os.path.join(folder, "meshes", hashlib.blake2b(key.encode(), digest_size=16).hexdigest() + ".npz")
+        return None, ""
+    key = json.dumps([name, params, version, 2], sort_keys=True)
+    return os.path.join(folder, "meshes", hashlib.blake2b(key.encode(), digest_size=16).hexdigest() + ".npz"), key
 
 
-def _store(path: str, positions, faces, normals) -> None:
-    from ._atomic import atomic_path
+def _store(path: str, key: str, positions, faces, normals) -> None:
+    from ._cache import write_entry
 
+    buffer = io.BytesIO()
+    np.savez(buffer, positions=positions, faces=faces, normals=np.zeros(0) if normals is None else normals)
     try:
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        with atomic_path(path, ".npz") as tmp:
-            with open(tmp, "wb") as f:
-                np.savez(f, positions=positions, faces=faces, normals=np.zeros(0) if normals is None else normals)
+        write_entry(path, "mesh", key, buffer.getvalue())
     except OSError:
         pass  # a read-only cache: build again next time

@@ -263,12 +263,12 @@ def compile_program(p: Prepared, live: bool = False, args=None, wrap=None, tag=(
 
     def build():
         data, base, v0 = args
-        lower_run = lambda: jax.jit(wrap(program(fs, p.solver, p.rtol, p.atol, p.max_steps, live))).lower(*run_args)  # noqa: E731
-        lower_stats = lambda: jax.jit(wrap(lambda v, b, d: statistics(fs, v, b, d))).lower(v0, base, data)  # noqa: E731
+        run = jax.jit(wrap(program(fs, p.solver, p.rtol, p.atol, p.max_steps, live)))
+        stats = jax.jit(wrap(lambda v, b, d: statistics(fs, v, b, d)))
         if live:  # host callbacks: not kept between processes
-            return lower_run().compile(), lower_stats().compile()
+            return run.lower(*run_args).compile(), stats.lower(v0, base, data).compile()
         name = ("phongfit.fit.compile_program", p.key, tuple(tag))
-        return load_or_compile(name + ("run",), lower_run), load_or_compile(name + ("stats",), lower_stats)
+        return load_or_compile(name + ("run",), run, run_args), load_or_compile(name + ("stats",), stats, (v0, base, data))
 
     return PROGRAMS.get(p.key + (live,) + tuple(tag), build)
 
