@@ -1,18 +1,29 @@
 """Compiled programs kept between processes (docs/conventions.md section 9): on by
-default in $PHONGFIT_CACHE_DIR, off with PHONGFIT_CACHE_DIR=off, and a second
-process loads the programs the first compiled without tracing them."""
+default in $PHONGFIT_CACHE_DIR, off with PHONGFIT_CACHE_DIR=off; a second process
+loads the programs the first compiled without tracing them; and the folder cannot
+be turned against its user: a foreign or open folder is not used, and an entry that
+does not check out (planted, truncated, replaced) is compiled again, never run."""
 
+import ast
+import json
 import os
+import pathlib
+import pickle
+import re
+import shutil
 import subprocess
 import sys
 
 import pytest
 
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
 CODE = """
 import json, jax, numpy as np
 traces = []
 jax.monitoring.register_event_duration_secs_listener(
-    lambda name, secs, **kw: traces.append(name) if name.endswith("jaxpr_trace_duration") else None)
+    lambda name, secs, fun_name="", **kw:
+        traces.append(fun_name) if name.endswith("jaxpr_trace_duration") and fun_name != "call" else None)
 import phongfit as pf
 scene = pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 1}, camera={"width": 12, "height": 10})
 target = np.asarray(pf.render(scene.replace(material={"rho_d": 0.5})))
@@ -21,60 +32,369 @@ print(json.dumps({"dir": jax.config.jax_compilation_cache_dir, "compile": r.comp
                   "traces": len(traces), "material": r.material}))
 """
 
+# README.md's "Ten lines of Python" (less the file write), run with warnings as
+# errors: a warning from JAX or phongfit about the cache would fail it. Traces of
+# `call` are those of a loaded program's wrapper (`jax.jit(exported.call)`): they
+# run no phongfit code.
+README_JOB = """
+import json, jax
+traces = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda name, secs, fun_name="", **kw:
+        traces.append(fun_name) if name.endswith("jaxpr_trace_duration") and fun_name != "call" else None)
+import phongfit as pf
+scene = pf.default_scene()
+target = pf.render(scene.replace(material={"rho_d": 0.7, "rho_s": 0.4, "shininess": 40}))
+result = pf.fit(scene, target)
+img = pf.render(scene, shading="flat", components=("specular",))
+geom = pf.transform(pf.to_jax(scene))
+frags = pf.rasterize(geom.pos_clip, scene.mesh.faces, (256, 256))
+print(json.dumps({"material": result.material, "rmse": result.rmse, "traces": len(traces),
+                  "dir": jax.config.jax_compilation_cache_dir}))
+"""
+TRUTH = {"rho_d": 0.7, "rho_s": 0.4, "shininess": 40.0}
 
-def _run(env_value, tmp_path):
-    env = {**os.environ, "PHONGFIT_CACHE_DIR": env_value, "JAX_PLATFORMS": "cpu"}
-    out = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
+
+class _Payload:
+    """Unpickled, it creates the file `path` (what a planted entry would do)."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def _run(env_value, tmp_path, code=CODE, extra_env=None):
+    env = {**os.environ, "PHONGFIT_CACHE_DIR": env_value, "JAX_PLATFORMS": "cpu", **(extra_env or {})}
+    out = subprocess.run([sys.executable, "-W", "error", "-c", code], capture_output=True, text=True, env=env,
+                         cwd=tmp_path, timeout=900)
     assert out.returncode == 0, out.stderr
-    import json
+    return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
 
-    return json.loads(out.stdout.strip().splitlines()[-1])
+
+def _readme(folder, tmp_path):
+    """The README job in a fresh process, with an empty HOME and working folder that
+    must stay empty; its result (the material checked) and stderr."""
+    home, work = tmp_path / "home", tmp_path / "work"
+    home.mkdir(exist_ok=True)
+    work.mkdir(exist_ok=True)
+    result, stderr = _run(str(folder), work, README_JOB, {"HOME": str(home)})
+    for name, value in TRUTH.items():
+        assert result["material"][name] == pytest.approx(value, rel=1e-3), result
+    assert result["rmse"] < 1e-4
+    assert _files(home) == [] and _files(work) == []  # nothing written beside the cache
+    return result, stderr
+
+
+def _files(folder):
+    folder = pathlib.Path(folder)
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
+
+
+@pytest.fixture(scope="module")
+def warm_folder(tmp_path_factory):
+    """A cache folder filled by one README job (copied by each test that spoils it)."""
+    base = tmp_path_factory.mktemp("warm")
+    folder = base / "cache"
+    _readme(folder, base)
+    return folder
+
+
+def _copy(warm, tmp_path):
+    folder = tmp_path / "cache"
+    shutil.copytree(warm, folder)
+    return folder
+
+
+def _assert_checks_out(folder):
+    """Every entry is phongfit's again: programs and meshes with their header, JAX's
+    entries each with a digest that matches."""
+    from phongfit import _cache
+
+    for name in _files(folder / "programs") + [f"../meshes/{m}" for m in _files(folder / "meshes")]:
+        assert (folder / "programs" / name).read_bytes().startswith(_cache._MAGIC), name
+    xla = _files(folder / "xla")
+    assert xla
+    for name in xla:
+        record = json.loads((folder / "xla-digests" / (name + ".json")).read_text())
+        assert record["sha256"] == _cache._digest_of(str(folder / "xla" / name))
+
+
+def test_the_payload_would_run(tmp_path):
+    """The planted pickle is live: loading it creates its file (so the tests below,
+    which check that the file never appears, can fail)."""
+    marker = tmp_path / "ran"
+    pickle.loads(pickle.dumps(_Payload(marker))).close()
+    assert marker.exists()
+
+
+@pytest.mark.slow
+def test_a_fresh_folder_is_made_private_and_kept(tmp_path):
+    folder = tmp_path / "new" / "cache"  # neither exists yet
+    first, stderr = _readme(folder, tmp_path)
+    assert "phongfit" not in stderr
+    assert first["dir"] == str(folder / "xla")
+    for sub in ("", "programs", "xla", "xla-digests", "meshes"):
+        assert (folder / sub).stat().st_mode & 0o777 == 0o700, sub
+    assert len(_files(folder / "programs")) >= 8  # render, visibility, fit (3), transform, rasterize (2)
+    assert _files(folder / "xla") and len(_files(folder / "xla-digests")) == len(_files(folder / "xla"))
+    _assert_checks_out(folder)
+    second, _ = _readme(folder, tmp_path)
+    assert second["traces"] == 0  # loaded, not traced
+
+
+@pytest.mark.slow
+def test_every_file_replaced_by_a_pickle_never_runs(warm_folder, tmp_path):
+    folder = _copy(warm_folder, tmp_path)
+    marker = tmp_path / "ran"
+    payload = pickle.dumps(_Payload(marker))
+    names = _files(folder)
+    assert len(names) > 10
+    for name in names:
+        (folder / name).write_bytes(payload)
+    result, stderr = _readme(folder, tmp_path)
+    assert not marker.exists()
+    assert result["traces"] > 0  # compiled again
+    _assert_checks_out(folder)
+    assert all((folder / name).read_bytes() != payload for name in _files(folder))
+
+
+@pytest.mark.slow
+def test_planted_entries_never_run(warm_folder, tmp_path):
+    """New files with the names phongfit and JAX use, and one program replaced."""
+    folder = _copy(warm_folder, tmp_path)
+    marker = tmp_path / "ran"
+    payload = pickle.dumps(_Payload(marker))
+    env = next((folder / "programs").iterdir())
+    (env / ("0" * 40 + ".pfx")).write_bytes(payload)
+    (folder / "xla" / ("jit_call-" + "0" * 64 + "-cache")).write_bytes(payload)
+    (folder / "xla-digests" / "bogus.json").write_bytes(payload)
+    (folder / "meshes" / ("0" * 32 + ".npz")).write_bytes(payload)
+    victim = sorted(env.iterdir())[-1]
+    victim.write_bytes(payload)
+    result, _ = _readme(folder, tmp_path)
+    assert not marker.exists()
+    assert not (folder / "xla" / ("jit_call-" + "0" * 64 + "-cache")).exists()  # removed before JAX could load it
+    assert victim.read_bytes().startswith(b"phongfit-cache-entry\n")  # replaced by a fresh one
+
+
+@pytest.mark.slow
+def test_truncated_entries_are_compiled_again(warm_folder, tmp_path):
+    folder = _copy(warm_folder, tmp_path)
+    for name in _files(folder):
+        data = (folder / name).read_bytes()
+        (folder / name).write_bytes(data[: len(data) // 2])
+    result, _ = _readme(folder, tmp_path)
+    assert result["traces"] > 0
+    _assert_checks_out(folder)
+    again, _ = _readme(folder, tmp_path)
+    assert again["traces"] == 0  # the replacements load
+
+
+def _refused(folder, tmp_path, why):
+    before = _files(folder)
+    result, stderr = _readme(folder, tmp_path)
+    assert result["dir"] is None  # JAX's cache left off
+    assert _files(folder) == before  # nothing written there
+    lines = [ln for ln in stderr.splitlines() if "cache folder" in ln]
+    assert len(lines) == 1, stderr
+    assert str(folder) in lines[0] and re.search(why, lines[0]), lines[0]
+
+
+@pytest.mark.slow
+def test_an_open_folder_is_not_used(tmp_path):
+    folder = tmp_path / "open"
+    folder.mkdir()
+    folder.chmod(0o777)
+    _refused(folder, tmp_path, "group or others can write it")
+    assert folder.stat().st_mode & 0o777 == 0o777
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="chown to another user needs root")
+def test_a_foreign_folder_is_not_used(warm_folder, tmp_path):
+    folder = _copy(warm_folder, tmp_path)  # a full folder: none of it may be read
+    marker = tmp_path / "ran"
+    for name in _files(folder):
+        (folder / name).write_bytes(pickle.dumps(_Payload(marker)))
+    os.chown(folder, 12345, 12345)
+    _refused(folder, tmp_path, "owned by another user")
+    assert not marker.exists()
+
+
+def test_an_open_subfolder_refuses_the_cache(tmp_path, caplog):
+    from phongfit import _cache
+
+    folder = tmp_path / "cache"
+    folder.mkdir(mode=0o700)
+    (folder / "xla").mkdir()
+    (folder / "xla").chmod(0o757)
+    sub, reason = _cache._verdict(str(folder))
+    assert sub == str(folder / "xla") and "others can write" in reason
+    assert _cache._verdict(str(tmp_path / "fresh")) == (str(tmp_path / "fresh"), None)
+    assert (tmp_path / "fresh").stat().st_mode & 0o777 == 0o700
+
+
+def test_entries_are_checked(tmp_path):
+    from phongfit import _cache
+
+    path = str(tmp_path / "e")
+    _cache.write_entry(path, "mesh", "key", b"payload" * 100, extra=[1, 2])
+    payload, header = _cache.read_entry(path, "mesh", "key")
+    assert payload == b"payload" * 100 and header["extra"] == [1, 2]
+    data = pathlib.Path(path).read_bytes()
+    spoilt = {
+        "truncated": data[:-1],
+        "payload changed": data[:-1] + b"X",
+        "header changed": data.replace(b'"extra":[1,2]', b'"extra":[1,3]'),
+        "empty": b"",
+        "a pickle": pickle.dumps(_Payload(tmp_path / "ran")),
+    }
+    for what, bad in spoilt.items():
+        pathlib.Path(path).write_bytes(bad)
+        with pytest.raises(ValueError):
+            _cache.read_entry(path, "mesh", "key")
+        assert not (tmp_path / "ran").exists(), what
+    pathlib.Path(path).write_bytes(data)
+    for kind, key in (("program", "key"), ("mesh", "another key")):
+        with pytest.raises(ValueError):
+            _cache.read_entry(path, kind, key)
+
+
+def test_output_structures_round_trip():
+    import jax
+    import jax.numpy as jnp
+
+    from phongfit import _cache
+    from phongfit._geometry import Geometry
+
+    x, y = jnp.zeros((5, 3)), jnp.zeros((5, 4))
+    out = (x, [x, None], {"a": x}, Geometry(x, x, y))
+    data = json.loads(json.dumps(_cache._encode(out)))
+    treedef = jax.tree_util.tree_structure(out)
+    assert _cache._structure(data, treedef.num_leaves) == treedef
+    with pytest.raises(_cache._Unstorable):
+        _cache._encode(object())
+
+
+# -- no private APIs, no pickle ---------------------------------------------------------
+
+_PICKLE = ("pickle", "cPickle", "_pickle", "copyreg", "dill", "cloudpickle", "shelve", "marshal", "joblib")
+_PRIVATE_OWNERS = ("equinox", "eqx", "optimistix", "optx", "lineax", "lx")
+
+
+def _forbidden_module(name: str) -> str | None:
+    parts = name.split(".")
+    private = any(p.startswith("_") and not p.startswith("__") for p in parts[1:])
+    if parts[:2] == ["jax", "_src"] or (parts[0] == "jaxlib" and private):
+        return "a private JAX module"
+    if "serialize_executable" in parts:
+        return "jax.experimental.serialize_executable"
+    if parts[0] in _PICKLE:
+        return "pickle"
+    if parts[0] in _PRIVATE_OWNERS and private:
+        return "a private Equinox/Optimistix/Lineax name"
+    return None
+
+
+def _dotted(node) -> str | None:
+    names = []
+    while isinstance(node, ast.Attribute):
+        names.append(node.attr)
+        node = node.value
+    if isinstance(node, ast.Name):
+        return ".".join([node.id, *reversed(names)])
+    return None
+
+
+def forbidden_uses(text: str) -> list[str]:
+    """The private-API and pickle uses in a source text: imports, attribute uses,
+    `importlib.import_module`/`__import__` of a literal name, `allow_pickle=True`
+    (prose in docstrings and comments is not code)."""
+    found = []
+    for node in ast.walk(ast.parse(text)):
+        names = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+        elif isinstance(node, ast.Attribute):
+            names = [_dotted(node) or ""]
+        elif isinstance(node, ast.Call):
+            func = _dotted(node.func) or ""
+            if func.endswith(("import_module", "__import__")) and node.args and isinstance(node.args[0], ast.Constant):
+                names = [str(node.args[0].value)]
+            for kw in node.keywords:
+                if kw.arg == "allow_pickle" and not (isinstance(kw.value, ast.Constant) and kw.value.value is False):
+                    found.append(f"line {node.lineno}: allow_pickle not False")
+        for name in names:
+            what = _forbidden_module(name)
+            if what:
+                found.append(f"line {node.lineno}: {what} ({name})")
+    return sorted(set(found))
+
+
+def test_the_forbidden_names_check_can_fail():
+    samples = [
+        "from jax._src.lax import linalg",
+        "import jax._src.config",
+        "x = jax._src.core.Tracer",
+        "from jax.experimental import serialize_executable as se",
+        "import jax.experimental.serialize_executable",
+        "import pickle",
+        "def f():\n    import copyreg",
+        "data = pickle.load(f)",
+        "from equinox._module._flatten import MISSING",
+        "x = optimistix._solution.RESULTS",
+        "x = eqx._module.Module",
+        "from jaxlib import _jax",
+        "importlib.import_module('jax._src.lax.linalg')",
+        "__import__('pickle')",
+        "np.load(path, allow_pickle=True)",
+    ]
+    for sample in samples:
+        assert forbidden_uses(sample), sample
+    clean = '"""jax._src and pickle in prose"""\nimport equinox as eqx\nimport jax.export\nnp.load(p, allow_pickle=False)\n'
+    assert forbidden_uses(clean) == []
+
+
+def test_no_private_apis_or_pickle_in_phongfit():
+    found = []
+    for path in sorted((ROOT / "phongfit").rglob("*.py")):
+        found += [f"{path.relative_to(ROOT)}: {f}" for f in forbidden_uses(path.read_text())]
+    assert found == []
+
+
+# -- the cache's other behaviour ----------------------------------------------------------
 
 
 @pytest.mark.slow
 def test_a_second_process_loads_the_programs(tmp_path):
     folder = tmp_path / "cache"
-    first = _run(str(folder), tmp_path)
-    assert first["dir"] == str(folder)
+    first, _ = _run(str(folder), tmp_path)
+    assert first["dir"] == str(folder / "xla")
     entries = _files(folder / "programs")
     assert len(entries) >= 5  # visibility, shading, precomputation, solve, statistics
     assert first["traces"] >= 5
-    second = _run(str(folder), tmp_path)
+    second, _ = _run(str(folder), tmp_path)
     assert _files(folder / "programs") == entries  # nothing new was compiled
     assert second["traces"] == 0  # loaded, not traced
     assert second["compile"] < first["compile"]
     assert second["material"] == first["material"]
 
 
-def _files(folder):
-    return sorted(os.path.relpath(os.path.join(d, f), folder) for d, _, fs in os.walk(folder) for f in fs)
-
-
-def test_an_unreadable_program_is_compiled_again(tmp_path):
-    folder = tmp_path / "cache"
-    first = _run(str(folder), tmp_path)
-    for name in _files(folder / "programs"):
-        (folder / "programs" / name).write_bytes(b"not a program")
-    second = _run(str(folder), tmp_path)
-    assert second["traces"] == first["traces"]
-    assert second["material"] == first["material"]
-    assert all((folder / "programs" / name).stat().st_size > 1000 for name in _files(folder / "programs"))
-
-
 def test_debug_nans_traces_as_usual(tmp_path):
     folder = tmp_path / "cache"
     _run(str(folder), tmp_path)
-    env = {**os.environ, "PHONGFIT_CACHE_DIR": str(folder), "JAX_PLATFORMS": "cpu", "JAX_DEBUG_NANS": "1"}
-    out = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
-    assert out.returncode == 0, out.stderr
-    import json
-
-    assert json.loads(out.stdout.strip().splitlines()[-1])["traces"] >= 5
+    second, _ = _run(str(folder), tmp_path, extra_env={"JAX_DEBUG_NANS": "1"})
+    assert second["traces"] >= 5
 
 
 def test_off_leaves_jax_alone(tmp_path):
-    env = {**os.environ, "PHONGFIT_CACHE_DIR": "off"}
-    code = "import jax, phongfit; print(jax.config.jax_compilation_cache_dir)"
+    env = {**os.environ, "PHONGFIT_CACHE_DIR": "off", "HOME": str(tmp_path)}
+    code = "import jax, phongfit; phongfit.default_scene(); print(jax.config.jax_compilation_cache_dir)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "None"
+    assert _files(tmp_path) == []
