@@ -329,4 +329,4 @@ def test_a_worker_loads_programs_from_the_persistent_cache(tmp_path):
     env = dict(os.environ, PHONGFIT_CACHE_DIR=str(tmp_path / "cache"))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.strip() == str(tmp_path / "cache")
+    assert out.stdout.strip() == str(tmp_path / "cache" / "xla")  # JAX's own entries, in a subfolder
