@@ -48,7 +48,12 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG,
         description="Differentiable Phong rendering (Gouraud, Phong, flat) and material fitting.",
-        epilog="Exit status: 0 success, 2 bad input or usage, 1 unexpected error.",
+        epilog="Compiled programs are kept in $PHONGFIT_CACHE_DIR (default ~/.cache/phongfit, about 1 MB\n"
+        "per scene shape), a folder of this user's own (0o700): one another user owns or others can\n"
+        "write is not used. Clear it: rm -rf the folder. Turn it off: PHONGFIT_CACHE_DIR=off.\n"
+        "More in docs/latency.md.\n\n"
+        "Exit status: 0 success, 2 bad input or usage, 1 unexpected error.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
