@@ -559,14 +559,19 @@ class _Loaded:
         return jax.tree_util.tree_unflatten(self._out_tree, out)
 
 
-def _compile_exported(exported, leaves):
-    """Compile a deserialized (or just exported) program: JAX's persistent cache
-    supplies the code when an earlier process compiled the same module."""
-    with warnings.catch_warnings():
-        # JAX warns (and compiles) where one of its entries cannot be read: a cache
-        # miss, which must not stop a job run with warnings as errors.
+def _compile_exported(exported, leaves, loaded: bool):
+    """Compile an exported program: JAX's persistent cache supplies the code when an
+    earlier process compiled the same module. For a `loaded` one (a cache hit
+    expected), the warning JAX gives where it cannot read its entry (possible only
+    while another process writes it: the sweep removed any other) is silenced, under
+    the lock, as `warnings.catch_warnings` is not thread-safe: that case is a cache
+    miss, and must not stop a job run with warnings as errors."""
+    lowered = jax.jit(exported.call).lower(*leaves)
+    if not loaded:
+        return lowered.compile()
+    with _LOCK, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=_JAX_CACHE_WARNINGS)
-        return jax.jit(exported.call).lower(*leaves).compile()
+        return lowered.compile()
 
 
 def _export(flat, leaves):
@@ -605,7 +610,7 @@ def load_or_compile(key, fn, args=(), kwargs=None):
                 raise ValueError("another environment")
             exported = jax.export.deserialize(bytearray(payload))
             out_tree = _structure(header["out"], len(exported.out_avals))
-            loaded = _Loaded(_compile_exported(exported, leaves), out_tree)
+            loaded = _Loaded(_compile_exported(exported, leaves, True), out_tree)
             os.utime(os.path.dirname(path))  # this environment's folder is in use
             return loaded
         except Exception:  # noqa: BLE001 -- unreadable, tampered, another build: compiled again
@@ -621,17 +626,21 @@ def load_or_compile(key, fn, args=(), kwargs=None):
 
     try:
         exported = _export(flat, leaves)
+    except Exception:  # noqa: BLE001 -- not exportable (a host callback, a custom call): not stored
+        return jax.jit(fn).lower(*args, **kwargs).compile()
+    try:
         out_data = _encode(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), box["example"]))
         if _structure(out_data, box["tree"].num_leaves) != box["tree"]:
             raise _Unstorable("the structure does not round-trip")
-    except Exception:  # noqa: BLE001 -- not exportable (a host callback, a custom call): not stored
-        return jax.jit(fn).lower(*args, **kwargs).compile()
-    compiled = _Loaded(_compile_exported(exported, leaves), box["tree"])
-    try:
-        _entry_folder(path)
-        write_entry(path, "program", text, bytes(exported.serialize()), environment=_environment(), out=out_data)
-    except Exception:  # noqa: BLE001 -- a full disk, no flatbuffers: compiled again next time
-        pass
+    except Exception:  # noqa: BLE001 -- outputs of another kind: this process only
+        out_data = None
+    compiled = _Loaded(_compile_exported(exported, leaves, False), box["tree"])
+    if out_data is not None:
+        try:
+            _entry_folder(path)
+            write_entry(path, "program", text, bytes(exported.serialize()), environment=_environment(), out=out_data)
+        except Exception:  # noqa: BLE001 -- a full disk, no flatbuffers: compiled again next time
+            pass
     record_new_entries()
     return compiled
 
