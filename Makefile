@@ -4,6 +4,8 @@
 #               --strict, then the whole test suite (what CI runs)
 # and, for the edit loop and the docs:
 #   make test-fast   the tests that are not slow and need neither OpenGL nor Mitsuba
+#   make lint        ruff alone, from its own small .venv-lint (ruff pinned by
+#                    constraints.txt: no JAX, no phongfit install)
 #   make docs        serve the documentation site (mkdocs serve, http://127.0.0.1:8000)
 .PHONY: setup demo test test-fast lint bench docs
 
@@ -25,8 +27,9 @@ test: setup lint
 test-fast: setup
 	.venv/bin/python -m pytest -q -n 2 -m "not slow and not gl and not mitsuba"
 
-lint: setup
-	.venv/bin/ruff check phongfit tests experiments _phongfit_pytestplugin.py
+lint:
+	@bash scripts/setup.sh lint
+	.venv-lint/bin/ruff check phongfit tests experiments _phongfit_pytestplugin.py
 
 bench: setup
 	.venv/bin/python experiments/bench_render.py

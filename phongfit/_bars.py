@@ -1,7 +1,9 @@
 """Progress bars (rich) for work that takes more than a couple of seconds.
 
 A bar shows only where someone can see it: on a terminal (stderr), unless
-`quiet` is asked or `PHONGFIT_QUIET` is set. Elsewhere (CI logs, pipes, tests)
+`quiet` is asked or `PHONGFIT_QUIET` is set, and only when rich is installed
+(`pip install 'phongfit[progress]'`): without it the work runs the same, with no
+bar (a bar is never needed to get a result, so its absence is no error). Elsewhere (CI logs, pipes, tests)
 `progress` hands back a no-op, so callers write the same code either way:
 
     with progress("Mitsuba passes", total=len(passes)) as advance:
@@ -16,9 +18,19 @@ import sys
 from collections.abc import Iterator
 
 
+def have_rich() -> bool:
+    """Whether rich (the `progress` extra) is installed (looked up, not imported)."""
+    from ._optional import available
+
+    return available("rich")
+
+
 def enabled(quiet: bool | None = None, stream=None) -> bool:
-    """Whether a bar would be shown: not quiet, and the stream is a terminal."""
+    """Whether a bar would be shown: not quiet, the stream is a terminal, and rich
+    is installed."""
     if quiet or (quiet is None and os.environ.get("PHONGFIT_QUIET")):
+        return False
+    if not have_rich():
         return False
     stream = sys.stderr if stream is None else stream
     try:

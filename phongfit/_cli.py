@@ -278,8 +278,11 @@ def _fit(args) -> int:
             raise InputError("--images: applies to --photometric-stereo only")
     _check_writable(args.out, "--out")
     if args.plot is not None:
+        from ._optional import check
+
         _check_ext(args.plot, "--plot", PLOT_OUT)
         _check_writable(args.plot, "--plot")
+        check("matplotlib", "--plot", "plot")  # before the fit, not after it
     if not photometric:
         _check_ext(args.target, "--target", IMAGE_IN)
     if args.mask is not None:

@@ -61,7 +61,12 @@ def _fmt(v):
 
 def run_demo(out_dir: str | None = None) -> int:
     """Run the demo; write report.png, result.json and target.npy into `out_dir`
-    (default `phongfit-demo/`). **Returns:** the exit status."""
+    (default `phongfit-demo/`). **Returns:** the exit status. Needs the `demo`
+    extra (matplotlib for the report, rich for the tables)."""
+    from ._optional import check
+
+    for module in ("matplotlib", "rich"):
+        check(module, "the demo", "demo")
     from rich.console import Console
     from rich.table import Table
 

@@ -44,10 +44,11 @@ def plot_fit_report(
     ext = os.path.splitext(path)[1].lower()
     if ext not in FORMATS:
         raise ValueError(f"{path}: unsupported extension {ext or '(none)'!r} for a report (use one of: {', '.join(FORMATS)})")
-    import matplotlib
+    from ._optional import require
 
+    matplotlib = require("matplotlib", "a report figure", "plot")
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    plt = require("matplotlib.pyplot", "a report figure", "plot")
 
     tgt = np.asarray(target, np.float64)[..., :3]
     model = result.model_images()[index]

@@ -10,14 +10,55 @@ import os
 
 import numpy as np
 
+# trimesh's icosahedron (trimesh/resources/creation.json), the start of its icosphere
+_ICOSAHEDRON_V = (
+    (-0.5257311121191336, 0.85065080835204, 0.0), (0.5257311121191336, 0.85065080835204, 0.0),
+    (-0.5257311121191336, -0.85065080835204, 0.0), (0.5257311121191336, -0.85065080835204, 0.0),
+    (0.0, -0.5257311121191336, 0.85065080835204), (0.0, 0.5257311121191336, 0.85065080835204),
+    (0.0, -0.5257311121191336, -0.85065080835204), (0.0, 0.5257311121191336, -0.85065080835204),
+    (0.85065080835204, 0.0, -0.5257311121191336), (0.85065080835204, 0.0, 0.5257311121191336),
+    (-0.85065080835204, 0.0, -0.5257311121191336), (-0.85065080835204, 0.0, 0.5257311121191336),
+)
+_ICOSAHEDRON_F = (
+    (0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2), (10, 7, 6), (7, 1, 8),
+    (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1),
+)
+
+
+def _to_radius(v: np.ndarray, radius: float) -> None:
+    scalar = np.sqrt(np.dot(v**2, [1, 1, 1]))
+    unit = v / scalar.reshape((-1, 1))
+    v += unit * (radius - scalar).reshape((-1, 1))
+
+
+def icosphere_arrays(subdivisions: int, radius: float = 1.0):
+    """`(positions (V, 3) float64, faces (F, 3) int64)` of trimesh's
+    `creation.icosphere(subdivisions, radius)`, to the bit and in its order
+    (tests/test_lean.py compares them), without trimesh: each step splits every
+    edge at its midpoint (one new vertex per edge, the edges ordered as trimesh's
+    row hash orders them: by the larger index, then the smaller), makes four
+    faces of each, and moves every vertex onto the sphere."""
+    v = np.array(_ICOSAHEDRON_V, np.float64)
+    f = np.array(_ICOSAHEDRON_F, np.int64)
+    for _ in range(subdivisions):
+        edges = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape((-1, 2)), axis=1)
+        _, unique, inverse = np.unique((edges[:, 1] << 32) | edges[:, 0], return_index=True, return_inverse=True)
+        mid = v[edges[unique]].mean(axis=1)
+        m = inverse.reshape((-1, 3)) + len(v)
+        f = np.column_stack(
+            [f[:, 0], m[:, 0], m[:, 2], m[:, 0], f[:, 1], m[:, 1], m[:, 2], m[:, 1], f[:, 2], m[:, 0], m[:, 1], m[:, 2]]
+        ).reshape((-1, 3))
+        v = np.vstack((v, mid))
+        _to_radius(v, radius)
+    if subdivisions <= 0:
+        _to_radius(v, radius)
+    return v, f
+
 
 def _icosphere(subdivisions: int = 3, radius: float = 1.0):
-    import trimesh
-
-    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
-    v = np.asarray(m.vertices, np.float64)
+    v, faces = icosphere_arrays(subdivisions, 1.0)
     v /= np.linalg.norm(v, axis=1, keepdims=True)
-    return v * radius, np.asarray(m.faces, np.int32), v.copy()
+    return v * radius, faces.astype(np.int32), v.copy()
 
 
 def _uv_sphere(rings: int = 16, segments: int = 32, radius: float = 1.0):
@@ -43,10 +84,7 @@ def _uv_sphere(rings: int = 16, segments: int = 32, radius: float = 1.0):
 def _blob(subdivisions: int = 4, seed: int = 0, amplitude: float = 0.2, octaves: int = 3):
     """A smooth, seeded, noise-displaced unit sphere: r(u) = 1 + amplitude * f(u),
     with f a sum of random smooth (trigonometric) waves over the unit sphere."""
-    import trimesh
-
-    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
-    u = np.asarray(m.vertices, np.float64)
+    u, faces = icosphere_arrays(subdivisions, 1.0)
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     rng = np.random.default_rng(seed)
     f = np.zeros(len(u))
@@ -58,8 +96,7 @@ def _blob(subdivisions: int = 4, seed: int = 0, amplitude: float = 0.2, octaves:
             f += np.cos(freq * (u @ d) + rng.uniform(0, 2 * np.pi)) / 2.0**k / 4
     r = 1.0 + amplitude * f
     v = u * r[:, None]
-    faces = np.asarray(m.faces, np.int32)
-    return v, faces, None  # normals: area-weighted, from the displaced surface
+    return v, faces.astype(np.int32), None  # normals: area-weighted, from the displaced surface
 
 
 def _torus(
@@ -146,10 +183,10 @@ def builtin_mesh(name: str, params: dict):
     validated against `BUILTINS`), read-only: made once per name and parameters
     in a process (scene files of one catalogue often share their mesh).
 
-    The icosphere and the blob are built on trimesh, whose import alone takes
-    about 0.4 s; their arrays are kept in the persistent cache's folder
-    (`meshes/`, keyed by the name, the parameters and the trimesh version), so that
-    a later process reads them back instead.
+    The icosphere and the blob (trimesh's icosphere, rebuilt here with numpy:
+    `icosphere_arrays`) take tens of milliseconds at the sizes scenes use; their
+    arrays are kept in the persistent cache's folder (`meshes/`, keyed by the name,
+    the parameters and `_BUILDER`), so that a later process reads them back instead.
     """
     return _builtin_mesh(name, tuple(sorted(params.items())))
 
@@ -181,9 +218,12 @@ def _build(name: str, params: dict):
     return positions, faces, normals
 
 
+#: The version of the icosphere builder in the cache's keys (was trimesh's version).
+_BUILDER = "numpy-icosphere-1"
+
+
 def _cache_path(name: str, params: dict) -> str | None:
     import hashlib
-    import importlib.metadata
     import json
 
     from ._cache import cache_dir
@@ -191,11 +231,7 @@ def _cache_path(name: str, params: dict) -> str | None:
     folder = cache_dir()
     if folder is None:
         return None
-    try:
-        version = importlib.metadata.version("trimesh")
-    except importlib.metadata.PackageNotFoundError:
-        return None
-    key = json.dumps([name, params, version, 1], sort_keys=True)
+    key = json.dumps([name, params, _BUILDER, 1], sort_keys=True)
     return os.path.join(folder, "meshes", hashlib.blake2b(key.encode(), digest_size=16).hexdigest() + ".npz")
 
 

@@ -1,20 +1,23 @@
-"""The progress bar of `fit_many`: done / total, fits per second, time left (rich)."""
+"""The progress bar of `fit_many`: done / total, fits per second, time left (rich,
+imported only when a bar is shown; without rich (`phongfit[progress]`) none is)."""
 
 import sys
 
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeRemainingColumn
-from rich.text import Text
 
+def _rate_column():
+    from rich.progress import ProgressColumn
+    from rich.text import Text
 
-class _Rate(ProgressColumn):
-    """Fits per second over this run (jobs skipped as done are not counted)."""
+    class Rate(ProgressColumn):
+        """Fits per second over this run (jobs skipped as done are not counted)."""
 
-    def render(self, task) -> Text:
-        done = task.completed - task.fields.get("skipped", 0)
-        elapsed = task.elapsed or 0.0
-        rate = done / elapsed if elapsed > 0 else 0.0
-        return Text(f"{rate:6.1f} fits/s")
+        def render(self, task) -> Text:
+            done = task.completed - task.fields.get("skipped", 0)
+            elapsed = task.elapsed or 0.0
+            rate = done / elapsed if elapsed > 0 else 0.0
+            return Text(f"{rate:6.1f} fits/s")
+
+    return Rate()
 
 
 class Bar:
@@ -24,17 +27,21 @@ class Bar:
 
     def __init__(self, total: int, skipped: int, enabled: bool | None = None):
         from .._bars import enabled as bars_enabled
+        from .._bars import have_rich
 
         self.total, self.skipped, self.errors, self.seconds = total, skipped, 0, 0.0
-        console = Console(file=sys.stderr)
-        self.enabled = bars_enabled(None, sys.stderr) if enabled is None else bool(enabled)
+        self.enabled = (bars_enabled(None, sys.stderr) if enabled is None else bool(enabled)) and have_rich()
         self._progress = None
         if self.enabled:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            console = Console(file=sys.stderr)
             self._progress = Progress(
                 TextColumn("fit-many"),
                 BarColumn(),
                 MofNCompleteColumn(),
-                _Rate(),
+                _rate_column(),
                 TextColumn("{task.fields[errors]} errors"),
                 TextColumn("left"),
                 TimeRemainingColumn(),

@@ -9,10 +9,12 @@ the default for 8-bit files) or `"linear"` (code / max); a 16-bit file must say
 which (photometric data is linear, a 16-bit picture from an editor is sRGB).
 Alpha is always stored linearly.
 
-Decoders (all maintained libraries, imported inside the functions, so that
-`import phongfit` loads none of them): imagecodecs' libpng for PNG (8 and 16
-bits exactly; Pillow reduces 16-bit colour PNGs to 8 bits), tifffile for TIFF,
-Pillow for JPEG, OpenEXR for EXR, scipy.io for `.mat`. Every path is read
+Codecs (all maintained libraries, imported inside the functions, so that
+`import phongfit` loads none of them): imagecodecs' libpng for PNG, read and
+written (8 and 16 bits exactly; Pillow reduces 16-bit colour PNGs to 8 bits, so
+imagecodecs is the one PNG library of the core install), OpenEXR for EXR;
+tifffile for TIFF (`pip install 'phongfit[tiff]'`), Pillow for JPEG
+(`phongfit[jpeg]`), scipy.io for `.mat` (`phongfit[photo]`). Every path is read
 through `phongfit._files.read_input` (regular files only, size cap), and the
 image size is checked from the file's header before anything is decoded.
 """
@@ -136,14 +138,16 @@ def _write_exr(path: str, a: np.ndarray) -> None:
 
 
 def _write_png(path: str, a: np.ndarray) -> None:
-    from PIL import Image
+    import imagecodecs
 
     x = np.nan_to_num(a.astype(np.float64), nan=0.0, posinf=1.0, neginf=0.0)
     x = np.clip(x, 0.0, 1.0)
     rgb = _srgb_encode(x[:, :, :3])
     out = np.concatenate([rgb, x[:, :, 3:]], axis=2) if a.shape[2] == 4 else rgb
-    q = np.round(np.clip(out, 0.0, 1.0) * 255.0).astype(np.uint8)
-    Image.fromarray(q, "RGBA" if a.shape[2] == 4 else "RGB").save(path, format="PNG")
+    q = np.ascontiguousarray(np.round(np.clip(out, 0.0, 1.0) * 255.0).astype(np.uint8))
+    data = imagecodecs.png_encode(q, level=6)
+    with open(path, "wb") as f:
+        f.write(data)
 
 
 # -- reading -------------------------------------------------------------------
@@ -158,9 +162,11 @@ def _first_line(err: BaseException) -> str:
 def _decoding(path: str, what: str = "image"):
     """Whatever a decoder raises inside the block becomes one `ImageError` line
     naming the file (a corrupt file, whatever the library says about it)."""
+    from .._optional import MissingExtra
+
     try:
         yield
-    except ImageError:
+    except (ImageError, MissingExtra):
         raise
     except Exception as err:  # noqa: BLE001
         raise ImageError(f"{path}: cannot read the {what} ({_first_line(err)})") from None
@@ -245,8 +251,9 @@ def _decode_png(path: str, data: bytes) -> np.ndarray:
 
 
 def _decode_tiff(path: str, data: bytes) -> np.ndarray:
-    import tifffile
+    from .._optional import require
 
+    tifffile = require("tifffile", f"{path}: reading TIFF images")
     with tifffile.TiffFile(io.BytesIO(data)) as tif:
         if not tif.pages:
             raise ValueError("the TIFF file has no image")
@@ -268,7 +275,9 @@ def _decode_tiff(path: str, data: bytes) -> np.ndarray:
 
 
 def _decode_jpeg(path: str, data: bytes) -> np.ndarray:
-    from PIL import Image
+    from .._optional import require
+
+    Image = require("PIL.Image", f"{path}: reading JPEG images")
 
     if data[:2] != b"\xff\xd8":
         raise ValueError("not a JPEG file: no JPEG signature")

@@ -16,6 +16,8 @@ Readers:
   refuses, are read with plyfile. plyfile's header parser checks the header
   first, and the counts it gives are checked against the file's size, so a
   header that claims a billion vertices is refused at once.
+- PLY and STL need the `mesh` extra (`pip install 'phongfit[mesh]'`: trimesh,
+  plyfile); OBJ and OFF need nothing beyond the core install.
 - STL: trimesh's reader, after checking a binary file's size against the
   triangle count its header claims (84 + 50 n bytes).
 - OBJ and OFF: our own parsers, vectorised with numpy (see `_parse_obj` and
@@ -82,6 +84,11 @@ def load_mesh_file(path) -> tuple[Float64[np.ndarray, "V 3"], Int32[np.ndarray, 
         raise MeshFileError(path, str(err).removeprefix(f"{path}: ")) from None
     if not data.strip():
         raise MeshFileError(path, "the file is empty")
+    if ext in (".ply", ".stl"):  # trimesh's readers (and plyfile's header parser for PLY)
+        from .._optional import check
+
+        for module in ("trimesh", "plyfile") if ext == ".ply" else ("trimesh",):
+            check(module, f"{path}: reading {ext[1:].upper()} files", "mesh")
     try:
         if ext == ".obj":
             positions, faces, normals = _parse_obj(path, data)
