@@ -383,17 +383,19 @@ def _fit_with_progress(fit, scene, target, kwargs, quiet=False):
 def _fit_many_parser(sub) -> None:
     m = sub.add_parser(
         "fit-many",
-        help="fit many jobs (JSON lines), resumable, on worker processes or Dask",
+        help="fit many jobs (JSON lines), resumable, in this process, on worker processes or on Dask",
         description="Fit every job of JOBS.jsonl (one JSON object per line: id, scene, target, and "
         "optionally free, solver, mask, max_steps) and append one result line per job to RESULTS.jsonl. "
         "A rerun with the same --out skips the jobs already there.",
     )
     m.add_argument("jobs", metavar="JOBS.jsonl")
     m.add_argument("--out", required=True, metavar="RESULTS.jsonl", help="results file (JSON lines), appended to")
-    m.add_argument("--executor", choices=("local", "dask"), default="local",
-                   help="local: worker processes on this machine (default); dask: Dask distributed")
+    m.add_argument("--executor", choices=("inline", "local", "dask"), default="inline",
+                   help="inline: this process, stacked programs (default); local: worker processes on this "
+                   "machine; dask: Dask distributed")
     m.add_argument("--workers", type=_nonneg_int, metavar="N",
-                   help="worker processes (default: the CPU count; 0 with local: this process)")
+                   help="with --executor local or dask: worker processes (default: the CPU count; 0 with local: "
+                   "this process)")
     m.add_argument("--scheduler", metavar="ADDRESS", help="with --executor dask: a running scheduler (default: a local cluster)")
     m.add_argument("--batch-size", type=_positive_int, default=32, metavar="N", help="jobs taken at a time, the largest stack solved at once (default: 32)")
     m.add_argument("--mode", choices=("vmap", "map"), help="how a stack is solved on a device (default: map on CPUs, vmap on accelerators)")
@@ -405,6 +407,8 @@ def _fit_many(args) -> int:
     """`phongfit fit-many`: the checks of `fit`'s --out, then `phongfit.batch.fit_many`."""
     if args.scheduler is not None and args.executor != "dask":
         raise InputError("--scheduler applies to --executor dask only")
+    if args.workers and args.executor == "inline":
+        raise InputError("--workers: applies to --executor local or dask (the default, inline, fits in this process)")
     if os.path.isdir(args.out):
         raise InputError(f"--out: {args.out} is a folder")
     if not os.path.exists(args.out):

@@ -330,3 +330,65 @@ def test_a_worker_loads_programs_from_the_persistent_cache(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == str(tmp_path / "cache")
+
+
+PLAIN_SCRIPT = '''\
+# A research script as people write them: no `if __name__ == "__main__":`.
+import json
+import sys
+
+import numpy as np
+
+import phongfit as pf
+
+jobs = []
+for i, x in enumerate((-0.4, 0.0, 0.4)):
+    scene = pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 2}, camera={"width": 24, "height": 24},
+                             lights=[{"type": "directional", "direction": [x, -0.3, -1.0], "L_a": [0.2, 0.2, 0.2],
+                                      "L_d": [0.9, 0.8, 0.7], "L_s": [0.8, 0.8, 0.8]}])
+    truth = {"rho_a": 0.3, "rho_d": 0.6, "rho_s": 0.4, "shininess": 25.0 + 10 * i}
+    jobs.append({"id": i, "scene": scene, "target": np.asarray(pf.render(scene.replace(material=truth)))})
+lines = pf.fit_many(jobs)
+loop = [pf.fit(job["scene"], job["target"]) for job in jobs]
+json.dump({"lines": lines, "loop": [r.to_dict()["material"] for r in loop]}, sys.stdout)
+'''
+
+
+def test_fit_many_at_the_top_level_of_a_plain_script(tmp_path):
+    """The default executor runs in the calling process: a script that calls
+    `pf.fit_many(jobs)` at module level, run as `python script.py`, works (worker
+    processes would re-import it and die) and gives `pf.fit`'s results."""
+    script = tmp_path / "script.py"
+    script.write_text(PLAIN_SCRIPT)
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, cwd=tmp_path,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout)
+    assert [line["id"] for line in out["lines"]] == [0, 1, 2]
+    for line, want in zip(out["lines"], out["loop"]):
+        assert "error" not in line, line
+        for k, v in want.items():
+            np.testing.assert_allclose(line["material"][k], v, rtol=1e-5)
+        assert line["material"]["shininess"] == pytest.approx(25.0 + 10 * line["id"], rel=1e-3)
+
+
+def test_inline_takes_no_workers(tmp_path):
+    jobs, _ = memory_jobs(1)
+    with pytest.raises(ValueError, match=r"workers=2 asks for worker processes: pass executor='local'"):
+        fit_many(jobs, workers=2)
+    path, _, _ = write_jobs(tmp_path, 1)
+    assert _cli.main(["fit-many", str(path), "--out", str(tmp_path / "r.jsonl"), "--workers", "2"]) == 2
+    assert not (tmp_path / "r.jsonl").exists()
+
+
+def test_no_import_circle_between_executors_and_run():
+    import ast
+
+    folder = os.path.join(os.path.dirname(pf.__file__), "batch")
+    imports = {}
+    for name in ("_executors", "_run", "_errors"):
+        with open(os.path.join(folder, name + ".py")) as f:
+            tree = ast.parse(f.read())
+        imports[name] = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level == 1}
+    assert "_run" in imports["_executors"] and "_executors" not in imports["_run"]

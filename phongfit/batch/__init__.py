@@ -6,16 +6,19 @@
   killed at any moment loses no job and writes none twice.
 - Stacks (`fit._batch`): jobs that share a static shape are solved together in one
   compiled program, sharded across the devices.
-- Executors (`_executors`): `"local"` (worker processes on this machine; 0 workers:
-  this process) or `"dask"` (Dask distributed: a local cluster, or the one at
-  `scheduler`). Dask is imported only when asked for (`pip install 'phongfit[dask]'`).
+- Executors (`_executors`): `"inline"` (the default: this process, where the
+  stacks give the speed; works in a script without a main guard and in a
+  notebook), `"local"` (worker processes on this machine, for more cores: the
+  calling script needs `if __name__ == "__main__":`; 0 workers: this process) or
+  `"dask"` (Dask distributed: a local cluster, or the one at `scheduler`). Dask is
+  imported only when asked for (`pip install 'phongfit[dask]'`).
 """
 
 import os
 import time
 
+from ._errors import ExecutorError as ExecutorError
 from ._executors import EXECUTORS as EXECUTORS
-from ._executors import ExecutorError as ExecutorError
 from ._jobs import JobError as JobError
 from ._jobs import JobFileError as JobFileError
 from ._jobs import check_jobs, read_jobs
@@ -27,14 +30,14 @@ def fit_many(
     jobs,
     *,
     out=None,
-    executor: str = "local",
+    executor: str = "inline",
     workers: int | None = None,
     scheduler: str | None = None,
     batch_size: int = 32,
     mode: str | None = None,
     progress: bool | None = None,
 ) -> list[dict]:
-    r"""Fit many jobs: stacked by static shape, on worker processes or Dask, resumable.
+    r"""Fit many jobs: stacked by static shape, in this process (or on worker processes or Dask), resumable.
 
     **Arguments:**
 
@@ -46,10 +49,14 @@ def fit_many(
     - `out`: a results file (JSON lines) to append to; the ids already in it are
       skipped, so a run that was stopped goes on where it stopped. None: keep the
       results in memory only.
-    - `executor`: `"local"` (worker processes on this machine) or `"dask"` (Dask
-      distributed; needs `phongfit[dask]`).
-    - `workers`: the number of worker processes (default: the CPU count); 0 with
-      `"local"` runs the jobs in this process.
+    - `executor`: `"inline"` (the default: this process; works at the top level of
+      a script and in a notebook), `"local"` (worker processes on this machine: the
+      script that calls it must do so under `if __name__ == "__main__":`, since
+      each worker re-imports it) or `"dask"` (Dask distributed; needs
+      `phongfit[dask]`).
+    - `workers`: with `"local"` or `"dask"`, the number of worker processes
+      (default: the CPU count); 0 with `"local"` runs the jobs in this process.
+      `"inline"` takes none (None or 0).
     - `scheduler`: with `"dask"`, the address of a running scheduler (default: start
       a local cluster of `workers` processes).
     - `batch_size`: the jobs taken at a time (and the largest stack solved at once).
@@ -74,6 +81,11 @@ def fit_many(
         raise ValueError(f"batch_size: expected an integer >= 1, got {batch_size!r}")
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
         raise ValueError(f"workers: expected an integer >= 0, got {workers!r}")
+    if executor == "inline" and workers:
+        raise ValueError(
+            f"workers={workers} asks for worker processes: pass executor='local' (worker processes; the script "
+            "must call fit_many under `if __name__ == '__main__':`) or executor='dask'"
+        )
     results = ResultsFile(out) if out is not None else None
     lines: dict = {}
     try:

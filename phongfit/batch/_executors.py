@@ -1,4 +1,5 @@
-"""Where the jobs run: this process, worker processes, or Dask distributed.
+"""Where the jobs run: this process (`"inline"`, the default), worker processes
+(`"local"`), or Dask distributed (`"dask"`).
 
 Each executor takes chunks of jobs and yields result lines as chunks finish, in
 any order; the caller alone writes the results file. At most a few
@@ -7,17 +8,18 @@ chunks per worker are in flight, so that a long job file is not all sent at once
 
 import os
 
+from ._errors import ExecutorError
 from ._run import _chunks, current_config, one_line, run_chunk, run_jobs
 
-EXECUTORS = ("local", "dask")
+EXECUTORS = ("inline", "local", "dask")
 
-
-class ExecutorError(RuntimeError):
-    """The executor cannot go on (a worker died, no scheduler); one line."""
+__all__ = ["EXECUTORS", "ExecutorError", "run"]
 
 
 def inline(jobs, config):
-    """In this process (`workers=0`): one pipelined stream of stacks."""
+    """In this process (`"inline"`, or `"local"` with `workers=0`): one pipelined
+    stream of stacks. Works wherever Python runs: a script without a main guard,
+    a notebook cell, a thread."""
     return run_jobs(jobs, batch_size=config["batch_size"], mode=config["mode"])
 
 
@@ -99,6 +101,8 @@ def run(jobs, *, executor: str, workers: int | None, scheduler, batch_size: int,
     chunks = _chunks(jobs, batch_size)
     if executor not in EXECUTORS:
         raise ExecutorError(f"executor: expected one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if executor == "inline":
+        return inline(jobs, config)
     if workers is None:
         workers = os.cpu_count() or 1
     if executor == "local":

@@ -22,7 +22,7 @@ def _bad_input() -> tuple:
     from .._scene import SceneError
     from ..fit._params import FitError
     from ..io import ImageError, MeshFileError
-    from ._executors import ExecutorError
+    from ._errors import ExecutorError
     from ._jobs import JobError
 
     return (FitError, SceneError, ImageError, MeshFileError, JobError, InputFileError, MissingExtra, ExecutorError)
