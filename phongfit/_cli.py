@@ -4,7 +4,10 @@ Exit status: 0 on success; 2 for a bad input (a bad scene, image, option or path
 one line `phongfit: error: <message>` on stderr, nothing written) and for
 argparse usage errors; 1 for anything unexpected (one line too; set
 PHONGFIT_DEBUG=1 for the traceback); 130 / 143 when SIGINT / SIGTERM stopped the
-run (`phongfit: error: interrupted`, no file written).
+run (`phongfit: error: interrupted`, no file written: a command's outputs are
+staged and committed together, `phongfit._atomic.together`, so a run that says it
+was interrupted has left every output as it was, and one that writes them writes
+all of them).
 
 This module imports only the standard library at import time (and `phongfit`'s
 `__init__` is lazy), so that `main` installs its signal handlers before JAX is
@@ -19,7 +22,7 @@ import sys
 import time
 
 from . import _signals
-from ._atomic import atomic_path, probe_folder
+from ._atomic import atomic_path, probe_folder, together
 
 PROG = "phongfit"
 BACKENDS = ("jax", "glsl", "mitsuba")
@@ -254,7 +257,8 @@ def _render(args) -> int:
 
             kwargs["bsdf"] = parse_bsdf_option(args.bsdf)
         image = render_mitsuba(scene, quiet=args.quiet, **kwargs)
-    save_image(args.out, np.asarray(image))
+    with together():
+        save_image(args.out, np.asarray(image))
     print(f"{PROG}: wrote {args.out} ({scene.camera.width}x{scene.camera.height}, backend {args.backend})")
     return 0
 
@@ -318,12 +322,13 @@ def _fit(args) -> int:
     data = result.to_dict()
     if photometric:
         data["photometric_stereo"] = {"folder": os.path.abspath(args.photometric_stereo), "images": list(photos.names)}
-    _write_json(args.out, data)
-    if plot is not None:
-        if photometric:
-            plot(scene[0], target[0], result, args.plot)
-        else:
-            plot(scene, target, result, args.plot)
+    with together():  # --out and --plot: both or neither
+        _write_json(args.out, data)
+        if plot is not None:
+            if photometric:
+                plot(scene[0], target[0], result, args.plot)
+            else:
+                plot(scene, target, result, args.plot)
     summary = ", ".join(f"{k} {data[k]:.6g}" if isinstance(data[k], float) else f"{k} {data[k]}" for k in ("rmse", "iterations", "converged") if k in data)
     what = f"{len(scene)} photographs, " if photometric else ""
     print(f"{PROG}: wrote {args.out} ({what}{summary}; {time.perf_counter() - start:.1f} s)")

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from ._atomic import atomic_path
+from ._atomic import atomic_path, together
 
 HIDDEN = {"rho_a": 0.3, "rho_d": 0.7, "rho_s": 0.5, "shininess": 40.0}
 MITSUBA_SPP = 64
@@ -106,16 +106,17 @@ def run_demo(out_dir: str | None = None) -> int:
     )
     for w in result.warnings:
         console.print(f"[yellow]warning:[/yellow] {w}")
-    report = plot_fit_report(fit_scene, target, result, os.path.join(out_dir, "report.png"),
-                             title=f"target: {note}")
     d = result.to_dict()
     d["demo"] = {"target_backend": backend, "target_note": note, "hidden_material": HIDDEN,
                  "target_seconds": t_target}
-    with atomic_path(os.path.join(out_dir, "result.json")) as tmp:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(d, f, indent=2, allow_nan=False)
-    with atomic_path(os.path.join(out_dir, "target.npy"), ".npy") as tmp:
-        np.save(tmp, target.astype(np.float32))
+    with together():  # the three files, or none
+        report = plot_fit_report(fit_scene, target, result, os.path.join(out_dir, "report.png"),
+                                 title=f"target: {note}")
+        with atomic_path(os.path.join(out_dir, "result.json")) as tmp:
+            with open(tmp, "w", encoding="utf-8") as f:
+                json.dump(d, f, indent=2, allow_nan=False)
+        with atomic_path(os.path.join(out_dir, "target.npy"), ".npy") as tmp:
+            np.save(tmp, target.astype(np.float32))
     console.print(f"wrote {report}, result.json and target.npy in {out_dir}/ "
                   f"(total {time.perf_counter() - t_all:.1f} s)")
     return 0

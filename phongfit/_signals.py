@@ -60,7 +60,7 @@ _files_lock = threading.Lock()  # held inside critical(), and by finish() from t
 _exit_lock = threading.Lock()
 _temporaries: set[str] = set()
 _pending: list[int] = []  # the signals received inside `handled()`, in order
-_state = {"process": False, "line": "", "critical": 0, "finishing": False}
+_state = {"process": False, "line": "", "critical": 0, "finishing": False, "committed": False}
 
 
 class Interrupted(KeyboardInterrupt):
@@ -81,13 +81,22 @@ class Interrupted(KeyboardInterrupt):
 
 
 def pending() -> int | None:
-    """The first signal received inside `handled()` and not yet cleared, or None."""
-    return _pending[0] if _pending else None
+    """The first signal received inside `handled()` and not yet cleared, or None
+    (also after `committed()`: a signal then is too late to count)."""
+    return _pending[0] if _pending and not _state["committed"] else None
+
+
+def committed() -> None:
+    """The run's outputs are all written (`phongfit._atomic.together`, called inside
+    `critical()`): from here on to the end of `handled()` a signal is too late to
+    undo them, so it no longer stops the run, which then ends as the success it is
+    (a run that says it was interrupted has left every output as it was)."""
+    _state["committed"] = True
 
 
 def check() -> None:
     """Act on a pending signal: end the process (process mode) or raise `Interrupted`."""
-    if _pending:
+    if _pending and not _state["committed"]:
         if _state["process"]:
             finish(128 + _pending[0], _state["line"])
         raise Interrupted(_pending[0])
@@ -127,7 +136,13 @@ def finish(status: int, line: str) -> None:
         signal.pthread_sigmask(signal.SIG_BLOCK, SIGNALS)
     _exit_lock.acquire()
     if threading.current_thread() is not threading.main_thread():
-        _files_lock.acquire(timeout=1.0)  # let the main thread finish a rename
+        locked = _files_lock.acquire(timeout=1.0)  # let the main thread finish a rename
+        if _state["committed"]:  # the outputs were committed meanwhile: the run ends as a success
+            if locked:
+                _files_lock.release()
+            _state["finishing"] = False
+            _exit_lock.release()
+            return
     for path in list(_temporaries):
         with contextlib.suppress(OSError):
             os.remove(path)
@@ -143,8 +158,8 @@ def finish(status: int, line: str) -> None:
 
 def _handler(signum, frame):
     _pending.append(signum)
-    if _state["finishing"] or _state["critical"]:
-        return  # critical() acts on it when it is done
+    if _state["finishing"] or _state["critical"] or _state["committed"]:
+        return  # critical() acts on it when it is done; after the commit it is too late
     check()
 
 
@@ -158,7 +173,9 @@ def _watch(read_fd: int) -> None:
         try:
             ready, _, _ = select.select([read_fd], [], [], timeout)
             if not ready:
-                finish(128 + first, _state["line"])
+                if not _state["committed"]:
+                    finish(128 + first, _state["line"])
+                deadline = None  # committed: the run ends as a success
             data = os.read(read_fd, 64)
         except OSError:
             return
@@ -188,7 +205,7 @@ def handled(*, process: bool, line: str = "phongfit: error: interrupted"):
         yield
         return
     _pending.clear()
-    _state.update(process=process, line=line)
+    _state.update(process=process, line=line, committed=False)
     previous = {}
     for signum in SIGNALS:
         old = signal.getsignal(signum)
@@ -208,4 +225,4 @@ def handled(*, process: bool, line: str = "phongfit: error: interrupted"):
             for signum, old in previous.items():
                 signal.signal(signum, old if old is not None else signal.SIG_DFL)
             _pending.clear()
-            _state.update(process=False, line="")
+            _state.update(process=False, line="", committed=False)

@@ -18,6 +18,11 @@ script does (argv None: the whole process).
 - `write_stuck`: the same, but waits inside a C call with the signals blocked
   in the main thread (as it is while XLA compiles): no Python handler can run.
 - `write_release`: the EXR writer waits until MARKER + ".go" exists.
+- `plot`: (for `fit --out R.json --plot P.png`) the report figure writes part of
+  its temporary file (the result JSON is staged by then), then waits in Python.
+- `commit`: the commit of the staged outputs (`phongfit._atomic.together`) renames
+  the first one, marks, and waits until the test's signal has arrived; then goes on.
+- `plain`: marks at once and runs unchanged (the test signals after a delay).
 
 The `write*` scenarios replace the render by a constant image: the write is
 what they test, and a compilation would cost seconds.
@@ -143,6 +148,37 @@ elif scenario == "write_release":
         _real(path, a)
 
     _image._write_exr = _released
+elif scenario == "plot":
+    from phongfit import _fitplot
+    from phongfit._atomic import atomic_path
+
+    def _plot(scene, target, result, path, **kw):
+        with atomic_path(path, ".png") as tmp:
+            with open(tmp, "wb") as f:
+                f.write(b"\x89PNG half written")
+            _mark()
+            _wait_python()
+        raise RuntimeError("the test's signal did not come")
+
+    _fitplot.plot_fit_report = _plot
+elif scenario == "commit":
+    from phongfit import _atomic, _signals
+
+    _real_rename = _atomic._rename
+    _first = []
+
+    def _rename_then_wait(tmp, path):
+        _real_rename(tmp, path)
+        if not _first:
+            _first.append(path)
+            _mark()
+            end = time.monotonic() + LIMIT
+            while _signals._pending == [] and time.monotonic() < end:
+                time.sleep(0.01)  # the handler runs here, and defers: inside critical()
+
+    _atomic._rename = _rename_then_wait
+elif scenario == "plain":
+    _mark()
 else:
     raise SystemExit(f"unknown scenario {scenario!r}")
 

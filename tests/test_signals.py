@@ -37,11 +37,11 @@ def work(tmp_path):
     return tmp_path
 
 
-def _start(work, scenario, ignore_sigint=False):
+def _start(work, scenario, ignore_sigint=False, argv=None):
     marker = str(work / "marker")
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     env.pop("PHONGFIT_DEBUG", None)
-    argv = ["render", str(work / "scene.json"), "--out", str(work / "out.exr")]
+    argv = argv or ["render", str(work / "scene.json"), "--out", str(work / "out.exr")]
     cmd = [sys.executable, CHILD, scenario, marker, *argv]
     if ignore_sigint:  # through a shell: a preexec_fn would fork this (multithreaded) process
         cmd = ["sh", "-c", 'trap "" INT; exec "$@"', "sh", *cmd]
@@ -224,3 +224,89 @@ def test_plot_refuses_other_extensions(tmp_path):
     with pytest.raises(ValueError, match=r"report\.jpg: unsupported extension '\.jpg'"):
         pf.plot_fit_report(None, np.zeros((2, 2, 3)), _Result(np.zeros((2, 2, 3))), tmp_path / "report.jpg")
     assert os.listdir(tmp_path) == []
+
+
+# -- several outputs: all of them new, or all as they were ----------------------------
+
+OLD_JSON, OLD_PNG = b'{"old": true}\n', b"the previous --plot"
+
+
+@pytest.fixture
+def fit_work(work):
+    scene = pf.load_scene(work / "scene.json")
+    np.save(work / "t.npy", np.asarray(pf.render(scene.replace(material={"shininess": 30.0})), np.float32))
+    (work / "r.json").write_bytes(OLD_JSON)
+    (work / "p.png").write_bytes(OLD_PNG)
+    argv = ["fit", str(work / "scene.json"), "--target", str(work / "t.npy"), "--out", str(work / "r.json"),
+            "--plot", str(work / "p.png"), "--max-steps", "20"]
+    return work, argv
+
+
+def _all_or_nothing(work, code, out, err):
+    """Either the run says it was interrupted and both outputs are the old ones,
+    or it succeeded and both are new and complete; no temporary file either way."""
+    left = sorted(n for n in os.listdir(work) if n not in ("scene.json", "out.exr", "marker", "t.npy", "r.json", "p.png"))
+    assert left == []
+    if code in (130, 143):
+        assert err.endswith("phongfit: error: interrupted\n")
+        assert (work / "r.json").read_bytes() == OLD_JSON and (work / "p.png").read_bytes() == OLD_PNG
+        return "unchanged"
+    assert code == 0, err
+    assert "material" in json.loads((work / "r.json").read_text())
+    assert (work / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert pf.io.load_image(work / "p.png").shape[2] in (3, 4)  # decodes whole
+    return "new"
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_signal_while_the_plot_is_written_leaves_both_outputs(fit_work, signum):
+    """The issue's case: --out's JSON is ready (staged) when the signal comes
+    during the plot; neither file is replaced."""
+    work, argv = fit_work
+    proc = _start(work, "plot", argv=argv)
+    proc.send_signal(signum)
+    code, out, err = _finish(proc)
+    assert code == 128 + signum and out == ""
+    assert _all_or_nothing(work, code, out, err) == "unchanged"
+
+
+def test_signal_during_the_commit_completes_it(fit_work):
+    """A signal that comes while the staged outputs are being renamed waits until
+    they all are; the run then ends as a success (it is too late to undo them)."""
+    work, argv = fit_work
+    proc = _start(work, "commit", argv=argv)
+    proc.send_signal(signal.SIGTERM)
+    code, out, err = _finish(proc)
+    assert _all_or_nothing(work, code, out, err) == "new" and "wrote" in out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("delay, signum", [(0.3, signal.SIGINT), (1.5, signal.SIGTERM), (3.0, signal.SIGINT),
+                                           (5.0, signal.SIGTERM), (8.0, signal.SIGINT)])
+def test_signal_at_a_delay_leaves_all_outputs_new_or_all_old(fit_work, delay, signum):
+    """Real runs of `fit --out --plot` signalled at several delays after they start
+    (start-up, compilation, the solve, the plot, the writes): never one new output
+    and one old, never a temporary file."""
+    work, argv = fit_work
+    proc = _start(work, "plain", argv=argv)
+    time.sleep(delay)
+    proc.send_signal(signum)
+    _all_or_nothing(work, *_finish(proc))
+
+
+def test_together_commits_all_or_none(tmp_path):
+    a, b = tmp_path / "a.txt", tmp_path / "b.txt"
+    a.write_text("old a")
+    b.write_text("old b")
+    with pytest.raises(RuntimeError):
+        with _atomic.together():
+            with _atomic.atomic_path(a) as tmp, open(tmp, "w") as f:
+                f.write("new a")
+            assert a.read_text() == "old a"  # staged, not renamed
+            raise RuntimeError("the second output failed")
+    assert a.read_text() == "old a" and sorted(os.listdir(tmp_path)) == ["a.txt", "b.txt"]
+    with _atomic.together():
+        for path in (a, b):
+            with _atomic.atomic_path(path) as tmp, open(tmp, "w") as f:
+                f.write("new " + path.stem)
+    assert a.read_text() == "new a" and b.read_text() == "new b" and sorted(os.listdir(tmp_path)) == ["a.txt", "b.txt"]
