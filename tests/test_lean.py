@@ -60,6 +60,11 @@ out["fit_many"] = [sorted(line) for line in pf.fit_many([{"id": 0, "scene": scen
 out["cli_render"] = _cli.main(["render", "scene.json", "--out", "r.png"])
 out["cli_fit"] = _cli.main(["fit", "scene.json", "--target", "t.exr", "--out", "r.json"])
 out["cli_fit_written"] = os.path.exists("r.json")
+with open("jobs.jsonl", "w") as f:
+    f.write(json.dumps({"id": 0, "scene": "scene.json", "target": "t.exr"}) + "\n")
+out["cli_fit_many"] = _cli.main(["fit-many", "jobs.jsonl", "--out", "results.jsonl"])
+with open("results.jsonl") as f:
+    out["cli_fit_many_lines"] = [sorted(json.loads(line)) for line in f]
 
 
 def gated(name, call):
@@ -79,6 +84,7 @@ gated("ply", lambda: pf.io.load_mesh_file("x.ply"))
 gated("stl", lambda: pf.io.load_mesh_file("x.stl"))
 gated("tiff", lambda: pf.load_image("x.tif", encoding="linear"))
 gated("jpeg", lambda: pf.load_image("x.jpg"))
+gated("dask", lambda: pf.fit_many([{"id": 0, "scene": scene, "target": image}], executor="dask", workers=1))
 import io, contextlib
 err = io.StringIO()
 with contextlib.redirect_stderr(err):
@@ -93,6 +99,7 @@ print(json.dumps(out))
 '''
 
 
+@pytest.mark.slow
 def test_core_install_runs_without_the_extras(tmp_path):
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT, "PHONGFIT_QUIET": ""}
     proc = subprocess.run([sys.executable, "-c", CHILD, str(tmp_path), ",".join(BLOCKED)], capture_output=True,
@@ -105,7 +112,9 @@ def test_core_install_runs_without_the_extras(tmp_path):
     assert abs(out["fit_shininess"] - 30.0) < 0.5
     assert out["fit_many"] == [sorted(out["fit_many"][0])] and "material" in out["fit_many"][0]
     assert out["cli_render"] == 0 and out["cli_fit"] == 0 and out["cli_fit_written"]
-    for name, extra in (("plot", "plot"), ("ply", "mesh"), ("stl", "mesh"), ("tiff", "tiff"), ("jpeg", "jpeg")):
+    assert out["cli_fit_many"] == 0 and len(out["cli_fit_many_lines"]) == 1 and "material" in out["cli_fit_many_lines"][0]
+    for name, extra in (("plot", "plot"), ("ply", "mesh"), ("stl", "mesh"), ("tiff", "tiff"), ("jpeg", "jpeg"),
+                        ("dask", "dask")):
         assert out[name].endswith(f"install it with: pip install 'phongfit[{extra}]'"), (name, out[name])
         assert "\n" not in out[name]
     assert out["cli_plot"] == 2 and not out["cli_plot_written"]  # refused before the fit: nothing written
