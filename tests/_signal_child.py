@@ -22,7 +22,8 @@ script does (argv None: the whole process).
   its temporary file (the result JSON is staged by then), then waits in Python.
 - `commit`: the commit of the staged outputs (`phongfit._atomic.together`) renames
   the first one, marks, and waits until the test's signal has arrived; then goes on.
-- `plain`: marks at once and runs unchanged (the test signals after a delay).
+- `plain`: marks at the first `import jax` (inside `main`, the handlers in place)
+  and runs unchanged (the test signals after a delay).
 
 The `write*` scenarios replace the render by a constant image: the write is
 what they test, and a compilation would cost seconds.
@@ -178,7 +179,7 @@ elif scenario == "commit":
 
     _atomic._rename = _rename_then_wait
 elif scenario == "plain":
-    _mark()
+    sys.meta_path.insert(0, _AtJax(_mark))  # at the first `import jax`: the handlers are in place
 else:
     raise SystemExit(f"unknown scenario {scenario!r}")
 

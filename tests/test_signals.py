@@ -281,17 +281,28 @@ def test_signal_during_the_commit_completes_it(fit_work):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("delay, signum", [(0.3, signal.SIGINT), (1.5, signal.SIGTERM), (3.0, signal.SIGINT),
-                                           (5.0, signal.SIGTERM), (8.0, signal.SIGINT)])
-def test_signal_at_a_delay_leaves_all_outputs_new_or_all_old(fit_work, delay, signum):
-    """Real runs of `fit --out --plot` signalled at several delays after they start
-    (start-up, compilation, the solve, the plot, the writes): never one new output
-    and one old, never a temporary file."""
+def test_signal_at_a_delay_leaves_all_outputs_new_or_all_old(fit_work):
+    """Real runs of `fit --out --plot`, signalled at fractions of the time an
+    uninterrupted run takes here (start-up, compilation, the solve, the plot, the
+    writes, and just after them): never one new output and one old, never a
+    temporary file."""
     work, argv = fit_work
+    t0 = time.monotonic()
     proc = _start(work, "plain", argv=argv)
-    time.sleep(delay)
-    proc.send_signal(signum)
-    _all_or_nothing(work, *_finish(proc))
+    assert _all_or_nothing(work, *_finish(proc)) == "new"
+    whole = time.monotonic() - t0
+    seen = []
+    for k, fraction in enumerate((0.1, 0.3, 0.5, 0.7, 0.85, 0.95, 1.05)):
+        (work / "r.json").write_bytes(OLD_JSON)
+        (work / "p.png").write_bytes(OLD_PNG)
+        os.remove(work / "marker")
+        t0 = time.monotonic()
+        proc = _start(work, "plain", argv=argv)
+        time.sleep(max(0.0, fraction * whole - (time.monotonic() - t0)))
+        signum = (signal.SIGINT, signal.SIGTERM)[k % 2]
+        proc.send_signal(signum)
+        seen.append((fraction, signum.name, _all_or_nothing(work, *_finish(proc))))
+    print(f"uninterrupted run {whole:.1f} s; signalled at", seen)
 
 
 def test_together_commits_all_or_none(tmp_path):
