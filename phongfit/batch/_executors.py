@@ -67,7 +67,7 @@ def dask(chunks, config, workers: int, scheduler: str | None = None):
 
     from .._optional import require
 
-    distributed = require("distributed")
+    distributed = require("distributed", "executor='dask'")
     cluster = None
     try:
         if scheduler:
