@@ -90,8 +90,16 @@ def committed() -> None:
     """The run's outputs are all written (`phongfit._atomic.together`, called inside
     `critical()`): from here on to the end of `handled()` a signal is too late to
     undo them, so it no longer stops the run, which then ends as the success it is
-    (a run that says it was interrupted has left every output as it was)."""
+    (a run that says it was interrupted has left every output as it was). In
+    process mode SIGINT and SIGTERM are then ignored for the rest of the process:
+    the interpreter's shutdown puts the default actions back for signals that
+    have Python handlers, and a signal there would kill the finished run."""
     _state["committed"] = True
+    if _state["process"] and threading.current_thread() is threading.main_thread():
+        for signum in SIGNALS:
+            with contextlib.suppress(ValueError, OSError):
+                if signal.getsignal(signum) is _handler:
+                    signal.signal(signum, signal.SIG_IGN)
 
 
 def check() -> None:

@@ -22,6 +22,7 @@ script does (argv None: the whole process).
   its temporary file (the result JSON is staged by then), then waits in Python.
 - `commit`: the commit of the staged outputs (`phongfit._atomic.together`) renames
   the first one, marks, and waits until the test's signal has arrived; then goes on.
+- `exit`: marks at the interpreter's exit (after the run's commit) and sleeps 1 s.
 - `plain`: marks at the first `import jax` (inside `main`, the handlers in place)
   and runs unchanged (the test signals after a delay).
 
@@ -178,6 +179,14 @@ elif scenario == "commit":
                 time.sleep(0.01)  # the handler runs here, and defers: inside critical()
 
     _atomic._rename = _rename_then_wait
+elif scenario == "exit":
+    import atexit
+
+    def _at_exit():
+        _mark()
+        time.sleep(1.0)  # the test's signal comes here, after the commit
+
+    atexit.register(_at_exit)
 elif scenario == "plain":
     sys.meta_path.insert(0, _AtJax(_mark))  # at the first `import jax`: the handlers are in place
 else:

@@ -280,6 +280,18 @@ def test_signal_during_the_commit_completes_it(fit_work):
     assert _all_or_nothing(work, code, out, err) == "new" and "wrote" in out
 
 
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_signal_after_the_commit_is_too_late(fit_work, signum):
+    """A signal while the finished run exits (its outputs committed) does not turn
+    it into an interrupted run (or kill it: the interpreter's shutdown would put
+    the default action back): status 0, both outputs new."""
+    work, argv = fit_work
+    proc = _start(work, "exit", argv=argv)
+    proc.send_signal(signum)
+    code, out, err = _finish(proc)
+    assert _all_or_nothing(work, code, out, err) == "new" and code == 0 and "wrote" in out
+
+
 @pytest.mark.slow
 def test_signal_at_a_delay_leaves_all_outputs_new_or_all_old(fit_work):
     """Real runs of `fit --out --plot`, signalled at fractions of the time an
@@ -287,21 +299,25 @@ def test_signal_at_a_delay_leaves_all_outputs_new_or_all_old(fit_work):
     writes, and just after them): never one new output and one old, never a
     temporary file."""
     work, argv = fit_work
-    t0 = time.monotonic()
-    proc = _start(work, "plain", argv=argv)
-    assert _all_or_nothing(work, *_finish(proc)) == "new"
-    whole = time.monotonic() - t0
+    runs = []
+    for _ in range(2):  # the second with the programs in the persistent cache, as the signalled runs
+        t0 = time.monotonic()
+        proc = _start(work, "plain", argv=argv)
+        assert _all_or_nothing(work, *_finish(proc)) == "new"
+        runs.append(time.monotonic() - t0)
+        os.remove(work / "marker")
+    whole = min(runs)
     seen = []
     for k, fraction in enumerate((0.1, 0.3, 0.5, 0.7, 0.85, 0.95, 1.05)):
         (work / "r.json").write_bytes(OLD_JSON)
         (work / "p.png").write_bytes(OLD_PNG)
-        os.remove(work / "marker")
         t0 = time.monotonic()
         proc = _start(work, "plain", argv=argv)
         time.sleep(max(0.0, fraction * whole - (time.monotonic() - t0)))
         signum = (signal.SIGINT, signal.SIGTERM)[k % 2]
         proc.send_signal(signum)
         seen.append((fraction, signum.name, _all_or_nothing(work, *_finish(proc))))
+        os.remove(work / "marker")
     print(f"uninterrupted run {whole:.1f} s; signalled at", seen)
 
 
