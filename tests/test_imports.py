@@ -19,13 +19,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 #: Circles known and owned elsewhere, each a frozenset of modules, with why.
 #: An entry only excuses its circle while it is there (no test fails when it goes).
-EXPECTED_CIRCLES = {
-    # Expected for now, owned by the lean-install work (issue 20 items 2 and 7:
-    # fit_many's default executor): _run raises _executors' ExecutorError and
-    # _executors runs _run's jobs. The install branch breaks it (commit 2291e63:
-    # ExecutorError in batch/_errors.py): delete this entry once that lands.
-    frozenset({"phongfit.batch._executors", "phongfit.batch._run"}): "batch executors <-> run (install branch)",
-}
+EXPECTED_CIRCLES: dict = {}
 
 
 def module_files(package_dir: str, package: str) -> dict[str, str]:
