@@ -32,7 +32,7 @@ from ._geometry import Geometry, transform
 from ._raster import _visibility64
 from ._scene import Scene, SceneError, check_components, check_shading
 from ._schemes import MeshRaster
-from ._shading import group_lights, shade_points
+from ._shading import group_lights, raster_order_material, shade_points
 from ._sources import AbstractSource, MeshSource, _clip64, scene_visibility, source_of
 
 
@@ -195,7 +195,7 @@ def _render_packed(source, cam_flat, flat, vis, *, cam_layout, layout, spec):
 def scene_parts(scene: Scene, dtype) -> Parts:
     """The scene's dynamic parts in `dtype` (traced leaves are kept traced)."""
     xp = jnp if _is_traced(scene.lights) else np
-    small = (scene.model, scene.camera, group_lights(scene.lights, xp), scene.material, scene.background)
+    small = (scene.model, scene.camera, group_lights(scene.lights, xp), raster_order_material(scene.material), scene.background)
     return Parts(source_of(scene.mesh, dtype), *to_jax(small, dtype))
 
 
@@ -254,7 +254,7 @@ def render(
         return _image(scene_parts(scene, dt), spec)
     source = source_of(scene.mesh, dt)
     cam_flat, cam_layout = _pack((scene.model, scene.camera), dt)
-    flat, layout = _pack((group_lights(scene.lights, np), scene.material, scene.background), dt)
+    flat, layout = _pack((group_lights(scene.lights, np), raster_order_material(scene.material), scene.background), dt)
     vis = _concrete_visibility(scene, source, cam_flat, cam_layout)
     return _render_packed(source, cam_flat, flat, vis, cam_layout=cam_layout, layout=layout, spec=spec)
 

@@ -36,7 +36,7 @@ from jaxtyping import ArrayLike, Bool, Float, Int
 
 from ._geometry import unit_rows_np, vertex_normals_np
 from ._numerics import Vec3, normalize, sqrt_of_square, sub, unstack
-from ._typing import Coefficient, Leaf
+from ._typing import Coefficient, Leaf, MapCoefficient
 
 SHADINGS = ("gouraud", "phong", "flat", "flat_face")
 COMPONENTS = ("ambient", "diffuse", "specular")
@@ -557,13 +557,15 @@ class DirectionalLight(AbstractLight):
 
 
 class Material(eqx.Module):
-    """Phong material. Each `rho` is a scalar or an RGB triple (shape `()` or `(3,)`).
+    """Phong material. Each `rho` is a scalar or an RGB triple (shape `()` or `(3,)`);
+    on normal-map geometry `rho_d` may also be a map, `(H, W)` or `(H, W, 3)` (top
+    row first, one value per pixel of the normal map).
 
     `bsdf` (static, optional) names a Mitsuba BSDF for physically based targets:
     only the Mitsuba backend reads it."""
 
     rho_a: Coefficient
-    rho_d: Coefficient
+    rho_d: MapCoefficient
     rho_s: Coefficient
     shininess: Float[Leaf, ""]
     bsdf_json: str | None = eqx.field(static=True, default=None)
@@ -600,6 +602,18 @@ def check_normal_map_scene(geometry: NormalMap, camera, shading: str, supersampl
     check_pixel_shading(shading)
     if supersample != 1:
         fail("supersample", "a normal map has one normal per pixel: supersample must be 1")
+
+
+def check_material_maps(material, geometry) -> None:
+    """A map-valued rho_d (ndim >= 2) needs normal-map geometry of its size."""
+    shape = np.shape(material.rho_d)
+    if len(shape) < 2:
+        return
+    if not isinstance(geometry, NormalMap):
+        fail("material.rho_d", "a map (one value per pixel) needs normal-map geometry")
+    if shape[:2] != geometry.resolution or len(shape) > 3 or (len(shape) == 3 and shape[2] != 3):
+        h, w = geometry.resolution
+        fail("material.rho_d", f"a map of shape {shape} for a {w} x {h} normal map (expected ({h}, {w}) or ({h}, {w}, 3))")
 
 
 class Scene(eqx.Module):
@@ -640,6 +654,7 @@ class Scene(eqx.Module):
             fail("mesh", f"expected a Mesh or a NormalMap, got {type(self.mesh).__name__}")
         if isinstance(self.mesh, NormalMap):
             check_normal_map_scene(self.mesh, self.camera, self.shading, self.supersample)
+        check_material_maps(self.material, self.mesh)
 
     @property
     def geometry(self) -> "Mesh | NormalMap":

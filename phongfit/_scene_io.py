@@ -374,13 +374,47 @@ def check_bsdf(d, field="material.bsdf") -> dict:
     return d
 
 
-def _load_material(d):
+def _map(v, field, base_dir):
+    """A per-pixel map: {"path": FILE} (relative to the scene file; EXR linear, PNG
+    sRGB-decoded, NPY as stored; RGB or one channel) or nested lists, as a
+    non-negative finite (H, W) or (H, W, 3) array, top row first."""
+    if isinstance(v, dict):
+        _keys(v, field, {"path"}, ("path",))
+        path = v["path"]
+        if not isinstance(path, str) or not path:
+            fail(f"{field}.path", "expected a file name")
+        from .io._image import ImageError, load_image
+
+        full = path if os.path.isabs(path) else os.path.join(base_dir or ".", path)
+        try:
+            a = load_image(full)
+        except ImageError as err:
+            fail(f"{field}.path", str(err))
+        a = a[..., :3] if a.shape[2] >= 3 else a[..., 0]
+    else:
+        try:
+            a = np.asarray(v, np.float64)
+        except (ValueError, TypeError, OverflowError):
+            fail(field, "expected a number, a list of 3 numbers, a map {\"path\": FILE} or nested lists")
+        if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
+            fail(field, f"expected a map of shape (H, W) or (H, W, 3), got {a.shape}")
+    a = np.asarray(a, np.float64)
+    if not np.all(np.isfinite(a)):
+        fail(field, "a map value is not finite")
+    if np.any(a < 0):
+        fail(field, "a map value is negative")
+    return a
+
+
+def _load_material(d, base_dir=None):
     _keys(d, "material", set(_MATERIAL_KEYS))
     bsdf = check_bsdf(d["bsdf"]) if "bsdf" in d else None
     d = {**DEFAULT_SCENE["material"], **d}
+    rho_d = d["rho_d"]
+    is_map = isinstance(rho_d, dict) or (isinstance(rho_d, (list, tuple, np.ndarray)) and np.ndim(rho_d) >= 2)
     return Material(
         rho_a=_coefficient(d["rho_a"], "material.rho_a"),
-        rho_d=_coefficient(d["rho_d"], "material.rho_d"),
+        rho_d=_map(rho_d, "material.rho_d", base_dir) if is_map else _coefficient(rho_d, "material.rho_d"),
         rho_s=_coefficient(d["rho_s"], "material.rho_s"),
         shininess=np.array(_number(d["shininess"], "material.shininess", positive=True)),
         bsdf_json=None if bsdf is None else json.dumps(bsdf, sort_keys=True),
@@ -443,7 +477,7 @@ def scene_from_dict(d, base_dir: str | None = None, *, mesh: Mesh | NormalMap | 
     if len(d["lights"]) > LIMITS["max_lights"]:
         fail("lights", f"{len(d['lights'])} lights, more than {LIMITS['max_lights']}")
     lights = tuple(_load_light(x, i) for i, x in enumerate(d["lights"]))
-    material = _load_material(d["material"])
+    material = _load_material(d["material"], base_dir)
     background = _vector(d.get("background", [0, 0, 0]), "background")
     model = _load_model(d.get("model", DEFAULT_SCENE["model"]))
     if mesh is None and "normal_map" in d:

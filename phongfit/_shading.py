@@ -20,8 +20,10 @@ the number of lights.
 
 from collections.abc import Sequence
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._numerics import Vec3, dot, normalize, reflect_vec, sub, unstack
@@ -119,7 +121,10 @@ def shade_points(
     shape = tuple(jnp.broadcast_shapes(*(jnp.shape(c) for c in (*p, *n))))
 
     def colour(c):
-        c = jnp.broadcast_to(jnp.asarray(c, dtype), (3,))
+        c = jnp.asarray(c, dtype)
+        if c.ndim > 1:  # a map over the points (raster order), (..., 3)
+            return jnp.concatenate([c, jnp.zeros(c.shape[:-1] + (channels - 3,), dtype)], -1) if channels > 3 else c
+        c = jnp.broadcast_to(c, (3,))
         return jnp.concatenate([c, jnp.zeros(channels - 3, dtype)]) if channels > 3 else c
 
     out = jnp.zeros(shape + (channels,), dtype)
@@ -133,7 +138,9 @@ def shade_points(
         cos_d, lobe, att = light_terms(p, n, e, light, diffuse=want_d, specular=want_s, specular_gate=specular_gate)
         term = 0
         if want_d:
-            term = term + colour(material.rho_d * light.L_d) * jnp.broadcast_to(cos_d, shape)[..., None]
+            rho_d = jnp.asarray(material.rho_d)
+            rho_d = rho_d[..., None] if rho_d.ndim == 2 else rho_d  # an (H, W) map: grey
+            term = term + colour(rho_d * light.L_d) * jnp.broadcast_to(cos_d, shape)[..., None]
         if want_s:
             spec = lobe_value(lobe, material.shininess)
             term = term + colour(material.rho_s * light.L_s) * jnp.broadcast_to(spec, shape)[..., None]
@@ -149,6 +156,17 @@ def shade_points(
         else:
             out = jax.lax.fori_loop(0, count, lambda i, acc, group=group: add(_one(group, i), acc), out)
     return out
+
+
+def raster_order_material(material):
+    """The material with its maps (a `rho_d` of ndim >= 2, top row first, as the scene
+    holds it) in the raster's row order (bottom row first), so that they broadcast
+    against a normal map's shading points; a material without maps is returned as is."""
+    rho_d = material.rho_d
+    if np.ndim(rho_d) < 2:
+        return material
+    flipped = rho_d[::-1] if isinstance(rho_d, np.ndarray) else jnp.flip(rho_d, 0)
+    return eqx.tree_at(lambda m: m.rho_d, material, flipped)
 
 
 # -- the public (..., 3) forms --------------------------------------------------------
@@ -202,4 +220,4 @@ def shade(
     return shade_points(p3, n3, e, group_lights(lights), material, tuple(components), specular_gate)
 
 
-__all__ = ["shade", "light_factors", "shade_points", "light_terms", "lobe_value", "group_lights", "group_order"]
+__all__ = ["raster_order_material", "shade", "light_factors", "shade_points", "light_terms", "lobe_value", "group_lights", "group_order"]

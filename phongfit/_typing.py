@@ -18,6 +18,10 @@ Leaf: TypeAlias = Array | np.ndarray
 #: A material coefficient rho: a scalar or an RGB triple, each rho on its own.
 Coefficient: TypeAlias = Float[Leaf, ""] | Float[Leaf, "3"]
 
+#: A material coefficient that may also be a map over a normal map's pixels
+#: (`(H, W)` or `(H, W, 3)`, top row first; docs/conventions.md section 10).
+MapCoefficient: TypeAlias = Float[Leaf, ""] | Float[Leaf, "3"] | Float[Leaf, "H W"] | Float[Leaf, "H W 3"]
+
 #: An image: `(H, W, 3)` RGB or `(H, W, 4)` RGBA, top row first.
 Image: TypeAlias = Float[Leaf, "H W C"]
 
@@ -32,4 +36,4 @@ Mask: TypeAlias = Bool[Leaf, "H W"]
 AnyTarget: TypeAlias = Real[Leaf, "_ _ _"]
 AnyMask: TypeAlias = Bool[Leaf, "_ _"]
 
-__all__ = ["AnyMask", "AnyTarget", "Coefficient", "Image", "Leaf", "Mask", "Target"]
+__all__ = ["AnyMask", "AnyTarget", "Coefficient", "MapCoefficient", "Image", "Leaf", "Mask", "Target"]

@@ -1,0 +1,324 @@
+"""`photometric_stereo` and its result, `Capture`: per-pixel normals and diffuse
+colour, the shared specular lobe, and what was left out and why."""
+
+import os
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._data import CaptureData, CaptureError, capture_from_arrays, read_capture
+from ._solve import STATUS, SolveConfig, _lights, _model_all, solve
+
+__all__ = ["Capture", "photometric_stereo", "SPECULAR", "EXPONENT"]
+
+SPECULAR = ("shared", "none")
+EXPONENT = ("fit", "phong")
+#: The status map's value off the object's mask.
+BACKGROUND = -1
+
+
+@dataclass(frozen=True, eq=False)
+class Capture:
+    """A photometric-stereo capture: what `photometric_stereo` recovered.
+
+    **Attributes:**
+
+    - `normals`: `(H, W, 3)` unit normals in camera coordinates (x right, y up, z
+      towards the viewer), row 0 the top; zero where no normal was fitted.
+    - `rho_d`: `(H, W, 3)` linear diffuse colour (photo / 65535 per unit light
+      intensity, so that a Lambertian pixel reads `rho_d * E * max(n.d, 0)`).
+    - `rho_s` `(3,)` and `shininess`: the specular lobe, shared by the object.
+    - `mask`: `(H, W)` the pixels with a fitted normal; `object_mask` the mask given.
+    - `status`: `(H, W)` int8: 0 fitted, 1 saturated (fewer than three unsaturated
+      observations), 2 dark (fewer than three above the dark level), 3 undetermined
+      (the kept lights do not span three dimensions); -1 off the object.
+    - `residual`: `(H, W)` RMS of model - photo over the observations each pixel
+      used (photo units); NaN where nothing was fitted.
+    - `used`, `outliers`: `(H, W)` how many observations each pixel's normal used,
+      and how many the outlier rule left out.
+    - `start_normals`: the robust least-squares start.
+    - `diffuse_exponent`: the normal stage's diffuse fall-off p (1 = Lambert).
+    - `directions`, `intensities`: `(K, 3)` the fitted lights (towards each light;
+      RGB); `names` the photographs.
+    - `image_rmse`, `image_relative_rmse`: `(K,)` per photograph, over the mask's
+      fitted, unsaturated pixels (docs/conventions.md section 8).
+    - `fit_seconds` (the solve alone), `compile_seconds`.
+    - `ground_truth`: `(H, W, 3)` normals when the folder had `Normal_gt.mat`
+      (never used by the fit), else None.
+    """
+
+    normals: np.ndarray
+    rho_d: np.ndarray
+    rho_s: np.ndarray
+    shininess: float
+    mask: np.ndarray
+    object_mask: np.ndarray
+    status: np.ndarray
+    residual: np.ndarray
+    used: np.ndarray
+    outliers: np.ndarray
+    start_normals: np.ndarray
+    diffuse_exponent: float
+    directions: np.ndarray
+    intensities: np.ndarray
+    names: tuple
+    image_rmse: np.ndarray
+    image_relative_rmse: np.ndarray
+    fit_seconds: float
+    compile_seconds: float
+    specular: str = "shared"
+    ground_truth: np.ndarray | None = None
+    folder: str | None = None
+    options: dict = field(default_factory=dict)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(int(x) for x in self.mask.shape)
+
+    @property
+    def material(self) -> dict:
+        """The shared specular parameters (material.json's)."""
+        return {"rho_s": [float(x) for x in self.rho_s], "shininess": float(self.shininess)}
+
+    def predict(self, direction, intensity) -> np.ndarray:
+        """The photograph under a new directional light: `direction` `(3,)` towards
+        the light (camera coordinates, as light_directions.txt), `intensity` RGB
+        `(3,)`; `(H, W, 3)` linear photo units, 0 where no normal was fitted (and
+        nothing is clipped at the sensor's top). `(K, 3)` of each gives `(K, H, W, 3)`."""
+        d = np.asarray(direction, np.float64)
+        e = np.asarray(intensity, np.float64)
+        one = d.ndim == 1
+        d, e = np.atleast_2d(d), np.atleast_2d(e)
+        if d.shape[1:] != (3,) or e.shape != d.shape:
+            raise CaptureError(f"predict: expected a direction and an intensity of 3 numbers each (or (K, 3) both), got {d.shape} and {e.shape}")
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        dt = self.normals.dtype
+        pix = np.flatnonzero(self.mask.ravel())
+        n = jnp.asarray(self.normals.reshape(-1, 3)[pix].T, dt)
+        rho_d = jnp.asarray(self.rho_d.reshape(-1, 3)[pix].T, dt)
+        s = None if self.specular == "none" else jnp.asarray(self.shininess, dt)
+        m = _model_all(n, _lights(jnp.asarray(d, dt)), jnp.asarray(e.T[:, :, None], dt), rho_d, jnp.asarray(self.rho_s, dt), s, None)
+        h, w = self.shape
+        out = np.zeros((len(d), h * w, 3), dt)
+        out[:, pix] = np.asarray(m).transpose(1, 2, 0)
+        out = out.reshape(len(d), h, w, 3)
+        return out[0] if one else out
+
+    def angular_error(self) -> np.ndarray | None:
+        """`(H, W)` degrees between the fitted and the ground-truth normals (NaN where
+        none was fitted), or None without ground truth."""
+        if self.ground_truth is None:
+            return None
+        gt = self.ground_truth / np.maximum(np.linalg.norm(self.ground_truth, axis=-1, keepdims=True), 1e-300)
+        c = np.clip(np.sum(self.normals.astype(np.float64) * gt, -1), -1, 1)
+        return np.where(self.mask, np.degrees(np.arccos(c)), np.nan)
+
+    def scenes(self, directions=None, intensities=None) -> list:
+        """phongfit scenes that render the capture: the normal map (the fitted
+        pixels as its mask), an orthographic camera of the photographs' size, one
+        directional light per photograph (default: the fitted ones), components
+        diffuse and specular, and the material with `rho_d` the per-pixel map."""
+        from ._scenes import capture_scenes
+
+        return capture_scenes(self, directions, intensities)
+
+    def report(self) -> dict:
+        """report.json's content."""
+        from ._write import report
+
+        return report(self)
+
+    def save(self, folder, plot=None) -> list[str]:
+        """Write the capture into `folder` (made when missing), all or nothing:
+        normals.exr, normal.png, albedo.exr, albedo.png, material.json, scene.json,
+        report.json (and `plot`, a picture, when given). Returns the paths written."""
+        from ._write import save_capture
+
+        return save_capture(self, folder, plot=plot)
+
+
+def _as_data(folder_or_data, images, directions, intensities, mask, ground_truth) -> CaptureData:
+    if isinstance(folder_or_data, CaptureData):
+        data = folder_or_data
+    elif isinstance(folder_or_data, (str, os.PathLike)):
+        return read_capture(folder_or_data, images)
+    elif isinstance(folder_or_data, dict):
+        kw = dict(folder_or_data)
+        unknown = set(kw) - {"images", "directions", "intensities", "mask", "ground_truth", "names"}
+        if unknown:
+            raise CaptureError(f"photometric_stereo: unknown keys {sorted(unknown)} (expected images, directions, intensities, mask, ground_truth, names)")
+        for key in ("images", "directions", "intensities"):
+            if key not in kw:
+                raise CaptureError(f"photometric_stereo: the arrays need {key!r}")
+        data = capture_from_arrays(**kw)
+    elif hasattr(folder_or_data, "light_directions") and hasattr(folder_or_data, "targets"):
+        # phongfit.datasets.PhotometricStereoData
+        t = np.asarray(folder_or_data.targets)
+        data = capture_from_arrays(t[..., :3], folder_or_data.light_directions, folder_or_data.light_intensities,
+                                   folder_or_data.mask, names=folder_or_data.names, ground_truth=folder_or_data.normals)
+        data = CaptureData(data.images, data.saturated | (t[..., 3] == 0) & folder_or_data.mask[None], data.directions,
+                           data.intensities, data.mask, data.names, folder_or_data.folder, data.ground_truth)
+    else:
+        if directions is None or intensities is None:
+            raise CaptureError("photometric_stereo: give a folder, or images with directions= and intensities=")
+        data = capture_from_arrays(folder_or_data, directions, intensities, mask, ground_truth=ground_truth)
+    if images is not None and not isinstance(folder_or_data, (str, os.PathLike)):
+        idx = [int(i) for i in images]
+        if not idx or any(not 0 <= i < len(data.names) for i in idx) or len(set(idx)) != len(idx):
+            raise CaptureError(f"images: expected distinct indices in 0..{len(data.names) - 1}, got {list(images)}")
+        from ._data import check_lights
+
+        check_lights(data.directions[idx], data.intensities[idx], "directions", "intensities")
+        data = CaptureData(data.images[idx], data.saturated[idx], data.directions[idx], data.intensities[idx],
+                           data.mask, tuple(data.names[i] for i in idx), data.folder, data.ground_truth)
+    return data
+
+
+def photometric_stereo(
+    folder_or_data,
+    images=None,
+    *,
+    specular: str = "shared",
+    exponent: str = "fit",
+    iterations: int = 2,
+    outlier: float = 6.0,
+    trim: tuple = (0.25, 0.25),
+    dark: float = 1e-3,
+    directions=None,
+    intensities=None,
+    mask=None,
+    ground_truth=None,
+    dtype=np.float32,
+) -> Capture:
+    r"""Photometric stereo: per-pixel normals and diffuse colour, and the specular
+    lobe shared by the object, from photographs under known directional lights.
+
+    **Arguments:**
+
+    - `folder_or_data`: a folder in the DiLiGenT layout (`filenames.txt`,
+      `light_directions.txt`, `light_intensities.txt`, `mask.png`, 16-bit linear
+      photographs; `Normal_gt.mat` optional, only ever compared with); or
+      `(K, H, W, 3)` images (linear photo values, 1 = saturated; uint16 codes are
+      divided by 65535) with `directions=` (towards each light) and
+      `intensities=` (RGB) `(K, 3)` and optionally `mask=` `(H, W)`; or a dict of
+      those; or a `phongfit.datasets.PhotometricStereoData`.
+    - `images`: which photographs (None: all; 0-based indices, or file names for
+      a folder).
+    - `specular`: "shared" (one lobe, rho_s RGB and s, for the object) or "none"
+      (Lambertian).
+    - `exponent`: "fit" (the normal stage fits a diffuse fall-off
+      $\max(n\cdot d, 0)^p$ shared by the object: real diffuse surfaces darken
+      faster than Lambert's cosine towards grazing light, and a cosine biases the
+      normals outwards) or "phong" ($p = 1$). The material is Phong either way.
+    - `iterations`: rounds of refinement after the start (0: the start alone).
+    - `outlier`: observations whose residual exceeds this many robust standard
+      deviations are left out of the next round's normals (0: none).
+    - `trim`: fractions of each pixel's darkest and brightest usable observations
+      the start leaves out; `dark`: observations at or below this (photo units, on
+      every channel) count as black.
+    - `directions`, `intensities`, `mask`, `ground_truth`: with arrays.
+    - `dtype`: the solve's float type (float32, the default, or float64).
+
+    **Returns:** a `Capture`.
+
+    Raises `CaptureError` (a `phongfit.DatasetError`, so a `ValueError`) with one
+    line for a capture it cannot use: fewer than three lights, a light below the
+    horizon, counts that disagree, photographs of different sizes, a black or
+    saturated photograph, a mask that covers nothing, NaN in the lights.
+    """
+    if specular not in SPECULAR:
+        raise CaptureError(f"specular: unknown value {specular!r} (expected one of: {', '.join(SPECULAR)})")
+    if exponent not in EXPONENT:
+        raise CaptureError(f"exponent: unknown value {exponent!r} (expected one of: {', '.join(EXPONENT)})")
+    if not isinstance(iterations, int) or iterations < 0:
+        raise CaptureError(f"iterations: expected an integer >= 0, got {iterations!r}")
+    if not (np.isfinite(outlier) and outlier >= 0):
+        raise CaptureError(f"outlier: expected a number >= 0, got {outlier!r}")
+    if len(trim) != 2 or not all(0 <= t < 0.5 for t in trim):
+        raise CaptureError(f"trim: expected two fractions in [0, 0.5), got {trim!r}")
+    dtype = np.dtype(dtype)
+    if dtype not in (np.float32, np.float64):
+        raise CaptureError(f"dtype: expected float32 or float64, got {dtype}")
+    if dtype == np.float64 and not jax.config.jax_enable_x64:
+        raise CaptureError("dtype: float64 needs jax_enable_x64 (jax.config.update('jax_enable_x64', True))")
+    data = _as_data(folder_or_data, images, directions, intensities, mask, ground_truth)
+    return fit_capture(data, SolveConfig(iterations=iterations, specular=specular == "shared",
+                                         fit_exponent=exponent == "fit", outlier=float(outlier),
+                                         trim=tuple(float(t) for t in trim), dark=float(dark)), dtype, specular)
+
+
+def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular="shared") -> Capture:
+    """Fit a checked `CaptureData` with the solver's configuration."""
+    h, w = data.shape
+    pix = np.flatnonzero(data.mask.ravel())
+    K = len(data.names)
+    Y = data.images.reshape(K, h * w, 3)[:, pix].transpose(2, 0, 1)  # (3, K, P)
+    sat = data.saturated.reshape(K, h * w)[:, pix]
+    usable = ~sat
+    t0 = time.perf_counter()
+    fn, args = solve(Y, usable, data.directions, data.intensities, cfg, dtype)
+    compile_seconds = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    fit_seconds = time.perf_counter() - t0
+    out = {k: np.asarray(v) for k, v in out.items()}
+
+    status_p = out["status"].astype(np.int8)
+    fitted_p = status_p == 0
+    model = out["model"]  # (3, K, P)
+    used = out["used"]  # (K, P)
+    diff = np.where(used[None], model - Y, 0)
+    n_used = used.sum(0)
+    res_p = np.where(fitted_p & (n_used > 0), np.sqrt(np.sum(diff**2, (0, 1)) / np.maximum(3 * n_used, 1)), np.nan)
+    # Per photograph, over the fitted unsaturated pixels (section 8's score).
+    scored = usable & fitted_p[None]
+    d_all = np.where(scored[None], model - Y, 0)
+    t_all = np.where(scored[None], Y, 0)
+    sq = np.sum(d_all**2, (0, 2))
+    cnt = np.maximum(3 * scored.sum(1), 1)
+    image_rmse = np.sqrt(sq / cnt)
+    image_rel = np.sqrt(sq / np.maximum(np.sum(t_all**2, (0, 2)), 1e-300))
+
+    def to_map(v, fill=0.0):
+        v = np.asarray(v)
+        full = np.full((h * w,) + v.shape[1:], fill, v.dtype)
+        full[pix] = v
+        return full.reshape((h, w) + v.shape[1:])
+
+    fitted = to_map(fitted_p, False)
+    normals = to_map(np.where(fitted_p[:, None], out["normals"].T, 0).astype(dtype))
+    status = to_map(status_p, np.int8(BACKGROUND)).astype(np.int8)
+    return Capture(
+        normals=normals,
+        rho_d=to_map(np.where(fitted_p[:, None], out["rho_d"].T, 0).astype(dtype)),
+        rho_s=out["rho_s"].astype(np.float64) if cfg.specular else np.zeros(3),
+        shininess=float(out["shininess"]) if cfg.specular else 1.0,
+        mask=fitted,
+        object_mask=data.mask.copy(),
+        status=status,
+        residual=to_map(res_p.astype(np.float64), np.nan),
+        used=to_map(n_used.astype(np.int32), 0),
+        outliers=to_map(out["outliers"].sum(0).astype(np.int32), 0),
+        start_normals=to_map(np.where(fitted_p[:, None], out["start"].T, 0).astype(dtype)),
+        diffuse_exponent=float(out["exponent"]),
+        directions=np.array(data.directions),
+        intensities=np.array(data.intensities),
+        names=tuple(data.names),
+        image_rmse=image_rmse,
+        image_relative_rmse=image_rel,
+        fit_seconds=fit_seconds,
+        compile_seconds=compile_seconds,
+        specular=specular,
+        ground_truth=None if data.ground_truth is None else np.array(data.ground_truth),
+        folder=data.folder,
+        options={"iterations": cfg.iterations, "exponent": "fit" if cfg.fit_exponent else "phong",
+                 "outlier": cfg.outlier, "trim": list(cfg.trim), "dark": cfg.dark, "dtype": np.dtype(dtype).name},
+    )
+
+
+def status_names() -> dict:
+    """The status map's codes and names."""
+    return {BACKGROUND: "background", **dict(enumerate(STATUS))}
