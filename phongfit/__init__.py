@@ -62,6 +62,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from .io import load_mask as load_mask
     from .io import load_normal_map as load_normal_map
     from .io import save_image as save_image
+    from .photometric import Capture as Capture
+    from .photometric import photometric_stereo as photometric_stereo
 
 #: module -> the public names it defines (the same as the block above).
 _EXPORTS = {
@@ -77,6 +79,7 @@ _EXPORTS = {
     ".batch": ('fit_many',),
     ".fit": ('FitError', 'FitResult', 'fit',),
     ".io": ('ImageError', 'load_image', 'load_mask', 'load_normal_map', 'save_image',),
+    ".photometric": ('Capture', 'photometric_stereo',),
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 _SUBMODULES = ("io",)

@@ -107,6 +107,10 @@ def _parser() -> argparse.ArgumentParser:
 
     _fit_many_parser(sub)
 
+    from .photometric._command import add_parser as _photometric_stereo_parser
+
+    _photometric_stereo_parser(sub)
+
     d = sub.add_parser("demo", help="render and fit the built-in demo", description="Run the built-in demo.")
     d.add_argument("--out", default="phongfit-demo", metavar="DIR", help="output folder (default: ./phongfit-demo)")
     d.set_defaults(func=_demo)
