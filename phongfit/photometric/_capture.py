@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._data import CaptureData, CaptureError, capture_from_arrays, read_capture
-from ._solve import STATUS, SolveConfig, _lights, _model_all, solve
+from ._solve import STATUS, SolveConfig, _lights, _model_all, numerics, solve
 
 __all__ = ["Capture", "photometric_stereo", "SPECULAR", "EXPONENT"]
 
@@ -100,7 +100,9 @@ class Capture:
         n = jnp.asarray(self.normals.reshape(-1, 3)[pix].T, dt)
         rho_d = jnp.asarray(self.rho_d.reshape(-1, 3)[pix].T, dt)
         s = None if self.specular == "none" else jnp.asarray(self.shininess, dt)
-        m = _model_all(n, _lights(jnp.asarray(d, dt)), jnp.asarray(e.T[:, :, None], dt), rho_d, jnp.asarray(self.rho_s, dt), s, None)
+        with numerics():
+            m = _model_all(n, _lights(jnp.asarray(d, dt)), jnp.asarray(e.T[:, :, None], dt), rho_d,
+                           jnp.asarray(self.rho_s, dt), s, None)
         h, w = self.shape
         out = np.zeros((len(d), h * w, 3), dt)
         out[:, pix] = np.asarray(m).transpose(1, 2, 0)

@@ -102,7 +102,7 @@ def _terms(n, lights, s=None, p=None):
     dt = jnp.result_type(n[0])
     zero = jnp.zeros((), dt)
     e = (zero, zero, -jnp.ones((), dt))
-    cos_d, lobe, _ = light_terms(None, n, e, lights, specular=s is not None)
+    cos_d, lobe, _ = light_terms(n, n, e, lights, specular=s is not None)  # p: unused by directional lights
     if p is not None:
         pos = cos_d > 0
         cos_d = jnp.where(pos, jnp.exp(p * jnp.log(jnp.where(pos, cos_d, 1))), 0)
@@ -196,7 +196,7 @@ def _profile(n, Y, w, lights, E, s, p, specular):
 
 def _golden(f, lo, hi, steps):
     """The minimiser of a unimodal `f` on [lo, hi], by golden-section search."""
-    phi = (np.sqrt(5.0) - 1) / 2
+    phi = (5.0**0.5 - 1) / 2  # a Python float: weak, keeps the dtype
     a, b = lo, hi
     c, e = b - phi * (b - a), a + phi * (b - a)
     fc, fe = f(c), f(e)
@@ -468,6 +468,22 @@ def solve(Y, usable, d, E, cfg: SolveConfig | None = None, dtype=np.float32):
     """Run the solver on `(3, K, P)` observations and `(K, P)` usable flags; returns (compiled function, args)
     so that the caller can time compilation and the solve apart."""
     cfg = SolveConfig() if cfg is None else cfg
+    with numerics():
+        return _solve_in(Y, usable, d, E, cfg, dtype)
+
+
+def numerics():
+    """The JAX settings this module is written for (standard dtype promotion, rank
+    promotion allowed), whatever the caller's: one context for tracing."""
+    import contextlib
+
+    stack = contextlib.ExitStack()
+    stack.enter_context(jax.numpy_dtype_promotion("standard"))
+    stack.enter_context(jax.numpy_rank_promotion("allow"))
+    return stack
+
+
+def _solve_in(Y, usable, d, E, cfg, dtype):
     Y = jnp.asarray(np.asarray(Y, dtype))
     usable = jnp.asarray(np.asarray(usable, bool))
     d = jnp.asarray(np.asarray(d, dtype))
