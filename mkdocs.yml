@@ -113,6 +113,7 @@ nav:
       - Many fits (phongfit.batch): api/batch.md
       - Files (phongfit.io): api/io.md
       - Datasets (phongfit.datasets): api/datasets.md
+      - Photometric stereo (phongfit.photometric): api/photometric.md
       - GLSL reference (phongfit.gl): api/gl.md
       - Mitsuba (phongfit.mitsuba): api/mitsuba.md
       - Testing (phongfit.testing): api/testing.md

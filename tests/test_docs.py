@@ -37,6 +37,7 @@ MODULES = [
     "phongfit.batch",
     "phongfit.io",
     "phongfit.datasets",
+    "phongfit.photometric",
     "phongfit.gl",
     "phongfit.mitsuba",
     "phongfit.testing",

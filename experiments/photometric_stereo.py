@@ -1,0 +1,113 @@
+"""Photometric stereo on the DiLiGenT ball: angular error and held-out error against
+run time, for the start and each refinement (docs/photos.md's table).
+
+    PYTHONPATH=. .venv/bin/python experiments/photometric_stereo.py [--folder F] [--quick]
+
+- Angular error: mean / median degrees against Normal_gt.mat (only compared
+  with) of the capture fitted on all the folder's photographs.
+- Held out: fitted on the even positions of filenames.txt (24 of the 48), the
+  relative RMSE sqrt(sum d^2 / sum t^2) on the odd ones (docs/conventions.md
+  section 8: mask, no saturated channel, photo units), via `Capture.predict`;
+  and the reference: today's `pf.fit` (one uniform material) on the
+  ground-truth normals, on the same split.
+- fit_seconds: the solve alone (median of `--repeats` after the compiled one);
+  peak memory: the process's maximum resident set (ru_maxrss).
+
+Writes experiments/out/photometric_stereo/results.json. The machine it runs on is
+shared: timings move with the load, which the output records.
+"""
+
+import argparse
+import json
+import os
+import resource
+import time
+
+import numpy as np
+
+import phongfit as pf
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DEFAULT = os.environ.get("PHONGFIT_DILIGENT") or os.path.join(HERE, "..", "..", "shared", "data", "diligent_ball")
+
+CONFIGS = [
+    ("start (robust Woodham)", {"iterations": 0}),
+    ("refined, Phong (p = 1), 1 round", {"iterations": 1, "exponent": "phong"}),
+    ("refined, Phong (p = 1), 2 rounds", {"iterations": 2, "exponent": "phong"}),
+    ("refined, fitted p, 1 round", {"iterations": 1}),
+    ("refined, fitted p, 2 rounds (default)", {"iterations": 2}),
+    ("refined, fitted p, 3 rounds", {"iterations": 3}),
+]
+
+
+def held_out(capture, data, ids):
+    num = den = 0.0
+    for i in ids:
+        pred = capture.predict(data.directions[i], data.intensities[i])
+        used = capture.mask & ~data.saturated[i]
+        num += float(np.sum((pred[used] - data.images[i][used]) ** 2))
+        den += float(np.sum(data.images[i][used].astype(np.float64) ** 2))
+    return float(np.sqrt(num / den))
+
+
+def reference(folder, fit_ids, test_ids):
+    """Today's uniform material on the ground-truth normals, fitted on `fit_ids`."""
+    scenes, targets = pf.load_photometric_stereo(folder)
+    res = pf.fit([scenes[i] for i in fit_ids], [targets[i] for i in fit_ids])
+    num = den = 0.0
+    for i in test_ids:
+        image = np.asarray(pf.render(scenes[i].replace(material=res.material)))
+        used = targets[i][..., 3] == 1
+        num += float(np.sum((image[used, :3] - targets[i][used, :3]) ** 2))
+        den += float(np.sum(targets[i][used, :3] ** 2))
+    return float(np.sqrt(num / den)), res.fit_seconds
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--folder", default=DEFAULT)
+    ap.add_argument("--repeats", type=int, default=3, help="timed solves per configuration (median)")
+    ap.add_argument("--quick", action="store_true", help="the default configuration only")
+    ap.add_argument("--out", default=os.path.join(HERE, "out", "photometric_stereo"))
+    args = ap.parse_args()
+    from phongfit.photometric import read_capture, woodham
+
+    data = read_capture(args.folder)
+    fit_ids, test_ids = list(range(0, len(data.names), 2)), list(range(1, len(data.names), 2))
+    mask = data.mask
+    Y = data.images[:, mask].transpose(1, 0, 2)
+    gt = data.ground_truth[mask]
+    w = woodham(Y, data.directions, data.intensities)
+    base = float(np.mean(np.degrees(np.arccos(np.clip(np.sum(w * gt, 1), -1, 1)))))
+    print(f"Woodham least squares (every observation): {base:.3f} deg; load average {os.getloadavg()}")
+    ref, ref_seconds = reference(args.folder, fit_ids, test_ids)
+    print(f"reference: uniform material on the ground-truth normals, even -> odd held-out {ref:.4f} ({ref_seconds:.2f} s)")
+    rows = []
+    for label, kw in CONFIGS[-2:-1] if args.quick else CONFIGS:
+        times = []
+        for _ in range(args.repeats):
+            cap = pf.photometric_stereo(data, **kw)
+            times.append(cap.fit_seconds)
+        err = cap.angular_error()[cap.mask]
+        half = pf.photometric_stereo(data, images=fit_ids, **kw)
+        row = {
+            "config": label, **kw,
+            "fit_seconds": float(np.median(times)), "fit_seconds_all": times, "compile_seconds": cap.compile_seconds,
+            "mean_deg": float(np.mean(err)), "median_deg": float(np.median(err)),
+            "held_out": held_out(half, data, test_ids), "in_sample_half": held_out(half, data, fit_ids),
+            "shininess": cap.shininess, "rho_s": [float(x) for x in cap.rho_s], "p": cap.diffuse_exponent,
+            "outliers": int(cap.outliers.sum()),
+        }
+        rows.append(row)
+        print(f"{label:40s} {row['fit_seconds']:6.2f} s  mean {row['mean_deg']:.3f}  median {row['median_deg']:.3f}  "
+              f"held-out {row['held_out']:.4f}  s {row['shininess']:.0f}  p {row['p']:.3f}", flush=True)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    print(f"peak resident memory {peak:.2f} GiB")
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "results.json"), "w") as f:
+        json.dump({"woodham_deg": base, "reference_held_out": ref, "rows": rows, "peak_gib": peak,
+                   "load_average": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
