@@ -163,6 +163,10 @@ def test_scenes_render_what_predict_says(synthetic, capture):
         assert pred.shape == image.shape[:2] + (3,)
         np.testing.assert_allclose(image[..., :3], pred, atol=2e-6)
         np.testing.assert_array_equal(image[..., 3] == 1, capture.mask)
+    with pytest.raises(pf.FitError, match="per-pixel map"):  # one line, not a broadcasting error
+        pf.fit(scenes[0], image)
+    with pytest.raises(pf.SceneError, match="needs normal-map geometry"):
+        pf.default_scene().replace(material={"rho_d": np.ones((4, 4, 3))})
     d_new = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
     e_new = np.array([1.0, 1.1, 0.9])
     truth = render_capture(synthetic["normals"], synthetic["mask"], synthetic["rho_d"], d_new[None], e_new[None])[0] / 65535

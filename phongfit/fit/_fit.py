@@ -51,6 +51,8 @@ def _as_list(x, what: str, n: int | None = None) -> list:
 def _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol, saturation, progress):
     if not scenes or not all(isinstance(s, Scene) for s in scenes):
         raise FitError("scene: expected a phongfit Scene (or a list of them)")
+    if any(np.ndim(s.material.rho_d) >= 2 for s in scenes):
+        raise FitError("material.rho_d: a per-pixel map is not fitted by pf.fit (pf.photometric_stereo fits maps)")
     if len(targets) != len(scenes):
         raise FitError(f"target: {len(scenes)} scene(s) but {len(targets)} target(s)")
     if len(masks) != len(scenes):
