@@ -104,10 +104,13 @@ nav:
       - Performance: performance.md
       - Time to answer: latency.md
       - Fitting: fitting.md
+      - Fitting photographs: photos.md
+      - Numerical stability: stability.md
       - Many fits: scale.md
       - Mitsuba bridge: mitsuba.md
   - API reference:
       - Scenes: api/scene.md
+      - Errors: api/errors.md
       - Rendering: api/render.md
       - Fitting (phongfit.fit): api/fit.md
       - Many fits (phongfit.batch): api/batch.md

@@ -18,6 +18,7 @@ from ._version import __version__ as __version__
 
 if TYPE_CHECKING:  # pragma: no cover
     from . import io as io
+    from ._errors import PhongfitError as PhongfitError
     from ._fitplot import plot_fit_report as plot_fit_report
     from ._geometry import Geometry as Geometry
     from ._geometry import transform as transform
@@ -34,7 +35,6 @@ if TYPE_CHECKING:  # pragma: no cover
     from ._render import to_jax as to_jax
     from ._scene import AbstractCamera as AbstractCamera
     from ._scene import AbstractLight as AbstractLight
-    from ._scene import Camera as Camera
     from ._scene import DirectionalLight as DirectionalLight
     from ._scene import Material as Material
     from ._scene import Mesh as Mesh
@@ -42,11 +42,11 @@ if TYPE_CHECKING:  # pragma: no cover
     from ._scene import OrthographicCamera as OrthographicCamera
     from ._scene import PerspectiveCamera as PerspectiveCamera
     from ._scene import PointLight as PointLight
-    from ._scene import Scene as Scene
     from ._scene import SceneError as SceneError
     from ._scene import look_at as look_at
     from ._scene import orthographic as orthographic
     from ._scene import perspective as perspective
+    from ._scene_io import Scene as Scene
     from ._scene_io import default_scene as default_scene
     from ._scene_io import load_scene as load_scene
     from ._shading import light_factors as light_factors
@@ -67,13 +67,14 @@ if TYPE_CHECKING:  # pragma: no cover
 
 #: module -> the public names it defines (the same as the block above).
 _EXPORTS = {
+    "._errors": ('PhongfitError',),
     "._fitplot": ('plot_fit_report',),
     "._geometry": ('Geometry', 'transform',),
     "._numerics": ('reflect', 'safe_normalize', 'safe_pow',),
     "._raster": ('Fragments', 'fragment_count', 'gather_faces', 'interpolate', 'rasterize',),
     "._render": ('render', 'scene_capacity', 'to_jax',),
-    "._scene": ('AbstractCamera', 'AbstractLight', 'Camera', 'DirectionalLight', 'Material', 'Mesh', 'NormalMap', 'OrthographicCamera', 'PerspectiveCamera', 'PointLight', 'Scene', 'SceneError', 'look_at', 'orthographic', 'perspective',),
-    "._scene_io": ('default_scene', 'load_scene',),
+    "._scene": ('AbstractCamera', 'AbstractLight', 'DirectionalLight', 'Material', 'Mesh', 'NormalMap', 'OrthographicCamera', 'PerspectiveCamera', 'PointLight', 'SceneError', 'look_at', 'orthographic', 'perspective',),
+    "._scene_io": ('Scene', 'default_scene', 'load_scene',),
     "._shading": ('light_factors', 'shade',),
     ".datasets": ('DatasetError', 'load_photometric_stereo',),
     ".batch": ('fit_many',),

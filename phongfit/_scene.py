@@ -1,4 +1,7 @@
-r"""The scene as pure pytrees: mesh, camera, lights, material and the static options.
+r"""The parts of a scene as pure pytrees: mesh, camera, lights, material, and the
+checks of the static options. `Scene`, which holds them, is defined beside its
+reader in `phongfit._scene_io` (its `from_dict` and `replace` validate through
+it); nothing here imports that module.
 
 Every float array is a leaf, so `jax.grad` flows into the camera, the lights, the
 material, the model matrix and the vertices; the options that decide what is
@@ -19,10 +22,12 @@ $$L_f = \rho_a L_a + \frac{\rho_d L_d \max(-n\cdot l, 0)
 $l$ points from the light to $p$, $e$ from the eye to $p$ (the seed's minus signs
 only hold that way, see docs/conventions.md). Several lights add up.
 
-Lights and cameras answer for themselves: a light gives its direction and
-attenuation at a point (`incident`), its GLSL uniforms and its Mitsuba emitter; a
-camera gives its matrices and the eye direction at a point. The renderer, the
-GLSL reference and the Mitsuba bridge never ask what type they are.
+Lights and cameras answer for themselves what the model needs: a light gives its
+direction and attenuation at a point (`incident`), a camera its matrices and the
+eye direction at a point, so the renderer never asks what type they are. They
+carry no backend method: the GLSL reference (`phongfit/gl/_uniforms.py`) and the
+Mitsuba bridge (`phongfit/mitsuba/_translate.py`) translate them with functions
+of their own, dispatched on the type, so a new backend edits nothing here.
 """
 
 import hashlib
@@ -34,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Bool, Float, Int
 
+from ._errors import SceneError as SceneError
 from ._geometry import unit_rows_np, vertex_normals_np
 from ._numerics import Vec3, normalize, sqrt_of_square, sub, unstack
 from ._typing import Coefficient, Leaf, MapCoefficient
@@ -43,10 +49,6 @@ COMPONENTS = ("ambient", "diffuse", "specular")
 PROVOKING = ("last", "first")
 PROJECTIONS = ("perspective", "orthographic")
 MAX_SUPERSAMPLE = 16
-
-
-class SceneError(ValueError):
-    """A scene (file, dict or option) is invalid; the message names the field."""
 
 
 def fail(field: str, msg: str):
@@ -129,11 +131,6 @@ class Mesh(eqx.Module):
     def __init__(self, positions, faces, normals=None, *, origin: dict | None = None):
         positions = np.asarray(positions, np.float64)
         faces = np.asarray(faces)
-        if normals is not None:
-            normals = np.asarray(normals)
-            if np.issubdtype(normals.dtype, np.integer) and np.issubdtype(faces.dtype, np.floating):
-                # phongfit 0.1's order, Mesh(positions, normals, faces).
-                faces, normals = normals, faces
         if positions.ndim != 2 or positions.shape[1] != 3:
             fail("mesh.positions", f"expected a (V, 3) array, got shape {positions.shape}")
         if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
@@ -276,22 +273,6 @@ class AbstractCamera(eqx.Module):
         """e at world points `p`: the unit direction from the eye to each point."""
         raise NotImplementedError
 
-    def gl_uniforms(self) -> dict:
-        """The shaders' camera uniforms: `eye` (c), `orthographic` (0 or 1) and
-        `view_dir` (the unit view direction, e of an orthographic camera)."""
-        eye, target = (np.asarray(_tolist(x), np.float64) for x in (self.eye, self.target))
-        f = target - eye
-        return {
-            "eye": tuple(float(x) for x in eye),
-            "orthographic": int(self.projection == "orthographic"),
-            "view_dir": tuple(float(x) for x in f / np.linalg.norm(f)),
-        }
-
-    def mitsuba_sensor(self, look_at) -> dict:
-        """The Mitsuba sensor's own keys (no film, no sampler), given `look_at`, the
-        `mi.ScalarTransform4f` of gluLookAt(eye, target, up) in Mitsuba's form."""
-        raise NotImplementedError
-
     def _common_dict(self) -> dict:
         return {
             "eye": _tolist(self.eye),
@@ -316,16 +297,6 @@ class PerspectiveCamera(AbstractCamera):
     def eye_direction(self, p: Vec3) -> Vec3:
         return normalize(sub(p, unstack(jnp.asarray(self.eye))))[0]
 
-    def mitsuba_sensor(self, look_at) -> dict:
-        return {
-            "type": "perspective",
-            "fov_axis": "y",
-            "fov": float(_tolist(self.fov_y)),
-            "near_clip": float(_tolist(self.near)),
-            "far_clip": float(_tolist(self.far)),
-            "to_world": look_at,
-        }
-
     def to_dict(self) -> dict:
         d = self._common_dict()
         d["fov_y"] = float(_tolist(self.fov_y))
@@ -345,27 +316,11 @@ class OrthographicCamera(AbstractCamera):
     def eye_direction(self, p: Vec3) -> Vec3:
         return self.view_direction()
 
-    def mitsuba_sensor(self, look_at) -> dict:
-        # Mitsuba's orthographic sensor sees [-1, 1] across the film's width (and
-        # [-1, 1] / aspect across its height) in camera space: scaling x and y by
-        # half the view volume's width gives glOrtho's volume.
-        half_width = 0.5 * float(_tolist(self.height_world)) * self.width / self.height
-        return {
-            "type": "orthographic",
-            "near_clip": float(_tolist(self.near)),
-            "far_clip": float(_tolist(self.far)),
-            "to_world": look_at.scale([half_width, half_width, 1.0]),
-        }
-
     def to_dict(self) -> dict:
         d = self._common_dict()
         d["projection"] = "orthographic"
         d["height_world"] = float(_tolist(self.height_world))
         return d
-
-
-#: phongfit 0.1's name of the perspective camera.
-Camera = PerspectiveCamera
 
 
 # The matrices, written once for JAX (differentiable) and numpy (the host side of
@@ -434,10 +389,10 @@ def orthographic(
 class AbstractLight(eqx.Module):
     """A light with ambient, diffuse and specular RGB colours.
 
-    Subclasses say where light comes from (`incident`), and how the GLSL shaders
-    (`gl_uniforms`), Mitsuba (`mitsuba_emitter`) and the scene file (`to_dict`)
-    spell them. `group_key` (static) tells which lights can be stacked and
-    shaded in one loop.
+    Subclasses say where light comes from (`incident`) and how the scene file
+    spells them (`to_dict`); the backends translate them with their own
+    functions (`phongfit.gl`, `phongfit.mitsuba`). `group_key` (static) tells
+    which lights can be stacked and shaded in one loop.
     """
 
     L_a: eqx.AbstractVar[Float[Leaf, "3"]]
@@ -453,18 +408,6 @@ class AbstractLight(eqx.Module):
     @property
     def group_key(self) -> tuple:
         return (type(self),)
-
-    def gl_uniforms(self) -> dict:
-        raise NotImplementedError
-
-    def mitsuba_emitter(self, intensity) -> dict:
-        raise NotImplementedError
-
-    def mitsuba_correction(self) -> dict | None:
-        """What Mitsuba's `gl_phong` BSDF must add so that the emitter's own falloff
-        (1/d^2 for a point light, none for a directional one) becomes this light's
-        attenuation; None where they agree."""
-        return None
 
     def _colours(self) -> dict:
         return {k: _tolist(getattr(self, k)) for k in ("L_a", "L_d", "L_s")}
@@ -499,25 +442,6 @@ class PointLight(AbstractLight):
     def group_key(self) -> tuple:
         return (type(self), self.attenuated)
 
-    def gl_uniforms(self) -> dict:
-        return {
-            "light_type": 0,
-            "light_position": _tolist(self.position),
-            "light_direction": [0.0, 0.0, 0.0],
-            "attenuation": _tolist(self.attenuation),
-            "attenuated": int(self.attenuated),
-        }
-
-    def mitsuba_emitter(self, intensity) -> dict:
-        value = {"type": "rgb", "value": [float(x) for x in intensity]}
-        return {"type": "point", "position": _tolist(self.position), "intensity": value}
-
-    def mitsuba_correction(self) -> dict | None:
-        k = _tolist(self.attenuation)
-        if np.allclose(k, [0, 0, 1]):
-            return None
-        return {"light_position": _tolist(self.position), "attenuation": k}
-
     def to_dict(self) -> dict:
         return {"type": "point", "position": _tolist(self.position), **self._colours(),
                 "attenuation": _tolist(self.attenuation)}
@@ -535,19 +459,6 @@ class DirectionalLight(AbstractLight):
     def incident(self, p: Vec3):
         # The same direction at every point: three scalars, no per-point vector.
         return normalize(unstack(jnp.asarray(self.direction)))[0], None
-
-    def gl_uniforms(self) -> dict:
-        return {
-            "light_type": 1,
-            "light_position": [0.0, 0.0, 0.0],
-            "light_direction": _tolist(self.direction),
-            "attenuation": [1.0, 0.0, 0.0],
-            "attenuated": 0,
-        }
-
-    def mitsuba_emitter(self, intensity) -> dict:
-        value = {"type": "rgb", "value": [float(x) for x in intensity]}
-        return {"type": "directional", "direction": _tolist(self.direction), "irradiance": value}
 
     def to_dict(self) -> dict:
         return {"type": "directional", "direction": _tolist(self.direction), **self._colours()}
@@ -581,7 +492,7 @@ class Material(eqx.Module):
         return d
 
 
-# -- the scene ---------------------------------------------------------------------
+# -- what a scene of these parts needs ----------------------------------------------
 
 
 def check_pixel_shading(shading, field: str = "shading") -> str:
@@ -616,93 +527,7 @@ def check_material_maps(material, geometry) -> None:
         fail("material.rho_d", f"a map of shape {shape} for a {w} x {h} normal map (expected ({h}, {w}) or ({h}, {w}, 3))")
 
 
-class Scene(eqx.Module):
-    """A validated scene. Build one with `load_scene`, `Scene.from_dict`,
-    `default_scene` or directly from its parts; change one with `replace(...)` or
-    `eqx.tree_at`. The static options are checked when it is built.
-
-    `mesh` holds the geometry: a `Mesh`, or a `NormalMap` (per-pixel normals seen
-    by an orthographic camera; the scene file's `normal_map`); `geometry` is the
-    same object under its general name."""
-
-    mesh: Mesh | NormalMap
-    model: Float[Leaf, "4 4"]
-    camera: AbstractCamera
-    lights: tuple
-    material: Material
-    background: Float[Leaf, "3"]
-    shading: str = eqx.field(static=True, default="phong")
-    components: tuple = eqx.field(static=True, default=COMPONENTS)
-    specular_gate: bool = eqx.field(static=True, default=False)
-    provoking_vertex: str = eqx.field(static=True, default="last")
-    supersample: int = eqx.field(static=True, default=1)
-    base_dir: str = eqx.field(static=True, default=".")
-
-    def __check_init__(self):
-        check_shading(self.shading)
-        if check_components(self.components) != tuple(self.components):
-            fail("components", f"expected canonical order ambient, diffuse, specular, got {self.components}")
-        if not isinstance(self.specular_gate, bool):
-            fail("specular_gate", f"expected true or false, got {_show(self.specular_gate)}")
-        if self.provoking_vertex not in PROVOKING:
-            fail("provoking_vertex", f"unknown value {_show(self.provoking_vertex)} (expected one of: last, first)")
-        if not isinstance(self.supersample, int) or not 1 <= self.supersample <= MAX_SUPERSAMPLE:
-            fail("supersample", f"expected an integer in 1..{MAX_SUPERSAMPLE}, got {_show(self.supersample)}")
-        if not isinstance(self.lights, tuple) or not all(isinstance(x, AbstractLight) for x in self.lights):
-            fail("lights", "expected a tuple of lights")
-        if not isinstance(self.mesh, (Mesh, NormalMap)):
-            fail("mesh", f"expected a Mesh or a NormalMap, got {type(self.mesh).__name__}")
-        if isinstance(self.mesh, NormalMap):
-            check_normal_map_scene(self.mesh, self.camera, self.shading, self.supersample)
-        check_material_maps(self.material, self.mesh)
-
-    @property
-    def geometry(self) -> "Mesh | NormalMap":
-        """The scene's geometry (the `mesh` field): a `Mesh` or a `NormalMap`."""
-        return self.mesh
-
-    @property
-    def bsdf(self) -> dict | None:
-        """material.bsdf, the Mitsuba BSDF for physically based targets, or None."""
-        return self.material.bsdf
-
-    @classmethod
-    def from_dict(cls, d: dict, base_dir: str | None = None, *, mesh: Mesh | None = None) -> "Scene":
-        """Validate a scene dict (the scene file's content). Relative mesh paths are
-        taken relative to `base_dir` (default: the current directory); `mesh`, when
-        given, is used instead of loading `d["mesh"]`."""
-        from ._scene_io import scene_from_dict
-
-        return scene_from_dict(d, base_dir, mesh=mesh)
-
-    def to_dict(self) -> dict:
-        """The scene file's dict, derived from the leaves (`eqx.tree_at` edits included)."""
-        return {
-            self.mesh.scene_key: self.mesh.to_dict(),
-            "model": _tolist(self.model),
-            "camera": self.camera.to_dict(),
-            "lights": [light.to_dict() for light in self.lights],
-            "material": self.material.to_dict(),
-            "shading": self.shading,
-            "components": list(self.components),
-            "background": _tolist(self.background),
-            "specular_gate": self.specular_gate,
-            "provoking_vertex": self.provoking_vertex,
-            "supersample": self.supersample,
-        }
-
-    def replace(self, **changes) -> "Scene":
-        """A new scene with some of the scene file's keys changed, partially for
-        `camera` and `material` (dicts are merged one level deep). `mesh` may be a
-        `Mesh`; lights and materials may be given as objects. The mesh is not
-        reloaded unless `mesh` changes. The old scene is unchanged."""
-        from ._scene_io import replace_scene
-
-        return replace_scene(self, changes)
-
-
 __all__ = [
-    "Scene",
     "Mesh",
     "NormalMap",
     "Material",
@@ -712,6 +537,5 @@ __all__ = [
     "AbstractCamera",
     "PerspectiveCamera",
     "OrthographicCamera",
-    "Camera",
     "SceneError",
 ]

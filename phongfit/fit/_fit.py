@@ -17,7 +17,8 @@ from jaxtyping import Float, Float64
 
 from .._cache import load_or_compile
 from .._render import check_dtype, to_device
-from .._scene import Scene, SceneError
+from .._scene import SceneError
+from .._scene_io import Scene
 from .._typing import AnyMask, AnyTarget, Leaf, Mask, Target
 from ._model import _on_host, model_image, prepare, prepare_many, scene_item, stack_scenes
 from ._params import (
@@ -265,12 +266,12 @@ def compile_program(p: Prepared, live: bool = False, args=None, wrap=None, tag=(
 
     def build():
         data, base, v0 = args
-        lower_run = lambda: jax.jit(wrap(program(fs, p.solver, p.rtol, p.atol, p.max_steps, live))).lower(*run_args)  # noqa: E731
-        lower_stats = lambda: jax.jit(wrap(lambda v, b, d: statistics(fs, v, b, d))).lower(v0, base, data)  # noqa: E731
+        run = jax.jit(wrap(program(fs, p.solver, p.rtol, p.atol, p.max_steps, live)))
+        stats = jax.jit(wrap(lambda v, b, d: statistics(fs, v, b, d)))
         if live:  # host callbacks: not kept between processes
-            return lower_run().compile(), lower_stats().compile()
+            return run.lower(*run_args).compile(), stats.lower(v0, base, data).compile()
         name = ("phongfit.fit.compile_program", p.key, tuple(tag))
-        return load_or_compile(name + ("run",), lower_run), load_or_compile(name + ("stats",), lower_stats)
+        return load_or_compile(name + ("run",), run, run_args), load_or_compile(name + ("stats",), stats, (v0, base, data))
 
     return PROGRAMS.get(p.key + (live,) + tuple(tag), build)
 

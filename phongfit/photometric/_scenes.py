@@ -4,7 +4,8 @@ per photograph and the material with its diffuse map."""
 
 import numpy as np
 
-from .._scene import DirectionalLight, Material, NormalMap, OrthographicCamera, Scene
+from .._scene import DirectionalLight, Material, NormalMap, OrthographicCamera
+from .._scene_io import Scene
 
 __all__ = ["capture_scenes", "capture_camera"]
 
