@@ -4,7 +4,10 @@ Exit status: 0 on success; 2 for a bad input (a bad scene, image, option or path
 one line `phongfit: error: <message>` on stderr, nothing written) and for
 argparse usage errors; 1 for anything unexpected (one line too; set
 PHONGFIT_DEBUG=1 for the traceback); 130 / 143 when SIGINT / SIGTERM stopped the
-run (`phongfit: error: interrupted`, no file written).
+run (`phongfit: error: interrupted`, no file written: a command's outputs are
+staged and committed together, `phongfit._atomic.together`, so a run that says it
+was interrupted has left every output as it was, and one that writes them writes
+all of them).
 
 This module imports only the standard library at import time (and `phongfit`'s
 `__init__` is lazy), so that `main` installs its signal handlers before JAX is
@@ -19,7 +22,7 @@ import sys
 import time
 
 from . import _signals
-from ._atomic import atomic_path, probe_folder
+from ._atomic import atomic_path, probe_folder, together
 from ._errors import PhongfitError
 
 PROG = "phongfit"
@@ -264,7 +267,8 @@ def _render(args) -> int:
 
             kwargs["bsdf"] = parse_bsdf_option(args.bsdf)
         image = render_mitsuba(scene, quiet=args.quiet, **kwargs)
-    save_image(args.out, np.asarray(image))
+    with together():
+        save_image(args.out, np.asarray(image))
     print(f"{PROG}: wrote {args.out} ({scene.camera.width}x{scene.camera.height}, backend {args.backend})")
     return 0
 
@@ -288,8 +292,11 @@ def _fit(args) -> int:
             raise InputError("--images: applies to --photometric-stereo only")
     _check_writable(args.out, "--out")
     if args.plot is not None:
+        from ._optional import check
+
         _check_ext(args.plot, "--plot", PLOT_OUT)
         _check_writable(args.plot, "--plot")
+        check("matplotlib", "--plot", "plot")  # before the fit, not after it
     if not photometric:
         _check_ext(args.target, "--target", IMAGE_IN)
     if args.mask is not None:
@@ -325,12 +332,13 @@ def _fit(args) -> int:
     data = result.to_dict()
     if photometric:
         data["photometric_stereo"] = {"folder": os.path.abspath(args.photometric_stereo), "images": list(photos.names)}
-    _write_json(args.out, data)
-    if plot is not None:
-        if photometric:
-            plot(scene[0], target[0], result, args.plot)
-        else:
-            plot(scene, target, result, args.plot)
+    with together():  # --out and --plot: both or neither
+        _write_json(args.out, data)
+        if plot is not None:
+            if photometric:
+                plot(scene[0], target[0], result, args.plot)
+            else:
+                plot(scene, target, result, args.plot)
     summary = ", ".join(f"{k} {data[k]:.6g}" if isinstance(data[k], float) else f"{k} {data[k]}" for k in ("rmse", "iterations", "converged") if k in data)
     what = f"{len(scene)} photographs, " if photometric else ""
     print(f"{PROG}: wrote {args.out} ({what}{summary}; {time.perf_counter() - start:.1f} s)")
@@ -390,17 +398,19 @@ def _fit_with_progress(fit, scene, target, kwargs, quiet=False):
 def _fit_many_parser(sub) -> None:
     m = sub.add_parser(
         "fit-many",
-        help="fit many jobs (JSON lines), resumable, on worker processes or Dask",
+        help="fit many jobs (JSON lines), resumable, in this process, on worker processes or on Dask",
         description="Fit every job of JOBS.jsonl (one JSON object per line: id, scene, target, and "
         "optionally free, solver, mask, max_steps) and append one result line per job to RESULTS.jsonl. "
         "A rerun with the same --out skips the jobs already there.",
     )
     m.add_argument("jobs", metavar="JOBS.jsonl")
     m.add_argument("--out", required=True, metavar="RESULTS.jsonl", help="results file (JSON lines), appended to")
-    m.add_argument("--executor", choices=("local", "dask"), default="local",
-                   help="local: worker processes on this machine (default); dask: Dask distributed")
+    m.add_argument("--executor", choices=("inline", "local", "dask"), default="inline",
+                   help="inline: this process, stacked programs (default); local: worker processes on this "
+                   "machine; dask: Dask distributed")
     m.add_argument("--workers", type=_nonneg_int, metavar="N",
-                   help="worker processes (default: the CPU count; 0 with local: this process)")
+                   help="with --executor local or dask: worker processes (default: the CPU count; 0 with local: "
+                   "this process)")
     m.add_argument("--scheduler", metavar="ADDRESS", help="with --executor dask: a running scheduler (default: a local cluster)")
     m.add_argument("--batch-size", type=_positive_int, default=32, metavar="N", help="jobs taken at a time, the largest stack solved at once (default: 32)")
     m.add_argument("--mode", choices=("vmap", "map"), help="how a stack is solved on a device (default: map on CPUs, vmap on accelerators)")
@@ -412,6 +422,8 @@ def _fit_many(args) -> int:
     """`phongfit fit-many`: the checks of `fit`'s --out, then `phongfit.batch.fit_many`."""
     if args.scheduler is not None and args.executor != "dask":
         raise InputError("--scheduler applies to --executor dask only")
+    if args.workers and args.executor == "inline":
+        raise InputError("--workers: applies to --executor local or dask (the default, inline, fits in this process)")
     if os.path.isdir(args.out):
         raise InputError(f"--out: {args.out} is a folder")
     if not os.path.exists(args.out):

@@ -46,8 +46,11 @@ def run(args) -> int:
     except OSError as err:
         raise InputError(f"--out: {args.out}: cannot write there ({err.strerror or err})") from None
     if args.plot is not None:
+        from .._optional import check
+
         _check_ext(args.plot, "--plot", PLOT_OUT)
         _check_writable(args.plot, "--plot")
+        check("matplotlib", "--plot", "plot")  # before the fit, not after it
     if args.iterations < 0:
         raise InputError(f"--iterations: must be >= 0, got {args.iterations}")
     from ._capture import photometric_stereo
