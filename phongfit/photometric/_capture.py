@@ -10,14 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._data import CaptureData, CaptureError, capture_from_arrays, read_capture
-from ._solve import STATUS, SolveConfig, _lights, _model_all, numerics, solve
+from ._solve import BACKGROUND, SolveConfig, _lights, _model_all, numerics, solve
 
 __all__ = ["Capture", "photometric_stereo", "SPECULAR", "EXPONENT"]
 
 SPECULAR = ("shared", "none")
 EXPONENT = ("fit", "phong")
-#: The status map's value off the object's mask.
-BACKGROUND = -1
 
 
 @dataclass(frozen=True, eq=False)
@@ -319,8 +317,3 @@ def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular=
         options={"iterations": cfg.iterations, "exponent": "fit" if cfg.fit_exponent else "phong",
                  "outlier": cfg.outlier, "trim": list(cfg.trim), "dark": cfg.dark, "dtype": np.dtype(dtype).name},
     )
-
-
-def status_names() -> dict:
-    """The status map's codes and names."""
-    return {BACKGROUND: "background", **dict(enumerate(STATUS))}

@@ -29,30 +29,54 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
-    from .._atomic import probe_folder
-    from .._cli import PROG, InputError, _check_ext, _check_writable, _images
+def _images(text):
+    """--images: comma-separated 0-based indices and/or file names, or None (all)."""
+    if text is None:
+        return None
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        _bad("--images: expected a comma-separated list of 0-based indices or file names")
+    return [int(t) if t.isdigit() else t for t in items]
 
+
+def _bad(message: str):
+    """A bad option: one line and exit status 2 (a `DatasetError`, as the CLI counts it)."""
+    from ._data import CaptureError
+
+    raise CaptureError(message)
+
+
+def _writable(folder: str, flag: str, path: str) -> None:
+    from .._atomic import probe_folder
+
+    try:
+        probe_folder(folder)
+    except OSError as err:
+        _bad(f"{flag}: {path}: cannot write in {folder} ({err.strerror or err})")
+
+
+def run(args) -> int:
+    """The handler: checks the options before any work, fits, writes all or nothing."""
     out = os.path.abspath(args.out)
     if os.path.exists(out) and not os.path.isdir(out):
-        raise InputError(f"--out: {args.out} exists and is not a folder")
+        _bad(f"--out: {args.out} exists and is not a folder")
     parent = os.path.dirname(out)
     if not os.path.isdir(parent):
-        raise InputError(f"--out: {args.out}: the folder {parent} does not exist")
-    try:
-        probe_folder(parent)
-        if os.path.isdir(out):
-            probe_folder(out)
-    except OSError as err:
-        raise InputError(f"--out: {args.out}: cannot write there ({err.strerror or err})") from None
+        _bad(f"--out: {args.out}: the folder {parent} does not exist")
+    _writable(out if os.path.isdir(out) else parent, "--out", args.out)
     if args.plot is not None:
         from .._optional import check
 
-        _check_ext(args.plot, "--plot", PLOT_OUT)
-        _check_writable(args.plot, "--plot")
+        ext = os.path.splitext(args.plot)[1].lower()
+        if ext not in PLOT_OUT:
+            _bad(f"--plot: {args.plot}: unsupported extension {ext or '(none)'!r} (use one of: {', '.join(PLOT_OUT)})")
+        plot_dir = os.path.dirname(os.path.abspath(args.plot))
+        if not os.path.isdir(plot_dir):
+            _bad(f"--plot: {args.plot}: the folder {plot_dir} does not exist")
+        _writable(plot_dir, "--plot", args.plot)
         check("matplotlib", "--plot", "plot")  # before the fit, not after it
     if args.iterations < 0:
-        raise InputError(f"--iterations: must be >= 0, got {args.iterations}")
+        _bad(f"--iterations: must be >= 0, got {args.iterations}")
     from ._capture import photometric_stereo
 
     start = time.perf_counter()
@@ -60,14 +84,8 @@ def run(args) -> int:
                                  exponent=args.exponent, iterations=args.iterations)
     capture.save(out, plot=args.plot)
     err = capture.angular_error()
-    extra = "" if err is None else f", mean angular error {float(np_mean(err, capture.mask)):.2f} deg"
-    print(f"{PROG}: wrote {args.out} ({len(capture.names)} photographs, {int(capture.mask.sum())} pixels fitted, "
+    extra = "" if err is None else f", mean angular error {float(err[capture.mask].mean()):.2f} deg"
+    print(f"phongfit: wrote {args.out} ({len(capture.names)} photographs, {int(capture.mask.sum())} pixels fitted, "
           f"{int(capture.object_mask.sum() - capture.mask.sum())} excluded; fit {capture.fit_seconds:.2f} s{extra}; "
           f"{time.perf_counter() - start:.1f} s)", file=sys.stdout)
     return 0
-
-
-def np_mean(err, mask):
-    import numpy as np
-
-    return np.mean(err[mask])

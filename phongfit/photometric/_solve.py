@@ -65,6 +65,13 @@ LOG_S_RANGE = (0.0, float(np.log(1e4)))
 P_RANGE = (0.7, 1.6)
 
 STATUS = ("fitted", "saturated", "dark", "undetermined")
+#: The status map's value off the object's mask.
+BACKGROUND = -1
+
+
+def status_names() -> dict:
+    """The status map's codes and names."""
+    return {BACKGROUND: "background", **dict(enumerate(STATUS))}
 
 
 class SolveConfig(NamedTuple):

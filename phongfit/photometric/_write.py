@@ -16,7 +16,7 @@ import numpy as np
 
 from .. import _signals
 from ..io._image import save_image
-from ._capture import status_names
+from ._solve import status_names
 
 __all__ = ["save_capture", "report", "FILES"]
 
