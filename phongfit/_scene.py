@@ -43,7 +43,7 @@ from ._errors import SceneError as SceneError
 from ._geometry import unit_rows_np, vertex_normals_np
 from ._numerics import Vec3, normalize, sqrt_of_square, sub, unstack
 from ._texture import Texture
-from ._typing import Coefficient, Leaf
+from ._typing import Coefficient, Leaf, MapCoefficient
 
 SHADINGS = ("gouraud", "phong", "flat", "flat_face")
 COMPONENTS = ("ambient", "diffuse", "specular")
@@ -512,13 +512,15 @@ class Material(eqx.Module):
     """Phong material. Each `rho` is a scalar or an RGB triple (shape `()` or `(3,)`),
     `shininess` a scalar; any of the four may instead be a `Texture` (1 or 3
     channels for a `rho`, 1 for `shininess`), looked up at the mesh's texture
-    coordinates (docs/textures.md; the renderer does not sample textures yet).
+    coordinates (docs/textures.md; the renderer does not sample textures yet). On
+    normal-map geometry `rho_d` may also be a map, `(H, W)` or `(H, W, 3)` (top row
+    first, one value per pixel of the normal map).
 
     `bsdf` (static, optional) names a Mitsuba BSDF for physically based targets:
     only the Mitsuba backend reads it."""
 
     rho_a: Coefficient | Texture
-    rho_d: Coefficient | Texture
+    rho_d: MapCoefficient | Texture
     rho_s: Coefficient | Texture
     shininess: Float[Leaf, ""] | Texture
     bsdf_json: str | None = eqx.field(static=True, default=None)
@@ -578,6 +580,20 @@ def check_normal_map_scene(geometry: NormalMap, camera, shading: str, supersampl
     check_pixel_shading(shading)
     if supersample != 1:
         fail("supersample", "a normal map has one normal per pixel: supersample must be 1")
+
+
+def check_material_maps(material, geometry) -> None:
+    """A map-valued rho_d (ndim >= 2) needs normal-map geometry of its size."""
+    if isinstance(material.rho_d, Texture):
+        return  # a UV texture: check_material_textures
+    shape = np.shape(material.rho_d)
+    if len(shape) < 2:
+        return
+    if not isinstance(geometry, NormalMap):
+        fail("material.rho_d", "a map (one value per pixel) needs normal-map geometry")
+    if shape[:2] != geometry.resolution or len(shape) > 3 or (len(shape) == 3 and shape[2] != 3):
+        h, w = geometry.resolution
+        fail("material.rho_d", f"a map of shape {shape} for a {w} x {h} normal map (expected ({h}, {w}) or ({h}, {w}, 3))")
 
 
 __all__ = [

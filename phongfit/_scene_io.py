@@ -41,6 +41,7 @@ from ._scene import (
     _show,
     _tolist,
     check_components,
+    check_material_maps,
     check_material_textures,
     check_normal_map_scene,
     check_pixel_shading,
@@ -408,6 +409,38 @@ def check_bsdf(d, field="material.bsdf") -> dict:
     return d
 
 
+def _map(v, field, base_dir):
+    """A per-pixel map: {"path": FILE} (relative to the scene file; EXR linear, PNG
+    sRGB-decoded, NPY as stored; RGB or one channel) or nested lists, as a
+    non-negative finite (H, W) or (H, W, 3) array, top row first."""
+    if isinstance(v, dict):
+        _keys(v, field, {"path"}, ("path",))
+        path = v["path"]
+        if not isinstance(path, str) or not path:
+            fail(f"{field}.path", "expected a file name")
+        from .io._image import ImageError, load_image
+
+        full = path if os.path.isabs(path) else os.path.join(base_dir or ".", path)
+        try:
+            a = load_image(full)
+        except ImageError as err:
+            fail(f"{field}.path", str(err))
+        a = a[..., :3] if a.shape[2] >= 3 else a[..., 0]
+    else:
+        try:
+            a = np.asarray(v, np.float64)
+        except (ValueError, TypeError, OverflowError):
+            fail(field, "expected a number, a list of 3 numbers, a map {\"path\": FILE} or nested lists")
+        if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
+            fail(field, f"expected a map of shape (H, W) or (H, W, 3), got {a.shape}")
+    a = np.asarray(a, np.float64)
+    if not np.all(np.isfinite(a)):
+        fail(field, "a map value is not finite")
+    if np.any(a < 0):
+        fail(field, "a map value is negative")
+    return a
+
+
 def _load_material(d, base_dir=None):
     _keys(d, "material", set(_MATERIAL_KEYS))
     bsdf = check_bsdf(d["bsdf"]) if "bsdf" in d else None
@@ -415,7 +448,11 @@ def _load_material(d, base_dir=None):
 
     def rho(k):
         v, field = d[k], f"material.{k}"
-        return load_texture(v, field, base_dir, "colour") if _is_texture(v) else _coefficient(v, field)
+        if _is_texture(v):
+            return load_texture(v, field, base_dir, "colour")
+        if k == "rho_d" and _is_map(v):
+            return _map(v, field, base_dir)
+        return _coefficient(v, field)
 
     s = d["shininess"]
     return Material(
@@ -436,6 +473,11 @@ _TEXTURE_KINDS = {
     "scalar": ((1,), "linear", "the exponent s"),
     "normal": ((3,), "linear", "a tangent-space normal"),
 }
+
+
+def _is_map(v) -> bool:
+    """A per-pixel map of normal-map geometry: {"path": FILE} or nested lists of ndim >= 2."""
+    return (isinstance(v, dict) and "path" in v) or (isinstance(v, (list, tuple, np.ndarray)) and np.ndim(v) >= 2)
 
 
 def _is_texture(v) -> bool:
@@ -581,6 +623,7 @@ class Scene(eqx.Module):
         if isinstance(self.mesh, NormalMap):
             check_normal_map_scene(self.mesh, self.camera, self.shading, self.supersample)
         check_material_textures(self.material, self.mesh)
+        check_material_maps(self.material, self.mesh)
 
     @property
     def geometry(self) -> "Mesh | NormalMap":

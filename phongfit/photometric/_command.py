@@ -1,0 +1,91 @@
+"""`phongfit photometric-stereo FOLDER --out OUTDIR`: the subcommand's parser and
+handler (registered by `phongfit._cli`)."""
+
+import os
+import sys
+import time
+
+PLOT_OUT = (".png", ".pdf", ".svg")
+
+
+def add_parser(sub) -> None:
+    """Add the `photometric-stereo` subcommand to the CLI's subparsers."""
+    p = sub.add_parser(
+        "photometric-stereo",
+        help="recover per-pixel normals and a Phong material from photographs under known lights",
+        description="Photometric stereo on a folder in the DiLiGenT layout (filenames.txt, light_directions.txt, "
+        "light_intensities.txt, mask.png, 16-bit linear photographs; Normal_gt.mat optional, only reported "
+        "against). Writes normals.exr, normal.png, albedo.exr, albedo.png, material.json, scene.json and "
+        "report.json into OUTDIR, all or nothing.",
+    )
+    p.add_argument("folder", metavar="FOLDER")
+    p.add_argument("--out", required=True, metavar="OUTDIR", help="output folder (made when it does not exist)")
+    p.add_argument("--images", metavar="LIST", help="comma-separated 0-based indices into filenames.txt and/or file names (default: all)")
+    p.add_argument("--specular", choices=("shared", "none"), default="shared", help="one specular lobe for the object (default) or none")
+    p.add_argument("--exponent", choices=("fit", "phong"), default="fit",
+                   help="the normal stage's diffuse fall-off: fitted (default) or Lambert's cosine")
+    p.add_argument("--iterations", type=int, default=2, metavar="N", help="refinement rounds after the start (default: 2)")
+    p.add_argument("--plot", metavar="REPORT.png", help="also write a picture (.png, .pdf or .svg)")
+    p.set_defaults(func=run)
+
+
+def _images(text):
+    """--images: comma-separated 0-based indices and/or file names, or None (all)."""
+    if text is None:
+        return None
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        _bad("--images: expected a comma-separated list of 0-based indices or file names")
+    return [int(t) if t.isdigit() else t for t in items]
+
+
+def _bad(message: str):
+    """A bad option: one line and exit status 2 (a `DatasetError`, as the CLI counts it)."""
+    from ._data import CaptureError
+
+    raise CaptureError(message)
+
+
+def _writable(folder: str, flag: str, path: str) -> None:
+    from .._atomic import probe_folder
+
+    try:
+        probe_folder(folder)
+    except OSError as err:
+        _bad(f"{flag}: {path}: cannot write in {folder} ({err.strerror or err})")
+
+
+def run(args) -> int:
+    """The handler: checks the options before any work, fits, writes all or nothing."""
+    out = os.path.abspath(args.out)
+    if os.path.exists(out) and not os.path.isdir(out):
+        _bad(f"--out: {args.out} exists and is not a folder")
+    parent = os.path.dirname(out)
+    if not os.path.isdir(parent):
+        _bad(f"--out: {args.out}: the folder {parent} does not exist")
+    _writable(out if os.path.isdir(out) else parent, "--out", args.out)
+    if args.plot is not None:
+        from .._optional import check
+
+        ext = os.path.splitext(args.plot)[1].lower()
+        if ext not in PLOT_OUT:
+            _bad(f"--plot: {args.plot}: unsupported extension {ext or '(none)'!r} (use one of: {', '.join(PLOT_OUT)})")
+        plot_dir = os.path.dirname(os.path.abspath(args.plot))
+        if not os.path.isdir(plot_dir):
+            _bad(f"--plot: {args.plot}: the folder {plot_dir} does not exist")
+        _writable(plot_dir, "--plot", args.plot)
+        check("matplotlib", "--plot", "plot")  # before the fit, not after it
+    if args.iterations < 0:
+        _bad(f"--iterations: must be >= 0, got {args.iterations}")
+    from ._capture import photometric_stereo
+
+    start = time.perf_counter()
+    capture = photometric_stereo(args.folder, _images(args.images), specular=args.specular,
+                                 exponent=args.exponent, iterations=args.iterations)
+    capture.save(out, plot=args.plot)
+    err = capture.angular_error()
+    extra = "" if err is None else f", mean angular error {float(err[capture.mask].mean()):.2f} deg"
+    print(f"phongfit: wrote {args.out} ({len(capture.names)} photographs, {int(capture.mask.sum())} pixels fitted, "
+          f"{int(capture.object_mask.sum() - capture.mask.sum())} excluded; fit {capture.fit_seconds:.2f} s{extra}; "
+          f"{time.perf_counter() - start:.1f} s)", file=sys.stdout)
+    return 0
