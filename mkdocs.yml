@@ -91,6 +91,7 @@ plugins:
 nav:
   - Overview: index.md
   - Conventions: conventions.md
+  - Architecture: architecture.md
   - Scene file: scene_format.md
   - Command line: cli.md
   - Tutorials:

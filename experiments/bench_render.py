@@ -221,7 +221,6 @@ def work_phongfit(args):
         out["render"] = _summary(first, times)
         out["to_jax"] = _summary(first_converted, times_converted)
     try:  # diagnostics; not every version has them public
-        out["capacity"] = int(pf.scene_capacity(scenes[0]))
         c0 = to_jax(scenes[0])
         out["fragment_count"] = int(pf.fragment_count(pf.transform(c0).pos_clip, c0.mesh.faces, (args.size, args.size)))
     except Exception as err:  # noqa: BLE001

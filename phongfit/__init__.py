@@ -30,7 +30,6 @@ if TYPE_CHECKING:  # pragma: no cover
     from ._raster import interpolate as interpolate
     from ._raster import rasterize as rasterize
     from ._render import render as render
-    from ._render import scene_capacity as scene_capacity
     from ._render import to_jax as to_jax
     from ._scene import AbstractCamera as AbstractCamera
     from ._scene import AbstractLight as AbstractLight
@@ -69,7 +68,7 @@ _EXPORTS = {
     "._geometry": ('Geometry', 'transform',),
     "._numerics": ('reflect', 'safe_normalize', 'safe_pow',),
     "._raster": ('Fragments', 'fragment_count', 'gather_faces', 'interpolate', 'rasterize',),
-    "._render": ('render', 'scene_capacity', 'to_jax',),
+    "._render": ('render', 'to_jax',),
     "._scene": ('AbstractCamera', 'AbstractLight', 'Camera', 'DirectionalLight', 'Material', 'Mesh', 'NormalMap', 'OrthographicCamera', 'PerspectiveCamera', 'PointLight', 'Scene', 'SceneError', 'look_at', 'orthographic', 'perspective',),
     "._scene_io": ('default_scene', 'load_scene',),
     "._shading": ('light_factors', 'shade',),

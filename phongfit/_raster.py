@@ -157,7 +157,7 @@ _TILE = (4, 2)  # (columns, rows) of the pixel tiles candidates are tested in
 _TILE_CHUNK = 1 << 14  # tiles per step of the fragment loop
 
 
-def _visibility64(pos_clip, faces, width: int, height: int):
+def visibility64(pos_clip, faces, width: int, height: int):
     """The visible triangle of every pixel (float64 and int64: call under x64).
 
     Returns `(tri_id (H, W) int32, candidates, tiles)`. Tile sizes: 4 x 2 was the
@@ -244,7 +244,7 @@ def _visibility64(pos_clip, faces, width: int, height: int):
 @program(static_argnames=("resolution",))
 def _visibility_jit(pos_clip, faces, *, resolution):
     h, w = resolution
-    return _visibility64(pos_clip.astype(jnp.float64), faces, w, h)[0]
+    return visibility64(pos_clip.astype(jnp.float64), faces, w, h)[0]
 
 
 def _is_traced(tree) -> bool:

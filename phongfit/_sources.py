@@ -3,9 +3,11 @@ r"""Where shading points come from: a mesh (rasterized) or a normal map (one per
 A *source* is a scene's geometry as device arrays. It answers three questions,
 so that `render` and the fitter's precomputation never ask which kind it is:
 
-- `visibility(model, camera, resolution)`: what covers each sample (bottom row
-  first). A mesh runs the float64 visibility pass (`_raster`), decided from the
-  leaves as given; a normal map's coverage is its mask, nothing to compute.
+- `visibility(view, layout, resolution)`: what covers each sample (bottom row
+  first), from the model matrix and camera packed in one array (`layout.unpack`
+  gives them back, `_prepare.Layout`). A mesh runs the float64 visibility pass
+  (`_raster`), decided from the leaves as given; a normal map's coverage is its
+  mask, nothing to compute.
 - `raster(model, camera, spec, vis)`: the raster a scheme's recipe starts from:
   `MeshRaster` (world and clip space, the visible triangle of every sample) or
   `PixelRaster` (a world point and normal at every pixel).
@@ -23,7 +25,10 @@ to $f$:
 $$p = \text{target} + \tfrac{w_\text{world}}{2} x_\text{ndc}\, s + \tfrac{h_\text{world}}{2} y_\text{ndc}\, u,
   \quad x_\text{ndc} = \tfrac{2 (i + 1/2)}{W} - 1,\ y_\text{ndc} = \tfrac{2 (j + 1/2)}{H} - 1.$$
 
-A new source of geometry is one class here, with its raster and recipe in `_schemes`.
+Which class a scene's geometry becomes is looked up in `SOURCES` (a registry
+keyed by the geometry's type): a new source of geometry is one class here and one entry
+there, with its raster and recipe in `_schemes`. The preparation stage
+(`_prepare`) is the one caller of `source_of` and `visibility`.
 """
 
 import functools
@@ -37,7 +42,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._cache import program
 from ._geometry import to_clip, transform_mesh, world_positions
 from ._numerics import normalize, unstack
-from ._raster import _visibility64, in_x64
+from ._raster import in_x64, visibility64
 from ._scene import Mesh, NormalMap, OrthographicCamera, SceneError, fail
 from ._schemes import MeshRaster, PixelRaster
 
@@ -49,18 +54,11 @@ def _clip64(positions, model, camera):
     return to_clip(cam.view_projection(), world_positions(up(model), up(positions)))
 
 
-@program(static_argnames=("resolution",))
-def _scene_visibility_jit(positions, faces, model, camera, *, resolution):
+@program(static_argnames=("layout", "resolution"))
+def _mesh_visibility(positions, faces, view, *, layout, resolution):
+    model, camera = layout.unpack(view)
     h, w = resolution
-    return _visibility64(_clip64(positions, model, camera), faces, w, h)[0]
-
-
-def scene_visibility(positions, faces, model, camera, resolution) -> Array:
-    """The visible triangle of every sample (bottom row first), decided in float64
-    from the leaves as given, so traced and untraced renders, float32 and float64,
-    decide the same pixels."""
-    fn = functools.partial(_scene_visibility_jit, resolution=resolution)
-    return in_x64(fn, jax.ShapeDtypeStruct(resolution, jnp.int32), positions, faces, model, camera)
+    return visibility64(_clip64(positions, model, camera), faces, w, h)[0]
 
 
 class AbstractSource(eqx.Module):
@@ -70,14 +68,17 @@ class AbstractSource(eqx.Module):
     def dtype(self):
         raise NotImplementedError
 
-    def visibility(self, model, camera, resolution):
+    def visibility(self, view, layout, resolution: tuple[int, int]):
+        """What covers each of the `resolution` samples, bottom row first, seen through
+        the model matrix and camera that `view` packs (`layout.unpack(view)`)."""
         raise NotImplementedError
 
     def covered(self, vis):
         """Which samples `vis` (what `visibility` returned) covers."""
         raise NotImplementedError
 
-    def raster(self, model, camera, spec, vis=None):
+    def raster(self, model, camera, spec, vis):
+        """The raster of the scheme's recipes, `vis` what `visibility` returned."""
         raise NotImplementedError
 
 
@@ -92,16 +93,17 @@ class MeshSource(AbstractSource):
     def dtype(self):
         return jnp.result_type(self.positions)
 
-    def visibility(self, model, camera, resolution) -> Int[Array, "H W"]:
-        return scene_visibility(self.positions, self.faces, model, camera, resolution)
+    def visibility(self, view, layout, resolution) -> Int[Array, "H W"]:
+        """The visible triangle of every sample, decided in float64 from the leaves as
+        given (traced or not, whatever the mode: `_raster.in_x64`), so traced and
+        untraced renders, float32 and float64, decide the same pixels."""
+        fn = functools.partial(_mesh_visibility, layout=layout, resolution=resolution)
+        return in_x64(fn, jax.ShapeDtypeStruct(resolution, jnp.int32), self.positions, self.faces, view)
 
     def covered(self, vis):
         return vis >= 0
 
-    def raster(self, model, camera, spec, vis=None) -> MeshRaster:
-        k = spec.supersample
-        if vis is None:
-            vis = self.visibility(model, camera, (camera.height * k, camera.width * k))
+    def raster(self, model, camera, spec, vis) -> MeshRaster:
         geom = transform_mesh(model, self.positions, self.normals, camera)
         return MeshRaster(geom, self.faces, vis, spec.provoking_vertex)
 
@@ -116,13 +118,13 @@ class NormalMapSource(AbstractSource):
     def dtype(self):
         return jnp.result_type(self.normals)
 
-    def visibility(self, model, camera, resolution) -> Bool[Array, "H W"]:
+    def visibility(self, view, layout, resolution) -> Bool[Array, "H W"]:
         return self.mask
 
     def covered(self, vis):
         return vis
 
-    def raster(self, model, camera, spec, vis=None) -> PixelRaster:
+    def raster(self, model, camera, spec, vis) -> PixelRaster:
         if not isinstance(camera, OrthographicCamera):
             fail("camera.projection", 'a normal-map geometry needs an orthographic camera ("projection": "orthographic")')
         if spec.supersample != 1:
@@ -145,22 +147,30 @@ class NormalMapSource(AbstractSource):
         return PixelRaster(p, n, self.mask)
 
 
+def _mesh_source(mesh: Mesh, flt, put, xp) -> MeshSource:
+    faces = put(xp.asarray(mesh.faces).astype(np.int32))
+    return MeshSource(flt(mesh.positions), flt(mesh.normals), faces)
+
+
+def _normal_map_source(nmap: NormalMap, flt, put, xp) -> NormalMapSource:
+    # Raster order: bottom row first.
+    return NormalMapSource(flt(xp.asarray(nmap.normals)[::-1]), put(xp.asarray(nmap.mask)[::-1].astype(bool)))
+
+
+#: The source each type of geometry becomes (a new geometry: one more entry).
+SOURCES = {Mesh: _mesh_source, NormalMap: _normal_map_source}
+
+
 def _make_source(geometry, dtype, traced: bool) -> AbstractSource:
+    make = next((SOURCES[t] for t in type(geometry).__mro__ if t in SOURCES), None)
+    if make is None:
+        raise SceneError(f"mesh: expected a Mesh or a NormalMap, got {type(geometry).__name__}")
     if traced:
         flt = lambda a: jnp.asarray(a).astype(dtype)  # noqa: E731
-        put = jnp.asarray
-        xp = jnp
-    else:  # cast on the host, then one transfer (no eager JAX program per leaf)
-        flt = lambda a: jax.device_put(np.asarray(a).astype(dtype))  # noqa: E731
-        put = jax.device_put
-        xp = np
-    if isinstance(geometry, Mesh):
-        faces = put(xp.asarray(geometry.faces).astype(np.int32))
-        return MeshSource(flt(geometry.positions), flt(geometry.normals), faces)
-    if isinstance(geometry, NormalMap):
-        # Raster order: bottom row first.
-        return NormalMapSource(flt(xp.asarray(geometry.normals)[::-1]), put(xp.asarray(geometry.mask)[::-1].astype(bool)))
-    raise SceneError(f"mesh: expected a Mesh or a NormalMap, got {type(geometry).__name__}")
+        return make(geometry, flt, jnp.asarray, jnp)
+    # Cast on the host, then one transfer (no eager JAX program per leaf).
+    flt = lambda a: jax.device_put(np.asarray(a).astype(dtype))  # noqa: E731
+    return make(geometry, flt, jax.device_put, np)
 
 
 def source_of(geometry, dtype) -> AbstractSource:
@@ -179,4 +189,4 @@ def source_of(geometry, dtype) -> AbstractSource:
     return cached
 
 
-__all__ = ["AbstractSource", "MeshSource", "NormalMapSource", "source_of", "scene_visibility"]
+__all__ = ["AbstractSource", "MeshSource", "NormalMapSource", "SOURCES", "source_of"]

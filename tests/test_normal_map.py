@@ -245,15 +245,15 @@ def test_scene_file_forms_npy_png_exr_mat(tmp_path):
 
 
 def test_normal_map_scenes_of_one_shape_share_a_program():
-    from phongfit._render import _render_packed
+    from phongfit._render import render_program
 
     n, mask = sphere_map()
     scene = nm_scene(n, mask)
     pf.render(scene)
-    count = _render_packed._cache_size()
+    count = render_program._cache_size()
     other = nm_scene(n * [1, -1, 1], mask)
     pf.render(other.replace(lights=[LIGHTS[1], LIGHTS[0]], material={"shininess": 3.0}))
-    assert _render_packed._cache_size() == count
+    assert render_program._cache_size() == count
 
 
 @pytest.mark.parametrize(

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import phongfit as pf
-from phongfit._render import _render_packed
+from phongfit._render import render_program
 
 SIZE = 24
 
@@ -292,15 +292,15 @@ def test_supersample_box_filter():
 
 def test_new_values_do_not_recompile():
     scene = pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 1}, camera={**pf._scene_io.DEFAULT_SCENE["camera"], "width": 20, "height": 20})
-    _render_packed.clear_cache()  # what other tests in this process compiled does not count
+    render_program.clear_cache()  # what other tests in this process compiled does not count
     pf.render(scene)
-    n = _render_packed._cache_size()
+    n = render_program._cache_size()
     pf.render(scene.replace(camera={"eye": [0.1, 0.2, 3.5]}, material={"rho_s": 0.3, "shininess": 3.0}))
     pf.render(scene.replace(lights=[{"type": "point", "position": [-1, 2, 3], "L_d": [1, 0, 0]}]))
-    assert _render_packed._cache_size() == n
+    assert render_program._cache_size() == n
     # A different set of components is a different program.
     pf.render(scene, components=("diffuse",))
-    assert _render_packed._cache_size() == n + 1
+    assert render_program._cache_size() == n + 1
 
 
 def test_occlusion_nearest_surface_wins():

@@ -27,7 +27,7 @@ import time
 import jax
 import numpy as np
 
-from .._render import RenderSpec, _pack, visibility_of
+from .._prepare import RenderSpec, pack, prepare
 from ._fit import Prepared, compile_program, report
 from ._model import dispatch_point_factors
 from ._report import summary
@@ -56,7 +56,7 @@ def geometry_key(scene, dtype):
     mesh = getattr(scene, "mesh", None)
     if mesh is None or not all(isinstance(getattr(mesh, k, None), np.ndarray) for k in ("positions", "normals", "faces")):
         return None
-    flat, layout = _pack((scene.model, scene.camera), np.float64)
+    flat, layout = pack((scene.model, scene.camera), np.float64)
     return (_mesh_digest(mesh), flat.tobytes(), layout, RenderSpec.of(scene), np.dtype(dtype).name)
 
 
@@ -87,14 +87,14 @@ def dispatch_shared_factors(scenes, dtype, max_lights: int = 256):
         for i in members:
             for k, light in enumerate(scenes[i].lights):
                 by_type.setdefault(light.group_key, []).append((i, k))
-        vis = visibility_of(first, dtype)  # rasterized once for all the lights
+        frame = prepare(first, dtype=dtype)  # rasterized once for all the lights
         calls = []
         for entries in by_type.values():
             for start in range(0, len(entries), max_lights):
                 chunk = entries[start : start + max_lights]
                 lights = [scenes[i].lights[k] for i, k in chunk]
                 lights += [lights[-1]] * (padded_size(len(lights)) - len(lights))
-                calls.append((chunk, dispatch_point_factors(first, dtype, lights, vis)))
+                calls.append((chunk, dispatch_point_factors(first, dtype, lights, frame)))
         pending.append((members, calls))
 
     def fetch() -> list:

@@ -16,7 +16,7 @@ import numpy as np
 from jaxtyping import Float, Float64
 
 from .._cache import load_or_compile
-from .._render import check_dtype, to_device
+from .._prepare import check_dtype, to_device
 from .._scene import Scene, SceneError
 from .._typing import AnyMask, AnyTarget, Leaf, Mask, Target
 from ._model import _on_host, model_image, prepare, prepare_many, scene_item, stack_scenes

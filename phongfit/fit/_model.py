@@ -19,23 +19,28 @@ factors at the same shading points `render` shades (through `_schemes`), once pe
 
 import functools
 import math
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._cache import program
-from .._render import RenderSpec, _pack, scene_parts, to_device, to_jax, visibility_of
+from .. import _prepare
+from .._prepare import Frame, FrameProgram, to_device
 from .._scene_io import LIMITS
-from .._shading import group_lights, group_order, light_terms
+from .._shading import group_order, light_terms
 from .._typing import Leaf
 from ._params import FitError, Params
 
 
 class SceneData(eqx.Module):
-    """One scene and its target, reduced to the pixels that are fitted (N of them)."""
+    """One scene and its target, reduced to the pixels that are fitted (N of them).
+
+    The model's operations (`specular_basis`, `coefficients`, `model_residual`,
+    `gram`, `lobe_peak`, `shift_target`, `map_logx`) are methods of this type and of
+    `SceneBatch`, B scenes of one shape: the functions of the same names below
+    dispatch to them, so the solvers never ask which one they hold."""
 
     y: Leaf  # (N, 3) target minus the background's share
     B0: Leaf  # (1 + L, N): coverage, then the diffuse factor of each light
@@ -53,9 +58,82 @@ class SceneData(eqx.Module):
     diffuse: bool = eqx.field(static=True)
     specular: bool = eqx.field(static=True)
 
+    #: Its statistics' J^T J comes from the Gram matrix of its basis rows (`_report`).
+    dense_statistics: ClassVar[bool] = False
+
     @property
     def num_lights(self) -> int:
         return int(self.sw.shape[0])
+
+    @property
+    def num_points(self) -> int:
+        """Specular entries (lights x shading points), for `scan_batch_size`."""
+        return int(np.prod(self.sw.shape))
+
+    def specular_basis(self, s) -> jax.Array:
+        """$S_{lp}(s)$, (L, N): the only part of the image that costs anything per iteration."""
+        e = self.sw * lobe(self.logx, s)  # (L, Q)
+        if self.idx is None:
+            return e
+        return jnp.sum(e[:, self.idx] * self.w, axis=-1)
+
+    def coefficients(self, params: Params, own_lights: bool = True) -> jax.Array:
+        """The (1 + 2L, 3) coefficients of the basis rows [cov, D_l..., S_l...]; the
+        lights' colours are the scene's own (`own_lights`) or those of `params`."""
+        dt = self.y.dtype
+        n = self.num_lights
+        if own_lights or not n:
+            L = [self.L_a, self.L_d, self.L_s]
+        else:
+            L = [jnp.stack([getattr(l, k) for l in params.lights]) for k in ("L_a", "L_d", "L_s")]
+        ca = jnp.broadcast_to(params.rho_a, (3,)) * jnp.sum(L[0], 0) if self.ambient else jnp.zeros(3, dt)
+        cd = jnp.broadcast_to(params.rho_d, (3,)) * L[1] if self.diffuse else jnp.zeros((n, 3), dt)
+        cs = jnp.broadcast_to(params.rho_s, (3,)) * L[2] if self.specular else jnp.zeros((n, 3), dt)
+        return jnp.concatenate([ca[None], cd, cs], 0)
+
+    def model_residual(self, S, C) -> jax.Array:
+        """Model minus target at the fitted pixels, (N, 3)."""
+        n0 = self.B0.shape[0]
+        return self.B0.T @ C[:n0] + S.T @ C[n0:] - self.y
+
+    def gram_operand(self):
+        """What `gram` contracts with, made once by a caller that calls it in a loop:
+        `M` transposed (the contraction over the pixels as the minor axis of both
+        operands runs 4x faster on CPU: 7 against 29 us for a 128x128 fit)."""
+        return self.M.T
+
+    def gram(self, S, MT=None):
+        """Gram matrix of the basis rows [B0; S], (nb, nb), and their products with the
+        target, (nb, 3). The rows of B0 are fixed: their part is precomputed (`G0`).
+        `MT`: `gram_operand()`, when made once."""
+        n0 = self.B0.shape[0]
+        # (L, n0 + 3): S against B0's rows and the target, in one pass
+        P = S @ self.M if MT is None else jnp.einsum("ln,kn->lk", S, MT)
+        GSS = S @ S.T
+        GB = jnp.concatenate(
+            [jnp.concatenate([self.G0[:, :n0], P[:, :n0].T], 1), jnp.concatenate([P[:, :n0], GSS], 1)], 0
+        )
+        By = jnp.concatenate([self.G0[:, n0:], P[:, n0:]], 0)
+        return GB, By
+
+    def lobe_peak(self, s) -> jax.Array:
+        """The largest value of the specular lobe over the fitted shading points (of
+        every scene, when the leaves have a leading batch axis)."""
+        peak = jnp.where(self.sw > 0, lobe(self.logx, s), 0)
+        return jnp.max(peak) if peak.size else jnp.zeros((), peak.dtype)
+
+    def shift_target(self, C) -> "SceneData":
+        """The same data with the target minus the fixed rows' part of the model
+        (`y - B0^T C[:n0]`, C the (nb, 3) coefficients), and everything derived from
+        the target (M, G0) made again."""
+        n0 = self.B0.shape[0]
+        y = self.y - self.B0.T @ C[:n0]
+        M = jnp.concatenate([self.B0.T, y], 1)
+        return eqx.tree_at(lambda t: (t.y, t.M, t.G0), self, (y, M, self.B0 @ M))
+
+    def map_logx(self, f) -> "SceneData":
+        """The same data with log x replaced by `f(sw, logx)`."""
+        return eqx.tree_at(lambda t: t.logx, self, f(self.sw, self.logx))
 
 
 def lobe(logx, s):
@@ -74,11 +152,13 @@ def lobe(logx, s):
 
 class SceneBatch(eqx.Module):
     """B scenes of one static shape stacked along a leading axis (`items`: a
-    `SceneData` whose every leaf has it). The model's functions below take a batch
-    wherever they take a `SceneData` and return a leading B axis (`specular_basis`,
-    `gram`, `model_residual`; `residual` is flattened over all of them; the solvers
-    sum the products over that axis), so a fit of many photographs is one loop
-    body, not one per photograph.
+    `SceneData` whose every leaf has it). It has `SceneData`'s methods, each with a
+    leading B axis (`specular_basis`, `gram`, `model_residual`; `residual` is
+    flattened over all of them; the solvers sum the products over that axis), so a
+    fit of many photographs is one loop body, not one per photograph. Where the
+    layout allows, a method is the scene's own, vmapped over the batch axis
+    (`specular_basis`, `coefficients`, `shift_target`) or applied to the stacked
+    leaves (`lobe_peak`, `map_logx`).
 
     Layout, for speed on CPU: `gram` contracts over the pixels with the pixels as
     the minor axis of both operands (`MT`), and `model_residual` is written as
@@ -94,6 +174,9 @@ class SceneBatch(eqx.Module):
     MT: Leaf  # (B, n0 + 3, Ns): items.M transposed, pixels last, the specular columns
     yT: Leaf  # (B, 3, N): items.y transposed, pixels last
     order: Leaf | None  # (B, N) int32, or None when the pixels keep their order
+
+    #: Its statistics' J^T J comes from the Jacobian itself (`_report`).
+    dense_statistics: ClassVar[bool] = True
 
     @property
     def y(self) -> jax.Array:
@@ -119,6 +202,10 @@ class SceneBatch(eqx.Module):
     def num_lights(self) -> int:
         return int(self.items.sw.shape[1])
 
+    @property
+    def num_points(self) -> int:
+        return self.items.num_points
+
     def item(self, j: int) -> SceneData:
         """Scene j as its own `SceneData`, its pixels in their own order again."""
         one = jax.tree.map(lambda x: x[j], self.items)
@@ -133,118 +220,95 @@ class SceneBatch(eqx.Module):
             (one.y[inv], one.B0[:, inv], one.M[inv], full(one.sw), full(one.logx)),
         )
 
+    def specular_basis(self, s) -> jax.Array:
+        return jax.vmap(lambda one: one.specular_basis(s))(self.items)
 
-def specular_basis(sd: SceneData | SceneBatch, s) -> jax.Array:
-    """$S_{lp}(s)$, (L, N): the only part of the image that costs anything per iteration."""
-    if isinstance(sd, SceneBatch):
-        return jax.vmap(lambda one: specular_basis(one, s))(sd.items)
-    e = sd.sw * lobe(sd.logx, s)  # (L, Q)
-    if sd.idx is None:
-        return e
-    return jnp.sum(e[:, sd.idx] * sd.w, axis=-1)
+    def coefficients(self, params: Params, own_lights: bool = True) -> jax.Array:
+        return jax.vmap(lambda one: one.coefficients(params, own_lights))(self.items)
 
-
-def coefficients(sd: SceneData | SceneBatch, params: Params, own_lights: bool = True) -> jax.Array:
-    """The (1 + 2L, 3) coefficients of the basis rows [cov, D_l..., S_l...]; the
-    lights' colours are the scene's own (`own_lights`) or those of `params`."""
-    if isinstance(sd, SceneBatch):
-        return jax.vmap(lambda one: coefficients(one, params, own_lights))(sd.items)
-    dt = sd.y.dtype
-    n = sd.num_lights
-    if own_lights or not n:
-        L = [sd.L_a, sd.L_d, sd.L_s]
-    else:
-        L = [jnp.stack([getattr(l, k) for l in params.lights]) for k in ("L_a", "L_d", "L_s")]
-    ca = jnp.broadcast_to(params.rho_a, (3,)) * jnp.sum(L[0], 0) if sd.ambient else jnp.zeros(3, dt)
-    cd = jnp.broadcast_to(params.rho_d, (3,)) * L[1] if sd.diffuse else jnp.zeros((n, 3), dt)
-    cs = jnp.broadcast_to(params.rho_s, (3,)) * L[2] if sd.specular else jnp.zeros((n, 3), dt)
-    return jnp.concatenate([ca[None], cd, cs], 0)
-
-
-def model_residual(sd: SceneData | SceneBatch, S, C) -> jax.Array:
-    """Model minus target at the fitted pixels, (N, 3) ((B, 3, N) for a batch)."""
-    if isinstance(sd, SceneBatch):
-        # (B, 3, N), the pixels last (the solvers only sum over the residual, so its
-        # order is free; a minor axis of 3 would not vectorise). S covers the first
-        # Ns pixels (the rest have no specular term).
-        B0 = sd.items.B0
+    def model_residual(self, S, C) -> jax.Array:
+        """(B, 3, N), the pixels last (the solvers only sum over the residual, so its
+        order is free; a minor axis of 3 would not vectorise). S covers the first Ns
+        pixels (the rest have no specular term)."""
+        B0 = self.items.B0
         n0, ns = B0.shape[1], S.shape[-1]
-        r = -sd.yT
+        r = -self.yT
         for k in range(n0):
             r = r + C[:, k, :, None] * B0[:, k, None, :]
         spec = sum(C[:, n0 + l, :, None] * S[:, l, None, :] for l in range(S.shape[1]))
         if S.shape[1] == 0:
             return r
         return r + spec if ns == r.shape[-1] else r.at[:, :, :ns].add(spec)
-    n0 = sd.B0.shape[0]
-    return sd.B0.T @ C[:n0] + S.T @ C[n0:] - sd.y
 
+    def gram_operand(self):
+        return None  # its own `MT`
 
-def residual(sd: SceneData | SceneBatch, params: Params, own_lights: bool = True) -> jax.Array:
-    """Model minus target at the fitted pixels of one scene (or batch), flattened."""
-    C = coefficients(sd, params, own_lights)
-    return model_residual(sd, specular_basis(sd, params.shininess), C).ravel()
-
-
-def gram(sd: SceneData | SceneBatch, S, MT=None):
-    """Gram matrix of the basis rows [B0; S], (nb, nb), and their products with the
-    target, (nb, 3). The rows of B0 are fixed: their part is precomputed (`sd.G0`).
-    `MT`: a scene's `M` transposed, made once by a caller that calls this in a loop
-    (the contraction over the pixels as the minor axis of both operands runs 4x
-    faster on CPU: 7 against 29 us for a 128x128 fit)."""
-    if isinstance(sd, SceneBatch):
-        G0 = sd.items.G0
+    def gram(self, S, MT=None):
+        G0 = self.items.G0
         n0 = G0.shape[1]
-        P = jnp.einsum("bln,bkn->blk", S, sd.MT)  # (B, L, n0 + 3)
+        P = jnp.einsum("bln,bkn->blk", S, self.MT)  # (B, L, n0 + 3)
         GSS = jnp.einsum("bln,bmn->blm", S, S)
         GB = jnp.concatenate(
             [jnp.concatenate([G0[:, :, :n0], jnp.swapaxes(P[:, :, :n0], 1, 2)], 2),
              jnp.concatenate([P[:, :, :n0], GSS], 2)], 1
         )
         return GB, jnp.concatenate([G0[:, :, n0:], P[:, :, n0:]], 1)
-    n0 = sd.B0.shape[0]
-    # (L, n0 + 3): S against B0's rows and the target, in one pass
-    P = S @ sd.M if MT is None else jnp.einsum("ln,kn->lk", S, MT)
-    GSS = S @ S.T
-    GB = jnp.concatenate(
-        [jnp.concatenate([sd.G0[:, :n0], P[:, :n0].T], 1), jnp.concatenate([P[:, :n0], GSS], 1)], 0
-    )
-    By = jnp.concatenate([sd.G0[:, n0:], P[:, n0:]], 0)
-    return GB, By
+
+    def lobe_peak(self, s) -> jax.Array:
+        return self.items.lobe_peak(s)  # the same maximum over every scene's points
+
+    def shift_target(self, C) -> "SceneBatch":
+        """(C: (B, nb, 3).) Each scene's own, and the batch's yT and MT made again."""
+        items = jax.vmap(lambda one, c: one.shift_target(c))(self.items, C)
+        MT = jnp.swapaxes(items.M, 1, 2)[:, :, : self.MT.shape[-1]]
+        return SceneBatch(items, MT, jnp.swapaxes(items.y, 1, 2), self.order)
+
+    def map_logx(self, f) -> "SceneBatch":
+        return eqx.tree_at(lambda t: t.items, self, self.items.map_logx(f))
+
+
+# The model's operations on a `SceneData` or a `SceneBatch` (each type's own method).
+
+
+def specular_basis(sd: SceneData | SceneBatch, s) -> jax.Array:
+    """$S_{lp}(s)$, (L, N) ((B, L, N) for a batch)."""
+    return sd.specular_basis(s)
+
+
+def coefficients(sd: SceneData | SceneBatch, params: Params, own_lights: bool = True) -> jax.Array:
+    """The (1 + 2L, 3) coefficients of the basis rows [cov, D_l..., S_l...]."""
+    return sd.coefficients(params, own_lights)
+
+
+def model_residual(sd: SceneData | SceneBatch, S, C) -> jax.Array:
+    """Model minus target at the fitted pixels, (N, 3) ((B, 3, N) for a batch)."""
+    return sd.model_residual(S, C)
+
+
+def residual(sd: SceneData | SceneBatch, params: Params, own_lights: bool = True) -> jax.Array:
+    """Model minus target at the fitted pixels of one scene (or batch), flattened."""
+    C = sd.coefficients(params, own_lights)
+    return sd.model_residual(sd.specular_basis(params.shininess), C).ravel()
+
+
+def gram(sd: SceneData | SceneBatch, S, MT=None):
+    """Gram matrix of the basis rows [B0; S] and their products with the target."""
+    return sd.gram(S, MT)
 
 
 def lobe_peak(sd: SceneData | SceneBatch, s) -> jax.Array:
     """The largest value of the specular lobe over the fitted shading points."""
-    if isinstance(sd, SceneBatch):
-        sd = sd.items  # the same maximum over every scene's points
-    peak = jnp.where(sd.sw > 0, lobe(sd.logx, s), 0)
-    return jnp.max(peak) if peak.size else jnp.zeros((), peak.dtype)
+    return sd.lobe_peak(s)
 
 
 def shift_target(sd, C):
-    """The same data with the target minus the fixed rows' part of the model
-    (`y - B0^T C[:n0]`, C the (nb, 3) coefficients, (B, nb, 3) for a batch), and
-    everything derived from the target (M, G0; a batch's yT and MT) made again."""
-    if isinstance(sd, SceneBatch):
-        it = sd.items
-        n0 = it.B0.shape[1]
-        y = it.y - jnp.einsum("bkn,bkc->bnc", it.B0, C[:, :n0])
-        M = jnp.concatenate([jnp.swapaxes(it.B0, 1, 2), y], -1)
-        items = eqx.tree_at(lambda t: (t.y, t.M, t.G0), it, (y, M, jnp.einsum("bkn,bnm->bkm", it.B0, M)))
-        MT = jnp.swapaxes(M, 1, 2)[:, :, : sd.MT.shape[-1]]
-        return SceneBatch(items, MT, jnp.swapaxes(y, 1, 2), sd.order)
-    n0 = sd.B0.shape[0]
-    y = sd.y - sd.B0.T @ C[:n0]
-    M = jnp.concatenate([sd.B0.T, y], 1)
-    return eqx.tree_at(lambda t: (t.y, t.M, t.G0), sd, (y, M, sd.B0 @ M))
+    """The same data with the target minus the fixed rows' part of the model."""
+    return sd.shift_target(C)
 
 
 def map_logx(sd, f):
     """The same data with log x replaced by `f(sw, logx)` (a batch: every scene's)."""
-    if isinstance(sd, SceneBatch):
-        it = sd.items
-        return eqx.tree_at(lambda t: t.items.logx, sd, f(it.sw, it.logx))
-    return eqx.tree_at(lambda t: t.logx, sd, f(sd.sw, sd.logx))
+    return sd.map_logx(f)
 
 
 def scan_batch_size(data, values: int) -> int:
@@ -255,7 +319,7 @@ def scan_batch_size(data, values: int) -> int:
     48 ms one at a time; 48 DiLiGenT photographs (24x the bound) run 2-3x faster
     one at a time than sixteen. A 128x128 fit's 48 values (9k points) take 1.06 ms
     all at once and 1.19 ms sixteen at a time."""
-    points = sum(int(np.prod(sd.items.sw.shape if isinstance(sd, SceneBatch) else sd.sw.shape)) for sd in data)
+    points = sum(sd.num_points for sd in data)
     room = (1 << 21) // max(points, 1)
     return values if room >= values else 16 if room >= 16 else 4 if room >= 4 else 1
 
@@ -351,20 +415,19 @@ def scene_item(data, loc) -> SceneData:
 # -- preparation -----------------------------------------------------------------
 
 
-@program(static_argnames=("spec",))
-def _point_factors(parts, tri_id, spec: RenderSpec, sel=None):
-    """The lights' factors at the scheme's shading points and the scheme's pixel map.
+def _factors_at_points(frame: Frame, sel=None):
+    """The lights' factors at the frame's shading points and the scheme's pixel map.
 
     Returns `cosd, sw, logx` of shape (L, Q) (diffuse factor times attenuation,
     specular weight, log x_s), `idx, w` of shape (h, w, K) and the coverage, bottom
     row first (raster order). `sel`, for a scheme whose points are the samples
     (`pixel_map` the identity): only those points (raster-order indices), Q = len(sel)."""
-    raster = parts.source.raster(parts.model, parts.camera, spec, tri_id)
-    recipe = raster.scheme(spec.shading)
-    pts = recipe.points(raster)
+    spec = frame.spec
+    at = frame.points()
+    pts = at.points
     if sel is not None:
-        pts = jax.tree.map(lambda a: jnp.broadcast_to(a, raster.resolution).reshape(-1)[sel], pts)
-    e = parts.camera.eye_direction(pts.p)
+        pts = jax.tree.map(lambda a: jnp.broadcast_to(a, at.raster.resolution).reshape(-1)[sel], pts)
+    e = frame.camera.eye_direction(pts.p)
     shape = pts.shape
     want_d = "diffuse" in spec.components
     want_s = "specular" in spec.components
@@ -376,13 +439,16 @@ def _point_factors(parts, tri_id, spec: RenderSpec, sel=None):
         sw = jnp.where(visible, a, 0) if want_s else jnp.zeros(shape, cos_d.dtype)
         return cosd.reshape(-1), sw.reshape(-1), jnp.broadcast_to(log_x, shape).reshape(-1)
 
-    out = [jax.vmap(factors)(group) for group in parts.light_groups]
+    out = [jax.vmap(factors)(group) for group in frame.light_groups]
     if out:  # in group_lights' order
         cosd, sw, logx = (jnp.concatenate([o[i] for o in out]) for i in range(3))
     else:
         cosd = sw = logx = jnp.zeros((0, int(np.prod(shape))), jnp.result_type(pts.p[0]))
-    idx, wts = recipe.pixel_map(raster)
-    return cosd, sw, logx, idx, wts, raster.covered
+    idx, wts = at.pixel_map()
+    return cosd, sw, logx, idx, wts, at.covered
+
+
+_point_factors = FrameProgram(_factors_at_points)
 
 
 def bucket(n: int) -> int:
@@ -454,25 +520,25 @@ def _used_pixels(tgt, cov, mask, saturation, H, W):
     return used, counts
 
 
-def point_factors(scene, dtype, lights=None, vis=None):
+def point_factors(scene, dtype, lights=None, frame=None):
     """`_point_factors` of a concrete scene as numpy arrays, the lights in their order:
     the scene's own, or `lights` (any lights, at the scene's shading points);
-    `vis`: the scene's `visibility_of`, when already known.
+    `frame`: the scene's `Frame`, when already prepared (its lights are replaced).
 
     **Returns:** `(cosd, sw, logx, idx, w, covered)`, as `_point_factors` does.
     """
-    return dispatch_point_factors(scene, dtype, lights, vis)()
+    return dispatch_point_factors(scene, dtype, lights, frame)()
 
 
-def dispatch_point_factors(scene, dtype, lights=None, vis=None):
+def dispatch_point_factors(scene, dtype, lights=None, frame=None):
     """`point_factors`, dispatched (JAX runs it asynchronously): returns the function
     that waits for it and returns its arrays."""
-    dt = np.dtype(dtype)
     lights = scene.lights if lights is None else tuple(lights)
-    parts = scene_parts(scene, dt)
-    if lights is not scene.lights:
-        parts = eqx.tree_at(lambda p: p.light_groups, parts, to_jax(group_lights(lights, np), dt))
-    out = _point_factors(parts, visibility_of(scene, dt) if vis is None else vis, RenderSpec.of(scene))
+    if frame is None:
+        frame = _prepare.prepare(scene, dtype=dtype, lights=lights)
+    elif lights is not scene.lights:
+        frame = frame.with_lights(lights)
+    out = _point_factors(frame)
 
     def fetch():
         cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in out)
@@ -498,18 +564,12 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
     return _scene_data(scene, tgt, (*factors, None), mask, np.dtype(dtype), saturation, host)
 
 
-def _shared_key(scene) -> tuple:
-    """Scenes with equal keys see the same shading points: one geometry object, one
-    camera and model matrix, one set of options (their lights may differ)."""
-    flat, layout = _pack((scene.model, scene.camera), np.float64)
-    return (id(scene.mesh), flat.tobytes(), layout, RenderSpec.of(scene))
-
-
 def prepare_many(scenes, targets, masks=None, *, dtype=np.float64, saturation=None, whats=None):
     """`prepare` for many scenes: those that share their geometry, camera and options
-    (photographs of one object under different lights) are rasterized once, and
-    the factors of all their lights are evaluated in one program, at the covered
-    samples only where the scheme's points are the samples.
+    (photographs of one object under different lights) are rasterized once
+    (`_prepare.prepare_shared`), and the factors of all their lights are evaluated
+    in one program, at the covered samples only where the scheme's points are the
+    samples.
 
     **Returns:** one `(SceneData, counts, used)` per scene, in order.
     """
@@ -518,33 +578,25 @@ def prepare_many(scenes, targets, masks=None, *, dtype=np.float64, saturation=No
     whats = [f"target[{i}]" for i in range(n)] if whats is None else list(whats)
     tgts = [check_target(sc, tg, w) for sc, tg, w in zip(scenes, targets, whats)]
     dt = np.dtype(dtype)
-    groups: dict = {}
-    for i, sc in enumerate(scenes):
-        groups.setdefault(_shared_key(sc), []).append(i)
     out = [None] * n
-    for members in groups.values():
-        for i, f in zip(members, _group_factors([scenes[i] for i in members], dt)):
+    for members, frame in _prepare.prepare_shared(scenes, dt):
+        for i, f in zip(members, _group_factors(frame, [scenes[i] for i in members], dt)):
             out[i] = _scene_data(scenes[i], tgts[i], f, masks[i], dt, saturation)
     return out
 
 
-def _group_factors(scenes, dt) -> list:
-    """The point factors of scenes that share their shading points: the lights of all
-    of them in one call. Returns, per scene, `(cosd, sw, logx, idx, wts, covered, sel)`
-    (`sel`: the raster-order samples the factors' columns stand for, or None when
-    they are the scheme's points)."""
-    first = scenes[0]
-    spec = RenderSpec.of(first)
-    vis = visibility_of(first, dt)
+def _group_factors(frame: Frame, scenes, dt) -> list:
+    """The point factors of scenes that share their shading points (`frame`: under
+    the lights of all of them, in order), in one call. Returns, per scene, `(cosd,
+    sw, logx, idx, wts, covered, sel)` (`sel`: the raster-order samples the factors'
+    columns stand for, or None when they are the scheme's points)."""
     lights = tuple(light for sc in scenes for light in sc.lights)
-    groups = to_jax(group_lights(lights, np), dt)  # stacked on the host: few arrays, whatever the count
-    parts = eqx.tree_at(lambda p: p.light_groups, scene_parts(first, dt), groups)
     sel = sel_pad = None
-    if spec.shading == "phong" and spec.supersample == 1:
-        covered = np.asarray(parts.source.covered(np.asarray(vis)))
+    if frame.spec.shading == "phong" and frame.spec.supersample == 1:
+        covered = frame.source.covered(np.asarray(frame.vis))
         sel = np.flatnonzero(covered.ravel()).astype(np.int32)
         sel_pad = to_device(np.pad(sel, (0, bucket(len(sel)) - len(sel))), dt)
-    cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in _point_factors(parts, vis, spec, sel_pad))
+    cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in _point_factors(frame, sel_pad))
     if lights:  # back to the scenes' order of lights
         back = np.argsort(np.asarray(group_order(lights)))
         cosd, sw, logx = cosd[back], sw[back], logx[back]

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._model import SceneBatch, coefficients, model_residual, residual, specular_basis
+from ._model import coefficients, model_residual, residual, specular_basis
 from ._params import FreeSet
 from ._solve import REASONS
 from ._varpro import S_BOUNDS, SCAN_RANGE
@@ -55,7 +55,7 @@ def statistics(fs: FreeSet, v, base, data):
     JTJ = jnp.zeros((p, p), v.dtype)
     rss = jnp.zeros((), v.dtype)
     for sd in data:
-        jtj, r = (_dense_jtj if isinstance(sd, SceneBatch) else _gram_jtj)(sd, unravel, v, own)
+        jtj, r = (_dense_jtj if sd.dense_statistics else _gram_jtj)(sd, unravel, v, own)
         JTJ = JTJ + jtj
         rss = rss + jnp.sum(r * r)
     n = sum(sd.count for sd in data)

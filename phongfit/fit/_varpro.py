@@ -166,7 +166,7 @@ class Projected(eqx.Module):
         shifted = [map_logx(sd, lambda sw, logx: jnp.where(sw > 0, logx - m, 0)) for sd in shifted]
         yy = sum(jnp.sum(sd.y * sd.y) for sd in shifted)
         n = sum(sd.count for sd in data)
-        MT = tuple(None if isinstance(sd, SceneBatch) else sd.M.T for sd in shifted)  # once, not per solve
+        MT = tuple(sd.gram_operand() for sd in shifted)  # once, not per solve
         return cls(fs, tuple(shifted), m, base, tuple(C_ref), tuple(K), theta_ref, yy, n, MT)
 
     @property

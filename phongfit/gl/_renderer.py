@@ -246,7 +246,7 @@ class GLRenderer:
 
         `shading` and `components` override the scene's, as in `phongfit.render`.
         """
-        from .._render import RenderSpec
+        from .._prepare import RenderSpec
         from .._scene import Mesh, SceneError
 
         if not isinstance(scene.mesh, Mesh):
