@@ -19,7 +19,7 @@ from .._cache import load_or_compile
 from .._prepare import check_dtype, to_device
 from .._scene import Scene, SceneError
 from .._typing import AnyMask, AnyTarget, Leaf, Mask, Target
-from ._model import _on_host, model_image, prepare, prepare_many, scene_item, stack_scenes
+from ._model import model_image, on_host, prepare, prepare_many, scene_item, stack_scenes
 from ._params import (
     COLOURS,
     FitError,
@@ -237,7 +237,7 @@ def setup(
     if sum(c["used"] for c in pixels) * 3 <= fs.size:
         raise FitError(f"target: {sum(c['used'] for c in pixels)} pixels are too few for {fs.size} unknowns")
     start = Params.of_scene(scenes[0])
-    put = _on_host if host else to_device
+    put = on_host if host else to_device
     base = jax.tree.map(lambda x: put(x, dtype), start)
     v0_np = np.asarray(fs.vector(start), np.float64)
     # Log-space solvers cannot start at 0.

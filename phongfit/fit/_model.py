@@ -639,7 +639,7 @@ def _layout(idx, wts, smask, sel, H, W, k, per_pixel) -> _Layout:
 def _scene_data(scene, tgt, factors, mask, dt, saturation, host=False):
     cosd, sw, logx, idx, wts, smask, sel = factors
     H, W = scene.camera.height, scene.camera.width
-    put = _on_host if host else to_device
+    put = on_host if host else to_device
     lay = _layout(idx, wts, smask, sel, H, W, scene.supersample, scene.shading == "phong")
     used, counts = _used_pixels(tgt, lay.cov.reshape(H, W), mask, saturation, H, W)
     sel_used = np.flatnonzero(used.ravel())
@@ -675,7 +675,7 @@ def _scene_data(scene, tgt, factors, mask, dt, saturation, host=False):
     Qp = bucket(Q)
     sw_p, logx_p = np.zeros((L, Qp), dt), np.zeros((L, Qp), dt)
     sw_p[:, :Q], logx_p[:, :Q] = sw_q, logx_q
-    M_dt = _on_host(M, dt)  # on the host, y and B0 are views of it
+    M_dt = on_host(M, dt)  # on the host, y and B0 are views of it
     leaves = [
         put(M_dt[:, 1 + L :], dt),  # y
         put(M_dt[:, : 1 + L].T, dt),  # B0
@@ -708,7 +708,7 @@ def _scene_data_def(ambient: bool, diffuse: bool, specular: bool, direct: bool):
     return jax.tree_util.tree_structure(sd)
 
 
-def _on_host(x, dtype):
+def on_host(x, dtype):
     """`to_device`'s cast (floats to `dtype`, ints to int32), kept in numpy."""
     a = np.asarray(x)
     return a.astype(np.int32 if np.issubdtype(a.dtype, np.integer) else dtype, copy=False)
