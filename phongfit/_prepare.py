@@ -237,7 +237,19 @@ class Frame(eqx.Module):
         xp = jnp if is_traced(lights) else np
         _, material, background = self.layout.unpack(self.rest)
         rest, layout = pack((group_lights(lights, xp), material, background), self.dtype, xp)
-        return Frame(self.source, self.view, rest, self.vis, self.spec, self.view_layout, layout)
+        return _frame(self.source, self.view, rest, self.vis, self.spec, self.view_layout, layout)
+
+
+_FIELDS = ("source", "view", "rest", "vis", "spec", "view_layout", "layout")
+
+
+def _frame(*values) -> Frame:
+    """`Frame(*values)` without equinox's checks in `__init__` (60 us a call, 2% of a
+    small render's Python work), as `jax.tree_util.tree_unflatten` makes one."""
+    frame = object.__new__(Frame)
+    for name, value in zip(_FIELDS, values, strict=True):
+        object.__setattr__(frame, name, value)
+    return frame
 
 
 class FrameProgram:
@@ -289,7 +301,7 @@ def prepare(scene: Scene, *, shading=None, components=None, dtype=None, lights=N
     k = spec.supersample
     source = source_of(scene.mesh, dt)
     vis = source.visibility(view, view_layout, (scene.camera.height * k, scene.camera.width * k))
-    return Frame(source, view, rest, vis, spec, view_layout, layout)
+    return _frame(source, view, rest, vis, spec, view_layout, layout)
 
 
 def view_key(scene: Scene) -> tuple:
