@@ -184,6 +184,7 @@ def photometric_stereo(
     specular: str = "shared",
     exponent: str = "fit",
     iterations: int = 2,
+    final: int = 1,
     outlier: float = 6.0,
     trim: tuple = (0.25, 0.25),
     dark: float = 1e-3,
@@ -214,6 +215,9 @@ def photometric_stereo(
       faster than Lambert's cosine towards grazing light, and a cosine biases the
       normals outwards) or "phong" ($p = 1$). The material is Phong either way.
     - `iterations`: rounds of refinement after the start (0: the start alone).
+    - `final`: robust rounds after them (0: none): the normals again on every
+      unsaturated lit observation, highlights included, Cauchy-weighted
+      (IRLS) instead of the hard outlier rule, the exponent p kept.
     - `outlier`: observations whose residual exceeds this many robust standard
       deviations are left out of the next round's normals (0: none).
     - `trim`: fractions of each pixel's darkest and brightest usable observations
@@ -235,6 +239,8 @@ def photometric_stereo(
         raise CaptureError(f"exponent: unknown value {exponent!r} (expected one of: {', '.join(EXPONENT)})")
     if not isinstance(iterations, int) or iterations < 0:
         raise CaptureError(f"iterations: expected an integer >= 0, got {iterations!r}")
+    if not isinstance(final, int) or final < 0:
+        raise CaptureError(f"final: expected an integer >= 0, got {final!r}")
     if not (np.isfinite(outlier) and outlier >= 0):
         raise CaptureError(f"outlier: expected a number >= 0, got {outlier!r}")
     if len(trim) != 2 or not all(0 <= t < 0.5 for t in trim):
@@ -245,7 +251,7 @@ def photometric_stereo(
     if dtype == np.float64 and not jax.config.jax_enable_x64:
         raise CaptureError("dtype: float64 needs jax_enable_x64 (jax.config.update('jax_enable_x64', True))")
     data = _as_data(folder_or_data, images, directions, intensities, mask, ground_truth)
-    return fit_capture(data, SolveConfig(iterations=iterations, specular=specular == "shared",
+    return fit_capture(data, SolveConfig(iterations=iterations, final=final, specular=specular == "shared",
                                          fit_exponent=exponent == "fit", outlier=float(outlier),
                                          trim=tuple(float(t) for t in trim), dark=float(dark)), dtype, specular)
 
@@ -314,6 +320,6 @@ def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular=
         specular=specular,
         ground_truth=None if data.ground_truth is None else np.array(data.ground_truth),
         folder=data.folder,
-        options={"iterations": cfg.iterations, "exponent": "fit" if cfg.fit_exponent else "phong",
+        options={"iterations": cfg.iterations, "final": cfg.final, "exponent": "fit" if cfg.fit_exponent else "phong",
                  "outlier": cfg.outlier, "trim": list(cfg.trim), "dark": cfg.dark, "dtype": np.dtype(dtype).name},
     )

@@ -38,7 +38,12 @@ Stages (all of it is one compiled program per capture size and configuration):
    `fit_exponent` frees the diffuse fall-off $p$ of the normal stage: the DiLiGenT
    ball darkens faster than Lambert's cosine towards grazing light, and a cosine
    there tilts every normal outwards (measured: docs/photos.md).
-3. **Material**: with the normals fixed, the Phong material ($p = 1$), fitted to
+3. **Final robust round** (`final`, after at least one refinement round):
+   `final_steps` LM steps on the normals with the shared lobe, $p$ kept, on every
+   unsaturated lit observation, no outlier excluded: Cauchy IRLS weights
+   $1 / (1 + (r / (\mathrm{robust}\,\sigma))^2)$, $\sigma = 1.4826\,\mathrm{median}|r|$.
+   The highlights' cores, left out of the rounds above, inform the normals here.
+4. **Material**: with the normals fixed, the Phong material ($p = 1$), fitted to
    every unsaturated observation the normals light: the lobe by the same search,
    then $\rho_d$ per pixel in closed form. This is what `Capture` renders.
 """
@@ -58,7 +63,7 @@ __all__ = ["SolveConfig", "solve", "woodham"]
 #: det(A) / (tr(A) / 3)^3 of the kept lights' A = sum d d^T below this: undetermined.
 CONDITION = 1e-3
 #: The shared parameters are searched on at most this many pixels.
-SCAN_PIXELS = 4096
+SCAN_PIXELS = 2048
 #: log(s) range of the shininess search.
 LOG_S_RANGE = (0.0, float(np.log(1e4)))
 #: The diffuse exponent's range when fitted.
@@ -78,7 +83,7 @@ class SolveConfig(NamedTuple):
     """The solver's static options (one compiled program per value)."""
 
     iterations: int = 3
-    lm_steps: int = 6
+    lm_steps: int = 4
     specular: bool = True
     fit_exponent: bool = True
     outlier: float = 6.0
@@ -86,6 +91,9 @@ class SolveConfig(NamedTuple):
     dark: float = 1e-3
     grid: int = 16
     golden: int = 10
+    final: int = 1
+    final_steps: int = 3
+    robust: float = 2.0
 
 
 class _Lights(NamedTuple):
@@ -445,6 +453,34 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
     # predicts unseen lights best; the outlier rule is for the normals).
     w = _weights(n, usable, d, jnp.zeros_like(out_mask))
     rho_s, s, _ = _shared(sub(n), sub(Y), sub(w).astype(dt), lights, E, jnp.ones((), dt), cfg, False)
+    if cfg.final and cfg.iterations:
+        # The final robust round: every pixel's normal (rho_d projected out) with
+        # the shared lobe, the normal stage's exponent p kept, on EVERY unsaturated
+        # lit observation (no hard outlier exclusion: the highlights' cores are the
+        # observations that place a normal best where the lobe is narrow), Cauchy
+        # weights 1 / (1 + (r / (robust sigma))^2) from the current residuals
+        # (IRLS, sigma = 1.4826 median |r| on the scan subset).
+        th = {"p": p, **({"log_s": jnp.log(s), "rho_s": rho_s} if cfg.specular else {})}
+        names = ("log_s", "rho_s") if cfg.specular else ()
+
+        def final_round(_, st):
+            n, th = st
+            wb = _weights(n, usable, d, jnp.zeros_like(out_mask))
+            wf = wb.astype(dt)
+            if cfg.robust > 0:
+                s_ = jnp.exp(th["log_s"]) if cfg.specular else None
+                rho_d = _rho_d(n, Y, wf, lights, E, th.get("rho_s"), s_, th["p"])
+                m = _model_all(n, lights, E, rho_d, th.get("rho_s"), s_, th["p"])
+                r = jnp.sqrt(jnp.mean((m - Y) ** 2, 0))
+                sigma = 1.4826 * jnp.nanmedian(jnp.where(wb[:, scan_idx], r[:, scan_idx], jnp.nan))
+                wf = wf / (1 + (r / (cfg.robust * sigma)) ** 2)
+            n, th = _lm(n, Y, wf, lights, E, th, cfg.final_steps, names, scan_idx)
+            return jnp.where(fitted[None], n, jnp.asarray([[0], [0], [1]], dt)), th
+
+        n, _ = jax.lax.fori_loop(0, cfg.final, final_round, (n, th))
+        # The Phong material again, on the final normals.
+        w = _weights(n, usable, d, jnp.zeros_like(out_mask))
+        rho_s, s, _ = _shared(sub(n), sub(Y), sub(w).astype(dt), lights, E, jnp.ones((), dt), cfg, False)
     rho_d = _rho_d(n, Y, w.astype(dt), lights, E, rho_s, spec_s(s), None)
     rho_d = jnp.where(fitted[None], rho_d, 0)
     model = _model_all(n, lights, E, rho_d, rho_s, spec_s(s), None)
