@@ -32,11 +32,11 @@ DEFAULT = os.environ.get("PHONGFIT_DILIGENT") or os.path.join(HERE, "..", "..", 
 
 CONFIGS = [
     ("start (robust Woodham)", {"iterations": 0}),
-    ("refined, Phong (p = 1), 1 round", {"iterations": 1, "exponent": "phong"}),
-    ("refined, Phong (p = 1), 2 rounds", {"iterations": 2, "exponent": "phong"}),
-    ("refined, fitted p, 1 round", {"iterations": 1}),
+    ("refined, Phong (p = 1), 2 rounds, no final", {"iterations": 2, "exponent": "phong", "final": 0}),
+    ("refined, fitted p, 1 round, no final", {"iterations": 1, "final": 0}),
     ("refined, fitted p, 2 rounds (default)", {"iterations": 2}),
-    ("refined, fitted p, 3 rounds", {"iterations": 3}),
+    ("refined, fitted p, 2 rounds + final robust", {"iterations": 2, "final": 1}),
+    ("refined, fitted p, 2 rounds + 2 final robust", {"iterations": 2, "final": 2}),
 ]
 
 
@@ -83,7 +83,7 @@ def main():
     ref, ref_seconds = reference(args.folder, fit_ids, test_ids)
     print(f"reference: uniform material on the ground-truth normals, even -> odd held-out {ref:.4f} ({ref_seconds:.2f} s)")
     rows = []
-    for label, kw in CONFIGS[-2:-1] if args.quick else CONFIGS:
+    for label, kw in CONFIGS[-3:-2] if args.quick else CONFIGS:
         times = []
         for _ in range(args.repeats):
             cap = pf.photometric_stereo(data, **kw)

@@ -392,9 +392,11 @@ def test_woodham_baseline_on_the_ball(diligent_folder):
 
 @pytest.mark.slow
 def test_the_ball(diligent_folder):
-    """Mean angular error at most 1.5 degrees from the 48 photographs (the benchmark
+    """Mean angular error below 1.2 degrees from the 48 photographs with the final
+    robust round (1.17 measured; 1.27 with the default, no final round; the issue
+    asks for 1.5). The benchmark
     in experiments/photometric_stereo.py measures it and the time)."""
-    cap = pf.photometric_stereo(diligent_folder)
+    cap = pf.photometric_stereo(diligent_folder, final=1)
     err = cap.angular_error()
-    assert np.nanmean(err) < 1.5, np.nanmean(err)
+    assert np.nanmean(err) < 1.2, np.nanmean(err)
     assert int(cap.mask.sum()) == 15791

@@ -184,7 +184,7 @@ def photometric_stereo(
     specular: str = "shared",
     exponent: str = "fit",
     iterations: int = 2,
-    final: int = 1,
+    final: int = 0,
     outlier: float = 6.0,
     trim: tuple = (0.25, 0.25),
     dark: float = 1e-3,
@@ -215,7 +215,7 @@ def photometric_stereo(
       faster than Lambert's cosine towards grazing light, and a cosine biases the
       normals outwards) or "phong" ($p = 1$). The material is Phong either way.
     - `iterations`: rounds of refinement after the start (0: the start alone).
-    - `final`: robust rounds after them (0: none): the normals again on every
+    - `final`: robust rounds after them (default 0: none): the normals again on every
       unsaturated lit observation, highlights included, Cauchy-weighted
       (IRLS) instead of the hard outlier rule, the exponent p kept.
     - `outlier`: observations whose residual exceeds this many robust standard

@@ -91,7 +91,7 @@ class SolveConfig(NamedTuple):
     dark: float = 1e-3
     grid: int = 16
     golden: int = 10
-    final: int = 1
+    final: int = 0
     final_steps: int = 3
     robust: float = 2.0
 
