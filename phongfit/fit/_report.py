@@ -315,6 +315,12 @@ def warnings_for(fs: FreeSet, values: dict, se: np.ndarray, n_weak: int) -> list
             out.append(f"{name} is at its bound 0")
         elif np.all(np.isfinite(err)) and np.any(err > np.abs(val)):
             out.append(f"{name} is not determined by the data: its standard error exceeds its value")
+        elif name == "rho_s" and fs.s_free and not _significant(val, err):
+            # No channel of rho_s is 3 standard errors above 0: the highlight is not in
+            # the data, so the shininess fitted with it means nothing (whatever the
+            # profile's rounding-level differences say at an exact target).
+            out.append("rho_s is not significantly above 0 (no channel is 3 standard errors above it): "
+                       "the data do not determine shininess")
     return out
 
 
