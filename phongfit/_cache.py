@@ -133,11 +133,15 @@ def _verdict(root: str) -> tuple[str, str | None]:
     """`(folder, why it must not be used)` for the cache folder `root` and the
     subfolders phongfit keeps in it (created `0o700`); `(root, None)` when all are
     this user's own."""
-    try:
-        _make(root)
-    except OSError as err:
-        return root, f"it cannot be created ({err.strerror})"
-    reason = _refusal(root)
+
+    def check(folder: str) -> str | None:
+        try:
+            _make(folder)
+        except OSError as err:
+            return f"it cannot be created ({err.strerror})"
+        return _refusal(folder)
+
+    reason = check(root)
     if reason is not None:
         return root, reason
     folders = [os.path.join(root, name) for name in _SUBFOLDERS]
@@ -147,11 +151,7 @@ def _verdict(root: str) -> tuple[str, str | None]:
     except OSError:
         pass
     for folder in folders:
-        try:
-            _make(folder)
-        except OSError as err:
-            return folder, f"it cannot be created ({err.strerror})"
-        reason = _refusal(folder)
+        reason = check(folder)
         if reason is not None:
             return folder, reason
     return root, None
