@@ -66,6 +66,21 @@ def _fail(path: str, message: str):
     raise DatasetError(f"{path}: {message}")
 
 
+def read_photograph(path: str, h: int, w: int, error=DatasetError) -> np.ndarray:
+    """The 16-bit RGB codes of one photograph of an `h` x `w` capture, `(h, w, 3)`;
+    anything else is refused with one line naming the file (as `error`)."""
+    try:
+        codes, bits = read_image_codes(path)
+    except ImageError as err:
+        raise error(str(err)) from None
+    if bits != 16 or codes.shape[2] != 3:
+        kind = {1: "grey", 2: "grey + alpha", 3: "RGB", 4: "RGBA"}[codes.shape[2]]
+        raise error(f"{path}: a {bits}-bit {kind} image (expected a 16-bit RGB photograph)")
+    if codes.shape[:2] != (h, w):
+        raise error(f"{path}: a {codes.shape[1]} x {codes.shape[0]} photograph for a {w} x {h} mask (mask.png)")
+    return codes
+
+
 def _read_text(path: str) -> str:
     try:
         data = read_input(path, "text")
@@ -77,7 +92,7 @@ def _read_text(path: str) -> str:
         _fail(path, "not UTF-8 text")
 
 
-def _read_rows(path: str) -> np.ndarray:
+def read_rows(path: str) -> np.ndarray:
     """A text file of rows of three finite numbers -> (K, 3) float64."""
     rows = [ln.split() for ln in _read_text(path).splitlines()]
     rows = [(i, r) for i, r in enumerate(rows, 1) if r]
@@ -104,7 +119,7 @@ def _is_number(s: str) -> bool:
     return True
 
 
-def _read_names(path: str) -> list[str]:
+def read_names(path: str) -> list[str]:
     names = [ln.strip() for ln in _read_text(path).splitlines()]
     names = [n for n in names if n]
     if not names:
@@ -119,7 +134,7 @@ def _read_names(path: str) -> list[str]:
     return names
 
 
-def _select(path: str, names: list[str], images) -> list[int]:
+def select_images(path: str, names: list[str], images) -> list[int]:
     """`images` (None, or 0-based indices and/or file names) -> indices."""
     if images is None:
         return list(range(len(names)))
@@ -182,9 +197,9 @@ def read_photometric_stereo(folder, images=None) -> PhotometricStereoData:
         _fail(folder, "not a folder" if os.path.exists(folder) else "no such folder")
     join = lambda name: os.path.join(folder, name)  # noqa: E731
     names_path = join("filenames.txt")
-    names = _read_names(names_path)
-    directions = _read_rows(join("light_directions.txt"))
-    intensities = _read_rows(join("light_intensities.txt"))
+    names = read_names(names_path)
+    directions = read_rows(join("light_directions.txt"))
+    intensities = read_rows(join("light_intensities.txt"))
     for path, a in ((join("light_directions.txt"), directions), (join("light_intensities.txt"), intensities)):
         if len(a) != len(names):
             _fail(path, f"{len(a)} rows, but filenames.txt lists {len(names)} photographs")
@@ -194,7 +209,7 @@ def read_photometric_stereo(folder, images=None) -> PhotometricStereoData:
         _fail(join("light_directions.txt"), f"row {i + 1} is not a unit vector (length {norm[i]:.6g}; tolerance {LIGHT_TOLERANCE:g})")
     if np.any(intensities < 0):
         _fail(join("light_intensities.txt"), f"row {int(np.argmax(np.any(intensities < 0, axis=1))) + 1}: a negative intensity")
-    chosen = _select(names_path, names, images)
+    chosen = select_images(names_path, names, images)
 
     try:
         mask = load_mask(join("mask.png"))
@@ -218,16 +233,7 @@ def read_photometric_stereo(folder, images=None) -> PhotometricStereoData:
 
     targets = np.empty((len(chosen), h, w, 4), np.float64)
     for k, i in enumerate(chosen):
-        path = join(names[i])
-        try:
-            codes, bits = read_image_codes(path)
-        except ImageError as err:
-            raise DatasetError(str(err)) from None
-        if bits != 16 or codes.shape[2] != 3:
-            kind = {1: "grey", 2: "grey + alpha", 3: "RGB", 4: "RGBA"}[codes.shape[2]]
-            _fail(path, f"a {bits}-bit {kind} image (expected a 16-bit RGB photograph)")
-        if codes.shape[:2] != (h, w):
-            _fail(path, f"a {codes.shape[1]} x {codes.shape[0]} photograph for a {w} x {h} mask (mask.png)")
+        codes = read_photograph(join(names[i]), h, w)
         np.divide(codes, float(SATURATED), out=targets[k, :, :, :3])  # exactly k / 65535
         saturated = (codes[:, :, 0] == SATURATED) | (codes[:, :, 1] == SATURATED) | (codes[:, :, 2] == SATURATED)
         targets[k, :, :, 3] = mask & ~saturated

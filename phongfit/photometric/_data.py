@@ -14,11 +14,12 @@ from ..datasets._diligent import (
     LIGHT_TOLERANCE,
     SATURATED,
     DatasetError,
-    _read_names,
-    _read_rows,
-    _select,
+    read_names,
+    read_photograph,
+    read_rows,
+    select_images,
 )
-from ..io._image import ImageError, load_mask, load_normal_map, read_image_codes
+from ..io._image import ImageError, load_mask, load_normal_map
 
 __all__ = ["CaptureError", "CaptureData", "read_capture", "capture_from_arrays"]
 
@@ -153,9 +154,9 @@ def read_capture(folder, images=None) -> CaptureData:
         _fail(folder, "not a folder" if os.path.exists(folder) else "no such folder")
     join = lambda name: os.path.join(folder, name)  # noqa: E731
     try:
-        names = _read_names(join("filenames.txt"))
-        directions = _read_rows(join("light_directions.txt"))
-        intensities = _read_rows(join("light_intensities.txt"))
+        names = read_names(join("filenames.txt"))
+        directions = read_rows(join("light_directions.txt"))
+        intensities = read_rows(join("light_intensities.txt"))
     except CaptureError:
         raise
     except DatasetError as err:
@@ -164,7 +165,7 @@ def read_capture(folder, images=None) -> CaptureData:
         if len(a) != len(names):
             _fail(join(name), f"{len(a)} rows, but filenames.txt lists {len(names)} photographs")
     try:
-        chosen = _select(join("filenames.txt"), names, images)
+        chosen = select_images(join("filenames.txt"), names, images)
     except DatasetError as err:
         raise CaptureError(str(err)) from None
     d, e = check_lights(directions[chosen], intensities[chosen], join("light_directions.txt"), join("light_intensities.txt"))
@@ -186,16 +187,7 @@ def read_capture(folder, images=None) -> CaptureData:
     out = np.empty((len(chosen), h, w, 3), np.float32)
     sat = np.empty((len(chosen), h, w), bool)
     for k, i in enumerate(chosen):
-        path = join(names[i])
-        try:
-            codes, bits = read_image_codes(path)
-        except ImageError as err:
-            raise CaptureError(str(err)) from None
-        if bits != 16 or codes.shape[2] != 3:
-            kind = {1: "grey", 2: "grey + alpha", 3: "RGB", 4: "RGBA"}[codes.shape[2]]
-            _fail(path, f"a {bits}-bit {kind} image (expected a 16-bit RGB photograph)")
-        if codes.shape[:2] != (h, w):
-            _fail(path, f"a {codes.shape[1]} x {codes.shape[0]} photograph for a {w} x {h} mask (mask.png)")
+        codes = read_photograph(join(names[i]), h, w, CaptureError)
         np.divide(codes, np.float32(SATURATED), out=out[k], casting="unsafe")
         sat[k] = np.any(codes == SATURATED, axis=-1)
     chosen_names = tuple(names[i] for i in chosen)
