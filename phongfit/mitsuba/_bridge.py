@@ -15,6 +15,11 @@ The mapping (docs/mitsuba.md has the table):
   attenuation [0, 0, 1]); directional light -> `directional` (irradiance).
 - ambient rho_a * sum(L_a) -> an `area` emitter on the mesh with that radiance
   (sampling weight 0: it is seen, never sampled as a light).
+- textures (`pf.Texture` as rho_a, rho_d, rho_s or shininess) -> `bitmap`
+  textures (`texture_dict`: the linear texels as a float32 `mi.Bitmap`, `raw`,
+  `filter_type: bilinear`, the texture's `wrap_mode`); the mesh's texture
+  coordinates go to Mitsuba as `(u, 1 - v)`, since its bitmaps put v = 0 at the
+  top row; `texture_from_mitsuba` reads a bitmap back.
 
 `render_mitsuba` renders one light at a time and sums (Mitsuba would otherwise
 pick one light at random per sample), and with `gl_phong` folds L_d and L_s into
@@ -28,6 +33,7 @@ from .._bars import progress
 from .._geometry import world_mesh_np
 from .._scene import Mesh, SceneError, check_components, check_shading
 from .._scene_io import BSDF_TYPES, Scene
+from .._texture import Texture
 from ._env import require_mitsuba
 from ._translate import correction, emitter, sensor
 
@@ -93,6 +99,27 @@ def _rgb(x) -> np.ndarray:
 def _check_mesh(scene: Scene) -> None:
     if not isinstance(scene.mesh, Mesh):
         raise SceneError("normal_map: Mitsuba traces rays against triangles; render a normal-map geometry with the jax backend")
+    if scene.mesh.normal_map is not None:
+        raise SceneError("mesh.normal_map: the Mitsuba bridge does not take tangent-space normal maps yet")
+
+
+def texture_dict(texture: Texture) -> dict:
+    """A `pf.Texture` as a Mitsuba `bitmap` texture dict: the linear texels as a
+    float32 `mi.Bitmap` (rows as stored: row 0 the top row, which is where
+    Mitsuba's bitmaps put v = 0; one channel -> a `Y` bitmap), `raw: True` (no
+    sRGB or spectral conversion), `filter_type: bilinear` and the texture's wrap
+    (`repeat` or `clamp`)."""
+    mi = require_mitsuba()
+    if not isinstance(texture, Texture):
+        raise SceneError(f"texture: expected a phongfit Texture, got {type(texture).__name__}")
+    a = np.ascontiguousarray(np.asarray(texture.texels, np.float64), np.float32)
+    return {
+        "type": "bitmap",
+        "bitmap": mi.Bitmap(a),
+        "raw": True,
+        "filter_type": "bilinear",
+        "wrap_mode": texture.wrap,
+    }
 
 
 def world_mesh(scene: Scene):
@@ -106,23 +133,34 @@ def _mitsuba_mesh(mi, scene: Scene, bsdf_obj, ambient_rgb, sampled=False):
     import drjit as dr
 
     p, n, f = world_mesh(scene)
+    uv = scene.mesh.uv
     props = mi.Properties()
     props["bsdf"] = bsdf_obj
     if ambient_rgb is not None:
+        if isinstance(ambient_rgb, Texture):
+            radiance = texture_dict(ambient_rgb)
+        else:
+            radiance = {"type": "rgb", "value": [float(x) for x in ambient_rgb]}
         props["emitter"] = mi.load_dict(
-            {"type": "area", "radiance": {"type": "rgb", "value": [float(x) for x in ambient_rgb]},
-             "sampling_weight": 1.0 if sampled else 0.0}
+            {"type": "area", "radiance": radiance, "sampling_weight": 1.0 if sampled else 0.0}
         )
-    mesh = mi.Mesh("phongfit_mesh", len(p), len(f), props, has_vertex_normals=True)
+    mesh = mi.Mesh(
+        "phongfit_mesh", len(p), len(f), props, has_vertex_normals=True, has_vertex_texcoords=uv is not None
+    )
     params = mi.traverse(mesh)
     params["vertex_positions"] = dr.ravel(mi.Point3f(*[mi.Float(p[:, i].astype(np.float32)) for i in range(3)]))
     params["vertex_normals"] = dr.ravel(mi.Normal3f(*[mi.Float(n[:, i].astype(np.float32)) for i in range(3)]))
+    if uv is not None:  # Mitsuba's bitmaps put v = 0 at the top row: flip v here, once
+        uv = np.asarray(uv, np.float64)
+        params["vertex_texcoords"] = dr.ravel(
+            mi.Point2f(mi.Float(uv[:, 0].astype(np.float32)), mi.Float((1.0 - uv[:, 1]).astype(np.float32)))
+        )
     params["faces"] = dr.ravel(mi.Vector3u(*[mi.UInt32(f[:, i].astype(np.uint32)) for i in range(3)]))
     params.update()
     return mesh
 
 
-def _sensor(scene: Scene, spp: int) -> dict:
+def _sensor(scene: Scene, spp: int, pixel_centres: bool = False) -> dict:
     import mitsuba as mi
 
     cam = scene.camera
@@ -139,7 +177,10 @@ def _sensor(scene: Scene, spp: int) -> dict:
             "component_format": "float32",
             "rfilter": {"type": "box"},
         },
-        "sampler": {"type": "independent", "sample_count": int(spp)},
+        # pixel centres: a 1 x 1 stratified grid without jitter puts the one sample
+        # (and every other 2D sample, unused with delta lights) at (0.5, 0.5)
+        "sampler": {"type": "stratified", "sample_count": 1, "jitter": False} if pixel_centres
+        else {"type": "independent", "sample_count": int(spp)},
     }
 
 
@@ -148,7 +189,9 @@ def _pbr_dict(bsdf: dict) -> dict:
     d = {**PBR_DEFAULTS[kind], **{k: v for k, v in bsdf.items() if k != "type"}}
     out = {"type": kind}
     for k, v in d.items():
-        if k in _COLOUR_KEYS and not isinstance(v, str):
+        if isinstance(v, Texture):
+            out[k] = texture_dict(v)
+        elif k in _COLOUR_KEYS and not isinstance(v, str):
             v = _rgb(v)
             out[k] = {"type": "rgb", "value": [float(x) for x in v]}
         else:
@@ -161,22 +204,30 @@ def _gl_phong_dict(scene: Scene, bsdf: dict, light, components, *, fold=True) ->
     (the light's intensity is I = max(L_d, L_s) per channel), and the light's
     attenuation made the contract's."""
     mat = scene.material
-    rho_d = _rgb(bsdf.get("rho_d", mat.rho_d))
-    rho_s = _rgb(bsdf.get("rho_s", mat.rho_s))
-    s = float(bsdf.get("shininess", mat.shininess))
+    rho_d = bsdf.get("rho_d", mat.rho_d)
+    rho_s = bsdf.get("rho_s", mat.rho_s)
+    s = bsdf.get("shininess", mat.shininess)
+    # a texture stays a texture (its texels as given); the pass's factors go to *_scale
+    scale_d, scale_s = np.ones(3), np.ones(3)
     if "diffuse" not in components:
-        rho_d = rho_d * 0
+        scale_d = scale_d * 0
     if "specular" not in components:
-        rho_s = rho_s * 0
-    out = {"type": "gl_phong", "shininess": s, "specular_gate": bool(scene.specular_gate)}
+        scale_s = scale_s * 0
+    out = {"type": "gl_phong", "specular_gate": bool(scene.specular_gate)}
+    out["shininess"] = texture_dict(s) if isinstance(s, Texture) else float(s)
     if light is not None and fold:
         i = _intensity(light)
         safe = np.where(i > 0, i, 1.0)
-        rho_d = rho_d * np.where(i > 0, np.asarray(light.L_d) / safe, 0)
-        rho_s = rho_s * np.where(i > 0, np.asarray(light.L_s) / safe, 0)
+        scale_d = scale_d * np.where(i > 0, np.asarray(light.L_d) / safe, 0)
+        scale_s = scale_s * np.where(i > 0, np.asarray(light.L_s) / safe, 0)
         out.update(correction(light) or {})
-    out["rho_d"] = [float(x) for x in rho_d]
-    out["rho_s"] = [float(x) for x in rho_s]
+    for key, rho, scale in (("rho_d", rho_d, scale_d), ("rho_s", rho_s, scale_s)):
+        if isinstance(rho, Texture):
+            out[key] = texture_dict(rho)
+            if not np.all(scale == 1):
+                out[f"{key}_scale"] = [float(x) for x in scale]
+        else:
+            out[key] = [float(x) for x in _rgb(rho) * scale]
     return out
 
 
@@ -187,13 +238,20 @@ def _intensity(light) -> np.ndarray:
 def _ambient(scene: Scene, bsdf: dict, components):
     if "ambient" not in components:
         return None
-    rho_a = _rgb(bsdf.get("rho_a", scene.material.rho_a))
+    rho_a = bsdf.get("rho_a", scene.material.rho_a)
     total = sum((np.asarray(light.L_a, np.float64) for light in scene.lights), np.zeros(3))
-    amb = rho_a * total
+    if isinstance(rho_a, Texture):  # the area emitter's radiance: a bitmap of rho_a * sum(L_a)
+        if not np.any(total > 0) or not np.any(np.asarray(rho_a.texels) > 0):
+            return None
+        texels = np.asarray(rho_a.texels, np.float64)
+        if texels.shape[2] == 1:
+            texels = np.repeat(texels, 3, axis=2)
+        return Texture(texels * total, rho_a.wrap)
+    amb = _rgb(rho_a) * total
     return amb if np.any(amb > 0) else None
 
 
-def _build(mi, scene, spp, bsdf, lights, components, ambient, *, fold=True):
+def _build(mi, scene, spp, bsdf, lights, components, ambient, *, fold=True, pixel_centres=False):
     if bsdf["type"] == "gl_phong":
         light = lights[0] if len(lights) == 1 else None
         bsdf_obj = mi.load_dict(_gl_phong_dict(scene, bsdf, light, components, fold=fold))
@@ -218,7 +276,7 @@ def _build(mi, scene, spp, bsdf, lights, components, ambient, *, fold=True):
     d = {
         "type": "scene",
         "integrator": {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0},
-        "sensor": _sensor(scene, spp),
+        "sensor": _sensor(scene, spp, pixel_centres),
         "mesh": _mitsuba_mesh(mi, scene, bsdf_obj, ambient, sampled=not lights),
     }
     for i, light in enumerate(lights):
@@ -226,7 +284,7 @@ def _build(mi, scene, spp, bsdf, lights, components, ambient, *, fold=True):
     return d
 
 
-def to_mitsuba_dict(scene: Scene, *, spp: int, bsdf=None, components=None) -> dict:
+def to_mitsuba_dict(scene: Scene, *, spp: int, bsdf=None, components=None, pixel_centres: bool = False) -> dict:
     """A `mi.load_dict` scene dict that sees what phongfit sees (module docstring).
 
     All the scene's lights are in it: Mitsuba's `direct` integrator then samples
@@ -243,6 +301,7 @@ def to_mitsuba_dict(scene: Scene, *, spp: int, bsdf=None, components=None) -> di
       Phong material), a name ("roughplastic"), a `--bsdf` string
       ("roughplastic:alpha=0.2") or a dict `{"type": ..., **params}`.
     - `components`: the terms (default: the scene's).
+    - `pixel_centres`: one sample at each pixel's centre (see `render_mitsuba`).
     """
     _check_mesh(scene)
     mi = require_mitsuba()
@@ -256,7 +315,9 @@ def to_mitsuba_dict(scene: Scene, *, spp: int, bsdf=None, components=None) -> di
                     f"lights[{i}]: with several lights in one Mitsuba scene, gl_phong needs L_s == L_d and "
                     "attenuation [0, 0, 1]; render_mitsuba renders one light at a time instead"
                 )
-    return _build(mi, scene, spp, bsdf, lights, components, _ambient(scene, bsdf, components))
+    return _build(
+        mi, scene, spp, bsdf, lights, components, _ambient(scene, bsdf, components), pixel_centres=pixel_centres
+    )
 
 
 def _passes(scene: Scene, bsdf: dict, components):
@@ -269,7 +330,15 @@ def _passes(scene: Scene, bsdf: dict, components):
 
 
 def render_mitsuba(
-    scene: Scene, *, spp: int = 64, seed: int = 0, bsdf=None, shading=None, components=None, quiet: bool | None = None
+    scene: Scene,
+    *,
+    spp: int = 64,
+    seed: int = 0,
+    bsdf=None,
+    shading=None,
+    components=None,
+    quiet: bool | None = None,
+    pixel_centres: bool = False,
 ) -> np.ndarray:
     """Render `scene` with Mitsuba 3 (`llvm_ad_rgb`).
 
@@ -283,6 +352,10 @@ def render_mitsuba(
     - `shading`, `components`: override the scene's.
     - `quiet`: no progress bar (one is shown, one step per light pass, on a
       terminal; default: `PHONGFIT_QUIET`).
+    - `pixel_centres`: one sample per pixel, at its centre (a `stratified`
+      sampler, 1 sample, no jitter; `spp` is ignored), as phongfit samples
+      pixels: with delta lights and no textures' noise this render has no
+      Monte-Carlo noise at all, and coverage is 0 or 1.
 
     **Returns:** `(H, W, 4)` float32, linear RGB and coverage alpha (the film's
     alpha: the fraction of the pixel's samples that hit the mesh), top row first;
@@ -300,12 +373,14 @@ def render_mitsuba(
     mi = require_mitsuba()
     bsdf = _resolve_bsdf(scene, bsdf)
     components = check_components(scene.components if components is None else components)
+    if pixel_centres:
+        spp = 1
     rgb = None
     alpha = None
     passes = _passes(scene, bsdf, components)
     with progress(f"Mitsuba, {spp} spp", total=len(passes), quiet=quiet) as advance:
         for lights, ambient in passes:
-            d = _build(mi, scene, spp, bsdf, lights, components, ambient)
+            d = _build(mi, scene, spp, bsdf, lights, components, ambient, pixel_centres=pixel_centres)
             img = np.asarray(mi.render(mi.load_dict(d), seed=int(seed), spp=int(spp)), np.float32)
             rgb = img[..., :3] if rgb is None else rgb + img[..., :3]
             if alpha is None:

@@ -27,6 +27,12 @@ shadow ray there and, on a closed mesh, the surface itself occludes the light, s
 it samples no light at all. (With `specular_gate` both are zero.) Between the
 smooth normal and the flat triangle, near the terminator, the same happens.
 
+Textures: `rho_d`, `rho_s` and `shininess` each take a nested texture (a
+`bitmap`, evaluated at the hit point's `si.uv`; `shininess` through `eval_1`, so
+one channel) in place of a value; `rho_d_scale` and `rho_s_scale` (RGB, default
+1) multiply the values or the texture lookups, so that `render_mitsuba` folds a
+light's colours into a pass without touching the texels.
+
 Optional properties `light_position` and `attenuation` $(k_c, k_l, k_q)$ undo
 Mitsuba's $1/d^2$ and apply the contract's $1/(k_c + k_l d + k_q d^2)$ instead,
 for a render with that one point light; the default $(0, 0, 1)$ changes nothing.
@@ -43,6 +49,8 @@ def register_gl_phong(mi):
 
     def _color(props, key, default):
         v = props.get(key, default)
+        if isinstance(v, mi.Texture):
+            return v
         if isinstance(v, (int, float)):
             v = [float(v)] * 3
         return mi.Color3f(*[float(x) for x in v]) if isinstance(v, (list, tuple)) else mi.Color3f(v)
@@ -52,7 +60,10 @@ def register_gl_phong(mi):
             mi.BSDF.__init__(self, props)
             self.rho_d = _color(props, "rho_d", 1.0)
             self.rho_s = _color(props, "rho_s", 1.0)
-            self.shininess = mi.Float(float(props.get("shininess", 10.0)))
+            self.rho_d_scale = _color(props, "rho_d_scale", 1.0)
+            self.rho_s_scale = _color(props, "rho_s_scale", 1.0)
+            s = props.get("shininess", 10.0)
+            self.shininess = s if isinstance(s, mi.Texture) else mi.Float(float(s))
             self.specular_gate = bool(props.get("specular_gate", False))
             self.corrected = "light_position" in props
             if self.corrected:
@@ -68,17 +79,20 @@ def register_gl_phong(mi):
             self.m_components = [flags]
             self.m_flags = flags
 
-        def _value(self, si, wo):
+        def _value(self, si, wo, active=True):
             wi = si.wi
             cos_o = mi.Frame3f.cos_theta(wo)
-            diffuse = self.rho_d * dr.maximum(cos_o, 0.0)
+            rho_d = self.rho_d.eval(si, active) if isinstance(self.rho_d, mi.Texture) else self.rho_d
+            rho_s = self.rho_s.eval(si, active) if isinstance(self.rho_s, mi.Texture) else self.rho_s
+            shininess = self.shininess.eval_1(si, active) if isinstance(self.shininess, mi.Texture) else self.shininess
+            diffuse = self.rho_d_scale * rho_d * dr.maximum(cos_o, 0.0)
             x = dr.maximum(dr.dot(mi.reflect(wo), wi), 0.0)
             if self.specular_gate:
                 x = dr.select(cos_o > 0, x, 0.0)
             floor = 1e-19
             pos = x > floor
-            xs = dr.select(pos, dr.exp(self.shininess * dr.log(dr.select(pos, x, 1.0))), 0.0)
-            value = diffuse + self.rho_s * xs
+            xs = dr.select(pos, dr.exp(shininess * dr.log(dr.select(pos, x, 1.0))), 0.0)
+            value = diffuse + self.rho_s_scale * rho_s * xs
             if self.corrected:
                 d = si.p - self.light_position
                 d2 = dr.squared_norm(d)
@@ -88,7 +102,7 @@ def register_gl_phong(mi):
             return value
 
         def eval(self, ctx, si, wo, active=True):
-            return dr.select(active, self._value(si, wo), 0.0)
+            return dr.select(active, self._value(si, wo, active), 0.0)
 
         def pdf(self, ctx, si, wo, active=True):
             return dr.select(active, mi.warp.square_to_cosine_hemisphere_pdf(wo), 0.0)
@@ -106,7 +120,7 @@ def register_gl_phong(mi):
             bs.sampled_type = mi.UInt32(+mi.BSDFFlags.GlossyReflection)
             bs.sampled_component = mi.UInt32(0)
             ok = active & (pdf > 0)
-            weight = dr.select(ok, self._value(si, wo) / dr.select(ok, pdf, 1.0), 0.0)
+            weight = dr.select(ok, self._value(si, wo, ok) / dr.select(ok, pdf, 1.0), 0.0)
             return bs, weight
 
         def traverse(self, callback):
