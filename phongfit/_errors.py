@@ -21,6 +21,7 @@ class PhongfitError(Exception):
     | `phongfit.SceneError` | `ValueError` | a scene (file, dict or option) |
     | `phongfit.ImageError` | `ValueError` | an image file that cannot be read or written |
     | `phongfit.io.MeshFileError` | `ValueError` | a mesh file |
+    | `phongfit.io.ExportError` | `ValueError` | a scene that `save_textured` cannot export |
     | `phongfit.FitError` | `ValueError` | a fit that cannot be set up |
     | `phongfit.DatasetError` | `ValueError` | a dataset folder |
     | `phongfit.batch.JobFileError`, `JobError` | `ValueError` | a job file, one job |

@@ -162,6 +162,7 @@ def test_untextured_scene_and_device_textures(tmp_path):
     assert set(os.listdir(tmp_path / "plain")) == {"scene.json", "mesh.obj", "mesh.mtl"}
     mtl = (tmp_path / "plain" / "mesh.mtl").read_text().splitlines()
     assert "Kd 0.2 0.4 0.6" in mtl and "Ns 30" in mtl and not any(x.startswith("map_") for x in mtl)
+    assert f"Pr {61 ** -0.25:.9g}" in mtl  # Blender's roughness (2 s + 1)^(-1/4)
     back = pf.load_scene(out["scene"])
     assert back.material.to_dict() == scene.material.to_dict()
     x = np.random.default_rng(1).uniform(0, 1, (3, 5, 3)).astype(np.float32)

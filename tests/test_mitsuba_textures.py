@@ -105,6 +105,23 @@ def test_plane_bilinear_and_wrap(mitsuba_available, wrap):
     assert np.abs(img[..., :3] - other)[~edge].max() < 1e-5
 
 
+@pytest.mark.mitsuba
+def test_diffuse_bsdf_takes_a_texture(mitsuba_available):
+    """A physically based target with a bitmap texture: Mitsuba's `diffuse` with
+    reflectance texture R renders as gl_phong with rho_d = R / pi (its BRDF is
+    R / pi; gl_phong's has no 1 / pi), texel for texel."""
+    rng = np.random.default_rng(6)
+    R = rng.uniform(0.0, 1.0, (N, N, 3))
+    scene = _plane_scene(material={"rho_a": 0.0, "rho_d": pf.Texture(R / np.pi), "rho_s": 0.0},
+                         components=("diffuse", "specular"))
+    a = pfm.render_mitsuba(scene, pixel_centres=True, bsdf={"type": "diffuse", "reflectance": pf.Texture(R)})
+    b = pfm.render_mitsuba(scene, pixel_centres=True)
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    (light,) = scene.lights
+    l = np.asarray(light.direction) / np.linalg.norm(light.direction)
+    np.testing.assert_allclose(a[..., :3], R / np.pi * np.asarray(light.L_d) * -l[2], rtol=1e-5, atol=1e-6)
+
+
 def _sphere_scene(material, components=("diffuse",)):
     return pf.default_scene(
         mesh={"builtin": "uv_sphere", "rings": 12, "segments": 24},

@@ -9,7 +9,7 @@ EXR, a phongfit scene file that uses them, and an OBJ + MTL (docs/textures.md,
 | `NAME.png` per texture | 16-bit; `rho_a`, `rho_d`, `rho_s`: sRGB-encoded colour (colour-science's exact curve), clipped to [0, 1]; `shininess`: Blender's roughness $r = (2s + 1)^{-1/4}$, linear ("Non-Color"); `normal_map`: $(n + 1) / 2$, linear ("Non-Color") |
 | `NAME.exr` per texture | linear float32, the texels themselves (`normal_map`: $(n + 1) / 2$, as the scene reader expects); R, G, B or one Y channel |
 | `scene.json` | the scene, its mesh `{"path": "mesh.obj"}` and each texture `{"texture": "NAME.exr", "wrap": ...}` (or the PNGs with `textures="png"`; the shininess stays EXR: a PNG holds a roughness, not the exponent) |
-| `mesh.obj`, `mesh.mtl` | `v` / `vt` / `vn` per vertex that a face uses (the mesh's own coordinates: `scene.json` keeps the model matrix), `f v/vt/vn`, `mtllib`, `usemtl`; MTL `Ka` `Kd` `Ks` `Ns` (`Ns` = s, the reflection-vector exponent) and `map_Ka`, `map_Kd`, `map_Ks`, `map_Ns`, `map_Bump` / `norm` naming the PNGs |
+| `mesh.obj`, `mesh.mtl` | `v` / `vt` / `vn` per vertex that a face uses (the mesh's own coordinates: `scene.json` keeps the model matrix), `f v/vt/vn`, `mtllib`, `usemtl`; MTL `Ka` `Kd` `Ks` `Ns` (`Ns` = s, the reflection-vector exponent), `Pr` (its roughness, below), `illum 2` and `map_Ka`, `map_Kd`, `map_Ks`, `map_Ns`, `map_Bump` / `norm` naming the PNGs |
 
 The shininess PNG holds a roughness because Blender's OBJ importer links
 `map_Ns` to the Principled BSDF's Roughness input (as data). The mapping is
@@ -133,9 +133,10 @@ def _rgb_text(v) -> str:
 
 def _mtl_text(material, pngs: dict) -> str:
     lines = [
-        "# phongfit material (docs/textures.md, Blender). map_Ns holds Blender's Principled roughness",
-        "# r = (2 s + 1)^(-1/4), not MTL's multiplier of Ns (Blender links map_Ns to Roughness).",
-        "# PNGs: map_Ka/map_Kd/map_Ks sRGB 16-bit; map_Ns and map_Bump/norm linear (Non-Color).",
+        "# phongfit material (docs/textures.md, Blender). Ns is the exponent s; Pr and map_Ns hold",
+        "# Blender's Principled roughness r = (2 s + 1)^(-1/4) (map_Ns: not MTL's multiplier of Ns;",
+        "# Blender links map_Ns to Roughness). PNGs: map_Ka/map_Kd/map_Ks sRGB 16-bit;",
+        "# map_Ns and map_Bump/norm linear: set their Image Texture nodes to Non-Color.",
         f"newmtl {MATERIAL_NAME}",
     ]
     for k, key in _MTL_VALUES.items():
@@ -144,6 +145,7 @@ def _mtl_text(material, pngs: dict) -> str:
     s = material.shininess
     ns = float(np.mean(np.asarray(s.texels))) if isinstance(s, Texture) else float(np.asarray(s))
     lines.append(f"Ns {ns:.9g}")
+    lines.append(f"Pr {float(roughness_from_shininess(ns)):.9g}")  # the PBR extension: Blender's Roughness
     lines.append("illum 2")
     for k, key in _MTL_MAPS.items():
         if k in pngs:
