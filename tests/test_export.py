@@ -199,6 +199,8 @@ def test_failed_export_writes_nothing(tmp_path, monkeypatch):
 
 def test_bad_input_is_one_line(tmp_path):
     scene = _scene()
+    with pytest.raises(pio.ExportError, match="expected a phongfit Scene, got Material"):
+        pio.save_textured(scene.material, tmp_path / "x")
     with pytest.raises(pio.ExportError, match="textures: expected 'exr' or 'png'"):
         pio.save_textured(scene, tmp_path / "x", textures="tiff")
     with pytest.raises(pio.ExportError, match="no such folder"):

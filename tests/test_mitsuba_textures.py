@@ -216,6 +216,7 @@ def test_bridge_texture_reads_back(mitsuba_available, wrap, channels):
 
 
 @pytest.mark.mitsuba
+@pytest.mark.slow
 def test_mitsuba_file_texture_reads_back(mitsuba_available, tmp_path):
     """A Mitsuba scene file whose diffuse BSDF has a bitmap from a PNG (8- and
     16-bit sRGB) reads back as phongfit reads the same PNG (Mitsuba decodes

@@ -174,6 +174,20 @@ def _textures(scene) -> dict:
     return out
 
 
+def _scene_dict(scene) -> dict:
+    """`scene.to_dict()` without the mesh's arrays and the textures' texels as
+    lists (they are replaced by file names): the same keys, from a copy whose
+    mesh is one triangle and whose textures are zeros."""
+    import equinox as eqx
+
+    small = Mesh(np.eye(3), np.array([[0, 1, 2]]))
+    material = scene.material
+    for k in MATERIAL_PARAMETERS:
+        if isinstance(getattr(material, k), Texture):
+            material = eqx.tree_at(lambda m, k=k: getattr(m, k), material, np.array(1.0))
+    return eqx.tree_at(lambda s: (s.mesh, s.material), scene, (small, material)).to_dict()
+
+
 def save_textured(scene, folder, *, textures: str = "exr") -> dict:
     """Write a scene's textures, a scene file that uses them and an OBJ + MTL that
     Blender imports with the textures attached (module docstring), whole or not
@@ -196,6 +210,8 @@ def save_textured(scene, folder, *, textures: str = "exr") -> dict:
     Raises `ExportError` (one line; nothing written) for normal-map geometry, a
     traced texture, a bad `textures` value, or a folder that cannot be written.
     """
+    if not (hasattr(scene, "mesh") and hasattr(scene, "material") and hasattr(scene, "to_dict")):
+        raise ExportError(f"save_textured: expected a phongfit Scene, got {type(scene).__name__}")
     if textures not in ("exr", "png"):
         raise ExportError(f"textures: expected 'exr' or 'png', got {textures!r}")
     if not isinstance(scene.mesh, Mesh):
@@ -244,7 +260,7 @@ def _write_all(scene, folder: str, maps: dict, textures: str) -> dict:
             if use_png:
                 entry["colorspace"] = "srgb" if kind == "colour" else "linear"
             entries[name] = entry
-        d = scene.to_dict()
+        d = _scene_dict(scene)
         mesh = {"path": OBJ_FILE}
         if "normal_map" in entries:
             mesh["normal_map"] = entries["normal_map"]
