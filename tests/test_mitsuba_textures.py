@@ -278,3 +278,24 @@ def test_normal_map_is_refused():
     scene = pf.default_scene(mesh={"builtin": "plane", "normal_map": normal})
     with pytest.raises(SceneError, match="mesh.normal_map: the Mitsuba bridge does not take"):
         pfm.render_mitsuba(scene)
+
+
+@pytest.mark.mitsuba
+@pytest.mark.slow
+def test_experiment_quick(mitsuba_available, tmp_path):
+    """experiments/mitsuba_textures.py --quick runs and its facts hold: the
+    pixel-centre render of the textured plane is the closed form to float32
+    rounding, and the exported rho_d reads back exactly (float32)."""
+    import importlib.util
+    import json
+    import os
+
+    path = os.path.join(os.path.dirname(__file__), "..", "experiments", "mitsuba_textures.py")
+    spec = importlib.util.spec_from_file_location("mitsuba_textures", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    results = module.main(["--quick", "--out", str(tmp_path)])
+    assert results["accuracy"]["max_abs_error"] < 1e-4
+    assert results["render"]["textured_s"] > 0 and results["render"]["untextured_s"] > 0
+    assert results["export"]["rho_d_exr_exact_to_float32"] and results["export"]["files"] == 13
+    assert json.loads((tmp_path / "results.json").read_text()) == results
