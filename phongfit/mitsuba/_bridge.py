@@ -354,7 +354,7 @@ def render_mitsuba(
       terminal; default: `PHONGFIT_QUIET`).
     - `pixel_centres`: one sample per pixel, at its centre (a `stratified`
       sampler, 1 sample, no jitter; `spp` is ignored), as phongfit samples
-      pixels: with delta lights and no textures' noise this render has no
+      pixels: with delta lights nothing else is sampled, so the render has no
       Monte-Carlo noise at all, and coverage is 0 or 1.
 
     **Returns:** `(H, W, 4)` float32, linear RGB and coverage alpha (the film's
