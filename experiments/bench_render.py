@@ -1,68 +1,67 @@
-"""Frame times of phongfit's renderer against Mesa's llvmpipe and jaxrenderer.
+"""Frame times of phongfit's renderer against Mesa's llvmpipe, in paired rounds.
 
 The scene: a unit icosphere (subdivisions 3, 5, 6: 1280, 20480, 81920
 triangles), Phong shading, the default scene's one point light and material, a
 512x512 image, written as a scene file (experiments/out/bench_render/
 scene_SUBDIV_SIZE.json) and read back with `pf.load_scene`, as a user does. Every
 frame moves the eye by 0.01 rad about the target (around the up axis), so no frame
-can reuse the previous one's result. The moved scenes are made before timing, one
-per frame, by `scene.replace(camera={"eye": [...]})` on the loaded scene (numpy
-leaves, the mesh object kept); none of that is timed.
+can reuse the previous one's result; the moved scenes are made before timing by
+`scene.replace(camera={"eye": [...]})` on the loaded scene (numpy leaves, the mesh
+object kept).
 
-What is timed, per frame (wall clock, `time.perf_counter`):
+**Paired, interleaved rounds.** Each renderer runs in its own process, started
+once and kept warm (its scenes loaded, its programs compiled, its warm-up frames
+done): phongfit (this checkout), llvmpipe, and with `--baseline DIR` the phongfit
+of another checkout. The driver then runs `--rounds` rounds (at least 5); in a
+round each process in turn (phongfit, llvmpipe, baseline: A B A B ...) renders
+`--frames` frames while the others wait idle on a pipe, and reports their median.
+The result per size is the median over the rounds of the per-round ratio
+phongfit / llvmpipe, with its min-max and interquartile range: a round's two sides
+ran seconds apart, so a noisy minute moves both, and one noisy round moves one
+ratio of several. The share of the cores other processes used during each round
+is recorded ("others' load", from /proc/stat).
 
-- phongfit, "pf.render" (the main column): `np.asarray(pf.render(scene))` on the
-  moved numpy scene: the conversion of the scene to JAX arrays, the clip-space
-  transform, the visibility pass (float64 edge functions, its capacity taken from
-  the previous frame), the compiled barycentrics + shading + image call, and the
-  read-back of the image into numpy (which waits for the result). This is the
-  call a user makes.
-- phongfit, "to_jax": the same, on scenes converted to JAX arrays
-  (`pf.to_jax(scene)`) before timing (the second column; the conversion is then
-  not in the frame). After the main column's first call, the two columns' frames
-  alternate in the same process (numpy scene, converted scene, ...).
-- llvmpipe: `phongfit.gl.GLRenderer().render(scene)` on the same moved numpy
-  scenes (the project's GLSL shaders through moderngl on Mesa's llvmpipe, EGL,
-  float32 framebuffer): the uniforms (view-projection and normal matrices computed
-  in numpy, lights, material), clear, one draw, the float32 read-back into numpy
-  and the flip to top row first (the layout `pf.render` returns, so both sides pay
-  for it). Context, programs, vertex and index buffers and the framebuffer are
-  made once, before timing; the worker checks that the buffers are not re-made
-  during the frames (`scene.replace` keeps the mesh object). As a check that this
-  includes nothing a GL user would not pay, the worker also times the least a GL
-  frame with a moved eye and the same image can cost: write the `view_projection`
-  and `eye` uniforms, clear, draw, `fbo.read`, flip (no other uniforms, no state
-  calls); it is reported as "llvmpipe lean", with the ratio to it. The
-  difference is moderngl's Python work for the other uniforms (lights, material,
-  normal matrix: a GL application with a moving eye would not re-send them).
-- jaxrenderer 0.3.2 (its own venv): one jitted frame of `renderer.render` with a
-  Phong point-light shader, read back into numpy (experiments/jaxrenderer_driver.py).
+What one frame is:
 
-Each renderer, checkout and size runs in a fresh subprocess, started once the
-machine is idle (other processes below `--idle-below` of the cores, waiting at most
-`--idle-wait` s; the share they took during each worker is reported as "others'
-load", from /proc/stat: see bench_latency.py), so that its compile
-time and peak resident memory (`getrusage` ru_maxrss: the whole process, Python,
-JAX or Mesa included) are its own; `--baseline DIR` also times the phongfit of
-another checkout (its own `.venv/bin/python` if it has one, `PYTHONPATH=DIR`), in
-the same run, next to this one. Reported: the median of the timed frames after
-warm-up frames (at least 7 frames); compile = the first call minus that median
-(the first call of the main column, in a fresh process: tracing, compiling, and
-the eager conversions' first dispatch). The workers get `PHONGFIT_CACHE_DIR` set to
-a new, empty folder each (removed after), so that the compile time is a first
-run's and nothing is read from or written to `~/.cache/phongfit`; `--cache-dir`
-names another folder (or `off`).
+- phongfit, `pf.render`: `np.asarray(pf.render(scene))` on the moved numpy
+  scene: conversion of the scene's small leaves, the visibility pass, the
+  compiled shading and image, and the read-back into numpy (which waits for the
+  result). This is the call a user makes.
+- llvmpipe: `phongfit.gl.GLRenderer().render(scene)` on the same moved scenes
+  (the project's GLSL shaders through moderngl on Mesa's llvmpipe, EGL, float32
+  framebuffer): uniforms, clear, one draw, the float32 read-back and the flip to
+  top row first. Context, programs, buffers and framebuffer are made before the
+  rounds.
 
-    python experiments/bench_render.py             # full run, writes docs/performance.md
-    python experiments/bench_render.py --quick     # 2 sizes, fewer frames, no jaxrenderer, no big scene
-    python experiments/bench_render.py --baseline /work/wt/baseline --no-docs
+**Compile time apart.** Each phongfit process starts with an empty
+`PHONGFIT_CACHE_DIR` (a new folder, removed after; `--cache-dir` names another):
+its first frame of each size (tracing, compiling, first dispatch) minus the
+median warm frame is reported as "compile s", and never enters a round.
+
+**Stages.** After the rounds, the phongfit process times its frame's stages, each
+as a program of its own on the same frames (so their sum exceeds the fused
+frame, which XLA runs as one program after the visibility pass): visibility
+(`prepare`, waiting for the visible triangle of every pixel), gather /
+interpolation (`frame.points()`: barycentrics, the interpolated world position
+and normal), shading (`shade_points`), compose (over the background, alpha,
+flip to top row first: `_render.compose`) and copy to host (`np.asarray` of the
+finished image). Each in ms and in ns per pixel, next to a floor: the bytes a
+stage must touch per pixel over the memory bandwidth, and its arithmetic per
+pixel over the FLOP rate, both measured in the same process (numpy copy and a
+jitted `x * a + b` over 64 MiB: bandwidth; a jitted float32 Horner polynomial
+over 1 Mi elements, in cache: the element-wise FLOP rate XLA reaches). The
+bytes and operation counts per stage are the model in `STAGE_MODEL` (per
+pixel, per covered pixel, per candidate fragment), written down there.
+
+    python experiments/bench_render.py                 # full run, writes docs/performance.md
+    python experiments/bench_render.py --quick         # smoke test: 2 tiny sizes, 5 short rounds, no docs
+    python experiments/bench_render.py --baseline /work/main --no-docs
 """
 
 import argparse
 import json
 import os
 import platform
-import resource
 import shutil
 import subprocess
 import sys
@@ -79,6 +78,29 @@ OUT = ROOT / "experiments" / "out" / "bench_render"
 DOC = ROOT / "docs" / "performance.md"
 FIG = ROOT / "docs" / "figures" / "perf_frame_time.png"
 TRIANGLES = {k: 20 * 4**k for k in range(9)}
+STAGES = ("visibility", "gather", "shading", "compose", "copy")
+
+#: What a stage must touch and compute, the floor's model: bytes and float
+#: operations per pixel (`px`), per covered pixel (`cov`) and per candidate
+#: fragment (`cand`, a bounding-box pixel the visibility pass tests), for float32
+#: images. visibility: a 64-bit depth key per pixel written, read and turned into
+#: a 4-byte id; per candidate three edge functions and the depth plane (4 x 2
+#: multiply-adds) and the key's read-modify-write (16 B). gather: per pixel the id
+#: read (4 B) and per covered pixel the 27 vertex values of its triangle (clip x,
+#: y, w; world position; normal: 108 B) gathered and the position and normal
+#: written (24 B); about 60 operations (barycentrics 25, interpolation 27, the
+#: normalisation 8). shading: per covered pixel position and normal read (24 B),
+#: RGBA written (16 B); about 100 operations (light and eye directions, two
+#: normalisations, n.l, the reflection, r.e, log1p and exp of the lobe, three
+#: channels). compose: RGBA and coverage read, the flipped image written (33 B).
+#: copy: the image read and written once (32 B).
+STAGE_MODEL = {
+    "visibility": {"bytes": {"px": 20, "cand": 16}, "flops": {"cand": 16}},
+    "gather": {"bytes": {"px": 4, "cov": 132}, "flops": {"cov": 60}},
+    "shading": {"bytes": {"cov": 40}, "flops": {"cov": 100}},
+    "compose": {"bytes": {"px": 33}, "flops": {}},
+    "copy": {"bytes": {"px": 32}, "flops": {}},
+}
 
 
 # -- the scene -----------------------------------------------------------------
@@ -108,14 +130,10 @@ def scene_file(subdivisions: int, size: int) -> Path:
     path = OUT / f"scene_{subdivisions}_{size}.json"
     text = json.dumps(scene_dict(subdivisions, size), indent=1)
     if not path.exists() or path.read_text() != text:
-        path.write_text(text)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_text(text)
+        os.replace(tmp, path)
     return path
-
-
-def load(args):
-    import phongfit as pf
-
-    return pf.load_scene(args.scene_file)
 
 
 def eyes(scene, n: int, step: float = 0.01) -> np.ndarray:
@@ -137,155 +155,292 @@ def moved_scenes(scene, n: int):
     return [scene.replace(camera={"eye": e.tolist()}) for e in eyes(scene, n)]
 
 
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+# -- the workers (one warm process per renderer) ----------------------------------
 
 
-def current_rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
+class _Frames:
+    """A size's moved scenes, handed out in order, so that no two frames of a
+    process (warm-up, rounds, stages) see the same eye."""
+
+    def __init__(self, scene, n):
+        self.scenes = moved_scenes(scene, n)
+        self.i = 0
+
+    def take(self, n):
+        out = [self.scenes[(self.i + j) % len(self.scenes)] for j in range(n)]
+        self.i += n
+        return out
 
 
-def _summary(first, times):
-    med = float(np.median(times))
-    return {
-        "first_call_s": first,
-        "frame_ms": [1e3 * t for t in times],
-        "median_ms": 1e3 * med,
-        "min_ms": 1e3 * float(np.min(times)),
-        "compile_s": first - med,
-    }
-
-
-def _time_frames(frame, items, warmup):
-    """(first call seconds, timed frame seconds): `frame(items[0])` first, then the
-    rest, the first `warmup - 1` of them untimed."""
-    t0 = time.perf_counter()
-    out = frame(items[0])
-    first = time.perf_counter() - t0
+def _timed(frame, scenes):
     times = []
-    for i, x in enumerate(items[1:]):
+    for s in scenes:
         t0 = time.perf_counter()
-        out = frame(x)
-        dt = time.perf_counter() - t0
-        if i >= warmup - 1:
-            times.append(dt)
-    return first, times, out
+        frame(s)
+        times.append(time.perf_counter() - t0)
+    return times
 
 
-# -- workers (one per subprocess) ------------------------------------------------
-
-
-def work_phongfit(args):
+def _phongfit_side(args):
     import jax
 
     import phongfit as pf
 
-    to_jax = getattr(pf, "to_jax", None)
-    if to_jax is None:  # older layouts
-        from phongfit._render import to_jax
-    scene = load(args)
-    n = args.warmup + args.frames  # the first call, warmup - 1 untimed frames, then `frames` timed ones
-    scenes = moved_scenes(scene, n)
-    rss_before = current_rss_mb()
-    out = {"triangles": int(np.asarray(scene.mesh.faces).shape[0]), "size": args.size, "phongfit": pf.__file__}
+    def frame(s):
+        return np.asarray(pf.render(s))
 
-    # The main column: the public call, numpy scene in, numpy image out. Its first
-    # call (compile) comes first; then, with the second column, the frames of the
-    # two columns alternate (numpy scene, converted scene, ...), so that neither
-    # gets the quieter or the noisier part of the process's life.
-    frame = lambda s: np.asarray(pf.render(s))  # noqa: E731
-    if args.main_only:
-        first, times, img = _time_frames(frame, scenes, args.warmup)
-        out["render"] = _summary(first, times)
-    else:
-        converted = [to_jax(s) for s in scenes]  # scenes converted to JAX arrays before timing
-        jax.block_until_ready(converted)
-        t0 = time.perf_counter()
-        img = frame(scenes[0])
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        frame(converted[0])
-        first_converted = time.perf_counter() - t0
-        times, times_converted = [], []
-        for i in range(1, len(scenes)):
-            for s, ts in ((scenes[i], times), (converted[i], times_converted)):
-                t0 = time.perf_counter()
-                img = frame(s)
-                dt = time.perf_counter() - t0
-                if i >= args.warmup:
-                    ts.append(dt)
-        out["render"] = _summary(first, times)
-        out["to_jax"] = _summary(first_converted, times_converted)
-    try:  # diagnostics; not every version has them public
-        c0 = to_jax(scenes[0])
-        out["fragment_count"] = int(pf.fragment_count(pf.transform(c0).pos_clip, c0.mesh.faces, (args.size, args.size)))
-    except Exception as err:  # noqa: BLE001
-        out["diagnostics_error"] = f"{type(err).__name__}: {err}"
-    out["coverage"] = float(img[..., 3].mean())
-    out["rss_before_mb"] = rss_before
-    out["peak_rss_mb"] = peak_rss_mb()
-    out["jax"] = jax.__version__
-    out["x64"] = bool(jax.config.jax_enable_x64)
-    out["dtype"] = str(img.dtype)
-    return out
+    info = {"phongfit": pf.__file__, "jax": jax.__version__, "x64": bool(jax.config.jax_enable_x64)}
+    return frame, info
 
 
-def work_llvmpipe(args):
+def _gl_side(args):
     from phongfit.gl import GLRenderer
 
-    scene = load(args)
-    n = args.warmup + args.frames  # the first call, warmup - 1 untimed frames, then `frames` timed ones
-    scenes = moved_scenes(scene, n)
-    rss_before = current_rss_mb()
     gl = GLRenderer()
-    first, times, img = _time_frames(gl.render, scenes, args.warmup)
-    out = {"triangles": int(np.asarray(scene.mesh.faces).shape[0]), "size": args.size, "gl": _summary(first, times)}
-    buffers = tuple(id(b) for b in gl._buffers)
-    # Every moved scene shares the mesh object, so no frame re-uploads the buffers.
-    gl.render(scenes[-1])
-    out["buffers_reused"] = buffers == tuple(id(b) for b in gl._buffers) and all(s.mesh is scene.mesh for s in scenes)
-    out["gl_min_frame"] = _summary(*_gl_min_frames(gl, scenes, args.warmup)[:2])
-    out["info"] = gl.info
-    out["coverage"] = float(img[..., 3].mean())
-    out["rss_before_mb"] = rss_before
-    out["peak_rss_mb"] = peak_rss_mb()
-    out["LP_NUM_THREADS"] = os.environ.get("LP_NUM_THREADS", f"unset (default: {os.cpu_count()} = cores)")
-    gl.close()
+    return gl.render, {"info": gl.info, "LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "unset")}
+
+
+def worker(args):
+    """A warm renderer answering the driver on stdin/stdout, one JSON line each way."""
+    import phongfit as pf
+
+    frame, info = (_phongfit_side if args.worker == "phongfit" else _gl_side)(args)
+    per_size = args.rounds * args.frames + args.warmup + 1 + (args.stage_frames + 1) * len(STAGES) + 2
+    sizes, first = {}, {}
+    for k in args.sizes:
+        scene = pf.load_scene(scene_file(k, args.size))
+        fr = sizes[k] = _Frames(scene, per_size)
+        t0 = time.perf_counter()
+        img = frame(fr.take(1)[0])
+        first[k] = time.perf_counter() - t0
+        warm = _timed(frame, fr.take(args.warmup))
+        info.setdefault("coverage", {})[k] = float(np.asarray(img)[..., 3].mean())
+        info.setdefault("warmup_ms", {})[k] = [1e3 * t for t in warm]
+        info.setdefault("dtype", str(np.asarray(img).dtype))
+    print(json.dumps({"ready": True, "first_call_s": first, **info}), flush=True)
+    for line in sys.stdin:
+        cmd = json.loads(line)
+        if cmd.get("quit"):
+            break
+        k = cmd["size"]
+        if cmd.get("stages"):
+            out = stages(sizes[k], args.stage_frames)
+        elif cmd.get("floor"):
+            out = machine_floor()
+        else:
+            c0 = time.process_time()
+            ms = [1e3 * t for t in _timed(frame, sizes[k].take(args.frames))]
+            out = {"frame_ms": ms, "cpu_s": time.process_time() - c0}
+        print(json.dumps(out), flush=True)
+
+
+def stages(frames, n):
+    """Each stage of phongfit's frame as a program of its own, median ms of `n` frames."""
+    import jax
+
+    import phongfit as pf
+    from phongfit._prepare import FrameProgram, prepare
+    from phongfit._render import compose
+    from phongfit._shading import shade_points
+
+    def points(frame):
+        pts = frame.points().points
+        return pts.p, pts.n
+
+    def shading(frame, p, n):
+        spec = frame.spec
+        e = frame.camera.eye_direction(p)
+        return shade_points(p, n, e, frame.light_groups, frame.material, spec.components, spec.specular_gate,
+                            frame.dtype, 4)
+
+    progs = {"gather": FrameProgram(points), "shading": FrameProgram(shading), "compose": FrameProgram(compose)}
+    scenes = frames.take(n + 1)
+    # Warm each program once (compiles: not timed).
+    fr = prepare(scenes[0])
+    p, nrm = progs["gather"](fr)
+    rgba = progs["shading"](fr, p, nrm)
+    jax.block_until_ready(progs["compose"](fr, rgba))
+    times = {s: [] for s in STAGES}
+    for s in scenes[1:]:
+        t0 = time.perf_counter()
+        fr = prepare(s)
+        jax.block_until_ready(fr.vis)
+        t1 = time.perf_counter()
+        p, nrm = jax.block_until_ready(progs["gather"](fr))
+        t2 = time.perf_counter()
+        rgba = jax.block_until_ready(progs["shading"](fr, p, nrm))
+        t3 = time.perf_counter()
+        img = jax.block_until_ready(progs["compose"](fr, rgba))
+        t4 = time.perf_counter()
+        np.asarray(img)
+        t5 = time.perf_counter()
+        for name, dt in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+            times[name].append(dt)
+    s0 = scenes[0]
+    c0 = pf.to_jax(s0)
+    h, w = s0.camera.height, s0.camera.width
+    cand = int(pf.fragment_count(pf.transform(c0).pos_clip, c0.mesh.faces, (h, w)))
+    return {"stage_ms": {k: 1e3 * float(np.median(v)) for k, v in times.items()}, "pixels": h * w,
+            "candidates": cand, "covered": int(np.asarray(img)[..., 3].sum())}
+
+
+def machine_floor():
+    """Memory bandwidth and element-wise FLOP rate, measured now (best of 7)."""
+    import jax
+    import jax.numpy as jnp
+
+    def best(f, reps=7):
+        f()
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            f()
+            ts.append(time.perf_counter() - t0)
+        return min(ts)
+
+    n = 16 << 20  # 16 Mi float32 = 64 MiB
+    a = np.ones(n, np.float32)
+    b = np.empty_like(a)
+    bw_np = 2 * a.nbytes / best(lambda: np.copyto(b, a))
+    x = jnp.ones(n, jnp.float32)
+    axpb = jax.jit(lambda x: x * 1.0001 + 0.5)
+    bw_jax = 2 * a.nbytes / best(lambda: axpb(x).block_until_ready())
+    m, terms = 1 << 20, 64
+    y = jnp.linspace(0, 1, m, dtype=jnp.float32)
+
+    def horner(y):
+        acc = jnp.zeros_like(y)
+        for i in range(terms):
+            acc = acc * y + (1.0 + i * 1e-3)
+        return acc
+
+    hj = jax.jit(horner)
+    flops = 2 * terms * m / best(lambda: hj(y).block_until_ready())
+    return {"bandwidth_numpy_GBs": bw_np / 1e9, "bandwidth_jax_GBs": bw_jax / 1e9,
+            "bandwidth_GBs": max(bw_np, bw_jax) / 1e9, "flops_elementwise_G": flops / 1e9}
+
+
+# -- the driver -------------------------------------------------------------------
+
+
+class Side:
+    """One warm worker process."""
+
+    def __init__(self, name, kind, args, python=None, pythonpath=None):
+        self.name = name
+        cmd = [python or sys.executable, __file__, "--worker", kind, "--sizes", *map(str, args.sizes),
+               "--size", str(args.size), "--frames", str(args.frames), "--warmup", str(args.warmup),
+               "--rounds", str(args.rounds), "--stage-frames", str(args.stage_frames)]
+        env = dict(os.environ, PYTHONPATH=str(pythonpath or ROOT))
+        self.cache = None
+        if kind == "phongfit":
+            if args.cache_dir is None:
+                self.cache = tempfile.mkdtemp(prefix="bench_render_cache_")
+            env["PHONGFIT_CACHE_DIR"] = self.cache or args.cache_dir
+        self.p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True, env=env)
+        self.ready = self._read()
+
+    def _read(self):
+        line = self.p.stdout.readline()
+        if not line:
+            err = self.p.stderr.read().strip().splitlines()
+            raise RuntimeError(f"{self.name}: worker failed: {err[-1] if err else self.p.wait()}")
+        return json.loads(line)
+
+    def ask(self, **cmd):
+        self.p.stdin.write(json.dumps(cmd) + "\n")
+        self.p.stdin.flush()
+        return self._read()
+
+    def close(self):
+        if self.p.poll() is None:
+            try:
+                self.p.stdin.write(json.dumps({"quit": True}) + "\n")
+                self.p.stdin.close()
+                self.p.wait(timeout=60)
+            except (OSError, subprocess.TimeoutExpired):
+                self.p.kill()
+        if self.cache:
+            shutil.rmtree(self.cache, ignore_errors=True)
+
+
+def _spread(xs):
+    xs = np.asarray(xs, float)
+    q1, q3 = np.percentile(xs, [25, 75])
+    return {"median": float(np.median(xs)), "min": float(xs.min()), "max": float(xs.max()),
+            "q1": float(q1), "q3": float(q3), "values": xs.tolist()}
+
+
+def floors(st, fl):
+    """Each stage's floor from `STAGE_MODEL`, the measured bandwidth and FLOP rate."""
+    px, cov, cand = st["pixels"], st["covered"], st["candidates"]
+    counts = {"px": px, "cov": cov, "cand": cand}
+    out = {}
+    for name, model in STAGE_MODEL.items():
+        nbytes = sum(v * counts[k] for k, v in model["bytes"].items())
+        nflops = sum(v * counts[k] for k, v in model["flops"].items())
+        t_mem = nbytes / (fl["bandwidth_GBs"] * 1e9)
+        t_ops = nflops / (fl["flops_elementwise_G"] * 1e9)
+        out[name] = {"bytes_per_px": nbytes / px, "flops_per_px": nflops / px, "floor_ms": 1e3 * max(t_mem, t_ops),
+                     "bound": "memory" if t_mem >= t_ops else "arithmetic"}
     return out
 
 
-def _gl_min_frames(gl, scenes, warmup):
-    """The least a GL frame with a moved eye costs for the image `pf.render` returns:
-    after one full `render` (which sets every uniform and state), only
-    `view_projection` and `eye` change; clear, draw, read the float32 colour buffer,
-    flip it to top row first (one copy)."""
-    from phongfit.gl._renderer import _mat, _rgb, view_projection_np
+def run(args):
+    from bench_latency import cpu_ticks
 
-    s0 = scenes[0]
-    gl.render(s0)
-    prog, vao = gl.program(s0.shading), gl._vao(s0.shading)
-    fbo = gl._framebuffer(s0.camera.width, s0.camera.height)
-    mgl = gl._mgl
-    bg = _rgb(s0.background)
-    h, w = s0.camera.height, s0.camera.width
-    # The matrices are what a GL program computes on the host per frame; made here
-    # before timing, as they cost microseconds.
-    uniforms = [(_mat(view_projection_np(s.camera)), _rgb(s.camera.eye)) for s in scenes]
-
-    def frame(u):
-        prog["view_projection"].write(u[0])
-        if "eye" in prog:
-            prog["eye"].value = u[1]
-        fbo.clear(bg[0], bg[1], bg[2], 0.0, depth=1.0)
-        vao.render(mgl.TRIANGLES)
-        data = fbo.read(components=4, dtype="f4")
-        return np.ascontiguousarray(np.frombuffer(data, np.float32).reshape(h, w, 4)[::-1])
-
-    return _time_frames(frame, uniforms, warmup)
+    sides = [Side("phongfit", "phongfit", args)]
+    if not args.no_gl:
+        try:
+            sides.append(Side("llvmpipe", "llvmpipe", args))
+        except RuntimeError as err:
+            print(f"llvmpipe: {err}", file=sys.stderr)
+    if args.baseline:
+        venv = Path(args.baseline) / ".venv" / "bin" / "python"
+        python = args.baseline_python or (str(venv) if venv.exists() else sys.executable)
+        sides.append(Side("baseline", "phongfit", args, python=python, pythonpath=args.baseline))
+    res = {"sizes": []}
+    try:
+        for side in sides:
+            res[side.name] = {k: v for k, v in side.ready.items() if k != "ready"}
+        for k in args.sizes:
+            row = {"subdivisions": k, "triangles": TRIANGLES[k], "rounds": []}
+            for _ in range(args.rounds):
+                rnd = {}
+                for side in sides:  # A B A B ...: the same order every round
+                    c0 = cpu_ticks()
+                    rep = side.ask(size=k)
+                    c1 = cpu_ticks()
+                    rnd[side.name] = {"median_ms": float(np.median(rep["frame_ms"])), "frame_ms": rep["frame_ms"]}
+                    if c0 and c1:  # the share of the cores others used while this side ran
+                        other = max(0.0, (c1[0] - c0[0]) - rep["cpu_s"])
+                        rnd[side.name]["others_frac"] = other / max(c1[1] - c0[1], 1e-9)
+                row["rounds"].append(rnd)
+            for side in sides:
+                row[side.name] = _spread([rnd[side.name]["median_ms"] for rnd in row["rounds"]])
+                first = side.ready["first_call_s"][str(k)]
+                row[side.name]["compile_s"] = first - float(np.median(side.ready["warmup_ms"][str(k)] or [0])) / 1e3
+            if "llvmpipe" in row:
+                for name in ("phongfit", "baseline"):
+                    if name in row:
+                        row[f"{name}/llvmpipe"] = _spread([rnd[name]["median_ms"] / rnd["llvmpipe"]["median_ms"]
+                                                           for rnd in row["rounds"]])
+            if "baseline" in row:
+                row["phongfit/baseline"] = _spread([rnd["phongfit"]["median_ms"] / rnd["baseline"]["median_ms"]
+                                                    for rnd in row["rounds"]])
+            row["busy"] = [max(v.get("others_frac", 0) for v in rnd.values()) for rnd in row["rounds"]]
+            row["stages"] = sides[0].ask(size=k, stages=True)
+            res["sizes"].append(row)
+            print(json.dumps({k: {n: round(v["median"], 3) for n, v in row.items() if isinstance(v, dict) and "median" in v}}),
+                  file=sys.stderr)
+        res["floor"] = sides[0].ask(size=args.sizes[0], floor=True)
+        for row in res["sizes"]:
+            row["floors"] = floors(row["stages"], res["floor"])
+    finally:
+        for side in sides:
+            side.close()
+    return res
 
 
 def run_jaxrenderer(python, subdivisions, size, frames, timeout):
@@ -325,72 +480,16 @@ def run_jaxrenderer(python, subdivisions, size, frames, timeout):
     return out
 
 
-IDLE = {"below": 0.25, "wait": 60.0}  # set from --idle-below / --idle-wait
-CACHE = {"dir": None}  # --cache-dir: None = a new, empty PHONGFIT_CACHE_DIR per worker
-
-
-def run_worker(kind, subdivisions, size, frames, warmup, extra=(), python=None, pythonpath=None):
-    """One worker in a fresh process: `python` (default: this one) with `pythonpath`
-    first on the path (a checkout's phongfit). It starts once other processes use
-    less than IDLE["below"] of the cores (waiting at most IDLE["wait"] s), and the
-    share of the cores they used while it ran is recorded (`others_frac`)."""
-    from bench_latency import cpu_ticks, others_cpu, wait_for_idle
-
-    cmd = [python or sys.executable, __file__, "--worker", kind, "--subdivisions", str(subdivisions),
-           "--size", str(size), "--frames", str(frames), "--warmup", str(warmup),
-           "--scene-file", str(scene_file(subdivisions, size)), *extra]
-    env = dict(os.environ, PYTHONPATH=str(pythonpath or ROOT))
-    # The compile time of a first-time user: the persistent cache (phongfit >= the
-    # cache commit) in a fresh folder, unless --cache-dir names one (or "off").
-    fresh = tempfile.mkdtemp(prefix="bench_render_cache_") if CACHE["dir"] is None else None
-    env["PHONGFIT_CACHE_DIR"] = fresh or CACHE["dir"]
-    waited = wait_for_idle(IDLE["below"], IDLE["wait"])
-    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    load0, t0 = cpu_ticks(), time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
-    wall, load1 = time.perf_counter() - t0, cpu_ticks()
-    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    own = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
-    if fresh:
-        shutil.rmtree(fresh, ignore_errors=True)
-    if p.returncode != 0:
-        return {"error": (p.stderr.strip().splitlines() or [f"exit {p.returncode}"])[-1]}
-    out = json.loads(p.stdout.strip().splitlines()[-1])
-    out.update(others_cpu(load0, load1, own, wall), waited_for_idle_s=waited)
-    return out
-
-
-def pooled(runs):
-    """Workers' results of the same configuration (--repeat): frame times pooled,
-    the median taken again; the first call and compile time: their medians."""
-    runs = [r for r in runs if "error" not in r]
-    if not runs:
-        return {}
-    out = dict(runs[0])
-    for col in ("render", "to_jax", "gl", "gl_min_frame"):
-        if col in runs[0]:
-            frames = [t for r in runs for t in r[col]["frame_ms"]]
-            first = float(np.median([r[col]["first_call_s"] for r in runs]))
-            med = float(np.median(frames))
-            out[col] = {"first_call_s": first, "frame_ms": frames, "median_ms": med, "min_ms": float(np.min(frames)),
-                        "compile_s": float(np.median([r[col]["compile_s"] for r in runs])), "repeats": len(runs)}
-    out["peak_rss_mb"] = float(np.median([r["peak_rss_mb"] for r in runs]))
-    out["others_frac"] = [r.get("others_frac") for r in runs]
-    return out
-
-
 # -- the report --------------------------------------------------------------------
 
 
 def machine():
-    cpu = cpu_model()
-    versions = _versions(("jax", "jaxlib", "numpy", "moderngl"))
     return {
-        "cpu": cpu,
+        "cpu": cpu_model(),
         "cores": os.cpu_count(),
         "python": platform.python_version(),
         "platform": platform.platform(),
-        "versions": versions,
+        "versions": _versions(("jax", "jaxlib", "numpy", "moderngl")),
         "XLA_FLAGS": os.environ.get("XLA_FLAGS"),
         "LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS"),
     }
@@ -400,59 +499,52 @@ def _fmt(x, spec):
     return "–" if x is None else format(x, spec)
 
 
-def _ratio(a, b, spec=".2f"):
-    return _fmt(a / b if a and b else None, spec)
-
-
-def _load(row) -> str:
-    """The largest share of the cores other processes used during this row's workers."""
-    fr = [f for k in ("phongfit", "phongfit_baseline", "llvmpipe") for f in
-          (row.get(k, {}).get("others_frac") or []) if isinstance(row.get(k, {}).get("others_frac"), list) and f is not None]
-    return f"max {max(fr):.0%}" if fr else "–"
+def _ratio_cell(r):
+    if not r:
+        return "–"
+    return f"{r['median']:.2f} ({r['min']:.2f}-{r['max']:.2f}; IQR {r['q1']:.2f}-{r['q3']:.2f})"
 
 
 def table(res) -> str:
-    """The Markdown table of a run (also printed)."""
-    base = bool(res.get("baseline"))
-    head = ["subdiv", "triangles", "pf.render ms", "pf.render / llvmpipe", "to_jax ms", "to_jax / llvmpipe",
-            "compile s", "phongfit peak MB"]
+    """The Markdown tables of a run (also printed)."""
+    base = any("baseline" in r for r in res["sizes"])
+    head = ["subdiv", "triangles", "pf.render ms", "llvmpipe ms", "pf.render / llvmpipe: median (min-max; IQR)",
+            "compile s"]
     if base:
-        head += ["baseline pf.render ms", "baseline to_jax ms", "baseline compile s", "pf.render / baseline"]
-    head += ["llvmpipe ms", "llvmpipe lean ms", "pf.render / lean", "llvmpipe peak MB", "jaxrenderer ms",
-             "others' load"]
+        head += ["baseline ms", "baseline / llvmpipe", "pf.render / baseline", "baseline compile s"]
+    head += ["others' load (busiest round)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in res["sizes"]:
-        pf_, gl, jr, b = r.get("phongfit", {}), r.get("llvmpipe", {}), r.get("jaxrenderer", {}), r.get("phongfit_baseline", {})
-        ms = pf_.get("render", {}).get("median_ms")
-        cv = pf_.get("to_jax", {}).get("median_ms")
-        gl_ms = gl.get("gl", {}).get("median_ms")
-        jr_ms = jr.get("median_ms")
-        cells = [r["subdivisions"], r["triangles"], _fmt(ms, ".1f"), _ratio(ms, gl_ms), _fmt(cv, ".1f"), _ratio(cv, gl_ms),
-                 _fmt(pf_.get("render", {}).get("compile_s"), ".1f"), _fmt(pf_.get("peak_rss_mb"), ".0f")]
-        if "error" in pf_:
-            cells[2] = f"error: {pf_['error']}"
+        pf_, gl, b = r.get("phongfit", {}), r.get("llvmpipe", {}), r.get("baseline", {})
+        cells = [r["subdivisions"], r["triangles"], _fmt(pf_.get("median"), ".1f"), _fmt(gl.get("median"), ".1f"),
+                 _ratio_cell(r.get("phongfit/llvmpipe")), _fmt(pf_.get("compile_s"), ".1f")]
         if base:
-            bms = b.get("render", {}).get("median_ms")
-            cells += [_fmt(bms, ".1f") if "error" not in b else f"error: {b['error']}",
-                      _fmt(b.get("to_jax", {}).get("median_ms"), ".1f"),
-                      _fmt(b.get("render", {}).get("compile_s"), ".1f"), _ratio(ms, bms)]
-        cells += [_fmt(gl_ms, ".1f") if "error" not in gl else f"error: {gl['error']}",
-                  _fmt(gl.get("gl_min_frame", {}).get("median_ms"), ".1f"),
-                  _ratio(ms, gl.get("gl_min_frame", {}).get("median_ms")), _fmt(gl.get("peak_rss_mb"), ".0f"),
-                  _fmt(jr_ms, ".0f") if jr_ms else jr.get("note", jr.get("error", "–")),
-                  _load(r)]
+            cells += [_fmt(b.get("median"), ".1f"), _ratio_cell(r.get("baseline/llvmpipe")),
+                      _ratio_cell(r.get("phongfit/baseline")), _fmt(b.get("compile_s"), ".1f")]
+        cells.append(f"{max(r['busy']):.0%}" if r.get("busy") else "–")
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
-    big = res.get("big")
-    if big:
-        b = big.get("phongfit", {})
-        lines += ["", f"Scaling: {big['size']}x{big['size']} pixels, icosphere subdivisions {big['subdivisions']} "
-                  f"({big['triangles']} triangles): " + (
-                      f"{_fmt(b['render'].get('median_ms'), '.0f')} ms a frame (pf.render, median of "
-                      f"{len(b['render']['frame_ms'])}), compile {_fmt(b['render'].get('compile_s'), '.1f')} s, "
-                      f"peak resident memory {_fmt(b.get('peak_rss_mb'), '.0f')} MB "
-                      f"({_fmt(b.get('peak_rss_mb', 0) / 1024, '.2f')} GiB; {_fmt(b.get('rss_before_mb'), '.0f')} MB "
-                      f"before the first frame), {b.get('fragment_count')} candidate fragments "
-                      f"(capacity {b.get('capacity')})." if "render" in b else f"failed: {b.get('error')}")]
+    lines += ["", "Stages of phongfit's frame (each its own program; median of "
+              f"{res['stage_frames']} frames), ms and ns per pixel, against the floor:", ""]
+    head = ["triangles", "candidates / px", "covered / px"]
+    for s in STAGES:
+        head += [f"{s} ms", f"{s} ns/px", f"{s} floor ns/px"]
+    head += ["sum ms", "fused frame ms", "floor sum ms"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in res["sizes"]:
+        st, fl = r["stages"], r["floors"]
+        px = st["pixels"]
+        cells = [r["triangles"], f"{st['candidates'] / px:.2f}", f"{st['covered'] / px:.2f}"]
+        for s in STAGES:
+            ms = st["stage_ms"][s]
+            cells += [f"{ms:.2f}", f"{1e6 * ms / px:.1f}", f"{1e6 * fl[s]['floor_ms'] / px:.2f} ({fl[s]['bound'][:3]})"]
+        cells += [f"{sum(st['stage_ms'].values()):.1f}", _fmt(r.get("phongfit", {}).get("median"), ".1f"),
+                  f"{sum(f['floor_ms'] for f in fl.values()):.2f}"]
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
+    f = res["floor"]
+    lines += ["", f"Measured in the phongfit process: memory bandwidth {f['bandwidth_GBs']:.1f} GB/s (numpy copy "
+              f"{f['bandwidth_numpy_GBs']:.1f}, jitted x*a+b {f['bandwidth_jax_GBs']:.1f}; bytes read + written), "
+              f"element-wise float32 rate {f['flops_elementwise_G']:.1f} GFLOP/s (jitted Horner polynomial, "
+              "1 Mi elements)."]
     return "\n".join(lines) + "\n"
 
 
@@ -462,32 +554,31 @@ def write_docs(res):
         "# Performance",
         "",
         "Frame times of `phongfit.render` against Mesa's llvmpipe (the project's GLSL shaders",
-        "through moderngl) and jaxrenderer 0.3.2, on the CPU, measured by",
-        "`experiments/bench_render.py` (generated file: rerun the script to update it).",
+        "through moderngl), on the CPU, measured by `experiments/bench_render.py` (generated",
+        "file: rerun the script to update it; its docstring says what is timed).",
         "",
         f"Scene: unit icosphere, Phong shading, one point light, {res['size']}x{res['size']} pixels,",
-        "loaded from a scene file with `pf.load_scene`; the eye moved by 0.01 rad every frame",
-        "(`scene.replace(camera=...)`, before timing). Times are medians of "
-        f"{res['frames']} frames after {res['warmup']} warm-up frames;",
-        "compile = first call minus the median; peak MB = the peak resident memory (ru_maxrss) of a",
-        "fresh process that rendered only that configuration (Python and the library included).",
+        "loaded from a scene file with `pf.load_scene`; the eye moved by 0.01 rad every frame.",
+        f"Each renderer is a warm process of its own; {res['rounds']} paired rounds, in each of which",
+        f"phongfit and then llvmpipe{' and then the baseline' if res.get('baseline') else ''} render "
+        f"{res['frames']} frames (their median), the others idle. The ratio is the median over the",
+        "rounds of the per-round ratio, with its min-max and interquartile range; the ms columns are",
+        "the medians of the per-round medians. compile s: a fresh process's first frame of that size",
+        "(empty cache) minus a warm frame.",
         "",
         table(res),
-        "- *pf.render*: `np.asarray(pf.render(scene))` on the moved numpy scene, as a user calls it:",
-        "  the conversion to JAX arrays, clip-space transform, visibility (float64 edge functions),",
-        "  barycentrics, Phong shading and the image, read back into numpy. *to_jax*: the same call on",
-        "  scenes converted with `pf.to_jax` before timing.",
-        "- llvmpipe: `phongfit.gl.GLRenderer().render(scene)` on the same scenes: uniforms, clear, draw,",
-        "  float32 read-back and flip to top row first; *lean*: only the view-projection and eye",
-        "  uniforms, clear, draw, read-back, flip (the least a GL frame with a moved eye costs);",
-        f"  {res['llvmpipe_info'].get('renderer')}, LP_NUM_THREADS {res['lp_num_threads']}.",
-        "- jaxrenderer: the same mesh, camera, light and material through a custom Phong point-light",
-        "  `Shader` on its `renderer.render` pipeline (jax 0.4.13); it tests every pixel against every",
-        "  triangle, so its cost grows with pixels times triangles. Sizes it could not finish in time",
-        "  are marked; see `jaxrenderer_driver.py` for what differs.",
+        "- *pf.render*: `np.asarray(pf.render(scene))` on the moved numpy scene, as a user calls it.",
+        "- *llvmpipe*: `phongfit.gl.GLRenderer().render(scene)` on the same scenes: uniforms, clear, draw,",
+        f"  float32 read-back, flip to top row first; {res['llvmpipe_info'].get('renderer', '?')}, "
+        f"LP_NUM_THREADS {res['lp_num_threads']}.",
+        "- *stages*: visibility = `prepare` until the visible triangle of every pixel is known; gather =",
+        "  barycentrics and the interpolated position and normal; shading = `shade_points`; compose =",
+        "  over the background, alpha, flip; copy = the finished image into numpy. The floor of a stage",
+        "  is the larger of its bytes over the bandwidth and its operations over the FLOP rate",
+        "  (`STAGE_MODEL` in the script: an estimate of what the stage must do, not a measurement).",
     ]
     if res.get("baseline"):
-        lines.append(f"- *baseline*: {res['baseline']}, timed in the same run.")
+        lines.append(f"- *baseline*: {res['baseline']}, timed in the same rounds.")
     lines += [
         "",
         "## Machine and command",
@@ -496,152 +587,79 @@ def write_docs(res):
         "- versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()),
         f"- XLA_FLAGS: {m['XLA_FLAGS']}; load average before / after: {res['load_before']} / {res['load_after']}",
         f"- command: `{res['command']}` ({res['date']})",
-        "",
-        "![frame time](figures/perf_frame_time.png)",
-        "",
     ]
+    if res.get("note"):
+        lines += ["", res["note"]]
+    if res.get("jaxrenderer"):
+        lines += ["", "jaxrenderer 0.3.2 (its own venv, one process, not paired): " + ", ".join(
+            f"{r.get('triangles')} triangles: {_fmt(r.get('median_ms'), '.0f')} ms" if r.get("median_ms")
+            else f"{r.get('triangles')}: {r.get('error', r.get('note', '?'))}" for r in res["jaxrenderer"])]
+    lines += ["", "Fresh-process start-up (the README example, `phongfit render`, `phongfit fit`, cold and",
+              "warm cache, against the floor of starting JAX) is in [latency.md](latency.md).", ""]
     DOC.parent.mkdir(parents=True, exist_ok=True)
-    DOC.write_text("\n".join(lines))
-
-
-def plot(res):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    series = [
-        ("phongfit (pf.render)", lambda r: r.get("phongfit", {}).get("render", {}).get("median_ms")),
-        ("phongfit (to_jax)", lambda r: r.get("phongfit", {}).get("to_jax", {}).get("median_ms")),
-        ("baseline (pf.render)", lambda r: r.get("phongfit_baseline", {}).get("render", {}).get("median_ms")),
-        ("llvmpipe", lambda r: r.get("llvmpipe", {}).get("gl", {}).get("median_ms")),
-        ("jaxrenderer", lambda r: r.get("jaxrenderer", {}).get("median_ms")),
-    ]
-    for name, get in series:
-        pts = [(r["triangles"], get(r)) for r in res["sizes"] if get(r)]
-        if pts:
-            ax.plot(*zip(*pts), "o-", label=name)
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("triangles (icosphere)")
-    ax.set_ylabel(f"ms per {res['size']}x{res['size']} frame (median)")
-    ax.set_title("Phong shading, one point light, CPU")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    FIG.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(FIG, dpi=120)
+    tmp = DOC.with_suffix(".md.tmp")
+    tmp.write_text("\n".join(lines))
+    os.replace(tmp, DOC)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="sizes 3 and 5, 7 frames, no jaxrenderer, no big scene")
-    ap.add_argument("--sizes", type=int, nargs="*", default=[3, 5, 6], help="icosphere subdivisions (none: only the scaling check)")
+    ap.add_argument("--quick", action="store_true",
+                    help="smoke test: sizes 1 and 2 at 64x64, 5 rounds of 2 frames, no jaxrenderer, no docs")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[3, 5, 6], help="icosphere subdivisions")
     ap.add_argument("--size", type=int, default=512, help="image width = height")
-    ap.add_argument("--frames", type=int, default=9, help="timed frames (median; at least 7)")
-    ap.add_argument("--warmup", type=int, default=2, help="untimed frames after the first call")
-    ap.add_argument("--repeat", type=int, default=1,
-                    help="fresh processes per renderer and size, interleaved; frame times pooled")
-    ap.add_argument("--jaxrenderer-python", default="/tmp/jaxrenderer-venv/bin/python",
-                    help="python of a venv with jaxrenderer==0.3.2 jax==0.4.13 jaxlib==0.4.13")
-    ap.add_argument("--jaxrenderer-frames", type=int, default=2)
-    ap.add_argument("--jaxrenderer-max-frame-s", type=float, default=60.0,
-                    help="try a bigger mesh only if its predicted frame time (pixels x triangles) is below this")
-    ap.add_argument("--no-jaxrenderer", action="store_true")
-    ap.add_argument("--big", type=int, nargs=2, default=[7, 1024], metavar=("SUBDIV", "SIZE"),
-                    help="the scaling check (default: 327680 triangles at 1024x1024; 8 2048 for 1.3M at 2048x2048)")
-    ap.add_argument("--big-frames", type=int, default=3, help="timed frames of the scaling check (pf.render only)")
-    ap.add_argument("--no-big", action="store_true")
-    ap.add_argument("--baseline", metavar="DIR",
-                    help="also time the phongfit of the checkout DIR (PYTHONPATH=DIR), in the same run")
+    ap.add_argument("--rounds", type=int, default=7, help="paired rounds (at least 5)")
+    ap.add_argument("--frames", type=int, default=7, help="frames per side and round (their median)")
+    ap.add_argument("--warmup", type=int, default=3, help="untimed frames after the first call, per size")
+    ap.add_argument("--stage-frames", type=int, default=9, help="frames of the stage breakdown")
+    ap.add_argument("--no-gl", action="store_true", help="phongfit only (no ratio)")
+    ap.add_argument("--baseline", metavar="DIR", help="also time the phongfit of the checkout DIR, in the same rounds")
     ap.add_argument("--baseline-python", metavar="PATH",
                     help="the interpreter for --baseline (default: DIR/.venv/bin/python if there, else this one)")
     ap.add_argument("--baseline-label", help="its name in the docs (default: DIR and its commit)")
-    ap.add_argument("--idle-below", type=float, default=0.25,
-                    help="start each worker once other processes use less than this fraction of the cores")
-    ap.add_argument("--idle-wait", type=float, default=60, help="... waiting at most this many seconds (0: never wait)")
-    ap.add_argument("--cache-dir", help="PHONGFIT_CACHE_DIR for the phongfit workers (default: a new empty "
-                    "folder per worker, so compile times are a first run's; 'off' turns the cache off)")
+    ap.add_argument("--jaxrenderer-python", default="/tmp/jaxrenderer-venv/bin/python",
+                    help="python of a venv with jaxrenderer==0.3.2 (run once per size, not paired)")
+    ap.add_argument("--jaxrenderer-frames", type=int, default=2)
+    ap.add_argument("--no-jaxrenderer", action="store_true")
+    ap.add_argument("--cache-dir", help="PHONGFIT_CACHE_DIR of the phongfit workers (default: a new empty folder each)")
+    ap.add_argument("--note", help="a line for the docs (e.g. the machine's load)")
     ap.add_argument("--results", default="results", help="name of the JSON and Markdown files in experiments/out/bench_render")
-    ap.add_argument("--no-docs", action="store_true", help="do not write docs/performance.md and the figure")
+    ap.add_argument("--no-docs", action="store_true", help="do not write docs/performance.md")
     ap.add_argument("--worker", choices=["phongfit", "llvmpipe"], help=argparse.SUPPRESS)
-    ap.add_argument("--subdivisions", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--scene-file", help=argparse.SUPPRESS)
-    ap.add_argument("--main-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-
-    if args.worker:
-        work = work_phongfit if args.worker == "phongfit" else work_llvmpipe
-        print(json.dumps(work(args)))
-        return
-
-    IDLE.update(below=args.idle_below, wait=args.idle_wait)
-    CACHE["dir"] = args.cache_dir
     if args.quick:
-        args.sizes, args.frames = [3, 5], 7
-        args.no_jaxrenderer = args.no_big = True
-    if args.frames < 7:
-        print(f"warning: --frames {args.frames} < 7: a smoke test, not a measurement", file=sys.stderr)
-    base_python = None
-    if args.baseline:
-        venv = Path(args.baseline) / ".venv" / "bin" / "python"
-        base_python = args.baseline_python or (str(venv) if venv.exists() else sys.executable)
-        if not args.baseline_label:
-            commit = subprocess.run(["git", "-C", args.baseline, "rev-parse", "--short", "HEAD"],
-                                    capture_output=True, text=True).stdout.strip()
-            args.baseline_label = f"{os.path.abspath(args.baseline)} at {commit or '?'} ({base_python})"
+        args.sizes, args.size, args.rounds, args.frames, args.warmup, args.stage_frames = [1, 2], 64, 5, 2, 1, 2
+        args.no_jaxrenderer = args.no_docs = True
+    if args.worker:
+        worker(args)
+        return
+    if args.rounds < 5:
+        print(f"warning: --rounds {args.rounds} < 5: a smoke test, not a measurement", file=sys.stderr)
+    if args.baseline and not args.baseline_label:
+        commit = subprocess.run(["git", "-C", args.baseline, "rev-parse", "--short", "HEAD"],
+                                capture_output=True, text=True).stdout.strip()
+        args.baseline_label = f"{os.path.abspath(args.baseline)} at {commit or '?'}"
     command = "python experiments/bench_render.py " + " ".join(argv if argv is not None else sys.argv[1:])
     res = {
         "machine": machine(),
         "size": args.size,
+        "rounds": args.rounds,
         "frames": args.frames,
         "warmup": args.warmup,
-        "repeat": args.repeat,
+        "stage_frames": args.stage_frames,
         "command": command.strip(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "load_before": " ".join(f"{x:.2f}" for x in os.getloadavg()),
         "lp_num_threads": os.environ.get("LP_NUM_THREADS", f"unset (default = {os.cpu_count()} cores)"),
-        "sizes": [],
         "baseline": args.baseline_label if args.baseline else None,
+        "note": args.note,
     }
+    res.update(run(args))
+    res["llvmpipe_info"] = res.get("llvmpipe", {}).get("info") or {}
     jr_python = None if args.no_jaxrenderer else args.jaxrenderer_python
-    if jr_python and not Path(jr_python).exists():
-        print(f"jaxrenderer: {jr_python} not found, skipped", file=sys.stderr)
-        jr_python = None
-    jr_last = None  # (triangles, frame seconds) of the last jaxrenderer run
-    for k in args.sizes:
-        row = {"subdivisions": k, "triangles": TRIANGLES[k]}
-        runs = {"phongfit": [], "phongfit_baseline": [], "llvmpipe": []}
-        for _ in range(args.repeat):  # interleaved: this checkout, the baseline, llvmpipe, again
-            runs["phongfit"].append(run_worker("phongfit", k, args.size, args.frames, args.warmup))
-            if args.baseline:
-                runs["phongfit_baseline"].append(run_worker("phongfit", k, args.size, args.frames, args.warmup,
-                                                            python=base_python, pythonpath=args.baseline))
-            runs["llvmpipe"].append(run_worker("llvmpipe", k, args.size, args.frames, args.warmup))
-        for name, rs in runs.items():
-            if rs:
-                row[name] = pooled(rs) or rs[0]
-        if jr_python is None:
-            row["jaxrenderer"] = {"note": "not run"}
-        else:
-            predicted = None if jr_last is None else jr_last[1] * TRIANGLES[k] / jr_last[0]
-            if predicted is not None and predicted > args.jaxrenderer_max_frame_s:
-                row["jaxrenderer"] = {"note": f"skipped (~{predicted:.0f} s/frame predicted)"}
-            else:
-                timeout = 60 + 3 * (args.jaxrenderer_frames + 1) * (predicted or args.jaxrenderer_max_frame_s)
-                row["jaxrenderer"] = run_jaxrenderer(jr_python, k, args.size, args.jaxrenderer_frames, timeout)
-                if row["jaxrenderer"].get("median_ms"):
-                    jr_last = (TRIANGLES[k], row["jaxrenderer"]["median_ms"] / 1e3)
-        res["sizes"].append(row)
-        print(json.dumps({k: {n: (v.get("render") or v.get("gl") or v).get("median_ms", v.get("error"))
-                              for n, v in row.items() if isinstance(v, dict)}}), file=sys.stderr)
-    info = next((r["llvmpipe"].get("info") for r in res["sizes"] if "info" in r.get("llvmpipe", {})), {})
-    res["llvmpipe_info"] = info or {}
-    if not args.no_big:
-        k, size = args.big
-        res["big"] = {"subdivisions": k, "size": size, "triangles": TRIANGLES[k],
-                      "phongfit": run_worker("phongfit", k, size, args.big_frames, 1, ["--main-only"])}
+    if jr_python and Path(jr_python).exists():
+        res["jaxrenderer"] = [run_jaxrenderer(jr_python, k, args.size, args.jaxrenderer_frames, 600)
+                              for k in args.sizes if TRIANGLES[k] <= 1280]
     res["load_after"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / f"{args.results}.json").write_text(json.dumps(res, indent=2))
@@ -651,8 +669,7 @@ def main(argv=None):
     print(f"wrote {OUT / (args.results + '.json')} and .md", file=sys.stderr)
     if not args.no_docs:
         write_docs(res)
-        plot(res)
-        print(f"wrote {DOC} and {FIG}", file=sys.stderr)
+        print(f"wrote {DOC}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -32,9 +32,8 @@ from ._shading import shade_points
 def image(frame: Frame) -> Float[Array, "H W 4"]:
     """The image of a prepared scene, top row first."""
     spec = frame.spec
-    k = spec.supersample
     dtype = frame.dtype
-    light_groups, material, background = frame.light_groups, frame.material, frame.background
+    light_groups, material = frame.light_groups, frame.material
     lit = bool(light_groups) and ("diffuse" in spec.components or "specular" in spec.components)
     if lit:
         at = frame.points()
@@ -46,9 +45,16 @@ def image(frame: Frame) -> Float[Array, "H W 4"]:
         # The ambient term (or nothing) needs no shading point at all.
         zero = (jnp.zeros((), dtype),) * 3
         rgba = shade_points(zero, zero, None, light_groups, material, spec.components, dtype=dtype, channels=4)
-    # The colour channels over the background, and the coverage as alpha.
+    return compose(frame, rgba)
+
+
+def compose(frame: Frame, rgba) -> Float[Array, "H W 4"]:
+    """The shaded samples over the background, the coverage as alpha, averaged over
+    the supersamples, top row first (the last stage of `image`)."""
+    k = frame.spec.supersample
+    dtype = frame.dtype
     covered = frame.covered
-    bg = jnp.concatenate([jnp.asarray(background, dtype), jnp.zeros(1, dtype)])
+    bg = jnp.concatenate([jnp.asarray(frame.background, dtype), jnp.zeros(1, dtype)])
     is_alpha = jnp.arange(4) == 3
     img = jnp.where(is_alpha, covered[..., None].astype(dtype), jnp.where(covered[..., None], rgba, bg))
     if k > 1:
@@ -93,4 +99,4 @@ def render(
     return image(frame) if is_traced(frame) else render_program(frame)
 
 
-__all__ = ["render", "image", "transform", "to_jax", "float_dtype", "RenderSpec", "Geometry"]
+__all__ = ["render", "image", "compose", "transform", "to_jax", "float_dtype", "RenderSpec", "Geometry"]
