@@ -79,6 +79,7 @@ DOC = ROOT / "docs" / "performance.md"
 FIG = ROOT / "docs" / "figures" / "perf_frame_time.png"
 TRIANGLES = {k: 20 * 4**k for k in range(9)}
 STAGES = ("visibility", "gather", "shading", "compose", "copy")
+KEEP = "<!-- written by hand below this line: bench_render.py keeps it -->"
 
 #: What a stage must touch and compute, the floor's model: bytes and float
 #: operations per pixel (`px`), per covered pixel (`cov`) and per candidate
@@ -93,13 +94,14 @@ STAGES = ("visibility", "gather", "shading", "compose", "copy")
 #: RGBA written (16 B); about 100 operations (light and eye directions, two
 #: normalisations, n.l, the reflection, r.e, log1p and exp of the lobe, three
 #: channels). compose: RGBA and coverage read, the flipped image written (33 B).
-#: copy: the image read and written once (32 B).
+#: copy: nothing: on the CPU `np.asarray` of a JAX array shares its buffer (the
+#: stage measures the wait and the hand-over).
 STAGE_MODEL = {
     "visibility": {"bytes": {"px": 20, "cand": 16}, "flops": {"cand": 16}},
     "gather": {"bytes": {"px": 4, "cov": 132}, "flops": {"cov": 60}},
     "shading": {"bytes": {"cov": 40}, "flops": {"cov": 100}},
     "compose": {"bytes": {"px": 33}, "flops": {}},
-    "copy": {"bytes": {"px": 32}, "flops": {}},
+    "copy": {"bytes": {}, "flops": {}},
 }
 
 
@@ -383,7 +385,7 @@ def floors(st, fl):
         t_mem = nbytes / (fl["bandwidth_GBs"] * 1e9)
         t_ops = nflops / (fl["flops_elementwise_G"] * 1e9)
         out[name] = {"bytes_per_px": nbytes / px, "flops_per_px": nflops / px, "floor_ms": 1e3 * max(t_mem, t_ops),
-                     "bound": "memory" if t_mem >= t_ops else "arithmetic"}
+                     "bound": "none" if not (nbytes or nflops) else "memory" if t_mem >= t_ops else "arithmetic"}
     return out
 
 
@@ -536,7 +538,8 @@ def table(res) -> str:
         cells = [r["triangles"], f"{st['candidates'] / px:.2f}", f"{st['covered'] / px:.2f}"]
         for s in STAGES:
             ms = st["stage_ms"][s]
-            cells += [f"{ms:.2f}", f"{1e6 * ms / px:.1f}", f"{1e6 * fl[s]['floor_ms'] / px:.2f} ({fl[s]['bound'][:3]})"]
+            floor = "0" if fl[s]["bound"] == "none" else f"{1e6 * fl[s]['floor_ms'] / px:.2f} ({fl[s]['bound'][:3]})"
+            cells += [f"{ms:.2f}", f"{1e6 * ms / px:.1f}", floor]
         cells += [f"{sum(st['stage_ms'].values()):.1f}", _fmt(r.get("phongfit", {}).get("median"), ".1f"),
                   f"{sum(f['floor_ms'] for f in fl.values()):.2f}"]
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
@@ -560,7 +563,7 @@ def write_docs(res):
         f"Scene: unit icosphere, Phong shading, one point light, {res['size']}x{res['size']} pixels,",
         "loaded from a scene file with `pf.load_scene`; the eye moved by 0.01 rad every frame.",
         f"Each renderer is a warm process of its own; {res['rounds']} paired rounds, in each of which",
-        f"phongfit and then llvmpipe{' and then the baseline' if res.get('baseline') else ''} render "
+        f"phongfit and then llvmpipe{' and then the baseline' if res.get('baseline_label') else ''} render "
         f"{res['frames']} frames (their median), the others idle. The ratio is the median over the",
         "rounds of the per-round ratio, with its min-max and interquartile range; the ms columns are",
         "the medians of the per-round medians. compile s: a fresh process's first frame of that size",
@@ -577,8 +580,8 @@ def write_docs(res):
         "  is the larger of its bytes over the bandwidth and its operations over the FLOP rate",
         "  (`STAGE_MODEL` in the script: an estimate of what the stage must do, not a measurement).",
     ]
-    if res.get("baseline"):
-        lines.append(f"- *baseline*: {res['baseline']}, timed in the same rounds.")
+    if res.get("baseline_label"):
+        lines.append(f"- *baseline*: {res['baseline_label']}, timed in the same rounds.")
     lines += [
         "",
         "## Machine and command",
@@ -596,6 +599,10 @@ def write_docs(res):
             else f"{r.get('triangles')}: {r.get('error', r.get('note', '?'))}" for r in res["jaxrenderer"])]
     lines += ["", "Fresh-process start-up (the README example, `phongfit render`, `phongfit fit`, cold and",
               "warm cache, against the floor of starting JAX) is in [latency.md](latency.md).", ""]
+    # The hand-written part of the page (below the marker) is kept as it is.
+    kept = DOC.read_text().split(KEEP, 1) if DOC.exists() else []
+    if len(kept) == 2:
+        lines += [KEEP + kept[1].rstrip("\n"), ""]
     DOC.parent.mkdir(parents=True, exist_ok=True)
     tmp = DOC.with_suffix(".md.tmp")
     tmp.write_text("\n".join(lines))
@@ -625,6 +632,7 @@ def main(argv=None):
     ap.add_argument("--note", help="a line for the docs (e.g. the machine's load)")
     ap.add_argument("--results", default="results", help="name of the JSON and Markdown files in experiments/out/bench_render")
     ap.add_argument("--no-docs", action="store_true", help="do not write docs/performance.md")
+    ap.add_argument("--docs-from", metavar="JSON", help="write docs/performance.md from a results file, run nothing")
     ap.add_argument("--worker", choices=["phongfit", "llvmpipe"], help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.quick:
@@ -632,6 +640,13 @@ def main(argv=None):
         args.no_jaxrenderer = args.no_docs = True
     if args.worker:
         worker(args)
+        return
+    if args.docs_from:
+        res = json.loads(Path(args.docs_from).read_text())
+        if args.note:
+            res["note"] = args.note
+        write_docs(res)
+        print(f"wrote {DOC}", file=sys.stderr)
         return
     if args.rounds < 5:
         print(f"warning: --rounds {args.rounds} < 5: a smoke test, not a measurement", file=sys.stderr)
@@ -651,7 +666,7 @@ def main(argv=None):
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "load_before": " ".join(f"{x:.2f}" for x in os.getloadavg()),
         "lp_num_threads": os.environ.get("LP_NUM_THREADS", f"unset (default = {os.cpu_count()} cores)"),
-        "baseline": args.baseline_label if args.baseline else None,
+        "baseline_label": args.baseline_label if args.baseline else None,
         "note": args.note,
     }
     res.update(run(args))

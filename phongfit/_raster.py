@@ -229,12 +229,17 @@ def visibility64(pos_clip, faces, width: int, height: int):
         z_ndc = ft[:, 9, None, None] * cx + ft[:, 10, None, None] * cy + ft[:, 11, None, None]
         inside = inside & (z_ndc >= -1) & (z_ndc <= 1)
         depth = 0.5 * z_ndc + 0.5
-        pix = jnp.where(inside, py * width + px, npix).reshape(-1)
+        # A candidate outside the triangle carries the empty key (a no-op for the
+        # min), so its index needs no test: the edge functions are evaluated in
+        # one fused pass (the key's), not again in the index's. (Clipped: the
+        # lanes past the last tile may compute any row.)
+        pix = jnp.clip(py * width + px, 0, npix - 1).reshape(-1)
         # The least key wins: the depth in the high bits, quantized down to a
         # multiple of 2^-depth_bits (2^-45 for 2^17 triangles, far finer than a GL
         # depth buffer), the triangle id in the low bits (draw order breaks ties).
         q = jnp.floor(depth * float(2**depth_bits)).astype(jnp.int64).reshape(-1)
         key = (q << id_bits) | jnp.broadcast_to(t[:, None], (chunk, tx * ty)).reshape(-1).astype(jnp.int64)
+        key = jnp.where(inside.reshape(-1), key, empty)
         return zkey.at[pix].min(key, mode="drop")
 
     zkey = jax.lax.fori_loop(0, num_chunks.astype(jnp.int32), key_pass, jnp.full(npix, empty, jnp.int64))

@@ -33,5 +33,5 @@ def test_bench_render_quick_reports_paired_rounds_and_stages(tmp_path):
         st = row["stages"]
         assert set(st["stage_ms"]) == {"visibility", "gather", "shading", "compose", "copy"}
         assert st["pixels"] == 64 * 64 and 0 < st["covered"] < st["pixels"] and st["candidates"] >= st["covered"]
-        assert all(f["floor_ms"] > 0 for f in row["floors"].values())
+        assert all(row["floors"][s]["floor_ms"] > 0 for s in ("visibility", "gather", "shading", "compose"))
     assert res["floor"]["bandwidth_GBs"] > 0 and res["floor"]["flops_elementwise_G"] > 0
