@@ -39,6 +39,9 @@ class Capture:
       and how many the outlier rule left out.
     - `start_normals`: the robust least-squares start.
     - `diffuse_exponent`: the normal stage's diffuse fall-off p (1 = Lambert).
+    - `skirt`: the normal stage's broad second lobe, `{"rho_s": [r, g, b],
+      "shininess": s2}`, when `photometric_stereo(skirt=...)` asked for one, else
+      None (it shapes the normals only; the material is one Phong lobe).
     - `directions`, `intensities`: `(K, 3)` the fitted lights (towards each light;
       RGB); `names` the photographs.
     - `image_rmse`, `image_relative_rmse`: `(K,)` per photograph, over the mask's
@@ -68,6 +71,7 @@ class Capture:
     fit_seconds: float
     compile_seconds: float
     specular: str = "shared"
+    skirt: dict | None = None
     ground_truth: np.ndarray | None = None
     folder: str | None = None
     options: dict = field(default_factory=dict)
@@ -185,6 +189,7 @@ def photometric_stereo(
     exponent: str = "fit",
     iterations: int = 2,
     final: int = 0,
+    skirt: float = 0.0,
     outlier: float = 6.0,
     trim: tuple = (0.25, 0.25),
     dark: float = 1e-3,
@@ -218,6 +223,14 @@ def photometric_stereo(
     - `final`: robust rounds after them (default 0: none): the normals again on every
       unsaturated lit observation, highlights included, Cauchy-weighted
       (IRLS) instead of the hard outlier rule, the exponent p kept.
+    - `skirt`: 0 (default: off), or the starting shininess of a second, broad
+      specular lobe that the normal stage fits beside the sharp one (its own
+      `rho_s` RGB and shininess, shared by the object, fitted jointly with the
+      normals): a glossy surface's wide skirt around the highlight, which a
+      single sharp lobe leaves to the diffuse term, where it tilts the normals
+      towards the mirror direction. The capture's material stays one Phong lobe.
+      On the ball it lowers the held-out error (0.105 -> 0.096) at a cost in
+      angle (1.27 -> 1.40 degrees): docs/photos.md.
     - `outlier`: observations whose residual exceeds this many robust standard
       deviations are left out of the next round's normals (0: none).
     - `trim`: fractions of each pixel's darkest and brightest usable observations
@@ -241,6 +254,10 @@ def photometric_stereo(
         raise CaptureError(f"iterations: expected an integer >= 0, got {iterations!r}")
     if not isinstance(final, int) or final < 0:
         raise CaptureError(f"final: expected an integer >= 0, got {final!r}")
+    if isinstance(skirt, bool) or not isinstance(skirt, (int, float)) or not (np.isfinite(skirt) and skirt >= 0):
+        raise CaptureError(f"skirt: expected a shininess > 0 (or 0: off), got {skirt!r}")
+    if skirt > 0 and specular == "none":
+        raise CaptureError("skirt: needs specular='shared' (a broad lobe beside the sharp one)")
     if not (np.isfinite(outlier) and outlier >= 0):
         raise CaptureError(f"outlier: expected a number >= 0, got {outlier!r}")
     if len(trim) != 2 or not all(0 <= t < 0.5 for t in trim):
@@ -252,7 +269,7 @@ def photometric_stereo(
         raise CaptureError("dtype: float64 needs jax_enable_x64 (jax.config.update('jax_enable_x64', True))")
     data = _as_data(folder_or_data, images, directions, intensities, mask, ground_truth)
     return fit_capture(data, SolveConfig(iterations=iterations, final=final, specular=specular == "shared",
-                                         fit_exponent=exponent == "fit", outlier=float(outlier),
+                                         fit_exponent=exponent == "fit", outlier=float(outlier), skirt=float(skirt),
                                          trim=tuple(float(t) for t in trim), dark=float(dark)), dtype, specular)
 
 
@@ -318,8 +335,10 @@ def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular=
         fit_seconds=fit_seconds,
         compile_seconds=compile_seconds,
         specular=specular,
+        skirt=({"rho_s": [float(x) for x in out["skirt"][:3]], "shininess": float(out["skirt"][3])}
+               if cfg.skirt > 0 and cfg.specular and cfg.iterations else None),
         ground_truth=None if data.ground_truth is None else np.array(data.ground_truth),
         folder=data.folder,
-        options={"iterations": cfg.iterations, "final": cfg.final, "exponent": "fit" if cfg.fit_exponent else "phong",
+        options={"iterations": cfg.iterations, "final": cfg.final, "skirt": cfg.skirt, "exponent": "fit" if cfg.fit_exponent else "phong",
                  "outlier": cfg.outlier, "trim": list(cfg.trim), "dark": cfg.dark, "dtype": np.dtype(dtype).name},
     )

@@ -24,6 +24,8 @@ def add_parser(sub) -> None:
     p.add_argument("--specular", choices=("shared", "none"), default="shared", help="one specular lobe for the object (default) or none")
     p.add_argument("--exponent", choices=("fit", "phong"), default="fit",
                    help="the normal stage's diffuse fall-off: fitted (default) or Lambert's cosine")
+    p.add_argument("--skirt", type=float, default=0.0, metavar="S2",
+                   help="the normal stage also fits a broad second lobe, starting at shininess S2 (default 0: off)")
     p.add_argument("--iterations", type=int, default=2, metavar="N", help="refinement rounds after the start (default: 2)")
     p.add_argument("--plot", metavar="REPORT.png", help="also write a picture (.png, .pdf or .svg)")
     p.set_defaults(func=run)
@@ -81,7 +83,7 @@ def run(args) -> int:
 
     start = time.perf_counter()
     capture = photometric_stereo(args.folder, _images(args.images), specular=args.specular,
-                                 exponent=args.exponent, iterations=args.iterations)
+                                 exponent=args.exponent, iterations=args.iterations, skirt=args.skirt)
     capture.save(out, plot=args.plot)
     err = capture.angular_error()
     extra = "" if err is None else f", mean angular error {float(err[capture.mask].mean()):.2f} deg"

@@ -38,6 +38,9 @@ Stages (all of it is one compiled program per capture size and configuration):
    `fit_exponent` frees the diffuse fall-off $p$ of the normal stage: the DiLiGenT
    ball darkens faster than Lambert's cosine towards grazing light, and a cosine
    there tilts every normal outwards (measured: docs/photos.md).
+   `skirt` > 0 adds a second, broad lobe to the normal stage ($\rho_{s2}$ RGB from
+   0, $\log s_2$ from $\log$ `skirt`, both shared, in the same bordered system):
+   a glossy surface's wide skirt, which one sharp lobe leaves to the diffuse term.
 3. **Final robust round** (`final`, after at least one refinement round):
    `final_steps` LM steps on the normals with the shared lobe, $p$ kept, on every
    unsaturated lit observation, no outlier excluded: Cauchy IRLS weights
@@ -94,6 +97,7 @@ class SolveConfig(NamedTuple):
     final: int = 0
     final_steps: int = 3
     robust: float = 2.0
+    skirt: float = 0.0
 
 
 class _Lights(NamedTuple):
@@ -111,9 +115,10 @@ def _lights(d):
     return _Lights(tuple(-d[:, c : c + 1] for c in range(3)))
 
 
-def _terms(n, lights, s=None, p=None):
+def _terms(n, lights, s=None, p=None, s2=None):
     """(diffuse factor max(n.d, 0)^p, lobe max(-r.e, 0)^s or None), (K, P), of the
-    normals `n` (a Vec3 of (1, P) rows)."""
+    normals `n` (a Vec3 of (1, P) rows); with `s2`, a third item: the skirt's lobe
+    max(-r.e, 0)^s2."""
     dt = jnp.result_type(n[0])
     zero = jnp.zeros((), dt)
     e = (zero, zero, -jnp.ones((), dt))
@@ -122,6 +127,8 @@ def _terms(n, lights, s=None, p=None):
         pos = cos_d > 0
         cos_d = jnp.where(pos, jnp.exp(p * jnp.log(jnp.where(pos, cos_d, 1))), 0)
     spec = None if s is None else lobe_value(lobe, s)
+    if s2 is not None:
+        return cos_d, spec, lobe_value(lobe, s2)
     return cos_d, spec
 
 
@@ -272,13 +279,19 @@ def _basis(n):
     return t1, jnp.cross(n, t1, axis=0)
 
 
-def pixel_model(n, Y, w, lights, E, rho_s, s, p):
+def pixel_model(n, Y, w, lights, E, rho_s, s, p, skirt=None):
     """Every pixel at once: (weighted residual (3, K, P), rho_d (3, P)) of normals `n`
-    (3, P), unit or not, with rho_d eliminated in closed form (clipped at 0)."""
+    (3, P), unit or not, with rho_d eliminated in closed form (clipped at 0).
+    `skirt`: None or (rho_s2 (3,), s2), a second, broad lobe of the normal stage."""
     nv = normalize(_rows(n))[0]
-    cos_p, lobe = _terms(nv, lights, s, p)
+    if skirt is None:
+        cos_p, lobe = _terms(nv, lights, s, p)
+    else:
+        cos_p, lobe, lobe2 = _terms(nv, lights, s, p, skirt[1])
     a = cos_p[None] * E
     yt = Y if lobe is None else Y - lobe[None] * (E * rho_s[:, None, None])
+    if skirt is not None:
+        yt = yt - lobe2[None] * (E * skirt[0][:, None, None])
     wa = w[None] * a
     rho_d = jnp.maximum(_safe_div(jnp.sum(wa * yt, 1), jnp.sum(wa * a, 1)), 0)
     return jnp.sqrt(w)[None] * (rho_d[:, None, :] * a - yt), rho_d
@@ -311,8 +324,7 @@ def _lm(n0, Y, w, lights, E, theta, steps, names, idx):
         return out
 
     def model(n, th, Y=Y, w=w):
-        s = None if th.get("log_s") is None else jnp.exp(th["log_s"])
-        return pixel_model(n, Y, w, lights, E, th.get("rho_s"), s, th.get("p"))[0]
+        return pixel_model(n, Y, w, lights, E, th.get("rho_s"), *_lobes(th))[0]
 
     def normal_system(r, ju, jv, lam):
         huu, huv, hvv = (jnp.sum(a * b, (0, 1)) for a, b in ((ju, ju), (ju, jv), (jv, jv)))
@@ -356,6 +368,8 @@ def _lm(n0, Y, w, lights, E, theta, steps, names, idx):
         th_new = unflat(th, v0 + jnp.where(jnp.all(jnp.isfinite(dth)), dth, 0))
         if "rho_s" in th_new:
             th_new["rho_s"] = jnp.maximum(th_new["rho_s"], 0)
+        if "rho_s2" in th_new:
+            th_new["rho_s2"] = jnp.maximum(th_new["rho_s2"], 0)
         return th_new
 
     def step(_, st):
@@ -383,27 +397,39 @@ def _lm(n0, Y, w, lights, E, theta, steps, names, idx):
     return n, theta
 
 
-def _model_all(n, lights, E, rho_d, rho_s, s, p):
+def _lobes(th):
+    """(s, p, skirt) of a shared-parameter dict, as `pixel_model` takes them."""
+    s = None if th.get("log_s") is None else jnp.exp(th["log_s"])
+    skirt = (th["rho_s2"], jnp.exp(th["log_s2"])) if "log_s2" in th else None
+    return s, th.get("p"), skirt
+
+
+def _model_all(n, lights, E, rho_d, rho_s, s, p, skirt=None):
     """The model (3, K, P)."""
-    cos_p, lobe = _terms(_rows(n), lights, s, p)
+    if skirt is None:
+        cos_p, lobe = _terms(_rows(n), lights, s, p)
+    else:
+        cos_p, lobe, lobe2 = _terms(_rows(n), lights, s, p, skirt[1])
     m = rho_d[:, None, :] * cos_p[None] * E
     if lobe is not None:
         m = m + rho_s[:, None, None] * lobe[None] * E
+    if skirt is not None:
+        m = m + skirt[0][:, None, None] * lobe2[None] * E
     return m
 
 
-def _rho_d(n, Y, w, lights, E, rho_s, s, p):
-    return pixel_model(n, Y, w, lights, E, rho_s, s, p)[1]
+def _rho_d(n, Y, w, lights, E, rho_s, s, p, skirt=None):
+    return pixel_model(n, Y, w, lights, E, rho_s, s, p, skirt)[1]
 
 
 def _weights(n, usable, d, outlier_mask):
     return usable & (d @ n > 0) & ~outlier_mask
 
 
-def _outliers(n, Y, w, lights, E, rho_d, rho_s, s, p, k, idx):
+def _outliers(n, Y, w, lights, E, rho_d, rho_s, s, p, k, idx, skirt=None):
     """Observations whose RGB residual exceeds k times the robust scale of the used
     ones (1.4826 median |r|, the median taken over the scan subset's)."""
-    m = _model_all(n, lights, E, rho_d, rho_s, s, p)
+    m = _model_all(n, lights, E, rho_d, rho_s, s, p, skirt)
     r = jnp.sqrt(jnp.mean((m - Y) ** 2, 0))
     used = jnp.where(w[:, idx], r[:, idx], jnp.nan)
     sigma = 1.4826 * jnp.nanmedian(used)
@@ -425,7 +451,9 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
     out_mask = jnp.zeros_like(usable)
     n = n_start
     sub = lambda a: a[..., scan_idx]  # noqa: E731
+    use_skirt = cfg.specular and cfg.skirt > 0
     free = (("p",) if cfg.fit_exponent else ()) + (("log_s", "rho_s") if cfg.specular else ())
+    free = free + (("log_s2", "rho_s2") if use_skirt else ())
 
     def refine(n, theta, out_mask):
         """One round: the observations used, then the joint LM, then the outliers."""
@@ -434,9 +462,9 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
         n, theta = _lm(n, Y, wf, lights, E, theta, cfg.lm_steps, free, scan_idx)
         n = jnp.where(fitted[None], n, jnp.asarray([[0], [0], [1]], dt))
         if cfg.outlier > 0:
-            s = jnp.exp(theta["log_s"]) if cfg.specular else None
-            rho_d = _rho_d(n, Y, wf, lights, E, theta.get("rho_s"), s, theta["p"])
-            out_mask = _outliers(n, Y, w, lights, E, rho_d, theta.get("rho_s"), s, theta["p"], cfg.outlier, scan_idx) & usable
+            s, p_, skirt = _lobes(theta)
+            rho_d = _rho_d(n, Y, wf, lights, E, theta.get("rho_s"), s, p_, skirt)
+            out_mask = _outliers(n, Y, w, lights, E, rho_d, theta.get("rho_s"), s, p_, cfg.outlier, scan_idx, skirt) & usable
         return n, theta, out_mask
 
     theta = {"p": p}
@@ -446,8 +474,11 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
         rho_s, s, _ = _shared(sub(n), sub(Y), sub(w0), lights, E, p, cfg, False)
         if cfg.specular:
             theta.update(log_s=jnp.log(s), rho_s=rho_s)
+        if use_skirt:
+            theta.update(log_s2=jnp.log(jnp.asarray(cfg.skirt, dt)), rho_s2=jnp.zeros(3, dt))
         n, theta, out_mask = jax.lax.fori_loop(0, cfg.iterations, lambda _, st: refine(*st), (n, theta, out_mask))
     p = theta["p"]
+    skirt_out = jnp.concatenate([theta["rho_s2"], jnp.exp(theta["log_s2"])[None]]) if use_skirt else jnp.zeros(4, dt)
     # The Phong material with the normals fixed (p = 1): the least-squares fit to
     # every unsaturated observation the normals light (outliers included: what
     # predicts unseen lights best; the outlier rule is for the normals).
@@ -462,15 +493,18 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
         # (IRLS, sigma = 1.4826 median |r| on the scan subset).
         th = {"p": p, **({"log_s": jnp.log(s), "rho_s": rho_s} if cfg.specular else {})}
         names = ("log_s", "rho_s") if cfg.specular else ()
+        if use_skirt:  # the skirt stays beside the lobe, as in the rounds above
+            th.update(log_s2=theta["log_s2"], rho_s2=theta["rho_s2"])
+            names = names + ("log_s2", "rho_s2")
 
         def final_round(_, st):
             n, th = st
             wb = _weights(n, usable, d, jnp.zeros_like(out_mask))
             wf = wb.astype(dt)
             if cfg.robust > 0:
-                s_ = jnp.exp(th["log_s"]) if cfg.specular else None
-                rho_d = _rho_d(n, Y, wf, lights, E, th.get("rho_s"), s_, th["p"])
-                m = _model_all(n, lights, E, rho_d, th.get("rho_s"), s_, th["p"])
+                s_, p_, sk = _lobes(th)
+                rho_d = _rho_d(n, Y, wf, lights, E, th.get("rho_s"), s_, p_, sk)
+                m = _model_all(n, lights, E, rho_d, th.get("rho_s"), s_, p_, sk)
                 r = jnp.sqrt(jnp.mean((m - Y) ** 2, 0))
                 sigma = 1.4826 * jnp.nanmedian(jnp.where(wb[:, scan_idx], r[:, scan_idx], jnp.nan))
                 wf = wf / (1 + (r / (cfg.robust * sigma)) ** 2)
@@ -495,6 +529,7 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
         "used": w,
         "outliers": out_mask,
         "kept_start": kept,
+        "skirt": skirt_out,
         "model": model,
     }
 

@@ -69,6 +69,7 @@ def report(capture) -> dict:
         },
         "material": capture.material,
         "diffuse_exponent": capture.diffuse_exponent,
+        "skirt": capture.skirt,
         "specular": capture.specular,
         "options": dict(capture.options),
     }
