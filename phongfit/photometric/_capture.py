@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._data import CaptureData, CaptureError, capture_from_arrays, read_capture
-from ._solve import BACKGROUND, SolveConfig, _lights, _model_all, numerics, solve
+from ._solve import BACKGROUND, SolveConfig, _lights, _model_all, material, numerics, solve
 
 __all__ = ["Capture", "photometric_stereo", "SPECULAR", "EXPONENT"]
 
@@ -38,6 +38,8 @@ class Capture:
     - `used`, `outliers`: `(H, W)` how many observations each pixel's normal used,
       and how many the outlier rule left out.
     - `start_normals`: the robust least-squares start.
+    - `prior`: what the normal field's prior did (`smooth`, and the highlight
+      anchors: how many, whether the correction was applied), or None without one.
     - `diffuse_exponent`: the normal stage's diffuse fall-off p (1 = Lambert).
     - `skirt`: the normal stage's broad second lobe, `{"rho_s": [r, g, b],
       "shininess": s2}`, when `photometric_stereo(skirt=...)` asked for one, else
@@ -72,6 +74,7 @@ class Capture:
     compile_seconds: float
     specular: str = "shared"
     skirt: dict | None = None
+    prior: dict | None = None
     ground_truth: np.ndarray | None = None
     folder: str | None = None
     options: dict = field(default_factory=dict)
@@ -190,6 +193,8 @@ def photometric_stereo(
     iterations: int = 2,
     final: int = 0,
     skirt: float = 0.0,
+    smooth: float = 8.0,
+    anchors: bool = True,
     outlier: float = 6.0,
     trim: tuple = (0.25, 0.25),
     dark: float = 1e-3,
@@ -231,6 +236,16 @@ def photometric_stereo(
       towards the mirror direction. The capture's material stays one Phong lobe.
       On the ball it lowers the held-out error (0.105 -> 0.096) at a cost in
       angle (1.27 -> 1.40 degrees): docs/photos.md.
+    - `smooth`: the normal field's smoothing width $\sigma_0$ in pixels (0: off):
+      after the per-pixel solve, every normal is replaced by its Gaussian-weighted
+      local linear fit over the object's pixels, of width $\sigma_0 n_z$ (a fixed
+      width on the surface). It trades fine relief (below a few $\sigma_0$) for
+      normals consistent enough to place a sharp highlight under a light not
+      seen; `anchors`: correct the normals' bias from the highlights (the
+      saturated pixels of a photograph sit where the normal is the half vector of
+      its light and the view), an affine correction in the normal fitted to them.
+      The material is fitted again on the normals they give.
+      phongfit/photometric/_smooth.py; measured in docs/photos.md.
     - `outlier`: observations whose residual exceeds this many robust standard
       deviations are left out of the next round's normals (0: none).
     - `trim`: fractions of each pixel's darkest and brightest usable observations
@@ -258,6 +273,10 @@ def photometric_stereo(
         raise CaptureError(f"skirt: expected a shininess > 0 (or 0: off), got {skirt!r}")
     if skirt > 0 and specular == "none":
         raise CaptureError("skirt: needs specular='shared' (a broad lobe beside the sharp one)")
+    if isinstance(smooth, bool) or not isinstance(smooth, (int, float)) or not (np.isfinite(smooth) and smooth >= 0):
+        raise CaptureError(f"smooth: expected a width >= 0 in pixels (0: off), got {smooth!r}")
+    if not isinstance(anchors, bool):
+        raise CaptureError(f"anchors: expected True or False, got {anchors!r}")
     if not (np.isfinite(outlier) and outlier >= 0):
         raise CaptureError(f"outlier: expected a number >= 0, got {outlier!r}")
     if len(trim) != 2 or not all(0 <= t < 0.5 for t in trim):
@@ -270,11 +289,72 @@ def photometric_stereo(
     data = _as_data(folder_or_data, images, directions, intensities, mask, ground_truth)
     return fit_capture(data, SolveConfig(iterations=iterations, final=final, specular=specular == "shared",
                                          fit_exponent=exponent == "fit", outlier=float(outlier), skirt=float(skirt),
-                                         trim=tuple(float(t) for t in trim), dark=float(dark)), dtype, specular)
+                                         trim=tuple(float(t) for t in trim), dark=float(dark)), dtype, specular,
+                       smooth=float(smooth), anchors=anchors)
 
 
-def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular="shared") -> Capture:
-    """Fit a checked `CaptureData` with the solver's configuration."""
+#: The smoothing is kept when the median pixel's RSS rises by at most this many
+#: robust variances of an observation's residual (docs/photos.md: -24 and 6.7 on the
+#: ball with 48 and 24 photographs at 8 pixels, 1,100 on a fine relief at 1 pixel).
+SMOOTH_TOLERANCE = 20.0
+
+
+def _apply_prior(out, data, pix, sat, smooth, anchors, mat_fn, margs):
+    """The normal field's prior on the solve's normals, then the material again."""
+    from ._smooth import anchor_correction, highlight_anchors, smooth_normals
+
+    fitted = out["status"] == 0
+    n = out["normals"].T.astype(np.float64)  # (P, 3)
+    info = {"smooth": float(smooth)}
+    _, Yj, usable, d, E, idx, _ = margs
+
+    def refit(n):
+        mat = mat_fn(jnp.asarray(np.where(fitted[:, None], n, 0.0).T, Yj.dtype), Yj, usable, d, E, idx, jnp.asarray(fitted))
+        return {k: np.asarray(v) for k, v in jax.block_until_ready(mat).items()}
+
+    model = out["model"]
+    if smooth > 0:
+        # The widest of smooth, smooth / 2, ... (down to 1 pixel) whose normals explain
+        # the photographs about as well as the per-pixel ones (the median pixel's RSS,
+        # the material refitted, rises by at most SMOOTH_TOLERANCE robust variances).
+        h, w = data.shape
+        full = np.zeros((h * w, 3))
+        keep = np.zeros(h * w, bool)
+        full[pix[fitted]] = n[fitted]
+        keep[pix[fitted]] = True
+        Y = np.asarray(Yj)
+        r0 = np.where(out["used"][None], out["model"] - Y, 0)
+        var = (1.4826 * np.median(np.abs(r0[:, out["used"]]))) ** 2 if out["used"].any() else 0.0
+        rss0 = np.sum(r0 * r0, (0, 1))
+        width, tried = float(smooth), []
+        while width >= 1 and var > 0:
+            sm = smooth_normals(full.reshape(h, w, 3), keep.reshape(h, w), width).reshape(-1, 3)[pix]
+            m = np.where(fitted[:, None], sm, n)
+            mat = refit(m)
+            r1 = np.where(mat["used"][None], mat["model"] - Y, 0)
+            rise = float(np.median((np.sum(r1 * r1, (0, 1)) - rss0)[fitted]) / var)
+            tried.append({"width": width, "median_rss_rise": rise})
+            if rise <= SMOOTH_TOLERANCE:
+                n, model = m, mat["model"]
+                break
+            width /= 2
+        else:
+            width = 0.0
+        info.update(smooth_used=width, smooth_tried=tried)
+    if anchors:
+        got = highlight_anchors(n[fitted], sat[:, fitted], np.max(model, 0)[:, fitted], data.directions)
+        m, info["anchors"] = anchor_correction(n[fitted], got)
+        n[fitted] = m
+    mat = refit(n)
+    n_out = np.where(fitted[:, None], n, np.asarray([0.0, 0, 1])).T.astype(out["normals"].dtype)
+    return {**out, **mat, "normals": n_out}, info
+
+
+def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular="shared", smooth=0.0,
+                anchors=False) -> Capture:
+    """Fit a checked `CaptureData` with the solver's configuration, then the normal
+    field's prior (`smooth`, `anchors`: phongfit/photometric/_smooth.py) and the
+    material again on the normals it gives."""
     h, w = data.shape
     pix = np.flatnonzero(data.mask.ravel())
     K = len(data.names)
@@ -283,11 +363,17 @@ def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular=
     usable = ~sat
     t0 = time.perf_counter()
     fn, args = solve(Y, usable, data.directions, data.intensities, cfg, dtype)
+    prior = (smooth > 0 or anchors) and cfg.iterations > 0
+    if prior:
+        mat_fn, margs = material(np.zeros((3, len(pix))), args, cfg)  # compiled before the clock starts
     compile_seconds = time.perf_counter() - t0
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
-    fit_seconds = time.perf_counter() - t0
     out = {k: np.asarray(v) for k, v in out.items()}
+    prior_info = None
+    if prior:
+        out, prior_info = _apply_prior(out, data, pix, sat, smooth, anchors, mat_fn, margs)
+    fit_seconds = time.perf_counter() - t0
 
     status_p = out["status"].astype(np.int8)
     fitted_p = status_p == 0
@@ -339,6 +425,8 @@ def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular=
                if cfg.skirt > 0 and cfg.specular and cfg.iterations else None),
         ground_truth=None if data.ground_truth is None else np.array(data.ground_truth),
         folder=data.folder,
-        options={"iterations": cfg.iterations, "final": cfg.final, "skirt": cfg.skirt, "exponent": "fit" if cfg.fit_exponent else "phong",
+        prior=prior_info,
+        options={"iterations": cfg.iterations, "final": cfg.final, "skirt": cfg.skirt, "smooth": float(smooth),
+                 "anchors": bool(anchors), "exponent": "fit" if cfg.fit_exponent else "phong",
                  "outlier": cfg.outlier, "trim": list(cfg.trim), "dark": cfg.dark, "dtype": np.dtype(dtype).name},
     )

@@ -26,6 +26,10 @@ def add_parser(sub) -> None:
                    help="the normal stage's diffuse fall-off: fitted (default) or Lambert's cosine")
     p.add_argument("--skirt", type=float, default=0.0, metavar="S2",
                    help="the normal stage also fits a broad second lobe, starting at shininess S2 (default 0: off)")
+    p.add_argument("--smooth", type=float, default=8.0, metavar="PIXELS",
+                   help="the normal field's smoothing width in pixels, 0 for none (default: 8)")
+    p.add_argument("--no-anchors", dest="anchors", action="store_false",
+                   help="do not correct the normals from the highlights (the saturated pixels)")
     p.add_argument("--iterations", type=int, default=2, metavar="N", help="refinement rounds after the start (default: 2)")
     p.add_argument("--plot", metavar="REPORT.png", help="also write a picture (.png, .pdf or .svg)")
     p.set_defaults(func=run)
@@ -83,7 +87,8 @@ def run(args) -> int:
 
     start = time.perf_counter()
     capture = photometric_stereo(args.folder, _images(args.images), specular=args.specular,
-                                 exponent=args.exponent, iterations=args.iterations, skirt=args.skirt)
+                                 exponent=args.exponent, iterations=args.iterations, skirt=args.skirt,
+                                 smooth=args.smooth, anchors=args.anchors)
     capture.save(out, plot=args.plot)
     err = capture.angular_error()
     extra = "" if err is None else f", mean angular error {float(err[capture.mask].mean()):.2f} deg"

@@ -534,6 +534,33 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
     }
 
 
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _material_stage(n, Y, usable, d, E, scan_idx, fitted, *, cfg: SolveConfig):
+    """Stage 4 alone, on given normals `n` (3, P) (after the prior of `_smooth`):
+    the Phong material fitted to every unsaturated observation the normals light."""
+    dt = Y.dtype
+    lights = _lights(d)
+    usable = usable & fitted[None]
+    w = _weights(n, usable, d, jnp.zeros_like(usable))
+    sub = lambda a: a[..., scan_idx]  # noqa: E731
+    rho_s, s, _ = _shared(sub(n), sub(Y), sub(w).astype(dt), lights, E, jnp.ones((), dt), cfg, False)
+    s_ = s if cfg.specular else None
+    rho_d = jnp.where(fitted[None], _rho_d(n, Y, w.astype(dt), lights, E, rho_s, s_, None), 0)
+    model = _model_all(n, lights, E, rho_d, rho_s, s_, None)
+    return {"rho_d": rho_d, "rho_s": rho_s, "shininess": s, "used": w, "model": model}
+
+
+def material(n, args, cfg: SolveConfig):
+    """The compiled stage 4 on normals `n` (3, P) and `solve`'s `args`; returns
+    (compiled function, its args)."""
+    Y, usable, d, E, idx = args
+    with numerics():
+        n = jnp.asarray(np.asarray(n, Y.dtype))
+        fitted = jnp.any(n != 0, axis=0)
+        margs = (n, Y, usable, d, E, idx, fitted)
+        return _material_stage.lower(*margs, cfg=cfg).compile(), margs
+
+
 def scan_subset(fitted: np.ndarray, limit: int = SCAN_PIXELS) -> np.ndarray:
     """Indices of at most `limit` fitted pixels, spread evenly (the shared scan's)."""
     idx = np.flatnonzero(fitted)

@@ -70,6 +70,7 @@ def report(capture) -> dict:
         "material": capture.material,
         "diffuse_exponent": capture.diffuse_exponent,
         "skirt": capture.skirt,
+        "prior": capture.prior,
         "specular": capture.specular,
         "options": dict(capture.options),
     }
