@@ -13,7 +13,7 @@ run time, for the start and each refinement (docs/photos.md's table).
 - fit_seconds: the solve alone (median of `--repeats` after the compiled one);
   peak memory: the process's maximum resident set (ru_maxrss).
 
-Writes experiments/out/photometric_stereo/results.json. The machine it runs on is
+Writes experiments/out/photometric_stereo/results_SPLIT.json. The machine it runs on is
 shared: timings move with the load, which the output records.
 """
 
@@ -30,14 +30,22 @@ import phongfit as pf
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT = os.environ.get("PHONGFIT_DILIGENT") or os.path.join(HERE, "..", "..", "shared", "data", "diligent_ball")
 
+OFF = {"smooth": 0.0, "anchors": False}
 CONFIGS = [
-    ("start (robust Woodham)", {"iterations": 0}),
-    ("refined, Phong (p = 1), 2 rounds, no final", {"iterations": 2, "exponent": "phong", "final": 0}),
-    ("refined, fitted p, 1 round, no final", {"iterations": 1, "final": 0}),
-    ("refined, fitted p, 2 rounds (default)", {"iterations": 2}),
-    ("refined, fitted p, 2 rounds + final robust", {"iterations": 2, "final": 1}),
-    ("refined, fitted p, 2 rounds + 2 final robust", {"iterations": 2, "final": 2}),
+    ("start (robust Woodham)", {"iterations": 0, **OFF}),
+    ("refined, Phong (p = 1), 2 rounds, no prior", {"iterations": 2, "exponent": "phong", **OFF}),
+    ("refined, fitted p, 1 round, no prior", {"iterations": 1, **OFF}),
+    ("refined, fitted p, 2 rounds, no prior (0.3 before the prior)", {"iterations": 2, **OFF}),
+    ("refined + final robust round, no prior", {"iterations": 2, "final": 1, **OFF}),
+    ("refined + skirt (s2 from 10), no prior", {"iterations": 2, "skirt": 10.0, **OFF}),
+    ("refined + anchors only", {"iterations": 2, "smooth": 0.0}),
+    ("refined + smoothing 8 px only", {"iterations": 2, "anchors": False}),
+    ("refined + smoothing 6 px + anchors", {"iterations": 2, "smooth": 6.0}),
+    ("refined + smoothing 8 px + anchors (default)", {"iterations": 2}),
+    ("refined + smoothing 10 px + anchors", {"iterations": 2, "smooth": 10.0}),
+    ("refined + skirt + smoothing 8 px + anchors", {"iterations": 2, "skirt": 10.0}),
 ]
+DEFAULT_ROW = 9
 
 
 def held_out(capture, data, ids):
@@ -68,12 +76,19 @@ def main():
     ap.add_argument("--folder", default=DEFAULT)
     ap.add_argument("--repeats", type=int, default=3, help="timed solves per configuration (median)")
     ap.add_argument("--quick", action="store_true", help="the default configuration only")
+    ap.add_argument("--split", choices=("even", "mod4"), default="even",
+                    help="fit on the even positions and predict the odd (default), or fit on positions 0, 3 mod 4 "
+                    "and predict 1, 2 mod 4 (a second split, to check what was tuned on the first)")
     ap.add_argument("--out", default=os.path.join(HERE, "out", "photometric_stereo"))
     args = ap.parse_args()
     from phongfit.photometric import read_capture, woodham
 
     data = read_capture(args.folder)
-    fit_ids, test_ids = list(range(0, len(data.names), 2)), list(range(1, len(data.names), 2))
+    K = len(data.names)
+    if args.split == "even":
+        fit_ids, test_ids = list(range(0, K, 2)), list(range(1, K, 2))
+    else:
+        fit_ids, test_ids = [i for i in range(K) if i % 4 in (0, 3)], [i for i in range(K) if i % 4 in (1, 2)]
     mask = data.mask
     Y = data.images[:, mask].transpose(1, 0, 2)
     gt = data.ground_truth[mask]
@@ -83,7 +98,7 @@ def main():
     ref, ref_seconds = reference(args.folder, fit_ids, test_ids)
     print(f"reference: uniform material on the ground-truth normals, even -> odd held-out {ref:.4f} ({ref_seconds:.2f} s)")
     rows = []
-    for label, kw in CONFIGS[-3:-2] if args.quick else CONFIGS:
+    for label, kw in CONFIGS[DEFAULT_ROW : DEFAULT_ROW + 1] if args.quick else CONFIGS:
         times = []
         for _ in range(args.repeats):
             cap = pf.photometric_stereo(data, **kw)
@@ -104,8 +119,8 @@ def main():
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     print(f"peak resident memory {peak:.2f} GiB")
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "results.json"), "w") as f:
-        json.dump({"woodham_deg": base, "reference_held_out": ref, "rows": rows, "peak_gib": peak,
+    with open(os.path.join(args.out, f"results_{args.split}.json"), "w") as f:
+        json.dump({"split": args.split, "woodham_deg": base, "reference_held_out": ref, "rows": rows, "peak_gib": peak,
                    "load_average": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}, f, indent=2)
 
 

@@ -264,6 +264,100 @@ def test_cli(synthetic, tmp_path, capsys):
     assert "wrote" in capsys.readouterr().out
 
 
+# -- the normal field's prior and the skirt ---------------------------------------------
+
+
+def test_smoothing_is_refused_on_fine_relief(capture):
+    """The default smoothing (8 pixels) would flatten the synthetic bumps: the
+    median pixel's RSS rises by far more than the tolerance at every width down to
+    1 pixel, so no smoothing is applied (the 0.3-degree accuracy above holds)."""
+    from phongfit.photometric._capture import SMOOTH_TOLERANCE
+
+    prior = capture.prior
+    assert prior["smooth_used"] == 0.0
+    assert [t["width"] for t in prior["smooth_tried"]] == [8.0, 4.0, 2.0, 1.0]
+    assert all(t["median_rss_rise"] > 10 * SMOOTH_TOLERANCE for t in prior["smooth_tried"])
+
+
+def test_smoothing_is_kept_on_a_smooth_noisy_surface():
+    """A plain sphere under strong noise: a smoothing is kept (4 pixels is refused
+    on this small sphere, 2 kept), and its normals are closer to the truth than
+    the per-pixel ones."""
+    h, w, k = 56, 64, 16
+    normals, mask = sphere(h, w)
+    d, e = lights(k, seed=4)
+    codes = render_capture(normals, mask, np.full((h, w, 3), 0.5), d, e, truth={"rho_s": [0.3] * 3, "shininess": 80.0},
+                           noise=6e-3, seed=2)
+    kw = dict(directions=d, intensities=e, mask=mask, ground_truth=normals)
+    raw = pf.photometric_stereo(codes, smooth=0.0, anchors=False, **kw)
+    smoothed = pf.photometric_stereo(codes, smooth=4.0, anchors=False, **kw)
+    assert smoothed.prior["smooth_used"] in (2.0, 4.0), smoothed.prior
+    e_raw, e_smooth = np.nanmean(raw.angular_error()), np.nanmean(smoothed.angular_error())
+    assert e_smooth < 0.95 * e_raw, (e_smooth, e_raw)  # measured: 0.313 against 0.349 degrees
+
+
+def test_highlight_anchors_correct_a_smooth_bias():
+    """Normals off by a bias affine in the normal (what a BRDF's departure from the
+    model gives): the saturated cores (placed by the true normals) against the
+    model's brightest pixels (placed by the biased ones) measure it, and the
+    correction removes most of it where the highlights are."""
+    from phongfit.photometric._smooth import anchor_correction, highlight_anchors
+
+    truth, mask = sphere(160, 160)
+    truth = truth[mask]
+    d, _ = lights(24, seed=5)
+    xy = truth[:, :2] + np.array([0.004, -0.003]) + truth[:, :2] @ np.array([[0.03, 0.0], [0.01, -0.02]])
+    biased = np.concatenate([xy, np.sqrt(np.clip(1 - np.sum(xy**2, 1), 0, 1))[:, None]], 1)
+    h = d + [0, 0, 1]
+    h /= np.linalg.norm(h, axis=1, keepdims=True)
+    saturated = (truth @ h.T > np.cos(np.radians(2.0))).T
+    predicted = np.clip(biased @ h.T, 0, 1).T ** 300
+    got = highlight_anchors(biased, saturated, predicted, d)
+    fixed, info = anchor_correction(biased, got)
+    assert info["applied"] and info["anchors"] >= 20
+    zone = np.any(truth @ h.T > np.cos(np.radians(5.0)), 1)
+    before = angular(biased, truth, zone)
+    after = angular(fixed, truth, zone)
+    assert np.mean(after) < 0.3 * np.mean(before), (np.mean(after), np.mean(before))
+    few = anchor_correction(biased, (got[0][:3], got[1][:3]))
+    assert few[1]["applied"] is False and few[0] is biased
+
+
+def test_gradients_of_the_skirt():
+    """The per-pixel residual with the normal stage's second lobe, differentiated
+    in its rho_s2 and log s2 (and the normal), in float64."""
+    n, Y, w, d, E = _pixel_inputs()
+    lights_ = solve_mod._lights(jnp.asarray(d))
+
+    def residual(n, rho_s2, log_s2):
+        return solve_mod.pixel_model(n, jnp.asarray(Y), jnp.asarray(w), lights_, jnp.asarray(E), jnp.asarray([0.5, 0.4, 0.3]),
+                                     jnp.asarray(60.0), jnp.asarray(1.0), (rho_s2, jnp.exp(log_s2)))[0]
+
+    with jax.enable_x64(True), solve_mod.numerics():
+        check_gradients(residual, jnp.asarray(n), jnp.asarray([0.05, 0.04, 0.03]), jnp.log(8.0))
+
+
+def test_skirt_recovers_a_second_lobe():
+    """Photographs with a sharp lobe and a broad one (two renders summed): with
+    `skirt`, the normal stage finds the broad lobe (rho_s2 and s2). Its normals
+    are not better here (0.48 degrees against 0.16 with one lobe, measured), which
+    is why the skirt is off by default (docs/photos.md); they stay accurate."""
+    h, w, k = 40, 48, 20
+    normals, mask = sphere(h, w)
+    d, e = lights(k, seed=6)
+    rho = np.full((h, w, 3), 0.4)
+    sharp = render_capture(normals, mask, rho, d, e, truth={"rho_s": [0.3] * 3, "shininess": 200.0}).astype(np.float64)
+    broad = render_capture(normals, mask, np.zeros((h, w, 3)), d, e, truth={"rho_s": [0.08] * 3, "shininess": 8.0})
+    codes = np.clip(sharp + broad, 0, 65535).astype(np.uint16)
+    kw = dict(directions=d, intensities=e, mask=mask, ground_truth=normals, smooth=0.0, anchors=False)
+    one = pf.photometric_stereo(codes, **kw)
+    two = pf.photometric_stereo(codes, skirt=10.0, **kw)
+    assert one.skirt is None and two.skirt is not None
+    np.testing.assert_allclose(two.skirt["rho_s"], 0.08, rtol=0.3)
+    assert 4 < two.skirt["shininess"] < 16, two.skirt
+    assert np.nanmean(two.angular_error()) < 0.7 and np.nanmean(one.angular_error()) < 0.3
+
+
 # -- bad input: one line, exit status 2, nothing written ------------------------------
 
 
@@ -293,6 +387,9 @@ BAD = {
     "an all-black image": ({"codes": lambda c: _set(c, 4, 0)}, None, "black on every pixel"),
     "an all-saturated image": ({"codes": lambda c: _set(c, 5, 65535)}, None, "saturated on every pixel"),
     "a mask that covers nothing": ({"mask": lambda m: np.zeros_like(m)}, None, "all zero"),
+    "NaN in light_directions.txt": ({"d": lambda d: _set(d, 2, np.nan)}, None, "not finite"),
+    "NaN in light_intensities.txt": ({"e": lambda e: _set(e, 1, np.nan)}, None, "not finite"),
+    "a light below the horizon (grazing, z = 0)": ({"d": lambda d: _set(d, 0, [1.0, 0.0, 0.0])}, None, "below the horizon"),
 }
 
 
@@ -321,12 +418,24 @@ def test_nan_in_light_files_and_images_of_different_sizes(synthetic, tmp_path):
     _png16(folder / "002.png", synthetic["codes"][1][:-2])
     with pytest.raises(CaptureError, match="photograph for a"):
         pf.photometric_stereo(folder)
+    out = tmp_path / "out"
+    assert main(["photometric-stereo", str(folder), "--out", str(out)]) == 2
+    assert not out.exists()
     d = synthetic["d"].copy()
     d[0] = np.nan
     with pytest.raises(CaptureError, match="not finite"):
         pf.photometric_stereo(synthetic["codes"], directions=d, intensities=synthetic["e"])
     with pytest.raises(CaptureError, match="lights for"):
         pf.photometric_stereo(synthetic["codes"][:5], directions=synthetic["d"], intensities=synthetic["e"])
+
+
+@pytest.mark.parametrize("kw, words", [({"smooth": -1.0}, "smooth"), ({"smooth": float("nan")}, "smooth"),
+                                       ({"skirt": -2.0}, "skirt"),
+                                       ({"skirt": 5.0, "specular": "none"}, "skirt")])
+def test_bad_prior_options(synthetic, kw, words):
+    with pytest.raises(CaptureError, match=words) as info:
+        pf.photometric_stereo(synthetic["codes"], directions=synthetic["d"], intensities=synthetic["e"], **kw)
+    assert "\n" not in str(info.value)
 
 
 # -- gradients of the per-pixel model --------------------------------------------------
