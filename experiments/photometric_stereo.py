@@ -76,6 +76,7 @@ def main():
     ap.add_argument("--folder", default=DEFAULT)
     ap.add_argument("--repeats", type=int, default=3, help="timed solves per configuration (median)")
     ap.add_argument("--quick", action="store_true", help="the default configuration only")
+    ap.add_argument("--rows", help="comma-separated row numbers of CONFIGS to run (0-based; default: all)")
     ap.add_argument("--split", choices=("even", "mod4"), default="even",
                     help="fit on the even positions and predict the odd (default), or fit on positions 0, 3 mod 4 "
                     "and predict 1, 2 mod 4 (a second split, to check what was tuned on the first)")
@@ -96,9 +97,10 @@ def main():
     base = float(np.mean(np.degrees(np.arccos(np.clip(np.sum(w * gt, 1), -1, 1)))))
     print(f"Woodham least squares (every observation): {base:.3f} deg; load average {os.getloadavg()}")
     ref, ref_seconds = reference(args.folder, fit_ids, test_ids)
-    print(f"reference: uniform material on the ground-truth normals, even -> odd held-out {ref:.4f} ({ref_seconds:.2f} s)")
+    print(f"reference: uniform material on the ground-truth normals, split {args.split}, held-out {ref:.4f} ({ref_seconds:.2f} s)")
     rows = []
-    for label, kw in CONFIGS[DEFAULT_ROW : DEFAULT_ROW + 1] if args.quick else CONFIGS:
+    rows_run = [CONFIGS[int(i)] for i in args.rows.split(",")] if args.rows else CONFIGS
+    for label, kw in CONFIGS[DEFAULT_ROW : DEFAULT_ROW + 1] if args.quick else rows_run:
         times = []
         for _ in range(args.repeats):
             cap = pf.photometric_stereo(data, **kw)

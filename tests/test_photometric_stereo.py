@@ -501,11 +501,39 @@ def test_woodham_baseline_on_the_ball(diligent_folder):
 
 @pytest.mark.slow
 def test_the_ball(diligent_folder):
-    """Mean angular error below 1.2 degrees from the 48 photographs with the final
-    robust round (1.17 measured; 1.27 with the default, no final round; the issue
-    asks for 1.5). The benchmark
-    in experiments/photometric_stereo.py measures it and the time)."""
-    cap = pf.photometric_stereo(diligent_folder, final=1)
+    """The default (the prior on: smoothing 8 pixels and the highlight anchors):
+    mean angular error below 1.4 degrees from the 48 photographs (1.305 measured;
+    the issue asks for 1.5). The benchmark in experiments/photometric_stereo.py
+    measures it and the time."""
+    cap = pf.photometric_stereo(diligent_folder)
     err = cap.angular_error()
-    assert np.nanmean(err) < 1.2, np.nanmean(err)
+    assert np.nanmean(err) < 1.4, np.nanmean(err)
     assert int(cap.mask.sum()) == 15791
+    assert cap.prior["smooth_used"] == 8.0 and cap.prior["anchors"]["applied"]
+
+
+@pytest.mark.slow
+def test_the_ball_predicts_lights_it_has_not_seen(diligent_folder):
+    """Fitted on the even 24 photographs, the capture predicts the odd 24 better
+    than one uniform material fitted on the ground-truth normals (the issue's
+    reference, computed here: 0.0693), with the same split and score (0.0637
+    measured; 0.105 without the prior)."""
+    data = read_capture(diligent_folder)
+    fit_ids, test_ids = list(range(0, 48, 2)), list(range(1, 48, 2))
+    cap = pf.photometric_stereo(data, images=fit_ids)
+    num = den = 0.0
+    for i in test_ids:
+        used = cap.mask & ~data.saturated[i]
+        num += float(np.sum((cap.predict(data.directions[i], data.intensities[i])[used] - data.images[i][used]) ** 2))
+        den += float(np.sum(data.images[i][used].astype(np.float64) ** 2))
+    held_out = np.sqrt(num / den)
+    scenes, targets = pf.load_photometric_stereo(diligent_folder)
+    ref = pf.fit([scenes[i] for i in fit_ids], [targets[i] for i in fit_ids])
+    num = den = 0.0
+    for i in test_ids:
+        image = np.asarray(pf.render(scenes[i].replace(material=ref.material)))
+        used = targets[i][..., 3] == 1
+        num += float(np.sum((image[used, :3] - targets[i][used, :3]) ** 2))
+        den += float(np.sum(targets[i][used, :3] ** 2))
+    reference = np.sqrt(num / den)
+    assert held_out < 0.95 * reference, (held_out, reference)
