@@ -362,14 +362,19 @@ def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular=
     sat = data.saturated.reshape(K, h * w)[:, pix]
     usable = ~sat
     t0 = time.perf_counter()
-    fn, args = solve(Y, usable, data.directions, data.intensities, cfg, dtype)
+    # Two programs: the normals (stages 1-3), and the material on given normals (4),
+    # which the prior (5) runs again on the normals it gives.
+    fn, args = solve(Y, usable, data.directions, data.intensities, cfg._replace(material=False), dtype)
+    mat_fn, margs = material(np.zeros((3, len(pix))), args, cfg)  # compiled before the clock starts
     prior = (smooth > 0 or anchors) and cfg.iterations > 0
-    if prior:
-        mat_fn, margs = material(np.zeros((3, len(pix))), args, cfg)  # compiled before the clock starts
     compile_seconds = time.perf_counter() - t0
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     out = {k: np.asarray(v) for k, v in out.items()}
+    fitted0 = out["status"] == 0
+    _, Yj, usable_j, d_j, E_j, idx_j, _ = margs
+    mat = mat_fn(jnp.asarray(out["normals"]), Yj, usable_j, d_j, E_j, idx_j, jnp.asarray(fitted0))
+    out.update({k: np.asarray(v) for k, v in jax.block_until_ready(mat).items()})
     prior_info = None
     if prior:
         out, prior_info = _apply_prior(out, data, pix, sat, smooth, anchors, mat_fn, margs)

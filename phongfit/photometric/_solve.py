@@ -98,6 +98,8 @@ class SolveConfig(NamedTuple):
     final_steps: int = 3
     robust: float = 2.0
     skirt: float = 0.0
+    #: False: the program stops at the normals; `material` fits the material.
+    material: bool = True
 
 
 class _Lights(NamedTuple):
@@ -479,12 +481,10 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
         n, theta, out_mask = jax.lax.fori_loop(0, cfg.iterations, lambda _, st: refine(*st), (n, theta, out_mask))
     p = theta["p"]
     skirt_out = jnp.concatenate([theta["rho_s2"], jnp.exp(theta["log_s2"])[None]]) if use_skirt else jnp.zeros(4, dt)
-    # The Phong material with the normals fixed (p = 1): the least-squares fit to
-    # every unsaturated observation the normals light (outliers included: what
-    # predicts unseen lights best; the outlier rule is for the normals).
     w = _weights(n, usable, d, jnp.zeros_like(out_mask))
-    rho_s, s, _ = _shared(sub(n), sub(Y), sub(w).astype(dt), lights, E, jnp.ones((), dt), cfg, False)
     if cfg.final and cfg.iterations:
+        # The lobe of the material on the refined normals starts the final round.
+        rho_s, s, _ = _shared(sub(n), sub(Y), sub(w).astype(dt), lights, E, jnp.ones((), dt), cfg, False)
         # The final robust round: every pixel's normal (rho_d projected out) with
         # the shared lobe, the normal stage's exponent p kept, on EVERY unsaturated
         # lit observation (no hard outlier exclusion: the highlights' cores are the
@@ -512,9 +512,15 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
             return jnp.where(fitted[None], n, jnp.asarray([[0], [0], [1]], dt)), th
 
         n, _ = jax.lax.fori_loop(0, cfg.final, final_round, (n, th))
-        # The Phong material again, on the final normals.
         w = _weights(n, usable, d, jnp.zeros_like(out_mask))
-        rho_s, s, _ = _shared(sub(n), sub(Y), sub(w).astype(dt), lights, E, jnp.ones((), dt), cfg, False)
+    normal_stage = {"normals": n, "start": n_start, "exponent": p, "status": status, "outliers": out_mask,
+                    "kept_start": kept, "skirt": skirt_out}
+    if not cfg.material:  # the caller runs `_material_stage` (one program for it, whoever calls)
+        return normal_stage
+    # The Phong material with the normals fixed (p = 1): the least-squares fit to
+    # every unsaturated observation the normals light (outliers included: what
+    # predicts unseen lights best; the outlier rule is for the normals).
+    rho_s, s, _ = _shared(sub(n), sub(Y), sub(w).astype(dt), lights, E, jnp.ones((), dt), cfg, False)
     rho_d = _rho_d(n, Y, w.astype(dt), lights, E, rho_s, spec_s(s), None)
     rho_d = jnp.where(fitted[None], rho_d, 0)
     model = _model_all(n, lights, E, rho_d, rho_s, spec_s(s), None)
@@ -554,6 +560,8 @@ def material(n, args, cfg: SolveConfig):
     """The compiled stage 4 on normals `n` (3, P) and `solve`'s `args`; returns
     (compiled function, its args)."""
     Y, usable, d, E, idx = args
+    # Only what stage 4 reads, so that one program serves every configuration.
+    cfg = SolveConfig(specular=cfg.specular, grid=cfg.grid, golden=cfg.golden)
     with numerics():
         n = jnp.asarray(np.asarray(n, Y.dtype))
         fitted = jnp.any(n != 0, axis=0)
