@@ -11,7 +11,9 @@ $$y_{kc} = \rho_{d,c}\, E_{kc} \max(n\cdot d_k, 0)^{p} + \rho_{s,c}\, E_{kc} \ma
 with $p = 1$ for Phong. The factors come from `phongfit._shading.light_terms`, the
 renderer's own function, so what is fitted is what `pf.render` draws.
 
-Stages (all of it is one compiled program per capture size and configuration):
+Stages (two compiled programs per capture size: stages 1-3 per configuration,
+stage 4 alone, which the normal field's prior of `_smooth` (stage 5, numpy) runs
+again on the normals it gives):
 
 1. **Start** (Woodham's least squares, made robust): per pixel, the grey values
    $g_k = \mathrm{mean}_c(y_{kc} / E_{kc})$ of the usable observations (no channel
