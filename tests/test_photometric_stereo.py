@@ -296,6 +296,20 @@ def test_smoothing_is_kept_on_a_smooth_noisy_surface():
     assert e_smooth < 0.95 * e_raw, (e_smooth, e_raw)  # measured: 0.313 against 0.349 degrees
 
 
+def test_float64_agrees_with_float32(synthetic, capture):
+    """The same capture solved in float64: the same decisions of the prior (the
+    smoothing refused at every width, the anchors applied), normals within a few
+    hundredths of a degree of float32's, finite everywhere."""
+    with jax.enable_x64(True):
+        c64 = pf.photometric_stereo(synthetic["folder"], dtype=np.float64)
+    assert c64.normals.dtype == np.float64 and np.all(np.isfinite(c64.normals)) and np.all(np.isfinite(c64.rho_d))
+    assert c64.prior["smooth_used"] == capture.prior["smooth_used"] == 0.0
+    assert c64.prior["anchors"]["applied"] and capture.prior["anchors"]["applied"]
+    mask = synthetic["mask"]
+    assert np.max(angular(c64.normals, capture.normals.astype(np.float64), mask)) < 0.05
+    assert np.mean(angular(c64.normals, synthetic["normals"], mask)) < 0.3
+
+
 def test_highlight_anchors_correct_a_smooth_bias():
     """Normals off by a bias affine in the normal (what a BRDF's departure from the
     model gives): the saturated cores (placed by the true normals) against the
