@@ -283,8 +283,22 @@ def visibility(pos_clip: Float[Array, "V 4"], faces: Int[Leaf, "F 3"], resolutio
     decide the same pixels from the same positions.
     """
     resolution = (int(resolution[0]), int(resolution[1]))
+    faces = jnp.asarray(faces, jnp.int32)
+    if not _is_traced((pos_clip, faces)):
+        # Cast on the host (exact): the program is then the one a render of the same
+        # mesh size and resolution runs (`visibility_of_clip`), compiled once for both.
+        pos64 = np.asarray(pos_clip, np.float64)
+        with jax.enable_x64(True):
+            return visibility_of_clip(jax.device_put(pos64), faces, resolution)
     fn = functools.partial(_visibility_jit, resolution=resolution)
-    return in_x64(fn, jax.ShapeDtypeStruct(resolution, jnp.int32), pos_clip, jnp.asarray(faces, jnp.int32))
+    return in_x64(fn, jax.ShapeDtypeStruct(resolution, jnp.int32), pos_clip, faces)
+
+
+def visibility_of_clip(pos_clip: Float[Array, "V 4"], faces: Int[Array, "F 3"], resolution: tuple[int, int]) -> Int[Array, "H W"]:
+    """`visibility` of float64 clip-space positions (call with x64 on, or inside a
+    trace): one program per mesh size and resolution, shared by `rasterize` and the
+    render's preparation (`_sources`)."""
+    return _visibility_jit(pos_clip, faces, resolution=resolution)
 
 
 def fragment_count(pos_clip: Float[Leaf, "V 4"], faces: Int[Leaf, "F 3"], resolution: tuple[int, int]) -> int:
@@ -439,4 +453,4 @@ def gather_faces(face_attr: Float[Leaf, "F C"], frags: Fragments) -> Float[Array
     return stack(gather_face_values(tuple(face_attr[:, c] for c in range(face_attr.shape[-1])), frags.tri_id))
 
 
-__all__ = ["Fragments", "rasterize", "visibility", "barycentrics", "interpolate", "gather_faces", "fragment_count"]
+__all__ = ["Fragments", "rasterize", "visibility", "visibility_of_clip", "barycentrics", "interpolate", "gather_faces", "fragment_count"]

@@ -42,7 +42,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._cache import program
 from ._geometry import to_clip, transform_mesh, world_positions
 from ._numerics import normalize, unstack
-from ._raster import in_x64, visibility64
+from ._raster import in_x64, visibility_of_clip
 from ._scene import Mesh, NormalMap, OrthographicCamera, SceneError, fail
 from ._schemes import MeshRaster, PixelRaster
 
@@ -54,11 +54,17 @@ def _clip64(positions, model, camera):
     return to_clip(cam.view_projection(), world_positions(up(model), up(positions)))
 
 
-@program(static_argnames=("layout", "resolution"))
-def _mesh_visibility(positions, faces, view, *, layout, resolution):
+@program(static_argnames=("layout",))
+def _clip64_program(positions, view, *, layout):
     model, camera = layout.unpack(view)
-    h, w = resolution
-    return visibility64(_clip64(positions, model, camera), faces, w, h)[0]
+    return _clip64(positions, model, camera)
+
+
+def _mesh_visibility(positions, faces, view, *, layout, resolution):
+    """Two programs: the float64 clip-space positions (one per mesh size and camera
+    type), then the visibility pass, which `pf.rasterize` runs too (`_raster.visibility`:
+    one program per mesh size and resolution, compiled once for both)."""
+    return visibility_of_clip(_clip64_program(positions, view, layout=layout), faces, resolution)
 
 
 class AbstractSource(eqx.Module):
