@@ -325,3 +325,26 @@ def test_traced_float32_matches_concrete():
         tri = np.asarray(jax.jit(lambda p: pf.rasterize(p, faces, (80, 96)).tri_id)(pos))
     assert (ref >= 0).sum() > 2000
     np.testing.assert_array_equal(tri, ref)
+
+
+def test_render_and_rasterize_share_the_visibility_program():
+    """A render and `pf.rasterize` of the same mesh size and resolution run one
+    float64 visibility program (compiled once, not once each), and cover the same
+    pixels (from float64 positions)."""
+    from phongfit import _raster
+
+    scene = pf.default_scene(
+        mesh={"builtin": "icosphere", "subdivisions": 2},
+        camera={"eye": [0.2, 0.3, 3.0], "target": [0, 0, 0], "up": [0, 1, 0], "width": 40, "height": 32},
+    )
+    _raster._visibility_jit.clear_cache()
+    image = np.asarray(pf.render(scene))
+    assert _raster._visibility_jit._cache_size() == 1
+    for dtype in (jnp.float32, jnp.float64):
+        s = pf.to_jax(scene, dtype)
+        frags = pf.rasterize(pf.transform(s).pos_clip, s.mesh.faces, (32, 40))
+        assert _raster._visibility_jit._cache_size() == 1
+        covered = np.asarray(frags.mask)[::-1]  # top row first, as the image
+        assert covered.sum() > 300
+        if dtype == jnp.float64:  # the same clip-space positions as the render's
+            np.testing.assert_array_equal(covered, image[..., 3] > 0)
