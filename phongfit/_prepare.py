@@ -301,9 +301,15 @@ def prepare(scene: Scene, *, shading=None, components=None, dtype=None, lights=N
     view, view_layout = pack((scene.model, scene.camera), dt, xp)
     rest, layout = pack((group_lights(lights, xp), material, scene.background), dt, xp)
     k = spec.supersample
-    source = source_of(scene.mesh, dt)
+    source = source_of(scene.mesh, dt, textured=is_textured(scene))
     vis = source.visibility(view, view_layout, (scene.camera.height * k, scene.camera.width * k))
     return _frame(source, view, rest, vis, spec, view_layout, layout)
+
+
+def is_textured(scene: Scene) -> bool:
+    """Whether rendering `scene` samples a texture: a textured material parameter or
+    a mesh's normal map (`_texturing`)."""
+    return bool(scene.material.textures) or getattr(scene.mesh, "normal_map", None) is not None
 
 
 def view_key(scene: Scene) -> tuple:
@@ -327,4 +333,4 @@ def prepare_shared(scenes, dtype) -> list[tuple[list[int], Frame]]:
     return out
 
 
-__all__ = ["Frame", "FrameProgram", "Layout", "Points", "RenderSpec", "pack", "prepare", "prepare_shared", "view_key", "check_dtype", "float_dtype", "to_device", "to_jax"]
+__all__ = ["Frame", "FrameProgram", "Layout", "Points", "RenderSpec", "pack", "prepare", "prepare_shared", "view_key", "check_dtype", "float_dtype", "is_textured", "to_device", "to_jax"]

@@ -27,6 +27,8 @@ from ._geometry import Geometry, transform
 from ._prepare import Frame, FrameProgram, RenderSpec, float_dtype, is_traced, prepare, to_jax
 from ._scene_io import Scene
 from ._shading import shade_points
+from ._texturing import is_textured
+from ._texturing import shade as shade_textured
 
 
 def image(frame: Frame) -> Float[Array, "H W 4"]:
@@ -36,7 +38,9 @@ def image(frame: Frame) -> Float[Array, "H W 4"]:
     dtype = frame.dtype
     light_groups, material, background = frame.light_groups, frame.material, frame.background
     lit = bool(light_groups) and ("diffuse" in spec.components or "specular" in spec.components)
-    if lit:
+    if is_textured(material, frame.source):
+        rgba = shade_textured(frame, 4)  # textures sampled at the fragments (`_texturing`)
+    elif lit:
         at = frame.points()
         pts = at.points
         e = frame.camera.eye_direction(pts.p) if "specular" in spec.components else None

@@ -36,6 +36,12 @@ class MeshRaster(eqx.Module):
     faces: Int[Array, "F 3"]
     tri_id: Int[Array, "H W"]
     provoking_vertex: str = eqx.field(static=True, default="last")
+    # Only for a textured scene (None otherwise, so an untextured program is unchanged):
+    # texture coordinates (V, 2), the world tangent frame (V, 4: unit t, handedness w)
+    # and the tangent-space normal map (a `Texture`).
+    uv: Float[Array, "V 2"] | None = None
+    tangent: Float[Array, "V 4"] | None = None
+    normal_map: object = None
 
     @property
     def covered(self):
@@ -81,10 +87,14 @@ class PixelRaster(eqx.Module):
 
 
 class ShadingPoints(eqx.Module):
-    """World positions and unit normals where the model is evaluated (any shape)."""
+    """World positions and unit normals where the model is evaluated (any shape);
+    on a textured mesh also the texture coordinates `uv` (u, v) and the tangent
+    frame `tangent` (t as a Vec3, the handedness w) there, else None."""
 
     p: tuple
     n: tuple
+    uv: tuple | None = None
+    tangent: tuple | None = None
 
     @property
     def shape(self) -> tuple:
@@ -108,12 +118,36 @@ class AbstractScheme(eqx.Module):
         """`to_pixels` as a sparse linear map: (point index, weight) per sample, K each."""
         raise NotImplementedError
 
+    def fragment_uv(self, raster: MeshRaster, points: ShadingPoints) -> tuple:
+        """The texture coordinates at the samples, `(u, v)` (H, W) each: interpolated
+        perspective-correctly, as every varying is (0 where uncovered)."""
+        g = raster.geom
+        frags, (rows,) = barycentrics(g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (raster.uv,))
+        return interpolate_rows(frags.weights, rows, raster.covered)
+
+
+def _vertex_frame(raster, v=None) -> tuple | None:
+    """The tangent frame (t, w) at the vertices (`v`: a subset), None without one."""
+    if raster.tangent is None:
+        return None
+    t = raster.tangent if v is None else raster.tangent[v]
+    return (t[:, 0], t[:, 1], t[:, 2]), t[:, 3]
+
+
+def _vertex_uv(raster, v=None) -> tuple | None:
+    if raster.uv is None:
+        return None
+    uv = raster.uv if v is None else raster.uv[v]
+    return uv[:, 0], uv[:, 1]
+
 
 class Gouraud(AbstractScheme):
     name: ClassVar[str] = "gouraud"
 
     def points(self, raster):
-        return ShadingPoints(unstack(raster.geom.pos_world), unstack(raster.geom.n_world))
+        return ShadingPoints(
+            unstack(raster.geom.pos_world), unstack(raster.geom.n_world), _vertex_uv(raster), _vertex_frame(raster)
+        )
 
     def to_pixels(self, values, raster):
         g = raster.geom
@@ -134,13 +168,25 @@ class Phong(AbstractScheme):
 
     def points(self, raster):
         g = raster.geom
-        frags, (p_rows, n_rows) = barycentrics(
-            g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (g.pos_world, g.n_world)
+        extra = tuple(a for a in (raster.uv, raster.tangent) if a is not None)
+        frags, (p_rows, n_rows, *extra_rows) = barycentrics(
+            g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (g.pos_world, g.n_world, *extra)
         )
         covered = raster.covered
         p = interpolate_rows(frags.weights, p_rows, covered)
         n, _ = normalize(interpolate_rows(frags.weights, n_rows, covered))
-        return ShadingPoints(p, n)
+        if not extra:
+            return ShadingPoints(p, n)
+        extra = [interpolate_rows(frags.weights, rows, covered) for rows in extra_rows]
+        uv = extra.pop(0)[:2] if raster.uv is not None else None
+        tangent = None
+        if raster.tangent is not None:  # interpolated, not renormalised (MikkTSpace)
+            t = extra.pop(0)
+            tangent = (t[:3], t[3])
+        return ShadingPoints(p, n, uv, tangent)
+
+    def fragment_uv(self, raster, points):
+        return points.uv  # the shading points are the samples
 
     def to_pixels(self, values, raster):
         return values
@@ -165,7 +211,9 @@ class Flat(AbstractScheme):
 
     def points(self, raster):
         v = self._vertex(raster)
-        return ShadingPoints(unstack(raster.geom.pos_world[v]), self.normals(raster))
+        return ShadingPoints(
+            unstack(raster.geom.pos_world[v]), self.normals(raster), _vertex_uv(raster, v), _vertex_frame(raster, v)
+        )
 
     def to_pixels(self, values, raster):
         return values[jnp.where(raster.covered, raster.tri_id, 0)]

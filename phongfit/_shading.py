@@ -28,6 +28,7 @@ from jaxtyping import Array, Float
 
 from ._numerics import Vec3, dot, normalize, reflect_vec, sub, unstack
 from ._scene import AbstractLight, Material
+from ._texture import Texture
 from ._typing import Leaf
 
 #: Groups of more lights than this are shaded in a loop rather than unrolled.
@@ -163,10 +164,53 @@ def raster_order_material(material):
     holds it) in the raster's row order (bottom row first), so that they broadcast
     against a normal map's shading points; a material without maps is returned as is."""
     rho_d = material.rho_d
-    if np.ndim(rho_d) < 2:
+    if isinstance(rho_d, Texture) or np.ndim(rho_d) < 2:  # a UV texture is sampled, not flipped
         return material
     flipped = rho_d[::-1] if isinstance(rho_d, np.ndarray) else jnp.flip(rho_d, 0)
     return eqx.tree_at(lambda m: m.rho_d, material, flipped)
+
+
+def term_factors(p: Vec3, n: Vec3, e: Vec3 | None, groups, shininess, terms, specular_gate=False, dtype=None) -> dict:
+    """The lighting factor of each term in `terms` at shading points, the material's
+    reflectances left out: `{"ambient": sum L_a (3,), "diffuse": sum L_d max(-n.l, 0)
+    att, "specular": sum L_s max(-r.e, 0)^s att}` (the last two of the points' shape
+    plus (3,)), so that a term is `rho * factor` wherever rho is evaluated (a value,
+    or a texture sampled at the fragments). `shininess` is a value or an array of the
+    points' shape (a texture sampled at the points)."""
+    dtype = dtype or jnp.result_type(p[0])
+    shape = tuple(jnp.broadcast_shapes(*(jnp.shape(c) for c in (*p, *n))))
+    out = {}
+    if "ambient" in terms:
+        out["ambient"] = sum((jnp.sum(jnp.asarray(g.L_a, dtype), 0) for g in groups), jnp.zeros(3, dtype))
+    lit = [t for t in ("diffuse", "specular") if t in terms]
+    if not lit:
+        return out
+    zero = {t: jnp.zeros(shape + (3,), dtype) for t in lit}
+    if not groups:
+        return {**out, **zero}
+
+    def add(light, acc):
+        cos_d, lobe, att = light_terms(
+            p, n, e, light, diffuse="diffuse" in lit, specular="specular" in lit, specular_gate=specular_gate
+        )
+        w = None if att is None else jnp.broadcast_to(att, shape)[..., None]
+        new = {}
+        for t, x, colour in (("diffuse", cos_d, light.L_d), ("specular", lobe, light.L_s)):
+            if t in lit:
+                f = lobe_value(x, shininess) if t == "specular" else x
+                term = jnp.asarray(colour, dtype) * jnp.broadcast_to(f, shape)[..., None]
+                new[t] = acc[t] + (term if w is None else term * w)
+        return new
+
+    acc = zero
+    for group in groups:
+        count = group.L_a.shape[0]
+        if count <= UNROLL:
+            for i in range(count):
+                acc = add(_one(group, i), acc)
+        else:
+            acc = jax.lax.fori_loop(0, count, lambda i, a, group=group: add(_one(group, i), a), acc)
+    return {**out, **acc}
 
 
 # -- the public (..., 3) forms --------------------------------------------------------
@@ -220,4 +264,4 @@ def shade(
     return shade_points(p3, n3, e, group_lights(lights), material, tuple(components), specular_gate)
 
 
-__all__ = ["raster_order_material", "shade", "light_factors", "shade_points", "light_terms", "lobe_value", "group_lights", "group_order"]
+__all__ = ["raster_order_material", "term_factors", "shade", "light_factors", "shade_points", "light_terms", "lobe_value", "group_lights", "group_order"]

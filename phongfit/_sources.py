@@ -45,6 +45,8 @@ from ._numerics import normalize, unstack
 from ._raster import in_x64, visibility64
 from ._scene import Mesh, NormalMap, OrthographicCamera, SceneError, fail
 from ._schemes import MeshRaster, PixelRaster
+from ._tangents import tangents as mesh_tangents
+from ._texture import Texture
 
 
 def _clip64(positions, model, camera):
@@ -83,11 +85,17 @@ class AbstractSource(eqx.Module):
 
 
 class MeshSource(AbstractSource):
-    """Vertex positions and normals (model space) and the faces."""
+    """Vertex positions and normals (model space) and the faces; for a textured
+    scene also the texture coordinates, and with a normal map the model-space
+    tangent frames (`_tangents.tangents`: unit t, handedness w) and the map (None
+    otherwise: an untextured scene's program does not change)."""
 
     positions: Float[Array, "V 3"]
     normals: Float[Array, "V 3"]
     faces: Int[Array, "F 3"]
+    uv: Float[Array, "V 2"] | None = None
+    tangents: Float[Array, "V 4"] | None = None
+    normal_map: Texture | None = None
 
     @property
     def dtype(self):
@@ -105,7 +113,13 @@ class MeshSource(AbstractSource):
 
     def raster(self, model, camera, spec, vis) -> MeshRaster:
         geom = transform_mesh(model, self.positions, self.normals, camera)
-        return MeshRaster(geom, self.faces, vis, spec.provoking_vertex)
+        tangent = None
+        if self.tangents is not None:
+            # a direction on the surface: through M's 3x3 (not its inverse transpose),
+            # made unit at each vertex as the normals are
+            t, _ = normalize(unstack(self.tangents[:, :3] @ jnp.asarray(model)[:3, :3].T))
+            tangent = jnp.stack([*t, self.tangents[:, 3]], -1)
+        return MeshRaster(geom, self.faces, vis, spec.provoking_vertex, self.uv, tangent, self.normal_map)
 
 
 class NormalMapSource(AbstractSource):
@@ -147,12 +161,22 @@ class NormalMapSource(AbstractSource):
         return PixelRaster(p, n, self.mask)
 
 
-def _mesh_source(mesh: Mesh, flt, put, xp) -> MeshSource:
+def _mesh_source(mesh: Mesh, flt, put, xp, textured: bool = False) -> MeshSource:
     faces = put(xp.asarray(mesh.faces).astype(np.int32))
-    return MeshSource(flt(mesh.positions), flt(mesh.normals), faces)
+    if not textured or mesh.uv is None:
+        return MeshSource(flt(mesh.positions), flt(mesh.normals), faces)
+    tangents = normal_map = None
+    if mesh.normal_map is not None:
+        arrays = (mesh.positions, mesh.normals, mesh.uv)
+        if any(isinstance(a, jax.core.Tracer) for a in arrays):
+            fail("mesh.normal_map", "tangent frames are computed on the host: with a normal map, the vertex "
+                 "positions, normals and uv cannot be traced (the map's texels can)")
+        tangents = flt(mesh_tangents(mesh))
+        normal_map = jax.tree_util.tree_map(flt, mesh.normal_map)
+    return MeshSource(flt(mesh.positions), flt(mesh.normals), faces, flt(mesh.uv), tangents, normal_map)
 
 
-def _normal_map_source(nmap: NormalMap, flt, put, xp) -> NormalMapSource:
+def _normal_map_source(nmap: NormalMap, flt, put, xp, textured: bool = False) -> NormalMapSource:
     # Raster order: bottom row first.
     return NormalMapSource(flt(xp.asarray(nmap.normals)[::-1]), put(xp.asarray(nmap.mask)[::-1].astype(bool)))
 
@@ -161,29 +185,31 @@ def _normal_map_source(nmap: NormalMap, flt, put, xp) -> NormalMapSource:
 SOURCES = {Mesh: _mesh_source, NormalMap: _normal_map_source}
 
 
-def _make_source(geometry, dtype, traced: bool) -> AbstractSource:
+def _make_source(geometry, dtype, traced: bool, textured: bool = False) -> AbstractSource:
     make = next((SOURCES[t] for t in type(geometry).__mro__ if t in SOURCES), None)
     if make is None:
         raise SceneError(f"mesh: expected a Mesh or a NormalMap, got {type(geometry).__name__}")
     if traced:
         flt = lambda a: jnp.asarray(a).astype(dtype)  # noqa: E731
-        return make(geometry, flt, jnp.asarray, jnp)
+        return make(geometry, flt, jnp.asarray, jnp, textured)
     # Cast on the host, then one transfer (no eager JAX program per leaf).
     flt = lambda a: jax.device_put(np.asarray(a).astype(dtype))  # noqa: E731
-    return make(geometry, flt, jax.device_put, np)
+    return make(geometry, flt, jax.device_put, np, textured)
 
 
-def source_of(geometry, dtype) -> AbstractSource:
+def source_of(geometry, dtype, textured: bool = False) -> AbstractSource:
     """The geometry's device arrays in `dtype` (traced leaves are kept traced), made
-    once per geometry object and dtype when its arrays are read-only numpy arrays
-    (a `Mesh`'s and a `NormalMap`'s are)."""
+    once per geometry object, dtype and `textured` when its arrays are read-only
+    numpy arrays (a `Mesh`'s and a `NormalMap`'s are). `textured`: the scene samples
+    textures, so a mesh's source also carries its uv (and its normal map and
+    tangent frames); an untextured scene's source is the plain one."""
     leaves = jax.tree_util.tree_leaves(geometry)
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
-        return _make_source(geometry, dtype, traced=True)
-    key = "_source_" + np.dtype(dtype).name
+        return _make_source(geometry, dtype, traced=True, textured=textured)
+    key = "_source_" + np.dtype(dtype).name + ("_textured" if textured else "")
     cached = geometry.__dict__.get(key)
     if cached is None:
-        cached = _make_source(geometry, dtype, traced=False)
+        cached = _make_source(geometry, dtype, traced=False, textured=textured)
         if all(isinstance(a, np.ndarray) and not a.flags.writeable for a in leaves):
             object.__setattr__(geometry, key, cached)
     return cached

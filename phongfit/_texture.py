@@ -22,6 +22,7 @@ reader (`phongfit._scene_io`, `phongfit.io._texture`) builds textures.
 
 import hashlib
 import json
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -125,12 +126,12 @@ class Texture(eqx.Module):
             raise SceneError(f"to_dict: a texture is not concrete ({type(err).__name__}); call it outside jit/grad") from None
         return {"texels": texels.tolist(), "wrap": self.wrap}
 
-    # A texture is not a number: until the renderer samples textures (docs/textures.md),
-    # using one where a value goes says so in one line instead of failing deep inside JAX.
+    # A texture is not a number: using one where a value goes says so in one line
+    # instead of failing deep inside JAX (the renderer samples it, `at_fragments`).
     def _not_a_value(self, *_):
         raise SceneError(
-            "a texture is not a value: sample it at texture coordinates with phongfit._texture.sample; "
-            "render and fit do not take textured materials yet (docs/textures.md)"
+            "a texture is not a value: sample it at texture coordinates with phongfit._texture.sample "
+            "(docs/textures.md)"
         )
 
     __mul__ = __rmul__ = __add__ = __radd__ = __sub__ = __rsub__ = __truediv__ = __rtruediv__ = _not_a_value
@@ -188,6 +189,48 @@ def bilinear(
     return bottom + fy * (top - bottom)
 
 
+class Taps(NamedTuple):
+    """The four texels of a bilinear lookup and their weights, per point: `index[k]`
+    is the flat index `row * W + column` (image order) of tap `k` (bottom-left,
+    bottom-right, top-left, top-right), `weight[k]` its weight; the value is
+    `sum_k weight[k] * texels.reshape(H * W, C)[index[k]]`, linear in the texels.
+    A fitter takes these as the texels' columns of its linear map."""
+
+    index: tuple
+    weight: tuple
+
+
+def taps(size: tuple[int, int], u, v, wrap: str = "repeat") -> Taps:
+    """The bilinear taps of an `(H, W)` texture at texture coordinates `u`, `v`
+    (arrays of one shape): `bilinear`'s lookup, as indices and weights."""
+    h, w = size
+    i0, i1, fx = _indices(u * w - 0.5, w, wrap)
+    j0, j1, fy = _indices(v * h - 0.5, h, wrap)
+    r0, r1 = (h - 1) - j0, (h - 1) - j1  # rows from the bottom -> image rows
+    index = (r0 * w + i0, r0 * w + i1, r1 * w + i0, r1 * w + i1)
+    weight = ((1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy)
+    return Taps(index, weight)
+
+
+def sample_channels(texture: Texture, u, v) -> tuple:
+    """The texture at `u`, `v` (arrays of one shape), one array of that shape per
+    channel (the renderer's layout, `_numerics.Vec3`); the same arithmetic as
+    `bilinear`, one channel at a time."""
+    h, w, c = texture.texels.shape
+    i0, i1, fx = _indices(u * w - 0.5, w, texture.wrap)
+    j0, j1, fy = _indices(v * h - 0.5, h, texture.wrap)
+    r0, r1 = (h - 1) - j0, (h - 1) - j1
+    flat = texture.texels.reshape(h * w, c).T  # (C, H W): each channel a contiguous table
+    fx, fy = fx.astype(flat.dtype), fy.astype(flat.dtype)
+    out = []
+    for t in flat:
+        t00, t10, t01, t11 = t[r0 * w + i0], t[r0 * w + i1], t[r1 * w + i0], t[r1 * w + i1]
+        bottom = t00 + fx * (t10 - t00)
+        top = t01 + fx * (t11 - t01)
+        out.append(bottom + fy * (top - bottom))
+    return tuple(out)
+
+
 def sample(texture: Texture, uv: Float[ArrayLike, "*batch 2"]) -> Float[Array, "*batch C"]:
     """The texture's values at texture coordinates `uv` (`(..., 2)`): `bilinear`
     with the texture's own wrap mode.
@@ -197,4 +240,4 @@ def sample(texture: Texture, uv: Float[ArrayLike, "*batch 2"]) -> Float[Array, "
     return bilinear(texture.texels, uv, texture.wrap)
 
 
-__all__ = ["MAX_TEXTURE_SIDE", "WRAPS", "Texture", "bilinear", "sample"]
+__all__ = ["MAX_TEXTURE_SIDE", "WRAPS", "Taps", "Texture", "bilinear", "sample", "sample_channels", "taps"]

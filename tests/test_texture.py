@@ -192,7 +192,7 @@ def test_texture_refuses_bad_texels_in_one_line():
 
 
 def test_a_texture_is_not_a_value():
-    """Until the renderer samples textures, arithmetic on one says so in one line."""
+    """Arithmetic on a texture (a value expected) says so in one line."""
     tex = Texture(T22)
     for op in (lambda t: t * 2.0, lambda t: 2.0 * t, lambda t: t + 1, lambda t: jnp.asarray(t), lambda t: np.asarray(t, float)):
         with pytest.raises(pf.SceneError, match="a texture is not a value"):

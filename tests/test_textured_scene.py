@@ -422,11 +422,14 @@ def test_the_command_line_exits_2_writing_nothing(tmp_path):
     assert not out.exists()
 
 
-def test_render_and_fit_refuse_a_textured_material_in_one_line(tmp_path):
-    """The renderer does not sample textures yet (docs/textures.md): one line, no crash."""
+def test_fit_refuses_a_textured_material_in_one_line(tmp_path):
+    """pf.fit does not fit texels yet (docs/textures.md): one line, no crash; render
+    samples the texture (tests/test_textured_render.py)."""
     scene = pf.Scene.from_dict(_scene_dict(material={"rho_d": {"texels": [[[0.5, 0.5, 0.5]]]}}))
-    with pytest.raises(pf.SceneError, match="render and fit do not take textured materials yet"):
-        pf.render(scene)
+    assert np.all(np.isfinite(np.asarray(pf.render(scene))))
+    target = np.zeros((scene.camera.height, scene.camera.width, 3))
+    with pytest.raises(pf.FitError, match=r"^material.rho_d: a texture is not fitted by pf.fit yet"):
+        pf.fit(scene, target)
 
 
 # -- tangent frames ------------------------------------------------------------------

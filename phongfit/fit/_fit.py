@@ -52,6 +52,12 @@ def _as_list(x, what: str, n: int | None = None) -> list:
 def _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol, saturation, progress):
     if not scenes or not all(isinstance(s, Scene) for s in scenes):
         raise FitError("scene: expected a phongfit Scene (or a list of them)")
+    for s in scenes:
+        if s.material.textures:
+            name = next(iter(s.material.textures))
+            raise FitError(f"material.{name}: a texture is not fitted by pf.fit yet (it fits values; render takes textures)")
+        if getattr(s.mesh, "normal_map", None) is not None:
+            raise FitError("mesh.normal_map: pf.fit does not take a normal-mapped mesh yet (render does)")
     if any(np.ndim(s.material.rho_d) >= 2 for s in scenes):
         raise FitError("material.rho_d: a per-pixel map is not fitted by pf.fit (pf.photometric_stereo fits maps)")
     if len(targets) != len(scenes):

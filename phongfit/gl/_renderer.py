@@ -95,6 +95,11 @@ def _rgb(x) -> tuple:
     return tuple(float(v) for v in np.broadcast_to(np.asarray(x, np.float64), (3,)))
 
 
+#: The material parameters and the mesh's normal map that may be textures, in the
+#: order of their texture units.
+_TEXTURED = ("rho_a", "rho_d", "rho_s", "shininess", "normal_map")
+
+
 # -- the renderer --------------------------------------------------------------
 
 
@@ -114,6 +119,8 @@ class GLRenderer:
         self._vaos = {}
         self._mesh = None
         self._buffers = ()
+        self._attributes = {}
+        self._textures = {}
         self._fbo = None
         self._fbo_size = None
 
@@ -156,15 +163,25 @@ class GLRenderer:
             self.ctx.buffer(normals.tobytes()),
             self.ctx.buffer(faces.tobytes()),
         )
+        # texture coordinates, and the tangent frames of a normal map (_tangents, float64
+        # on the host, as the JAX renderer takes them)
+        self._attributes = {}
+        if mesh.uv is not None:
+            self._attributes["uv"] = (self.ctx.buffer(np.asarray(mesh.uv, np.float64).astype("f4").tobytes()), "2f")
+        if mesh.normal_map is not None:
+            from .._tangents import tangents
+
+            self._attributes["tangent"] = (self.ctx.buffer(tangents(mesh).astype("f4").tobytes()), "4f")
         self._mesh = mesh
 
     def _release_mesh(self):
         for vao in self._vaos.values():
             vao.release()
         self._vaos = {}
-        for b in self._buffers:
+        for b in (*self._buffers, *(b for b, _ in self._attributes.values())):
             b.release()
         self._buffers = ()
+        self._attributes = {}
         self._mesh = None
 
     def _vao(self, shading):
@@ -174,8 +191,30 @@ class GLRenderer:
             content = [(pos, "3f", "position")]
             if "normal" in prog:
                 content.append((nrm, "3f", "normal"))
+            for name, (buf, fmt) in self._attributes.items():
+                if name in prog:  # an attribute left unbound reads (0, 0, 0, 1): untextured
+                    content.append((buf, fmt, name))
             self._vaos[shading] = self.ctx.vertex_array(prog, content, index_buffer=idx, index_element_size=4)
         return self._vaos[shading]
+
+    def _texture(self, unit: int, texture, channels: int):
+        """`texture` (a `phongfit.Texture`) bound to texture unit `unit`, uploaded once
+        per texture object: float32 texels (GL_RGB32F / GL_R32F, nothing quantised),
+        rows from the bottom (the upload's first row is v = 0), GL_LINEAR without
+        mipmaps, GL_REPEAT or GL_CLAMP_TO_EDGE as the texture's wrap."""
+        held = self._textures.get(unit)
+        if held is None or held[0] is not texture:
+            if held is not None:
+                held[1].release()
+            texels = np.asarray(texture.texels, np.float64)[::-1]  # image order -> bottom row first
+            if texels.shape[2] != channels:
+                texels = np.broadcast_to(texels, texels.shape[:2] + (channels,))  # grey -> RGB
+            h, w = texels.shape[:2]
+            tex = self.ctx.texture((w, h), channels, np.ascontiguousarray(texels.astype("f4")).tobytes(), dtype="f4")
+            tex.filter = (self._mgl.LINEAR, self._mgl.LINEAR)
+            tex.repeat_x = tex.repeat_y = texture.wrap == "repeat"
+            self._textures[unit] = held = (texture, tex)
+        held[1].use(location=unit)
 
     def _framebuffer(self, width, height):
         if self._fbo_size != (width, height):
@@ -222,10 +261,19 @@ class GLRenderer:
             self._set(prog, name, value)
         self._set(prog, "provoking_last", int(scene.provoking_vertex == "last"))
         m = scene.material
-        self._set(prog, "rho_a", _rgb(m.rho_a))
-        self._set(prog, "rho_d", _rgb(m.rho_d))
-        self._set(prog, "rho_s", _rgb(m.rho_s))
-        self._set(prog, "shininess", float(m.shininess))
+        textures = {**m.textures, "normal_map": scene.mesh.normal_map}
+        self._set(prog, "textured", int(any(t is not None for t in textures.values())))
+        for unit, name in enumerate(_TEXTURED):
+            texture = textures.get(name)
+            flag = "normal_mapped" if name == "normal_map" else f"{name}_textured"
+            self._set(prog, flag, int(texture is not None))
+            sampler = "normal_map" if name == "normal_map" else f"{name}_texture"
+            if sampler in prog:
+                prog[sampler].value = unit
+            if texture is not None:
+                self._texture(unit, texture, 1 if name == "shininess" else 3)
+            elif name != "normal_map":
+                self._set(prog, name, float(m.shininess) if name == "shininess" else _rgb(getattr(m, name)))
         lights = scene.lights
         if len(lights) > MAX_LIGHTS:
             raise SceneError(f"lights: the GLSL renderer takes at most {MAX_LIGHTS} lights, got {len(lights)}")
@@ -256,6 +304,12 @@ class GLRenderer:
             raise SceneError("normal_map: the GLSL renderer draws triangles; render a normal-map geometry with the jax backend")
         spec = RenderSpec.of(scene, shading, components)
         shading, components = spec.shading, spec.components
+        if scene.mesh.normal_map is not None and shading == "flat_face" and scene.lights and (
+            "diffuse" in components or "specular" in components
+        ):
+            from .._texturing import FLAT_FACE_NORMAL_MAP
+
+            raise SceneError(FLAT_FACE_NORMAL_MAP)
         mgl = self._mgl
         ctx = self.ctx
         k = scene.supersample
@@ -288,6 +342,9 @@ class GLRenderer:
         if self.ctx is None:
             return
         self._release_mesh()
+        for _, tex in self._textures.values():
+            tex.release()
+        self._textures = {}
         for prog in self._programs.values():
             prog.release()
         self._programs = {}

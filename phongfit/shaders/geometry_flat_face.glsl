@@ -12,11 +12,15 @@ uniform int provoking_last;        // 1: the last vertex provokes (GL default), 
 
 in vec4 vertexPosInWorldSpace[];
 in vec4 vertexCameraPosInWorldSpace[];
+in vec2 vertexUV[];
 
 /* -- Données en sortie: those of vertex_flat_phong.glsl -- */
 flat out vec4 posInWorldSpace;
 flat out vec4 normalInWorldSpace;
 flat out vec4 cameraPosInWorldSpace;
+flat out vec2 uvProvoking;               // no normal map here (no tangent frame for the face normal)
+flat out vec4 tangentInWorldSpace;
+out vec2 uvFrag;
 
 void main()
 {
@@ -30,6 +34,9 @@ void main()
         posInWorldSpace = vertexPosInWorldSpace[k];
         normalInWorldSpace = vec4(n, 0.0);
         cameraPosInWorldSpace = vertexCameraPosInWorldSpace[k];
+        uvProvoking = vertexUV[k];
+        tangentInWorldSpace = vec4(0.0);
+        uvFrag = vertexUV[i];
         EmitVertex();
     }
     EndPrimitive();

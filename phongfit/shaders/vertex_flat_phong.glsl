@@ -5,6 +5,8 @@
 /* -- Données en entrée -- */
 in vec3 position;                  // model space
 in vec3 normal;                    // model space
+in vec2 uv;                        // texture coordinates (textured meshes)
+in vec4 tangent;                   // model-space unit tangent, handedness w (normal maps)
 
 uniform mat4 model;                // M
 uniform mat3 normal_matrix;        // inverse transpose of M's 3x3
@@ -15,6 +17,9 @@ uniform vec3 eye;                  // c: the camera position, world space
 flat out vec4 posInWorldSpace;           // point p (position) dans le repère monde
 flat out vec4 normalInWorldSpace;        // normales dans le repère monde (unitaires)
 flat out vec4 cameraPosInWorldSpace;     // caméra dans le repère monde
+flat out vec2 uvProvoking;               // the provoking vertex's uv: shininess, normal map
+flat out vec4 tangentInWorldSpace;       // the provoking vertex's tangent (unit), w
+out vec2 uvFrag;                         // interpolated: the reflectance textures
 
 void main()
 {
@@ -23,5 +28,9 @@ void main()
     float q = dot(n, n);
     normalInWorldSpace = vec4(q > 0.0 ? n * (1.0 / sqrt(q)) : vec3(0.0), 0.0);
     cameraPosInWorldSpace = vec4(eye, 1.0);
+    uvProvoking = uvFrag = uv;
+    vec3 t = mat3(model) * tangent.xyz;
+    float qt = dot(t, t);
+    tangentInWorldSpace = vec4(qt > 0.0 ? t * (1.0 / sqrt(qt)) : vec3(0.0), tangent.w);
     gl_Position = view_projection * posInWorldSpace;
 }

@@ -5,6 +5,8 @@
 /* -- Données en entrée -- */
 in vec3 position;                  // model space
 in vec3 normal;                    // model space
+in vec2 uv;                        // texture coordinates (textured meshes)
+in vec4 tangent;                   // model-space unit tangent, handedness w (normal maps)
 
 uniform mat4 model;                // M
 uniform mat3 normal_matrix;        // inverse transpose of M's 3x3
@@ -15,6 +17,14 @@ uniform vec3 eye;                  // c: the camera position, world space
 out vec4 posInWorldSpace;           // point p (position) dans le repère monde
 out vec4 normalInWorldSpace;        // normales dans le repère monde (unitaires)
 out vec4 cameraPosInWorldSpace;     // caméra dans le repère monde
+out vec2 uvFrag;                    // texture coordinates
+out vec4 tangentInWorldSpace;       // unit at each vertex, interpolated, not renormalised
+
+vec3 safe_normalize(vec3 x)
+{
+    float q = dot(x, x);
+    return q > 0.0 ? x * (1.0 / sqrt(q)) : vec3(0.0);
+}
 
 void main()
 {
@@ -23,5 +33,7 @@ void main()
     float q = dot(n, n);
     normalInWorldSpace = vec4(q > 0.0 ? n * (1.0 / sqrt(q)) : vec3(0.0), 0.0);
     cameraPosInWorldSpace = vec4(eye, 1.0);
+    uvFrag = uv;
+    tangentInWorldSpace = vec4(safe_normalize(mat3(model) * tangent.xyz), tangent.w);
     gl_Position = view_projection * posInWorldSpace;
 }

@@ -1,0 +1,259 @@
+"""`pf.render` with textured materials and normal maps (docs/textures.md, "What each
+scheme does with a texture"): the lighting factors where each scheme computes them,
+the reflectance textures sampled per fragment and multiplied in."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phongfit as pf
+from phongfit._geometry import transform
+from phongfit._prepare import prepare
+from phongfit._texture import Texture, bilinear, taps
+from phongfit.testing import check_gradients
+
+SCHEMES = ("gouraud", "phong", "flat", "flat_face")
+DTYPES = (jnp.float32, jnp.float64)
+ULP = {jnp.float32: 4e-7, jnp.float64: 1e-15}
+
+
+def _sphere(**changes):
+    d = {
+        "mesh": {"builtin": "uv_sphere", "rings": 8, "segments": 16},
+        "camera": {"eye": [0.3, 0.6, 3.6], "target": [0, 0, 0], "up": [0, 1, 0], "width": 40, "height": 40},
+        "lights": [
+            {"type": "point", "position": [2, 2, 3], "L_a": [0.2, 0.2, 0.3], "L_d": [0.6, 0.6, 0.9], "L_s": [0.6, 0.5, 0.9], "attenuation": [1, 0.1, 0.02]},
+            {"type": "directional", "direction": [0.5, -0.2, -1], "L_a": [0.1, 0, 0], "L_d": [0.3, 0.4, 0.2], "L_s": [0.2, 0.2, 0.2]},
+        ],
+        "material": {"rho_a": [0.3, 0.2, 0.1], "rho_d": [0.5, 0.6, 0.7], "rho_s": 0.8, "shininess": 12.0},
+    }
+    d.update(changes)
+    return pf.Scene.from_dict(d)
+
+
+def _facing_plane(width=8, height=8, light=(0.0, 0.0, -1.0), **changes):
+    """A 2 x 2 plane at z = 0 filling an orthographic view along -z: pixel (row r from
+    the top, column c) sees (u, v) = ((c + 1/2) / W, 1 - (r + 1/2) / H)."""
+    d = {
+        "mesh": {"builtin": "plane", "size": 2.0, "subdivisions": 2},
+        "camera": {"projection": "orthographic", "eye": [0, 0, 3], "target": [0, 0, 0], "up": [0, 1, 0],
+                   "height_world": 2.0, "near": 0.5, "far": 10.0, "width": width, "height": height},
+        "lights": [{"type": "directional", "direction": list(light), "L_a": [0, 0, 0], "L_d": [0.5, 0.25, 1.0], "L_s": [0, 0, 0]}],
+        "material": {"rho_a": 0.0, "rho_d": 1.0, "rho_s": 0.0, "shininess": 10.0},
+        "components": ["diffuse"],
+    }
+    d.update(changes)
+    return pf.Scene.from_dict(d)
+
+
+def _pixel_uv(width, height):
+    c = (np.arange(width) + 0.5) / width
+    r = 1 - (np.arange(height) + 0.5) / height
+    return np.stack(np.meshgrid(c, r, indexing="xy"), -1)
+
+
+def _with_mesh(scene, **fields):
+    m = scene.mesh
+    kw = {"uv": m.uv, "normal_map": m.normal_map, **fields}
+    return scene.replace(mesh=pf.Mesh(m.positions, m.faces, m.normals, **kw))
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
+@pytest.mark.parametrize("shading", SCHEMES)
+def test_constant_textures_render_as_their_values(shading, dtype):
+    """A texture whose texels all hold one value renders as that value (the factor
+    times the texel is the value times the factor: rounding apart)."""
+    scene = _sphere()
+    textured = scene.replace(material={
+        "rho_a": Texture(np.tile([0.3, 0.2, 0.1], (2, 3, 1))),
+        "rho_d": Texture(np.tile([0.5, 0.6, 0.7], (4, 8, 1))),
+        "rho_s": Texture(np.full((3, 3), 0.8), "clamp"),
+        "shininess": Texture(np.full((5, 2), 12.0)),
+    })
+    a = np.asarray(pf.render(scene, shading=shading, dtype=dtype))
+    b = np.asarray(pf.render(textured, shading=shading, dtype=dtype))
+    assert b.dtype == np.dtype(dtype)
+    assert np.all(np.isfinite(b))
+    assert (a[..., 3] > 0).sum() > 400
+    np.testing.assert_allclose(b, a, rtol=0, atol=4 * ULP[dtype])
+
+
+@pytest.mark.parametrize("shading", ("gouraud", "phong", "flat"))
+def test_a_diffuse_texture_is_sampled_per_fragment_the_right_way_up(shading):
+    """Light along -z on a plane facing +z: every scheme's diffuse factor is L_d, and
+    each pixel is L_d times the texture at its own (u, v): bilinear, v = 0 at the
+    bottom, texel row 0 at the top of the image."""
+    texels = np.array([[[1.0, 0, 0], [0, 1.0, 0]], [[0, 0, 1.0], [1.0, 1.0, 1.0]]])  # top: red green; bottom: blue white
+    for wrap in ("clamp", "repeat"):
+        scene = _facing_plane(material={"rho_d": Texture(texels, wrap)}, shading=shading)
+        img = np.asarray(pf.render(scene, dtype=jnp.float64))
+        assert np.all(img[..., 3] == 1)
+        want = bilinear(texels, _pixel_uv(8, 8), wrap) * np.array([0.5, 0.25, 1.0])
+        np.testing.assert_allclose(img[..., :3], want, rtol=1e-12, atol=1e-15)
+    # the top-left pixel is mostly red, the bottom-right mostly white (clamp: exactly)
+    img = np.asarray(pf.render(_facing_plane(material={"rho_d": Texture(texels, "clamp")}, shading=shading)))
+    np.testing.assert_allclose(img[0, 0, :3], [0.5, 0, 0], atol=1e-7)
+    np.testing.assert_allclose(img[-1, -1, :3], [0.5, 0.25, 1.0], atol=1e-7)
+
+
+def test_a_grey_texture_scales_every_channel_and_ambient_is_textured_too():
+    scene = _facing_plane(components=["ambient"], lights=[{"type": "directional", "direction": [0, 0, -1], "L_a": [0.5, 0.25, 1.0]}],
+                          material={"rho_a": Texture(np.array([[0.2, 0.4], [0.6, 0.8]]), "clamp")})
+    img = np.asarray(pf.render(scene, dtype=jnp.float64))
+    want = bilinear(np.array([[0.2, 0.4], [0.6, 0.8]])[..., None], _pixel_uv(8, 8), "clamp") * np.array([0.5, 0.25, 1.0])
+    np.testing.assert_allclose(img[..., :3], want, rtol=1e-12)
+
+
+def test_phong_samples_the_shininess_texture_per_fragment():
+    """Left half s = 4, right half s = 40 (two texels, clamp): Phong pixels whose u
+    is below 1/4 (above 3/4) are the untextured render with s = 4 (s = 40)."""
+    scene = _sphere(mesh={"builtin": "plane", "size": 2.0, "subdivisions": 4}, components=["specular"],
+                    camera={"eye": [0, 0, 3], "target": [0, 0, 0], "up": [0, 1, 0], "width": 48, "height": 48, "fov_y": 45.0})
+    tex = scene.replace(material={"shininess": Texture(np.array([[4.0, 40.0]]), "clamp")})
+    img = np.asarray(pf.render(tex, dtype=jnp.float64))
+    low = np.asarray(pf.render(scene.replace(material={"shininess": 4.0}), dtype=jnp.float64))
+    high = np.asarray(pf.render(scene.replace(material={"shininess": 40.0}), dtype=jnp.float64))
+    frags = pf.rasterize(transform(scene).pos_clip, scene.mesh.faces, (48, 48))
+    u = np.flipud(np.asarray(pf.interpolate(scene.mesh.uv, frags, scene.mesh.faces))[..., 0])
+    cov = img[..., 3] > 0
+    left, right = cov & (u < 0.24), cov & (u > 0.76)
+    assert left.sum() > 100 and right.sum() > 100
+    np.testing.assert_allclose(img[left], low[left], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(img[right], high[right], rtol=1e-12, atol=1e-15)
+    assert np.abs(low[left] - high[left]).max() > 1e-2  # the two exponents do differ there
+
+
+@pytest.mark.parametrize("shading", ("gouraud", "phong", "flat"))
+def test_a_flat_normal_map_changes_nothing(shading):
+    scene = _sphere()
+    mapped = _with_mesh(scene, normal_map=Texture(np.tile([0.0, 0.0, 1.0], (4, 4, 1))))
+    a = np.asarray(pf.render(scene, shading=shading, dtype=jnp.float64))
+    b = np.asarray(pf.render(mapped, shading=shading, dtype=jnp.float64))
+    np.testing.assert_allclose(b, a, atol=1e-14)
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
+@pytest.mark.parametrize("shading", ("gouraud", "phong", "flat"))
+def test_a_tilted_normal_map_tilts_the_normal_towards_the_tangent(shading, dtype):
+    """m = (sin a, 0, cos a) on a plane whose tangent is +x: n = (sin a, 0, cos a), so
+    a light travelling along -(sin b, 0, cos b) gives cos(a - b)."""
+    a, b = np.deg2rad(30.0), np.deg2rad(-20.0)
+    m = [np.sin(a), 0.0, np.cos(a)]
+    scene = _facing_plane(light=(-np.sin(b), 0.0, -np.cos(b)), shading=shading)
+    mapped = _with_mesh(scene, normal_map=Texture(np.tile(m, (3, 3, 1))))
+    img = np.asarray(pf.render(mapped, dtype=dtype))
+    want = np.cos(a - b) * np.array([0.5, 0.25, 1.0])
+    np.testing.assert_allclose(img[..., :3], np.broadcast_to(want, img[..., :3].shape), rtol=8 * ULP[dtype])
+    # mirrored u: the tangent is -x and the frame left-handed; the same map tilts -x
+    flipped = _with_mesh(mapped, uv=np.c_[1 - scene.mesh.uv[:, 0], scene.mesh.uv[:, 1]])
+    img = np.asarray(pf.render(flipped, dtype=dtype))
+    want = np.cos(-a - b) * np.array([0.5, 0.25, 1.0])
+    np.testing.assert_allclose(img[..., :3], np.broadcast_to(want, img[..., :3].shape), rtol=8 * ULP[dtype])
+
+
+def test_a_normal_map_that_cancels_is_finite_in_value_and_gradient():
+    """Texels (0, 0, 1) and (0, 0, -1) side by side: halfway the filtered normal is
+    zero, the lit terms vanish there, and nothing is NaN."""
+    scene = _facing_plane(width=9, height=3, components=["ambient", "diffuse", "specular"],
+                          lights=[{"type": "point", "position": [0.3, 0.2, 2.0], "L_a": [0.1, 0.1, 0.1], "L_d": [1, 1, 1], "L_s": [1, 1, 1]}])
+    texels = jnp.asarray(np.array([[[0.0, 0, 1], [0, 0, -1]]]))
+    for wrap in ("clamp",):
+        def f(t, scene=scene, wrap=wrap):
+            return pf.render(_with_mesh(scene, normal_map=Texture(t, wrap)), dtype=jnp.float64)[..., :3]
+        img = np.asarray(f(texels))
+        assert np.all(np.isfinite(img))
+        np.testing.assert_allclose(img[1, 4], [0.0, 0.0, 0.0], atol=1e-12)  # u = 1/2: the zero normal (ambient 0: rho_a = 0)
+        g = jax.jacfwd(lambda t: f(t).sum())(texels)
+        assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_gradients_in_texels_and_texture_coordinates():
+    """float64 central differences, one leaf at a time (phongfit.testing)."""
+    rng = np.random.default_rng(0)
+    scene = _sphere(camera={"eye": [0.3, 0.6, 3.6], "target": [0, 0, 0], "up": [0, 1, 0], "width": 12, "height": 12})
+    rho_d = rng.uniform(0.2, 0.8, (4, 8, 3))
+    rho_s = rng.uniform(0.2, 0.8, (2, 4, 1))
+    gloss = rng.uniform(5.0, 20.0, (3, 5, 1))
+    normal = np.tile([0.0, 0.0, 1.0], (4, 4, 1)) + rng.uniform(-0.3, 0.3, (4, 4, 3))
+
+    def render(rho_d, rho_s, gloss, normal, uv, shading):
+        mesh = eqx.tree_at(lambda m: m.uv, scene.mesh, uv)
+        sc = scene.replace(mesh=mesh, material={"rho_d": Texture(rho_d), "rho_s": Texture(rho_s, "clamp"), "shininess": Texture(gloss)})
+        return pf.render(sc, shading=shading)[..., :3]
+
+    # the builtin's vertex uv sit on texel centres, where the lookup has a kink (its
+    # gradient is one-sided there, docs/textures.md): move them off it
+    uv = scene.mesh.uv * 0.93 + 0.0123
+    for shading in ("phong", "gouraud"):
+        check_gradients(lambda *a, shading=shading: render(*a[:3], None, a[3], shading), rho_d, rho_s, gloss, uv, max_entries=6)
+    # the normal map's texels (the tangent frames need a concrete mesh)
+    def mapped(normal, shading):
+        return pf.render(_with_mesh(scene, normal_map=Texture(normal)), shading=shading)[..., :3]
+
+    for shading in ("phong", "gouraud", "flat"):
+        check_gradients(lambda n, shading=shading: mapped(n, shading), normal, max_entries=6)
+
+
+def test_render_under_jit_and_grad_matches_the_concrete_render():
+    scene = _sphere()
+    texels = np.random.default_rng(1).uniform(0.1, 0.9, (4, 8, 3))
+    concrete = pf.render(scene.replace(material={"rho_d": Texture(texels)}), dtype=jnp.float32)
+
+    @jax.jit
+    def traced(t):
+        return pf.render(scene.replace(material={"rho_d": Texture(t)}), dtype=jnp.float32)
+
+    np.testing.assert_allclose(np.asarray(traced(jnp.asarray(texels, jnp.float32))), np.asarray(concrete), atol=1e-6)
+    # the diffuse image is linear in rho_d's texels: <gradient of its sum, texels> = its sum
+    diffuse = scene.replace(components=["diffuse"])
+    g = jax.grad(lambda t: pf.render(diffuse.replace(material={"rho_d": Texture(t)}))[..., :3].sum())(jnp.asarray(texels, jnp.float32))
+    full = pf.render(diffuse.replace(material={"rho_d": Texture(texels)}), dtype=jnp.float32)[..., :3].sum()
+    np.testing.assert_allclose(float(jnp.sum(g * texels.astype(np.float32))), float(full), rtol=1e-5)
+
+
+def test_taps_are_the_bilinear_lookup():
+    """The fitter's view of the sampler: four texel indices and weights per point."""
+    rng = np.random.default_rng(2)
+    texels = rng.uniform(size=(5, 7, 3))
+    uv = rng.uniform(-1.5, 2.5, (50, 2))
+    for wrap in ("repeat", "clamp"):
+        t = taps((5, 7), jnp.asarray(uv[:, 0]), jnp.asarray(uv[:, 1]), wrap)
+        flat = texels.reshape(35, 3)
+        got = sum(np.asarray(w)[:, None] * flat[np.asarray(i)] for i, w in zip(t.index, t.weight))
+        np.testing.assert_allclose(got, bilinear(texels, uv, wrap), atol=1e-12)
+        np.testing.assert_allclose(sum(np.asarray(w) for w in t.weight), 1.0, atol=1e-12)
+
+
+def test_a_term_left_out_does_not_sample_its_texture_and_untextured_scenes_keep_their_source():
+    scene = _sphere()
+    frame = prepare(scene)
+    assert frame.source.uv is None and frame.source.tangents is None  # the uv sphere has uv, unused
+    textured = scene.replace(material={"rho_s": Texture(np.full((2, 2), 0.8))})
+    assert prepare(textured).source.uv is not None
+    a = np.asarray(pf.render(scene, components=("ambient", "diffuse")))
+    b = np.asarray(pf.render(textured, components=("ambient", "diffuse")))
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-15)  # the products in another order
+    def floors(components, texture=True):
+        def f(t):
+            rho_s = Texture(t) if texture else t[0, 0, 0]
+            return pf.render(eqx.tree_at(lambda s: s.material.rho_s, scene, rho_s), components=components)
+        return str(jax.make_jaxpr(f)(jnp.ones((2, 2, 1)))).count("floor")
+
+    # the lookup's floor is traced only when its term is asked for
+    assert floors(("diffuse",)) == floors(("diffuse",), texture=False) < floors(("diffuse", "specular"))
+
+
+def test_what_is_refused_in_one_line():
+    scene = _with_mesh(_sphere(), normal_map=Texture(np.tile([0.0, 0.0, 1.0], (2, 2, 1))))
+    with pytest.raises(pf.SceneError, match=r'^mesh.normal_map: the "flat_face" scheme has no tangent frame for a normal map'):
+        pf.render(scene, shading="flat_face")
+    with pytest.raises(pf.SceneError, match=r"^mesh.normal_map: tangent frames are computed on the host"):
+        jax.grad(lambda p: pf.render(eqx.tree_at(lambda s: s.mesh.positions, scene, p))[..., 0].sum())(jnp.asarray(scene.mesh.positions))
+    textured = _sphere(material={"rho_d": {"texels": [[[0.5, 0.5, 0.5]]]}})
+    target = np.zeros((40, 40, 3))
+    with pytest.raises(pf.FitError, match=r"^material.rho_d: a texture is not fitted by pf.fit yet"):
+        pf.fit(textured, target)
+    with pytest.raises(pf.FitError, match=r"^mesh.normal_map: pf.fit does not take a normal-mapped mesh yet"):
+        pf.fit(scene, target)
