@@ -40,6 +40,7 @@ from ._scene_io import Scene
 from ._schemes import AbstractScheme, ShadingPoints
 from ._shading import group_lights, raster_order_material
 from ._sources import AbstractSource, source_of
+from ._texture import Texture
 from ._typing import Leaf
 
 
@@ -180,12 +181,17 @@ class Frame(eqx.Module):
     - `rest`: the lights (grouped by type, `_shading.group_lights`), the material
       and the background, packed (`layout`).
     - `vis`: what covers each sample, bottom row first (`source.visibility`).
+    - `textures`: the material's textured parameters, `{name: Texture}` on the
+      device in the frame's dtype (made once per texture object and dtype), kept
+      out of `rest` (whose material holds None in their place): `material` puts
+      them back. Empty for an untextured scene.
     """
 
     source: AbstractSource
     view: Leaf
     rest: Leaf
     vis: Array
+    textures: dict
     spec: RenderSpec = eqx.field(static=True)
     view_layout: Layout = eqx.field(static=True)
     layout: Layout = eqx.field(static=True)
@@ -215,7 +221,7 @@ class Frame(eqx.Module):
 
     @property
     def material(self):
-        return self.layout.unpack(self.rest)[1]
+        return _with_fields(self.layout.unpack(self.rest)[1], self.textures)
 
     @property
     def background(self):
@@ -238,10 +244,42 @@ class Frame(eqx.Module):
         xp = jnp if is_traced(lights) else np
         _, material, background = self.layout.unpack(self.rest)
         rest, layout = pack((group_lights(lights, xp), material, background), self.dtype, xp)
-        return _frame(self.source, self.view, rest, self.vis, self.spec, self.view_layout, layout)
+        return _frame(self.source, self.view, rest, self.vis, self.textures, self.spec, self.view_layout, layout)
 
 
-_FIELDS = ("source", "view", "rest", "vis", "spec", "view_layout", "layout")
+_FIELDS = ("source", "view", "rest", "vis", "textures", "spec", "view_layout", "layout")
+
+
+def _with_fields(module, fields: dict):
+    """`module` with some fields replaced, without its `__init__` (its checks ran when
+    it was made); `module` itself when `fields` is empty."""
+    if not fields:
+        return module
+    out = object.__new__(type(module))
+    for name, value in {**module.__dict__, **fields}.items():
+        object.__setattr__(out, name, value)
+    return out
+
+
+def _texture_on_device(texture: Texture, dtype) -> Texture:
+    """A texture's texels in `dtype` on the device: traced texels kept traced (cast),
+    read-only numpy texels converted once per texture object and dtype."""
+    texels = texture.texels
+    if isinstance(texels, (jax.Array, jax.core.Tracer)):
+        return _with_fields(texture, {"texels": texels.astype(dtype) if texels.dtype != dtype else texels})
+    key = "_device_" + np.dtype(dtype).name
+    cached = texture.__dict__.get(key)
+    if cached is None:
+        cached = _with_fields(texture, {"texels": to_device(texels, dtype)})
+        if isinstance(texels, np.ndarray) and not texels.flags.writeable:
+            object.__setattr__(texture, key, cached)
+    return cached
+
+
+def split_textures(material, dtype) -> tuple:
+    """`(material with None for its textured parameters, {name: device Texture})`."""
+    textures = {k: _texture_on_device(t, dtype) for k, t in material.textures.items()}
+    return _with_fields(material, dict.fromkeys(textures)), textures
 
 
 def _frame(*values) -> Frame:
@@ -260,8 +298,8 @@ class FrameProgram:
     `args`) is traced inline, as `Program` does."""
 
     def __init__(self, fn):
-        def run(source, view, rest, vis, args, *, spec, view_layout, layout):
-            return fn(Frame(source, view, rest, vis, spec, view_layout, layout), *args)
+        def run(source, view, rest, vis, textures, args, *, spec, view_layout, layout):
+            return fn(_frame(source, view, rest, vis, textures, spec, view_layout, layout), *args)
 
         run.__module__, run.__qualname__ = fn.__module__, fn.__qualname__
         self.fn = fn
@@ -269,7 +307,7 @@ class FrameProgram:
 
     def __call__(self, frame: "Frame", *args):
         f = frame
-        return self._program(f.source, f.view, f.rest, f.vis, args, spec=f.spec, view_layout=f.view_layout, layout=f.layout)
+        return self._program(f.source, f.view, f.rest, f.vis, f.textures, args, spec=f.spec, view_layout=f.view_layout, layout=f.layout)
 
     def _cache_size(self) -> int:
         return self._program._cache_size()
@@ -296,6 +334,7 @@ def prepare(scene: Scene, *, shading=None, components=None, dtype=None, lights=N
     dt = check_dtype(dtype if dtype is not None else _jax_dtype(scene))
     lights = scene.lights if lights is None else tuple(lights)
     material = raster_order_material(scene.material)  # maps in the raster's row order
+    material, textures = split_textures(material, dt)  # textures: device arrays of their own
     small = (scene.model, scene.camera, lights, material, scene.background)
     xp = jnp if is_traced(small) else np
     view, view_layout = pack((scene.model, scene.camera), dt, xp)
@@ -303,7 +342,7 @@ def prepare(scene: Scene, *, shading=None, components=None, dtype=None, lights=N
     k = spec.supersample
     source = source_of(scene.mesh, dt, textured=is_textured(scene))
     vis = source.visibility(view, view_layout, (scene.camera.height * k, scene.camera.width * k))
-    return _frame(source, view, rest, vis, spec, view_layout, layout)
+    return _frame(source, view, rest, vis, textures, spec, view_layout, layout)
 
 
 def is_textured(scene: Scene) -> bool:

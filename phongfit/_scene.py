@@ -512,7 +512,7 @@ class Material(eqx.Module):
     """Phong material. Each `rho` is a scalar or an RGB triple (shape `()` or `(3,)`),
     `shininess` a scalar; any of the four may instead be a `Texture` (1 or 3
     channels for a `rho`, 1 for `shininess`), looked up at the mesh's texture
-    coordinates (docs/textures.md; the renderer does not sample textures yet). On
+    coordinates (docs/textures.md: `pf.render` samples them, `pf.fit` refuses them for now). On
     normal-map geometry `rho_d` may also be a map, `(H, W)` or `(H, W, 3)` (top row
     first, one value per pixel of the normal map).
 

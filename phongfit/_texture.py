@@ -212,23 +212,27 @@ def taps(size: tuple[int, int], u, v, wrap: str = "repeat") -> Taps:
     return Taps(index, weight)
 
 
-def sample_channels(texture: Texture, u, v) -> tuple:
-    """The texture at `u`, `v` (arrays of one shape), one array of that shape per
-    channel (the renderer's layout, `_numerics.Vec3`); the same arithmetic as
-    `bilinear`, one channel at a time."""
+def sample_at(texture: Texture, u, v) -> Array:
+    """The texture at `u`, `v` (arrays of one shape): that shape plus `(C,)`. The
+    arithmetic of `bilinear`, with each tap one gather of a texel's `C` channels
+    from the `(H W, C)` table (a third of the time of one gather per channel on CPU)."""
     h, w, c = texture.texels.shape
     i0, i1, fx = _indices(u * w - 0.5, w, texture.wrap)
     j0, j1, fy = _indices(v * h - 0.5, h, texture.wrap)
     r0, r1 = (h - 1) - j0, (h - 1) - j1
-    flat = texture.texels.reshape(h * w, c).T  # (C, H W): each channel a contiguous table
-    fx, fy = fx.astype(flat.dtype), fy.astype(flat.dtype)
-    out = []
-    for t in flat:
-        t00, t10, t01, t11 = t[r0 * w + i0], t[r0 * w + i1], t[r1 * w + i0], t[r1 * w + i1]
-        bottom = t00 + fx * (t10 - t00)
-        top = t01 + fx * (t11 - t01)
-        out.append(bottom + fy * (top - bottom))
-    return tuple(out)
+    flat = texture.texels.reshape(h * w, c)
+    fx, fy = fx[..., None].astype(flat.dtype), fy[..., None].astype(flat.dtype)
+    t00, t10, t01, t11 = flat[r0 * w + i0], flat[r0 * w + i1], flat[r1 * w + i0], flat[r1 * w + i1]
+    bottom = t00 + fx * (t10 - t00)
+    top = t01 + fx * (t11 - t01)
+    return bottom + fy * (top - bottom)
+
+
+def sample_channels(texture: Texture, u, v) -> tuple:
+    """`sample_at`, one array of `u`'s shape per channel (the renderer's layout,
+    `_numerics.Vec3`)."""
+    out = sample_at(texture, u, v)
+    return tuple(out[..., k] for k in range(out.shape[-1]))
 
 
 def sample(texture: Texture, uv: Float[ArrayLike, "*batch 2"]) -> Float[Array, "*batch C"]:
@@ -240,4 +244,4 @@ def sample(texture: Texture, uv: Float[ArrayLike, "*batch 2"]) -> Float[Array, "
     return bilinear(texture.texels, uv, texture.wrap)
 
 
-__all__ = ["MAX_TEXTURE_SIDE", "WRAPS", "Taps", "Texture", "bilinear", "sample", "sample_channels", "taps"]
+__all__ = ["MAX_TEXTURE_SIDE", "WRAPS", "Taps", "Texture", "bilinear", "sample", "sample_at", "sample_channels", "taps"]

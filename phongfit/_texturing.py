@@ -38,7 +38,7 @@ import jax.numpy as jnp
 from ._numerics import normalize
 from ._scene import SceneError
 from ._shading import term_factors
-from ._texture import Texture, sample_channels
+from ._texture import Texture, sample_at, sample_channels
 
 FLAT_FACE_NORMAL_MAP = 'mesh.normal_map: the "flat_face" scheme has no tangent frame for a normal map; use "flat", "gouraud" or "phong"'
 
@@ -52,7 +52,7 @@ def evaluate(parameter, uv):
     `(C,)`."""
     if not isinstance(parameter, Texture):
         return parameter
-    return jnp.stack(sample_channels(parameter, *uv), -1)
+    return sample_at(parameter, *uv)
 
 
 def is_textured(material, raster) -> bool:

@@ -1,7 +1,8 @@
 """Pixel parity of `phongfit.render` (float32) with the GLSL shaders (phongfit.gl).
 
 Seven scenes (phongfit/gl/_parity.py, one with an orthographic camera) x the three schemes x each term alone and the
-sum. Pass: coverage (alpha > 0.5) differs on at most 0.1% of all pixels; on the
+sum; three textured scenes (reflectance and shininess textures, normal maps) the same way,
+with the same thresholds. Pass: coverage (alpha > 0.5) differs on at most 0.1% of all pixels; on the
 common coverage eroded by one pixel (8-neighbourhood), the 99.9th percentile of
 max_rgb |JAX - GLSL| is at most 1e-3 for Gouraud and Phong, and for flat shading
 at most 1% of those pixels differ by more than 1e-3 (a pixel on a shared edge can
@@ -14,7 +15,7 @@ import numpy as np
 import pytest
 
 import phongfit as pf
-from phongfit.gl._parity import COMPONENT_SETS, compare, describe, parity_scenes, passes
+from phongfit.gl._parity import COMPONENT_SETS, compare, describe, parity_scenes, passes, textured_parity_scenes
 
 pytestmark = pytest.mark.gl
 
@@ -50,6 +51,32 @@ def test_parity(scenes, name, shading, components):
     img_gl = render_glsl(scene, shading=shading, components=components)
     assert img_jax.shape == img_gl.shape == (scene.camera.height, scene.camera.width, 4)
     assert img_gl.dtype == np.float32
+    stats = compare(img_jax, img_gl)
+    assert stats["eroded"] > 0.2 * stats["covered_jax"], f"{name}: too little interior to compare ({describe(stats)})"
+    assert passes(stats, shading), f"{name} ({what}), {shading}, {_label(components)}: {describe(stats)}"
+
+
+TEXTURED_NAMES = ("uv_sphere_textured", "torus_normal_map", "plane_textured_ortho")
+
+
+@pytest.fixture(scope="module")
+def textured_scenes(tmp_path_factory, gl_available):
+    return textured_parity_scenes(str(tmp_path_factory.mktemp("gl_parity_textured")))
+
+
+@pytest.mark.parametrize("components", COMPONENT_SETS, ids=_label)
+@pytest.mark.parametrize("shading", (*SCHEMES, "flat_face"))
+@pytest.mark.parametrize("name", TEXTURED_NAMES)
+def test_parity_textured(textured_scenes, name, shading, components):
+    """Textured materials and normal maps: the same thresholds as untextured scenes
+    (flat_face takes no normal map: those scenes are refused, test_glsl_errors)."""
+    from phongfit.gl import render_glsl
+
+    scene, what = textured_scenes[name]
+    if shading == "flat_face" and scene.mesh.normal_map is not None:
+        pytest.skip("flat_face refuses a normal map (no tangent frame for the face normal)")
+    img_jax = np.asarray(pf.render(scene, shading=shading, components=components, dtype=jnp.float32))
+    img_gl = render_glsl(scene, shading=shading, components=components)
     stats = compare(img_jax, img_gl)
     assert stats["eroded"] > 0.2 * stats["covered_jax"], f"{name}: too little interior to compare ({describe(stats)})"
     assert passes(stats, shading), f"{name} ({what}), {shading}, {_label(components)}: {describe(stats)}"
@@ -122,6 +149,26 @@ def test_glsl_diffuse_closed_form(gl_available, shading):
     np.testing.assert_allclose(centre, np.broadcast_to(expected, centre.shape), rtol=2e-4)
 
 
+@pytest.mark.parametrize("shading", ["gouraud", "phong", "flat", "flat_face"])
+def test_glsl_texture_closed_form(gl_available, shading):
+    """Light along -z onto a square facing +z: every pixel is rho_d(u, v) L_d, with the
+    texture uploaded so that v = 0 is the file's bottom row (texel row 0 at the top of
+    the image) and filtered bilinearly (GL_LINEAR) in float32."""
+    from phongfit._texture import bilinear
+    from phongfit.gl import render_glsl
+
+    texels = np.array([[[1.0, 0, 0], [0, 1.0, 0]], [[0, 0, 1.0], [1.0, 1.0, 1.0]]])  # top: red green; bottom: blue white
+    cam = {"projection": "orthographic", "eye": [0, 0, 3], "target": [0, 0, 0], "up": [0, 1, 0],
+           "height_world": 2.0, "near": 0.5, "far": 10.0, "width": 8, "height": 8}
+    for wrap in ("clamp", "repeat"):
+        scene = _facing_quad(camera=cam, material={"rho_a": 0.0, "rho_d": {"texels": texels.tolist(), "wrap": wrap}, "rho_s": 0.0, "shininess": 10.0})
+        img = render_glsl(scene, shading=shading, components=("diffuse",))
+        assert np.all(img[..., 3] == 1)
+        c = (np.arange(8) + 0.5) / 8
+        uv = np.stack(np.meshgrid(c, c[::-1], indexing="xy"), -1)
+        np.testing.assert_allclose(img[..., :3], bilinear(texels, uv, wrap) * np.array([0.6, 0.7, 0.8]), atol=2e-6)
+
+
 def test_glsl_supersample_box_filter(gl_available):
     """Supersample k = box filter of the k-times-larger render, exactly."""
     from phongfit.gl import render_glsl
@@ -167,6 +214,9 @@ def test_glsl_errors(gl_available):
         render_glsl(scene, shading="toon")
     with pytest.raises(pf.SceneError, match="components"):
         render_glsl(scene, components=("glow",))
+    mapped = scene.replace(mesh={"builtin": "plane", "size": 2.0, "normal_map": {"texels": [[[0.0, 0.0, 1.0]]]}})
+    with pytest.raises(pf.SceneError, match=r'^mesh.normal_map: the "flat_face" scheme has no tangent frame'):
+        render_glsl(mapped, shading="flat_face")
     many = scene.replace(lights=[{"type": "directional", "direction": [0, 0, -1]}] * 9)
     with pytest.raises(ValueError, match="at most 8 lights"):
         render_glsl(many)

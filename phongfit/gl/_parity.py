@@ -234,8 +234,93 @@ def parity_scene_dicts(tmp_dir: str) -> dict:
     }
 
 
+def _smooth_texture(rng, h, w, c, low, high):
+    """Seeded, smooth-ish texels in [low, high]: a few random sinusoids in u and v, so
+    that bilinear filtering matters at every texel and neighbours are correlated."""
+    v, u = np.meshgrid((np.arange(h) + 0.5) / h, (np.arange(w) + 0.5) / w, indexing="ij")
+    out = np.zeros((h, w, c))
+    for k in range(c):
+        for _ in range(3):
+            fu, fv = rng.integers(1, 5, 2)
+            out[..., k] += np.sin(2 * np.pi * (fu * u + fv * v) + rng.uniform(0, 2 * np.pi))
+    out = (out - out.min()) / (out.max() - out.min())
+    return low + (high - low) * out
+
+
+def _bumps(rng, h, w, amplitude=0.35):
+    """A tangent-space normal map of smooth bumps (unit texels, +z out)."""
+    xy = _smooth_texture(rng, h, w, 2, -amplitude, amplitude)
+    n = np.concatenate([xy, np.ones((h, w, 1))], -1)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def textured_parity_scene_dicts(tmp_dir: str) -> dict:
+    """name -> (scene dict, base_dir, what it exercises): textured materials and
+    normal maps (inline texels, and one texture from a .npy file in tmp_dir)."""
+    rng = np.random.default_rng(22)
+    albedo = os.path.join(tmp_dir, "albedo.npy")
+    np.save(albedo, _smooth_texture(rng, 48, 96, 3, 0.1, 0.9))
+    tex = lambda a, **kw: {"texels": a.tolist(), **kw}  # noqa: E731
+    return {
+        "uv_sphere_textured": (
+            {
+                "mesh": {"builtin": "uv_sphere", "rings": 24, "segments": 48},
+                "model": _affine(_rot_y(25) @ _rot_x(-15)),
+                "camera": _camera([0.3, 0.8, 3.4]),
+                "lights": [_POINT],
+                "material": {
+                    "rho_a": tex(_smooth_texture(rng, 8, 8, 1, 0.2, 1.0)),
+                    "rho_d": {"texture": "albedo.npy"},
+                    "rho_s": tex(_smooth_texture(rng, 16, 16, 3, 0.2, 1.0), wrap="clamp"),
+                    "shininess": tex(_smooth_texture(rng, 12, 24, 1, 4.0, 40.0)),
+                },
+            },
+            tmp_dir,
+            "uv sphere, rotated: rho_a (grey), rho_d (a .npy file), rho_s (clamp) and shininess textures",
+        ),
+        "torus_normal_map": (
+            {
+                "mesh": {"builtin": "torus", "major_segments": 48, "minor_segments": 24,
+                         "normal_map": tex(_bumps(rng, 32, 64))},
+                "model": _affine(_rot_x(55) @ np.diag([1.2, 0.9, 1.0])),
+                "camera": _camera([0.3, 0.6, 3.6], width=160, height=96),
+                "lights": [
+                    {"type": "point", "position": [1.5, 2.0, 2.0], "L_a": [0.1, 0.05, 0.05], "L_d": [1.6, 1.0, 0.6],
+                     "L_s": [1.6, 1.6, 1.6], "attenuation": [0.5, 0.2, 0.1]},
+                    {"type": "directional", "direction": [0.6, -0.3, -1.0], "L_a": [0.0, 0.05, 0.1], "L_d": [0.2, 0.4, 0.7], "L_s": [0.3, 0.3, 0.5]},
+                ],
+                "material": {"rho_a": 0.5, "rho_d": tex(_smooth_texture(rng, 16, 32, 3, 0.2, 0.9)), "rho_s": 0.6, "shininess": 15.0},
+            },
+            None,
+            "torus, non-uniform scale: a normal map (tangent frames) and an rho_d texture, two lights",
+        ),
+        "plane_textured_ortho": (
+            {
+                "mesh": {"builtin": "plane", "size": 2.0, "subdivisions": 6, "normal_map": tex(_bumps(rng, 16, 16, 0.5), wrap="clamp")},
+                "model": _affine(_rot_x(-35) @ _rot_y(20)),
+                "camera": _camera([0.4, 0.6, 3.0], [0, 0, 0], width=112, height=88, projection="orthographic",
+                                  height_world=2.6, near=0.5, far=20.0),
+                "lights": [{"type": "point", "position": [0.5, 1.5, 1.5], "L_a": [0.1, 0.1, 0.1], "L_d": [0.7, 0.7, 0.7],
+                            "L_s": [0.8, 0.8, 0.6], "attenuation": [1.0, 0.0, 0.05]}],
+                "material": {"rho_a": 1.0, "rho_d": tex(_smooth_texture(rng, 24, 24, 3, 0.1, 0.9), wrap="clamp"),
+                             "rho_s": tex(_smooth_texture(rng, 6, 6, 1, 0.3, 1.0)), "shininess": 20.0},
+                "specular_gate": True,
+            },
+            None,
+            "plane, orthographic, oblique: normal map and rho_d (clamp), grey rho_s, specular gate",
+        ),
+    }
+
+
 def parity_scenes(tmp_dir: str) -> dict:
     """name -> (Scene, description)."""
     from .._scene_io import Scene
 
     return {name: (Scene.from_dict(d, base), text) for name, (d, base, text) in parity_scene_dicts(tmp_dir).items()}
+
+
+def textured_parity_scenes(tmp_dir: str) -> dict:
+    """name -> (Scene, description), textured."""
+    from .._scene_io import Scene
+
+    return {name: (Scene.from_dict(d, base), text) for name, (d, base, text) in textured_parity_scene_dicts(tmp_dir).items()}
