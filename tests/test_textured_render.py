@@ -257,3 +257,35 @@ def test_what_is_refused_in_one_line():
         pf.fit(textured, target)
     with pytest.raises(pf.FitError, match=r"^mesh.normal_map: pf.fit does not take a normal-mapped mesh yet"):
         pf.fit(scene, target)
+
+
+def test_the_command_line_renders_a_textured_scene_file(tmp_path):
+    """A texture from a file and a normal map, through `phongfit render`: exit 0 and
+    the image equals pf.render's; flat_face with a normal map exits 2 writing nothing."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    np.save(tmp_path / "albedo.npy", np.random.default_rng(0).uniform(0.1, 0.9, (8, 16, 3)))
+    d = {
+        "mesh": {"builtin": "uv_sphere", "rings": 8, "segments": 16, "normal_map": {"texels": np.tile([0.2, 0.0, 1.0], (2, 2, 1)).tolist()}},
+        "camera": {"eye": [0, 0, 4], "target": [0, 0, 0], "up": [0, 1, 0], "width": 24, "height": 24},
+        "lights": [{"type": "point", "position": [2, 2, 3], "L_a": [0.1, 0.1, 0.1], "L_d": [1, 1, 1], "L_s": [1, 1, 1]}],
+        "material": {"rho_d": {"texture": "albedo.npy"}, "shininess": {"texels": [[20.0, 5.0]]}},
+    }
+    (tmp_path / "scene.json").write_text(json.dumps(d))
+    env = {**os.environ, "PYTHONPATH": os.path.dirname(os.path.dirname(os.path.abspath(pf.__file__)))}
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "phongfit", "render", str(tmp_path / "scene.json"), *args],
+                              capture_output=True, text=True, env=env, timeout=300)
+
+    proc = cli("--out", str(tmp_path / "out.npy"))
+    assert proc.returncode == 0, proc.stderr
+    want = np.asarray(pf.render(pf.load_scene(str(tmp_path / "scene.json")), dtype=jnp.float32))
+    np.testing.assert_allclose(np.load(tmp_path / "out.npy"), want, atol=1e-6)
+    assert want[..., :3].max() > 0.1
+    proc = cli("--out", str(tmp_path / "ff.npy"), "--shading", "flat_face")
+    assert proc.returncode == 2 and "mesh.normal_map: the \"flat_face\" scheme has no tangent frame" in proc.stderr
+    assert not (tmp_path / "ff.npy").exists()
