@@ -251,9 +251,9 @@ def test_what_is_refused_in_one_line():
         pf.render(scene, shading="flat_face")
     with pytest.raises(pf.SceneError, match=r"^mesh.normal_map: tangent frames are computed on the host"):
         jax.grad(lambda p: pf.render(eqx.tree_at(lambda s: s.mesh.positions, scene, p))[..., 0].sum())(jnp.asarray(scene.mesh.positions))
-    textured = _sphere(material={"rho_d": {"texels": [[[0.5, 0.5, 0.5]]]}})
+    textured = _sphere(material={"shininess": {"texels": [[10.0]]}})
     target = np.zeros((40, 40, 3))
-    with pytest.raises(pf.FitError, match=r"^material.rho_d: a texture is not fitted by pf.fit yet"):
+    with pytest.raises(pf.FitError, match=r"^material.shininess: pf.fit fits a rho_d texture only"):
         pf.fit(textured, target)
     with pytest.raises(pf.FitError, match=r"^mesh.normal_map: pf.fit does not take a normal-mapped mesh yet"):
         pf.fit(scene, target)

@@ -35,6 +35,7 @@ from ._params import (
 from ._progress import REPORTERS
 from ._report import FitResult, jsonable, param_error, statistics, summary, verdict
 from ._solve import PROGRAMS, SOLVERS, program, shape_key
+from ._textured import fit_textured, is_texture_fit
 
 
 def _default_tols(dtype):
@@ -55,7 +56,7 @@ def _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol,
     for s in scenes:
         if s.material.textures:
             name = next(iter(s.material.textures))
-            raise FitError(f"material.{name}: a texture is not fitted by pf.fit yet (it fits values; render takes textures)")
+            raise FitError(f"material.{name}: a texture is fitted by pf.fit only (fit_many fits values)")
         if getattr(s.mesh, "normal_map", None) is not None:
             raise FitError("mesh.normal_map: pf.fit does not take a normal-mapped mesh yet (render does)")
     if any(np.ndim(s.material.rho_d) >= 2 for s in scenes):
@@ -329,8 +330,22 @@ def fit(
     - `progress`: called with `{"iteration", "t", "rmse"}` after each iteration (the
       program then reports to the host, and the history's times are measured).
 
+    A scene whose `rho_d` is a `Texture` has its texels fitted (docs/textures.md,
+    "Fitting textures"; `phongfit.fit._textured`): from one view or several (a list of
+    scenes sharing one texture), with the solver `"varpro"`.
+
     **Returns:** a `FitResult`.
     """
+    scenes = list(scene) if isinstance(scene, (list, tuple)) else [scene]
+    if is_texture_fit(scenes):
+        if isinstance(target, (list, tuple)) and not isinstance(scene, (list, tuple)):
+            raise FitError("target: a list of targets needs a list of scenes (one per target)")
+        targets = _as_list(target, "target")
+        masks = list(mask) if isinstance(mask, (list, tuple)) else [mask] * len(scenes)
+        if len(masks) != len(scenes):
+            raise FitError(f"mask: {len(scenes)} scene(s) but {len(masks)} mask(s)")
+        return fit_textured(scenes, targets, masks, free=free, solver=solver, dtype=dtype, truth=truth,
+                            max_steps=max_steps, rtol=rtol, atol=atol, saturation=saturation, progress=progress)
     p = setup(scene, target, free=free, solver=solver, mask=mask, dtype=dtype, truth=truth, max_steps=max_steps,
               rtol=rtol, atol=atol, saturation=saturation, progress=progress)
     live = progress is not None

@@ -415,7 +415,7 @@ def scene_item(data, loc) -> SceneData:
 # -- preparation -----------------------------------------------------------------
 
 
-def _factors_at_points(frame: Frame, sel=None):
+def factors_at_points(frame: Frame, sel=None):
     """The lights' factors at the frame's shading points and the scheme's pixel map.
 
     Returns `cosd, sw, logx` of shape (L, Q) (diffuse factor times attenuation,
@@ -448,7 +448,7 @@ def _factors_at_points(frame: Frame, sel=None):
     return cosd, sw, logx, idx, wts, at.covered
 
 
-_point_factors = FrameProgram(_factors_at_points)
+_point_factors = FrameProgram(factors_at_points)
 
 
 def bucket(n: int) -> int:
@@ -484,7 +484,7 @@ def check_target(scene, target, what="target") -> np.ndarray:
     return arr
 
 
-def _used_pixels(tgt, cov, mask, saturation, H, W):
+def used_pixels(tgt, cov, mask, saturation, H, W):
     """Which pixels are fitted, and the counts of those left out (and why).
 
     (Channel by channel: numpy reduces over a last axis of 3 or 4 ten times slower.)"""
@@ -641,7 +641,7 @@ def _scene_data(scene, tgt, factors, mask, dt, saturation, host=False):
     H, W = scene.camera.height, scene.camera.width
     put = on_host if host else to_device
     lay = _layout(idx, wts, smask, sel, H, W, scene.supersample, scene.shading == "phong")
-    used, counts = _used_pixels(tgt, lay.cov.reshape(H, W), mask, saturation, H, W)
+    used, counts = used_pixels(tgt, lay.cov.reshape(H, W), mask, saturation, H, W)
     sel_used = np.flatnonzero(used.ravel())
     n = len(sel_used)
     L = len(scene.lights)

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._model import coefficients, model_residual, residual, specular_basis
-from ._params import FreeSet
+from ._params import FitError, FreeSet
 from ._solve import REASONS
 from ._varpro import S_BOUNDS, SCAN_RANGE
 
@@ -164,6 +164,13 @@ class FitResult:
     - `standard_errors`: from the Gauss-Newton covariance $\sigma^2 (J^T J)^{-1}$,
       $\sigma^2 = \text{RSS} / (n - p)$ (None where not identifiable).
     - `warnings`, `pixels` (per target: how many were fitted, and why others were left out).
+    - `textures`: for a textured fit (docs/textures.md, "Fitting textures"), per fitted
+      texture (`"rho_d"`): its shape and wrap, how many texels the views determine,
+      `undetermined` (a count) and `undetermined_map` (`(H, W)` booleans, image order:
+      the texels kept at their start values), the thresholds used, and how many
+      texels were clipped to 0. `material["rho_d"]` is then the fitted `(H, W, 3)`
+      texels (linear, image order) and `standard_errors["rho_d"]` theirs (`inf` where
+      not determined); `texture("rho_d")` gives it as a `phongfit.Texture`.
     """
 
     material: dict
@@ -186,14 +193,24 @@ class FitResult:
     lights: list | None = None
     truth: dict | None = None
     param_error: float | None = None
+    textures: dict | None = None
     _model: Any = dataclasses.field(default=None, repr=False)
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if not f.name.startswith("_")}
-        for k in ("lights", "truth", "param_error"):
+        for k in ("lights", "truth", "param_error", "textures"):
             if d[k] is None:
                 del d[k]
         return jsonable(d)
+
+    def texture(self, name: str = "rho_d"):
+        """A fitted texture as a `phongfit.Texture` (the start's wrap mode), for
+        `scene.replace(material={name: result.texture(name)})`."""
+        from .._texture import Texture
+
+        if not self.textures or name not in self.textures:
+            raise FitError(f"texture: {name} is not a fitted texture of this result")
+        return Texture(np.asarray(self.material[name], np.float64), self.textures[name]["wrap"])
 
     def model_images(self) -> list:
         """The fitted model at the fitted pixels, (H, W, 3) per target, NaN elsewhere."""

@@ -1,0 +1,552 @@
+r"""Fitting a UV texture: the texels of a textured `rho_d`, solved exactly.
+
+`fit` comes here when a scene's `rho_d` is a `Texture` (docs/textures.md,
+"Fitting textures"). The image is linear in the texels (`_texturing`): at a fitted
+pixel $p$ (one sample per pixel) and channel $c$,
+
+$$I_{pc} = D_{pc} \textstyle\sum_{a=1}^4 w_{pa}\, t_{k_{pa} c}
+  + \rho_{a,c} A_{pc} + \rho_{s,c} S_{pc}(s),$$
+
+with $D_{pc} = \sum_l L_{d,lc} \max(-n\cdot l, 0)\,\text{att}$ the diffuse factor
+(at the scheme's shading points, carried to the pixel: `_model.factors_at_points`),
+$(k_{pa}, w_{pa})$ the four bilinear taps of the pixel's texture coordinates
+(`_texture.taps`), $A_{pc} = \sum_l L_{a,lc}$ and $S_{pc}(s)$ the specular factor.
+Several scenes (views: other cameras and lights) share the texture; their pixels
+are stacked.
+
+**The linear unknowns** (the texels, and a free `rho_a` / `rho_s` value) are
+solved exactly for a given $s$. The normal equations over the texels are sparse:
+each pixel couples its 4 taps, so per channel $J^T J$ is a 9-point stencil
+$A_c = \sum_p D_{pc}^2 w_p w_p^T$, assembled by scatter-adds (`np.bincount` of the
+16 tap pairs of each pixel into 9 stencil slots per texel) and factored once per
+channel by a sparse direct solver (`scipy.sparse.linalg.splu`, on the host, in
+float64 whatever the fit's dtype). A tiny Tikhonov term, `TIKHONOV` times the
+median diagonal, is added to the diagonal (for conditioning only: it moves an
+exact fit's texels by less than 1e-9 relative). The few free values (`rho_a`,
+`rho_s`: one unknown per channel, or one shared) are eliminated by their Schur
+complement and solved non-negative exactly (every active set); the texels
+themselves are not bounded.
+
+**Undetermined texels**: a texel whose diagonal of $J^T J$ is below
+`DETERMINED` times the median diagonal of the texels some pixel touches (in any
+channel) is not solved for: it keeps its start value, and is counted and mapped
+in `result.textures["rho_d"]`.
+
+**A free shininess** (a value) is found by variable projection, as for untextured
+fits: the reduced RSS as a function of $u = \log s$ (everything linear solved
+exactly at each $u$) is scanned over `SCAN_RANGE` and minimised by bounded
+Brent iterations (`scipy.optimize.minimize_scalar`) in the best grid cell. The
+factorisations do not depend on $s$, so each evaluation is a few triangular solves.
+
+**Standard errors** use $\sigma^2 = \text{RSS} / (n - p)$: a texel's is
+$\sqrt{\sigma^2 / (J^T J)_{kk}}$, the error it would have were its neighbours known
+(a lower bound of the diagonal of $\sigma^2 (J^T J)^{-1}$, which is not formed);
+the free values' from the Schur complement at the fitted $s$ (s held fixed); the
+shininess's from the curvature of the profile RSS in $u$ (the profile-likelihood
+standard error). Not done here: textured `rho_a`, `rho_s` or `shininess` as fit
+parameters, normal-mapped meshes, supersampling, free light colours.
+"""
+
+import math
+import time
+
+import jax.numpy as jnp
+import numpy as np
+
+from .. import _prepare
+from .._prepare import FrameProgram
+from .._scene_io import Scene
+from .._shading import group_order
+from .._texture import Texture, taps
+from ._model import check_target, factors_at_points, used_pixels
+from ._params import FitError, parse_free_names
+from ._report import FitResult, jsonable
+from ._varpro import S_BOUNDS, SCAN_RANGE
+
+#: A texel is determined when its diagonal of J^T J is at least this fraction of the
+#: median diagonal over the texels some fitted pixel touches (in every channel).
+DETERMINED = 0.05
+#: ... and its variance inflation diag(J^T J)_kk diag((J^T J)^-1)_kk at most this (its
+#: standard error at most 4x the one it would have were its neighbours known),
+MAX_INFLATION = 16.0
+#: estimated with this many random probes (Hutchinson's estimator of a diagonal).
+PROBES = 32
+#: The Tikhonov term (towards the start texels) added to the solved texels' diagonal,
+#: relative to the median diagonal.
+TIKHONOV = 1e-10
+#: Points of the coarse scan of log s over `SCAN_RANGE` (then bounded Brent in the best cell).
+SCAN_POINTS = 13
+
+_RHOS = ("rho_a", "rho_d", "rho_s")
+_TERM = {"rho_a": "ambient", "rho_d": "diffuse", "rho_s": "specular"}
+
+
+def _texture_factors(frame):
+    """The point factors (`factors_at_points`) and the samples' texture taps."""
+    cosd, sw, logx, idx, wts, covered = factors_at_points(frame)
+    at = frame.points()
+    u, v = at.recipe.fragment_uv(at.raster, at.points)
+    tex = frame.material.rho_d
+    h, w = tex.texels.shape[0], tex.texels.shape[1]
+    tp = taps((h, w), u, v, tex.wrap)
+    return cosd, sw, logx, idx, wts, covered, jnp.stack(tp.index), jnp.stack(tp.weight)
+
+
+_texture_program = FrameProgram(_texture_factors)
+
+
+def is_texture_fit(scenes) -> bool:
+    """Whether `fit` takes these scenes to the textured fit (some material has a texture)."""
+    return any(isinstance(s, Scene) and s.material.textures for s in scenes)
+
+
+def _check(scenes, free, solver, truth, progress, max_steps):
+    if not all(isinstance(s, Scene) for s in scenes):
+        raise FitError("scene: expected a phongfit Scene (or a list of them)")
+    first = scenes[0].material.rho_d
+    for i, s in enumerate(scenes):
+        m = s.material
+        for name in ("rho_a", "rho_s", "shininess"):
+            if isinstance(getattr(m, name), Texture):
+                raise FitError(f"material.{name}: pf.fit fits a rho_d texture only (a {name} texture is rendered, not fitted yet)")
+        if not isinstance(m.rho_d, Texture):
+            raise FitError("material.rho_d: a joint textured fit needs the same rho_d texture in every scene")
+        if m.rho_d.shape != first.shape or m.rho_d.wrap != first.wrap:
+            raise FitError(f"material.rho_d: scene {i}'s texture is {m.rho_d.shape} ({m.rho_d.wrap}), scene 0's "
+                           f"{first.shape} ({first.wrap}): a joint fit shares one texture")
+        if getattr(s.mesh, "normal_map", None) is not None:
+            raise FitError("mesh.normal_map: pf.fit does not take a normal-mapped mesh yet (render does)")
+        if s.supersample != 1:
+            raise FitError(f"supersample: a textured fit takes one sample per pixel, got {s.supersample}")
+        if "diffuse" not in s.components or not s.lights:
+            raise FitError("material.rho_d: a texture is fitted through the diffuse term: the scene needs lights and the diffuse component")
+    if first.channels != 3:
+        raise FitError(f"material.rho_d: a {first.channels}-channel texture is not fitted yet (give 3 channels, RGB)")
+    names = parse_free_names(("rho_a", "rho_d", "rho_s", "shininess") if free is None else free)
+    bad = [n for n in names if n not in ("rho_a", "rho_d", "rho_s", "shininess")]
+    if bad:
+        raise FitError(f"free: {bad[0]}: a textured fit frees rho_a, rho_d (the texels), rho_s and shininess only")
+    if "rho_d" not in names:
+        raise FitError("free: a textured fit fits the rho_d texture: free needs rho_d")
+    names = [n for n in names if n == "rho_d" or all(_TERM.get(n, "specular") in s.components for s in scenes)]
+    if free is not None and len(names) != len(parse_free_names(free)):
+        gone = sorted(set(parse_free_names(free)) - set(names))[0]
+        raise FitError(f"free: {gone}: the scenes' components leave its term out")
+    if solver != "varpro":
+        raise FitError(f"solver: a textured fit uses variable projection (solver='varpro'), got {solver!r}")
+    if truth is not None or progress is not None:
+        raise FitError("truth, progress: not taken by a textured fit yet")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise FitError(f"max_steps: expected an integer >= 1, got {max_steps!r}")
+    return names
+
+
+class _View:
+    """One scene's fitted pixels: factors, taps and target (host, float64)."""
+
+    def __init__(self, scene, target, mask, dtype, saturation, what):
+        tgt = check_target(scene, target, what)
+        frame = _prepare.prepare(scene, dtype=dtype)
+        programs = _texture_program._cache_size()
+        t0 = time.perf_counter()
+        out = [np.asarray(a) for a in _texture_program(frame)]
+        # A call that built its program (compiled, or loaded from the persistent cache).
+        self.compile_seconds = time.perf_counter() - t0 if _texture_program._cache_size() > programs else 0.0
+        cosd, sw, logx, idx, wts, cov, tidx, twt = out
+        back = np.argsort(np.asarray(group_order(scene.lights)))
+        cosd, sw, logx = cosd[back], sw[back], logx[back]
+        H, W = scene.camera.height, scene.camera.width
+        K = idx.shape[-1]
+        flip = lambda a, k: a[::-1].reshape(H * W, k)  # noqa: E731 -- raster order -> top row first
+        cov_p = cov[::-1].reshape(H, W).astype(np.float64)
+        used, self.counts = used_pixels(tgt, cov_p, mask, saturation, H, W)
+        self.used = used
+        sel = np.flatnonzero(used.ravel())
+        q = flip(idx, K)[sel]
+        w = flip(wts, K)[sel].astype(np.float64)
+        L_a, L_d, L_s = (np.reshape([np.asarray(getattr(l, k), np.float64) for l in scene.lights], (-1, 3))
+                         for k in ("L_a", "L_d", "L_s"))
+        D = np.einsum("lnk,nk->ln", cosd[:, q].astype(np.float64), w)  # (L, n)
+        self.D = D.T @ L_d  # (n, 3)
+        self.A = np.broadcast_to(L_a.sum(0), self.D.shape).copy() if "ambient" in scene.components else np.zeros_like(self.D)
+        self.specular = "specular" in scene.components
+        self.sw = sw[:, q].astype(np.float64) * w  # (L, n, K)
+        self.logx = logx[:, q].astype(np.float64)
+        self.L_s = L_s
+        self.taps = np.stack([a[::-1].ravel()[sel] for a in tidx], 1).astype(np.int64)  # (n, 4)
+        self.weights = np.stack([a[::-1].ravel()[sel] for a in twt], 1).astype(np.float64)
+        rows = tgt.reshape(H * W, tgt.shape[2])[sel, :3].astype(np.float64)
+        self.y = rows - np.asarray(scene.background, np.float64) * (1 - cov_p.ravel()[sel])[:, None]
+        self.n = len(sel)
+
+    def spec(self, s):
+        """The specular factor at shininess s, (n, 3)."""
+        if not self.specular:
+            return np.zeros_like(self.D)
+        with np.errstate(under="ignore"):
+            lobe = np.sum(self.sw * np.exp(s * self.logx), -1)  # (L, n)
+        return lobe.T @ self.L_s
+
+
+class _Problem:
+    """The stacked views, the texel normal equations factored per channel, and the
+    exact linear solve at a shininess (`solve`)."""
+
+    def __init__(self, views, start, fixed, free):
+        import scipy.sparse as sp
+        from scipy.sparse.linalg import splu
+
+        tex = start["rho_d"]
+        self.h, self.w, _ = tex.shape
+        Kt = self.h * self.w
+        self.K = Kt
+        cat = lambda f: np.concatenate([f(v) for v in views])  # noqa: E731
+        self.views = views
+        self.D, self.A, self.y = cat(lambda v: v.D), cat(lambda v: v.A), cat(lambda v: v.y)
+        self.T, self.Wt = cat(lambda v: v.taps), cat(lambda v: v.weights)
+        self.free, self.fixed = free, fixed
+        t0 = np.asarray(tex.texels, np.float64).reshape(Kt, 3)
+        # The stencil: tap pair (a, b) of a pixel -> slot (dr, dc) of texel k_a.
+        r, c = self.T // self.w, self.T % self.w
+        slots, diag = [], np.zeros((Kt, 3))
+        vals = [[] for _ in range(3)]
+        D2 = self.D**2
+        for a in range(4):
+            for b in range(4):
+                dr = _offset(r[:, b] - r[:, a], self.h)
+                dc = _offset(c[:, b] - c[:, a], self.w)
+                slots.append(self.T[:, a] * 9 + (dr + 1) * 3 + (dc + 1))
+                ww = self.Wt[:, a] * self.Wt[:, b]
+                for ch in range(3):
+                    vals[ch].append(ww * D2[:, ch])
+        keys = np.concatenate(slots)
+        stencil = [np.bincount(keys, weights=np.concatenate(vals[ch]), minlength=9 * Kt).reshape(Kt, 9) for ch in range(3)]
+        kk = np.arange(Kt)
+        rows_k, cols_k = np.repeat(kk, 9), np.empty(9 * Kt, np.int64)
+        for s_ in range(9):
+            dr, dc = s_ // 3 - 1, s_ % 3 - 1
+            cols_k[s_::9] = ((kk // self.w + dr) % self.h) * self.w + (kk % self.w + dc) % self.w
+        mats = [sp.coo_matrix((st.ravel(), (rows_k, cols_k)), shape=(Kt, Kt)).tocsc() for st in stencil]
+        for ch in range(3):
+            diag[:, ch] = mats[ch].diagonal()
+        touched = np.any(diag > 0, 1)
+        med = np.array([np.median(diag[touched, ch]) if touched.any() else 0.0 for ch in range(3)])
+        seen = np.all(diag >= DETERMINED * np.maximum(med, np.finfo(np.float64).tiny), 1) & touched
+        self.diag = diag
+        self.t0 = t0
+        # Every texel some pixel touches is solved for (a barely seen one would
+        # otherwise bias its neighbours); the undetermined ones are reset afterwards.
+        F = np.flatnonzero(np.all(diag > 0, 1))
+        self.F = F
+        lam = self.lam = TIKHONOV * med
+        # One factorisation per channel, shared by channels whose diffuse factors are
+        # proportional (grey lights: A_c = beta_c^2 A_0), symmetric mode (SPD: no pivoting).
+        self.which, self.scale, self.lus = [], [], []
+        for ch in range(3):
+            for j, (ref, _) in enumerate(self.lus):
+                beta = np.sum(self.D[:, ch] * self.D[:, ref]) / max(np.sum(self.D[:, ref] ** 2), np.finfo(np.float64).tiny)
+                if beta > 0 and np.max(np.abs(self.D[:, ch] - beta * self.D[:, ref])) <= 1e-12 * np.max(np.abs(self.D[:, ch])):
+                    self.which.append(j)
+                    self.scale.append(beta**2)
+                    break
+            else:
+                M = mats[ch][F][:, F] + sp.identity(len(F), format="csc") * lam[ch]
+                lu = splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                          options={"SymmetricMode": True}) if len(F) else None
+                self.which.append(len(self.lus))
+                self.scale.append(1.0)
+                self.lus.append((ch, lu))
+        # The diagonal of (J^T J)^-1 over F, estimated with PROBES random +-1 probes
+        # (Hutchinson): a texel's variance inflation, diag(J^T J) diag((J^T J)^-1) >= 1,
+        # says whether the views determine it or only a combination with its neighbours.
+        rng = np.random.default_rng(0)
+        probes = rng.choice(np.array([-1.0, 1.0]), size=(len(F), PROBES)) if len(F) else np.zeros((0, PROBES))
+        sols = self.solve_channels([probes] * 3)
+        self.inv_diag = np.stack([np.mean(probes * x, 1) for x in sols], 1) if len(F) else np.zeros((0, 3))
+        inflation = np.max(diag[F] * self.inv_diag, 1) if len(F) else np.zeros(0)
+        self.determined = np.zeros(Kt, bool)
+        self.determined[F] = seen[F] & (inflation <= MAX_INFLATION)
+        self.reset = ~self.determined[F]
+        # The texels held at their start: their share of the image is fixed.
+        held = ~np.all(diag > 0, 1)[self.T]  # (N, 4)
+        self.held_part = self.D * np.stack(
+            [np.sum(self.Wt * held * t0[self.T, ch], 1) for ch in range(3)], 1)
+        self.diag_F = diag[F]
+        # The bilinear weights as a sparse (N, K) matrix: J = diag(D_c) Jw per channel.
+        n = len(self.T)
+        self.Jw = sp.csr_matrix((self.Wt.ravel(), (np.repeat(np.arange(n), 4), self.T.ravel())), shape=(n, Kt))
+        self.JwT = self.Jw.T.tocsr()
+        self._x0 = None
+
+    def solve_channels(self, rhs):
+        """`A_c^-1 rhs[c]` for the three channels (one call per factorisation)."""
+        out = [None] * 3
+        for j, (_, lu) in enumerate(self.lus):
+            chans = [ch for ch in range(3) if self.which[ch] == j]
+            if lu is None:
+                for ch in chans:
+                    out[ch] = np.zeros_like(rhs[ch])
+                continue
+            sol = lu.solve(np.column_stack([rhs[ch] for ch in chans]))
+            off = 0
+            for ch in chans:
+                k = rhs[ch].shape[1] if rhs[ch].ndim == 2 else 1
+                out[ch] = sol[:, off : off + k].reshape(rhs[ch].shape) / self.scale[ch]
+                off += k
+        return out
+
+    def jt(self, x, ch):
+        """J^T x over the solved texels of channel ch (x: (N,) or (N, k) per-pixel values)."""
+        d = self.D[:, ch] if np.ndim(x) == 1 else self.D[:, ch, None]
+        return (self.JwT @ (d * x))[self.F]
+
+    def texel_image(self, t):
+        """The texture's share of the image, (N, 3), for full texels t (K, 3)."""
+        return self.D * (self.Jw @ t)
+
+    def columns(self, S):
+        """The free values' columns, (N, 3) each, and their names and channels."""
+        cols, names = [], []
+        for name, basis in (("rho_a", self.A), ("rho_s", S)):
+            if name not in self.free:
+                continue
+            if np.ndim(self.fixed[name]) == 0:
+                cols.append(basis)
+                names.append((name, None))
+            else:
+                for ch in range(3):
+                    z = np.zeros_like(basis)
+                    z[:, ch] = basis[:, ch]
+                    cols.append(z)
+                    names.append((name, ch))
+        return cols, names
+
+    def solve(self, s):
+        """The exact linear solve at shininess s: `(rss, texels (K, 3), values, (Schur
+        complement, its unknowns), residual (N, 3))`; the texels below the threshold
+        back at their start values (the RSS is that of the joint solve)."""
+        S = np.zeros_like(self.D) if s is None else np.concatenate([v.spec(s) for v in self.views])
+        target = self.y - self.held_part
+        for name, basis in (("rho_a", self.A), ("rho_s", S)):
+            if name not in self.free:
+                target = target - np.broadcast_to(np.asarray(self.fixed[name], np.float64), (3,)) * basis
+        cols, names = self.columns(S)
+        m = len(cols)
+        E = np.array([[np.sum(a * b) for b in cols] for a in cols]).reshape(m, m)
+        hvec = np.array([np.sum(a * target) for a in cols])
+        # The target's own solve does not change with s when no fixed term does: kept.
+        s_dependent = "rho_s" not in self.free and s is not None
+        rhs = [np.stack([z[:, ch] for z in cols], 1) if m else np.zeros((len(target), 0)) for ch in range(3)]
+        rhs = [self.jt(r, ch) for ch, r in enumerate(rhs)]
+        g = [self.jt(target[:, ch], ch) + self.lam[ch] * self.t0[self.F, ch] for ch in range(3)]  # Tikhonov: towards the start
+        if self._x0 is None or s_dependent:
+            sols = self.solve_channels([np.column_stack([gc, rc]) for gc, rc in zip(g, rhs)])
+            if not s_dependent:
+                self._x0 = [x[:, :1] for x in sols]
+        else:
+            sols = [np.column_stack([x0, x]) for x0, x in zip(self._x0, self.solve_channels(rhs))]
+        rhs = [np.column_stack([gc, rc]) for gc, rc in zip(g, rhs)]
+        X = list(zip(rhs, sols))
+        if m:
+            for rh, sol in X:
+                E = E - rh[:, 1:].T @ sol[:, 1:]
+                hvec = hvec - rh[:, 1:].T @ sol[:, 0]
+        z = _nnls(E, hvec) if m else np.zeros(0)
+        t = self.t0.copy()
+        for ch in range(3):
+            rhs, sol = X[ch]
+            t[self.F, ch] = sol[:, 0] - sol[:, 1:] @ z
+        final = t.copy()
+        final[self.F[self.reset]] = self.t0[self.F[self.reset]]
+        pred = self.texel_image(t) + sum((zj * cj for zj, cj in zip(z, cols)), np.zeros_like(self.D))
+        for name, basis in (("rho_a", self.A), ("rho_s", S)):
+            if name not in self.free:
+                pred = pred + np.broadcast_to(np.asarray(self.fixed[name], np.float64), (3,)) * basis
+        res = pred - self.y
+        values = {}
+        for (name, ch), zj in zip(names, z):
+            if ch is None:
+                values[name] = float(zj)
+            else:
+                values.setdefault(name, [0.0, 0.0, 0.0])[ch] = float(zj)
+        # (res: of the joint least-squares texels, as the profile over s needs; the
+        # residual of the reported texels adds the reset ones' change.)
+        return float(np.sum(res * res)), final, values, (E, names), res + self.texel_image(final - t)
+
+
+def _offset(d, size):
+    """A tap pair's index difference as -1, 0 or 1 (across the wrap of `repeat`)."""
+    d = np.where(d > 1, d - size, d)
+    return np.where(d < -1, d + size, d)
+
+
+def _nnls(G, b):
+    """argmin_{x >= 0} x^T G x - 2 b^T x for a few unknowns, by every active set."""
+    m = len(b)
+    best, best_obj = np.zeros(m), 0.0
+    for mask in range(1, 2**m):
+        on = np.array([(mask >> i) & 1 for i in range(m)], bool)
+        try:
+            x_on = np.linalg.solve(G[np.ix_(on, on)], b[on])
+        except np.linalg.LinAlgError:
+            continue
+        if not np.all(np.isfinite(x_on)) or np.any(x_on < 0):
+            continue
+        x = np.zeros(m)
+        x[on] = x_on
+        obj = x @ G @ x - 2 * b @ x
+        if obj < best_obj:
+            best, best_obj = x, obj
+    return best
+
+
+def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_steps, rtol, atol, saturation, progress):
+    """`fit` of scenes whose `rho_d` is a texture (see the module docstring)."""
+    from scipy.optimize import minimize_scalar
+
+    from .._prepare import check_dtype
+    from .._scene import SceneError
+
+    names = _check(scenes, free, solver, truth, progress, max_steps)
+    try:
+        dt = check_dtype(dtype)
+    except SceneError as err:
+        raise FitError(str(err)) from None
+    if len(targets) != len(scenes):
+        raise FitError(f"target: {len(scenes)} scene(s) but {len(targets)} target(s)")
+    m0 = scenes[0].material
+    start = {"rho_a": m0.rho_a, "rho_d": m0.rho_d, "rho_s": m0.rho_s, "shininess": m0.shininess}
+    fixed = {k: (np.asarray(v, np.float64) if k != "rho_d" else None) for k, v in start.items()}
+    fixed = {k: (float(v) if v is not None and v.ndim == 0 else v) for k, v in fixed.items()}
+    t0 = time.perf_counter()
+    whats = ["target"] if len(scenes) == 1 else [f"target[{i}]" for i in range(len(scenes))]
+    views = [_View(sc, tg, mk, dt, saturation, w) for sc, tg, mk, w in zip(scenes, targets, masks, whats)]
+    for w, v in zip(whats, views):
+        if v.n == 0:
+            raise FitError(f"{w}: no pixel is left to fit ({v.counts})")
+    compile_seconds = sum(v.compile_seconds for v in views)
+    raster_seconds = time.perf_counter() - t0 - compile_seconds
+    ts = time.perf_counter()
+    prob = _Problem(views, start, fixed, [n for n in names if n != "rho_d"])
+    s_free = "shininess" in names
+    any_spec = any(v.specular for v in views)
+    history = []
+
+    def rss_u(u):
+        out = prob.solve(math.exp(u) if any_spec else None)
+        history.append({"t": time.perf_counter() - ts, "rmse": math.sqrt(out[0] / (3 * len(prob.y))),
+                        "material": {**out[2], "shininess": math.exp(u)}})
+        return out[0]
+
+    converged, reason = True, "the solver met its tolerances"
+    iterations = 1
+    if s_free and any_spec:
+        lo, hi = math.log(SCAN_RANGE[0]), math.log(SCAN_RANGE[1])
+        grid = np.linspace(lo, hi, SCAN_POINTS)
+        scan = np.array([rss_u(u) for u in grid])
+        j = int(np.argmin(scan))
+        a = grid[max(j - 1, 0)] if j > 0 else math.log(S_BOUNDS[0])
+        b = grid[min(j + 1, len(grid) - 1)] if j < len(grid) - 1 else math.log(S_BOUNDS[1])
+        xatol = max(atol if atol is not None else 0.0, (rtol if rtol is not None else 1e-6), 1e-9)
+        res = minimize_scalar(rss_u, bounds=(a, b), method="bounded", options={"xatol": xatol, "maxiter": int(max_steps)})
+        u = float(res.x)
+        iterations = int(res.nfev)
+        if not res.success:
+            converged, reason = False, f"the maximum number of steps was reached (max_steps={max_steps})"
+        elif min(u - math.log(S_BOUNDS[0]), math.log(S_BOUNDS[1]) - u) < 10 * xatol:
+            converged, reason = False, f"shininess at the bound of its range [{S_BOUNDS[0]:g}, {S_BOUNDS[1]:g}]"
+        s = math.exp(u)
+    else:
+        s = float(fixed["shininess"])
+        u = math.log(s)
+    rss, t, values, (schur, znames), res = prob.solve(s if any_spec else None)
+    rss_reported = float(np.sum(res * res))
+    fit_seconds = time.perf_counter() - ts
+    n_values = 3 * len(prob.y)
+    p = 3 * int(prob.determined.sum()) + len(znames) + int(s_free)
+    sigma2 = rss / max(n_values - p, 1)
+    if not np.isfinite(rss):
+        converged, reason = False, "a value is not finite"
+    # Standard errors (see the module docstring).
+    se_tex = np.full((prob.K, 3), np.inf)
+    se_tex[prob.F] = np.sqrt(sigma2 * np.maximum(prob.inv_diag, 1 / prob.diag_F))
+    se_tex[~prob.determined] = np.inf
+    se = {"rho_d": se_tex.reshape(prob.h, prob.w, 3)}
+    if znames:
+        try:
+            cov = sigma2 * np.linalg.inv(schur)
+            d = np.sqrt(np.maximum(np.diagonal(cov), 0))
+        except np.linalg.LinAlgError:
+            d = np.full(len(znames), np.inf)
+        for (name, ch), e in zip(znames, d):
+            if ch is None:
+                se[name] = float(e)
+            else:
+                se.setdefault(name, [0.0, 0.0, 0.0])[ch] = float(e)
+    if s_free and any_spec:
+        hstep = 1e-3
+        curv = (prob.solve(math.exp(u + hstep))[0] - 2 * rss + prob.solve(math.exp(u - hstep))[0]) / hstep**2
+        se["shininess"] = s * math.sqrt(2 * sigma2 / curv) if curv > 0 else math.inf
+    negative = int(np.count_nonzero(t[prob.determined] < 0))
+    texels = np.maximum(t, 0).reshape(prob.h, prob.w, 3)
+    material = {k: (fixed[k] if k != "rho_d" else None) for k in start}
+    material.update(values)
+    material["rho_d"] = texels
+    material["shininess"] = s
+    material = {k: (v.tolist() if isinstance(v, np.ndarray) and v.ndim == 1 else v) for k, v in material.items()}
+    undetermined = ~prob.determined.reshape(prob.h, prob.w)
+    warnings = []
+    if undetermined.any():
+        warnings.append(f"rho_d: {int(undetermined.sum())} of {prob.K} texels are not determined by the views "
+                        f"(kept at their start values; result.textures['rho_d']['undetermined_map'])")
+    if negative:
+        warnings.append(f"rho_d: {negative} fitted texels came out below 0 and are clipped to 0")
+    sizes = [v.n for v in views]
+    offs = np.cumsum([0] + sizes)
+    pred = res + prob.y
+
+    def model_fn(i):
+        def image():
+            v = views[i]
+            out = np.full(v.used.shape + (3,), np.nan)
+            bg = np.asarray(scenes[i].background, np.float64)
+            cov = 1.0  # every fitted pixel is covered (one sample per pixel)
+            out[v.used] = pred[offs[i] : offs[i + 1]] + bg * (1 - cov)
+            return out
+
+        return image
+
+    start_material = {k: (v.texels if isinstance(v, Texture) else jsonable(np.asarray(v, np.float64))) for k, v in start.items()}
+    return FitResult(
+        material=material,
+        converged=bool(converged),
+        reason=reason,
+        iterations=iterations,
+        fit_seconds=fit_seconds,
+        compile_seconds=compile_seconds,
+        raster_seconds=raster_seconds,
+        rmse=math.sqrt(rss_reported / n_values),
+        history=history,
+        history_timing="measured",
+        standard_errors=se,
+        warnings=warnings,
+        pixels=[v.counts for v in views],
+        solver="varpro",
+        free=list(names),
+        dtype=str(np.dtype(dt)),
+        start=start_material,
+        textures={"rho_d": {
+            "shape": [prob.h, prob.w, 3],
+            "wrap": start["rho_d"].wrap,
+            "determined": int(prob.determined.sum()),
+            "undetermined": int(undetermined.sum()),
+            "undetermined_map": undetermined,
+            "threshold": DETERMINED,
+            "tikhonov": TIKHONOV,
+            "clipped": negative,
+        }},
+        _model=[model_fn(i) for i in range(len(views))],
+    )
+
+
+__all__ = ["DETERMINED", "SCAN_POINTS", "TIKHONOV", "fit_textured", "is_texture_fit"]
