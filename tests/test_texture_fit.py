@@ -1,0 +1,183 @@
+"""`pf.fit` of a textured `rho_d` (docs/textures.md, "Fitting textures";
+phongfit/fit/_textured.py): texels from several views of phongfit's own renders,
+the free shininess and rho_s with them, the undetermined texels reported."""
+
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phongfit as pf
+from phongfit._texture import Texture
+from phongfit.fit import _textured
+from phongfit.testing import check_gradients
+
+DTYPES = (jnp.float32, jnp.float64)
+
+
+def _texels(h, w, seed=0):
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w] / np.array([h, w])[:, None, None]
+    smooth = 0.5 + 0.25 * np.stack([np.sin(2 * np.pi * 3 * x), np.cos(2 * np.pi * 2 * y), np.sin(2 * np.pi * (x + y))], -1)
+    return np.clip(smooth + 0.05 * rng.standard_normal((h, w, 3)), 0.05, 1.0)
+
+
+def _views(n, size, texels, *, s=20.0, rho_s=0.4, light=(0.8, 0.8, 0.8)):
+    """n views of a textured uv sphere around it (and up and down), each lit by a
+    point light near its camera."""
+    out = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        eye = [3.2 * np.sin(a), 0.8 * np.cos(3 * a), 3.2 * np.cos(a)]
+        d = {
+            "mesh": {"builtin": "uv_sphere", "rings": 16, "segments": 32},
+            "camera": {"eye": eye, "target": [0, 0, 0], "up": [0, 1, 0], "width": size, "height": size, "fov_y": 40},
+            "lights": [{"type": "point", "position": [eye[0] + 1.5, eye[1] + 2, eye[2]], "L_a": [0.1, 0.1, 0.1],
+                        "L_d": list(light), "L_s": [0.6, 0.6, 0.6]}],
+            "material": {"rho_a": 0.2, "rho_d": 0.5, "rho_s": rho_s, "shininess": s},
+        }
+        out.append(pf.Scene.from_dict(d).replace(material={"rho_d": Texture(texels)}))
+    return out
+
+
+def _relative_rms(fit, truth, where):
+    return float(np.sqrt(np.sum((fit - truth)[where] ** 2) / np.sum(truth[where] ** 2)))
+
+
+@pytest.fixture(scope="module")
+def views():
+    truth = _texels(32, 32)
+    scenes = _views(6, 64, truth)
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    return truth, scenes, targets
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
+def test_texels_and_shininess_are_recovered_from_six_views(views, dtype):
+    truth, scenes, targets = views
+    start = np.full(truth.shape, 0.3)
+    starts = [sc.replace(material={"rho_d": Texture(start), "shininess": 5.0, "rho_s": 0.1}) for sc in scenes]
+    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype)
+    fitted = np.asarray(r.material["rho_d"])
+    info = r.textures["rho_d"]
+    undetermined = info["undetermined_map"]
+    assert fitted.shape == truth.shape and undetermined.shape == truth.shape[:2]
+    assert np.all(np.isfinite(fitted))
+    assert 0.5 * truth.size / 3 < info["determined"] == int((~undetermined).sum())
+    assert info["undetermined"] > 0  # the poles
+    assert _relative_rms(fitted, truth, ~undetermined) <= 0.01
+    np.testing.assert_array_equal(fitted[undetermined], start[undetermined])  # kept at the start
+    assert r.converged, r.reason
+    assert abs(r.material["shininess"] / 20.0 - 1) < 1e-3
+    assert abs(r.material["rho_s"] / 0.4 - 1) < 1e-3
+    assert r.dtype == np.dtype(dtype).name
+    assert any("not determined by the views" in w for w in r.warnings)
+    se = np.asarray(r.standard_errors["rho_d"])
+    assert np.all(np.isinf(se[undetermined])) and np.all(np.isfinite(se[~undetermined]))
+    assert np.isfinite(r.standard_errors["shininess"]) and np.isfinite(r.standard_errors["rho_s"])
+    # the model images match the targets where the texels are determined
+    model = r.model_images()[0]
+    used = np.isfinite(model[..., 0])
+    assert used.sum() > 1000
+    assert np.median(np.abs(model[used] - targets[0][..., :3][used])) < 1e-3
+    # the fitted texture renders: as a Texture in a scene
+    tex = r.texture("rho_d")
+    assert isinstance(tex, Texture) and tex.shape == truth.shape
+    img = np.asarray(pf.render(scenes[0].replace(material={"rho_d": tex, "shininess": r.material["shininess"]})))
+    assert np.all(np.isfinite(img))
+    d = r.to_dict()
+    json.dumps(d)  # plain JSON: the texels as lists, infinite standard errors as null
+    assert np.asarray(d["material"]["rho_d"]).shape == truth.shape
+
+
+def test_one_view_sees_half_the_texture_and_reports_the_rest():
+    truth = _texels(16, 32, seed=1)
+    scene = _views(1, 64, truth)[0]
+    target = np.asarray(pf.render(scene, dtype=jnp.float64))
+    start = np.full(truth.shape, 0.25)
+    r = pf.fit(scene.replace(material={"rho_d": Texture(start)}), target, free=("rho_d",), dtype=jnp.float64)
+    undetermined = r.textures["rho_d"]["undetermined_map"]
+    fitted = np.asarray(r.material["rho_d"])
+    # the back of the sphere is never seen: about half the texels and more
+    assert undetermined.sum() > 0.45 * undetermined.size
+    assert not undetermined.all()
+    np.testing.assert_array_equal(fitted[undetermined], start[undetermined])
+    assert _relative_rms(fitted, truth, ~undetermined) <= 0.01
+    assert r.material["shininess"] == 20.0 and r.material["rho_s"] == 0.4  # fixed: not free
+
+
+def test_free_rho_a_and_rgb_rho_s_with_coloured_lights():
+    """Channels whose factors differ (a coloured light) are factored apart; rho_a and
+    an RGB rho_s are free beside the texels."""
+    truth = _texels(16, 16, seed=2)
+    scenes = [sc.replace(material={"rho_s": [0.3, 0.4, 0.5]}) for sc in _views(4, 48, truth, light=(0.9, 0.6, 0.3))]
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    starts = [sc.replace(material={"rho_d": Texture(np.full(truth.shape, 0.5)), "rho_a": 0.05, "rho_s": [0.1, 0.1, 0.1],
+                                   "shininess": 50.0}) for sc in scenes]
+    r = pf.fit(starts, targets, dtype=jnp.float64)
+    assert r.free == ["rho_a", "rho_d", "rho_s", "shininess"]
+    det = ~r.textures["rho_d"]["undetermined_map"]
+    assert _relative_rms(np.asarray(r.material["rho_d"]), truth, det) <= 0.01
+    np.testing.assert_allclose(r.material["rho_s"], [0.3, 0.4, 0.5], rtol=1e-3)
+    # rho_a and the texels: the ambient factor is constant, so rho_a trades with a
+    # constant over the texels only through the undetermined texels, which are held
+    assert abs(r.material["rho_a"] - 0.2) < 0.02
+    assert abs(r.material["shininess"] / 20.0 - 1) < 1e-3
+
+
+def test_the_fitted_jacobian_is_the_renderers_derivative():
+    """The fit's linear map of the texels (diffuse factor x bilinear taps) is the
+    derivative of pf.render in the texels (a JVP along a random texel direction), in
+    float64; and check_gradients passes for the texels and the texture coordinates
+    of the scene the fit takes."""
+    truth = _texels(8, 16, seed=3)
+    scene = _views(1, 24, truth)[0]
+    target = np.asarray(pf.render(scene, dtype=jnp.float64))
+    view = _textured._View(scene, target, None, np.float64, None, "target")
+    direction = np.random.default_rng(4).standard_normal(truth.shape)
+
+    def image(t):
+        return pf.render(scene.replace(material={"rho_d": Texture(t)}), dtype=jnp.float64)[..., :3]
+
+    _, tangent = jax.jvp(image, (jnp.asarray(truth),), (jnp.asarray(direction),))
+    tangent = np.asarray(tangent)[view.used]
+    flat = direction.reshape(-1, 3)
+    mine = view.D * np.einsum("na,nac->nc", view.weights, flat[view.taps])
+    assert view.n > 100
+    np.testing.assert_allclose(mine, tangent, rtol=0, atol=1e-12)
+
+    uv = scene.mesh.uv * 0.93 + 0.0123  # off the texel centres (one-sided kinks there)
+
+    def render(t, uv):
+        mesh = eqx.tree_at(lambda m: m.uv, scene.mesh, uv)
+        return pf.render(scene.replace(mesh=mesh, material={"rho_d": Texture(t)}))[..., :3]
+
+    with jax.enable_x64(True):
+        check_gradients(render, truth, uv, max_entries=6)
+
+
+def test_what_a_textured_fit_refuses_in_one_line(views):
+    truth, scenes, targets = views
+    sc, tg = scenes[0], targets[0]
+    cases = [
+        (dict(free=("rho_s", "shininess")), r"^free: a textured fit fits the rho_d texture: free needs rho_d$"),
+        (dict(solver="lm"), r"^solver: a textured fit uses variable projection"),
+        (dict(free=("rho_d", "L_d")), r"^free: L_d: a textured fit frees rho_a, rho_d"),
+    ]
+    for kw, msg in cases:
+        with pytest.raises(pf.FitError, match=msg):
+            pf.fit(sc, tg, **kw)
+    other = sc.replace(material={"rho_d": Texture(np.full((8, 8, 3), 0.5))})
+    with pytest.raises(pf.FitError, match=r"^material.rho_d: scene 1's texture is \(8, 8, 3\)"):
+        pf.fit([sc, other], [tg, tg])
+    with pytest.raises(pf.FitError, match=r"^material.rho_d: a 1-channel texture is not fitted yet"):
+        pf.fit(sc.replace(material={"rho_d": Texture(np.full((8, 8), 0.5))}), tg)
+    with pytest.raises(pf.FitError, match=r"^supersample: a textured fit takes one sample per pixel"):
+        pf.fit(sc.replace(supersample=2), tg)
+    with pytest.raises(pf.FitError, match=r"^material.shininess: pf.fit fits a rho_d texture only"):
+        pf.fit(sc.replace(material={"shininess": Texture(np.full((4, 4), 10.0))}), tg)
+    with pytest.raises(pf.FitError, match=r"^target: expected 64x64 pixels"):
+        pf.fit(sc, tg[:10])
