@@ -261,8 +261,13 @@ class _Problem:
         # says whether the views determine it or only a combination with its neighbours.
         rng = np.random.default_rng(0)
         probes = rng.choice(np.array([-1.0, 1.0]), size=(len(F), PROBES)) if len(F) else np.zeros((0, PROBES))
-        sols = self.solve_channels([probes] * 3)
-        self.inv_diag = np.stack([np.mean(probes * x, 1) for x in sols], 1) if len(F) else np.zeros((0, 3))
+        self.inv_diag = np.zeros((len(F), 3))
+        for j, (_, lu) in enumerate(self.lus):
+            if lu is not None:
+                est = np.mean(probes * _lu_solve(lu, probes), 1)
+                for ch in range(3):
+                    if self.which[ch] == j:
+                        self.inv_diag[:, ch] = est / self.scale[ch]
         inflation = np.max(diag[F] * self.inv_diag, 1) if len(F) else np.zeros(0)
         self.determined = np.zeros(Kt, bool)
         self.determined[F] = seen[F] & (inflation <= MAX_INFLATION)
@@ -287,7 +292,7 @@ class _Problem:
                 for ch in chans:
                     out[ch] = np.zeros_like(rhs[ch])
                 continue
-            sol = lu.solve(np.column_stack([rhs[ch] for ch in chans]))
+            sol = _lu_solve(lu, np.column_stack([rhs[ch] for ch in chans]))
             off = 0
             for ch in chans:
                 k = rhs[ch].shape[1] if rhs[ch].ndim == 2 else 1
@@ -321,7 +326,7 @@ class _Problem:
                     names.append((name, ch))
         return cols, names
 
-    def solve(self, s):
+    def solve(self, s, full=True):
         """The exact linear solve at shininess s: `(rss, texels (K, 3), values, (Schur
         complement, its unknowns), residual (N, 3))`; the texels below the threshold
         back at their start values (the RSS is that of the joint solve)."""
@@ -334,6 +339,7 @@ class _Problem:
         m = len(cols)
         E = np.array([[np.sum(a * b) for b in cols] for a in cols]).reshape(m, m)
         hvec = np.array([np.sum(a * target) for a in cols])
+        h0 = hvec.copy()
         # The target's own solve does not change with s when no fixed term does: kept.
         s_dependent = "rho_s" not in self.free and s is not None
         rhs = [np.stack([z[:, ch] for z in cols], 1) if m else np.zeros((len(target), 0)) for ch in range(3)]
@@ -356,6 +362,11 @@ class _Problem:
         for ch in range(3):
             rhs, sol = X[ch]
             t[self.F, ch] = sol[:, 0] - sol[:, 1:] @ z
+        if not full:
+            # The least RSS from the normal equations, ||y||^2 - g.t - h.z (the
+            # profile over s: no pass of the texels over the pixels; float64).
+            g0 = [rh[:, 0] - self.lam[ch] * self.t0[self.F, ch] for ch, (rh, _) in enumerate(X)]
+            return float(np.sum(target * target) - sum(g0[ch] @ t[self.F, ch] for ch in range(3)) - h0 @ z)
         final = t.copy()
         final[self.F[self.reset]] = self.t0[self.F[self.reset]]
         pred = self.texel_image(t) + sum((zj * cj for zj, cj in zip(z, cols)), np.zeros_like(self.D))
@@ -372,6 +383,14 @@ class _Problem:
         # (res: of the joint least-squares texels, as the profile over s needs; the
         # residual of the reported texels adds the reset ones' change.)
         return float(np.sum(res * res)), final, values, (E, names), res + self.texel_image(final - t)
+
+
+def _lu_solve(lu, b):
+    """`lu.solve(b)`, a column at a time beyond a few (SuperLU's many-column solve
+    runs 3x slower per column than one column at a time, measured at 42k texels)."""
+    if b.ndim == 1 or b.shape[1] <= 4:
+        return lu.solve(b)
+    return np.column_stack([lu.solve(np.ascontiguousarray(b[:, i])) for i in range(b.shape[1])])
 
 
 def _offset(d, size):
@@ -433,10 +452,10 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
     history = []
 
     def rss_u(u):
-        out = prob.solve(math.exp(u) if any_spec else None)
-        history.append({"t": time.perf_counter() - ts, "rmse": math.sqrt(out[0] / (3 * len(prob.y))),
-                        "material": {**out[2], "shininess": math.exp(u)}})
-        return out[0]
+        rss = prob.solve(math.exp(u) if any_spec else None, full=False)
+        history.append({"t": time.perf_counter() - ts, "rmse": math.sqrt(max(rss, 0) / (3 * len(prob.y))),
+                        "shininess": math.exp(u)})
+        return rss
 
     converged, reason = True, "the solver met its tolerances"
     iterations = 1
@@ -485,7 +504,8 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
                 se.setdefault(name, [0.0, 0.0, 0.0])[ch] = float(e)
     if s_free and any_spec:
         hstep = 1e-3
-        curv = (prob.solve(math.exp(u + hstep))[0] - 2 * rss + prob.solve(math.exp(u - hstep))[0]) / hstep**2
+        mid = prob.solve(s, full=False)
+        curv = (prob.solve(math.exp(u + hstep), full=False) - 2 * mid + prob.solve(math.exp(u - hstep), full=False)) / hstep**2
         se["shininess"] = s * math.sqrt(2 * sigma2 / curv) if curv > 0 else math.inf
     negative = int(np.count_nonzero(t[prob.determined] < 0))
     texels = np.maximum(t, 0).reshape(prob.h, prob.w, 3)
