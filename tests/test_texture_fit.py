@@ -128,6 +128,7 @@ def test_free_rho_a_and_rgb_rho_s_with_coloured_lights():
     assert abs(r.material["shininess"] / 20.0 - 1) < 1e-3
 
 
+@pytest.mark.slow
 def test_the_fitted_jacobian_is_the_renderers_derivative():
     """The fit's linear map of the texels (diffuse factor x bilinear taps) is the
     derivative of pf.render in the texels (a JVP along a random texel direction), in

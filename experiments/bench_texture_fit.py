@@ -1,0 +1,116 @@
+"""Fitting a rho_d texture from phongfit's own renders: texel error against run time.
+
+The issue's bar (issue 22): 8 views of 256^2 of a textured object, a 256^2
+texture, the determined texels' rho_d to <= 1% relative RMS error, with the
+shininess, in <= 10 s. The object: a uv sphere (rings 32, segments 64), Phong
+shading, one point light per view near its camera (L_d, L_s white), rho_a 0.2
+fixed, rho_s 0.4 and shininess 20 free (started at 0.1 and 5), the texels
+started at 0.3. The views circle the sphere at elevations between -14 and +14
+degrees, so the texels near the poles are seen at grazing angles or not at all:
+those below the thresholds of `phongfit.fit._textured` are reported and kept.
+
+Each configuration runs `pf.fit` twice in one process: the first call pays the
+compilation of the factor program (`compile_seconds`), the second is the timed
+one (`fit_seconds`: the solve; `raster_seconds`: preparation). Peak memory is
+the process's `ru_maxrss`. The rows: texel relative RMS on the determined
+texels, the fitted shininess's relative error, image RMSE, and seconds.
+
+    python experiments/bench_texture_fit.py              # the sweep and the bar's row
+    python experiments/bench_texture_fit.py --quick      # small sizes (as under pytest)
+"""
+
+import argparse
+import json
+import os
+import platform
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "experiments" / "out" / "bench_texture_fit"
+SEED = 0
+
+
+def texels(h, w, seed=SEED):
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w] / np.array([h, w])[:, None, None]
+    smooth = 0.5 + 0.25 * np.stack([np.sin(2 * np.pi * 3 * x), np.cos(2 * np.pi * 2 * y), np.sin(2 * np.pi * (x + y))], -1)
+    return np.clip(smooth + 0.05 * rng.standard_normal((h, w, 3)), 0.05, 1.0)
+
+
+def views(pf, n, size, tex):
+    from phongfit._texture import Texture
+
+    out = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        eye = [3.2 * np.sin(a), 0.8 * np.cos(3 * a), 3.2 * np.cos(a)]
+        d = {
+            "mesh": {"builtin": "uv_sphere", "rings": 32, "segments": 64},
+            "camera": {"eye": eye, "target": [0, 0, 0], "up": [0, 1, 0], "width": size, "height": size, "fov_y": 40},
+            "lights": [{"type": "point", "position": [eye[0] + 1.5, eye[1] + 2, eye[2]], "L_a": [0.1, 0.1, 0.1],
+                        "L_d": [0.8, 0.8, 0.8], "L_s": [0.6, 0.6, 0.6]}],
+            "material": {"rho_a": 0.2, "rho_d": 0.5, "rho_s": 0.4, "shininess": 20.0},
+        }
+        out.append(pf.Scene.from_dict(d).replace(material={"rho_d": Texture(tex)}))
+    return out
+
+
+def run(pf, n_views, size, tex_side, dtype):
+    from phongfit._texture import Texture
+
+    truth = texels(tex_side, tex_side)
+    scenes = views(pf, n_views, size, truth)
+    targets = [np.asarray(pf.render(sc, dtype=np.float64)) for sc in scenes]
+    starts = [sc.replace(material={"rho_d": Texture(np.full(truth.shape, 0.3)), "rho_s": 0.1, "shininess": 5.0}) for sc in scenes]
+    first = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype)
+    t0 = time.perf_counter()
+    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype)
+    wall = time.perf_counter() - t0
+    det = ~r.textures["rho_d"]["undetermined_map"]
+    fitted = np.asarray(r.material["rho_d"])
+    err = float(np.sqrt(np.sum((fitted - truth)[det] ** 2) / np.sum(truth[det] ** 2)))
+    return {
+        "views": n_views, "size": size, "texture": tex_side, "dtype": np.dtype(dtype).name,
+        "texel_rel_rms": err, "determined": int(det.sum()), "texels": int(det.size),
+        "shininess": r.material["shininess"], "shininess_rel_error": abs(r.material["shininess"] / 20.0 - 1),
+        "rho_s": r.material["rho_s"], "image_rmse": r.rmse, "converged": r.converged,
+        "fit_seconds": r.fit_seconds, "raster_seconds": r.raster_seconds, "wall_seconds": wall,
+        "compile_seconds_first_call": first.compile_seconds, "profile_evaluations": r.iterations,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes only")
+    ap.add_argument("--dtype", default="float64", choices=("float32", "float64"))
+    ap.add_argument("--out", type=Path, default=OUT)
+    args = ap.parse_args(argv)
+    import jax
+
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import phongfit as pf
+
+    quick = args.quick or "PYTEST_CURRENT_TEST" in os.environ
+    configs = [(4, 64, 32)] if quick else [(4, 64, 32), (8, 128, 64), (8, 128, 128), (8, 256, 128), (8, 256, 256)]
+    rows = []
+    print(f"seed {SEED}; load average {os.getloadavg()}; {platform.processor() or platform.machine()}, {os.cpu_count()} cores")
+    for n_views, size, tex in configs:
+        row = run(pf, n_views, size, tex, args.dtype)
+        rows.append(row)
+        print(f"{n_views} views {size}^2, texture {tex}^2: texel rel RMS {row['texel_rel_rms']:.2e} "
+              f"({row['determined']}/{row['texels']} determined), s error {row['shininess_rel_error']:.1e}, "
+              f"image RMSE {row['image_rmse']:.2e}, fit {row['fit_seconds']:.2f} s + raster {row['raster_seconds']:.2f} s "
+              f"(first call's compile {row['compile_seconds_first_call']:.2f} s), peak RSS {row['peak_rss_mib']:.0f} MiB")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "results.json").write_text(json.dumps({"seed": SEED, "load": os.getloadavg(), "rows": rows}, indent=1))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
