@@ -182,3 +182,29 @@ def test_what_a_textured_fit_refuses_in_one_line(views):
         pf.fit(sc.replace(material={"shininess": Texture(np.full((4, 4), 10.0))}), tg)
     with pytest.raises(pf.FitError, match=r"^target: expected 64x64 pixels"):
         pf.fit(sc, tg[:10])
+
+
+@pytest.mark.parametrize("wrap", ["repeat", "clamp"])
+def test_a_plane_seen_face_on_gives_every_texel_exactly(wrap):
+    """An orthographic view of a textured plane filling the image, 4 pixels per
+    texel side: every texel is determined and recovered to rounding (the stencil's
+    edges: `repeat` couples the first and last columns and rows, `clamp` taps an
+    edge texel twice)."""
+    truth = _texels(8, 8, seed=5)
+    d = {
+        "mesh": {"builtin": "plane", "size": 2.0, "subdivisions": 2},
+        "camera": {"projection": "orthographic", "eye": [0, 0, 3], "target": [0, 0, 0], "up": [0, 1, 0],
+                   "height_world": 2.0, "near": 0.5, "far": 10.0, "width": 32, "height": 32},
+        "lights": [{"type": "directional", "direction": [0.3, -0.2, -1.0], "L_a": [0, 0, 0], "L_d": [0.5, 0.25, 1.0],
+                    "L_s": [0, 0, 0]}],
+        "material": {"rho_a": 0.0, "rho_d": 1.0, "rho_s": 0.0, "shininess": 10.0},
+        "components": ["diffuse"],
+    }
+    scene = pf.Scene.from_dict(d).replace(material={"rho_d": Texture(truth, wrap)})
+    target = np.asarray(pf.render(scene, dtype=jnp.float64))
+    r = pf.fit(scene.replace(material={"rho_d": Texture(np.full(truth.shape, 0.5), wrap)}), target, dtype=jnp.float64)
+    assert r.free == ["rho_d"]
+    assert r.textures["rho_d"]["undetermined"] == 0
+    np.testing.assert_allclose(np.asarray(r.material["rho_d"]), truth, rtol=0, atol=1e-8)
+    assert r.rmse < 1e-9
+    assert r.texture("rho_d").wrap == wrap
