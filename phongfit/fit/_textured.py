@@ -277,6 +277,7 @@ class _Problem:
         self.held_part = self.D * np.stack(
             [np.sum(self.Wt * held * t0[self.T, ch], 1) for ch in range(3)], 1)
         self.diag_F = diag[F]
+        self.t0F = np.asfortranarray(t0[F])
         # The bilinear weights as a sparse (N, K) matrix: J = diag(D_c) Jw per channel.
         n = len(self.T)
         self.Jw = sp.csr_matrix((self.Wt.ravel(), (np.repeat(np.arange(n), 4), self.T.ravel())), shape=(n, Kt))
@@ -331,26 +332,30 @@ class _Problem:
         complement, its unknowns), residual (N, 3))`; the texels below the threshold
         back at their start values (the RSS is that of the joint solve)."""
         S = np.zeros_like(self.D) if s is None else np.concatenate([v.spec(s) for v in self.views])
-        target = self.y - self.held_part
-        for name, basis in (("rho_a", self.A), ("rho_s", S)):
-            if name not in self.free:
-                target = target - np.broadcast_to(np.asarray(self.fixed[name], np.float64), (3,)) * basis
+        s_dependent = "rho_s" not in self.free and s is not None
+        if self._x0 is not None and not s_dependent:
+            target = self._x0[3]
+        else:
+            target = self.y - self.held_part
+            for name, basis in (("rho_a", self.A), ("rho_s", S)):
+                if name not in self.free:
+                    target = target - np.broadcast_to(np.asarray(self.fixed[name], np.float64), (3,)) * basis
         cols, names = self.columns(S)
         m = len(cols)
         E = np.array([[np.sum(a * b) for b in cols] for a in cols]).reshape(m, m)
         hvec = np.array([np.sum(a * target) for a in cols])
         h0 = hvec.copy()
         # The target's own solve does not change with s when no fixed term does: kept.
-        s_dependent = "rho_s" not in self.free and s is not None
         rhs = [np.stack([z[:, ch] for z in cols], 1) if m else np.zeros((len(target), 0)) for ch in range(3)]
         rhs = [self.jt(r, ch) for ch, r in enumerate(rhs)]
-        g = [self.jt(target[:, ch], ch) + self.lam[ch] * self.t0[self.F, ch] for ch in range(3)]  # Tikhonov: towards the start
         if self._x0 is None or s_dependent:
+            g = [self.jt(target[:, ch], ch) + self.lam[ch] * self.t0F[:, ch] for ch in range(3)]  # Tikhonov: towards the start
             sols = self.solve_channels([np.column_stack([gc, rc]) for gc, rc in zip(g, rhs)])
             if not s_dependent:
-                self._x0 = [x[:, :1] for x in sols]
+                self._x0 = ([x[:, :1] for x in sols], g, float(np.sum(target * target)), target)
         else:
-            sols = [np.column_stack([x0, x]) for x0, x in zip(self._x0, self.solve_channels(rhs))]
+            x0, g = self._x0[:2]
+            sols = [np.column_stack([x, y]) for x, y in zip(x0, self.solve_channels(rhs))]
         rhs = [np.column_stack([gc, rc]) for gc, rc in zip(g, rhs)]
         X = list(zip(rhs, sols))
         if m:
@@ -358,15 +363,16 @@ class _Problem:
                 E = E - rh[:, 1:].T @ sol[:, 1:]
                 hvec = hvec - rh[:, 1:].T @ sol[:, 0]
         z = _nnls(E, hvec) if m else np.zeros(0)
-        t = self.t0.copy()
-        for ch in range(3):
-            rhs, sol = X[ch]
-            t[self.F, ch] = sol[:, 0] - sol[:, 1:] @ z
+        tF = [sol[:, 0] - sol[:, 1:] @ z for _, sol in X]
         if not full:
             # The least RSS from the normal equations, ||y||^2 - g.t - h.z (the
             # profile over s: no pass of the texels over the pixels; float64).
-            g0 = [rh[:, 0] - self.lam[ch] * self.t0[self.F, ch] for ch, (rh, _) in enumerate(X)]
-            return float(np.sum(target * target) - sum(g0[ch] @ t[self.F, ch] for ch in range(3)) - h0 @ z)
+            yy = self._x0[2] if self._x0 is not None and not s_dependent else float(np.sum(target * target))
+            gt = sum((rh[:, 0] - self.lam[ch] * self.t0F[:, ch]) @ tF[ch] for ch, (rh, _) in enumerate(X))
+            return float(yy - gt - h0 @ z)
+        t = self.t0.copy()
+        for ch in range(3):
+            t[self.F, ch] = tF[ch]
         final = t.copy()
         final[self.F[self.reset]] = self.t0[self.F[self.reset]]
         pred = self.texel_image(t) + sum((zj * cj for zj, cj in zip(z, cols)), np.zeros_like(self.D))
