@@ -208,3 +208,55 @@ def test_a_plane_seen_face_on_gives_every_texel_exactly(wrap):
     np.testing.assert_allclose(np.asarray(r.material["rho_d"]), truth, rtol=0, atol=1e-8)
     assert r.rmse < 1e-9
     assert r.texture("rho_d").wrap == wrap
+
+
+def test_save_writes_textures_a_scene_that_renders_the_fit_and_the_json(views, tmp_path):
+    """`result.save(folder)`: the scene file it writes, loaded and rendered, is the
+    fit's model image on the pixels whose four taps are determined texels (the
+    EXR holds the texels to float32); the JSON names the files; a second save over
+    the first replaces it; a folder that cannot be made writes nothing."""
+    truth, scenes, targets = views
+    starts = [sc.replace(material={"rho_d": Texture(np.full(truth.shape, 0.3)), "shininess": 5.0, "rho_s": 0.1})
+              for sc in scenes]
+    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=jnp.float64)
+    folder = tmp_path / "fitted"
+    paths = r.save(folder)
+    names = sorted(p.name for p in folder.iterdir())
+    assert names == ["mesh.mtl", "mesh.obj", "result.json", "rho_d.exr", "rho_d.png", "rho_d_se.exr",
+                     "rho_d_undetermined.png", "scene.json"]
+    assert paths["result"] == str(folder / "result.json")
+    data = json.loads((folder / "result.json").read_text())
+    assert data["material"]["rho_d"] == {"texture": "rho_d.exr", "wrap": "repeat"}
+    assert data["standard_errors"]["rho_d"] == {"texture": "rho_d_se.exr"}
+    assert data["textures"]["rho_d"]["undetermined_map"] == {"texture": "rho_d_undetermined.png"}
+    assert data["textures"]["rho_d"]["determined"] == r.textures["rho_d"]["determined"]
+    assert data["material"]["shininess"] == pytest.approx(r.material["shininess"])
+    # the scene file renders the fit
+    loaded = pf.load_scene(folder / "scene.json")
+    np.testing.assert_allclose(np.asarray(loaded.material.rho_d.texels), np.asarray(r.material["rho_d"]), rtol=1e-6)
+    image = np.asarray(pf.render(loaded, dtype=jnp.float64))[..., :3]
+    view = _textured._View(scenes[0], targets[0], None, np.float64, None, "target")
+    ok = np.zeros(view.used.shape, bool)
+    ok[view.used] = np.all(~r.textures["rho_d"]["undetermined_map"].ravel()[view.taps], 1)
+    assert ok.sum() > 1000
+    model = r.model_images()[0]
+    np.testing.assert_allclose(image[ok], model[ok], rtol=0, atol=1e-6)
+    # (and on the other fitted pixels too: the model image holds the undetermined
+    # texels at their start values, as the saved texture does)
+    np.testing.assert_allclose(image[view.used], model[view.used], rtol=0, atol=1e-6)
+    # the start's texture renders far from it: the comparison can fail
+    start_image = np.asarray(pf.render(starts[0], dtype=jnp.float64))[..., :3]
+    assert np.abs(start_image[ok] - model[ok]).max() > 0.1
+    # the standard errors and the undetermined map read back
+    se = pf.load_image(folder / "rho_d_se.exr")
+    und = r.textures["rho_d"]["undetermined_map"]
+    assert np.all(np.isinf(se[und])) and np.all(np.isfinite(se[~und]))
+    np.testing.assert_allclose(se[~und], np.asarray(r.standard_errors["rho_d"])[~und], rtol=1e-6)
+    mask = pf.load_image(folder / "rho_d_undetermined.png", encoding="linear")
+    np.testing.assert_array_equal(mask[..., 0] > 0.5, r.textures["rho_d"]["undetermined_map"])
+    # replaced whole by a second save; nothing written where the folder cannot be made
+    r.save(folder)
+    assert sorted(p.name for p in folder.iterdir()) == names
+    with pytest.raises(pf.FitError, match=r"^save: .*no such folder"):
+        r.save(tmp_path / "missing" / "fitted")
+    assert not (tmp_path / "missing").exists()

@@ -195,6 +195,7 @@ class FitResult:
     param_error: float | None = None
     textures: dict | None = None
     _model: Any = dataclasses.field(default=None, repr=False)
+    _scene: Any = dataclasses.field(default=None, repr=False)
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if not f.name.startswith("_")}
@@ -211,6 +212,24 @@ class FitResult:
         if not self.textures or name not in self.textures:
             raise FitError(f"texture: {name} is not a fitted texture of this result")
         return Texture(np.asarray(self.material[name], np.float64), self.textures[name]["wrap"])
+
+    def fitted_material(self) -> dict:
+        """The fitted material as `scene.replace(material=...)` takes it (fitted
+        textures as `phongfit.Texture`s)."""
+        out = dict(self.material)
+        for name in self.textures or ():
+            out[name] = self.texture(name)
+        return out
+
+    def save(self, folder) -> dict:
+        """Write the result to `folder`: `result.json` and, for a textured fit, the
+        fitted textures (PNG sRGB 16-bit and EXR linear), their standard errors and
+        undetermined maps, a `scene.json` that uses them (the first view's camera
+        and lights) and an OBJ + MTL, all together or none (`phongfit.fit._save`,
+        docs/textures.md "Saving a textured fit"). **Returns:** the paths written."""
+        from ._save import save_fit
+
+        return save_fit(self, folder)
 
     def model_images(self) -> list:
         """The fitted model at the fitted pixels, (H, W, 3) per target, NaN elsewhere."""

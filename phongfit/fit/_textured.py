@@ -572,6 +572,7 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
             "clipped": negative,
         }},
         _model=[model_fn(i) for i in range(len(views))],
+        _scene=scenes[0],
     )
 
 

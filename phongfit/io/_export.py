@@ -31,7 +31,7 @@ from .._scene import MATERIAL_PARAMETERS, Mesh
 from .._texture import Texture
 from ._image import ImageError, _srgb_encode
 
-__all__ = ["ExportError", "roughness_from_shininess", "save_textured", "shininess_from_roughness", "used_vertices"]
+__all__ = ["ExportError", "roughness_from_shininess", "save_textured", "shininess_from_roughness", "used_vertices", "write_exr"]
 
 SCENE_FILE = "scene.json"
 OBJ_FILE = "mesh.obj"
@@ -86,6 +86,12 @@ def _write_exr(path: str, values: np.ndarray) -> None:
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with OpenEXR.File(header, channels) as f:
         f.write(path)
+
+
+def write_exr(path: str, values: np.ndarray) -> None:
+    """A linear float32 EXR of `(H, W, 1 | 3)` values (R, G, B or one Y channel), as
+    `save_textured` writes its textures."""
+    _write_exr(path, values)
 
 
 def _rows(a: np.ndarray, fmt: str) -> str:
