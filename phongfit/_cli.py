@@ -311,6 +311,9 @@ def _fit(args) -> int:
         scene, target = photometric_scenes(photos), list(photos.targets)
     else:
         scene = _load_scene(args.scene)
+        folder = os.path.splitext(args.out)[0]
+        if scene.material.textures and os.path.exists(folder) and not os.path.isdir(folder):
+            raise InputError(f"--out: {folder}: not a folder (a textured fit writes its textures there)")
         target = load_image(args.target, encoding=args.encoding)
         _check_size(target, scene, "--target", args.target)
         if os.path.splitext(args.target)[1].lower() in (".png", ".jpg", ".jpeg"):
@@ -332,16 +335,25 @@ def _fit(args) -> int:
     data = result.to_dict()
     if photometric:
         data["photometric_stereo"] = {"folder": os.path.abspath(args.photometric_stereo), "images": list(photos.names)}
-    with together():  # --out and --plot: both or neither
-        _write_json(args.out, data)
+    textures = os.path.splitext(args.out)[0] if getattr(result, "textures", None) else None
+    with together():  # --out, its textures and --plot: all or none
         if plot is not None:
             if photometric:
                 plot(scene[0], target[0], result, args.plot)
             else:
                 plot(scene, target, result, args.plot)
+        if textures is None:
+            _write_json(args.out, data)
+        else:
+            # A textured fit: the JSON names the files written in the folder beside it
+            # (RESULT/ for RESULT.json: phongfit.fit._save).
+            from .fit._save import save_fit
+
+            save_fit(result, textures, json_path=args.out)
     summary = ", ".join(f"{k} {data[k]:.6g}" if isinstance(data[k], float) else f"{k} {data[k]}" for k in ("rmse", "iterations", "converged") if k in data)
     what = f"{len(scene)} photographs, " if photometric else ""
-    print(f"{PROG}: wrote {args.out} ({what}{summary}; {time.perf_counter() - start:.1f} s)")
+    also = f" and the fitted textures in {textures}{os.sep}" if textures is not None else ""
+    print(f"{PROG}: wrote {args.out}{also} ({what}{summary}; {time.perf_counter() - start:.1f} s)")
     return 0
 
 

@@ -3,6 +3,7 @@ phongfit/fit/_textured.py): texels from several views of phongfit's own renders,
 the free shininess and rho_s with them, the undetermined texels reported."""
 
 import json
+import os
 
 import equinox as eqx
 import jax
@@ -260,3 +261,82 @@ def test_save_writes_textures_a_scene_that_renders_the_fit_and_the_json(views, t
     with pytest.raises(pf.FitError, match=r"^save: .*no such folder"):
         r.save(tmp_path / "missing" / "fitted")
     assert not (tmp_path / "missing").exists()
+
+
+def test_cli_fit_of_a_textured_scene_writes_the_textures_beside_the_json(tmp_path, capsys):
+    """`phongfit fit SCENE.json --target T.exr --out DIR/fitted.json` on a textured
+    scene file: DIR/fitted.json names the files in DIR/fitted/ (save's layout), whose
+    scene.json holds the fitted texels; when DIR/fitted is a file, one line, exit 2,
+    and neither the JSON nor any texture is written."""
+    from phongfit import _cli
+
+    truth = _texels(16, 32, seed=7)
+    scene = _views(1, 48, truth)[0]
+    pf.save_image(tmp_path / "target.exr", np.asarray(pf.render(scene, dtype=jnp.float64), np.float32))
+    pf.io.save_textured(scene.replace(material={"rho_d": Texture(np.full(truth.shape, 0.3))}), tmp_path / "start")
+    out = tmp_path / "fit"
+    out.mkdir()
+    argv = ["fit", tmp_path / "start" / "scene.json", "--target", tmp_path / "target.exr", "--out", out / "fitted.json",
+            "--free", "rho_d", "--quiet"]
+    assert _cli.main([str(a) for a in argv]) == 0
+    said = capsys.readouterr().out
+    assert f"and the fitted textures in {out / 'fitted'}" in said
+    data = json.loads((out / "fitted.json").read_text())
+    assert data["material"]["rho_d"] == {"texture": os.path.join("fitted", "rho_d.exr"), "wrap": "repeat"}
+    assert sorted(p.name for p in out.iterdir()) == ["fitted", "fitted.json"]
+    fitted = pf.load_scene(out / "fitted" / "scene.json").material.rho_d.texels
+    und = np.asarray(pf.load_image(out / "fitted" / "rho_d_undetermined.png", encoding="linear"))[..., 0] > 0.5
+    assert 0 < und.sum() < und.size
+    assert _relative_rms(np.asarray(fitted), truth, ~und) <= 0.01
+    # refused whole: the textures' folder is a file
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "fitted").write_text("not a folder")
+    argv[argv.index("--out") + 1] = bad / "fitted.json"
+    assert _cli.main([str(a) for a in argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a folder" in err[0]
+    assert sorted(p.name for p in bad.iterdir()) == ["fitted"]
+
+
+def _fit_mitsuba_renders(n, size, side, rings=16, segments=32):
+    """Mitsuba renders (pixel centres, the bridge's gl_phong with a bitmap rho_d) of
+    `n` views of the textured sphere, fitted from texels 0.3, rho_s 0.1, s 5."""
+    import phongfit.mitsuba as pfm
+
+    truth = _texels(side, side)
+    scenes = [sc.replace(mesh={"builtin": "uv_sphere", "rings": rings, "segments": segments})
+              for sc in _views(n, size, truth)]
+    targets = [pfm.render_mitsuba(sc, pixel_centres=True, quiet=True) for sc in scenes]
+    starts = [sc.replace(material={"rho_d": Texture(np.full(truth.shape, 0.3)), "rho_s": 0.1, "shininess": 5.0})
+              for sc in scenes]
+    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=jnp.float64)
+    det = ~r.textures["rho_d"]["undetermined_map"]
+    return r, truth, det, scenes, targets
+
+
+def test_texels_from_mitsuba_renders_quick(mitsuba_available):
+    """The issue's Mitsuba bar at a small size (4 views of 64^2, a 32^2 texture):
+    Mitsuba's pixel-centre renders differ from phongfit's only near the terminator
+    (shadow rays, conventions section 7), so the determined texels come within 2%
+    (here well within: 0.1%), with rho_s and s; and the targets are Mitsuba's, not
+    phongfit's (they differ somewhere by more than rounding)."""
+    r, truth, det, scenes, targets = _fit_mitsuba_renders(4, 64, 32)
+    assert det.sum() > 0.4 * det.size
+    assert _relative_rms(np.asarray(r.material["rho_d"]), truth, det) <= 0.02
+    assert abs(r.material["shininess"] / 20.0 - 1) < 0.02 and abs(r.material["rho_s"] / 0.4 - 1) < 0.02
+    ours = np.asarray(pf.render(scenes[0], dtype=jnp.float64))
+    both = (ours[..., 3] == 1) & (targets[0][..., 3] == 1)
+    assert np.abs(ours[..., :3] - targets[0][..., :3])[both].max() > 1e-3
+
+
+@pytest.mark.slow
+def test_texels_from_mitsuba_renders_at_the_bar(mitsuba_available):
+    """The bar's configuration: 8 Mitsuba views of 256^2 of a uv sphere (rings 32,
+    segments 64), a 256^2 texture: the determined texels' rho_d within 2% (measured
+    0.8%; the seconds are in experiments/bench_texture_fit.py --mitsuba)."""
+    r, truth, det, _, _ = _fit_mitsuba_renders(8, 256, 256, rings=32, segments=64)
+    assert det.sum() > 0.4 * det.size
+    assert _relative_rms(np.asarray(r.material["rho_d"]), truth, det) <= 0.02
+    assert abs(r.material["shininess"] / 20.0 - 1) < 0.02
+    assert r.converged, r.reason
