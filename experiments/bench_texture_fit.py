@@ -15,8 +15,22 @@ one (`fit_seconds`: the solve; `raster_seconds`: preparation). Peak memory is
 the process's `ru_maxrss`. The rows: texel relative RMS on the determined
 texels, the fitted shininess's relative error, image RMSE, and seconds.
 
+With `--mitsuba` the targets are Mitsuba renders instead (`render_mitsuba(...,
+pixel_centres=True)`: one sample at each pixel centre, the bridge's gl_phong BSDF
+with the texture as a `bitmap`; delta lights, so no noise), the issue's second bar:
+8 views of 256^2, a 256^2 texture, the determined texels to <= 2% in <= 60 s.
+Mitsuba's renders differ from phongfit's near the terminator (shadow rays:
+conventions section 7); the fit takes them as they are.
+
+With `--memory` one fit of the memory bar (12 views of 256^2, a 1024^2 texture,
+phongfit's renders) runs in a fresh child process (this script with
+`--memory-child`), which reports its `ru_maxrss` (renders of the targets
+included) and the fit's numbers.
+
     python experiments/bench_texture_fit.py              # the sweep and the bar's row
     python experiments/bench_texture_fit.py --quick      # small sizes (as under pytest)
+    python experiments/bench_texture_fit.py --mitsuba    # the sweep from Mitsuba renders
+    python experiments/bench_texture_fit.py --memory     # peak memory of the 1024^2 / 12-view fit
 """
 
 import argparse
@@ -24,6 +38,8 @@ import json
 import os
 import platform
 import resource
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -59,21 +75,31 @@ def views(pf, n, size, tex):
     return out
 
 
-def run(pf, n_views, size, tex_side, dtype):
+def run(pf, n_views, size, tex_side, dtype, mitsuba=False, repeat=True):
     from phongfit._texture import Texture
 
     truth = texels(tex_side, tex_side)
     scenes = views(pf, n_views, size, truth)
-    targets = [np.asarray(pf.render(sc, dtype=np.float64)) for sc in scenes]
-    starts = [sc.replace(material={"rho_d": Texture(np.full(truth.shape, 0.3)), "rho_s": 0.1, "shininess": 5.0}) for sc in scenes]
-    first = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype)
     t0 = time.perf_counter()
-    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype)
+    if mitsuba:
+        import phongfit.mitsuba as pfm
+
+        targets = [pfm.render_mitsuba(sc, pixel_centres=True, quiet=True) for sc in scenes]
+    else:
+        targets = [np.asarray(pf.render(sc, dtype=np.float64)) for sc in scenes]
+    render_seconds = time.perf_counter() - t0
+    starts = [sc.replace(material={"rho_d": Texture(np.full(truth.shape, 0.3)), "rho_s": 0.1, "shininess": 5.0}) for sc in scenes]
+    t0 = time.perf_counter()
+    first = r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype)
+    if repeat:
+        t0 = time.perf_counter()
+        r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype)
     wall = time.perf_counter() - t0
     det = ~r.textures["rho_d"]["undetermined_map"]
     fitted = np.asarray(r.material["rho_d"])
     err = float(np.sqrt(np.sum((fitted - truth)[det] ** 2) / np.sum(truth[det] ** 2)))
     return {
+        "targets": "mitsuba" if mitsuba else "phongfit", "render_seconds": render_seconds,
         "views": n_views, "size": size, "texture": tex_side, "dtype": np.dtype(dtype).name,
         "texel_rel_rms": err, "determined": int(det.sum()), "texels": int(det.size),
         "shininess": r.material["shininess"], "shininess_rel_error": abs(r.material["shininess"] / 20.0 - 1),
@@ -88,28 +114,57 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes only")
     ap.add_argument("--dtype", default="float64", choices=("float32", "float64"))
+    ap.add_argument("--mitsuba", action="store_true", help="Mitsuba renders as the targets")
+    ap.add_argument("--memory", action="store_true", help="peak memory of the 1024^2 texture / 12-view fit (child process)")
+    ap.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
+    quick = args.quick or "PYTEST_CURRENT_TEST" in os.environ
+    if args.memory:
+        return memory(args, quick)
     import jax
 
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     import phongfit as pf
 
-    quick = args.quick or "PYTEST_CURRENT_TEST" in os.environ
+    if args.memory_child:
+        n_views, size, tex = (4, 64, 64) if quick else (12, 256, 1024)
+        row = run(pf, n_views, size, tex, args.dtype, repeat=False)
+        print(json.dumps(row))
+        return row
     configs = [(4, 64, 32)] if quick else [(4, 64, 32), (8, 128, 64), (8, 128, 128), (8, 256, 128), (8, 256, 256)]
     rows = []
     print(f"seed {SEED}; load average {os.getloadavg()}; {platform.processor() or platform.machine()}, {os.cpu_count()} cores")
     for n_views, size, tex in configs:
-        row = run(pf, n_views, size, tex, args.dtype)
+        row = run(pf, n_views, size, tex, args.dtype, mitsuba=args.mitsuba)
         rows.append(row)
-        print(f"{n_views} views {size}^2, texture {tex}^2: texel rel RMS {row['texel_rel_rms']:.2e} "
+        print(f"{row['targets']}: {n_views} views {size}^2, texture {tex}^2: texel rel RMS {row['texel_rel_rms']:.2e} "
               f"({row['determined']}/{row['texels']} determined), s error {row['shininess_rel_error']:.1e}, "
               f"image RMSE {row['image_rmse']:.2e}, fit {row['fit_seconds']:.2f} s + raster {row['raster_seconds']:.2f} s "
               f"(first call's compile {row['compile_seconds_first_call']:.2f} s), peak RSS {row['peak_rss_mib']:.0f} MiB")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps({"seed": SEED, "load": os.getloadavg(), "rows": rows}, indent=1))
+    name = "results_mitsuba.json" if args.mitsuba else "results.json"
+    (args.out / name).write_text(json.dumps({"seed": SEED, "load": os.getloadavg(), "rows": rows}, indent=1))
     return rows
+
+
+def memory(args, quick):
+    """The memory bar's fit in a fresh process: its peak RSS (ru_maxrss of the child)."""
+    cmd = [sys.executable, __file__, "--memory-child", "--dtype", args.dtype] + (["--quick"] if quick else [])
+    load = os.getloadavg()
+    done = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    row = json.loads(done.stdout.strip().splitlines()[-1])
+    child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    row["peak_rss_mib"] = max(row["peak_rss_mib"], child)
+    print(f"memory bar: {row['views']} views {row['size']}^2, texture {row['texture']}^2: peak RSS "
+          f"{row['peak_rss_mib']:.0f} MiB ({row['peak_rss_mib'] / 1024:.2f} GiB, a fresh process, renders included); "
+          f"texel rel RMS {row['texel_rel_rms']:.2e} ({row['determined']}/{row['texels']} determined), "
+          f"fit {row['fit_seconds']:.1f} s + raster {row['raster_seconds']:.1f} s (compile {row['compile_seconds_first_call']:.1f} s); "
+          f"load {load}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "results_memory.json").write_text(json.dumps({"seed": SEED, "load": load, "row": row}, indent=1))
+    return row
 
 
 if __name__ == "__main__":

@@ -129,6 +129,36 @@ def test_free_rho_a_and_rgb_rho_s_with_coloured_lights():
     assert abs(r.material["shininess"] / 20.0 - 1) < 1e-3
 
 
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
+def test_a_grey_texture_is_fitted_through_every_colour_channel(dtype):
+    """A 1-channel rho_d (one texel value times each colour channel's factor) under
+    a coloured light: the grey texels from the three channels together, with rho_s
+    and s; one factorisation of the summed stencil. The same views fitted with an
+    RGB start give each channel's texels equal to the grey ones (the model is the
+    same), so the two paths agree."""
+    truth = _texels(16, 16, seed=8)[..., 1:2]
+    scenes = _views(4, 48, truth, light=(0.9, 0.6, 0.3))
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    starts = [sc.replace(material={"rho_d": Texture(np.full(truth.shape, 0.3)), "rho_s": 0.1, "shininess": 5.0})
+              for sc in scenes]
+    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype)
+    fitted = np.asarray(r.material["rho_d"])
+    det = ~r.textures["rho_d"]["undetermined_map"]
+    assert fitted.shape == truth.shape == (16, 16, 1) and r.textures["rho_d"]["shape"] == [16, 16, 1]
+    assert det.sum() > 0.4 * det.size
+    assert _relative_rms(fitted, truth, det) <= 0.01
+    assert abs(r.material["shininess"] / 20.0 - 1) < 1e-3 and r.converged, r.reason
+    se = np.asarray(r.standard_errors["rho_d"])
+    assert se.shape == truth.shape and np.all(np.isfinite(se[det])) and np.all(np.isinf(se[~det]))
+    rgb = pf.fit([sc.replace(material={"rho_d": Texture(np.full((16, 16, 3), 0.3))}) for sc in starts], targets,
+                 free=("rho_d", "rho_s", "shininess"), dtype=dtype)
+    both = det & ~rgb.textures["rho_d"]["undetermined_map"]
+    assert both.sum() > 0.4 * det.size
+    for ch in range(3):
+        assert _relative_rms(np.asarray(rgb.material["rho_d"])[..., ch:ch + 1], fitted, both) <= 0.01
+    assert r.texture("rho_d").shape == (16, 16, 1)
+
+
 @pytest.mark.slow
 def test_the_fitted_jacobian_is_the_renderers_derivative():
     """The fit's linear map of the texels (diffuse factor x bilinear taps) is the
@@ -175,8 +205,8 @@ def test_what_a_textured_fit_refuses_in_one_line(views):
     other = sc.replace(material={"rho_d": Texture(np.full((8, 8, 3), 0.5))})
     with pytest.raises(pf.FitError, match=r"^material.rho_d: scene 1's texture is \(8, 8, 3\)"):
         pf.fit([sc, other], [tg, tg])
-    with pytest.raises(pf.FitError, match=r"^material.rho_d: a 1-channel texture is not fitted yet"):
-        pf.fit(sc.replace(material={"rho_d": Texture(np.full((8, 8), 0.5))}), tg)
+    with pytest.raises((pf.FitError, pf.SceneError), match=r"^material.rho_d: .*2"):
+        pf.fit(sc.replace(material={"rho_d": Texture(np.full((8, 8, 2), 0.5))}), tg)
     with pytest.raises(pf.FitError, match=r"^supersample: a textured fit takes one sample per pixel"):
         pf.fit(sc.replace(supersample=2), tg)
     with pytest.raises(pf.FitError, match=r"^material.shininess: pf.fit fits a rho_d texture only"):

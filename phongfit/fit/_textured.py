@@ -120,8 +120,8 @@ def _check(scenes, free, solver, truth, progress, max_steps):
             raise FitError(f"supersample: a textured fit takes one sample per pixel, got {s.supersample}")
         if "diffuse" not in s.components or not s.lights:
             raise FitError("material.rho_d: a texture is fitted through the diffuse term: the scene needs lights and the diffuse component")
-    if first.channels != 3:
-        raise FitError(f"material.rho_d: a {first.channels}-channel texture is not fitted yet (give 3 channels, RGB)")
+    if first.channels not in (1, 3):
+        raise FitError(f"material.rho_d: a {first.channels}-channel texture is not fitted (give 1, grey, or 3, RGB)")
     names = parse_free_names(("rho_a", "rho_d", "rho_s", "shininess") if free is None else free)
     bad = [n for n in names if n not in ("rho_a", "rho_d", "rho_s", "shininess")]
     if bad:
@@ -197,7 +197,8 @@ class _Problem:
         from scipy.sparse.linalg import splu
 
         tex = start["rho_d"]
-        self.h, self.w, _ = tex.shape
+        self.h, self.w, C = tex.shape
+        self.C = C  # texel channels: 3 (RGB), or 1 (grey: one texel value times every colour channel)
         Kt = self.h * self.w
         self.K = Kt
         cat = lambda f: np.concatenate([f(v) for v in views])  # noqa: E731
@@ -205,32 +206,32 @@ class _Problem:
         self.D, self.A, self.y = cat(lambda v: v.D), cat(lambda v: v.A), cat(lambda v: v.y)
         self.T, self.Wt = cat(lambda v: v.taps), cat(lambda v: v.weights)
         self.free, self.fixed = free, fixed
-        t0 = np.asarray(tex.texels, np.float64).reshape(Kt, 3)
+        t0 = np.asarray(tex.texels, np.float64).reshape(Kt, C)
         # The stencil: tap pair (a, b) of a pixel -> slot (dr, dc) of texel k_a.
         r, c = self.T // self.w, self.T % self.w
-        slots, diag = [], np.zeros((Kt, 3))
-        vals = [[] for _ in range(3)]
-        D2 = self.D**2
+        slots, diag = [], np.zeros((Kt, C))
+        vals = [[] for _ in range(C)]
+        D2 = self.D**2 if C == 3 else np.sum(self.D**2, 1, keepdims=True)
         for a in range(4):
             for b in range(4):
                 dr = _offset(r[:, b] - r[:, a], self.h)
                 dc = _offset(c[:, b] - c[:, a], self.w)
                 slots.append(self.T[:, a] * 9 + (dr + 1) * 3 + (dc + 1))
                 ww = self.Wt[:, a] * self.Wt[:, b]
-                for ch in range(3):
+                for ch in range(C):
                     vals[ch].append(ww * D2[:, ch])
         keys = np.concatenate(slots)
-        stencil = [np.bincount(keys, weights=np.concatenate(vals[ch]), minlength=9 * Kt).reshape(Kt, 9) for ch in range(3)]
+        stencil = [np.bincount(keys, weights=np.concatenate(vals[ch]), minlength=9 * Kt).reshape(Kt, 9) for ch in range(C)]
         kk = np.arange(Kt)
         rows_k, cols_k = np.repeat(kk, 9), np.empty(9 * Kt, np.int64)
         for s_ in range(9):
             dr, dc = s_ // 3 - 1, s_ % 3 - 1
             cols_k[s_::9] = ((kk // self.w + dr) % self.h) * self.w + (kk % self.w + dc) % self.w
         mats = [sp.coo_matrix((st.ravel(), (rows_k, cols_k)), shape=(Kt, Kt)).tocsc() for st in stencil]
-        for ch in range(3):
+        for ch in range(C):
             diag[:, ch] = mats[ch].diagonal()
         touched = np.any(diag > 0, 1)
-        med = np.array([np.median(diag[touched, ch]) if touched.any() else 0.0 for ch in range(3)])
+        med = np.array([np.median(diag[touched, ch]) if touched.any() else 0.0 for ch in range(C)])
         seen = np.all(diag >= DETERMINED * np.maximum(med, np.finfo(np.float64).tiny), 1) & touched
         self.diag = diag
         self.t0 = t0
@@ -242,7 +243,7 @@ class _Problem:
         # One factorisation per channel, shared by channels whose diffuse factors are
         # proportional (grey lights: A_c = beta_c^2 A_0), symmetric mode (SPD: no pivoting).
         self.which, self.scale, self.lus = [], [], []
-        for ch in range(3):
+        for ch in range(C):
             for j, (ref, _) in enumerate(self.lus):
                 beta = np.sum(self.D[:, ch] * self.D[:, ref]) / max(np.sum(self.D[:, ref] ** 2), np.finfo(np.float64).tiny)
                 if beta > 0 and np.max(np.abs(self.D[:, ch] - beta * self.D[:, ref])) <= 1e-12 * np.max(np.abs(self.D[:, ch])):
@@ -261,11 +262,11 @@ class _Problem:
         # says whether the views determine it or only a combination with its neighbours.
         rng = np.random.default_rng(0)
         probes = rng.choice(np.array([-1.0, 1.0]), size=(len(F), PROBES)) if len(F) else np.zeros((0, PROBES))
-        self.inv_diag = np.zeros((len(F), 3))
+        self.inv_diag = np.zeros((len(F), C))
         for j, (_, lu) in enumerate(self.lus):
             if lu is not None:
                 est = np.mean(probes * _lu_solve(lu, probes), 1)
-                for ch in range(3):
+                for ch in range(C):
                     if self.which[ch] == j:
                         self.inv_diag[:, ch] = est / self.scale[ch]
         inflation = np.max(diag[F] * self.inv_diag, 1) if len(F) else np.zeros(0)
@@ -275,7 +276,7 @@ class _Problem:
         # The texels held at their start: their share of the image is fixed.
         held = ~np.all(diag > 0, 1)[self.T]  # (N, 4)
         self.held_part = self.D * np.stack(
-            [np.sum(self.Wt * held * t0[self.T, ch], 1) for ch in range(3)], 1)
+            [np.sum(self.Wt * held * t0[self.T, ch], 1) for ch in range(C)], 1)
         self.diag_F = diag[F]
         self.t0F = np.asfortranarray(t0[F])
         # The bilinear weights as a sparse (N, K) matrix: J = diag(D_c) Jw per channel.
@@ -285,10 +286,10 @@ class _Problem:
         self._x0 = None
 
     def solve_channels(self, rhs):
-        """`A_c^-1 rhs[c]` for the three channels (one call per factorisation)."""
-        out = [None] * 3
+        """`A_c^-1 rhs[c]` for the texel channels (one call per factorisation)."""
+        out = [None] * self.C
         for j, (_, lu) in enumerate(self.lus):
-            chans = [ch for ch in range(3) if self.which[ch] == j]
+            chans = [ch for ch in range(self.C) if self.which[ch] == j]
             if lu is None:
                 for ch in chans:
                     out[ch] = np.zeros_like(rhs[ch])
@@ -301,10 +302,13 @@ class _Problem:
                 off += k
         return out
 
-    def jt(self, x, ch):
-        """J^T x over the solved texels of channel ch (x: (N,) or (N, k) per-pixel values)."""
-        d = self.D[:, ch] if np.ndim(x) == 1 else self.D[:, ch, None]
-        return (self.JwT @ (d * x))[self.F]
+    def jt(self, x):
+        """J^T x over the solved texels, one `(|F|, k)` array per texel channel, for
+        x `(N, 3, k)` per-pixel, per-colour values (a grey texel sums the colours)."""
+        dx = self.D[:, :, None] * x
+        if self.C == 1:
+            return [(self.JwT @ dx.sum(1))[self.F]]
+        return [(self.JwT @ dx[:, ch])[self.F] for ch in range(3)]
 
     def texel_image(self, t):
         """The texture's share of the image, (N, 3), for full texels t (K, 3)."""
@@ -346,10 +350,9 @@ class _Problem:
         hvec = np.array([np.sum(a * target) for a in cols])
         h0 = hvec.copy()
         # The target's own solve does not change with s when no fixed term does: kept.
-        rhs = [np.stack([z[:, ch] for z in cols], 1) if m else np.zeros((len(target), 0)) for ch in range(3)]
-        rhs = [self.jt(r, ch) for ch, r in enumerate(rhs)]
+        rhs = self.jt(np.stack(cols, -1) if m else np.zeros(target.shape + (0,)))
         if self._x0 is None or s_dependent:
-            g = [self.jt(target[:, ch], ch) + self.lam[ch] * self.t0F[:, ch] for ch in range(3)]  # Tikhonov: towards the start
+            g = [x[:, 0] + self.lam[ch] * self.t0F[:, ch] for ch, x in enumerate(self.jt(target[:, :, None]))]  # Tikhonov: towards the start
             sols = self.solve_channels([np.column_stack([gc, rc]) for gc, rc in zip(g, rhs)])
             if not s_dependent:
                 self._x0 = ([x[:, :1] for x in sols], g, float(np.sum(target * target)), target)
@@ -371,7 +374,7 @@ class _Problem:
             gt = sum((rh[:, 0] - self.lam[ch] * self.t0F[:, ch]) @ tF[ch] for ch, (rh, _) in enumerate(X))
             return float(yy - gt - h0 @ z)
         t = self.t0.copy()
-        for ch in range(3):
+        for ch in range(self.C):
             t[self.F, ch] = tF[ch]
         final = t.copy()
         final[self.F[self.reset]] = self.t0[self.F[self.reset]]
@@ -488,15 +491,15 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
     rss_reported = float(np.sum(res * res))
     fit_seconds = time.perf_counter() - ts
     n_values = 3 * len(prob.y)
-    p = 3 * int(prob.determined.sum()) + len(znames) + int(s_free)
+    p = prob.C * int(prob.determined.sum()) + len(znames) + int(s_free)
     sigma2 = rss / max(n_values - p, 1)
     if not np.isfinite(rss):
         converged, reason = False, "a value is not finite"
     # Standard errors (see the module docstring).
-    se_tex = np.full((prob.K, 3), np.inf)
+    se_tex = np.full((prob.K, prob.C), np.inf)
     se_tex[prob.F] = np.sqrt(sigma2 * np.maximum(prob.inv_diag, 1 / prob.diag_F))
     se_tex[~prob.determined] = np.inf
-    se = {"rho_d": se_tex.reshape(prob.h, prob.w, 3)}
+    se = {"rho_d": se_tex.reshape(prob.h, prob.w, prob.C)}
     if znames:
         try:
             cov = sigma2 * np.linalg.inv(schur)
@@ -514,7 +517,7 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
         curv = (prob.solve(math.exp(u + hstep), full=False) - 2 * mid + prob.solve(math.exp(u - hstep), full=False)) / hstep**2
         se["shininess"] = s * math.sqrt(2 * sigma2 / curv) if curv > 0 else math.inf
     negative = int(np.count_nonzero(t[prob.determined] < 0))
-    texels = np.maximum(t, 0).reshape(prob.h, prob.w, 3)
+    texels = np.maximum(t, 0).reshape(prob.h, prob.w, prob.C)
     material = {k: (fixed[k] if k != "rho_d" else None) for k in start}
     material.update(values)
     material["rho_d"] = texels
@@ -562,7 +565,7 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
         dtype=str(np.dtype(dt)),
         start=start_material,
         textures={"rho_d": {
-            "shape": [prob.h, prob.w, 3],
+            "shape": [prob.h, prob.w, prob.C],
             "wrap": start["rho_d"].wrap,
             "determined": int(prob.determined.sum()),
             "undetermined": int(undetermined.sum()),
