@@ -67,7 +67,7 @@ def test_texels_and_shininess_are_recovered_from_six_views(views, dtype):
     undetermined = info["undetermined_map"]
     assert fitted.shape == truth.shape and undetermined.shape == truth.shape[:2]
     assert np.all(np.isfinite(fitted))
-    assert 0.5 * truth.size / 3 < info["determined"] == int((~undetermined).sum())
+    assert 0.4 * truth.size / 3 < info["determined"] == int((~undetermined).sum())
     assert info["undetermined"] > 0  # the poles
     assert _relative_rms(fitted, truth, ~undetermined) <= 0.01
     np.testing.assert_array_equal(fitted[undetermined], start[undetermined])  # kept at the start

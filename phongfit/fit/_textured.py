@@ -263,13 +263,21 @@ class _Problem:
         rng = np.random.default_rng(0)
         probes = rng.choice(np.array([-1.0, 1.0]), size=(len(F), PROBES)) if len(F) else np.zeros((0, PROBES))
         self.inv_diag = np.zeros((len(F), C))
+        inv_err = np.zeros((len(F), C))
         for j, (_, lu) in enumerate(self.lus):
             if lu is not None:
-                est = np.mean(probes * _lu_solve(lu, probes), 1)
+                each = probes * _lu_solve(lu, probes)  # (|F|, PROBES): one estimate per probe
+                est = np.mean(each, 1)
+                err = np.std(each, 1, ddof=1) / math.sqrt(PROBES)  # the estimate's own standard error
+                del each
                 for ch in range(C):
                     if self.which[ch] == j:
                         self.inv_diag[:, ch] = est / self.scale[ch]
-        inflation = np.max(diag[F] * self.inv_diag, 1) if len(F) else np.zeros(0)
+                        inv_err[:, ch] = err / self.scale[ch]
+        # Judged by the estimate plus two of its standard errors: a texel whose
+        # estimate is noise (far below its floor of 1, even negative: the inverse's
+        # off-diagonal entries in its row are huge) is not called determined.
+        inflation = np.max(diag[F] * (self.inv_diag + 2 * inv_err), 1) if len(F) else np.zeros(0)
         self.determined = np.zeros(Kt, bool)
         self.determined[F] = seen[F] & (inflation <= MAX_INFLATION)
         self.reset = ~self.determined[F]
