@@ -130,7 +130,7 @@ def test_free_rho_a_and_rgb_rho_s_with_coloured_lights():
 
 
 @pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
-def test_a_grey_texture_is_fitted_through_every_colour_channel(dtype):
+def test_a_grey_texture_is_fitted_through_every_colour_channel(dtype, tmp_path):
     """A 1-channel rho_d (one texel value times each colour channel's factor) under
     a coloured light: the grey texels from the three channels together, with rho_s
     and s; one factorisation of the summed stencil. The same views fitted with an
@@ -157,6 +157,9 @@ def test_a_grey_texture_is_fitted_through_every_colour_channel(dtype):
     for ch in range(3):
         assert _relative_rms(np.asarray(rgb.material["rho_d"])[..., ch:ch + 1], fitted, both) <= 0.01
     assert r.texture("rho_d").shape == (16, 16, 1)
+    r.save(tmp_path / "grey")  # a one-channel (Y) EXR that the scene file reads back
+    back = pf.load_scene(tmp_path / "grey" / "scene.json").material.rho_d.texels
+    np.testing.assert_allclose(np.asarray(back), fitted, rtol=1e-6)
 
 
 @pytest.mark.slow
@@ -307,13 +310,13 @@ def test_cli_fit_of_a_textured_scene_writes_the_textures_beside_the_json(tmp_pat
     out = tmp_path / "fit"
     out.mkdir()
     argv = ["fit", tmp_path / "start" / "scene.json", "--target", tmp_path / "target.exr", "--out", out / "fitted.json",
-            "--free", "rho_d", "--quiet"]
+            "--free", "rho_d", "--quiet", "--plot", out / "report.png"]
     assert _cli.main([str(a) for a in argv]) == 0
     said = capsys.readouterr().out
     assert f"and the fitted textures in {out / 'fitted'}" in said
     data = json.loads((out / "fitted.json").read_text())
     assert data["material"]["rho_d"] == {"texture": os.path.join("fitted", "rho_d.exr"), "wrap": "repeat"}
-    assert sorted(p.name for p in out.iterdir()) == ["fitted", "fitted.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["fitted", "fitted.json", "report.png"]
     fitted = pf.load_scene(out / "fitted" / "scene.json").material.rho_d.texels
     und = np.asarray(pf.load_image(out / "fitted" / "rho_d_undetermined.png", encoding="linear"))[..., 0] > 0.5
     assert 0 < und.sum() < und.size
@@ -323,6 +326,7 @@ def test_cli_fit_of_a_textured_scene_writes_the_textures_beside_the_json(tmp_pat
     bad.mkdir()
     (bad / "fitted").write_text("not a folder")
     argv[argv.index("--out") + 1] = bad / "fitted.json"
+    argv[argv.index("--plot") + 1] = bad / "report.png"
     assert _cli.main([str(a) for a in argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not a folder" in err[0]

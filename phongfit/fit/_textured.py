@@ -29,8 +29,13 @@ themselves are not bounded.
 
 **Undetermined texels**: a texel whose diagonal of $J^T J$ is below
 `DETERMINED` times the median diagonal of the texels some pixel touches (in any
-channel) is not solved for: it keeps its start value, and is counted and mapped
-in `result.textures["rho_d"]`.
+channel), or whose variance inflation (Hutchinson's estimate with `PROBES` probes,
+plus two of the estimate's own standard errors) exceeds `MAX_INFLATION`, keeps
+its start value, and is counted and mapped in `result.textures["rho_d"]`.
+
+**A grey (1-channel) texture** multiplies every colour channel by one texel
+value: its normal equations are the RGB ones summed over the colour channels,
+one stencil and one factorisation.
 
 **A free shininess** (a value) is found by variable projection, as for untextured
 fits: the reduced RSS as a function of $u = \log s$ (everything linear solved
