@@ -1,4 +1,6 @@
-"""The fit report: target | fit | difference heat map, beside the error-against-time curve."""
+"""The fit report: target | fit | difference heat map, beside the error-against-time curve;
+for a textured fit, one more row per fitted texture: the texels, their standard
+errors and the undetermined texels."""
 
 import os
 from collections.abc import Sequence
@@ -18,6 +20,28 @@ def _preview(rgb):
     """Linear RGB -> display values (sRGB curve, clipped); NaN -> black."""
     x = np.clip(np.nan_to_num(np.asarray(rgb, np.float64), nan=0.0), 0, 1)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def _texture_row(fig, row, name, result) -> None:
+    """A fitted texture (image order), its standard errors (largest over the
+    channels; blank where not determined) and its undetermined texels."""
+    info = result.textures[name]
+    und = np.asarray(info["undetermined_map"], bool)
+    tex = np.asarray(result.material[name], np.float64)
+    row[0].imshow(_preview(tex if tex.shape[2] == 3 else np.repeat(tex, 3, axis=2)), interpolation="nearest")
+    row[0].set_title(f"{name} (fitted)")
+    se = np.max(np.asarray(result.standard_errors[name], np.float64), axis=-1)
+    se = np.where(und | ~np.isfinite(se), np.nan, se)
+    top = np.nanmax(se) if np.any(np.isfinite(se)) else 1.0
+    im = row[1].imshow(se, cmap="viridis", vmin=0, vmax=top if top > 0 else 1, interpolation="nearest")
+    row[1].set_title(f"{name}: standard error")
+    fig.colorbar(im, ax=row[1], fraction=0.046, pad=0.04)
+    row[2].imshow(und, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
+    row[2].set_title(f"{name}: undetermined (white: {int(und.sum())})")
+    for ax in row[:3]:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    row[3].axis("off")
 
 
 def plot_fit_report(
@@ -51,13 +75,18 @@ def plot_fit_report(
     matplotlib.use("Agg", force=False)
     plt = require("matplotlib.pyplot", "a report figure", "plot")
 
+    if isinstance(target, (list, tuple)):  # a joint fit's targets: the one shown
+        target = target[index]
     tgt = np.asarray(target, np.float64)[..., :3]
     model = result.model_images()[index]
     fitted = np.isfinite(model[..., 0])
     shown = np.where(fitted[..., None], model, 0.0)
     diff = np.where(fitted, np.sqrt(np.mean((np.nan_to_num(tgt) - shown) ** 2, axis=-1)), np.nan)
 
-    fig, axes = plt.subplots(1, 4, figsize=(16, 4.2), gridspec_kw={"width_ratios": [1, 1, 1.2, 1.5]})
+    textures = list(getattr(result, "textures", None) or {})
+    fig, rows = plt.subplots(1 + len(textures), 4, figsize=(16, 4.2 * (1 + len(textures))),
+                             gridspec_kw={"width_ratios": [1, 1, 1.2, 1.5]}, squeeze=False)
+    axes = rows[0]
     axes[0].imshow(_preview(tgt), interpolation="nearest")
     axes[0].set_title("target")
     axes[1].imshow(_preview(np.where(fitted[..., None], model, np.nan_to_num(tgt) * 0)), interpolation="nearest")
@@ -81,6 +110,8 @@ def plot_fit_report(
                  f"(+{result.compile_seconds:.1f} s compile)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
+    for name, row in zip(textures, rows[1:]):
+        _texture_row(fig, row, name, result)
     if title:
         fig.suptitle(title)
     fig.tight_layout()

@@ -317,6 +317,10 @@ def test_cli_fit_of_a_textured_scene_writes_the_textures_beside_the_json(tmp_pat
     data = json.loads((out / "fitted.json").read_text())
     assert data["material"]["rho_d"] == {"texture": os.path.join("fitted", "rho_d.exr"), "wrap": "repeat"}
     assert sorted(p.name for p in out.iterdir()) == ["fitted", "fitted.json", "report.png"]
+    import imagecodecs
+
+    report = imagecodecs.png_decode((out / "report.png").read_bytes())
+    assert report.shape[0] > 1.8 * 420  # two rows of panels: the views' and the texture's (4.2 in at 100 dpi each)
     fitted = pf.load_scene(out / "fitted" / "scene.json").material.rho_d.texels
     und = np.asarray(pf.load_image(out / "fitted" / "rho_d_undetermined.png", encoding="linear"))[..., 0] > 0.5
     assert 0 < und.sum() < und.size
