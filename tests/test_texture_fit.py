@@ -378,3 +378,17 @@ def test_texels_from_mitsuba_renders_at_the_bar(mitsuba_available):
     assert _relative_rms(np.asarray(r.material["rho_d"]), truth, det) <= 0.02
     assert abs(r.material["shininess"] / 20.0 - 1) < 0.02
     assert r.converged, r.reason
+
+
+def test_save_of_an_untextured_result_writes_the_json_alone(tmp_path):
+    from phongfit.fit import FitResult
+
+    r = FitResult(material={"rho_a": 0.1, "rho_d": [0.5, 0.4, 0.3], "rho_s": 0.2, "shininess": 12.0}, converged=True,
+                  reason="ok", iterations=3, fit_seconds=0.1, compile_seconds=0.0, raster_seconds=0.0, rmse=1e-3,
+                  history=[], standard_errors={"rho_d": [np.inf, 0.1, 0.1]}, warnings=[], pixels=[], solver="varpro",
+                  free=["rho_d"], dtype="float64", start={})
+    paths = r.save(tmp_path / "out")
+    assert paths == {"result": str(tmp_path / "out" / "result.json")}
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["result.json"]
+    data = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert data == r.to_dict() and data["standard_errors"]["rho_d"][0] is None
