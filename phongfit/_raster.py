@@ -383,6 +383,29 @@ def interpolate_rows(weights: Vec3, rows, covered) -> tuple:
     )
 
 
+def interpolate_packed(weights: Vec3, faces, tri_id, attrs, covered) -> list:
+    """Perspective-correct interpolation of vertex attributes `(V, C)` each, read
+    from a packed `(F, 3 sum C)` face table with two `(H, W, C')` gathers per
+    pixel (not one `(H, W)` gather per row): a list of channel tuples, one per
+    attribute, 0 where not covered. The same products summed in the same order as
+    `barycentrics` + `interpolate_rows`, so the same values; cheaper for a textured
+    mesh's uv and tangent frame (docs/performance.md)."""
+    num_faces = faces.shape[0]
+    table = jnp.concatenate([a[faces].reshape(num_faces, 3 * a.shape[-1]) for a in attrs], 1)
+    # Two gathers of one table: with a single consumer XLA fuses the table's
+    # construction into the per-pixel gather and recomputes it for every channel.
+    t = jnp.where(covered, tri_id, 0)
+    half = table.shape[1] // 2
+    g = jnp.concatenate([table[:, :half][t], table[:, half:][t]], -1)
+    out, off = [], 0
+    for a in attrs:
+        ch = a.shape[-1]
+        rows = [[g[..., off + k * ch + c] for c in range(ch)] for k in range(3)]
+        out.append(interpolate_rows(weights, rows, covered))
+        off += 3 * ch
+    return out
+
+
 def gather_face_values(values: tuple, tri_id) -> tuple:
     """Per-face channels (F,) each, spread over the pixels each face covers (0 elsewhere)."""
     covered = tri_id >= 0

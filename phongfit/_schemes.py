@@ -25,7 +25,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._geometry import Geometry, face_normals
 from ._numerics import normalize, unstack
-from ._raster import barycentrics, interpolate_rows
+from ._raster import barycentrics, interpolate_packed, interpolate_rows
 from ._scene import check_pixel_shading
 
 
@@ -169,15 +169,16 @@ class Phong(AbstractScheme):
     def points(self, raster):
         g = raster.geom
         extra = tuple(a for a in (raster.uv, raster.tangent) if a is not None)
-        frags, (p_rows, n_rows, *extra_rows) = barycentrics(
-            g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (g.pos_world, g.n_world, *extra)
+        frags, (p_rows, n_rows) = barycentrics(
+            g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (g.pos_world, g.n_world)
         )
         covered = raster.covered
         p = interpolate_rows(frags.weights, p_rows, covered)
         n, _ = normalize(interpolate_rows(frags.weights, n_rows, covered))
         if not extra:
             return ShadingPoints(p, n)
-        extra = [interpolate_rows(frags.weights, rows, covered) for rows in extra_rows]
+        # A textured mesh's uv and tangent frame: one packed gather (`interpolate_packed`)
+        extra = interpolate_packed(frags.weights, raster.faces, raster.tri_id, extra, covered)
         uv = extra.pop(0)[:2] if raster.uv is not None else None
         tangent = None
         if raster.tangent is not None:  # interpolated, not renormalised (MikkTSpace)
