@@ -203,6 +203,11 @@ def photometric_stereo(
     mask=None,
     ground_truth=None,
     dtype=np.float32,
+    tile: int | None = None,
+    executor: str = "inline",
+    workers: int = 2,
+    scheduler: str | None = None,
+    staging=None,
 ) -> Capture:
     r"""Photometric stereo: per-pixel normals and diffuse colour, and the specular
     lobe shared by the object, from photographs under known directional lights.
@@ -253,6 +258,18 @@ def photometric_stereo(
       every channel) count as black.
     - `directions`, `intensities`, `mask`, `ground_truth`: with arrays.
     - `dtype`: the solve's float type (float32, the default, or float64).
+    - `tile`: None (default: the capture is read into memory and fitted whole), or
+      the number of pixels per tile: the tiled fit for captures too big for memory
+      (phongfit/photometric/_tiles.py, docs/photos.md): the photographs decoded
+      once into an uncompressed staging file, the shared parameters fitted on a
+      grid sample of pixels, then every tile's normals and `rho_d` with them
+      fixed. Needs a folder, and `smooth=0`, `anchors=False`, `final=0`,
+      `skirt=0` (the prior and those stages are not tiled).
+    - `executor`: where the tiles run: "inline" (this process) or "dask" (a local
+      cluster of `workers` processes, or the one at `scheduler`; the workers read
+      their tiles from the staging file, so a remote cluster needs `staging=` on
+      a shared file system). `staging`: the folder of the staging file (default:
+      the system's temporary folder); it is removed after the fit.
 
     **Returns:** a `Capture`.
 
@@ -286,6 +303,31 @@ def photometric_stereo(
         raise CaptureError(f"dtype: expected float32 or float64, got {dtype}")
     if dtype == np.float64 and not jax.config.jax_enable_x64:
         raise CaptureError("dtype: float64 needs jax_enable_x64 (jax.config.update('jax_enable_x64', True))")
+    cfg = SolveConfig(iterations=iterations, final=final, specular=specular == "shared",
+                      fit_exponent=exponent == "fit", outlier=float(outlier), skirt=float(skirt),
+                      trim=tuple(float(t) for t in trim), dark=float(dark))
+    from ._tiles import TILE_EXECUTORS
+
+    if executor not in TILE_EXECUTORS:
+        raise CaptureError(f"executor: unknown value {executor!r} (expected one of: {', '.join(TILE_EXECUTORS)})")
+    if tile is not None:
+        if isinstance(tile, bool) or not isinstance(tile, (int, np.integer)) or tile < 1:
+            raise CaptureError(f"tile: expected a number of pixels >= 1, got {tile!r}")
+        if not isinstance(folder_or_data, (str, os.PathLike)):
+            raise CaptureError("tile: the tiled fit reads a folder (photographs on disk); arrays in memory are fitted whole")
+        if smooth > 0 or anchors or final or skirt > 0:
+            raise CaptureError("tile: the normal field's prior, the final round and the skirt are not tiled: "
+                               "pass smooth=0, anchors=False, final=0, skirt=0 (--smooth 0 --no-anchors)")
+        if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+            raise CaptureError(f"workers: expected an integer >= 1, got {workers!r}")
+        if staging is not None and not os.path.isdir(staging):
+            raise CaptureError(f"staging: {staging}: not a folder")
+        from ._tiles import fit_tiled
+
+        return fit_tiled(folder_or_data, images, cfg, dtype, specular, tile=int(tile), executor=executor,
+                         workers=int(workers), scheduler=scheduler, staging=staging)
+    if executor != "inline":
+        raise CaptureError(f"executor: {executor!r} runs tiles: it needs tile=PIXELS")
     data = _as_data(folder_or_data, images, directions, intensities, mask, ground_truth)
     return fit_capture(data, SolveConfig(iterations=iterations, final=final, specular=specular == "shared",
                                          fit_exponent=exponent == "fit", outlier=float(outlier), skirt=float(skirt),

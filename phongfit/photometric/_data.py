@@ -7,6 +7,7 @@ line naming the file or the argument, before anything is fitted or written.
 
 import os
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -21,7 +22,7 @@ from ..datasets._diligent import (
 )
 from ..io._image import ImageError, load_mask, load_normal_map
 
-__all__ = ["CaptureError", "CaptureData", "read_capture", "capture_from_arrays"]
+__all__ = ["CaptureError", "CaptureData", "CaptureHeader", "read_capture", "read_header", "check_photograph", "capture_from_arrays"]
 
 
 class CaptureError(DatasetError):
@@ -145,10 +146,21 @@ def capture_from_arrays(images, directions, intensities, mask=None, *, names=Non
     return CaptureData(a, sat, d, e, mask, names, None, ground_truth)
 
 
-def read_capture(folder, images=None) -> CaptureData:
-    """Read a folder in the DiLiGenT layout: `filenames.txt`, `light_directions.txt`
-    (towards each light), `light_intensities.txt`, `mask.png`, 16-bit linear RGB
-    photographs and, optionally, `Normal_gt.mat` (read only to report errors)."""
+class CaptureHeader(NamedTuple):
+    """A folder's capture without its photographs: what the tiled fit reads first."""
+
+    folder: str
+    paths: tuple
+    names: tuple
+    directions: np.ndarray
+    intensities: np.ndarray
+    mask: np.ndarray
+    ground_truth: np.ndarray | None
+
+
+def read_header(folder, images=None) -> CaptureHeader:
+    """Check a folder in the DiLiGenT layout and read everything but the
+    photographs (the lights, the mask, `Normal_gt.mat` when present)."""
     folder = os.fspath(folder)
     if not os.path.isdir(folder):
         _fail(folder, "not a folder" if os.path.exists(folder) else "no such folder")
@@ -184,12 +196,30 @@ def read_capture(folder, images=None) -> CaptureData:
             raise CaptureError(str(err)) from None
         if gt.shape[:2] != (h, w):
             _fail(join("Normal_gt.mat"), f"a {gt.shape[1]} x {gt.shape[0]} normal map for a {w} x {h} mask (mask.png)")
-    out = np.empty((len(chosen), h, w, 3), np.float32)
-    sat = np.empty((len(chosen), h, w), bool)
-    for k, i in enumerate(chosen):
-        codes = read_photograph(join(names[i]), h, w, CaptureError)
+    chosen_names = tuple(names[i] for i in chosen)
+    return CaptureHeader(folder, tuple(join(n) for n in chosen_names), chosen_names, d, e, mask, gt)
+
+
+def check_photograph(codes: np.ndarray, mask: np.ndarray, where: str) -> None:
+    """One photograph's 16-bit codes: refused when black or saturated on the whole mask."""
+    on = codes[mask]
+    if not np.any(on > 0):
+        _fail(where, "the image is black on every pixel of the mask")
+    if np.all(np.any(on == SATURATED, axis=-1)):
+        _fail(where, "the image is saturated on every pixel of the mask")
+
+
+def read_capture(folder, images=None) -> CaptureData:
+    """Read a folder in the DiLiGenT layout: `filenames.txt`, `light_directions.txt`
+    (towards each light), `light_intensities.txt`, `mask.png`, 16-bit linear RGB
+    photographs and, optionally, `Normal_gt.mat` (read only to report errors)."""
+    head = read_header(folder, images)
+    h, w = head.mask.shape
+    out = np.empty((len(head.names), h, w, 3), np.float32)
+    sat = np.empty((len(head.names), h, w), bool)
+    for k, path in enumerate(head.paths):
+        codes = read_photograph(path, h, w, CaptureError)
         np.divide(codes, np.float32(SATURATED), out=out[k], casting="unsafe")
         sat[k] = np.any(codes == SATURATED, axis=-1)
-    chosen_names = tuple(names[i] for i in chosen)
-    _check_images(out, sat, mask, [join(n) for n in chosen_names])
-    return CaptureData(out, sat, d, e, mask, chosen_names, folder, gt)
+    _check_images(out, sat, head.mask, list(head.paths))
+    return CaptureData(out, sat, head.directions, head.intensities, head.mask, head.names, head.folder, head.ground_truth)

@@ -63,7 +63,7 @@ import numpy as np
 from .._numerics import normalize
 from .._shading import light_terms, lobe_value
 
-__all__ = ["SolveConfig", "solve", "woodham"]
+__all__ = ["SolveConfig", "solve", "solve_fixed", "woodham"]
 
 #: det(A) / (tr(A) / 3)^3 of the kept lights' A = sum d d^T below this: undetermined.
 CONDITION = 1e-3
@@ -430,14 +430,16 @@ def _weights(n, usable, d, outlier_mask):
     return usable & (d @ n > 0) & ~outlier_mask
 
 
-def _outliers(n, Y, w, lights, E, rho_d, rho_s, s, p, k, idx, skirt=None):
-    """Observations whose RGB residual exceeds k times the robust scale of the used
-    ones (1.4826 median |r|, the median taken over the scan subset's)."""
+def _outliers(n, Y, w, lights, E, rho_d, rho_s, s, p, k, idx, skirt=None, sigma=None):
+    """(Observations whose RGB residual exceeds k times the robust scale of the used
+    ones, that scale): 1.4826 median |r|, the median taken over the scan subset's,
+    or `sigma` when given (the tiled fit's, from its first pass)."""
     m = _model_all(n, lights, E, rho_d, rho_s, s, p, skirt)
     r = jnp.sqrt(jnp.mean((m - Y) ** 2, 0))
-    used = jnp.where(w[:, idx], r[:, idx], jnp.nan)
-    sigma = 1.4826 * jnp.nanmedian(used)
-    return r > k * sigma
+    if sigma is None:
+        used = jnp.where(w[:, idx], r[:, idx], jnp.nan)
+        sigma = 1.4826 * jnp.nanmedian(used)
+    return r > k * sigma, sigma
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -459,7 +461,7 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
     free = (("p",) if cfg.fit_exponent else ()) + (("log_s", "rho_s") if cfg.specular else ())
     free = free + (("log_s2", "rho_s2") if use_skirt else ())
 
-    def refine(n, theta, out_mask):
+    def refine(i, n, theta, out_mask, sigmas):
         """One round: the observations used, then the joint LM, then the outliers."""
         w = _weights(n, usable, d, out_mask)
         wf = w.astype(dt)
@@ -468,10 +470,13 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
         if cfg.outlier > 0:
             s, p_, skirt = _lobes(theta)
             rho_d = _rho_d(n, Y, wf, lights, E, theta.get("rho_s"), s, p_, skirt)
-            out_mask = _outliers(n, Y, w, lights, E, rho_d, theta.get("rho_s"), s, p_, cfg.outlier, scan_idx, skirt) & usable
-        return n, theta, out_mask
+            out_mask, sigma = _outliers(n, Y, w, lights, E, rho_d, theta.get("rho_s"), s, p_, cfg.outlier, scan_idx, skirt)
+            out_mask = out_mask & usable
+            sigmas = sigmas.at[i].set(sigma)
+        return n, theta, out_mask, sigmas
 
     theta = {"p": p}
+    sigmas = jnp.zeros(max(cfg.iterations, 1), dt)
     if cfg.iterations:
         # A global search for the lobe first (its RSS has several minima in s).
         w0 = _weights(n, usable, d, out_mask).astype(dt)
@@ -480,7 +485,8 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
             theta.update(log_s=jnp.log(s), rho_s=rho_s)
         if use_skirt:
             theta.update(log_s2=jnp.log(jnp.asarray(cfg.skirt, dt)), rho_s2=jnp.zeros(3, dt))
-        n, theta, out_mask = jax.lax.fori_loop(0, cfg.iterations, lambda _, st: refine(*st), (n, theta, out_mask))
+        n, theta, out_mask, sigmas = jax.lax.fori_loop(0, cfg.iterations, lambda i, st: refine(i, *st),
+                                                       (n, theta, out_mask, sigmas))
     p = theta["p"]
     skirt_out = jnp.concatenate([theta["rho_s2"], jnp.exp(theta["log_s2"])[None]]) if use_skirt else jnp.zeros(4, dt)
     w = _weights(n, usable, d, jnp.zeros_like(out_mask))
@@ -516,7 +522,7 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
         n, _ = jax.lax.fori_loop(0, cfg.final, final_round, (n, th))
         w = _weights(n, usable, d, jnp.zeros_like(out_mask))
     normal_stage = {"normals": n, "start": n_start, "exponent": p, "status": status, "outliers": out_mask,
-                    "kept_start": kept, "skirt": skirt_out}
+                    "kept_start": kept, "skirt": skirt_out, "theta": theta, "sigmas": sigmas}
     if not cfg.material:  # the caller runs `_material_stage` (one program for it, whoever calls)
         return normal_stage
     # The Phong material with the normals fixed (p = 1): the least-squares fit to
@@ -539,7 +545,73 @@ def _solve(Y, usable, d, E, scan_idx, *, cfg: SolveConfig):
         "kept_start": kept,
         "skirt": skirt_out,
         "model": model,
+        "theta": theta,
+        "sigmas": sigmas,
     }
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _solve_fixed(Y, usable, d, E, theta, sigmas, rho_s, s, *, cfg: SolveConfig):
+    """Stages 1, 2 and 4 of `_solve` on one tile of pixels with every shared
+    parameter fixed (the tiled fit's second pass): the normal stage's `theta` and
+    round scales `sigmas`, the material's lobe `rho_s`, `s`, all from the first
+    pass. Given them the pixels are independent, so a tile's result does not
+    depend on the other pixels. Returns the per-pixel maps and the per-photograph
+    sums of the score (squared error, squared photo, count)."""
+    dt = Y.dtype
+    lights = _lights(d)
+    n_start, kept, status = _start(Y, usable, d, E, cfg)
+    fitted = status == 0
+    usable = usable & fitted[None]
+    out_mask = jnp.zeros_like(usable)
+    n = n_start
+    unit_z = jnp.asarray([[0], [0], [1]], dt)
+
+    def refine(i, st):
+        n, out_mask = st
+        wf = _weights(n, usable, d, out_mask).astype(dt)
+        n, _ = _lm(n, Y, wf, lights, E, theta, cfg.lm_steps, (), None)
+        n = jnp.where(fitted[None], n, unit_z)
+        if cfg.outlier > 0:
+            s_, p_, skirt = _lobes(theta)
+            rho_d = _rho_d(n, Y, wf, lights, E, theta.get("rho_s"), s_, p_, skirt)
+            out_mask, _ = _outliers(n, Y, wf > 0, lights, E, rho_d, theta.get("rho_s"), s_, p_, cfg.outlier, None,
+                                    skirt, sigma=sigmas[i])
+            out_mask = out_mask & usable
+        return n, out_mask
+
+    if cfg.iterations:
+        n, out_mask = jax.lax.fori_loop(0, cfg.iterations, refine, (n, out_mask))
+    w = _weights(n, usable, d, jnp.zeros_like(out_mask))
+    s_ = s if cfg.specular else None
+    rho_d = jnp.where(fitted[None], _rho_d(n, Y, w.astype(dt), lights, E, rho_s, s_, None), 0)
+    model = _model_all(n, lights, E, rho_d, rho_s, s_, None)
+    diff = jnp.where(w[None], model - Y, 0)
+    n_used = jnp.sum(w, 0)
+    residual = jnp.where(fitted & (n_used > 0), jnp.sqrt(jnp.sum(diff * diff, (0, 1)) / jnp.maximum(3 * n_used, 1)),
+                         jnp.nan)
+    scored = usable & fitted[None]
+    d_all = jnp.where(scored[None], model - Y, 0)
+    t_all = jnp.where(scored[None], Y, 0)
+    return {
+        "normals": n, "start": n_start, "rho_d": rho_d, "status": status, "used": n_used,
+        "outliers": jnp.sum(out_mask, 0), "residual": residual,
+        "sq_error": jnp.sum(d_all * d_all, (0, 2)), "sq_photo": jnp.sum(t_all * t_all, (0, 2)),
+        "scored": jnp.sum(scored, 1),
+    }
+
+
+def solve_fixed(Y, usable, d, E, shared: dict, cfg: SolveConfig, dtype=np.float32) -> dict:
+    """`_solve_fixed` on `(3, K, P)` observations and `(K, P)` usable flags with the
+    first pass's `shared` parameters (`theta`, `sigmas`, `rho_s`, `shininess`);
+    numpy in and out (one compiled program per tile size and configuration)."""
+    with numerics():
+        theta = {k: jnp.asarray(np.asarray(v, dtype)) for k, v in shared["theta"].items()}
+        out = _solve_fixed(jnp.asarray(np.asarray(Y, dtype)), jnp.asarray(np.asarray(usable, bool)),
+                           jnp.asarray(np.asarray(d, dtype)), jnp.asarray(np.asarray(E, dtype).T[:, :, None]), theta,
+                           jnp.asarray(np.asarray(shared["sigmas"], dtype)), jnp.asarray(np.asarray(shared["rho_s"], dtype)),
+                           jnp.asarray(np.asarray(shared["shininess"], dtype)), cfg=cfg)
+        return {k: np.asarray(v) for k, v in jax.block_until_ready(out).items()}
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
