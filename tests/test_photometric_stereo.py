@@ -551,3 +551,101 @@ def test_the_ball_predicts_lights_it_has_not_seen(diligent_folder):
         den += float(np.sum(targets[i][used, :3] ** 2))
     reference = np.sqrt(num / den)
     assert held_out < 0.95 * reference, (held_out, reference)
+
+
+# -- the tiled fit (phongfit/photometric/_tiles.py) ------------------------------------
+
+NO_PRIOR = {"smooth": 0.0, "anchors": False}
+
+
+@pytest.fixture(scope="module")
+def untiled(synthetic):
+    return pf.photometric_stereo(synthetic["folder"], **NO_PRIOR)
+
+
+def _check_tiled_matches(a, b, synthetic):
+    """The tiled capture `b` against the untiled `a` (docs/photos.md's tolerance):
+    the same pixels fitted, the same shared parameters (the sample is every pixel
+    here), normals within 0.05 degrees at the median and 0.25 at the 99th
+    percentile, and at most 0.5% of the pixels more than 1 degree apart (the
+    untiled fit moves the shared parameters while the normals converge, the
+    tiled one solves every tile with their final values: a pixel near a highlight
+    can end in another minimum of its own)."""
+    assert np.array_equal(a.mask, b.mask) and np.array_equal(a.status, b.status)
+    np.testing.assert_allclose(b.rho_s, a.rho_s, rtol=1e-4)
+    np.testing.assert_allclose(b.shininess, a.shininess, rtol=1e-4)
+    np.testing.assert_allclose(b.diffuse_exponent, a.diffuse_exponent, rtol=1e-5)
+    diff = angular(a.normals.astype(np.float64), b.normals.astype(np.float64), a.mask)
+    assert np.median(diff) < 0.05 and np.percentile(diff, 99) < 0.25, np.percentile(diff, [50, 99, 100])
+    assert np.mean(diff > 1) <= 0.005
+    assert angular(b.normals, synthetic["normals"], b.mask).mean() < 0.2
+    assert np.all(np.isfinite(b.normals)) and np.all(np.isfinite(b.rho_d))
+    # One pixel in another minimum moves a photograph's RMSE: compare the medians.
+    assert np.median(b.image_relative_rmse) <= 1.1 * np.median(a.image_relative_rmse)
+    # The per-photograph sums the tiles return add up to the score of the whole.
+    codes = synthetic["codes"].astype(np.float64)
+    scored = b.mask[None] & ~np.any(synthetic["codes"] == 65535, axis=-1)
+    err = np.where(scored[..., None], b.predict(synthetic["d"], synthetic["e"]) - codes / 65535, 0)
+    np.testing.assert_allclose(b.image_rmse, np.sqrt(np.sum(err**2, (1, 2, 3)) / (3 * scored.sum((1, 2)))), rtol=1e-3)
+
+
+def test_tiled_matches_untiled(synthetic, untiled, tmp_path):
+    tiled = pf.photometric_stereo(synthetic["folder"], tile=300, staging=tmp_path, **NO_PRIOR)
+    assert tiled.options["tiles"] == int(np.ceil(synthetic["mask"].sum() / 300)) > 2
+    _check_tiled_matches(untiled, tiled, synthetic)
+    assert os.listdir(tmp_path) == []  # the staging file is removed
+
+
+@pytest.mark.slow
+def test_tiled_matches_untiled_float64(synthetic):
+    with jax.enable_x64(True):
+        a = pf.photometric_stereo(synthetic["folder"], dtype=np.float64, **NO_PRIOR)
+        b = pf.photometric_stereo(synthetic["folder"], dtype=np.float64, tile=500, **NO_PRIOR)
+    assert b.normals.dtype == np.float64
+    _check_tiled_matches(a, b, synthetic)
+
+
+@pytest.mark.slow
+def test_tiled_on_dask_matches_inline(synthetic):
+    inline = pf.photometric_stereo(synthetic["folder"], tile=400, **NO_PRIOR)
+    on_dask = pf.photometric_stereo(synthetic["folder"], tile=400, executor="dask", workers=1, **NO_PRIOR)
+    assert on_dask.options["executor"] == "dask"
+    assert np.array_equal(inline.mask, on_dask.mask)
+    np.testing.assert_allclose(on_dask.normals, inline.normals, atol=1e-5)
+    np.testing.assert_allclose(on_dask.rho_d, inline.rho_d, atol=1e-5)
+
+
+def test_tiled_cli(synthetic, tmp_path, capsys):
+    out = tmp_path / "tiled"
+    assert main(["photometric-stereo", str(synthetic["folder"]), "--out", str(out), "--tile", "300",
+                 "--smooth", "0", "--no-anchors"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["options"]["tile"] == 300 and report["options"]["tiles"] == 3
+    assert "wrote" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--tile", "500"], "--smooth 0 --no-anchors"),
+    (["--tile", "0", "--smooth", "0", "--no-anchors"], "--tile: must be"),
+    (["--executor", "dask"], "need --tile"),
+])
+def test_tiled_cli_refuses(synthetic, tmp_path, capsys, argv, words):
+    out = tmp_path / "never"
+    assert main(["photometric-stereo", str(synthetic["folder"]), "--out", str(out), *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0]
+    assert not out.exists()
+
+
+def test_tiled_refuses_bad_input(synthetic, tmp_path):
+    with pytest.raises(CaptureError, match="reads a folder"):
+        pf.photometric_stereo(synthetic["codes"], directions=synthetic["d"], intensities=synthetic["e"], tile=100, **NO_PRIOR)
+    with pytest.raises(CaptureError, match="executor: unknown"):
+        pf.photometric_stereo(synthetic["folder"], tile=100, executor="threads", **NO_PRIOR)
+    folder = _bad_folder(synthetic, tmp_path, codes=lambda c: _set(c, 4, 0))
+    staging = tmp_path / "staging"
+    staging.mkdir()
+    with pytest.raises(CaptureError, match="black on every pixel") as info:
+        pf.photometric_stereo(folder, tile=100, staging=staging, **NO_PRIOR)
+    assert "\n" not in str(info.value)
+    assert os.listdir(staging) == []

@@ -203,9 +203,9 @@ def photometric_stereo(
     mask=None,
     ground_truth=None,
     dtype=np.float32,
-    tile: int | None = None,
+    tile=None,
     executor: str = "inline",
-    workers: int = 2,
+    workers=2,
     scheduler: str | None = None,
     staging=None,
 ) -> Capture:
@@ -320,6 +320,7 @@ def photometric_stereo(
                                "pass smooth=0, anchors=False, final=0, skirt=0 (--smooth 0 --no-anchors)")
         if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
             raise CaptureError(f"workers: expected an integer >= 1, got {workers!r}")
+        staging = None if staging is None else os.fspath(staging)
         if staging is not None and not os.path.isdir(staging):
             raise CaptureError(f"staging: {staging}: not a folder")
         from ._tiles import fit_tiled

@@ -32,6 +32,16 @@ def add_parser(sub) -> None:
                    help="do not correct the normals from the highlights (the saturated pixels)")
     p.add_argument("--iterations", type=int, default=2, metavar="N", help="refinement rounds after the start (default: 2)")
     p.add_argument("--plot", metavar="REPORT.png", help="also write a picture (.png, .pdf or .svg)")
+    p.add_argument("--tile", type=int, metavar="PIXELS",
+                   help="fit in tiles of this many pixels, for captures too big for memory (needs --smooth 0 --no-anchors; "
+                   "default: the whole capture in memory)")
+    p.add_argument("--executor", choices=("inline", "dask"), default="inline",
+                   help="where the tiles run: this process (default) or Dask (a local cluster of --workers, or --scheduler)")
+    p.add_argument("--workers", type=int, default=2, metavar="N", help="local Dask worker processes (default: 2)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (tcp://host:8786) instead of a local cluster")
+    p.add_argument("--staging", metavar="DIR",
+                   help="folder for the decoded photographs of a tiled fit (default: the temporary folder; "
+                   "a remote cluster needs one it can read)")
     p.set_defaults(func=run)
 
 
@@ -83,12 +93,22 @@ def run(args) -> int:
         check("matplotlib", "--plot", "plot")  # before the fit, not after it
     if args.iterations < 0:
         _bad(f"--iterations: must be >= 0, got {args.iterations}")
+    if args.tile is not None and args.tile < 1:
+        _bad(f"--tile: must be a number of pixels >= 1, got {args.tile}")
+    if args.tile is None and (args.executor != "inline" or args.scheduler):
+        _bad("--executor dask / --scheduler: run tiles, they need --tile PIXELS")
+    if args.workers < 1:
+        _bad(f"--workers: must be >= 1, got {args.workers}")
+    if args.tile is not None and (args.smooth > 0 or args.anchors):
+        _bad("--tile: the normal field's prior is not tiled: add --smooth 0 --no-anchors")
     from ._capture import photometric_stereo
 
     start = time.perf_counter()
     capture = photometric_stereo(args.folder, _images(args.images), specular=args.specular,
                                  exponent=args.exponent, iterations=args.iterations, skirt=args.skirt,
-                                 smooth=args.smooth, anchors=args.anchors)
+                                 smooth=args.smooth, anchors=args.anchors, tile=args.tile,
+                                 executor="dask" if args.scheduler else args.executor, workers=args.workers,
+                                 scheduler=args.scheduler, staging=args.staging)
     capture.save(out, plot=args.plot)
     err = capture.angular_error()
     extra = "" if err is None else f", mean angular error {float(err[capture.mask].mean()):.2f} deg"

@@ -229,6 +229,12 @@ def fit_tiled(folder, images, cfg, dtype, specular: str, *, tile: int, executor:
                 "residual": np.full(h * w, np.nan)}
         sums = {"sq_error": np.zeros(K), "sq_photo": np.zeros(K), "scored": np.zeros(K)}
         t0 = time.perf_counter()
+        if executor == "inline":  # compile the tile's program before the clock (an all-padding tile)
+            from ._solve import solve_fixed
+
+            solve_fixed(np.zeros((3, K, tile), np.float32), np.zeros((K, tile), bool), d, E, shared, cfg, dtype)
+        stats["pass2_compile_seconds"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
         items = [(staged, p, tile, d, E, shared, cfg, np.dtype(dtype).name) for p in tiles]
         with progress(f"fitting {len(tiles)} tiles of {tile} pixels", total=len(tiles), quiet=quiet,
                       unit="tiles/s") as advance:
@@ -276,7 +282,7 @@ def fit_tiled(folder, images, cfg, dtype, specular: str, *, tile: int, executor:
         image_rmse=rmse,
         image_relative_rmse=rel,
         fit_seconds=fit_seconds,
-        compile_seconds=stats["pass1_compile_seconds"],
+        compile_seconds=stats["pass1_compile_seconds"] + stats["pass2_compile_seconds"],
         specular=specular,
         skirt=None,
         ground_truth=head.ground_truth,
