@@ -9,7 +9,7 @@ r"""The tiled fit: a capture too big for memory, fitted in tiles of pixels
    photograph. On Dask the workers decode the photographs (one task each,
    writing their own slice of the file).
 1. **The shared parameters** (pass 1): the mask's pixels on a regular grid of
-   stride `t` ($t^2 \approx$ mask pixels / `sample`), read row by row from every
+   stride `t` = ceil(sqrt(mask pixels / `sample`)), read row by row from every
    photograph, are fitted by the untiled solver (stages 1-4): the normal stage's
    lobe and diffuse exponent, its outlier scales per round, and the material's
    lobe.
@@ -111,14 +111,17 @@ def solve_tile(staged: str, pix: np.ndarray, size: int, d, E, shared: dict, cfg,
 
 
 def _sample_pixels(mask: np.ndarray, sample: int) -> np.ndarray:
-    """Flat indices of the mask's pixels on a grid of stride t, t^2 ~ mask / sample."""
-    t = max(1, int(np.floor(np.sqrt(mask.sum() / sample))))
+    """Flat indices of the mask's pixels on a grid of stride t = ceil(sqrt(mask / sample)): at most about `sample`."""
+    t = max(1, int(np.ceil(np.sqrt(mask.sum() / sample))))
     grid = np.zeros_like(mask)
     grid[::t, ::t] = True
     return np.flatnonzero((mask & grid).ravel())
 
 
 class _Inline:
+    def run(self, fn, *args):
+        fn(*args)
+
     def map(self, fn, items):
         for item in items:
             yield fn(*item)
@@ -162,6 +165,10 @@ class _Dask:
                 inflight = list(res.not_done)
         for f in self.distributed.as_completed(inflight):
             yield f.result()
+
+    def run(self, fn, *args):
+        """`fn(*args)` on every worker."""
+        self.client.run(fn, *args)
 
     def worker_maxrss(self) -> dict:
         """Each worker's peak resident memory, bytes (ru_maxrss)."""
@@ -229,10 +236,9 @@ def fit_tiled(folder, images, cfg, dtype, specular: str, *, tile: int, executor:
                 "residual": np.full(h * w, np.nan)}
         sums = {"sq_error": np.zeros(K), "sq_photo": np.zeros(K), "scored": np.zeros(K)}
         t0 = time.perf_counter()
-        if executor == "inline":  # compile the tile's program before the clock (an all-padding tile)
-            from ._solve import solve_fixed
-
-            solve_fixed(np.zeros((3, K, tile), np.float32), np.zeros((K, tile), bool), d, E, shared, cfg, dtype)
+        # The tile's program compiled before the clock (an all-padding tile), here or on every worker.
+        warm = (tile, K, d, E, shared, cfg, np.dtype(dtype).name)
+        run.run(_warm, *warm)
         stats["pass2_compile_seconds"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         items = [(staged, p, tile, d, E, shared, cfg, np.dtype(dtype).name) for p in tiles]
@@ -292,8 +298,20 @@ def fit_tiled(folder, images, cfg, dtype, specular: str, *, tile: int, executor:
                  "anchors": False, "exponent": "fit" if cfg.fit_exponent else "phong", "outlier": cfg.outlier,
                  "trim": list(cfg.trim), "dark": cfg.dark, "dtype": np.dtype(dtype).name,
                  "tile": int(tile), "tiles": len(tiles), "sample_pixels": stats["sample_pixels"],
-                 "executor": executor},
+                 "executor": executor,
+                 "passes": {k: (dict(v) if isinstance(v, dict) else v) for k, v in stats.items()}},
     )
+
+
+def _warm(size, K, d, E, shared, cfg, dtype_name):
+    import jax
+
+    from ._solve import solve_fixed
+
+    dtype = np.dtype(dtype_name)
+    if dtype == np.float64 and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    solve_fixed(np.zeros((3, K, size), np.float32), np.zeros((K, size), bool), d, E, shared, cfg, dtype)
 
 
 def _indexed(j, item):
