@@ -12,7 +12,10 @@ path for each of them.
 
 import gc
 import json
+import math
 import re
+
+import numpy as np
 
 from ._files import InputFileError, read_input
 
@@ -133,3 +136,21 @@ def load_json(path, kind: str):
             code = f"\\u{ord(err.object[err.start]):04x}"
             raise InputFileError(f"{path}: a string holds the lone UTF-16 surrogate {code} (not a character)") from None
     return value
+
+
+def jsonable(x):
+    """Plain JSON data: arrays as lists, non-finite floats as None."""
+    if isinstance(x, dict):
+        return {k: jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray) or (hasattr(x, "__array__") and hasattr(x, "shape")):  # numpy and JAX arrays
+        return jsonable(np.asarray(x).tolist())
+    if isinstance(x, (np.floating, float)):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x

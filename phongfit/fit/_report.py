@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._jsonio import jsonable
 from ._model import coefficients, model_residual, residual, specular_basis
 from ._params import FitError, FreeSet
 from ._solve import REASONS
@@ -126,22 +127,6 @@ def summary(stats, dtype):
     return se, rss, n, ymax, np.sum(~good, axis=-1), cond
 
 
-def jsonable(x):
-    """Plain JSON data: arrays as lists, non-finite floats as None."""
-    if isinstance(x, dict):
-        return {k: jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    if isinstance(x, (np.ndarray, jax.Array)):
-        return jsonable(np.asarray(x).tolist())
-    if isinstance(x, (np.floating, float)):
-        x = float(x)
-        return x if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
 
 
 @dataclasses.dataclass

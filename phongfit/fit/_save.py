@@ -40,8 +40,8 @@ def save_fit(result, folder, json_path=None) -> dict:
     for a textured fit, `phongfit.io.save_textured`'s). Raises `FitError` (one line,
     nothing written) when the folder cannot be written or the result has no scene
     to export."""
+    from .._jsonio import jsonable
     from ..io._export import ExportError, save_textured, write_exr
-    from ._report import jsonable
 
     folder = os.path.abspath(os.fspath(folder))
     json_path = os.path.join(folder, RESULT_FILE) if json_path is None else os.path.abspath(os.fspath(json_path))

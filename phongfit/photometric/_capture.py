@@ -326,7 +326,7 @@ def photometric_stereo(
         from ._tiles import fit_tiled
 
         return fit_tiled(folder_or_data, images, cfg, dtype, specular, tile=int(tile), executor=executor,
-                         workers=int(workers), scheduler=scheduler, staging=staging)
+                         workers=int(workers), scheduler=scheduler, staging=staging, capture=Capture)
     if executor != "inline":
         raise CaptureError(f"executor: {executor!r} runs tiles: it needs tile=PIXELS")
     data = _as_data(folder_or_data, images, directions, intensities, mask, ground_truth)

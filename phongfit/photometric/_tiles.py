@@ -190,12 +190,12 @@ def _maxrss() -> int:
 
 def fit_tiled(folder, images, cfg, dtype, specular: str, *, tile: int, executor: str = "inline",
               workers: int = 2, scheduler: str | None = None, staging: str | None = None,
-              sample: int = SAMPLE, quiet: bool | None = None, stats: dict | None = None):
-    """The tiled fit of a folder (module docstring); returns a `Capture`.
-    `stats`, when given, receives the passes' seconds and, on Dask, the workers'
-    peak memory."""
+              sample: int = SAMPLE, quiet: bool | None = None, stats: dict | None = None, capture=None):
+    """The tiled fit of a folder (module docstring); returns `capture(...)` (the
+    caller's `Capture` class: this module does not import `_capture`, which imports
+    it). `stats`, when given, receives the passes' seconds and, on Dask, the
+    workers' peak memory."""
     from .._bars import progress
-    from ._capture import Capture
     from ._solve import BACKGROUND, solve
 
     head = read_header(folder, images)
@@ -269,7 +269,7 @@ def fit_tiled(folder, images, cfg, dtype, specular: str, *, tile: int, executor:
     status = maps["status"].reshape(h, w)
     rmse = np.sqrt(sums["sq_error"] / np.maximum(3 * sums["scored"], 1))
     rel = np.sqrt(sums["sq_error"] / np.maximum(sums["sq_photo"], 1e-300))
-    return Capture(
+    return capture(
         normals=maps["normals"].reshape(h, w, 3),
         rho_d=maps["rho_d"].reshape(h, w, 3),
         rho_s=shared["rho_s"].astype(np.float64) if cfg.specular else np.zeros(3),
