@@ -100,6 +100,20 @@ def _one(group, i):
     return jax.tree.map(lambda x: x[i], group)
 
 
+def fold_lights(groups, add, init):
+    """`add(light, acc)` folded over every light of every group: unrolled for a
+    group of at most `UNROLL` lights, a `fori_loop` beyond."""
+    acc = init
+    for group in groups:
+        count = group.L_a.shape[0]
+        if count <= UNROLL:
+            for i in range(count):
+                acc = add(_one(group, i), acc)
+        else:
+            acc = jax.lax.fori_loop(0, count, lambda i, a, group=group: add(_one(group, i), a), acc)
+    return acc
+
+
 def shade_points(
     p: Vec3, n: Vec3, e: Vec3 | None, groups, material, components, specular_gate=False, dtype=None, channels=3
 ):
@@ -149,14 +163,7 @@ def shade_points(
             term = term * jnp.broadcast_to(att, shape)[..., None]
         return acc + term
 
-    for group in groups:
-        count = group.L_a.shape[0]
-        if count <= UNROLL:
-            for i in range(count):
-                out = add(_one(group, i), out)
-        else:
-            out = jax.lax.fori_loop(0, count, lambda i, acc, group=group: add(_one(group, i), acc), out)
-    return out
+    return fold_lights(groups, add, out)
 
 
 def raster_order_material(material):
@@ -202,15 +209,7 @@ def term_factors(p: Vec3, n: Vec3, e: Vec3 | None, groups, shininess, terms, spe
                 new[t] = acc[t] + (term if w is None else term * w)
         return new
 
-    acc = zero
-    for group in groups:
-        count = group.L_a.shape[0]
-        if count <= UNROLL:
-            for i in range(count):
-                acc = add(_one(group, i), acc)
-        else:
-            acc = jax.lax.fori_loop(0, count, lambda i, a, group=group: add(_one(group, i), a), acc)
-    return {**out, **acc}
+    return {**out, **fold_lights(groups, add, zero)}
 
 
 # -- the public (..., 3) forms --------------------------------------------------------
@@ -264,4 +263,4 @@ def shade(
     return shade_points(p3, n3, e, group_lights(lights), material, tuple(components), specular_gate)
 
 
-__all__ = ["raster_order_material", "term_factors", "shade", "light_factors", "shade_points", "light_terms", "lobe_value", "group_lights", "group_order"]
+__all__ = ["raster_order_material", "term_factors", "fold_lights", "shade", "light_factors", "shade_points", "light_terms", "lobe_value", "group_lights", "group_order"]
