@@ -392,3 +392,88 @@ def test_no_import_circle_between_executors_and_run():
             tree = ast.parse(f.read())
         imports[name] = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level == 1}
     assert "_run" in imports["_executors"] and "_executors" not in imports["_run"]
+
+
+UNGUARDED_EXECUTORS = '''\
+# A research script without `if __name__ == "__main__":` that names every executor.
+import json
+import sys
+
+import numpy as np
+
+import phongfit as pf
+
+jobs = []
+for i, x in enumerate((-0.4, 0.4)):
+    scene = pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 1}, camera={"width": 16, "height": 16},
+                             lights=[{"type": "directional", "direction": [x, -0.3, -1.0], "L_a": [0.2, 0.2, 0.2],
+                                      "L_d": [0.9, 0.8, 0.7], "L_s": [0.8, 0.8, 0.8]}])
+    truth = {"rho_a": 0.3, "rho_d": 0.6, "rho_s": 0.4, "shininess": 25.0 + 10 * i}
+    jobs.append({"id": i, "scene": scene, "target": np.asarray(pf.render(scene.replace(material=truth)))})
+out = {"inline": pf.fit_many(jobs)}
+for executor in sys.argv[1:]:
+    out[executor] = pf.fit_many(jobs, executor=executor, workers=2)
+json.dump(out, sys.stdout)
+'''
+
+
+@pytest.mark.parametrize("executor", ["dask", "local"])
+def test_every_executor_at_the_top_level_of_a_plain_script(tmp_path, executor):
+    """`fit_many(jobs, executor=...)` at module level of an unguarded script: Dask's
+    local workers are programs of their own (they never import the script), the
+    local executor runs in this process with one warning; both give the inline
+    results."""
+    if executor == "dask":
+        _require_distributed()
+    script = tmp_path / "script.py"
+    script.write_text(UNGUARDED_EXECUTORS)
+    proc = subprocess.run([sys.executable, str(script), executor], capture_output=True, text=True,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu"}, cwd=tmp_path, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout)
+    assert [line["id"] for line in out[executor]] == [0, 1]
+    for got, want in zip(out[executor], out["inline"]):
+        assert "error" not in got, got
+        for k, v in want["material"].items():
+            np.testing.assert_allclose(got["material"][k], v, rtol=1e-6)
+    warned = [ln for ln in proc.stderr.splitlines() if "WorkersWarning" in ln]
+    if executor == "local":
+        assert len(warned) == 1 and "running the jobs in this process" in warned[0]
+    else:
+        assert warned == [] and "Nanny" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+
+
+def test_unguarded_caller_reads_the_main_guard(tmp_path):
+    """The check behind the local executor's fallback, on scripts of each kind."""
+    probe = "from phongfit._workers import unguarded_caller\n"
+    cases = {
+        "top.py": (probe + "print(unguarded_caller())\n", "True"),
+        "guarded.py": (probe + "def main():\n    print(unguarded_caller())\n\nif __name__ == '__main__':\n    main()\n",
+                       "False"),
+        "inline_guard.py": (probe + "if '__main__' == __name__:\n    print(unguarded_caller())\n", "False"),
+        "in_function.py": (probe + "def main():\n    print(unguarded_caller())\n\nmain()\n", "True"),
+    }
+    for name, (text, want) in cases.items():
+        (tmp_path / name).write_text(text)
+        proc = subprocess.run([sys.executable, str(tmp_path / name)], capture_output=True, text=True, cwd=tmp_path,
+                              timeout=120)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert proc.stdout.strip() == want, name
+    proc = subprocess.run([sys.executable, "-c", probe + "print(unguarded_caller())"], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.stdout.strip() == "False"  # no file to re-run
+
+
+def test_fit_many_on_a_client_the_caller_made():
+    """A `distributed.Client` passed as `scheduler` takes the jobs and stays open."""
+    _require_distributed()
+    import distributed
+
+    jobs, _ = memory_jobs(2)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as c, \
+            distributed.Client(c) as client:
+        lines = fit_many(jobs, executor="dask", scheduler=client)
+        assert client.status == "running"
+    for line, job in zip(lines, jobs):
+        assert line["id"] == job["id"] and "error" not in line
+        assert_same_fit(line, pf.fit(job["scene"], job["target"]))

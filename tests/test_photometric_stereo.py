@@ -649,3 +649,60 @@ def test_tiled_refuses_bad_input(synthetic, tmp_path):
         pf.photometric_stereo(folder, tile=100, staging=staging, **NO_PRIOR)
     assert "\n" not in str(info.value)
     assert os.listdir(staging) == []
+
+
+UNGUARDED_TILES = '''\
+# A research script without `if __name__ == "__main__":`.
+import sys
+
+import numpy as np
+
+import phongfit as pf
+
+folder, out = sys.argv[1], sys.argv[2]
+options = {"smooth": 0.0, "anchors": False, "tile": 150}
+inline = pf.photometric_stereo(folder, **options)
+on_dask = pf.photometric_stereo(folder, executor="dask", workers=2, **options)
+np.savez(out, inline_normals=inline.normals, dask_normals=on_dask.normals, inline_rho_d=inline.rho_d,
+         dask_rho_d=on_dask.rho_d, inline_mask=inline.mask, dask_mask=on_dask.mask,
+         workers=len(on_dask.options["passes"]["worker_maxrss"]))
+'''
+
+
+@pytest.mark.slow
+def test_tiles_on_dask_at_the_top_level_of_a_plain_script(tmp_path):
+    """`photometric_stereo(folder, tile=..., executor="dask")` at module level of an
+    unguarded script: the local cluster's two workers are programs of their own
+    (they never re-run the script) and give the inline capture."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("distributed")
+    h, w = 20, 24
+    normals, mask = sphere(h, w, bumps=0.1)
+    d, e = lights(8, seed=1)
+    folder = write_folder(tmp_path / "capture", render_capture(normals, mask, albedo(h, w), d, e), d, e, mask)
+    script = tmp_path / "script.py"
+    script.write_text(UNGUARDED_TILES)
+    proc = subprocess.run([sys.executable, str(script), str(folder), str(tmp_path / "out.npz")], capture_output=True,
+                          text=True, cwd=tmp_path, env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Nanny" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    out = np.load(tmp_path / "out.npz")
+    assert int(out["workers"]) == 2
+    assert out["inline_mask"].sum() > 150 and np.array_equal(out["inline_mask"], out["dask_mask"])
+    np.testing.assert_allclose(out["dask_normals"], out["inline_normals"], atol=1e-5)
+    np.testing.assert_allclose(out["dask_rho_d"], out["inline_rho_d"], atol=1e-5)
+
+
+def test_tiles_on_a_client_the_caller_made(synthetic):
+    """A `distributed.Client` passed as `scheduler` runs the tiles and stays open."""
+    distributed = pytest.importorskip("distributed")
+    inline = pf.photometric_stereo(synthetic["folder"], tile=400, **NO_PRIOR)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as c, \
+            distributed.Client(c) as client:
+        got = pf.photometric_stereo(synthetic["folder"], tile=400, executor="dask", scheduler=client, **NO_PRIOR)
+        assert client.status == "running"
+    assert np.array_equal(inline.mask, got.mask)
+    np.testing.assert_allclose(got.normals, inline.normals, atol=1e-5)
+    np.testing.assert_allclose(got.rho_d, inline.rho_d, atol=1e-5)

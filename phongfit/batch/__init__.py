@@ -32,7 +32,7 @@ def fit_many(
     out=None,
     executor: str = "inline",
     workers: int | None = None,
-    scheduler: str | None = None,
+    scheduler=None,
     batch_size: int = 32,
     mode: str | None = None,
     progress: bool | None = None,
@@ -50,15 +50,19 @@ def fit_many(
       skipped, so a run that was stopped goes on where it stopped. None: keep the
       results in memory only.
     - `executor`: `"inline"` (the default: this process; works at the top level of
-      a script and in a notebook), `"local"` (worker processes on this machine: the
-      script that calls it must do so under `if __name__ == "__main__":`, since
-      each worker re-imports it) or `"dask"` (Dask distributed; needs
-      `phongfit[dask]`).
+      a script and in a notebook), `"local"` (worker processes on this machine,
+      spawned: each re-imports the calling script, so a script that calls
+      `fit_many` outside `if __name__ == "__main__":` gets its jobs run in this
+      process instead, with a `WorkersWarning`) or `"dask"` (Dask distributed;
+      needs `phongfit[dask]`; its local workers are programs of their own and
+      work from any script).
     - `workers`: with `"local"` or `"dask"`, the number of worker processes
       (default: the CPU count); 0 with `"local"` runs the jobs in this process.
       `"inline"` takes none (None or 0).
-    - `scheduler`: with `"dask"`, the address of a running scheduler (default: start
-      a local cluster of `workers` processes).
+    - `scheduler`: with `"dask"`, the address of a running scheduler, or a
+      `distributed.Client` (used, not closed); default: a scheduler in this process
+      and `workers` single-threaded worker processes started as
+      `python -m dask worker` programs, closed at the end.
     - `batch_size`: the jobs taken at a time (and the largest stack solved at once).
     - `mode`: how a stack is solved on each device, `"vmap"` or `"map"` (default:
       `"map"` on CPUs, `"vmap"` on accelerators; see docs/scale.md).

@@ -206,7 +206,7 @@ def photometric_stereo(
     tile=None,
     executor: str = "inline",
     workers=2,
-    scheduler: str | None = None,
+    scheduler=None,
     staging=None,
 ) -> Capture:
     r"""Photometric stereo: per-pixel normals and diffuse colour, and the specular
@@ -266,7 +266,9 @@ def photometric_stereo(
       fixed. Needs a folder, and `smooth=0`, `anchors=False`, `final=0`,
       `skirt=0` (the prior and those stages are not tiled).
     - `executor`: where the tiles run: "inline" (this process) or "dask" (a local
-      cluster of `workers` processes, or the one at `scheduler`; the workers read
+      cluster of `workers` single-threaded worker programs, which work from a
+      script without a main guard; or the scheduler at the address `scheduler`,
+      or a `distributed.Client` passed as `scheduler`; the workers read
       their tiles from the staging file, so a remote cluster needs `staging=` on
       a shared file system). `staging`: the folder of the staging file (default:
       the system's temporary folder); it is removed after the fit.

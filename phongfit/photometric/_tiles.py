@@ -33,6 +33,7 @@ import time
 
 import numpy as np
 
+from .._workers import DaskWorkers
 from ..datasets._diligent import SATURATED, read_photograph
 from ._data import CaptureError, check_photograph, read_header
 
@@ -130,54 +131,17 @@ class _Inline:
         pass
 
 
-class _Dask:
-    """A Dask client (the cluster at `scheduler`, or a local one of `workers`
-    single-threaded processes, as `phongfit.batch`'s executor), at most two tasks
-    a worker in flight."""
+class _Dask(DaskWorkers):
+    """The tiles on Dask (`phongfit._workers.DaskWorkers`, as `phongfit.batch`'s
+    executor): the cluster at `scheduler` (an address or a `distributed.Client`),
+    or a local one of `workers` single-threaded worker programs."""
 
-    def __init__(self, workers: int, scheduler: str | None):
-        import logging
-
-        from .._optional import require
-
-        self.distributed = distributed = require("distributed", "executor='dask'")
-        self.cluster = None
-        try:
-            if scheduler:
-                self.client = distributed.Client(scheduler, timeout=os.environ.get("PHONGFIT_DASK_CONNECT_TIMEOUT", "30s"))
-            else:
-                self.cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                                        dashboard_address=None, silence_logs=logging.ERROR)
-                self.client = distributed.Client(self.cluster)
-        except (OSError, TimeoutError) as err:
-            raise CaptureError(f"scheduler: cannot reach the Dask scheduler at {scheduler} ({err})") from None
-        self.workers = max(len(self.client.scheduler_info().get("workers", {})), workers, 1)
-
-    def map(self, fn, items):
-        inflight = []
-        items = iter(items)
-        for item in items:
-            inflight.append(self.client.submit(fn, *item, pure=False))
-            if len(inflight) >= 2 * self.workers:
-                res = self.distributed.wait(inflight, return_when="FIRST_COMPLETED")
-                for f in res.done:
-                    yield f.result()
-                inflight = list(res.not_done)
-        for f in self.distributed.as_completed(inflight):
-            yield f.result()
-
-    def run(self, fn, *args):
-        """`fn(*args)` on every worker."""
-        self.client.run(fn, *args)
+    def __init__(self, workers: int, scheduler):
+        super().__init__(workers, scheduler, CaptureError)
 
     def worker_maxrss(self) -> dict:
         """Each worker's peak resident memory, bytes (ru_maxrss)."""
-        return self.client.run(_maxrss)
-
-    def close(self):
-        self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
+        return self.run(_maxrss)
 
 
 def _maxrss() -> int:
@@ -189,7 +153,7 @@ def _maxrss() -> int:
 
 
 def fit_tiled(folder, images, cfg, dtype, specular: str, *, tile: int, executor: str = "inline",
-              workers: int = 2, scheduler: str | None = None, staging: str | None = None,
+              workers: int = 2, scheduler=None, staging: str | None = None,
               sample: int = SAMPLE, quiet: bool | None = None, stats: dict | None = None, capture=None):
     """The tiled fit of a folder (module docstring); returns `capture(...)` (the
     caller's `Capture` class: this module does not import `_capture`, which imports
