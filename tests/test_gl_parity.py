@@ -15,7 +15,15 @@ import numpy as np
 import pytest
 
 import phongfit as pf
-from phongfit.gl._parity import COMPONENT_SETS, compare, describe, parity_scenes, passes, textured_parity_scenes
+from phongfit.gl._parity import (
+    COMPONENT_SETS,
+    compare,
+    describe,
+    normal_map_parity_scenes,
+    parity_scenes,
+    passes,
+    textured_parity_scenes,
+)
 
 pytestmark = pytest.mark.gl
 
@@ -80,6 +88,88 @@ def test_parity_textured(textured_scenes, name, shading, components):
     stats = compare(img_jax, img_gl)
     assert stats["eroded"] > 0.2 * stats["covered_jax"], f"{name}: too little interior to compare ({describe(stats)})"
     assert passes(stats, shading), f"{name} ({what}), {shading}, {_label(components)}: {describe(stats)}"
+
+
+NORMAL_MAP_NAMES = ("normal_map_rgb_map", "normal_map_grey_oblique", "normal_map_uniform")
+
+
+@pytest.fixture(scope="module")
+def normal_map_scenes(tmp_path_factory, gl_available):
+    return normal_map_parity_scenes(str(tmp_path_factory.mktemp("gl_parity_normal_map")))
+
+
+@pytest.mark.parametrize("components", COMPONENT_SETS, ids=_label)
+@pytest.mark.parametrize("name", NORMAL_MAP_NAMES)
+def test_parity_normal_map(normal_map_scenes, name, components):
+    """Normal-map geometry (fragment_normal_map.glsl), with an RGB and a grey rho_d
+    map and without: the Phong scheme's thresholds (the only scheme it takes;
+    rho_a, rho_s and shininess are values on this geometry, as in `pf.render`)."""
+    from phongfit.gl import render_glsl
+
+    scene, what = normal_map_scenes[name]
+    img_jax = np.asarray(pf.render(scene, components=components, dtype=jnp.float32))
+    img_gl = render_glsl(scene, components=components)
+    assert img_gl.shape == img_jax.shape and img_gl.dtype == np.float32
+    stats = compare(img_jax, img_gl)
+    assert stats["coverage_mismatch"] == 0, describe(stats)  # the mask, on both sides
+    assert stats["eroded"] > 0.5 * stats["covered_jax"], f"{name}: too little interior to compare ({describe(stats)})"
+    assert passes(stats, "phong"), f"{name} ({what}), {_label(components)}: {describe(stats)}"
+
+
+def _frontal_normal_map(rho_d, **changes):
+    """A normal map facing the camera everywhere inside a disc, camera frame = world,
+    one directional light straight along the view."""
+    h, w = np.shape(rho_d)[:2]
+    j, i = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    mask = (i - w / 2) ** 2 + (j - h / 2) ** 2 < (0.4 * min(h, w)) ** 2
+    normals = np.where(mask[..., None], [0.0, 0.0, 1.0], 0.0)
+    d = {
+        "normal_map": {"normals": normals.tolist(), "mask": mask.tolist()},
+        "camera": {"projection": "orthographic", "eye": [0, 0, 1], "target": [0, 0, 0], "up": [0, 1, 0],
+                   "height_world": 2.0, "near": 0.1, "far": 10.0, "width": w, "height": h},
+        "lights": [{"type": "directional", "direction": [0, 0, -1], "L_a": [0.25, 0.5, 0.125],
+                    "L_d": [0.5, 0.75, 2.0], "L_s": [0, 0, 0]}],
+        "material": {"rho_a": [0.5, 0.75, 1.5], "rho_d": np.asarray(rho_d).tolist(), "rho_s": 0.0, "shininess": 10.0},
+        "shading": "phong",
+        "background": [0.3, 0.2, 0.1],
+    }
+    d.update(changes)
+    return pf.Scene.from_dict(d), mask
+
+
+def test_glsl_normal_map_closed_form(gl_available):
+    """Facing the light: diffuse is rho_d's texel times L_d, bit for bit, at every
+    pixel of the mask (the map read one texel per pixel, rows top first); ambient
+    is rho_a L_a; outside the mask the background with alpha 0."""
+    from phongfit.gl import render_glsl
+
+    rng = np.random.default_rng(5)
+    rho_d = rng.uniform(0.05, 1.0, (18, 26, 3)).astype(np.float32).astype(np.float64)
+    scene, mask = _frontal_normal_map(rho_d)
+    img = render_glsl(scene, components=("diffuse",))
+    assert np.array_equal(img[..., 3], mask.astype(np.float32))
+    want = (rho_d.astype(np.float32) * np.float32([0.5, 0.75, 2.0]))[mask]
+    np.testing.assert_array_equal(img[..., :3][mask], want)
+    np.testing.assert_array_equal(img[..., :3][~mask], np.broadcast_to(np.float32([0.3, 0.2, 0.1]), (int((~mask).sum()), 3)))
+    amb = render_glsl(scene, components=("ambient",))
+    np.testing.assert_array_equal(amb[..., :3][mask], np.broadcast_to(np.float32([0.125, 0.375, 0.1875]), (int(mask.sum()), 3)))
+    grey, _ = _frontal_normal_map(rho_d[..., 0])
+    np.testing.assert_array_equal(render_glsl(grey, components=("diffuse",))[..., :3][mask],
+                                  (rho_d[..., :1].astype(np.float32) * np.float32([0.5, 0.75, 2.0]))[mask])
+
+
+def test_glsl_normal_map_refusals(gl_available):
+    """What `pf.render` refuses on normal-map geometry, the GLSL renderer refuses
+    with the same one line."""
+    from phongfit.gl import render_glsl
+
+    scene, _ = _frontal_normal_map(np.full((8, 10), 0.5))
+    for shading in ("gouraud", "flat", "flat_face"):
+        with pytest.raises(pf.SceneError, match=r"needs vertices; a normal-map geometry renders and fits with \"phong\" only") as info:
+            render_glsl(scene, shading=shading)
+        assert "\n" not in str(info.value)
+        with pytest.raises(pf.SceneError, match="needs vertices"):
+            pf.render(scene, shading=shading)
 
 
 @pytest.mark.parametrize("components", [("diffuse",), ("ambient", "diffuse", "specular")], ids=_label)

@@ -294,10 +294,8 @@ def test_refusals_at_render_and_in_the_arrays():
         pf.NormalMap(np.where(mask[..., None], np.nan, n), mask)
     with pytest.raises(SceneError, match='give exactly one of "mesh" and "normal_map"'):
         pf.Scene.from_dict({**scene.to_dict(), "mesh": {"builtin": "icosphere"}})
-    from phongfit.gl import render_glsl
-
-    with pytest.raises(SceneError, match="normal_map: the GLSL renderer draws triangles"):
-        render_glsl(scene)
+    # The GLSL renderer draws normal maps (tests/test_gl_parity.py: parity, and the
+    # same refusals); Mitsuba does not.
     import phongfit.mitsuba as pfm
 
     with pytest.raises(SceneError, match="normal_map: Mitsuba traces rays against triangles"):

@@ -312,6 +312,78 @@ def textured_parity_scene_dicts(tmp_dir: str) -> dict:
     }
 
 
+def _bumpy_sphere(h, w, bumps=0.15):
+    """Unit camera-space normals of a bumpy sphere filling most of an h x w view, and its mask."""
+    j, i = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
+    r = 0.45 * min(h, w)
+    x, y = (i - w / 2) / r, -(j - h / 2) / r
+    mask = x * x + y * y < 0.96
+    z = np.sqrt(np.maximum(1 - x * x - y * y, 0))
+    n = np.stack([x + bumps * np.sin(7 * y), y + bumps * np.cos(5 * x), z], -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    return np.where(mask[..., None], n, 0.0), mask
+
+
+def normal_map_parity_scene_dicts(tmp_dir: str) -> dict:
+    """name -> (scene dict, base_dir, what it exercises): normal-map geometry (files
+    in tmp_dir), with a per-pixel rho_d map (RGB from a file, grey inline) or none."""
+    rng = np.random.default_rng(21)
+    h, w = 72, 96
+    normals, mask = _bumpy_sphere(h, w)
+    np.save(os.path.join(tmp_dir, "normals.npy"), normals)
+    np.save(os.path.join(tmp_dir, "mask.npy"), mask)
+    np.save(os.path.join(tmp_dir, "rho_d.npy"), _smooth_texture(rng, h, w, 3, 0.1, 0.9))
+    geometry = {"normal_map": {"path": "normals.npy", "mask": "mask.npy"}}
+    ortho = lambda eye, target=(0, 0, 0): {"projection": "orthographic", "eye": list(eye), "target": list(target),  # noqa: E731
+                                           "up": [0, 1, 0], "height_world": 2.0, "near": 0.1, "far": 10.0,
+                                           "width": w, "height": h}
+    return {
+        "normal_map_rgb_map": (
+            {
+                **geometry,
+                "camera": ortho([0, 0, 1]),
+                "lights": [
+                    {"type": "directional", "direction": [0.3, -0.4, -1.0], "L_a": [0.1, 0.1, 0.15],
+                     "L_d": [0.9, 0.8, 0.7], "L_s": [0.8, 0.8, 0.8]},
+                    {"type": "point", "position": [-1.0, 1.0, 1.5], "L_a": [0.05, 0.0, 0.0], "L_d": [0.5, 0.6, 0.9],
+                     "L_s": [0.6, 0.6, 0.9], "attenuation": [1.0, 0.1, 0.2]},
+                ],
+                "material": {"rho_a": 0.4, "rho_d": {"path": "rho_d.npy"}, "rho_s": [0.5, 0.45, 0.4], "shininess": 30.0},
+                "shading": "phong",
+                "background": [0.1, 0.2, 0.3],
+            },
+            tmp_dir,
+            "normal map, camera frame = world, an RGB rho_d map from a file, two lights (one attenuated)",
+        ),
+        "normal_map_grey_oblique": (
+            {
+                **geometry,
+                "camera": ortho([1.0, 0.6, 2.0], [0.2, 0.0, 0.0]),
+                "lights": [{"type": "point", "position": [1.5, 1.5, 2.5], "L_a": [0.2, 0.2, 0.2],
+                            "L_d": [0.8, 0.8, 0.8], "L_s": [0.9, 0.9, 0.7]}],
+                "material": {"rho_a": [0.3, 0.4, 0.5], "rho_d": _smooth_texture(rng, h, w, 1, 0.2, 1.0)[..., 0].tolist(),
+                             "rho_s": 0.7, "shininess": 12.0},
+                "shading": "phong",
+                "specular_gate": True,
+            },
+            tmp_dir,
+            "normal map seen obliquely (camera frame != world), a grey rho_d map inline, a point light, specular gate",
+        ),
+        "normal_map_uniform": (
+            {
+                **geometry,
+                "camera": ortho([0, 0, 1]),
+                "lights": [{"type": "directional", "direction": [-0.2, -0.5, -1.0], "L_a": [0.1, 0.1, 0.1],
+                            "L_d": [0.7, 0.7, 0.7], "L_s": [0.9, 0.9, 0.9]}],
+                "material": {"rho_a": 1.0, "rho_d": [0.6, 0.4, 0.3], "rho_s": 0.5, "shininess": 60.0},
+                "shading": "phong",
+            },
+            tmp_dir,
+            "normal map, a uniform material",
+        ),
+    }
+
+
 def parity_scenes(tmp_dir: str) -> dict:
     """name -> (Scene, description)."""
     from .._scene_io import Scene
@@ -324,3 +396,10 @@ def textured_parity_scenes(tmp_dir: str) -> dict:
     from .._scene_io import Scene
 
     return {name: (Scene.from_dict(d, base), text) for name, (d, base, text) in textured_parity_scene_dicts(tmp_dir).items()}
+
+
+def normal_map_parity_scenes(tmp_dir: str) -> dict:
+    """name -> (Scene, description), normal-map geometry."""
+    from .._scene_io import Scene
+
+    return {name: (Scene.from_dict(d, base), text) for name, (d, base, text) in normal_map_parity_scene_dicts(tmp_dir).items()}

@@ -22,6 +22,14 @@ What the shaders get:
   `light_direction`, `L_a`, `L_d`, `L_s`, `attenuation`, `attenuated`), the
   components (`ambient`, `diffuse`, `specular`: 0 or 1) and `specular_gate`.
 
+Normal-map geometry (`phongfit.NormalMap`, "phong" only) is one full-screen
+triangle (vertex_normal_map.glsl, no vertex buffer) and fragment_normal_map.glsl:
+the camera-space normals with the mask in alpha, and a per-pixel `rho_d` map, as
+float32 textures of the image's size read with texelFetch (one texel per pixel,
+nothing filtered or quantised), the camera frame as uniforms
+(`normal_map_uniforms`), and the same Phong model (phong_model.glsl) as the mesh
+shaders.
+
 `flat_face` (the face-normal variant of flat shading) runs vertex_flat_face.glsl
 and geometry_flat_face.glsl, which computes the normal of each triangle from its
 three world positions, cross(p1 - p0, p2 - p0), as `phongfit._geometry.face_normals`
@@ -38,7 +46,7 @@ import numpy as np
 from .._errors import PhongfitError, SceneError
 from .._geometry import view_projection_np
 from .._optional import MissingExtra, require
-from ._uniforms import camera_uniforms, light_uniforms
+from ._uniforms import camera_uniforms, light_uniforms, normal_map_uniforms
 
 MAX_LIGHTS = 8
 SHADER_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "shaders")
@@ -49,7 +57,13 @@ _PROGRAMS = {
     "phong": ("vertex_phong.glsl", None, "fragment_phong.glsl"),
     "flat": ("vertex_flat_phong.glsl", None, "fragment_flat_phong.glsl"),
     "flat_face": ("vertex_flat_face.glsl", "geometry_flat_face.glsl", "fragment_flat_phong.glsl"),
+    # normal-map geometry: one full-screen triangle, the model per pixel
+    "normal_map": ("vertex_normal_map.glsl", None, "fragment_normal_map.glsl"),
 }
+#: The texture units of a normal-map pass: the camera-space normals and mask, and
+#: a rho_d map (after the mesh path's units, `_TEXTURED`).
+_PIXEL_NORMALS_UNIT = 5
+_RHO_D_MAP_UNIT = 6
 
 _EGL_HINT = "install Mesa's EGL and GL drivers, e.g. apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri"
 
@@ -123,6 +137,8 @@ class GLRenderer:
         self._textures = {}
         self._fbo = None
         self._fbo_size = None
+        self._pixel_textures = {}
+        self._empty_vao = None
 
     @property
     def info(self) -> dict:
@@ -257,9 +273,11 @@ class GLRenderer:
         if "normal_matrix" in prog:
             prog["normal_matrix"].write(_mat(np.linalg.inv(model[:3, :3]).T))
         prog["view_projection"].write(_mat(view_projection_np(scene.camera)))
-        for name, value in camera_uniforms(scene.camera).items():
-            self._set(prog, name, value)
         self._set(prog, "provoking_last", int(scene.provoking_vertex == "last"))
+        self._set_textures(prog, scene)
+        self._set_shading(prog, scene, components)
+
+    def _set_textures(self, prog, scene):
         m = scene.material
         textures = {**m.textures, "normal_map": scene.mesh.normal_map}
         self._set(prog, "textured", int(any(t is not None for t in textures.values())))
@@ -274,6 +292,11 @@ class GLRenderer:
                 self._texture(unit, texture, 1 if name == "shininess" else 3)
             elif name != "normal_map":
                 self._set(prog, name, float(m.shininess) if name == "shininess" else _rgb(getattr(m, name)))
+
+    def _set_shading(self, prog, scene, components):
+        """The camera's, the lights' and the components' uniforms (every program)."""
+        for name, value in camera_uniforms(scene.camera).items():
+            self._set(prog, name, value)
         lights = scene.lights
         if len(lights) > MAX_LIGHTS:
             raise SceneError(f"lights: the GLSL renderer takes at most {MAX_LIGHTS} lights, got {len(lights)}")
@@ -298,12 +321,14 @@ class GLRenderer:
         `shading` and `components` override the scene's, as in `phongfit.render`.
         """
         from .._prepare import RenderSpec
-        from .._scene import Mesh, SceneError
+        from .._scene import Mesh, NormalMap
 
-        if not isinstance(scene.mesh, Mesh):
-            raise SceneError("normal_map: the GLSL renderer draws triangles; render a normal-map geometry with the jax backend")
         spec = RenderSpec.of(scene, shading, components)
         shading, components = spec.shading, spec.components
+        if isinstance(scene.mesh, NormalMap):
+            return self._render_normal_map(scene, shading, components)
+        if not isinstance(scene.mesh, Mesh):
+            raise SceneError(f"mesh: the GLSL renderer draws a Mesh or a NormalMap, not a {type(scene.mesh).__name__}")
         if scene.mesh.normal_map is not None and shading == "flat_face" and scene.lights and (
             "diffuse" in components or "specular" in components
         ):
@@ -337,6 +362,66 @@ class GLRenderer:
             img = img.reshape(h, k, w, k, 4).mean(axis=(1, 3), dtype=np.float32)
         return np.ascontiguousarray(img[::-1])
 
+    def _pixel_texture(self, key, texels: np.ndarray):
+        """A float32 texture of `texels` (H, W, C), bottom row first, under `key`:
+        made once per size and channel count, its texels written on every call
+        (a map is a material value: it may change from one frame to the next).
+        NEAREST filtering; the shader reads it with texelFetch."""
+        h, w, c = texels.shape
+        held = self._pixel_textures.get(key)
+        if held is None or held.size != (w, h) or held.components != c:
+            if held is not None:
+                held.release()
+            held = self.ctx.texture((w, h), c, dtype="f4")
+            held.filter = (self._mgl.NEAREST, self._mgl.NEAREST)
+            self._pixel_textures[key] = held
+        held.write(np.ascontiguousarray(texels, "f4").tobytes())
+        return held
+
+    def _render_normal_map(self, scene, shading, components) -> np.ndarray:
+        """Normal-map geometry (module docstring): refused, with one line, where
+        `pf.render` refuses it (the camera, the shading, supersampling, a map's shape)."""
+        from .._scene import check_material_maps, check_normal_map_scene
+
+        geometry, camera, m = scene.mesh, scene.camera, scene.material
+        check_normal_map_scene(geometry, camera, shading, scene.supersample)
+        check_material_maps(m, geometry)
+        mgl, ctx = self._mgl, self.ctx
+        w, h = camera.width, camera.height
+        prog = self.program("normal_map")
+        normals = np.asarray(geometry.normals, np.float64)[::-1]  # top row first -> window row 0 first
+        mask = np.asarray(geometry.mask, bool)[::-1, :, None]
+        self._pixel_texture("normals", np.concatenate([normals, mask], -1)).use(location=_PIXEL_NORMALS_UNIT)
+        prog["pixel_normals"].value = _PIXEL_NORMALS_UNIT
+        rho_d = np.asarray(m.rho_d, np.float64)
+        mapped = rho_d.ndim >= 2
+        self._set(prog, "textured", int(mapped))
+        for name in ("rho_a", "rho_s"):
+            self._set(prog, name, _rgb(getattr(m, name)))
+            self._set(prog, f"{name}_textured", 0)
+        self._set(prog, "shininess", float(m.shininess))
+        self._set(prog, "rho_d_textured", int(mapped))
+        if mapped:
+            texels = rho_d[::-1] if rho_d.ndim == 3 else np.broadcast_to(rho_d[::-1, :, None], (h, w, 3))
+            self._pixel_texture("rho_d", texels).use(location=_RHO_D_MAP_UNIT)
+            self._set(prog, "rho_d_texture", _RHO_D_MAP_UNIT)
+        else:
+            self._set(prog, "rho_d", _rgb(rho_d))
+        for name, value in normal_map_uniforms(camera).items():
+            self._set(prog, name, value)
+        self._set_shading(prog, scene, components)
+        if self._empty_vao is None:
+            self._empty_vao = ctx.vertex_array(prog, [])
+        fbo = self._framebuffer(w, h)
+        fbo.use()
+        fbo.viewport = (0, 0, w, h)
+        ctx.disable(mgl.CULL_FACE | mgl.BLEND | mgl.DEPTH_TEST)
+        bg = _rgb(scene.background)
+        fbo.clear(bg[0], bg[1], bg[2], 0.0, depth=1.0)
+        self._empty_vao.render(mgl.TRIANGLES, vertices=3)
+        img = np.frombuffer(fbo.read(components=4, dtype="f4"), np.float32).reshape(h, w, 4)  # bottom row first
+        return np.ascontiguousarray(img[::-1])
+
     def close(self):
         """Release every GL object and the context."""
         if self.ctx is None:
@@ -345,6 +430,12 @@ class GLRenderer:
         for _, tex in self._textures.values():
             tex.release()
         self._textures = {}
+        for tex in self._pixel_textures.values():
+            tex.release()
+        self._pixel_textures = {}
+        if self._empty_vao is not None:
+            self._empty_vao.release()
+            self._empty_vao = None
         for prog in self._programs.values():
             prog.release()
         self._programs = {}

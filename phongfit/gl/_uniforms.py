@@ -68,3 +68,26 @@ def camera_uniforms(camera: AbstractCamera) -> dict:
         "orthographic": _orthographic(camera),
         "view_dir": tuple(float(x) for x in f / np.linalg.norm(f)),
     }
+
+
+def normal_map_uniforms(camera: OrthographicCamera) -> dict:
+    """The uniforms of fragment_normal_map.glsl for an orthographic camera: its
+    gluLookAt frame (`view_side` s, `view_up` u, `view_forward` f, unit), the plane's
+    point `view_target`, `half_extent` (half the view volume's width and height) and
+    `resolution`, as `phongfit._sources.NormalMapSource.raster` computes them (here
+    in float64)."""
+    eye, target, up = (np.asarray(x, np.float64) for x in (camera.eye, camera.target, camera.up))
+    f = target - eye
+    f = f / np.linalg.norm(f)
+    side = np.cross(f, up)
+    side = side / np.linalg.norm(side)
+    half_h = float(camera.height_world) / 2
+    tup = lambda v: tuple(float(x) for x in v)  # noqa: E731
+    return {
+        "view_side": tup(side),
+        "view_up": tup(np.cross(side, f)),
+        "view_forward": tup(f),
+        "view_target": tup(target),
+        "half_extent": (half_h * (camera.width / camera.height), half_h),
+        "resolution": (float(camera.width), float(camera.height)),
+    }
