@@ -58,13 +58,24 @@ def write_capture(folder, size, k, seed=0):
 
 
 def one_run(folder, tile, executor, workers):
-    """One fit in this (fresh) process; prints a JSON line."""
+    """One fit in this (fresh) process; prints a JSON line. `executor`: "inline",
+    "dask" (phongfit's default local cluster: worker programs) or "dask-threads"
+    (a `LocalCluster(processes=False)` of `workers` single-threaded workers in this
+    process, passed as a Client: what threads give JAX)."""
     import resource
 
     import phongfit as pf
 
     t0 = time.perf_counter()
-    cap = pf.photometric_stereo(folder, smooth=0.0, anchors=False, tile=tile, executor=executor, workers=workers)
+    if executor == "dask-threads":
+        import distributed
+
+        with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=False,
+                                      dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+            cap = pf.photometric_stereo(folder, smooth=0.0, anchors=False, tile=tile, executor="dask",
+                                        workers=workers, scheduler=client)
+    else:
+        cap = pf.photometric_stereo(folder, smooth=0.0, anchors=False, tile=tile, executor=executor, workers=workers)
     wall = time.perf_counter() - t0
     stats = cap.options["passes"]
     truth = np.load(os.path.join(folder, "truth_normals.npy"))
@@ -72,7 +83,7 @@ def one_run(folder, tile, executor, workers):
     P, K = int(cap.object_mask.sum()), len(cap.names)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     print(json.dumps({
-        "executor": executor, "workers": workers if executor == "dask" else 0, "tile": tile, "pixels": P, "images": K,
+        "executor": executor, "workers": workers if executor.startswith("dask") else 0, "tile": tile, "pixels": P, "images": K,
         "wall_seconds": wall, "fit_seconds": cap.fit_seconds, **{k: v for k, v in stats.items() if k != "worker_maxrss"},
         "pixel_images_per_second_pass2": P * K / stats["pass2_seconds"],
         "pixel_images_per_second_wall": P * K / wall,
@@ -87,9 +98,9 @@ def main():
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--images", type=int, default=48)
     ap.add_argument("--tile", type=int, default=16384)
-    ap.add_argument("--runs", default="inline,dask")
+    ap.add_argument("--runs", default="inline,dask", help="comma-separated: inline, dask, dask-threads")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--one", choices=("inline", "dask"), help=argparse.SUPPRESS)
+    ap.add_argument("--one", choices=("inline", "dask", "dask-threads"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
         return one_run(args.folder, args.tile, args.one, args.workers)

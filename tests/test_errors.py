@@ -37,8 +37,9 @@ BUILTIN_SIDE = {
 def error_classes(package) -> dict[str, type]:
     """Every exception class defined in `package` and its modules (imported
     here), by class name (two classes of one name would be an error), leaving
-    out private ones (`_Name`: raised and caught inside one module) and those
-    that are not an `Exception`
+    out private ones (`_Name`: raised and caught inside one module), warning
+    categories (`phongfit.batch.WorkersWarning`: a `Warning` says the run went on)
+    and those that are not an `Exception`
     (`phongfit._signals.Interrupted` is a `KeyboardInterrupt` on purpose:
     `except Exception` must not catch an interrupt)."""
     modules = [package] + [
@@ -52,6 +53,7 @@ def error_classes(package) -> dict[str, type]:
             if (
                 inspect.isclass(obj)
                 and issubclass(obj, Exception)
+                and not issubclass(obj, Warning)
                 and (obj.__module__ + ".").startswith(package.__name__ + ".")
                 and not name.startswith("_")
             ):

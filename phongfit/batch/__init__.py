@@ -17,6 +17,7 @@
 import os
 import time
 
+from .._workers import WorkersWarning as WorkersWarning
 from ._errors import ExecutorError as ExecutorError
 from ._executors import EXECUTORS as EXECUTORS
 from ._jobs import JobError as JobError
@@ -53,7 +54,7 @@ def fit_many(
       a script and in a notebook), `"local"` (worker processes on this machine,
       spawned: each re-imports the calling script, so a script that calls
       `fit_many` outside `if __name__ == "__main__":` gets its jobs run in this
-      process instead, with a `WorkersWarning`) or `"dask"` (Dask distributed;
+      process instead, with a `phongfit.batch.WorkersWarning`) or `"dask"` (Dask distributed;
       needs `phongfit[dask]`; its local workers are programs of their own and
       work from any script).
     - `workers`: with `"local"` or `"dask"`, the number of worker processes
@@ -127,7 +128,7 @@ def _key(job_id) -> str:
     return json.dumps(job_id)
 
 
-__all__ = ["fit_many", "JobError", "JobFileError", "ResultsFileError", "ExecutorError"]
+__all__ = ["fit_many", "JobError", "JobFileError", "ResultsFileError", "ExecutorError", "WorkersWarning"]
 
 
 def _fit_error(message: str):

@@ -1,8 +1,10 @@
 """The GLSL reference renderer (optional: `pip install 'phongfit[glsl]'`).
 
 The shaders in phongfit/shaders/ (the seed's file names) run through moderngl on
-a headless EGL context; the images have the layout of `phongfit.render`. moderngl
-is imported only when a context is made.
+a headless EGL context; the images have the layout of `phongfit.render`. It draws
+meshes (every scheme, textures, normal maps) and normal-map geometry
+(`phongfit.NormalMap`, with a per-pixel `rho_d` map or without: a full-screen
+pass, "phong" only). moderngl is imported only when a context is made.
 
     from phongfit.gl import render_glsl
     image = render_glsl(scene, shading="phong")   # (H, W, 4) float32, top row first
