@@ -328,11 +328,13 @@ def face_table(faces, *attrs):
     return jnp.concatenate(cols, 1).T
 
 
-def barycentrics(pos_clip, faces, tri_id, resolution: tuple[int, int], attrs=()):
+def barycentrics(pos_clip, faces, tri_id, resolution: tuple[int, int], attrs=(), row0=0):
     """Perspective-correct barycentrics of every pixel centre in its triangle
     `tri_id` (differentiable in `pos_clip`), and vertex attributes gathered with them.
 
-    **Arguments:** `attrs`: vertex attributes, `(V, C)` each.
+    **Arguments:** `attrs`: vertex attributes, `(V, C)` each. `tri_id` may be a band
+    of the image's rows: `row0` (an int, or a traced integer scalar) is the window
+    row of its first row, `resolution` the whole image's (the window transform).
 
     **Returns:** `(Fragments, rows)`: `rows[a][k][c]` is channel `c` of attribute
     `a` at vertex `k` of each pixel's triangle, (H, W), read from the same
@@ -347,7 +349,11 @@ def barycentrics(pos_clip, faces, tri_id, resolution: tuple[int, int], attrs=())
     rows = [table[j][t] for j in range(table.shape[0])]  # (H, W) each
     X, Y, Wc, Z = ([rows[4 * k + c] for k in range(3)] for c in range(4))
     dtype = vh.dtype
-    cy, cx = jnp.meshgrid(jnp.arange(height, dtype=dtype) + 0.5, jnp.arange(width, dtype=dtype) + 0.5, indexing="ij")
+    if isinstance(row0, int) and row0 == 0:
+        rows_y = jnp.arange(tri_id.shape[0], dtype=dtype)
+    else:  # a band of rows: the same integer row numbers, then the same float
+        rows_y = (jnp.arange(tri_id.shape[0], dtype=jnp.int32) + row0).astype(dtype)
+    cy, cx = jnp.meshgrid(rows_y + 0.5, jnp.arange(tri_id.shape[1], dtype=dtype) + 0.5, indexing="ij")
     # q_k = det[V_i; V_j; p] with p = (cx, cy, 1), proportional to the barycentric
     # b_k. Subtracting W_i p and W_j p from the first two rows leaves the
     # determinant unchanged and makes it a 2D cross product of vectors relative to

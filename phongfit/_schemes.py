@@ -42,6 +42,12 @@ class MeshRaster(eqx.Module):
     uv: Float[Array, "V 2"] | None = None
     tangent: Float[Array, "V 4"] | None = None
     normal_map: object = None
+    # A band of the image's rows (`band`): `tri_id` holds rows `row0 ..` of an image
+    # `height` rows high (None: the whole image, row0 = 0).
+    row0: object = 0
+    height: int | None = eqx.field(static=True, default=None)
+    # the normal map's quad table (`_texture.quad_table`), or None: sampled tap by tap
+    normal_quads: object = None
 
     @property
     def covered(self):
@@ -49,7 +55,17 @@ class MeshRaster(eqx.Module):
 
     @property
     def resolution(self) -> tuple[int, int]:
-        return tuple(self.tri_id.shape)
+        """The whole image's `(rows, columns)` (a band's `tri_id` has fewer rows)."""
+        rows, cols = self.tri_id.shape
+        return (rows if self.height is None else self.height), cols
+
+    def band(self, tri_id, row0) -> "MeshRaster":
+        """The same raster restricted to rows `row0 .. row0 + len(tri_id)` (`tri_id`
+        those rows' triangles): what a per-pixel scheme shades one band at a time."""
+        return MeshRaster(
+            self.geom, self.faces, tri_id, self.provoking_vertex, self.uv, self.tangent, self.normal_map,
+            row0, self.resolution[0], self.normal_quads,
+        )
 
     @property
     def dtype(self):
@@ -122,7 +138,7 @@ class AbstractScheme(eqx.Module):
         """The texture coordinates at the samples, `(u, v)` (H, W) each: interpolated
         perspective-correctly, as every varying is (0 where uncovered)."""
         g = raster.geom
-        frags, (rows,) = barycentrics(g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (raster.uv,))
+        frags, (rows,) = barycentrics(g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (raster.uv,), raster.row0)
         return interpolate_rows(frags.weights, rows, raster.covered)
 
 
@@ -151,12 +167,12 @@ class Gouraud(AbstractScheme):
 
     def to_pixels(self, values, raster):
         g = raster.geom
-        frags, (rows,) = barycentrics(g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (values,))
+        frags, (rows,) = barycentrics(g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (values,), raster.row0)
         return jnp.stack(interpolate_rows(frags.weights, rows, raster.covered), -1)
 
     def pixel_map(self, raster):
         g = raster.geom
-        frags, _ = barycentrics(g.pos_clip, raster.faces, raster.tri_id, raster.resolution)
+        frags, _ = barycentrics(g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (), raster.row0)
         covered = raster.covered
         idx = raster.faces[jnp.where(covered, raster.tri_id, 0)]
         w = jnp.where(covered[..., None], jnp.stack(frags.weights, -1), 0)
@@ -170,7 +186,7 @@ class Phong(AbstractScheme):
         g = raster.geom
         extra = tuple(a for a in (raster.uv, raster.tangent) if a is not None)
         frags, (p_rows, n_rows) = barycentrics(
-            g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (g.pos_world, g.n_world)
+            g.pos_clip, raster.faces, raster.tri_id, raster.resolution, (g.pos_world, g.n_world), raster.row0
         )
         covered = raster.covered
         p = interpolate_rows(frags.weights, p_rows, covered)

@@ -46,7 +46,11 @@ from ._raster import in_x64, visibility_of_clip
 from ._scene import Mesh, NormalMap, OrthographicCamera, SceneError, fail
 from ._schemes import MeshRaster, PixelRaster
 from ._tangents import tangents as mesh_tangents
-from ._texture import Texture
+from ._texture import Texture, quad_table
+
+#: The largest normal map (texels) whose quad table (`_texture.quad_table`: four times
+#: the texels, 48 MiB in float32 at this size) a mesh source keeps.
+QUAD_TEXELS = 1024 * 1024
 
 
 def _clip64(positions, model, camera):
@@ -102,6 +106,9 @@ class MeshSource(AbstractSource):
     uv: Float[Array, "V 2"] | None = None
     tangents: Float[Array, "V 4"] | None = None
     normal_map: Texture | None = None
+    # the normal map's bilinear taps side by side (`_texture.quad_table`), made with
+    # the source (once per mesh object) when the map is at most QUAD_TEXELS texels
+    normal_quads: Float[Array, "K C4"] | None = None
 
     @property
     def dtype(self):
@@ -125,7 +132,9 @@ class MeshSource(AbstractSource):
             # made unit at each vertex as the normals are
             t, _ = normalize(unstack(self.tangents[:, :3] @ jnp.asarray(model)[:3, :3].T))
             tangent = jnp.stack([*t, self.tangents[:, 3]], -1)
-        return MeshRaster(geom, self.faces, vis, spec.provoking_vertex, self.uv, tangent, self.normal_map)
+        return MeshRaster(
+            geom, self.faces, vis, spec.provoking_vertex, self.uv, tangent, self.normal_map, normal_quads=self.normal_quads
+        )
 
 
 class NormalMapSource(AbstractSource):
@@ -171,7 +180,7 @@ def _mesh_source(mesh: Mesh, flt, put, xp, textured: bool = False) -> MeshSource
     faces = put(xp.asarray(mesh.faces).astype(np.int32))
     if not textured or mesh.uv is None:
         return MeshSource(flt(mesh.positions), flt(mesh.normals), faces)
-    tangents = normal_map = None
+    tangents = normal_map = quads = None
     if mesh.normal_map is not None:
         arrays = (mesh.positions, mesh.normals, mesh.uv)
         if any(isinstance(a, jax.core.Tracer) for a in arrays):
@@ -179,7 +188,10 @@ def _mesh_source(mesh: Mesh, flt, put, xp, textured: bool = False) -> MeshSource
                  "positions, normals and uv cannot be traced (the map's texels can)")
         tangents = flt(mesh_tangents(mesh))
         normal_map = jax.tree_util.tree_map(flt, mesh.normal_map)
-    return MeshSource(flt(mesh.positions), flt(mesh.normals), faces, flt(mesh.uv), tangents, normal_map)
+        h, w, _ = normal_map.shape
+        if h * w <= QUAD_TEXELS:
+            quads = quad_table(normal_map)
+    return MeshSource(flt(mesh.positions), flt(mesh.normals), faces, flt(mesh.uv), tangents, normal_map, quads)
 
 
 def _normal_map_source(nmap: NormalMap, flt, put, xp, textured: bool = False) -> NormalMapSource:

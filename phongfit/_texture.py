@@ -228,6 +228,57 @@ def sample_at(texture: Texture, u, v) -> Array:
     return bottom + fy * (top - bottom)
 
 
+def _tap_keys(size: int, wrap: str):
+    """The two texel indices (counted from the bottom / the left) of each value of
+    `sample_quads`' key along one axis: `floor(x)` wrapped (repeat, `size` keys) or
+    clipped to `[-1, size - 1]` plus one (clamp, `size + 1` keys), as `_indices` takes them."""
+    if wrap == "repeat":
+        k = jnp.arange(size, dtype=jnp.int32)
+        return k, jnp.mod(k + 1, size)
+    k = jnp.arange(size + 1, dtype=jnp.int32) - 1
+    return jnp.clip(k, 0, size - 1), jnp.clip(k + 1, 0, size - 1)
+
+
+def quad_table(texture: Texture) -> Array:
+    """The four bilinear taps of every cell of a texture side by side, `(keys_y *
+    keys_x, 4 C)` (bottom-left, bottom-right, top-left, top-right): `sample_quads`
+    reads a sample's four taps with one gather of `4 C` contiguous values."""
+    h, w, c = texture.texels.shape
+    j0, j1 = _tap_keys(h, texture.wrap)
+    i0, i1 = _tap_keys(w, texture.wrap)
+    r0, r1 = (h - 1) - j0, (h - 1) - j1
+    t = texture.texels
+    quads = jnp.concatenate(
+        [t[r0][:, i0], t[r0][:, i1], t[r1][:, i0], t[r1][:, i1]], -1
+    )  # (keys_y, keys_x, 4 C)
+    return quads.reshape(-1, 4 * c)
+
+
+def sample_quads(texture: Texture, u, v, quads=None) -> Array:
+    """`sample_at` (the same arithmetic, the same values) with the four taps read from
+    `quad_table` (`quads`, made here if not given) by one gather per sample: cheaper
+    where the sample is consumed by several expressions (a normal map's texel)."""
+    h, w, c = texture.texels.shape
+    quads = quad_table(texture) if quads is None else quads
+    x0, fx = _floor_frac(u * w - 0.5)
+    y0, fy = _floor_frac(v * h - 0.5)
+    if texture.wrap == "repeat":
+        kx, ky, kw = jnp.mod(x0, w), jnp.mod(y0, h), w
+    else:
+        kx, ky, kw = jnp.clip(x0, -1, w - 1) + 1, jnp.clip(y0, -1, h - 1) + 1, w + 1
+    q = quads[ky * kw + kx]
+    fx, fy = fx[..., None].astype(quads.dtype), fy[..., None].astype(quads.dtype)
+    t00, t10, t01, t11 = q[..., :c], q[..., c : 2 * c], q[..., 2 * c : 3 * c], q[..., 3 * c :]
+    bottom = t00 + fx * (t10 - t00)
+    top = t01 + fx * (t11 - t01)
+    return bottom + fy * (top - bottom)
+
+
+def _floor_frac(x):
+    x0 = jnp.floor(x)
+    return x0.astype(jnp.int32), x - x0
+
+
 def sample_channels(texture: Texture, u, v) -> tuple:
     """`sample_at`, one array of `u`'s shape per channel (the renderer's layout,
     `_numerics.Vec3`)."""
@@ -244,4 +295,4 @@ def sample(texture: Texture, uv: Float[ArrayLike, "*batch 2"]) -> Float[Array, "
     return bilinear(texture.texels, uv, texture.wrap)
 
 
-__all__ = ["MAX_TEXTURE_SIDE", "WRAPS", "Taps", "Texture", "bilinear", "sample", "sample_at", "sample_channels", "taps"]
+__all__ = ["MAX_TEXTURE_SIDE", "WRAPS", "Taps", "Texture", "bilinear", "quad_table", "sample", "sample_at", "sample_channels", "sample_quads", "taps"]

@@ -33,12 +33,15 @@ vertex), but not a normal map: its geometric normal has no tangent frame.
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from ._numerics import normalize
+from ._prepare import Points
 from ._scene import SceneError
+from ._schemes import MeshRaster
 from ._shading import term_factors
-from ._texture import Texture, sample_at, sample_channels
+from ._texture import Texture, sample_at, sample_channels, sample_quads
 
 FLAT_FACE_NORMAL_MAP = 'mesh.normal_map: the "flat_face" scheme has no tangent frame for a normal map; use "flat", "gouraud" or "phong"'
 
@@ -65,12 +68,18 @@ def cross(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
-def perturb(n, tangent, uv, normal_map):
+def perturb(n, tangent, uv, normal_map, quads=None):
     """The normal-mapped normal at points with unit normal `n`, tangent frame
     `tangent = (t, w)` and texture coordinates `uv`: the map's texel $m$ taken from
-    the tangent frame $(t, b = w (n \\times t), n)$ to world space, made unit."""
+    the tangent frame $(t, b = w (n \\times t), n)$ to world space, made unit.
+    `quads`: the map's `quad_table` when the source keeps one (the same values,
+    one gather per point instead of four)."""
     t, w = tangent
-    m = sample_channels(normal_map, *uv)
+    if quads is None:
+        m = sample_channels(normal_map, *uv)
+    else:
+        out = sample_quads(normal_map, *uv, quads)
+        m = tuple(out[..., k] for k in range(out.shape[-1]))
     b = tuple(w * c for c in cross(n, t))
     return normalize(tuple(m[0] * t[c] + m[1] * b[c] + m[2] * n[c] for c in range(3)))[0]
 
@@ -87,20 +96,21 @@ class FragmentTerms(NamedTuple):
     uv: tuple | None
 
 
-def fragment_terms(frame) -> FragmentTerms:
+def fragment_terms(frame, at=None) -> FragmentTerms:
     """The lighting factors of a textured frame at its samples (see the module
-    docstring)."""
+    docstring); `at`: the frame's points (default `frame.points()`; `shade` passes
+    one band of rows at a time)."""
     spec, dtype = frame.spec, frame.dtype
     comps = spec.components
     groups, material = frame.light_groups, frame.material
-    at = frame.points()
+    at = frame.points() if at is None else at
     pts, raster = at.points, at.raster
     lit = bool(groups) and ("diffuse" in comps or "specular" in comps)
     n = pts.n
     if getattr(raster, "normal_map", None) is not None and lit:
         if spec.shading == "flat_face":
             raise SceneError(FLAT_FACE_NORMAL_MAP)
-        n = perturb(n, pts.tangent, pts.uv, raster.normal_map)
+        n = perturb(n, pts.tangent, pts.uv, raster.normal_map, getattr(raster, "normal_quads", None))
     s = material.shininess
     if isinstance(s, Texture) and "specular" in comps:
         s = evaluate(s, pts.uv)[..., 0]
@@ -121,9 +131,41 @@ def fragment_terms(frame) -> FragmentTerms:
     return FragmentTerms(pix[..., :3], {k: out[k] for k in textured}, uv)
 
 
+#: Rows of samples a normal-mapped Phong frame shades at a time (`shade`).
+BAND_ROWS = 64
+
+
 def shade(frame, channels: int = 4):
-    """L_f of a textured frame at its samples: `(H, W, channels)` (RGB, then zeros)."""
-    terms = fragment_terms(frame)
+    """L_f of a textured frame at its samples: `(H, W, channels)` (RGB, then zeros).
+
+    A normal-mapped mesh under the per-pixel scheme (Phong) is shaded in bands of
+    `BAND_ROWS` rows (one `lax.map` over the bands): the same arithmetic per sample,
+    so the same image bit for bit, but the perturbed normal's many per-pixel arrays
+    stay in the cache. Other textured frames are shaded whole: for them the bands
+    cost more than they save (docs/performance.md, "Textured frames")."""
+    model, camera = frame.view_layout.unpack(frame.view)
+    raster = frame.source.raster(model, camera, frame.spec, frame.vis)
+    recipe = raster.scheme(frame.spec.shading)
+    rows, cols = raster.resolution
+    banded = isinstance(raster, MeshRaster) and recipe.name == "phong" and raster.normal_map is not None
+    if not (banded and rows > BAND_ROWS):
+        return _shade_at(frame, Points(recipe.points(raster), recipe, raster), channels)
+    bands = -(-rows // BAND_ROWS)
+    # the last band padded with uncovered rows (tri_id -1), cut off after
+    tri = jnp.pad(raster.tri_id, ((0, bands * BAND_ROWS - rows), (0, 0)), constant_values=-1)
+    tri = tri.reshape(bands, BAND_ROWS, cols)
+    row0 = jnp.arange(bands, dtype=jnp.int32) * BAND_ROWS
+
+    def one(args):
+        band = raster.band(*args)
+        return _shade_at(frame, Points(recipe.points(band), recipe, band), channels)
+
+    out = jax.lax.map(one, (tri, row0))
+    return out.reshape(bands * BAND_ROWS, cols, channels)[:rows]
+
+
+def _shade_at(frame, at, channels):
+    terms = fragment_terms(frame, at)
     material = frame.material
     out = terms.base
     for k, factor in terms.factors.items():
