@@ -39,7 +39,7 @@ import jax.numpy as jnp
 from ._numerics import normalize
 from ._prepare import Points
 from ._scene import SceneError
-from ._schemes import MeshRaster
+from ._schemes import MeshRaster, ShadingPoints
 from ._shading import term_factors
 from ._texture import Texture, sample_at, sample_channels, sample_quads
 
@@ -131,25 +131,37 @@ def fragment_terms(frame, at=None) -> FragmentTerms:
     return FragmentTerms(pix[..., :3], {k: out[k] for k in textured}, uv)
 
 
-#: Rows of samples a normal-mapped Phong frame shades at a time (`shade`).
+#: Rows of samples whose normal-mapped normals a Phong frame computes at a time (`shade`).
 BAND_ROWS = 64
 
 
 def shade(frame, channels: int = 4):
     """L_f of a textured frame at its samples: `(H, W, channels)` (RGB, then zeros).
 
-    A normal-mapped mesh under the per-pixel scheme (Phong) is shaded in bands of
-    `BAND_ROWS` rows (one `lax.map` over the bands): the same arithmetic per sample,
-    so the same image bit for bit, but the perturbed normal's many per-pixel arrays
-    stay in the cache. Other textured frames are shaded whole: for them the bands
-    cost more than they save (docs/performance.md, "Textured frames")."""
+    A normal-mapped mesh under the per-pixel scheme (Phong) computes its shading
+    points, the perturbed normals included, in bands of `BAND_ROWS` rows (one
+    `lax.map` over the bands, `_banded_points`), then shades the whole image as an
+    unmapped frame does: the same arithmetic per sample, so the same image bit for
+    bit, but the perturbation's many per-pixel arrays stay in the cache
+    (docs/performance.md, "Textured frames")."""
     model, camera = frame.view_layout.unpack(frame.view)
     raster = frame.source.raster(model, camera, frame.spec, frame.vis)
     recipe = raster.scheme(frame.spec.shading)
-    rows, cols = raster.resolution
     banded = isinstance(raster, MeshRaster) and recipe.name == "phong" and raster.normal_map is not None
-    if not (banded and rows > BAND_ROWS):
-        return _shade_at(frame, Points(recipe.points(raster), recipe, raster), channels)
+    if banded and raster.resolution[0] > BAND_ROWS:
+        at = _banded_points(frame, raster, recipe)
+    else:
+        at = Points(recipe.points(raster), recipe, raster)
+    return _shade_at(frame, at, channels)
+
+
+def _banded_points(frame, raster, recipe) -> Points:
+    """The Phong points of a normal-mapped mesh with the normals already perturbed,
+    computed `BAND_ROWS` rows at a time, and a raster without the normal map (so that
+    `fragment_terms` does not perturb them again)."""
+    rows, cols = raster.resolution
+    comps = frame.spec.components
+    lit = bool(frame.light_groups) and ("diffuse" in comps or "specular" in comps)
     bands = -(-rows // BAND_ROWS)
     # the last band padded with uncovered rows (tri_id -1), cut off after
     tri = jnp.pad(raster.tri_id, ((0, bands * BAND_ROWS - rows), (0, 0)), constant_values=-1)
@@ -158,10 +170,14 @@ def shade(frame, channels: int = 4):
 
     def one(args):
         band = raster.band(*args)
-        return _shade_at(frame, Points(recipe.points(band), recipe, band), channels)
+        pts = recipe.points(band)
+        n = perturb(pts.n, pts.tangent, pts.uv, band.normal_map, band.normal_quads) if lit else pts.n
+        return (*pts.p, *n, *pts.uv)
 
-    out = jax.lax.map(one, (tri, row0))
-    return out.reshape(bands * BAND_ROWS, cols, channels)[:rows]
+    out = [x.reshape(bands * BAND_ROWS, cols)[:rows] for x in jax.lax.map(one, (tri, row0))]
+    pts = ShadingPoints(tuple(out[:3]), tuple(out[3:6]), tuple(out[6:8]))
+    unmapped = MeshRaster(raster.geom, raster.faces, raster.tri_id, raster.provoking_vertex, raster.uv)
+    return Points(pts, recipe, unmapped)
 
 
 def _shade_at(frame, at, channels):
