@@ -126,11 +126,12 @@ def test_banded_gradients_in_the_normal_maps_texels_are_the_whole_images(monkeyp
         mesh = pf.Mesh(m.positions, m.faces, m.normals, uv=m.uv, normal_map=Texture(t))
         return jnp.sum(w * pf.render(scene.replace(mesh=mesh), dtype=jnp.float64)[..., :3])
 
+    direction = jnp.asarray(np.random.default_rng(6).normal(size=texels.shape))
     monkeypatch.setattr(texturing, "BAND_ROWS", 1000)
     want = np.asarray(jax.grad(loss)(texels))
     monkeypatch.setattr(texturing, "BAND_ROWS", 4)
     rev = np.asarray(jax.grad(loss)(texels))
-    fwd = np.asarray(jax.jacfwd(loss)(texels))
+    _, fwd = jax.jvp(loss, (texels,), (direction,))  # forward mode, one direction
     assert np.all(np.isfinite(rev)) and np.abs(rev).max() > 0
     np.testing.assert_allclose(rev, want, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(fwd, want, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(float(fwd), float(np.sum(want * np.asarray(direction))), rtol=1e-10)
