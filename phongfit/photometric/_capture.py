@@ -11,10 +11,11 @@ import numpy as np
 
 from ._data import CaptureData, CaptureError, capture_from_arrays, read_capture
 from ._solve import BACKGROUND, SolveConfig, _lights, _model_all, material, numerics, solve
+from ._specular import pixel_model
 
 __all__ = ["Capture", "photometric_stereo", "SPECULAR", "EXPONENT"]
 
-SPECULAR = ("shared", "none")
+SPECULAR = ("shared", "clusters", "pixel", "none")
 EXPONENT = ("fit", "phong")
 
 
@@ -28,7 +29,17 @@ class Capture:
       towards the viewer), row 0 the top; zero where no normal was fitted.
     - `rho_d`: `(H, W, 3)` linear diffuse colour (photo / 65535 per unit light
       intensity, so that a Lambertian pixel reads `rho_d * E * max(n.d, 0)`).
-    - `rho_s` `(3,)` and `shininess`: the specular lobe, shared by the object.
+    - `rho_s` and `shininess`: the specular lobe: `(3,)` and a float shared by the
+      object (`specular="shared"`), `(C, 3)` and `(C,)` one per cluster
+      (`"clusters"`, with `clusters` the label map), `(H, W, 3)` and `(H, W)` per
+      pixel (`"pixel"`; 1 and 0 off the fitted pixels); zeros and 1 for `"none"`.
+    - `clusters`: `(H, W)` int the cluster of each fitted pixel (-1 elsewhere),
+      with `specular="clusters"`; else None.
+    - `specular_determined`: `(H, W)` bool, with "pixel": the pixels whose own
+      observations place a lobe (a highlight); the others take their neighbours'.
+    - `specular_info`: how the lobes were chosen (clusters: K, the criterion and
+      its values, per-cluster standard errors; pixel: the prior and the pixels
+      without a highlight), or None for "shared" and "none".
     - `mask`: `(H, W)` the pixels with a fitted normal; `object_mask` the mask given.
     - `status`: `(H, W)` int8: 0 fitted, 1 saturated (fewer than three unsaturated
       observations), 2 dark (fewer than three above the dark level), 3 undetermined
@@ -56,7 +67,7 @@ class Capture:
     normals: np.ndarray
     rho_d: np.ndarray
     rho_s: np.ndarray
-    shininess: float
+    shininess: float | np.ndarray
     mask: np.ndarray
     object_mask: np.ndarray
     status: np.ndarray
@@ -73,6 +84,9 @@ class Capture:
     fit_seconds: float
     compile_seconds: float
     specular: str = "shared"
+    clusters: np.ndarray | None = None
+    specular_info: dict | None = None
+    specular_determined: np.ndarray | None = None
     skirt: dict | None = None
     prior: dict | None = None
     ground_truth: np.ndarray | None = None
@@ -85,8 +99,30 @@ class Capture:
 
     @property
     def material(self) -> dict:
-        """The shared specular parameters (material.json's)."""
+        """The specular parameters (material.json's): the shared lobe, the clusters'
+        lobes (`{"clusters": [{"rho_s", "shininess"}, ...]}`) or, per pixel, the
+        maps' file names."""
+        if self.specular == "clusters":
+            return {"clusters": [{"rho_s": [float(x) for x in r], "shininess": float(s)}
+                                 for r, s in zip(self.rho_s, self.shininess)], "labels": {"path": "clusters.png"}}
+        if self.specular == "pixel":
+            return {"rho_s": {"path": "rho_s.exr"}, "shininess": {"path": "shininess.exr"}}
         return {"rho_s": [float(x) for x in self.rho_s], "shininess": float(self.shininess)}
+
+    def specular_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """The lobe as maps whatever the mode: `rho_s` `(H, W, 3)` and `shininess`
+        `(H, W)`, the fitted pixels' values (0 and 1 elsewhere)."""
+        h, w = self.shape
+        if self.specular == "pixel":
+            return np.asarray(self.rho_s, np.float64), np.asarray(self.shininess, np.float64)
+        if self.specular == "clusters":
+            lab = np.where(self.mask, self.clusters, 0)
+            rho = np.asarray(self.rho_s, np.float64)[lab]
+            s = np.asarray(self.shininess, np.float64)[lab]
+        else:
+            rho = np.broadcast_to(np.asarray(self.rho_s, np.float64), (h, w, 3))
+            s = np.full((h, w), float(self.shininess))
+        return np.where(self.mask[..., None], rho, 0.0), np.where(self.mask, s, 1.0)
 
     def predict(self, direction, intensity) -> np.ndarray:
         """The photograph under a new directional light: `direction` `(3,)` towards
@@ -104,10 +140,15 @@ class Capture:
         pix = np.flatnonzero(self.mask.ravel())
         n = jnp.asarray(self.normals.reshape(-1, 3)[pix].T, dt)
         rho_d = jnp.asarray(self.rho_d.reshape(-1, 3)[pix].T, dt)
-        s = None if self.specular == "none" else jnp.asarray(self.shininess, dt)
+        lights, E = _lights(jnp.asarray(d, dt)), jnp.asarray(e.T[:, :, None], dt)
         with numerics():
-            m = _model_all(n, _lights(jnp.asarray(d, dt)), jnp.asarray(e.T[:, :, None], dt), rho_d,
-                           jnp.asarray(self.rho_s, dt), s, None)
+            if self.specular in ("clusters", "pixel"):
+                rho_s, s = self.specular_maps()
+                m = pixel_model(n, lights, E, rho_d, jnp.asarray(rho_s.reshape(-1, 3)[pix].T, dt),
+                                jnp.asarray(s.reshape(-1)[pix], dt))
+            else:
+                s = None if self.specular == "none" else jnp.asarray(self.shininess, dt)
+                m = _model_all(n, lights, E, rho_d, jnp.asarray(self.rho_s, dt), s, None)
         h, w = self.shape
         out = np.zeros((len(d), h * w, 3), dt)
         out[:, pix] = np.asarray(m).transpose(1, 2, 0)
@@ -189,6 +230,7 @@ def photometric_stereo(
     images=None,
     *,
     specular: str = "shared",
+    clusters: int | None = None,
     exponent: str = "fit",
     iterations: int = 2,
     final: int = 0,
@@ -223,8 +265,14 @@ def photometric_stereo(
       those; or a `phongfit.datasets.PhotometricStereoData`.
     - `images`: which photographs (None: all; 0-based indices, or file names for
       a folder).
-    - `specular`: "shared" (one lobe, rho_s RGB and s, for the object) or "none"
-      (Lambertian).
+    - `specular`: "shared" (one lobe, rho_s RGB and s, for the object; the
+      default: the best held-out prediction on the ball, docs/photos.md),
+      "clusters" (K lobes, each pixel in one cluster), "pixel" (a lobe per pixel
+      under a smoothness prior) or "none" (Lambertian). The normals come from the
+      shared lobe's normal stage in every mode but "none"; "clusters" and "pixel"
+      change the material (phongfit/photometric/_specular.py).
+    - `clusters`: with "clusters", the number of clusters K >= 1, or None (the
+      default): K in 1 .. 4 chosen by the held-out RSS on a split of the lights.
     - `exponent`: "fit" (the normal stage fits a diffuse fall-off
       $\max(n\cdot d, 0)^p$ shared by the object: real diffuse surfaces darken
       faster than Lambert's cosine towards grazing light, and a cosine biases the
@@ -280,6 +328,11 @@ def photometric_stereo(
     """
     if specular not in SPECULAR:
         raise CaptureError(f"specular: unknown value {specular!r} (expected one of: {', '.join(SPECULAR)})")
+    if clusters is not None:
+        if specular != "clusters":
+            raise CaptureError(f"clusters: needs specular='clusters' (got specular={specular!r})")
+        if isinstance(clusters, bool) or not isinstance(clusters, (int, np.integer)) or clusters < 1:
+            raise CaptureError(f"clusters: expected a number of clusters >= 1 (or None: chosen), got {clusters!r}")
     if exponent not in EXPONENT:
         raise CaptureError(f"exponent: unknown value {exponent!r} (expected one of: {', '.join(EXPONENT)})")
     if not isinstance(iterations, int) or iterations < 0:
@@ -288,7 +341,7 @@ def photometric_stereo(
         raise CaptureError(f"final: expected an integer >= 0, got {final!r}")
     if isinstance(skirt, bool) or not isinstance(skirt, (int, float)) or not (np.isfinite(skirt) and skirt >= 0):
         raise CaptureError(f"skirt: expected a shininess > 0 (or 0: off), got {skirt!r}")
-    if skirt > 0 and specular == "none":
+    if skirt > 0 and specular != "shared":
         raise CaptureError("skirt: needs specular='shared' (a broad lobe beside the sharp one)")
     if isinstance(smooth, bool) or not isinstance(smooth, (int, float)) or not (np.isfinite(smooth) and smooth >= 0):
         raise CaptureError(f"smooth: expected a width >= 0 in pixels (0: off), got {smooth!r}")
@@ -303,7 +356,7 @@ def photometric_stereo(
         raise CaptureError(f"dtype: expected float32 or float64, got {dtype}")
     if dtype == np.float64 and not jax.config.jax_enable_x64:
         raise CaptureError("dtype: float64 needs jax_enable_x64 (jax.config.update('jax_enable_x64', True))")
-    cfg = SolveConfig(iterations=iterations, final=final, specular=specular == "shared",
+    cfg = SolveConfig(iterations=iterations, final=final, specular=specular != "none",
                       fit_exponent=exponent == "fit", outlier=float(outlier), skirt=float(skirt),
                       trim=tuple(float(t) for t in trim), dark=float(dark))
     from ._tiles import TILE_EXECUTORS
@@ -315,6 +368,9 @@ def photometric_stereo(
             raise CaptureError(f"tile: expected a number of pixels >= 1, got {tile!r}")
         if not isinstance(folder_or_data, (str, os.PathLike)):
             raise CaptureError("tile: the tiled fit reads a folder (photographs on disk); arrays in memory are fitted whole")
+        if specular in ("clusters", "pixel"):
+            raise CaptureError(f"tile: specular={specular!r} is not tiled (its lobes need every pixel): "
+                               "use specular='shared' or 'none' with tile=")
         if smooth > 0 or anchors or final or skirt > 0:
             raise CaptureError("tile: the normal field's prior, the final round and the skirt are not tiled: "
                                "pass smooth=0, anchors=False, final=0, skirt=0 (--smooth 0 --no-anchors)")
@@ -330,10 +386,10 @@ def photometric_stereo(
     if executor != "inline":
         raise CaptureError(f"executor: {executor!r} runs tiles: it needs tile=PIXELS")
     data = _as_data(folder_or_data, images, directions, intensities, mask, ground_truth)
-    return fit_capture(data, SolveConfig(iterations=iterations, final=final, specular=specular == "shared",
+    return fit_capture(data, SolveConfig(iterations=iterations, final=final, specular=specular != "none",
                                          fit_exponent=exponent == "fit", outlier=float(outlier), skirt=float(skirt),
                                          trim=tuple(float(t) for t in trim), dark=float(dark)), dtype, specular,
-                       smooth=float(smooth), anchors=anchors)
+                       smooth=float(smooth), anchors=anchors, clusters=clusters)
 
 
 #: The smoothing is kept when the median pixel's RSS rises by at most this many
@@ -393,8 +449,28 @@ def _apply_prior(out, data, pix, sat, smooth, anchors, mat_fn, margs):
     return {**out, **mat, "normals": n_out}, info
 
 
+def _varying_lobes(out, margs, specular, clusters, pix, shape):
+    """The clusters' or the pixels' lobes on the normals `out` holds (_specular)."""
+    from ._specular import cluster_material, pixel_material
+
+    _, Yj, _, d, E, _, _ = margs
+    fitted = out["status"] == 0
+    n = jnp.asarray(out["normals"], Yj.dtype)
+    used = out["used"]
+    if specular == "clusters":
+        got, info = cluster_material(n, Yj, used, d, E, out["rho_d"], fitted, clusters)
+    else:
+        Y = np.asarray(Yj)
+        r = out["model"] - Y
+        var = float((1.4826 * np.median(np.abs(r[:, used]))) ** 2) if used.any() else 1.0
+        got, info = pixel_material(n, Yj, used, d, E, out["rho_s"], float(out["shininess"]), fitted, max(var, 1e-30),
+                                   pix, shape)
+    got["rho_d"] = np.where(fitted[None], got["rho_d"], 0)
+    return {**out, **got}, info
+
+
 def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular="shared", smooth=0.0,
-                anchors=False) -> Capture:
+                anchors=False, clusters=None) -> Capture:
     """Fit a checked `CaptureData` with the solver's configuration, then the normal
     field's prior (`smooth`, `anchors`: phongfit/photometric/_smooth.py) and the
     material again on the normals it gives."""
@@ -410,6 +486,10 @@ def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular=
     fn, args = solve(Y, usable, data.directions, data.intensities, cfg._replace(material=False), dtype)
     mat_fn, margs = material(np.zeros((3, len(pix))), args, cfg)  # compiled before the clock starts
     prior = (smooth > 0 or anchors) and cfg.iterations > 0
+    if specular in ("clusters", "pixel"):
+        from ._specular import warm
+
+        warm(margs[1], margs[3], specular, clusters)
     compile_seconds = time.perf_counter() - t0
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
@@ -421,6 +501,9 @@ def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular=
     prior_info = None
     if prior:
         out, prior_info = _apply_prior(out, data, pix, sat, smooth, anchors, mat_fn, margs)
+    spec_info = None
+    if specular in ("clusters", "pixel"):
+        out, spec_info = _varying_lobes(out, margs, specular, clusters, pix, data.shape)
     fit_seconds = time.perf_counter() - t0
 
     status_p = out["status"].astype(np.int8)
@@ -451,8 +534,15 @@ def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular=
     return Capture(
         normals=normals,
         rho_d=to_map(np.where(fitted_p[:, None], out["rho_d"].T, 0).astype(dtype)),
-        rho_s=out["rho_s"].astype(np.float64) if cfg.specular else np.zeros(3),
-        shininess=float(out["shininess"]) if cfg.specular else 1.0,
+        rho_s=(to_map(out["rho_s"].T.astype(np.float64)) if specular == "pixel" else
+               out["rho_s"].astype(np.float64) if cfg.specular else np.zeros(3)),
+        shininess=(to_map(out["shininess"].astype(np.float64), 1.0) if specular == "pixel" else
+                   out["shininess"].astype(np.float64) if specular == "clusters" else
+                   float(out["shininess"]) if cfg.specular else 1.0),
+        clusters=(to_map(np.where(fitted_p, out["labels"], -1).astype(np.int32), -1)
+                  if specular == "clusters" else None),
+        specular_info=spec_info,
+        specular_determined=to_map(out["determined"], False) if specular == "pixel" else None,
         mask=fitted,
         object_mask=data.mask.copy(),
         status=status,
