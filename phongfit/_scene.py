@@ -513,16 +513,17 @@ class Material(eqx.Module):
     `shininess` a scalar; any of the four may instead be a `Texture` (1 or 3
     channels for a `rho`, 1 for `shininess`), looked up at the mesh's texture
     coordinates (docs/textures.md: `pf.render` samples them, `pf.fit` refuses them for now). On
-    normal-map geometry `rho_d` may also be a map, `(H, W)` or `(H, W, 3)` (top row
-    first, one value per pixel of the normal map).
+    normal-map geometry `rho_d` and `rho_s` may also be maps, `(H, W)` or `(H, W, 3)`,
+    and `shininess` an `(H, W)` map (top row first, one value per pixel of the
+    normal map).
 
     `bsdf` (static, optional) names a Mitsuba BSDF for physically based targets:
     only the Mitsuba backend reads it."""
 
     rho_a: Coefficient | Texture
     rho_d: MapCoefficient | Texture
-    rho_s: Coefficient | Texture
-    shininess: Float[Leaf, ""] | Texture
+    rho_s: MapCoefficient | Texture
+    shininess: Float[Leaf, ""] | Float[Leaf, "H W"] | Texture
     bsdf_json: str | None = eqx.field(static=True, default=None)
 
     @property
@@ -583,17 +584,25 @@ def check_normal_map_scene(geometry: NormalMap, camera, shading: str, supersampl
 
 
 def check_material_maps(material, geometry) -> None:
-    """A map-valued rho_d (ndim >= 2) needs normal-map geometry of its size."""
-    if isinstance(material.rho_d, Texture):
-        return  # a UV texture: check_material_textures
-    shape = np.shape(material.rho_d)
-    if len(shape) < 2:
-        return
-    if not isinstance(geometry, NormalMap):
-        fail("material.rho_d", "a map (one value per pixel) needs normal-map geometry")
-    if shape[:2] != geometry.resolution or len(shape) > 3 or (len(shape) == 3 and shape[2] != 3):
+    """A map-valued `rho_d` or `rho_s` (ndim >= 2: `(H, W)` or `(H, W, 3)`) or
+    `shininess` (`(H, W)`, every value > 0) needs normal-map geometry of its size."""
+    for name in ("rho_d", "rho_s", "shininess"):
+        value = getattr(material, name)
+        if isinstance(value, Texture):
+            continue  # a UV texture: check_material_textures
+        shape = np.shape(value)
+        if len(shape) < 2:
+            continue
+        if not isinstance(geometry, NormalMap):
+            fail(f"material.{name}", "a map (one value per pixel) needs normal-map geometry")
         h, w = geometry.resolution
-        fail("material.rho_d", f"a map of shape {shape} for a {w} x {h} normal map (expected ({h}, {w}) or ({h}, {w}, 3))")
+        if name == "shininess":
+            if shape != (h, w):
+                fail("material.shininess", f"a map of shape {shape} for a {w} x {h} normal map (expected ({h}, {w}))")
+            if isinstance(value, np.ndarray) and not np.all(value > 0):
+                fail("material.shininess", "a map value is not > 0")
+        elif shape[:2] != (h, w) or len(shape) > 3 or (len(shape) == 3 and shape[2] != 3):
+            fail(f"material.{name}", f"a map of shape {shape} for a {w} x {h} normal map (expected ({h}, {w}) or ({h}, {w}, 3))")
 
 
 __all__ = [

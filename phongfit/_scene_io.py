@@ -450,17 +450,29 @@ def _load_material(d, base_dir=None):
         v, field = d[k], f"material.{k}"
         if _is_texture(v):
             return load_texture(v, field, base_dir, "colour")
-        if k == "rho_d" and _is_map(v):
+        if k in ("rho_d", "rho_s") and _is_map(v):
             return _map(v, field, base_dir)
         return _coefficient(v, field)
 
-    s = d["shininess"]
+    def shininess(s):
+        if _is_texture(s):
+            return load_texture(s, "material.shininess", base_dir, "scalar")
+        if _is_map(s):
+            a = _map(s, "material.shininess", base_dir)
+            if a.ndim == 3 and np.all(a == a[..., :1]):  # a one-channel (Y) EXR reads as three equal planes
+                a = a[..., 0]
+            if a.ndim != 2:
+                fail("material.shininess", f"expected a map of shape (H, W) (one channel), got {a.shape}")
+            if not np.all(a > 0):
+                fail("material.shininess", "a map value is not > 0")
+            return a
+        return np.array(_number(s, "material.shininess", positive=True))
+
     return Material(
         rho_a=rho("rho_a"),
         rho_d=rho("rho_d"),
         rho_s=rho("rho_s"),
-        shininess=load_texture(s, "material.shininess", base_dir, "scalar") if _is_texture(s)
-        else np.array(_number(s, "material.shininess", positive=True)),
+        shininess=shininess(d["shininess"]),
         bsdf_json=None if bsdf is None else json.dumps(bsdf, sort_keys=True),
     )
 

@@ -157,8 +157,10 @@ def shade_points(
             rho_d = rho_d[..., None] if rho_d.ndim == 2 else rho_d  # an (H, W) map: grey
             term = term + colour(rho_d * light.L_d) * jnp.broadcast_to(cos_d, shape)[..., None]
         if want_s:
-            spec = lobe_value(lobe, material.shininess)
-            term = term + colour(material.rho_s * light.L_s) * jnp.broadcast_to(spec, shape)[..., None]
+            spec = lobe_value(lobe, material.shininess)  # an (H, W) shininess map broadcasts with the points
+            rho_s = jnp.asarray(material.rho_s)
+            rho_s = rho_s[..., None] if rho_s.ndim == 2 else rho_s  # an (H, W) map: grey
+            term = term + colour(rho_s * light.L_s) * jnp.broadcast_to(spec, shape)[..., None]
         if att is not None:
             term = term * jnp.broadcast_to(att, shape)[..., None]
         return acc + term
@@ -167,14 +169,19 @@ def shade_points(
 
 
 def raster_order_material(material):
-    """The material with its maps (a `rho_d` of ndim >= 2, top row first, as the scene
-    holds it) in the raster's row order (bottom row first), so that they broadcast
-    against a normal map's shading points; a material without maps is returned as is."""
-    rho_d = material.rho_d
-    if isinstance(rho_d, Texture) or np.ndim(rho_d) < 2:  # a UV texture is sampled, not flipped
+    """The material with its maps (a `rho_d` or `rho_s` of ndim >= 2, a `shininess`
+    of ndim 2, top row first, as the scene holds them) in the raster's row order
+    (bottom row first), so that they broadcast against a normal map's shading
+    points; a material without maps is returned as is."""
+    names = [k for k in ("rho_d", "rho_s", "shininess")
+             if not isinstance(getattr(material, k), Texture) and np.ndim(getattr(material, k)) >= 2]
+    if not names:  # a UV texture is sampled, not flipped
         return material
-    flipped = rho_d[::-1] if isinstance(rho_d, np.ndarray) else jnp.flip(rho_d, 0)
-    return eqx.tree_at(lambda m: m.rho_d, material, flipped)
+
+    def flip(a):
+        return a[::-1] if isinstance(a, np.ndarray) else jnp.flip(a, 0)
+
+    return eqx.tree_at(lambda m: [getattr(m, k) for k in names], material, [flip(getattr(material, k)) for k in names])
 
 
 def term_factors(p: Vec3, n: Vec3, e: Vec3 | None, groups, shininess, terms, specular_gate=False, dtype=None) -> dict:

@@ -16,12 +16,17 @@ def add_parser(sub) -> None:
         description="Photometric stereo on a folder in the DiLiGenT layout (filenames.txt, light_directions.txt, "
         "light_intensities.txt, mask.png, 16-bit linear photographs; Normal_gt.mat optional, only reported "
         "against). Writes normals.exr, normal.png, albedo.exr, albedo.png, material.json, scene.json and "
-        "report.json into OUTDIR, all or nothing.",
+        "report.json into OUTDIR, all or nothing (and rho_s.exr, shininess.exr with --specular pixel or clusters, "
+        "clusters.png with clusters).",
     )
     p.add_argument("folder", metavar="FOLDER")
     p.add_argument("--out", required=True, metavar="OUTDIR", help="output folder (made when it does not exist)")
     p.add_argument("--images", metavar="LIST", help="comma-separated 0-based indices into filenames.txt and/or file names (default: all)")
-    p.add_argument("--specular", choices=("shared", "none"), default="shared", help="one specular lobe for the object (default) or none")
+    p.add_argument("--specular", choices=("shared", "clusters", "pixel", "none"), default="shared",
+                   help="one specular lobe for the object (default), one per cluster of pixels, one per pixel "
+                   "(a smoothness prior), or none")
+    p.add_argument("--clusters", type=int, metavar="K",
+                   help="with --specular clusters: the number of clusters (default: chosen by held-out RSS, 1 to 4)")
     p.add_argument("--exponent", choices=("fit", "phong"), default="fit",
                    help="the normal stage's diffuse fall-off: fitted (default) or Lambert's cosine")
     p.add_argument("--skirt", type=float, default=0.0, metavar="S2",
@@ -99,12 +104,18 @@ def run(args) -> int:
         _bad("--executor dask / --scheduler: run tiles, they need --tile PIXELS")
     if args.workers < 1:
         _bad(f"--workers: must be >= 1, got {args.workers}")
+    if args.clusters is not None and args.specular != "clusters":
+        _bad(f"--clusters: needs --specular clusters (got --specular {args.specular})")
+    if args.clusters is not None and args.clusters < 1:
+        _bad(f"--clusters: must be a number of clusters >= 1, got {args.clusters}")
+    if args.tile is not None and args.specular in ("clusters", "pixel"):
+        _bad(f"--tile: --specular {args.specular} is not tiled; use --specular shared or none")
     if args.tile is not None and (args.smooth > 0 or args.anchors):
         _bad("--tile: the normal field's prior is not tiled: add --smooth 0 --no-anchors")
     from ._capture import photometric_stereo
 
     start = time.perf_counter()
-    capture = photometric_stereo(args.folder, _images(args.images), specular=args.specular,
+    capture = photometric_stereo(args.folder, _images(args.images), specular=args.specular, clusters=args.clusters,
                                  exponent=args.exponent, iterations=args.iterations, skirt=args.skirt,
                                  smooth=args.smooth, anchors=args.anchors, tile=args.tile,
                                  executor="dask" if args.scheduler else args.executor, workers=args.workers,

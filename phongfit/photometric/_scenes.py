@@ -20,12 +20,13 @@ def capture_camera(h: int, w: int) -> OrthographicCamera:
 
 
 def capture_material(capture) -> Material:
-    return Material(
-        rho_a=np.array(0.0),
-        rho_d=np.asarray(capture.rho_d, np.float64),
-        rho_s=np.asarray(capture.rho_s, np.float64),
-        shininess=np.array(float(capture.shininess)),
-    )
+    """The capture's material: `rho_d` a map; the lobe shared (values) or, for
+    clusters and per-pixel lobes, `rho_s` `(H, W, 3)` and `shininess` `(H, W)` maps."""
+    if capture.specular in ("clusters", "pixel"):
+        rho_s, shininess = capture.specular_maps()
+    else:
+        rho_s, shininess = np.asarray(capture.rho_s, np.float64), np.array(float(capture.shininess))
+    return Material(rho_a=np.array(0.0), rho_d=np.asarray(capture.rho_d, np.float64), rho_s=rho_s, shininess=shininess)
 
 
 def capture_scenes(capture, directions=None, intensities=None) -> list:

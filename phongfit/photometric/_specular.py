@@ -198,6 +198,8 @@ def _padded(clusters):
 
 def _kmeans(features, k, iterations=KMEANS_ITERATIONS):
     """Labels (P,) of k-means with farthest-point seeds (deterministic)."""
+    if len(features) < k:
+        return np.arange(len(features), dtype=np.int32)
     x = (features - features.mean(0)) / np.maximum(features.std(0), 1e-12)
     centres = [x[np.argmin(np.sum((x - np.median(x, 0)) ** 2, 1))]]
     for _ in range(1, k):

@@ -18,9 +18,16 @@ from .. import _signals
 from ..io._image import save_image
 from ._solve import status_names
 
-__all__ = ["save_capture", "report", "FILES"]
+__all__ = ["save_capture", "report", "FILES", "MAP_FILES", "files_of"]
 
 FILES = ("normals.exr", "normal.png", "albedo.exr", "albedo.png", "material.json", "scene.json", "report.json")
+#: Written beside FILES when the lobe varies: per pixel, or per cluster (with the labels).
+MAP_FILES = {"pixel": ("rho_s.exr", "shininess.exr"), "clusters": ("rho_s.exr", "shininess.exr", "clusters.png")}
+
+
+def files_of(capture) -> tuple:
+    """The files a capture's folder holds."""
+    return FILES + MAP_FILES.get(capture.specular, ())
 
 
 def _json(path, data) -> None:
@@ -68,6 +75,7 @@ def report(capture) -> dict:
             f"{capture.options.get('outlier', 0):g} robust standard deviations (1.4826 median |r|)",
         },
         "material": capture.material,
+        "specular_info": capture.specular_info,
         "diffuse_exponent": capture.diffuse_exponent,
         "skirt": capture.skirt,
         "prior": capture.prior,
@@ -88,6 +96,31 @@ def _start_error(capture):
     return np.mean(np.degrees(np.arccos(c))[capture.mask])
 
 
+def _scene_lobe(capture) -> dict:
+    if capture.specular in MAP_FILES:
+        return {"rho_s": {"path": "rho_s.exr"}, "shininess": {"path": "shininess.exr"}}
+    return capture.material
+
+
+def _exr_grey(path, plane) -> None:
+    """A one-channel (Y) float32 EXR: a scalar map (docs/conventions.md section 10)."""
+    import OpenEXR
+
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, {"Y": np.ascontiguousarray(np.asarray(plane, np.float32))}) as f:
+        f.write(path)
+
+
+def _png_labels(path, labels) -> None:
+    """Cluster labels as a grey PNG: label + 1 (0 off the fitted pixels), 8-bit (16 past 254 clusters)."""
+    import imagecodecs
+
+    codes = np.asarray(labels) + 1
+    codes = codes.astype(np.uint8 if codes.max(initial=0) < 256 else np.uint16)
+    with open(path, "wb") as f:
+        f.write(imagecodecs.png_encode(np.ascontiguousarray(codes)))
+
+
 def scene_dict(capture) -> dict:
     """scene.json: the capture under its first photograph's light, naming the maps."""
     h, w = capture.shape
@@ -98,7 +131,7 @@ def scene_dict(capture) -> dict:
                    "height_world": float(h), "near": 0.5, "far": 1.5, "width": w, "height": h},
         "lights": [{"type": "directional", "direction": [-float(x) for x in d], "L_a": [0, 0, 0],
                     "L_d": [float(x) for x in e], "L_s": [float(x) for x in e]}],
-        "material": {"rho_a": 0.0, "rho_d": {"path": "albedo.exr"}, **capture.material},
+        "material": {"rho_a": 0.0, "rho_d": {"path": "albedo.exr"}, **_scene_lobe(capture)},
         "shading": "phong",
         "components": ["diffuse"] if capture.specular == "none" else ["diffuse", "specular"],
         "background": [0, 0, 0],
@@ -113,8 +146,16 @@ def _write_all(capture, tmp, plot_name=None) -> None:
     rho_d = np.where(capture.mask[..., None], capture.rho_d, 0).astype(np.float32)
     save_image(os.path.join(tmp, "albedo.exr"), rho_d)
     save_image(os.path.join(tmp, "albedo.png"), np.concatenate([rho_d, capture.mask[..., None].astype(np.float32)], -1))
-    _json(os.path.join(tmp, "material.json"), {**capture.material, "specular": capture.specular,
-                                                "units": "photo / 65535 per unit light intensity"})
+    material = {**capture.material, "specular": capture.specular, "units": "photo / 65535 per unit light intensity"}
+    if capture.specular in MAP_FILES:
+        rho_s, shininess = capture.specular_maps()
+        save_image(os.path.join(tmp, "rho_s.exr"), rho_s.astype(np.float32))
+        _exr_grey(os.path.join(tmp, "shininess.exr"), shininess)
+    if capture.specular == "clusters":
+        _png_labels(os.path.join(tmp, "clusters.png"), np.where(capture.mask, capture.clusters, -1))
+        material["standard_errors"] = (capture.specular_info or {}).get("standard_errors")
+        material["maps"] = "rho_s.exr and shininess.exr: each pixel's cluster's lobe; clusters.png: label + 1 (0: none)"
+    _json(os.path.join(tmp, "material.json"), material)
     _json(os.path.join(tmp, "scene.json"), scene_dict(capture))
     _json(os.path.join(tmp, "report.json"), report(capture))
     if plot_name is not None:
@@ -139,7 +180,8 @@ def save_capture(capture, folder, plot=None) -> list[str]:
         with _signals.critical():
             tmp = tempfile.mkdtemp(prefix="." + os.path.basename(folder) + ".", suffix=".tmp", dir=parent)
         _write_all(capture, tmp, plot_name)
-        written = [os.path.join(folder, f) for f in FILES]
+        files = files_of(capture)
+        written = [os.path.join(folder, f) for f in files]
         with _signals.critical():
             if plot_name is not None:
                 shutil.move(os.path.join(tmp, plot_name), plot)
@@ -150,7 +192,7 @@ def save_capture(capture, folder, plot=None) -> list[str]:
                 os.rename(tmp, folder)
                 tmp = None
             else:
-                for f in FILES:
+                for f in files:
                     os.replace(os.path.join(tmp, f), os.path.join(folder, f))
         return written + ([plot] if plot else [])
     finally:
