@@ -44,8 +44,15 @@ CONFIGS = [
     ("refined + smoothing 8 px + anchors (default)", {"iterations": 2}),
     ("refined + smoothing 10 px + anchors", {"iterations": 2, "smooth": 10.0}),
     ("refined + skirt + smoothing 8 px + anchors", {"iterations": 2, "skirt": 10.0}),
+    # The specular modes (phongfit/photometric/_specular.py), each on the default's normals.
+    ("default, specular clusters, K chosen", {"iterations": 2, "specular": "clusters"}),
+    ("default, specular clusters, K = 2", {"iterations": 2, "specular": "clusters", "clusters": 2}),
+    ("default, specular clusters, K = 3", {"iterations": 2, "specular": "clusters", "clusters": 3}),
+    ("default, specular pixel", {"iterations": 2, "specular": "pixel"}),
 ]
 DEFAULT_ROW = 9
+#: --modes: the default and the specular modes, interleaved round by round.
+MODE_ROWS = (9, 12, 13, 14, 15)
 
 
 def held_out(capture, data, ids):
@@ -77,6 +84,9 @@ def main():
     ap.add_argument("--repeats", type=int, default=3, help="timed solves per configuration (median)")
     ap.add_argument("--quick", action="store_true", help="the default configuration only")
     ap.add_argument("--rows", help="comma-separated row numbers of CONFIGS to run (0-based; default: all)")
+    ap.add_argument("--modes", action="store_true",
+                    help="the default and the specular modes (rows 9, 12-15), their timed solves interleaved "
+                    "(round r runs every row once), with fit_seconds also as a ratio to the default's")
     ap.add_argument("--split", choices=("even", "mod4"), default="even",
                     help="fit on the even positions and predict the odd (default), or fit on positions 0, 3 mod 4 "
                     "and predict 1, 2 mod 4 (a second split, to check what was tuned on the first)")
@@ -100,11 +110,17 @@ def main():
     print(f"reference: uniform material on the ground-truth normals, split {args.split}, held-out {ref:.4f} ({ref_seconds:.2f} s)")
     rows = []
     rows_run = [CONFIGS[int(i)] for i in args.rows.split(",")] if args.rows else CONFIGS
-    for label, kw in CONFIGS[DEFAULT_ROW : DEFAULT_ROW + 1] if args.quick else rows_run:
-        times = []
-        for _ in range(args.repeats):
-            cap = pf.photometric_stereo(data, **kw)
-            times.append(cap.fit_seconds)
+    if args.modes:
+        rows_run = [CONFIGS[i] for i in MODE_ROWS]
+    chosen = CONFIGS[DEFAULT_ROW : DEFAULT_ROW + 1] if args.quick else rows_run
+    # Paired, interleaved rounds: every configuration once per round (the load moves).
+    caps, timings = {}, {label: [] for label, _ in chosen}
+    for _ in range(args.repeats):
+        for label, kw in chosen:
+            caps[label] = pf.photometric_stereo(data, **kw)
+            timings[label].append(caps[label].fit_seconds)
+    for label, kw in chosen:
+        cap, times = caps[label], timings[label]
         err = cap.angular_error()[cap.mask]
         half = pf.photometric_stereo(data, images=fit_ids, **kw)
         row = {
@@ -112,12 +128,24 @@ def main():
             "fit_seconds": float(np.median(times)), "fit_seconds_all": times, "compile_seconds": cap.compile_seconds,
             "mean_deg": float(np.mean(err)), "median_deg": float(np.median(err)),
             "held_out": held_out(half, data, test_ids), "in_sample_half": held_out(half, data, fit_ids),
-            "shininess": cap.shininess, "rho_s": [float(x) for x in cap.rho_s], "p": cap.diffuse_exponent,
-            "outliers": int(cap.outliers.sum()),
+            "p": cap.diffuse_exponent, "outliers": int(cap.outliers.sum()), "specular": cap.specular,
         }
+        if cap.specular in ("shared", "none"):
+            row.update(shininess=float(cap.shininess), rho_s=[float(x) for x in cap.rho_s])
+        elif cap.specular == "clusters":
+            row.update(shininess=[float(x) for x in cap.shininess], rho_s=np.asarray(cap.rho_s).tolist(),
+                       k=cap.specular_info["k"], k_half=half.specular_info["k"],
+                       criterion=cap.specular_info.get("held_out_rss"))
+        else:
+            s_map = np.log(cap.shininess[cap.mask])
+            row.update(shininess_median=float(np.exp(np.median(s_map))), no_highlight=cap.specular_info["no_highlight"])
         rows.append(row)
+        base = timings.get(CONFIGS[DEFAULT_ROW][0])
+        if base:
+            row["fit_seconds_ratio"] = float(np.median(np.asarray(times) / np.asarray(base)))
+        extra = f"  ratio {row['fit_seconds_ratio']:.2f}" if base else ""
         print(f"{label:40s} {row['fit_seconds']:6.2f} s  mean {row['mean_deg']:.3f}  median {row['median_deg']:.3f}  "
-              f"held-out {row['held_out']:.4f}  s {row['shininess']:.0f}  p {row['p']:.3f}", flush=True)
+              f"held-out {row['held_out']:.4f}  K {row.get('k', '-')}/{row.get('k_half', '-')}{extra}", flush=True)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     print(f"peak resident memory {peak:.2f} GiB")
     os.makedirs(args.out, exist_ok=True)

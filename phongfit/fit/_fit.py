@@ -59,8 +59,9 @@ def _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol,
             raise FitError(f"material.{name}: a texture is fitted by pf.fit only (fit_many fits values)")
         if getattr(s.mesh, "normal_map", None) is not None:
             raise FitError("mesh.normal_map: pf.fit does not take a normal-mapped mesh yet (render does)")
-    if any(np.ndim(s.material.rho_d) >= 2 for s in scenes):
-        raise FitError("material.rho_d: a per-pixel map is not fitted by pf.fit (pf.photometric_stereo fits maps)")
+    for name in ("rho_d", "rho_s", "shininess"):
+        if any(np.ndim(getattr(s.material, name)) >= 2 for s in scenes if name not in s.material.textures):
+            raise FitError(f"material.{name}: a per-pixel map is not fitted by pf.fit (pf.photometric_stereo fits maps)")
     if len(targets) != len(scenes):
         raise FitError(f"target: {len(scenes)} scene(s) but {len(targets)} target(s)")
     if len(masks) != len(scenes):

@@ -449,7 +449,7 @@ def _apply_prior(out, data, pix, sat, smooth, anchors, mat_fn, margs):
     return {**out, **mat, "normals": n_out}, info
 
 
-def _varying_lobes(out, margs, specular, clusters, pix, shape):
+def _varying_lobes(out, margs, specular, clusters, pix, shape, labels=None):
     """The clusters' or the pixels' lobes on the normals `out` holds (_specular)."""
     from ._specular import cluster_material, pixel_material
 
@@ -458,7 +458,7 @@ def _varying_lobes(out, margs, specular, clusters, pix, shape):
     n = jnp.asarray(out["normals"], Yj.dtype)
     used = out["used"]
     if specular == "clusters":
-        got, info = cluster_material(n, Yj, used, d, E, out["rho_d"], fitted, clusters)
+        got, info = cluster_material(n, Yj, used, d, E, out["rho_d"], fitted, clusters, labels)
     else:
         Y = np.asarray(Yj)
         r = out["model"] - Y
@@ -467,6 +467,37 @@ def _varying_lobes(out, margs, specular, clusters, pix, shape):
                                    pix, shape)
     got["rho_d"] = np.where(fitted[None], got["rho_d"], 0)
     return {**out, **got}, info
+
+
+#: Rounds of (the varying lobes, the normals under them) before the prior.
+OWN_ROUNDS = 2
+
+
+def _own_lobes(out, margs, specular, clusters, pix, shape):
+    """Before the prior: the varying lobes on the normal stage's normals, then those
+    normals again under each pixel's own lobe (`_specular.refine_normals`; not for
+    one cluster, which is the shared fit), then the shared material on them (what
+    the prior measures its smoothing against). Returns (out, record, labels)."""
+    from ._specular import joint_clusters, refine_normals
+
+    _, Yj, usable, d, E, idx, _ = margs
+    fitted = out["status"] == 0
+    labels, info = None, None
+    for _ in range(OWN_ROUNDS):
+        got, round_info = _varying_lobes(out, margs, specular, clusters, pix, shape, labels)
+        info = round_info if info is None else info
+        labels = got.get("labels")
+        if specular == "clusters" and got["rho_s"].shape[0] == 1:
+            return out, info, labels
+        if specular == "clusters":
+            n, _, _ = joint_clusters(out["normals"], Yj, out["used"], d, E, got["rho_s"], got["shininess"],
+                                     float(out["exponent"]), labels, fitted)
+            out = {**out, "normals": n}
+            continue
+        rho_s, s = got["rho_s"], got["shininess"]
+        n = refine_normals(out["normals"], Yj, out["used"], d, E, rho_s, s, float(out["exponent"]), fitted)
+        out = {**out, "normals": n}
+    return out, info, labels
 
 
 def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular="shared", smooth=0.0,
@@ -498,12 +529,17 @@ def fit_capture(data: CaptureData, cfg: SolveConfig, dtype=np.float32, specular=
     _, Yj, usable_j, d_j, E_j, idx_j, _ = margs
     mat = mat_fn(jnp.asarray(out["normals"]), Yj, usable_j, d_j, E_j, idx_j, jnp.asarray(fitted0))
     out.update({k: np.asarray(v) for k, v in jax.block_until_ready(mat).items()})
+    spec_info, labels = None, None
+    if specular in ("clusters", "pixel"):
+        out, spec_info, labels = _own_lobes(out, margs, specular, clusters, pix, data.shape)
+        mat = mat_fn(jnp.asarray(out["normals"]), Yj, usable_j, d_j, E_j, idx_j, jnp.asarray(fitted0))
+        out.update({k: np.asarray(v) for k, v in jax.block_until_ready(mat).items()})
     prior_info = None
     if prior:
         out, prior_info = _apply_prior(out, data, pix, sat, smooth, anchors, mat_fn, margs)
-    spec_info = None
     if specular in ("clusters", "pixel"):
-        out, spec_info = _varying_lobes(out, margs, specular, clusters, pix, data.shape)
+        out, info = _varying_lobes(out, margs, specular, clusters, pix, data.shape, labels)
+        spec_info = {**spec_info, **info}
     fit_seconds = time.perf_counter() - t0
 
     status_p = out["status"].astype(np.int8)

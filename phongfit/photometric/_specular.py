@@ -6,9 +6,10 @@ what changes is the material the capture renders and predicts with.
 
 **Clusters** (`cluster_material`):
 
-1. *Start*: k-means (farthest-point seeds, Lloyd iterations) on the shared fit's
-   diffuse colour, features $(r, g)$ chromaticity and $\log(r + g + b)$, each
-   standardised: materials that differ in lobe usually differ in colour.
+1. *Start*: k-means (Lloyd's iterations from two seedings, the quantiles of the
+   first principal component and farthest points, the lower inertia kept) on the shared fit's
+   diffuse colour, features its $(r, g)$ chromaticity, standardised: materials
+   that differ in lobe usually differ in colour.
 2. *EM by residual*, `EM_ROUNDS` rounds: every cluster's lobe is fitted as the
    shared lobe is (grid and golden-section search in $\log s$, $\rho_s$ in closed
    form, every pixel's $\rho_d$ projected out: the variable projection, blockwise
@@ -53,7 +54,7 @@ __all__ = ["cluster_material", "pixel_material", "pixel_model", "K_MAX"]
 #: clusters=None tries K = 1 .. K_MAX.
 K_MAX = 4
 #: The smallest K whose held-out RSS is within this fraction of the best is chosen.
-K_TOLERANCE = 0.005
+K_TOLERANCE = 0.05
 #: A cluster's lobe is searched on at most this many of its pixels.
 CLUSTER_SCAN = 1024
 #: Rounds of (lobes, reassignment).
@@ -76,6 +77,168 @@ def pixel_model(n, lights, E, rho_d, rho_s, s):
     """The model (3, K, P) with a lobe per pixel: `rho_s` (3, P), `s` (P,)."""
     cos_d, lobe = _terms(_rows(n), lights, s, None)
     return rho_d[:, None, :] * cos_d[None] * E + rho_s[:, None, :] * lobe[None] * E
+
+
+#: LM steps of the normals under each pixel's own lobe (clusters with K > 1, pixel).
+NORMAL_STEPS = 6
+
+
+def _residual(n, Y, w, lights, E, rho_s, s, p):
+    """Weighted residual (3, K, P) of normals `n` (unit or not) with each pixel's lobe
+    (`rho_s` (3, P), `s` (P,)), the diffuse fall-off `p` and rho_d projected out."""
+    from .._numerics import normalize
+
+    cos_d, lobe = _terms(normalize(_rows(n))[0], lights, s, p)
+    a = cos_d[None] * E
+    yt = Y - rho_s[:, None, :] * lobe[None] * E
+    wa = w[None] * a
+    rho_d = jnp.maximum(_safe_div(jnp.sum(wa * yt, 1), jnp.sum(wa * a, 1)), 0)
+    return jnp.sqrt(w)[None] * (rho_d[:, None, :] * a - yt)
+
+
+@jax.jit
+def _refine_normals(n0, Y, w, d, E, rho_s, s, p, fitted):
+    """NORMAL_STEPS steps of Levenberg-Marquardt on every pixel's normal in its
+    tangent plane (2 unknowns a pixel, independent given the lobes), each pixel's
+    own lobe fixed; a pixel keeps a step that lowers its RSS."""
+    from ._solve import _basis
+
+    lights = _lights(d)
+    dt = Y.dtype
+    P = n0.shape[1]
+    model = lambda n: _residual(n, Y, w, lights, E, rho_s, s, p)  # noqa: E731
+
+    def step(_, st):
+        n, lam = st
+        t1, t2 = _basis(n)
+        r, lin = jax.linearize(lambda uv: model(n + uv[0:1] * t1 + uv[1:2] * t2), jnp.zeros((2, P), dt))
+        ju = lin(jnp.zeros((2, P), dt).at[0].set(1))
+        jv = lin(jnp.zeros((2, P), dt).at[1].set(1))
+        huu, huv, hvv = (jnp.sum(a * b, (0, 1)) for a, b in ((ju, ju), (ju, jv), (jv, jv)))
+        gu, gv = jnp.sum(ju * r, (0, 1)), jnp.sum(jv * r, (0, 1))
+        tiny = 1e-12 * (huu + hvv) + 1e-30
+        duu, dvv = huu * (1 + lam) + tiny, hvv * (1 + lam) + tiny
+        det = duu * dvv - huv * huv
+        ok = det > 0
+        det = jnp.where(ok, det, 1)
+        du = jnp.where(ok, (dvv * gu - huv * gv) / det, 0)
+        dv = jnp.where(ok, (duu * gv - huv * gu) / det, 0)
+        m = n - du[None] * t1 - dv[None] * t2
+        m = m / jnp.linalg.norm(m, axis=0, keepdims=True)
+        r1 = model(m)
+        better = (jnp.sum(r1 * r1, (0, 1)) < jnp.sum(r * r, (0, 1))) & jnp.all(jnp.isfinite(r1), (0, 1)) & fitted
+        return jnp.where(better[None], m, n), jnp.where(better, lam * 0.3, lam * 10)
+
+    n, _ = jax.lax.fori_loop(0, NORMAL_STEPS, step, (n0, jnp.full((P,), 1e-3, dt)))
+    return n
+
+
+@jax.jit
+def _joint_clusters(n0, Y, w, d, E, rho_s, log_s, p, labels, idx, fitted):
+    """Levenberg-Marquardt on every pixel's normal (tangent plane, 2 unknowns a
+    pixel) jointly with the clusters' lobes (`rho_s` (C, 3), `log_s` (C,)): the
+    pixels are independent given the lobes, so the normal equations are P 2 x 2
+    blocks bordered by 4C rows, solved through the blocks' Schur complement (on the
+    clusters' scan pixels `idx` for the lobes' step, as `_solve._lm` does for the
+    shared lobe), then every pixel's step at the new lobes."""
+    from ._solve import _basis
+
+    lights = _lights(d)
+    dt = Y.dtype
+    P = n0.shape[1]
+    C = rho_s.shape[0]
+    q = 4 * C
+
+    def model(n, v, Y=Y, w=w, lab=labels):
+        rs, ls = jnp.maximum(v[: 3 * C].reshape(C, 3), 0), v[3 * C :]
+        return _residual(n, Y, w, lights, E, rs[lab].T, jnp.exp(ls[lab]), p)
+
+    def blocks(ju, jv, r, lam):
+        huu, huv, hvv = (jnp.sum(a * b, (0, 1)) for a, b in ((ju, ju), (ju, jv), (jv, jv)))
+        gu, gv = jnp.sum(ju * r, (0, 1)), jnp.sum(jv * r, (0, 1))
+        tiny = 1e-12 * (huu + hvv) + 1e-30
+        duu, dvv = huu * (1 + lam) + tiny, hvv * (1 + lam) + tiny
+        det = duu * dvv - huv * huv
+        ok = det > 0
+        det = jnp.where(ok, det, 1)
+
+        def solve2(bu, bv):
+            return jnp.where(ok, (dvv * bu - huv * bv) / det, 0), jnp.where(ok, (duu * bv - huv * bu) / det, 0)
+
+        return gu, gv, solve2
+
+    def step(_, st):
+        n, v, lam, mu = st
+        t1, t2 = _basis(n)
+        # The lobes' step on the scan pixels (the Schur complement of their blocks).
+        Ys, ws, ns, t1s, t2s, labs = Y[..., idx], w[:, idx], n[:, idx], t1[:, idx], t2[:, idx], labels[idx]
+        Ps = ns.shape[1]
+        f = lambda x: model(ns + x[0][0:1] * t1s + x[0][1:2] * t2s, v + x[1], Ys, ws, labs)  # noqa: E731
+        r, lin = jax.linearize(f, (jnp.zeros((2, Ps), dt), jnp.zeros(q, dt)))
+        ju = lin((jnp.zeros((2, Ps), dt).at[0].set(1), jnp.zeros(q, dt)))
+        jv = lin((jnp.zeros((2, Ps), dt).at[1].set(1), jnp.zeros(q, dt)))
+        gu, gv, solve2 = blocks(ju, jv, r, lam[idx])
+        jt = jax.vmap(lambda e: lin((jnp.zeros((2, Ps), dt), e)))(jnp.eye(q, dtype=dt))  # (q, 3, K, Ps)
+        hut, hvt = jnp.sum(ju[None] * jt, (1, 2)), jnp.sum(jv[None] * jt, (1, 2))
+        flat_t = jt.reshape(q, -1)
+        htt, gt = flat_t @ flat_t.T, flat_t @ r.reshape(-1)
+        xu, xv = solve2(hut, hvt)
+        S = htt - xu @ hut.T - xv @ hvt.T
+        rhs = gt - xu @ gu - xv @ gv
+        S = S + mu * jnp.diag(jnp.diag(S)) + (1e-12 * jnp.trace(S) + 1e-30) * jnp.eye(q, dtype=dt)
+        dv = -jnp.linalg.solve(S, rhs)
+        v_new = v + jnp.where(jnp.all(jnp.isfinite(dv)), dv, 0)
+        v_new = v_new.at[: 3 * C].set(jnp.maximum(v_new[: 3 * C], 0))
+        v_new = v_new.at[3 * C :].set(jnp.clip(v_new[3 * C :], LOG_S_RANGE[0], LOG_S_RANGE[1]))
+        # Every pixel's step at the new lobes.
+        r0 = model(n, v)
+        r, lin = jax.linearize(lambda uv: model(n + uv[0:1] * t1 + uv[1:2] * t2, v_new), jnp.zeros((2, P), dt))
+        ju = lin(jnp.zeros((2, P), dt).at[0].set(1))
+        jv = lin(jnp.zeros((2, P), dt).at[1].set(1))
+        gu, gv, solve2 = blocks(ju, jv, r, lam)
+        du, dv2 = solve2(gu, gv)
+        m = n - du[None] * t1 - dv2[None] * t2
+        m = m / jnp.linalg.norm(m, axis=0, keepdims=True)
+        r1 = model(m, v_new)
+        old, new = jnp.sum(r0 * r0, (0, 1)), jnp.sum(r1 * r1, (0, 1))
+        better = (new < old) & jnp.all(jnp.isfinite(r1), (0, 1)) & fitted
+        keep = jnp.sum(jnp.where(better, new, old)) < jnp.sum(old)
+        better = better & keep
+        return (jnp.where(better[None], m, n), jnp.where(keep, v_new, v), jnp.where(better, lam * 0.3, lam * 10),
+                jnp.where(keep, mu * 0.3, mu * 10))
+
+    v0 = jnp.concatenate([rho_s.reshape(-1), log_s])
+    n, v, _, _ = jax.lax.fori_loop(0, JOINT_STEPS, step, (n0, v0, jnp.full((P,), 1e-3, dt), jnp.asarray(1e-3, dt)))
+    return n, jnp.maximum(v[: 3 * C].reshape(C, 3), 0), v[3 * C :]
+
+
+#: Joint LM steps of the normals and the clusters' lobes.
+JOINT_STEPS = 6
+
+
+def joint_clusters(n, Y, used, d, E, rho_s, s, p, labels, fitted):
+    """The normals (3, P) and the clusters' lobes refined jointly (numpy out)."""
+    with numerics():
+        dt = Y.dtype
+        C = rho_s.shape[0]
+        idx, valid = _scan(labels, C, C, fitted)
+        sel = idx[valid].astype(np.int32)
+        w = jnp.asarray(used, dt) * jnp.asarray(fitted, dt)[None]
+        out = _call(_joint_clusters, jnp.asarray(n, dt), Y, w, d, E, jnp.asarray(rho_s, dt),
+                    jnp.asarray(np.log(s), dt), jnp.asarray(p, dt), jnp.asarray(labels, jnp.int32),
+                    jnp.asarray(sel), jnp.asarray(fitted))
+        return tuple(np.asarray(x) for x in out)
+
+
+def refine_normals(n, Y, used, d, E, rho_s, s, p, fitted):
+    """The normals (3, P) again under each pixel's lobe: `rho_s` (3, P), `s` (P,),
+    the normal stage's diffuse exponent `p` (numpy out)."""
+    with numerics():
+        dt = Y.dtype
+        w = jnp.asarray(used, dt) * jnp.asarray(fitted, dt)[None]
+        out = _call(_refine_normals, jnp.asarray(n, dt), Y, w, d, E, jnp.asarray(rho_s, dt), jnp.asarray(s, dt),
+                    jnp.asarray(p, dt), jnp.asarray(fitted))
+        return np.asarray(out)
 
 
 def _pixel_fit(n, Y, w, lights, E, rho_s, s):
@@ -185,6 +348,8 @@ def warm(Y, d, mode, clusters):
         else:
             progs = [(_curves, (n, Ys, w, dd, E, _spec((3,), dt), _spec((3,), dt), _spec((PIXEL_GRID,), dt))),
                      (_pixel_final, (n, Ys, w, dd, E, _spec((3, P), dt), _spec((P,), dt)))]
+        progs.append((_refine_normals, (n, Ys, w, dd, E, _spec((3, P), dt), _spec((P,), dt), _spec((), dt),
+                                        _spec((P,), bool))))
         for fn, args in progs:
             key = (fn, tuple((tuple(a.shape), str(a.dtype)) for a in args))
             if key not in _COMPILED:
@@ -196,29 +361,42 @@ def _padded(clusters):
     return K_MAX if clusters is None else max(int(clusters), 1)
 
 
-def _kmeans(features, k, iterations=KMEANS_ITERATIONS):
-    """Labels (P,) of k-means with farthest-point seeds (deterministic)."""
-    if len(features) < k:
-        return np.arange(len(features), dtype=np.int32)
-    x = (features - features.mean(0)) / np.maximum(features.std(0), 1e-12)
-    centres = [x[np.argmin(np.sum((x - np.median(x, 0)) ** 2, 1))]]
-    for _ in range(1, k):
-        dist = np.min([np.sum((x - c) ** 2, 1) for c in centres], 0)
-        centres.append(x[np.argmax(dist)])
-    centres = np.array(centres)
+def _lloyd(x, centres, iterations):
     labels = np.zeros(len(x), np.int32)
     for _ in range(iterations):
         labels = np.argmin(((x[:, None, :] - centres[None]) ** 2).sum(-1), 1).astype(np.int32)
-        for c in range(k):
+        for c in range(len(centres)):
             if np.any(labels == c):
                 centres[c] = x[labels == c].mean(0)
-    return labels
+    inertia = float(np.sum((x - centres[labels]) ** 2))
+    return labels, inertia
+
+
+def _kmeans(features, k, iterations=KMEANS_ITERATIONS):
+    """Labels (P,) of k-means (deterministic): Lloyd's iterations from two seedings,
+    the quantiles of the features' first principal component and farthest points
+    from the median, the one of lower inertia kept."""
+    if len(features) < k:
+        return np.arange(len(features), dtype=np.int32)
+    x = (features - features.mean(0)) / np.maximum(features.std(0), 1e-12)
+    axis = np.linalg.svd(x - x.mean(0), full_matrices=False)[2][0]
+    t = x @ axis
+    qs = np.quantile(t, (np.arange(k) + 0.5) / k)
+    seeds = [np.array([x[np.argmin(np.abs(t - q))] for q in qs])]
+    far = [x[np.argmin(np.sum((x - np.median(x, 0)) ** 2, 1))]]
+    for _ in range(1, k):
+        far.append(x[np.argmax(np.min([np.sum((x - c) ** 2, 1) for c in far], 0))])
+    seeds.append(np.array(far))
+    runs = [_lloyd(x, c.copy(), iterations) for c in seeds]
+    return min(runs, key=lambda r: r[1])[0]
 
 
 def _features(rho_d):
-    """(P, 3) k-means features of rho_d (3, P): chromaticity r, g and log brightness."""
+    """(P, 2) k-means features of rho_d (3, P): its chromaticity r, g (brightness left
+    out: shading's errors and a highlight leaking into rho_d move it most)."""
+    rho_d = np.asarray(rho_d, np.float64)
     total = np.maximum(rho_d.sum(0), 1e-12)
-    return np.stack([rho_d[0] / total, rho_d[1] / total, np.log(total)], 1)
+    return np.stack([rho_d[0] / total, rho_d[1] / total], 1)
 
 
 def _scan(labels, k, C, fitted, limit=CLUSTER_SCAN):
@@ -275,11 +453,13 @@ def _held_out_rss(n, Y, w_fit, w_test, d, E, rho_s, s, labels):
     return float(np.sum(np.asarray(w_test)[None] * r * r))
 
 
-def cluster_material(n, Y, used, d, E, rho_d0, fitted, clusters):
+def cluster_material(n, Y, used, d, E, rho_d0, fitted, clusters, labels=None):
     """The clusters' material on fixed normals `n` (3, P) (device arrays in the
     solve's layout: Y (3, K, P), used (K, P), d (K, 3), E (3, K, 1)); `rho_d0`
     (3, P) the shared fit's (for the start), `fitted` (P,) bool, `clusters` K or
-    None (chosen). Returns a dict of numpy arrays and the choice's record."""
+    None (chosen); `labels` (P,): a previous call's assignment to start from (K
+    then is its count, not chosen again). Returns a dict of numpy arrays and the
+    choice's record."""
     with numerics():
         w = jnp.asarray(used, Y.dtype) * jnp.asarray(fitted, Y.dtype)[None]
         feats = _features(np.asarray(rho_d0)[:, fitted])
@@ -291,7 +471,10 @@ def cluster_material(n, Y, used, d, E, rho_d0, fitted, clusters):
             lab[fitted] = _kmeans(feats, k) if k > 1 else 0
             return lab
 
-        if clusters is None:
+        if labels is not None:
+            k_chosen = int(labels.max(initial=0)) + 1
+            labels_for = lambda k: labels  # noqa: E731
+        elif clusters is None:
             K = Y.shape[1]
             even = jnp.asarray((np.arange(K) % 2 == 0)[:, None], Y.dtype)
             w_fit, w_test = w * even, w * (1 - even)
