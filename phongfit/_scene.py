@@ -522,8 +522,9 @@ class Material(eqx.Module):
 
     rho_a: Coefficient | Texture
     rho_d: MapCoefficient | Texture
-    rho_s: MapCoefficient | Texture
-    shininess: Float[Leaf, ""] | Float[Leaf, "H W"] | Texture
+    # Maps' sizes named apart, so that a mismatch reaches check_material_maps's one line.
+    rho_s: Coefficient | Float[Leaf, "Hs Ws"] | Float[Leaf, "Hs Ws 3"] | Texture
+    shininess: Float[Leaf, ""] | Float[Leaf, "Hn Wn"] | Texture
     bsdf_json: str | None = eqx.field(static=True, default=None)
 
     @property

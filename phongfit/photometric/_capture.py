@@ -230,7 +230,7 @@ def photometric_stereo(
     images=None,
     *,
     specular: str = "shared",
-    clusters: int | None = None,
+    clusters=None,
     exponent: str = "fit",
     iterations: int = 2,
     final: int = 0,

@@ -54,7 +54,7 @@ __all__ = ["cluster_material", "pixel_material", "pixel_model", "K_MAX"]
 #: clusters=None tries K = 1 .. K_MAX.
 K_MAX = 4
 #: The smallest K whose held-out RSS is within this fraction of the best is chosen.
-K_TOLERANCE = 0.05
+K_TOLERANCE = 0.10
 #: A cluster's lobe is searched on at most this many of its pixels.
 CLUSTER_SCAN = 1024
 #: Rounds of (lobes, reassignment).
