@@ -12,6 +12,9 @@ run time, for the start and each refinement (docs/photos.md's table).
   ground-truth normals, on the same split.
 - fit_seconds: the solve alone (median of `--repeats` after the compiled one);
   peak memory: the process's maximum resident set (ru_maxrss).
+- `--modes`: the default against `specular="clusters"` (K chosen, K = 2, 3) and
+  `specular="pixel"`, the timed solves interleaved round by round, fit_seconds
+  also as the median ratio to the default's in the same round.
 
 Writes experiments/out/photometric_stereo/results_SPLIT.json. The machine it runs on is
 shared: timings move with the load, which the output records.

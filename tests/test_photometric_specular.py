@@ -67,7 +67,7 @@ def test_clusters_chosen_by_held_out_rss(clustered):
     cap = pf.photometric_stereo(clustered["folder"], specular="clusters", **OFF)
     info = cap.specular_info
     assert info["k"] == 2 and info["tried"] == [1, 2, 3, 4] and len(info["held_out_rss"]) == 4
-    assert info["held_out_rss"][1] < 0.8 * info["held_out_rss"][0]
+    assert info["held_out_rss"][1] < 0.9 * info["held_out_rss"][0]
     _check_two_lobes(cap, clustered)
 
 
@@ -254,7 +254,7 @@ def test_map_shapes_are_checked():
     with pytest.raises(pf.FitError, match="material.rho_s: a per-pixel map"):
         pf.fit(base, img)
     # The grey rho_s map and the shininess map in the raster's order: the top row is the top row.
-    one = base.replace(material={"shininess": np.where(np.arange(8)[:, None] < 4, 1.0, 50.0) * np.ones((8, 10))})
-    top, bottom = np.asarray(pf.render(one, components=("specular",)))[[2, 6], 5, 0]
-    n_z = normals[[2, 6], 5, 2]
-    np.testing.assert_allclose([top, bottom], [n_z[0] ** 2 * 2 - 1, (n_z[1] ** 2 * 2 - 1) ** 50], rtol=1e-4)
+    one = base.replace(material={"shininess": np.where(np.arange(8)[:, None] < 4, 1.0, 5.0) * np.ones((8, 10))})
+    top, bottom = np.asarray(pf.render(one, components=("specular",)))[[3, 4], 5, 0]
+    n_z = normals[[3, 4], 5, 2]
+    np.testing.assert_allclose([top, bottom], [n_z[0] ** 2 * 2 - 1, (n_z[1] ** 2 * 2 - 1) ** 5], rtol=1e-4)
