@@ -90,7 +90,7 @@ def test_parity_textured(textured_scenes, name, shading, components):
     assert passes(stats, shading), f"{name} ({what}), {shading}, {_label(components)}: {describe(stats)}"
 
 
-NORMAL_MAP_NAMES = ("normal_map_rgb_map", "normal_map_grey_oblique", "normal_map_uniform")
+NORMAL_MAP_NAMES = ("normal_map_rgb_map", "normal_map_grey_oblique", "normal_map_lobe_maps", "normal_map_uniform")
 
 
 @pytest.fixture(scope="module")
@@ -102,8 +102,9 @@ def normal_map_scenes(tmp_path_factory, gl_available):
 @pytest.mark.parametrize("name", NORMAL_MAP_NAMES)
 def test_parity_normal_map(normal_map_scenes, name, components):
     """Normal-map geometry (fragment_normal_map.glsl), with an RGB and a grey rho_d
-    map and without: the Phong scheme's thresholds (the only scheme it takes;
-    rho_a, rho_s and shininess are values on this geometry, as in `pf.render`)."""
+    map, with rho_d, rho_s and shininess maps, and without: the Phong scheme's
+    thresholds (the only scheme it takes; rho_a is a value on this geometry, as in
+    `pf.render`)."""
     from phongfit.gl import render_glsl
 
     scene, what = normal_map_scenes[name]

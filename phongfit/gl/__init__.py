@@ -3,7 +3,7 @@
 The shaders in phongfit/shaders/ (the seed's file names) run through moderngl on
 a headless EGL context; the images have the layout of `phongfit.render`. It draws
 meshes (every scheme, textures, normal maps) and normal-map geometry
-(`phongfit.NormalMap`, with a per-pixel `rho_d` map or without: a full-screen
+(`phongfit.NormalMap`, with per-pixel `rho_d`, `rho_s`, `shininess` maps or without: a full-screen
 pass, "phong" only). moderngl is imported only when a context is made.
 
     from phongfit.gl import render_glsl

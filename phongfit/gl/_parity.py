@@ -333,6 +333,8 @@ def normal_map_parity_scene_dicts(tmp_dir: str) -> dict:
     np.save(os.path.join(tmp_dir, "normals.npy"), normals)
     np.save(os.path.join(tmp_dir, "mask.npy"), mask)
     np.save(os.path.join(tmp_dir, "rho_d.npy"), _smooth_texture(rng, h, w, 3, 0.1, 0.9))
+    np.save(os.path.join(tmp_dir, "rho_s.npy"), _smooth_texture(rng, h, w, 3, 0.2, 0.9))
+    gloss = _smooth_texture(rng, h, w, 1, 4.0, 90.0)[..., 0]
     geometry = {"normal_map": {"path": "normals.npy", "mask": "mask.npy"}}
     ortho = lambda eye, target=(0, 0, 0): {"projection": "orthographic", "eye": list(eye), "target": list(target),  # noqa: E731
                                            "up": [0, 1, 0], "height_world": 2.0, "near": 0.1, "far": 10.0,
@@ -368,6 +370,23 @@ def normal_map_parity_scene_dicts(tmp_dir: str) -> dict:
             },
             tmp_dir,
             "normal map seen obliquely (camera frame != world), a grey rho_d map inline, a point light, specular gate",
+        ),
+        "normal_map_lobe_maps": (
+            {
+                **geometry,
+                "camera": ortho([0.4, 0.3, 2.0], [0.0, 0.1, 0.0]),
+                "lights": [
+                    {"type": "directional", "direction": [0.4, -0.3, -1.0], "L_a": [0.1, 0.1, 0.1],
+                     "L_d": [0.6, 0.7, 0.8], "L_s": [1.0, 0.9, 0.8]},
+                    {"type": "point", "position": [-1.5, 0.5, 2.0], "L_a": [0.0, 0.0, 0.0], "L_d": [0.4, 0.3, 0.2],
+                     "L_s": [0.7, 0.7, 0.9]},
+                ],
+                "material": {"rho_a": 0.2, "rho_d": {"path": "rho_d.npy"}, "rho_s": {"path": "rho_s.npy"},
+                             "shininess": gloss.tolist()},
+                "shading": "phong",
+            },
+            tmp_dir,
+            "normal map seen obliquely, rho_d and rho_s (RGB) maps from files, a shininess map (4 to 90) inline, two lights",
         ),
         "normal_map_uniform": (
             {

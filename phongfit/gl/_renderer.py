@@ -63,7 +63,7 @@ _PROGRAMS = {
 #: The texture units of a normal-map pass: the camera-space normals and mask, and
 #: a rho_d map (after the mesh path's units, `_TEXTURED`).
 _PIXEL_NORMALS_UNIT = 5
-_RHO_D_MAP_UNIT = 6
+_MAP_UNITS = {"rho_d": 6, "rho_s": 7, "shininess": 8}  # normal-map geometry's material maps
 
 _EGL_HINT = "install Mesa's EGL and GL drivers, e.g. apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri"
 
@@ -393,20 +393,23 @@ class GLRenderer:
         mask = np.asarray(geometry.mask, bool)[::-1, :, None]
         self._pixel_texture("normals", np.concatenate([normals, mask], -1)).use(location=_PIXEL_NORMALS_UNIT)
         prog["pixel_normals"].value = _PIXEL_NORMALS_UNIT
-        rho_d = np.asarray(m.rho_d, np.float64)
-        mapped = rho_d.ndim >= 2
-        self._set(prog, "textured", int(mapped))
-        for name in ("rho_a", "rho_s"):
-            self._set(prog, name, _rgb(getattr(m, name)))
-            self._set(prog, f"{name}_textured", 0)
-        self._set(prog, "shininess", float(m.shininess))
-        self._set(prog, "rho_d_textured", int(mapped))
-        if mapped:
-            texels = rho_d[::-1] if rho_d.ndim == 3 else np.broadcast_to(rho_d[::-1, :, None], (h, w, 3))
-            self._pixel_texture("rho_d", texels).use(location=_RHO_D_MAP_UNIT)
-            self._set(prog, "rho_d_texture", _RHO_D_MAP_UNIT)
-        else:
-            self._set(prog, "rho_d", _rgb(rho_d))
+        maps = {}
+        for name in ("rho_d", "rho_s", "shininess"):  # a value, or a map of the image's size
+            value = np.asarray(getattr(m, name), np.float64)
+            if value.ndim >= 2:
+                value = value[::-1]  # top row first -> window row 0 first
+                maps[name] = value if value.ndim == 3 else np.broadcast_to(value[..., None], (h, w, 1 if name == "shininess" else 3))
+        self._set(prog, "textured", int(bool(maps)))
+        self._set(prog, "rho_a", _rgb(m.rho_a))
+        self._set(prog, "rho_a_textured", 0)
+        for name in ("rho_d", "rho_s", "shininess"):
+            self._set(prog, f"{name}_textured", int(name in maps))
+            if name in maps:
+                unit = _MAP_UNITS[name]
+                self._pixel_texture(name, maps[name]).use(location=unit)
+                self._set(prog, f"{name}_texture", unit)
+            else:
+                self._set(prog, name, float(m.shininess) if name == "shininess" else _rgb(getattr(m, name)))
         for name, value in normal_map_uniforms(camera).items():
             self._set(prog, name, value)
         self._set_shading(prog, scene, components)

@@ -1,7 +1,7 @@
 #version 330 core
 /* Normal-map geometry (docs/conventions.md section 8; phongfit/_sources.py
  * NormalMapSource): one shading point per pixel. The camera-space normal and the
- * mask, and a per-pixel rho_d map, are float textures of the image's size read
+ * mask, and per-pixel rho_d, rho_s and shininess maps, are float textures of the image's size read
  * with texelFetch (one texel per pixel, no filtering), row 0 = window row 0. The
  * pixel's world normal is n_x s + n_y u - n_z f, its point the view ray through
  * the pixel's centre on the plane through the target: the orthographic camera's
@@ -31,14 +31,17 @@ void main()
     float y = (2.0 * gl_FragCoord.y / resolution.y - 1.0) * half_extent.y;
     vec3 p = view_target + x * view_side + y * view_up;
     vec3 n = texel.x * view_side + texel.y * view_up - texel.z * view_forward;
-    if (rho_d_textured == 0) {
+    if (textured == 0) {
         colour = vec4(phong_L_f(p, n, eye), 1.0);
-    } else {  // a rho_d map: the lighting factors, the map's texel multiplied in
+    } else {  // maps: the lighting factors at the pixel's shininess, the maps' texels multiplied in
+        float s = shininess_textured != 0 ? texelFetch(shininess_texture, ij, 0).r : shininess;
         vec3 A, D, S;
-        phong_factors(p, n, eye, shininess, A, D, S);
+        phong_factors(p, n, eye, s, A, D, S);
         vec3 L_f = untextured_terms(A, D, S);
-        if (diffuse != 0)
+        if (diffuse != 0 && rho_d_textured != 0)
             L_f += texelFetch(rho_d_texture, ij, 0).rgb * D;
+        if (specular != 0 && rho_s_textured != 0)
+            L_f += texelFetch(rho_s_texture, ij, 0).rgb * S;
         colour = vec4(L_f, 1.0);
     }
 }
