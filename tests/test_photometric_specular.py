@@ -187,12 +187,17 @@ def test_pixel_recovers_a_smooth_shininess_field(smooth_field, dtype):
 def test_pixel_files(smooth_field, tmp_path):
     cap = pf.photometric_stereo(smooth_field["folder"], specular="pixel", **OFF)
     out = tmp_path / "out"
-    cap.save(out)
+    out.mkdir()
+    (out / "clusters.png").write_bytes(b"an earlier clusters capture's labels")
+    cap.save(out)  # into a folder an earlier run of another mode wrote: its labels go
     assert {"rho_s.exr", "shininess.exr"} <= set(os.listdir(out)) and "clusters.png" not in os.listdir(out)
     scene = pf.load_scene(out / "scene.json")
     np.testing.assert_allclose(np.asarray(scene.material.shininess), cap.specular_maps()[1], rtol=1e-6)
     report = json.loads((out / "report.json").read_text())
     assert report["specular_info"]["no_highlight"] == cap.specular_info["no_highlight"]
+    shared = pf.photometric_stereo(smooth_field["folder"], **OFF)
+    shared.save(out)  # a shared lobe over it: no lobe maps left behind
+    assert not {"rho_s.exr", "shininess.exr"} & set(os.listdir(out))
 
 
 # -- bad input ----------------------------------------------------------------------------

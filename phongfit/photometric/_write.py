@@ -194,6 +194,10 @@ def save_capture(capture, folder, plot=None) -> list[str]:
             else:
                 for f in files:
                     os.replace(os.path.join(tmp, f), os.path.join(folder, f))
+                # another mode's lobe maps from an earlier run would contradict material.json
+                for f in sorted({m for names in MAP_FILES.values() for m in names} - set(files)):
+                    with contextlib.suppress(FileNotFoundError):
+                        os.remove(os.path.join(folder, f))
         return written + ([plot] if plot else [])
     finally:
         if tmp is not None:
