@@ -111,9 +111,8 @@ def _check(scenes, free, solver, truth, progress, max_steps):
     first = scenes[0].material.rho_d
     for i, s in enumerate(scenes):
         m = s.material
-        for name in ("rho_a", "rho_s", "shininess"):
-            if isinstance(getattr(m, name), Texture):
-                raise FitError(f"material.{name}: pf.fit fits a rho_d texture only (a {name} texture is rendered, not fitted yet)")
+        if isinstance(m.rho_a, Texture):
+            raise FitError("material.rho_a: pf.fit does not fit a rho_a texture (a rho_a texture is rendered, not fitted yet)")
         if not isinstance(m.rho_d, Texture):
             raise FitError("material.rho_d: a joint textured fit needs the same rho_d texture in every scene")
         if m.rho_d.shape != first.shape or m.rho_d.wrap != first.wrap:
@@ -455,6 +454,10 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
         raise FitError(str(err)) from None
     if len(targets) != len(scenes):
         raise FitError(f"target: {len(scenes)} scene(s) but {len(targets)} target(s)")
+    if any(isinstance(getattr(s.material, k), Texture) for s in scenes for k in ("rho_s", "shininess")):
+        from ._texshine import fit_specular_textures  # textured rho_s / shininess: a joint LM
+
+        return fit_specular_textures(scenes, targets, masks, names, dt=dt, max_steps=max_steps, saturation=saturation)
     m0 = scenes[0].material
     start = {"rho_a": m0.rho_a, "rho_d": m0.rho_d, "rho_s": m0.rho_s, "shininess": m0.shininess}
     fixed = {k: (np.asarray(v, np.float64) if k != "rho_d" else None) for k, v in start.items()}

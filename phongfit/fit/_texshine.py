@@ -1,0 +1,661 @@
+r"""Fitting textured `rho_s` and `shininess` with a textured `rho_d`: a joint
+Levenberg-Marquardt over every texel, on the host with sparse direct solves.
+
+`fit_textured` (`_textured.py`) comes here when the start material's `rho_s` or
+`shininess` is a `Texture` (docs/textures.md, "Fitting textures"). At a fitted
+pixel $p$ (one sample per pixel) and channel $c$,
+
+$$I_{pc} = D_{pc}\, \rho_d(p)_c + \rho_{a,c} A_c + \rho_s(p)_c\, S_{pc}, \qquad
+  S_{pc} = \textstyle\sum_k \pi_{pk} \sum_l L_{s,lc}\, w_{lq} \exp(s_q \log x_{lq}),$$
+
+with $\rho_d(p)$, $\rho_s(p)$ the textures sampled at the pixel's texture
+coordinates (four bilinear taps, `_texture.taps`), the sum over $k$ the scheme's
+gather of its shading points $q = q_{pk}$ to the pixel (`_model.factors_at_points`:
+one point for Phong, three vertices for Gouraud, the provoking vertex for flat),
+$w_{lq}$ the specular weight (attenuation, visibility) and $x_{lq} = \max(-r\cdot
+e, 0)$ there, and $s_q = \sum_a \omega_{qa} \exp(u_{j_{qa}})$ the shininess texture
+sampled at the *point's* texture coordinates (`_texturing`: the lighting factors
+are computed where the scheme computes them; the reflectances are sampled per
+fragment). $u = \log s$ per texel, as the fitter fits log-shininess everywhere.
+
+**Unknowns**: the texels of `rho_d` and of a free textured `rho_s` (1 or 3
+channels), the log-shininess texels, and the free values (`rho_a`, a `rho_s` or
+`shininess` value: each a 1x1 "texture" whose one tap has weight 1). Given $u$ the
+image is linear in all but $u$.
+
+**Why a joint LM, not alternation**: `rho_s` sets a highlight's height and $u$ its
+width at the same pixels, so alternating between them converges slowly; the joint
+Gauss-Newton matrix $J^T J$ couples them exactly. It is sparse (a pixel couples
+its 4 taps of each texture and the $4K$ shininess taps of its points: per block a
+9-point stencil for Phong), assembled from COO triplets: the constant part (the
+`rho_d` and `rho_a` columns) once, the `rho_s` and $u$ columns at each iteration,
+entries below `DROP` times their block's largest left out of the matrix (they
+only change the step, not the fixed point: the gradient $J^T r$ is exact). It is
+factored by SuperLU (symmetric mode) with Marquardt's damping $\mu\,\mathrm{diag}$,
+and a Tikhonov term of `TIKHONOV` times each block's median diagonal towards the
+start; $u$ stays inside `S_BOUNDS` (a step is clipped there) and a step is taken
+only when it lowers the RSS ($\mu$ / 3 on success, x 4 on failure). It stops when
+the largest step in $u$ and in the texels is below `XTOL`, the RSS below
+$10^{-28}$ of $\|y\|^2$, or after `max_steps`. Then the undetermined shininess
+texels go back to the start, the linear unknowns are solved again exactly (one
+Gauss-Newton step is exact for them), and the undetermined `rho_d` and `rho_s`
+texels go back to the start.
+
+**Undetermined texels**: `rho_d` by `_textured`'s rule (the diffuse normal
+equations' diagonal and variance inflation). A `rho_s` or shininess texel is
+undetermined when its diagonal of $J^T J$ (at the fitted values) is below
+`SPECULAR_DETERMINED` times the `SPECULAR_QUANTILE` quantile of that diagonal over
+the texels some pixel touches: a highlight's sensitivity decays like
+$x^s$ away from its peak, so a median over every touched texel would be set by
+the lobes' tails. (No variance-inflation test for them.)
+
+**Standard errors** ($\sigma^2 = \text{RSS} / (n - p)$): `rho_d` as in
+`_textured`; `rho_s` and shininess texels $\sigma / \sqrt{(J^T J)_{kk}}$ (the error
+were their neighbours known: a lower bound), times $s$ for the shininess (delta
+method in $u$); the free values $\sigma \sqrt{[(J^T J)^{-1}]_{kk}}$; `inf` for the
+undetermined.
+"""
+
+import math
+import time
+
+import numpy as np
+
+from .. import _prepare
+from .._prepare import FrameProgram
+from .._shading import group_order
+from .._texture import Texture, taps
+from ._model import check_target, factors_at_points, used_pixels
+from ._params import FitError
+from ._report import FitResult, jsonable
+from ._varpro import S_BOUNDS
+
+#: A rho_s or shininess texel is determined when its diagonal of J^T J is at least this
+#: fraction of the SPECULAR_QUANTILE quantile of the diagonal over the touched texels.
+SPECULAR_DETERMINED = 0.02
+SPECULAR_QUANTILE = 0.9
+#: Entries of the varying Jacobian columns below this fraction of their block's largest
+#: are left out of J^T J (not of the gradient).
+DROP = 1e-8
+#: Tikhonov term towards the start, relative to each block's median diagonal.
+TIKHONOV = 1e-10
+#: The largest step (in u = log s and in the texels) at which the iterations stop.
+XTOL = 1e-9
+#: The iterations stop when an accepted step lowers the RSS by less than this fraction
+#: (the first stage, one rho_s and one shininess value, by STAGE1_RTOL), or the RSS is
+#: below RSS_FLOOR times the targets' sum of squares (1e4 times that after a refused step).
+RTOL = 1e-10
+STAGE1_RTOL = 1e-3
+RSS_FLOOR = 1e-28
+#: The damping's floor, relative to each block's quantile of the diagonal.
+DAMP_FLOOR = 1e-2
+#: The largest step in u per iteration.
+MAX_DU = 2.0
+
+
+def _factors(frame):
+    """`factors_at_points` and the taps of the textured parameters: rho_d and rho_s
+    at the fragments' texture coordinates, shininess at the points'."""
+    import jax.numpy as jnp
+
+    out = list(factors_at_points(frame))
+    at = frame.points()
+    m = frame.material
+    u, v = at.recipe.fragment_uv(at.raster, at.points)
+    for name in ("rho_d", "rho_s"):
+        tex = getattr(m, name)
+        if isinstance(tex, Texture):
+            tp = taps(tex.texels.shape[:2], u, v, tex.wrap)
+            out += [jnp.stack(tp.index), jnp.stack(tp.weight)]
+    if isinstance(m.shininess, Texture):
+        pts = at.points
+        pu, pv = (jnp.broadcast_to(a, pts.shape).reshape(-1) for a in pts.uv)
+        tp = taps(m.shininess.texels.shape[:2], pu, pv, m.shininess.wrap)
+        out += [jnp.stack(tp.index), jnp.stack(tp.weight)]
+    return tuple(out)
+
+
+_program = FrameProgram(_factors)
+
+
+def _one_tap(n):
+    w = np.zeros((n, 4))
+    w[:, 0] = 1.0
+    return np.zeros((n, 4), np.int64), w
+
+
+class View:
+    """One scene's fitted pixels (host, float64): the diffuse and ambient factors, the
+    specular factors at the points the pixels gather, and the taps of each texture.
+    `D, A, y, taps, weights, n` are what `_textured._Problem` reads (rho_d's taps)."""
+
+    def __init__(self, scene, target, mask, dtype, saturation, what):
+        tgt = check_target(scene, target, what)
+        frame = _prepare.prepare(scene, dtype=dtype)
+        programs = _program._cache_size()
+        t0 = time.perf_counter()
+        out = [np.asarray(a) for a in _program(frame)]
+        self.compile_seconds = time.perf_counter() - t0 if _program._cache_size() > programs else 0.0
+        cosd, sw, logx, idx, wts, cov = out[:6]
+        rest = out[6:]
+        back = np.argsort(np.asarray(group_order(scene.lights)))
+        cosd, sw, logx = cosd[back], sw[back], logx[back]
+        H, W = scene.camera.height, scene.camera.width
+        K = idx.shape[-1]
+        cov_p = cov[::-1].reshape(H, W).astype(np.float64)
+        self.used, self.counts = used_pixels(tgt, cov_p, mask, saturation, H, W)
+        sel = np.flatnonzero(self.used.ravel())
+        q = idx[::-1].reshape(H * W, K)[sel]
+        pw = wts[::-1].reshape(H * W, K)[sel].astype(np.float64)
+        L_a, L_d, L_s = (np.reshape([np.asarray(getattr(li, k), np.float64) for li in scene.lights], (-1, 3))
+                         for k in ("L_a", "L_d", "L_s"))
+        self.D = np.einsum("lnk,nk->ln", cosd[:, q].astype(np.float64), pw).T @ L_d  # (n, 3)
+        self.A = np.broadcast_to(L_a.sum(0), self.D.shape).copy() if "ambient" in scene.components else np.zeros_like(self.D)
+        self.specular = "specular" in scene.components
+        pts, inv = np.unique(q, return_inverse=True)
+        self.q, self.pw = inv.reshape(q.shape), pw  # (n, K): into this view's points
+        self.sw = sw[:, pts].astype(np.float64)  # (L, Q)
+        self.logx = logx[:, pts].astype(np.float64)
+        self.L_s = L_s
+        self.Q = len(pts)
+        frag = lambda a: np.stack([x[::-1].ravel()[sel] for x in a], 1)  # noqa: E731 -- raster order -> top first
+        m = scene.material
+        self.taps, self.weights = frag(rest[0]).astype(np.int64), frag(rest[1]).astype(np.float64)
+        rest = rest[2:]
+        if isinstance(m.rho_s, Texture):
+            self.s_taps, self.s_weights = frag(rest[0]).astype(np.int64), frag(rest[1]).astype(np.float64)
+            rest = rest[2:]
+        else:
+            self.s_taps, self.s_weights = _one_tap(len(sel))
+        if isinstance(m.shininess, Texture):
+            self.u_taps = np.stack([x[pts] for x in rest[0]], 1).astype(np.int64)  # (Q, 4)
+            self.u_weights = np.stack([x[pts] for x in rest[1]], 1).astype(np.float64)
+        else:
+            self.u_taps, self.u_weights = _one_tap(self.Q)
+        rows = tgt.reshape(H * W, tgt.shape[2])[sel, :3].astype(np.float64)
+        self.y = rows - np.asarray(scene.background, np.float64) * (1 - cov_p.ravel()[sel])[:, None]
+        self.n = len(sel)
+
+    def lobes(self, s_q):
+        """At the points, shininess s_q (Q,): `E` (Q, 3), the specular factor, and
+        `G` (Q, 3), its derivative in log s times 1 / s (sum_l L_s w log x x^s)."""
+        if not self.specular:
+            z = np.zeros((self.Q, 3))
+            return z, z
+        with np.errstate(under="ignore"):
+            xs = self.sw * np.exp(s_q[None, :] * self.logx)  # (L, Q); log x <= 0, s > 0: no overflow
+        return xs.T @ self.L_s, (xs * self.logx).T @ self.L_s
+
+
+class _Block:
+    """A group of linear unknowns: `K` texels of `C` channels, sampled at the pixels
+    with `taps`, `weights` (N, 4), times a factor (N, 3)."""
+
+    def __init__(self, name, start, taps_, weights):
+        self.name = name
+        t = np.asarray(start, np.float64)
+        self.shape = t.shape
+        self.C = 1 if t.ndim < 3 and t.size == 1 else (t.shape[-1] if t.ndim == 3 else t.size)
+        self.t0 = t.reshape(-1, self.C).copy()
+        self.K = len(self.t0)
+        self.taps, self.weights = taps_, weights
+
+    def sample(self, t):
+        """(N, C): the block at the pixels."""
+        return np.einsum("na,nac->nc", self.weights, t[self.taps])
+
+    def entries(self, factor, off):
+        """The Jacobian's COO triplets (row, col, value) of the block: row 3p + c."""
+        n = len(self.taps)
+        p = np.arange(n)
+        rows, cols, vals = [], [], []
+        for c in range(3):
+            cc = c if self.C == 3 else 0
+            for a in range(4):
+                rows.append(3 * p + c)
+                cols.append(off + self.taps[:, a] * self.C + cc)
+                vals.append(factor[:, c] * self.weights[:, a])
+        return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+
+
+class _Joint:
+    """The stacked views and the joint nonlinear least squares (module docstring)."""
+
+    def __init__(self, views, start, free):
+        cat = lambda f: np.concatenate([f(v) for v in views])  # noqa: E731
+        self.views = views
+        self.D, self.A, self.y = cat(lambda v: v.D), cat(lambda v: v.A), cat(lambda v: v.y)
+        self.N = len(self.y)
+        ones = _one_tap(self.N)
+        self.free = free
+        self.start = start
+        blocks = {"rho_d": _Block("rho_d", start["rho_d"].texels, cat(lambda v: v.taps), cat(lambda v: v.weights))}
+        s_tex = isinstance(start["rho_s"], Texture)
+        rs = start["rho_s"].texels if s_tex else start["rho_s"]
+        rs_block = _Block("rho_s", rs, *((cat(lambda v: v.s_taps), cat(lambda v: v.s_weights)) if s_tex else ones))
+        if "rho_a" in free:
+            blocks["rho_a"] = _Block("rho_a", start["rho_a"], *ones)
+        self.rho_a_fixed = None if "rho_a" in free else np.broadcast_to(np.asarray(start["rho_a"], np.float64), (3,))
+        self.rho_s = rs_block
+        if "rho_s" in free:
+            blocks["rho_s"] = rs_block
+        self.blocks = blocks
+        # the points of every view, stacked; each pixel's points offset into them
+        offs = np.cumsum([0] + [v.Q for v in views])
+        self.q = np.concatenate([v.q + o for v, o in zip(views, offs[:-1])])
+        self.pw = cat(lambda v: v.pw)
+        sh = start["shininess"]
+        if isinstance(sh, Texture):
+            self.u_taps = np.concatenate([v.u_taps for v in views])
+            self.u_weights = np.concatenate([v.u_weights for v in views])
+        else:
+            self.u_taps, self.u_weights = _one_tap(int(offs[-1]))
+        self.qoffs = offs
+        s0 = np.asarray(sh.texels if isinstance(sh, Texture) else sh, np.float64).reshape(-1)
+        self.u_shape = np.shape(sh.texels) if isinstance(sh, Texture) else ()
+        self.u0 = np.log(s0)
+        self.u_free = "shininess" in free
+        self.lo, self.hi = math.log(S_BOUNDS[0]), math.log(S_BOUNDS[1])
+        # the unknowns' layout: the linear blocks, then u
+        self.offs, n = {}, 0
+        for name, b in blocks.items():
+            self.offs[name] = n
+            n += b.K * b.C
+        self.n_lin = n
+        self.n_u = len(self.u0) if self.u_free else 0
+        self.n = n + self.n_u
+
+    # -- the model --------------------------------------------------------------
+    def lobes(self, u):
+        s = np.einsum("qa,qa->q", self.u_weights, np.exp(u[self.u_taps]))
+        E, G = zip(*(v.lobes(s[a:b]) for v, a, b in zip(self.views, self.qoffs[:-1], self.qoffs[1:])))
+        return np.concatenate(E), np.concatenate(G)
+
+    def specular(self, E):
+        return np.einsum("nk,nkc->nc", self.pw, E[self.q])
+
+    def predict(self, state):
+        E, _ = self.lobes(state["u"])
+        S = self.specular(E)
+        pred = self.D * self.blocks["rho_d"].sample(state["rho_d"])
+        pred = pred + S * self.rho_s.sample(state["rho_s"])
+        if self.rho_a_fixed is not None:
+            pred = pred + self.A * self.rho_a_fixed
+        else:
+            pred = pred + self.A * self.blocks["rho_a"].sample(state["rho_a"])
+        return pred
+
+    def rss(self, state):
+        r = self.predict(state) - self.y
+        return float(np.sum(r * r)), r
+
+    def factor(self, name, S):
+        return {"rho_d": self.D, "rho_a": self.A, "rho_s": S}[name]
+
+    def jacobian(self, state, which=None):
+        """COO triplets of J at `state` (rows 3p + c): the linear blocks `which` (all by
+        default) and, when u is free, u's columns."""
+        E, G = self.lobes(state["u"])
+        S = self.specular(E)
+        rows, cols, vals = [], [], []
+        for name, b in self.blocks.items():
+            if which is not None and name not in which:
+                continue
+            r_, c_, v_ = b.entries(self.factor(name, S), self.offs[name])
+            rows.append(r_), cols.append(c_), vals.append(v_)
+        if self.u_free and (which is None or "u" in which):
+            R = self.rho_s.sample(state["rho_s"])  # (N, C_s)
+            R = np.broadcast_to(R, (self.N, 3))
+            es = np.exp(state["u"])
+            p = np.arange(self.N)
+            for k in range(self.q.shape[1]):
+                qk = self.q[:, k]
+                for a in range(4):
+                    j = self.u_taps[qk, a]
+                    base = self.pw[:, k] * self.u_weights[qk, a] * es[j]
+                    for c in range(3):
+                        rows.append(3 * p + c)
+                        cols.append(self.n_lin + j)
+                        vals.append(R[:, c] * G[qk, c] * base)
+        return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+
+    def gram(self, state, which=None):
+        """(J^T J as CSC, gradient J^T r, r, rss) with small entries dropped from J^T J."""
+        import scipy.sparse as sp
+
+        rss, r = self.rss(state)
+        rows, cols, vals = self.jacobian(state, which)
+        g = np.bincount(cols, weights=vals * r.ravel()[rows], minlength=self.n)
+        big = np.abs(vals) > DROP * max(np.max(np.abs(vals), initial=0.0), np.finfo(np.float64).tiny)
+        J = sp.csr_matrix((vals[big], (rows[big], cols[big])), shape=(3 * self.N, self.n))
+        self.touched = np.bincount(cols, weights=vals * vals, minlength=self.n) > 0
+        return (J.T @ J).tocsc(), g, r, rss
+
+    # -- the state as one vector -------------------------------------------------
+    def pack(self, state):
+        parts = [state[name].ravel() for name in self.blocks]
+        if self.u_free:
+            parts.append(state["u"])
+        return np.concatenate(parts)
+
+    def unpack(self, x, state):
+        out = dict(state)
+        for name, b in self.blocks.items():
+            o = self.offs[name]
+            out[name] = x[o : o + b.K * b.C].reshape(b.K, b.C)
+        if self.u_free:
+            out["u"] = np.clip(x[self.n_lin :], self.lo, self.hi)
+        return out
+
+
+def _lm(prob, state, max_steps, ts, history, rtol=RTOL):
+    """Levenberg-Marquardt from `state` (module docstring): `(state, converged, reason,
+    iterations)`."""
+    yy = float(np.sum(prob.y**2))
+    linear_only = not prob.u_free
+    mu = 0.0 if linear_only else 1e-3
+    converged, reason = False, f"the maximum number of steps was reached (max_steps={max_steps})"
+    iterations = 0
+    rss = prob.rss(state)[0]
+    H, g, _, _ = prob.gram(state)
+    diag = H.diagonal()
+    active = prob.touched  # (an unknown whose entries are all dropped is damped by the floor)
+    lam = _block_lam(prob, diag)
+    floor = _block_floor(prob, diag)
+    x0 = prob.pack(_start_state(prob))
+    while iterations < max_steps:
+        iterations += 1
+        x = prob.pack(state)
+        try:
+            step, _, _ = _solve_step(H, g + lam * (x - x0), active, mu, lam, floor)
+        except RuntimeError:  # a singular damped matrix: more damping
+            mu = max(mu * 4, 1e-6)
+            continue
+        if prob.u_free:
+            step[prob.n_lin :] = np.clip(step[prob.n_lin :], -MAX_DU, MAX_DU)
+        cand = prob.unpack(x + step, state)
+        rss_new = prob.rss(cand)[0]
+        history.append({"t": time.perf_counter() - ts, "rmse": math.sqrt(max(min(rss, rss_new), 0) / (3 * prob.N))})
+        if np.isfinite(rss_new) and rss_new <= rss:
+            moved = float(np.max(np.abs(prob.pack(cand) - x), initial=0.0))
+            small = rss - rss_new <= rtol * rss
+            state, rss = cand, rss_new
+            mu = mu / 3
+            if linear_only or moved < XTOL or small or rss <= RSS_FLOOR * yy:
+                converged, reason = True, "the solver met its tolerances"
+                break
+            H, g, _, _ = prob.gram(state)
+        else:
+            mu = max(mu * 4, 1e-6)
+            if mu > 1e12 or rss <= 1e4 * RSS_FLOOR * yy:
+                converged, reason = True, "the solver met its tolerances (no step lowers the RSS)"
+                break
+    return state, converged, reason, iterations
+
+
+def _block_floor(prob, diag):
+    """The damping's floor: DAMP_FLOOR times each block's SPECULAR_QUANTILE quantile
+    of the touched diagonal (a weakly seen texel is damped as a well seen one)."""
+    out = np.zeros(prob.n)
+    spans = [(prob.offs[n], prob.offs[n] + b.K * b.C) for n, b in prob.blocks.items()]
+    if prob.u_free:
+        spans.append((prob.n_lin, prob.n))
+    for a, b in spans:
+        d = diag[a:b]
+        touched = d > 0
+        out[a:b] = DAMP_FLOOR * (np.quantile(d[touched], SPECULAR_QUANTILE) if touched.any() else 0.0)
+    return out
+
+
+def _solve_step(H, g, active, mu, lam, floor=None):
+    """The damped Gauss-Newton step over the active unknowns:
+    -(H + mu max(diag H, floor) + lam)^-1 g."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    idx = np.flatnonzero(active)
+    Ha = H[idx][:, idx]
+    d = Ha.diagonal() if floor is None else np.maximum(Ha.diagonal(), floor[idx])
+    M = (Ha + sp.diags(mu * d + lam[idx])).tocsc()
+    lu = splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    step = np.zeros(len(g))
+    step[idx] = -lu.solve(g[idx])
+    return step, lu, idx
+
+
+def _block_lam(prob, diag):
+    """TIKHONOV times each block's median diagonal over its touched unknowns."""
+    lam = np.zeros(prob.n)
+    spans = [(prob.offs[n], prob.offs[n] + b.K * b.C) for n, b in prob.blocks.items()]
+    if prob.u_free:
+        spans.append((prob.n_lin, prob.n))
+    for a, b in spans:
+        d = diag[a:b]
+        touched = d > 0
+        lam[a:b] = TIKHONOV * (np.median(d[touched]) if touched.any() else 0.0)
+    return lam
+
+
+def _specular_determined(d):
+    """SPECULAR_DETERMINED times the SPECULAR_QUANTILE quantile of the touched
+    texels' diagonal, as a mask (module docstring)."""
+    touched = d > 0
+    if not touched.any():
+        return np.zeros(len(d), bool)
+    ref = np.quantile(d[touched], SPECULAR_QUANTILE)
+    return touched & (d >= SPECULAR_DETERMINED * ref)
+
+
+def check(scenes, names):
+    """What this path refuses beyond `_textured._check` (one line each)."""
+    m0 = scenes[0].material
+    for name in ("rho_s", "shininess"):
+        p0 = getattr(m0, name)
+        for i, s in enumerate(scenes):
+            p = getattr(s.material, name)
+            if isinstance(p, Texture) != isinstance(p0, Texture) or (
+                    isinstance(p0, Texture) and (p.shape != p0.shape or p.wrap != p0.wrap)):
+                raise FitError(f"material.{name}: scene {i}'s {name} is not scene 0's kind of texture: a joint fit shares one texture")
+        if isinstance(p0, Texture):
+            if name not in names:
+                raise FitError(f"free: a {name} texture is fitted with the others: free needs {name} (a fixed {name} texture is not taken)")
+            if not all("specular" in s.components for s in scenes):
+                raise FitError(f"material.{name}: a texture is fitted through the specular term: every scene needs the specular component")
+            if name == "shininess" and p0.channels != 1:
+                raise FitError(f"material.shininess: a texture of the exponent s has 1 channel, this one has {p0.channels}")
+            if name == "rho_s" and p0.channels not in (1, 3):
+                raise FitError(f"material.rho_s: a {p0.channels}-channel texture is not fitted (give 1, grey, or 3, RGB)")
+
+
+def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, saturation):
+    """`fit` of scenes whose rho_d and rho_s and/or shininess are textures."""
+    from scipy.sparse.linalg import splu
+
+    from ._textured import _Problem
+
+    check(scenes, names)
+    m0 = scenes[0].material
+    start = {"rho_a": m0.rho_a, "rho_d": m0.rho_d, "rho_s": m0.rho_s, "shininess": m0.shininess}
+    t0 = time.perf_counter()
+    whats = ["target"] if len(scenes) == 1 else [f"target[{i}]" for i in range(len(scenes))]
+    views = [View(sc, tg, mk, dt, saturation, w) for sc, tg, mk, w in zip(scenes, targets, masks, whats)]
+    for w, v in zip(whats, views):
+        if v.n == 0:
+            raise FitError(f"{w}: no pixel is left to fit ({v.counts})")
+    compile_seconds = sum(v.compile_seconds for v in views)
+    raster_seconds = time.perf_counter() - t0 - compile_seconds
+    ts = time.perf_counter()
+    free = [n for n in names if n != "rho_d"]
+    # rho_d's determined texels and standard errors: the diffuse normal equations
+    diffuse = _Problem(views, start, {}, [])
+    prob = _Joint(views, start, set(names))
+    history = []
+    if prob.u_free and (isinstance(start["rho_s"], Texture) or isinstance(start["shininess"], Texture)):
+        # Stage 1: one rho_s and one shininess value (the textures' means) with the
+        # texels of rho_d, to start the texels' iterations near the highlights' shape.
+        start1 = dict(start)
+        for name in ("rho_s", "shininess"):
+            if isinstance(start[name], Texture):
+                t = np.asarray(start[name].texels, np.float64).reshape(-1, start[name].channels)
+                start1[name] = float(np.exp(np.mean(np.log(t)))) if name == "shininess" else (
+                    float(t.mean()) if t.shape[1] == 1 else t.mean(0).tolist())
+        prob1 = _Joint(views, start1, set(names))
+        state1, _, _, it1 = _lm(prob1, _start_state(prob1), max_steps, ts, history, rtol=STAGE1_RTOL)
+        state = _start_state(prob)
+        state = {k: v.copy() for k, v in state.items()}
+        state["rho_d"] = state1["rho_d"]
+        if "rho_a" in state1:
+            state["rho_a"] = state1["rho_a"]
+        state["rho_s"] = np.broadcast_to(state1["rho_s"].reshape(1, -1), state["rho_s"].shape).copy()
+        state["u"] = np.full(state["u"].shape, state1["u"][0])
+    else:
+        state, it1 = {k: v.copy() for k, v in _start_state(prob).items()}, 0
+    state, converged, reason, iterations = _lm(prob, state, max_steps, ts, history)
+    iterations += it1
+    if not np.isfinite(prob.rss(state)[0]):
+        converged, reason = False, "a value is not finite"
+    # Which specular texels the views determine, at the fitted values.
+    H, g, _, _ = prob.gram(state)
+    diag = H.diagonal()
+    active = prob.touched
+    lam = _block_lam(prob, diag)
+    und = {}
+    if "rho_s" in prob.blocks and isinstance(start["rho_s"], Texture):
+        o, b = prob.offs["rho_s"], prob.blocks["rho_s"]
+        d = diag[o : o + b.K * b.C].reshape(b.K, b.C).min(1)
+        und["rho_s"] = ~_specular_determined(d)
+    if prob.u_free and isinstance(start["shininess"], Texture):
+        und["shininess"] = ~_specular_determined(diag[prob.n_lin :])
+    # The linear unknowns again, exactly, at the final u (one undamped step).
+    lin = [n for n in prob.blocks]
+    Hl, gl, _, _ = prob.gram(state, which=lin)
+    act_l = active.copy()
+    act_l[prob.n_lin :] = False
+    x = prob.pack(state)
+    step, _, _ = _solve_step(Hl, gl + lam * (x - prob.pack(_start_state(prob))), act_l, 0.0, lam)
+    state = prob.unpack(x + step, state)
+    state["rho_d"][~diffuse.determined] = prob.blocks["rho_d"].t0[~diffuse.determined]
+    if "rho_s" in und:
+        state["rho_s"][und["rho_s"]] = prob.rho_s.t0[und["rho_s"]]
+    if "shininess" in und:
+        state["u"] = np.where(und["shininess"], prob.u0, state["u"])
+    rss, res = prob.rss(state)
+    fit_seconds = time.perf_counter() - ts
+    # Statistics (module docstring).
+    n_values = 3 * prob.N
+    p = diffuse.C * int(diffuse.determined.sum()) + sum(int((~m).sum()) * (prob.blocks["rho_s"].C if k == "rho_s" else 1)
+                                                        for k, m in und.items())
+    scalars = [n for n in free if not isinstance(start[n], Texture)]
+    p += sum(prob.blocks[n].C if n in prob.blocks else 1 for n in scalars)
+    sigma2 = rss / max(n_values - p, 1)
+    H, _, _, _ = prob.gram(state)
+    diag = H.diagonal()
+    se = {}
+    se_d = np.full((diffuse.K, diffuse.C), np.inf)
+    se_d[diffuse.F] = np.sqrt(sigma2 * np.maximum(diffuse.inv_diag, 1 / diffuse.diag_F))
+    se_d[~diffuse.determined] = np.inf
+    se["rho_d"] = se_d.reshape(start["rho_d"].shape)
+    with np.errstate(divide="ignore"):
+        if "rho_s" in und:
+            o, b = prob.offs["rho_s"], prob.blocks["rho_s"]
+            e = np.sqrt(sigma2 / diag[o : o + b.K * b.C]).reshape(b.K, b.C)
+            e[und["rho_s"]] = np.inf
+            se["rho_s"] = e.reshape(start["rho_s"].shape)
+        if "shininess" in und:
+            e = np.exp(state["u"]) * np.sqrt(sigma2 / diag[prob.n_lin :])
+            e[und["shininess"]] = np.inf
+            se["shininess"] = e.reshape(prob.u_shape)
+    if scalars:
+        idx = np.flatnonzero(diag > 0)
+        lu = splu(H[idx][:, idx].tocsc() + _diag_csc(lam[idx]))
+        pos = {j: i for i, j in enumerate(idx)}
+        for name in scalars:
+            o = prob.offs[name] if name in prob.blocks else prob.n_lin
+            C = prob.blocks[name].C if name in prob.blocks else 1
+            vals = []
+            for c in range(C):
+                if o + c not in pos:
+                    vals.append(math.inf)
+                    continue
+                e = np.zeros(len(idx))
+                e[pos[o + c]] = 1.0
+                v = lu.solve(e)[pos[o + c]]
+                vals.append(math.sqrt(sigma2 * v) if v > 0 else math.inf)
+            vals = [vals[0] * (math.exp(state["u"][0]) if name == "shininess" else 1.0)] if C == 1 else vals
+            se[name] = vals[0] if C == 1 else vals
+    # The material.
+    material = {}
+    warnings = []
+    textures = {}
+    clipped = {}
+    for name in ("rho_a", "rho_d", "rho_s"):
+        if name in prob.blocks or name == "rho_s":
+            t = state[name]
+            neg = np.zeros(t.shape[0], bool) if name not in prob.blocks else np.any(t < 0, 1)
+            if name == "rho_d":
+                neg &= diffuse.determined
+            elif name in und:
+                neg &= ~und[name]
+            clipped[name] = int(np.count_nonzero(neg))
+            t = np.maximum(t, 0)
+            if isinstance(start[name], Texture):
+                material[name] = t.reshape(start[name].shape)
+            else:
+                v = t.reshape(-1)
+                material[name] = float(v[0]) if np.ndim(start[name]) == 0 else v.tolist()
+        else:
+            material[name] = jsonable(np.asarray(start[name], np.float64))
+    s_fit = np.exp(state["u"])
+    material["shininess"] = s_fit.reshape(prob.u_shape) if isinstance(start["shininess"], Texture) else float(s_fit[0])
+    und["rho_d"] = ~diffuse.determined
+    for name in ("rho_d", "rho_s", "shininess"):
+        if not isinstance(start[name], Texture):
+            continue
+        tex = start[name]
+        m = und[name].reshape(tex.shape[:2])
+        textures[name] = {"shape": list(tex.shape), "wrap": tex.wrap, "determined": int((~m).sum()),
+                          "undetermined": int(m.sum()), "undetermined_map": m,
+                          "threshold": 0.05 if name == "rho_d" else SPECULAR_DETERMINED, "tikhonov": TIKHONOV,
+                          "clipped": clipped.get(name, 0)}
+        if m.any():
+            warnings.append(f"{name}: {int(m.sum())} of {m.size} texels are not determined by the views "
+                            f"(kept at their start values; result.textures['{name}']['undetermined_map'])")
+        if clipped.get(name):
+            warnings.append(f"{name}: {clipped[name]} fitted texels came out below 0 and are clipped to 0")
+    sizes = [v.n for v in views]
+    offs = np.cumsum([0] + sizes)
+    pred = res + prob.y
+
+    def model_fn(i):
+        def image():
+            v = views[i]
+            out = np.full(v.used.shape + (3,), np.nan)
+            out[v.used] = pred[offs[i] : offs[i + 1]]
+            return out
+
+        return image
+
+    start_material = {k: (v.texels if isinstance(v, Texture) else jsonable(np.asarray(v, np.float64))) for k, v in start.items()}
+    return FitResult(
+        material=material, converged=bool(converged), reason=reason, iterations=iterations, fit_seconds=fit_seconds,
+        compile_seconds=compile_seconds, raster_seconds=raster_seconds, rmse=math.sqrt(rss / n_values),
+        history=history, history_timing="measured", standard_errors=se, warnings=warnings,
+        pixels=[v.counts for v in views], solver="varpro", free=list(names), dtype=str(np.dtype(dt)),
+        start=start_material, textures=textures, _model=[model_fn(i) for i in range(len(views))], _scene=scenes[0],
+    )
+
+
+def _diag_csc(d):
+    import scipy.sparse as sp
+
+    return sp.diags(d).tocsc()
+
+
+def _start_state(prob):
+    out = {name: b.t0 for name, b in prob.blocks.items()}
+    out["rho_s"] = prob.rho_s.t0
+    out["u"] = prob.u0
+    return out
+
+
+__all__ = ["DROP", "MAX_DU", "SPECULAR_DETERMINED", "SPECULAR_QUANTILE", "TIKHONOV", "View", "XTOL", "fit_specular_textures"]
