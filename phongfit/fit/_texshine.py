@@ -457,10 +457,10 @@ def check(scenes, names):
                     isinstance(p0, Texture) and (p.shape != p0.shape or p.wrap != p0.wrap)):
                 raise FitError(f"material.{name}: scene {i}'s {name} is not scene 0's kind of texture: a joint fit shares one texture")
         if isinstance(p0, Texture):
-            if name not in names:
-                raise FitError(f"free: a {name} texture is fitted with the others: free needs {name} (a fixed {name} texture is not taken)")
             if not all("specular" in s.components for s in scenes):
                 raise FitError(f"material.{name}: a texture is fitted through the specular term: every scene needs the specular component")
+            if name not in names:
+                raise FitError(f"free: a {name} texture is fitted with the others: free needs {name} (a fixed {name} texture is not taken)")
             if name == "shininess" and p0.channels != 1:
                 raise FitError(f"material.shininess: a texture of the exponent s has 1 channel, this one has {p0.channels}")
             if name == "rho_s" and p0.channels not in (1, 3):
@@ -606,6 +606,8 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
         else:
             material[name] = jsonable(np.asarray(start[name], np.float64))
     s_fit = np.exp(state["u"])
+    if "shininess" in und:  # the start's texels exactly (not exp(log s))
+        s_fit[und["shininess"]] = np.asarray(start["shininess"].texels, np.float64).reshape(-1)[und["shininess"]]
     material["shininess"] = s_fit.reshape(prob.u_shape) if isinstance(start["shininess"], Texture) else float(s_fit[0])
     und["rho_d"] = ~diffuse.determined
     for name in ("rho_d", "rho_s", "shininess"):

@@ -1,0 +1,286 @@
+"""`pf.fit` of textured `rho_s` and `shininess` with a textured `rho_d`
+(phongfit/fit/_texshine.py; docs/textures.md, "Fitting textures"): exact recovery
+from phongfit's own renders, the undetermined texels reported and kept, the fit's
+Jacobian against the renderer's derivative, what is refused, the saved files."""
+
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phongfit as pf
+from phongfit._texture import Texture
+from phongfit.fit import _texshine
+from phongfit.testing import check_gradients
+
+DTYPES = (jnp.float32, jnp.float64)
+
+
+def _albedo(h, w, seed=0):
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w] / np.array([h, w])[:, None, None]
+    smooth = 0.5 + 0.25 * np.stack([np.sin(2 * np.pi * 3 * x), np.cos(2 * np.pi * 2 * y), np.sin(2 * np.pi * (x + y))], -1)
+    return np.clip(smooth + 0.05 * rng.standard_normal((h, w, 3)), 0.05, 1.0)
+
+
+def _gloss(h, w, lo=10.0, hi=200.0):
+    """A smooth shininess texture between lo and hi (log-uniform variation)."""
+    y, x = np.mgrid[0:h, 0:w] / np.array([h, w])[:, None, None]
+    f = 0.5 + 0.5 * np.sin(2 * np.pi * x) * np.cos(np.pi * y)
+    return np.exp(np.log(lo) + np.log(hi / lo) * f)[..., None]
+
+
+def _spec(h, w, channels=1, seed=3):
+    return (0.3 + 0.2 * _albedo(h, w, seed))[..., :channels]
+
+
+def _views(n, size, rho_d, rho_s, shininess, *, lights=3, shading="phong", colour=(0.5, 0.5, 0.5)):
+    """n views of a textured uv sphere, each lit by `lights` point lights spread around
+    its camera (so that the highlights cover much of the texture)."""
+    out = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        eye = [3.2 * np.sin(a), 0.8 * np.cos(3 * a), 3.2 * np.cos(a)]
+        ls = []
+        for j in range(lights):
+            b = a + (j - (lights - 1) / 2) * 0.6
+            ls.append({"type": "point", "position": [4 * np.sin(b), 1.5 * (j - 1), 4 * np.cos(b)], "L_a": [0.03] * 3,
+                       "L_d": list(colour), "L_s": [0.6, 0.6, 0.6]})
+        d = {"mesh": {"builtin": "uv_sphere", "rings": 16, "segments": 32},
+             "camera": {"eye": eye, "target": [0, 0, 0], "up": [0, 1, 0], "width": size, "height": size, "fov_y": 40},
+             "lights": ls, "material": {"rho_a": 0.2, "rho_d": 0.5, "rho_s": 0.4, "shininess": 20.0}, "shading": shading}
+        mat = {"rho_d": Texture(rho_d)}
+        for name, v in (("rho_s", rho_s), ("shininess", shininess)):
+            mat[name] = Texture(v) if np.ndim(v) == 3 else v
+        out.append(pf.Scene.from_dict(d).replace(material=mat))
+    return out
+
+
+def _rel(fit, truth, where):
+    return float(np.sqrt(np.sum((np.asarray(fit) - truth)[where] ** 2) / np.sum(truth[where] ** 2)))
+
+
+def _starts(scenes, rho_d, rho_s, shininess):
+    out = []
+    for sc in scenes:
+        m = {"rho_d": Texture(np.full(np.shape(rho_d), 0.3))}
+        m["rho_s"] = Texture(np.full(np.shape(rho_s), 0.1)) if np.ndim(rho_s) == 3 else 0.1
+        m["shininess"] = Texture(np.full(np.shape(shininess), 30.0)) if np.ndim(shininess) == 3 else 30.0
+        out.append(sc.replace(material=m))
+    return out
+
+
+@pytest.fixture(scope="module")
+def shiny():
+    rd, rs, s = _albedo(16, 16), _spec(16, 16), _gloss(16, 16)
+    scenes = _views(4, 48, rd, rs, s)
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    return rd, rs, s, scenes, targets
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
+def test_rho_d_rho_s_and_shininess_textures_are_recovered_exactly(shiny, dtype):
+    rd, rs, s, scenes, targets = shiny
+    starts = _starts(scenes, rd, rs, s)
+    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype)
+    assert r.converged, r.reason
+    assert r.free == ["rho_d", "rho_s", "shininess"] and r.dtype == np.dtype(dtype).name
+    tol = 1e-6 if dtype == jnp.float64 else 1e-4
+    for name, truth, at_least in (("rho_d", rd, 0.4), ("rho_s", rs, 0.1), ("shininess", s, 0.1)):
+        info = r.textures[name]
+        und = info["undetermined_map"]
+        fitted = np.asarray(r.material[name])
+        assert fitted.shape == truth.shape and und.shape == truth.shape[:2]
+        assert np.all(np.isfinite(fitted))
+        assert at_least * und.size < info["determined"] == int((~und).sum()) < und.size
+        assert _rel(fitted, truth, ~und) <= tol, name
+        start = np.asarray(starts[0].material.__getattribute__(name).texels)
+        np.testing.assert_array_equal(fitted[und], start[und])  # kept at the start
+        assert any(w.startswith(f"{name}: {info['undetermined']} of 256 texels are not determined") for w in r.warnings)
+        se = np.asarray(r.standard_errors[name])
+        assert se.shape == truth.shape
+        assert np.all(np.isinf(se[und])) and np.all(np.isfinite(se[~und]))
+    # the fitted material renders the targets where every texel is determined
+    model = r.model_images()[0]
+    used = np.isfinite(model[..., 0])
+    assert np.median(np.abs(model[used] - targets[0][..., :3][used])) < 10 * tol
+    json.dumps(r.to_dict())
+
+
+def test_the_texels_the_highlights_leave_out_are_the_undetermined_ones(shiny):
+    """The shininess texels the fit calls determined are those the highlights cover: the
+    specular image's sensitivity to them; a texel no highlight reaches (the back of
+    the sphere) is undetermined."""
+    rd, rs, s, scenes, targets = shiny
+    r = pf.fit(_starts(scenes, rd, rs, s), targets, free=("rho_d", "rho_s", "shininess"), dtype=jnp.float64)
+    und = r.textures["shininess"]["undetermined_map"]
+    # rho_d's texels are determined wherever a view sees them; more than the specular ones
+    assert r.textures["rho_d"]["determined"] > r.textures["shininess"]["determined"]
+    assert r.textures["shininess"]["threshold"] == _texshine.SPECULAR_DETERMINED
+    assert und[:, :].any() and not und.all()
+
+
+@pytest.mark.parametrize("which", ["rgb_rho_s", "rho_s_value", "shininess_value"])
+def test_other_combinations_are_recovered(which):
+    """An RGB rho_s texture under coloured lights; a textured shininess with a free
+    rho_s value; a textured rho_s with a free shininess value (and a free rho_a)."""
+    rd = _albedo(12, 12, seed=5)
+    rs = _spec(12, 12, 3) if which == "rgb_rho_s" else (0.4 if which == "rho_s_value" else _spec(12, 12))
+    s = 20.0 if which == "shininess_value" else _gloss(12, 12)
+    scenes = _views(4, 40, rd, rs, s, colour=(0.6, 0.45, 0.3) if which == "rgb_rho_s" else (0.5, 0.5, 0.5))
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    free = ("rho_a", "rho_d", "rho_s", "shininess") if which == "shininess_value" else ("rho_d", "rho_s", "shininess")
+    starts = _starts(scenes, rd, rs, s)
+    if which == "shininess_value":
+        starts = [sc.replace(material={"rho_a": 0.05}) for sc in starts]
+    r = pf.fit(starts, targets, free=free, dtype=jnp.float64)
+    assert r.converged, r.reason
+    und = r.textures["rho_d"]["undetermined_map"]
+    assert _rel(r.material["rho_d"], rd, ~und) <= 1e-6
+    if which == "rho_s_value":
+        assert abs(r.material["rho_s"] / 0.4 - 1) < 1e-6 and np.isfinite(r.standard_errors["rho_s"])
+        assert "rho_s" not in r.textures
+    else:
+        und_s = r.textures["rho_s"]["undetermined_map"]
+        assert np.asarray(r.material["rho_s"]).shape == rs.shape
+        assert _rel(r.material["rho_s"], rs, ~und_s) <= 1e-6
+    if which == "shininess_value":
+        assert abs(r.material["shininess"] / 20.0 - 1) < 1e-6 and np.isfinite(r.standard_errors["shininess"])
+        assert abs(r.material["rho_a"] - 0.2) < 1e-6
+    else:
+        und_u = r.textures["shininess"]["undetermined_map"]
+        assert _rel(r.material["shininess"], s, ~und_u) <= 1e-6
+
+
+@pytest.mark.parametrize("shading", ["gouraud", "flat"])
+def test_other_schemes_evaluate_the_shininess_at_their_points(shading):
+    """Gouraud samples the shininess texture at the vertices and flat at the provoking
+    vertex (`_texturing`); the fit's model does the same, so a fit of their renders
+    is exact too."""
+    rd, rs, s = _albedo(8, 8, seed=6), _spec(8, 8), _gloss(8, 8)
+    scenes = _views(4, 40, rd, rs, s, shading=shading)
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    r = pf.fit(_starts(scenes, rd, rs, s), targets, free=("rho_d", "rho_s", "shininess"), dtype=jnp.float64)
+    assert r.converged, r.reason
+    for name, truth in (("rho_d", rd), ("rho_s", rs), ("shininess", s)):
+        und = r.textures[name]["undetermined_map"]
+        assert (~und).sum() > 4
+        assert _rel(r.material[name], truth, ~und) <= 1e-5, name
+
+
+@pytest.mark.parametrize("s_start", [1e-3, 1e5])
+def test_no_nan_from_starts_at_the_ends_of_the_shininess_range(shiny, s_start):
+    rd, rs, s, scenes, targets = shiny
+    starts = [sc.replace(material={"shininess": Texture(np.full(s.shape, s_start))}) for sc in _starts(scenes, rd, rs, s)]
+    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=jnp.float64, max_steps=30)
+    for name in ("rho_d", "rho_s", "shininess"):
+        assert np.all(np.isfinite(np.asarray(r.material[name])))
+        se = np.asarray(r.standard_errors[name])
+        assert not np.any(np.isnan(se))
+    fitted_s = np.asarray(r.material["shininess"])
+    assert np.all((fitted_s >= 1e-3 * (1 - 1e-12)) & (fitted_s <= 1e5 * (1 + 1e-12)))
+    assert np.isfinite(r.rmse)
+
+
+def test_the_fits_jacobian_is_the_renderers_derivative():
+    """The fit's derivatives of the fitted pixels in the rho_s texels and in the log
+    shininess texels (`_texshine._Joint.jacobian`) are pf.render's JVPs (float64),
+    for Phong and Gouraud."""
+    rd, rs, s = _albedo(6, 8, seed=7), _spec(6, 8), _gloss(6, 8)
+    for shading in ("phong", "gouraud"):
+        scene = _views(1, 24, rd, rs, s, shading=shading)[0]
+        target = np.asarray(pf.render(scene, dtype=jnp.float64))
+        view = _texshine.View(scene, target, None, np.float64, None, "target")
+        prob = _texshine._Joint([view], {"rho_a": 0.2, "rho_d": Texture(rd), "rho_s": Texture(rs), "shininess": Texture(s)},
+                                {"rho_d", "rho_s", "shininess"})
+        state = {"rho_d": rd.reshape(-1, 3), "rho_s": rs.reshape(-1, 1), "u": np.log(s.ravel())}
+        assert prob.rss(state)[0] < 1e-20  # the model is the renderer
+        rows, cols, vals = prob.jacobian(state)
+        import scipy.sparse as sp
+
+        J = sp.csr_matrix((vals, (rows, cols)), shape=(3 * prob.N, prob.n))
+        rng = np.random.default_rng(8)
+        ds, du = rng.standard_normal(rs.shape), rng.standard_normal(s.shape)
+
+        def image(t_s, u, scene=scene):
+            return pf.render(scene.replace(material={"rho_s": Texture(t_s), "shininess": Texture(jnp.exp(u))}),
+                             dtype=jnp.float64)[..., :3]
+
+        _, tangent = jax.jvp(image, (jnp.asarray(rs), jnp.asarray(np.log(s))), (jnp.asarray(ds), jnp.asarray(du)))
+        tangent = np.asarray(tangent)[view.used]
+        dx = np.zeros(prob.n)
+        o = prob.offs["rho_s"]
+        dx[o : o + rs.size] = ds.ravel()
+        dx[prob.n_lin :] = du.ravel()
+        mine = (J @ dx).reshape(-1, 3)
+        assert view.n > 100 and np.abs(tangent).max() > 1e-2
+        np.testing.assert_allclose(mine, tangent, rtol=0, atol=1e-10)
+
+
+@pytest.mark.slow
+def test_check_gradients_in_the_rho_s_and_shininess_texels():
+    rd, rs, s = _albedo(4, 8, seed=9), _spec(4, 8), _gloss(4, 8)
+    scene = _views(1, 16, rd, rs, s)[0]
+
+    def render(t_s, t_u):
+        return pf.render(scene.replace(material={"rho_s": Texture(t_s), "shininess": Texture(t_u)}))[..., :3]
+
+    with jax.enable_x64(True):
+        check_gradients(render, rs, s, max_entries=6)
+
+
+def test_what_a_specular_texture_fit_refuses_in_one_line(shiny):
+    rd, rs, s, scenes, targets = shiny
+    sc, tg = scenes[0], targets[0]
+    with pytest.raises(pf.FitError, match=r"^free: a shininess texture is fitted with the others: free needs shininess"):
+        pf.fit(sc, tg, free=("rho_d", "rho_s"))
+    with pytest.raises(pf.FitError, match=r"^free: a rho_s texture is fitted with the others: free needs rho_s"):
+        pf.fit(sc, tg, free=("rho_d", "shininess"))
+    other = sc.replace(material={"shininess": Texture(np.full((8, 8, 1), 20.0))})
+    with pytest.raises(pf.FitError, match=r"^material.shininess: scene 1's shininess is not scene 0's"):
+        pf.fit([sc, other], [tg, tg])
+    with pytest.raises(pf.FitError, match=r"^material.shininess: scene 1's shininess is not scene 0's"):
+        pf.fit([sc, sc.replace(material={"shininess": 20.0})], [tg, tg])
+    with pytest.raises(pf.SceneError, match=r"^material.shininess: a texture of the exponent s has 1 channel, this one has 3$"):
+        sc.replace(material={"shininess": Texture(np.full((4, 4, 3), 10.0))})
+    # a scene built around the validation: the fit says the same
+    bad = eqx.tree_at(lambda x: x.material.shininess, sc, Texture(np.full((4, 4, 3), 10.0)))
+    with pytest.raises(pf.FitError, match=r"^material.shininess: a texture of the exponent s has 1 channel, this one has 3$"):
+        pf.fit(bad, tg)
+    with pytest.raises(pf.FitError, match=r"^material.rho_s: a texture is fitted through the specular term"):
+        pf.fit(sc.replace(components=["ambient", "diffuse"]), tg)
+    with pytest.raises(pf.FitError, match=r"^free: rho_s: the scenes' components leave its term out$"):
+        pf.fit(sc.replace(components=["ambient", "diffuse"]), tg, free=("rho_d", "rho_s", "shininess"))
+    with pytest.raises(pf.FitError, match=r"^material.rho_a: pf.fit does not fit a rho_a texture"):
+        pf.fit(sc.replace(material={"rho_a": Texture(np.full((4, 4, 1), 0.2))}), tg)
+
+
+def test_save_writes_the_specular_textures_and_a_scene_that_renders_the_fit(shiny, tmp_path):
+    rd, rs, s, scenes, targets = shiny
+    r = pf.fit(_starts(scenes, rd, rs, s), targets, free=("rho_d", "rho_s", "shininess"), dtype=jnp.float64)
+    folder = tmp_path / "fitted"
+    r.save(folder)
+    names = sorted(p.name for p in folder.iterdir())
+    for name in ("rho_d", "rho_s", "shininess"):
+        for ext in (".exr", ".png", "_se.exr", "_undetermined.png"):
+            assert name + ext in names
+    mtl = (folder / "mesh.mtl").read_text()
+    assert "map_Kd rho_d.png" in mtl and "map_Ks rho_s.png" in mtl and "map_Ns shininess.png" in mtl
+    data = json.loads((folder / "result.json").read_text())
+    assert data["material"]["shininess"] == {"texture": "shininess.exr", "wrap": "repeat"}
+    assert data["textures"]["rho_s"]["undetermined_map"] == {"texture": "rho_s_undetermined.png"}
+    loaded = pf.load_scene(folder / "scene.json")
+    np.testing.assert_allclose(np.asarray(loaded.material.shininess.texels), np.asarray(r.material["shininess"]), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(loaded.material.rho_s.texels), np.asarray(r.material["rho_s"]), rtol=1e-6)
+    image = np.asarray(pf.render(loaded, dtype=jnp.float64))[..., :3]
+    model = r.model_images()[0]
+    used = np.isfinite(model[..., 0])
+    assert used.sum() > 500
+    np.testing.assert_allclose(image[used], model[used], rtol=0, atol=1e-5)
+    und = pf.load_image(folder / "shininess_undetermined.png", encoding="linear")[..., 0] > 0.5
+    np.testing.assert_array_equal(und, r.textures["shininess"]["undetermined_map"])
+    se = pf.load_image(folder / "shininess_se.exr")
+    assert np.all(np.isinf(se[und])) and np.all(np.isfinite(se[~und]))
