@@ -289,19 +289,17 @@ class _Joint:
         r = self.predict(state) - self.y
         return float(np.sum(r * r)), r
 
-    def factor(self, name, S):
-        return {"rho_d": self.D, "rho_a": self.A, "rho_s": S}[name]
-
     def jacobian(self, state, which=None):
         """COO triplets of J at `state` (rows 3p + c): the linear blocks `which` (all by
         default) and, when u is free, u's columns."""
-        E, G = self.lobes(state["u"])
-        S = self.specular(E)
+        if state is not None:
+            E, G = self.lobes(state["u"])
+            S = self.specular(E)
         rows, cols, vals = [], [], []
         for name, b in self.blocks.items():
             if which is not None and name not in which:
                 continue
-            r_, c_, v_ = b.entries(self.factor(name, S), self.offs[name])
+            r_, c_, v_ = b.entries(self.D if name == "rho_d" else (self.A if name == "rho_a" else S), self.offs[name])
             rows.append(r_), cols.append(c_), vals.append(v_)
         if self.u_free and (which is None or "u" in which):
             R = self.rho_s.sample(state["rho_s"])  # (N, C_s)
@@ -319,17 +317,58 @@ class _Joint:
                         vals.append(R[:, c] * G[qk, c] * base)
         return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
 
+    def _constant(self):
+        """J's constant columns (rho_d, rho_a: their factors do not depend on u) as CSR,
+        and their J^T J, built once."""
+        import scipy.sparse as sp
+
+        if getattr(self, "_const", None) is None:
+            names = [n for n in self.blocks if n != "rho_s"]
+            rows, cols, vals = self.jacobian(None, names)
+            Jc = sp.csr_matrix((vals, (rows, cols)), shape=(3 * self.N, self.n))
+            touched = np.bincount(cols, weights=vals * vals, minlength=self.n) > 0
+            self._const = (Jc, (Jc.T @ Jc).tocsc(), touched)
+        return self._const
+
     def gram(self, state, which=None):
-        """(J^T J as CSC, gradient J^T r, r, rss) with small entries dropped from J^T J."""
+        """(J^T J as CSC, gradient J^T r, r, rss); `which`: None for every unknown, or
+        the linear ones (u held). The gradient is exact; J^T J leaves out the varying
+        columns' entries below DROP times their block's largest, and its varying part
+        is formed on the rows those columns reach."""
         import scipy.sparse as sp
 
         rss, r = self.rss(state)
-        rows, cols, vals = self.jacobian(state, which)
-        g = np.bincount(cols, weights=vals * r.ravel()[rows], minlength=self.n)
-        big = np.abs(vals) > DROP * max(np.max(np.abs(vals), initial=0.0), np.finfo(np.float64).tiny)
-        J = sp.csr_matrix((vals[big], (rows[big], cols[big])), shape=(3 * self.N, self.n))
-        self.touched = np.bincount(cols, weights=vals * vals, minlength=self.n) > 0
-        return (J.T @ J).tocsc(), g, r, rss
+        Jc, Hcc, touched_c = self._constant()
+        varying = [n for n in ("rho_s",) if n in self.blocks] + (["u"] if self.u_free and (which is None or "u" in which) else [])
+        rf = r.ravel()
+        g = Jc.T @ rf
+        touched = touched_c.copy()
+        H = Hcc
+        if varying:
+            rows, cols, vals = self.jacobian(state, varying)
+            g = g + np.bincount(cols, weights=vals * rf[rows], minlength=self.n)
+            touched |= np.bincount(cols, weights=vals * vals, minlength=self.n) > 0
+            big = np.zeros(len(vals), bool)
+            for lo, hi in self.spans(varying):
+                inb = (cols >= lo) & (cols < hi)
+                top = np.max(np.abs(vals[inb]), initial=0.0)
+                big |= inb & (np.abs(vals) > DROP * max(top, np.finfo(np.float64).tiny))
+            Jv = sp.csr_matrix((vals[big], (rows[big], cols[big])), shape=(3 * self.N, self.n))
+            R = np.unique(rows[big])
+            X = Jc[R].T @ Jv[R]
+            H = (Hcc + X + X.T + Jv.T @ Jv).tocsc()
+        self.touched = touched
+        return H, g, r, rss
+
+    def spans(self, names):
+        """The unknowns' index ranges of `names` (blocks, or "u")."""
+        out = []
+        for n in names:
+            if n == "u":
+                out.append((self.n_lin, self.n))
+            else:
+                out.append((self.offs[n], self.offs[n] + self.blocks[n].K * self.blocks[n].C))
+        return out
 
     # -- the state as one vector -------------------------------------------------
     def pack(self, state):
