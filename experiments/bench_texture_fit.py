@@ -31,6 +31,15 @@ included) and the fit's numbers.
     python experiments/bench_texture_fit.py --quick      # small sizes (as under pytest)
     python experiments/bench_texture_fit.py --mitsuba    # the sweep from Mitsuba renders
     python experiments/bench_texture_fit.py --memory     # peak memory of the 1024^2 / 12-view fit
+    python experiments/bench_texture_fit.py --free-textures rho_d,rho_s,shininess   # textured rho_s and shininess too
+
+With `--free-textures rho_d,rho_s,shininess` (or `rho_d,shininess`, `rho_d,rho_s`)
+those parameters are textures too, all fitted (`phongfit.fit._texshine`): a grey
+rho_s texture from 0.3 to 0.5 and a smooth shininess texture from 10 to 200
+(started at 0.1 and 30), three point lights per view spread around its camera so
+that the highlights cover more of the texture; the parameters left out are values,
+free (rho_s 0.4, shininess 20). It prints each texture's relative RMS error on its
+determined texels and their counts, the iterations and the seconds.
 """
 
 import argparse
@@ -57,22 +66,82 @@ def texels(h, w, seed=SEED):
     return np.clip(smooth + 0.05 * rng.standard_normal((h, w, 3)), 0.05, 1.0)
 
 
-def views(pf, n, size, tex):
+def gloss(h, w, lo=10.0, hi=200.0):
+    """The shininess texture of `--free-textures ...,shininess`: smooth, from lo to hi."""
+    y, x = np.mgrid[0:h, 0:w] / np.array([h, w])[:, None, None]
+    f = 0.5 + 0.5 * np.sin(2 * np.pi * x) * np.cos(np.pi * y)
+    return np.exp(np.log(lo) + np.log(hi / lo) * f)[..., None]
+
+
+def spec(h, w):
+    """The grey rho_s texture of `--free-textures ...,rho_s`: 0.3 to 0.5."""
+    return (0.3 + 0.2 * texels(h, w, seed=3))[..., :1]
+
+
+def views(pf, n, size, tex, lights=1, extra=None):
+    """n views circling the sphere; `lights` 1: one point light near each camera;
+    3: three spread around it, a little above and below (wider highlight coverage,
+    for the specular textures)."""
     from phongfit._texture import Texture
 
     out = []
     for k in range(n):
         a = 2 * np.pi * k / n
         eye = [3.2 * np.sin(a), 0.8 * np.cos(3 * a), 3.2 * np.cos(a)]
+        if lights == 1:
+            ls = [{"type": "point", "position": [eye[0] + 1.5, eye[1] + 2, eye[2]], "L_a": [0.1, 0.1, 0.1],
+                   "L_d": [0.8, 0.8, 0.8], "L_s": [0.6, 0.6, 0.6]}]
+        else:
+            ls = [{"type": "point", "position": [4 * np.sin(b), 1.5 * (j - 1), 4 * np.cos(b)], "L_a": [0.03] * 3,
+                   "L_d": [0.5] * 3, "L_s": [0.6] * 3}
+                  for j, b in enumerate(a + (np.arange(lights) - (lights - 1) / 2) * 0.6)]
         d = {
             "mesh": {"builtin": "uv_sphere", "rings": 32, "segments": 64},
             "camera": {"eye": eye, "target": [0, 0, 0], "up": [0, 1, 0], "width": size, "height": size, "fov_y": 40},
-            "lights": [{"type": "point", "position": [eye[0] + 1.5, eye[1] + 2, eye[2]], "L_a": [0.1, 0.1, 0.1],
-                        "L_d": [0.8, 0.8, 0.8], "L_s": [0.6, 0.6, 0.6]}],
+            "lights": ls,
             "material": {"rho_a": 0.2, "rho_d": 0.5, "rho_s": 0.4, "shininess": 20.0},
         }
-        out.append(pf.Scene.from_dict(d).replace(material={"rho_d": Texture(tex)}))
+        mat = {"rho_d": Texture(tex)}
+        mat.update({k: Texture(v) for k, v in (extra or {}).items()})
+        out.append(pf.Scene.from_dict(d).replace(material=mat))
     return out
+
+
+def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True):
+    """`--free-textures`: rho_d and the textured ones of rho_s / shininess, from three
+    lights per view; every texel error on the determined texels of its parameter."""
+    from phongfit._texture import Texture
+
+    truth = {"rho_d": texels(tex_side, tex_side)}
+    if "rho_s" in names:
+        truth["rho_s"] = spec(tex_side, tex_side)
+    if "shininess" in names:
+        truth["shininess"] = gloss(tex_side, tex_side)
+    scenes = views(pf, n_views, size, truth["rho_d"], lights=3, extra={k: v for k, v in truth.items() if k != "rho_d"})
+    t0 = time.perf_counter()
+    targets = [np.asarray(pf.render(sc, dtype=np.float64)) for sc in scenes]
+    render_seconds = time.perf_counter() - t0
+    start = {"rho_d": 0.3, "rho_s": 0.1, "shininess": 30.0}
+    mat = {k: (Texture(np.full(truth[k].shape, v)) if k in truth else v) for k, v in start.items()}
+    starts = [sc.replace(material=mat) for sc in scenes]
+    free = ("rho_d", "rho_s", "shininess")
+    first = r = pf.fit(starts, targets, free=free, dtype=dtype)
+    if repeat:
+        r = pf.fit(starts, targets, free=free, dtype=dtype)
+    row = {"targets": "phongfit", "free_textures": list(truth), "views": n_views, "size": size, "texture": tex_side,
+           "dtype": np.dtype(dtype).name, "render_seconds": render_seconds, "image_rmse": r.rmse, "converged": r.converged,
+           "iterations": r.iterations, "fit_seconds": r.fit_seconds, "raster_seconds": r.raster_seconds,
+           "compile_seconds_first_call": first.compile_seconds,
+           "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    for k, t in truth.items():
+        det = ~r.textures[k]["undetermined_map"]
+        fitted = np.asarray(r.material[k])
+        row[k] = {"texel_rel_rms": float(np.sqrt(np.sum((fitted - t)[det] ** 2) / np.sum(t[det] ** 2))),
+                  "determined": int(det.sum()), "texels": int(det.size)}
+    for k in ("rho_s", "shininess"):
+        if k not in truth:
+            row[k] = {"value": r.material[k]}
+    return row
 
 
 def run(pf, n_views, size, tex_side, dtype, mitsuba=False, repeat=True):
@@ -117,8 +186,14 @@ def main(argv=None):
     ap.add_argument("--mitsuba", action="store_true", help="Mitsuba renders as the targets")
     ap.add_argument("--memory", action="store_true", help="peak memory of the 1024^2 texture / 12-view fit (child process)")
     ap.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--free-textures", default="rho_d",
+                    help="which parameters are textures (all fitted): rho_d (default), or rho_d with rho_s and/or shininess, "
+                         "e.g. rho_d,rho_s,shininess (three lights per view)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
+    names = [n.strip() for n in args.free_textures.split(",") if n.strip()]
+    if "rho_d" not in names or not set(names) <= {"rho_d", "rho_s", "shininess"}:
+        ap.error("--free-textures: rho_d, and optionally rho_s and shininess")
     quick = args.quick or "PYTEST_CURRENT_TEST" in os.environ
     if args.memory:
         return memory(args, quick)
@@ -136,6 +211,22 @@ def main(argv=None):
     configs = [(4, 64, 32)] if quick else [(4, 64, 32), (8, 128, 64), (8, 128, 128), (8, 256, 128), (8, 256, 256)]
     rows = []
     print(f"seed {SEED}; load average {os.getloadavg()}; {platform.processor() or platform.machine()}, {os.cpu_count()} cores")
+    if names != ["rho_d"]:
+        if args.mitsuba:
+            ap.error("--free-textures with --mitsuba: not measured (phongfit's renders only)")
+        configs = [(4, 64, 32)] if quick else [(4, 64, 32), (8, 128, 64), (8, 256, 128), (8, 256, 256)]
+        for n_views, size, tex in configs:
+            row = run_specular(pf, n_views, size, tex, args.dtype, names)
+            rows.append(row)
+            errs = ", ".join(f"{k} {row[k]['texel_rel_rms']:.2e} ({row[k]['determined']}/{row[k]['texels']} determined)"
+                             for k in names)
+            print(f"{n_views} views {size}^2, textures {tex}^2: texel rel RMS {errs}; image RMSE {row['image_rmse']:.2e}, "
+                  f"{row['iterations']} iterations, fit {row['fit_seconds']:.2f} s + raster {row['raster_seconds']:.2f} s "
+                  f"(first call's compile {row['compile_seconds_first_call']:.2f} s), converged {row['converged']}, "
+                  f"peak RSS {row['peak_rss_mib']:.0f} MiB, load {os.getloadavg()[0]:.1f}", flush=True)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / f"results_{'_'.join(names)}.json").write_text(json.dumps({"seed": SEED, "load": os.getloadavg(), "rows": rows}, indent=1))
+        return rows
     for n_views, size, tex in configs:
         row = run(pf, n_views, size, tex, args.dtype, mitsuba=args.mitsuba)
         rows.append(row)

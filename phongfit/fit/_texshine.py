@@ -84,9 +84,9 @@ XTOL = 1e-9
 #: The iterations stop when an accepted step lowers the RSS by less than this fraction
 #: (the first stage, one rho_s and one shininess value, by STAGE1_RTOL), or the RSS is
 #: below RSS_FLOOR times the targets' sum of squares (1e4 times that after a refused step).
-RTOL = 1e-10
+RTOL = 1e-3
 STAGE1_RTOL = 1e-3
-RSS_FLOOR = 1e-28
+RSS_FLOOR = 1e-18
 #: The damping's floor, relative to each block's quantile of the diagonal.
 DAMP_FLOOR = 1e-2
 #: The largest step in u per iteration.

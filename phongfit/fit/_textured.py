@@ -48,8 +48,9 @@ $\sqrt{\sigma^2 / (J^T J)_{kk}}$, the error it would have were its neighbours kn
 (a lower bound of the diagonal of $\sigma^2 (J^T J)^{-1}$, which is not formed);
 the free values' from the Schur complement at the fitted $s$ (s held fixed); the
 shininess's from the curvature of the profile RSS in $u$ (the profile-likelihood
-standard error). Not done here: textured `rho_a`, `rho_s` or `shininess` as fit
-parameters, normal-mapped meshes, supersampling, free light colours.
+standard error). Textured `rho_s` and `shininess` (beside the rho_d texture) go to
+`_texshine` (a joint Levenberg-Marquardt over every texel). Not done: a textured
+`rho_a` as a fit parameter, normal-mapped meshes, supersampling, free light colours.
 """
 
 import math
