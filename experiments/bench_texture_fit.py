@@ -130,7 +130,7 @@ def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True):
         r = pf.fit(starts, targets, free=free, dtype=dtype)
     row = {"targets": "phongfit", "free_textures": list(truth), "views": n_views, "size": size, "texture": tex_side,
            "dtype": np.dtype(dtype).name, "render_seconds": render_seconds, "image_rmse": r.rmse, "converged": r.converged,
-           "iterations": r.iterations, "fit_seconds": r.fit_seconds, "raster_seconds": r.raster_seconds,
+           "iterations": r.iterations, "rtol": __import__("phongfit.fit._texshine", fromlist=["RTOL"]).RTOL, "fit_seconds": r.fit_seconds, "raster_seconds": r.raster_seconds,
            "compile_seconds_first_call": first.compile_seconds,
            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     for k, t in truth.items():
@@ -189,6 +189,10 @@ def main(argv=None):
     ap.add_argument("--free-textures", default="rho_d",
                     help="which parameters are textures (all fitted): rho_d (default), or rho_d with rho_s and/or shininess, "
                          "e.g. rho_d,rho_s,shininess (three lights per view)")
+    ap.add_argument("--configs", default=None,
+                    help="with --free-textures: VIEWSxIMAGExTEXTURE,... (e.g. 4x64x32,8x128x64) instead of the sweep")
+    ap.add_argument("--rtol", type=float, default=None,
+                    help="with --free-textures: phongfit.fit._texshine.RTOL (the relative RSS decrease that stops the iterations)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     names = [n.strip() for n in args.free_textures.split(",") if n.strip()]
@@ -215,6 +219,12 @@ def main(argv=None):
         if args.mitsuba:
             ap.error("--free-textures with --mitsuba: not measured (phongfit's renders only)")
         configs = [(4, 64, 32)] if quick else [(4, 64, 32), (8, 128, 64), (8, 256, 128), (8, 256, 256)]
+        if args.rtol is not None:
+            from phongfit.fit import _texshine
+
+            _texshine.RTOL = args.rtol
+        if args.configs:
+            configs = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
         for n_views, size, tex in configs:
             row = run_specular(pf, n_views, size, tex, args.dtype, names)
             rows.append(row)

@@ -212,8 +212,8 @@ def test_what_a_textured_fit_refuses_in_one_line(views):
         pf.fit(sc.replace(material={"rho_d": Texture(np.full((8, 8, 2), 0.5))}), tg)
     with pytest.raises(pf.FitError, match=r"^supersample: a textured fit takes one sample per pixel"):
         pf.fit(sc.replace(supersample=2), tg)
-    with pytest.raises(pf.FitError, match=r"^material.shininess: pf.fit fits a rho_d texture only"):
-        pf.fit(sc.replace(material={"shininess": Texture(np.full((4, 4), 10.0))}), tg)
+    with pytest.raises(pf.FitError, match=r"^material.rho_a: pf.fit does not fit a rho_a texture"):
+        pf.fit(sc.replace(material={"rho_a": Texture(np.full((4, 4), 0.2))}), tg)
     with pytest.raises(pf.FitError, match=r"^target: expected 64x64 pixels"):
         pf.fit(sc, tg[:10])
 

@@ -387,9 +387,10 @@ class _Joint:
         return out
 
 
-def _lm(prob, state, max_steps, ts, history, rtol=RTOL):
+def _lm(prob, state, max_steps, ts, history, rtol=None):
     """Levenberg-Marquardt from `state` (module docstring): `(state, converged, reason,
-    iterations)`."""
+    iterations)`; `rtol` defaults to `RTOL` (read at the call)."""
+    rtol = RTOL if rtol is None else rtol
     yy = float(np.sum(prob.y**2))
     linear_only = not prob.u_free
     mu = 0.0 if linear_only else 1e-3
