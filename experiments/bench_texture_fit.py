@@ -111,6 +111,7 @@ def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True):
     """`--free-textures`: rho_d and the textured ones of rho_s / shininess, from three
     lights per view; every texel error on the determined texels of its parameter."""
     from phongfit._texture import Texture
+    from phongfit.fit import _texshine
 
     truth = {"rho_d": texels(tex_side, tex_side)}
     if "rho_s" in names:
@@ -130,7 +131,7 @@ def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True):
         r = pf.fit(starts, targets, free=free, dtype=dtype)
     row = {"targets": "phongfit", "free_textures": list(truth), "views": n_views, "size": size, "texture": tex_side,
            "dtype": np.dtype(dtype).name, "render_seconds": render_seconds, "image_rmse": r.rmse, "converged": r.converged,
-           "iterations": r.iterations, "rtol": __import__("phongfit.fit._texshine", fromlist=["RTOL"]).RTOL, "fit_seconds": r.fit_seconds, "raster_seconds": r.raster_seconds,
+           "iterations": r.iterations, "rtol": _texshine.RTOL, "fit_seconds": r.fit_seconds, "raster_seconds": r.raster_seconds,
            "compile_seconds_first_call": first.compile_seconds,
            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     for k, t in truth.items():
