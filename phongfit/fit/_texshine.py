@@ -43,7 +43,10 @@ texels go back to the start.
 
 **Undetermined texels**: `rho_d` by `_textured`'s rule (the diffuse normal
 equations' diagonal and variance inflation). A `rho_s` or shininess texel is
-undetermined when its diagonal of $J^T J$ (at the fitted values) is below
+undetermined when its diagonal of $J^T J$ (at the fitted values; when the two
+textures have one size, conditional on the other parameter at the same texel,
+$d_u - h^2 / d_s$ and $d_s - h^2 / d_u$: a highlight's height and width trade
+off on its flanks) is below
 `SPECULAR_DETERMINED` times the `SPECULAR_QUANTILE` quantile of that diagonal over
 the texels some pixel touches: a highlight's sensitivity decays like
 $x^s$ away from its peak, so a median over every touched texel would be set by
@@ -560,12 +563,25 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     active = prob.touched
     lam = _block_lam(prob, diag)
     und = {}
+    d_s = d_u = None
     if "rho_s" in prob.blocks and isinstance(start["rho_s"], Texture):
         o, b = prob.offs["rho_s"], prob.blocks["rho_s"]
-        d = diag[o : o + b.K * b.C].reshape(b.K, b.C).min(1)
-        und["rho_s"] = ~_specular_determined(d)
+        d_s = diag[o : o + b.K * b.C].reshape(b.K, b.C)
     if prob.u_free and isinstance(start["shininess"], Texture):
-        und["shininess"] = ~_specular_determined(diag[prob.n_lin :])
+        d_u = diag[prob.n_lin :]
+    if d_s is not None and d_u is not None and len(d_s) == len(d_u):
+        # Each texel's own rho_s and u trade off (a highlight's height and width):
+        # judge each by its diagonal conditional on the other at the same texel.
+        k = np.arange(len(d_u))
+        h = np.stack([np.asarray(H[o + k * b.C + c, prob.n_lin + k]).ravel() for c in range(b.C)], 1)  # (K, C)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d_u_s = d_u - np.sum(np.where(d_s > 0, h**2 / d_s, 0), 1)
+            d_s_u = d_s - np.where(d_u[:, None] > 0, h**2 / d_u[:, None], 0)
+        d_s, d_u = np.maximum(d_s_u, 0), np.maximum(d_u_s, 0)
+    if d_s is not None:
+        und["rho_s"] = ~_specular_determined(d_s.min(1))
+    if d_u is not None:
+        und["shininess"] = ~_specular_determined(d_u)
     # The linear unknowns again, exactly, at the final u (one undamped step).
     lin = [n for n in prob.blocks]
     Hl, gl, _, _ = prob.gram(state, which=lin)
