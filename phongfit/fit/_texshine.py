@@ -35,11 +35,17 @@ factored by SuperLU (symmetric mode) with Marquardt's damping $\mu\,\mathrm{diag
 and a Tikhonov term of `TIKHONOV` times each block's median diagonal towards the
 start; $u$ stays inside `S_BOUNDS` (a step is clipped there) and a step is taken
 only when it lowers the RSS ($\mu$ / 3 on success, x 4 on failure). It stops when
-the largest step in $u$ and in the texels is below `XTOL`, the RSS below
-$10^{-28}$ of $\|y\|^2$, or after `max_steps`. Then the undetermined shininess
-texels go back to the start, the linear unknowns are solved again exactly (one
-Gauss-Newton step is exact for them), and the undetermined `rho_d` and `rho_s`
-texels go back to the start.
+an accepted step lowers the RSS by less than `RTOL` (relative), its largest
+change is below `XTOL`, the RSS is below `RSS_FLOOR` of $\|y\|^2$, or after
+`max_steps`. A first stage fits one `rho_s` and one shininess value (the start
+textures' means) beside the `rho_d` texels, stopping at `STAGE1_RTOL`, and the
+texels start from its values. At the end the linear unknowns are solved again
+exactly at the final $u$ (one undamped Gauss-Newton step is exact for them), and
+the undetermined texels of every texture go back to the start.
+
+**Cost**: one sparse factorisation of the joint system per iteration; at 256^2
+textures (327k unknowns) that is minutes on a 2-core machine: docs/textures.md
+says what a faster solver would need.
 
 **Undetermined texels**: `rho_d` by `_textured`'s rule (the diffuse normal
 equations' diagonal and variance inflation). A `rho_s` or shininess texel is
