@@ -284,3 +284,19 @@ def test_save_writes_the_specular_textures_and_a_scene_that_renders_the_fit(shin
     np.testing.assert_array_equal(und, r.textures["shininess"]["undetermined_map"])
     se = pf.load_image(folder / "shininess_se.exr")
     assert np.all(np.isinf(se[und])) and np.all(np.isfinite(se[~und]))
+
+
+def test_a_rho_s_texture_under_a_fixed_shininess_is_a_linear_solve():
+    """With the shininess fixed the image is linear in every texel: no iterations of
+    u, the fixed value returned as it is, the texels exact."""
+    rd, rs = _albedo(8, 8, seed=10), _spec(8, 8)
+    scenes = _views(3, 32, rd, rs, 20.0)
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    starts = [sc.replace(material={"rho_d": Texture(np.full(rd.shape, 0.3)), "rho_s": Texture(np.full(rs.shape, 0.1))})
+              for sc in scenes]
+    r = pf.fit(starts, targets, free=("rho_d", "rho_s"), dtype=jnp.float64)
+    assert r.converged and r.iterations == 1
+    assert r.material["shininess"] == 20.0 and "shininess" not in r.textures
+    for name, truth in (("rho_d", rd), ("rho_s", rs)):
+        und = r.textures[name]["undetermined_map"]
+        assert (~und).sum() > 4 and _rel(r.material[name], truth, ~und) <= 1e-6

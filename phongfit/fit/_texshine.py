@@ -96,6 +96,8 @@ XTOL = 1e-9
 RTOL = 1e-3
 STAGE1_RTOL = 1e-3
 RSS_FLOOR = 1e-18
+#: Refinement steps of the final linear solve (with its one factorisation).
+REFINE = 2
 #: The damping's floor, relative to each block's quantile of the diagonal.
 DAMP_FLOOR = 1e-2
 #: The largest step in u per iteration.
@@ -588,14 +590,22 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
         und["rho_s"] = ~_specular_determined(d_s.min(1))
     if d_u is not None:
         und["shininess"] = ~_specular_determined(d_u)
-    # The linear unknowns again, exactly, at the final u (one undamped step).
+    # The linear unknowns again, exactly, at the final u: an undamped Gauss-Newton
+    # step, refined (J^T J leaves out the entries below DROP; the gradient is exact).
     lin = [n for n in prob.blocks]
-    Hl, gl, _, _ = prob.gram(state, which=lin)
     act_l = active.copy()
     act_l[prob.n_lin :] = False
-    x = prob.pack(state)
-    step, _, _ = _solve_step(Hl, gl + lam * (x - prob.pack(_start_state(prob))), act_l, 0.0, lam)
-    state = prob.unpack(x + step, state)
+    x0 = prob.pack(_start_state(prob))
+    lu = None
+    for _ in range(1 + REFINE):
+        Hl, gl, _, _ = prob.gram(state, which=lin)
+        x = prob.pack(state)
+        if lu is None:
+            step, lu, idx = _solve_step(Hl, gl + lam * (x - x0), act_l, 0.0, lam)
+        else:
+            step = np.zeros(len(x))
+            step[idx] = -lu.solve((gl + lam * (x - x0))[idx])
+        state = prob.unpack(x + step, state)
     state["rho_d"][~diffuse.determined] = prob.blocks["rho_d"].t0[~diffuse.determined]
     if "rho_s" in und:
         state["rho_s"][und["rho_s"]] = prob.rho_s.t0[und["rho_s"]]
@@ -667,7 +677,8 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
                 material[name] = float(v[0]) if np.ndim(start[name]) == 0 else v.tolist()
         else:
             material[name] = jsonable(np.asarray(start[name], np.float64))
-    s_fit = np.exp(state["u"])
+    s_fit = np.exp(state["u"]) if prob.u_free else np.asarray(
+        start["shininess"].texels if isinstance(start["shininess"], Texture) else start["shininess"], np.float64).reshape(-1)
     if "shininess" in und:  # the start's texels exactly (not exp(log s))
         s_fit[und["shininess"]] = np.asarray(start["shininess"].texels, np.float64).reshape(-1)[und["shininess"]]
     material["shininess"] = s_fit.reshape(prob.u_shape) if isinstance(start["shininess"], Texture) else float(s_fit[0])
