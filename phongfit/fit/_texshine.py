@@ -518,11 +518,11 @@ def check(scenes, names):
                 raise FitError(f"material.rho_s: a {p0.channels}-channel texture is not fitted (give 1, grey, or 3, RGB)")
 
 
-def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, saturation):
-    """`fit` of scenes whose rho_d and rho_s and/or shininess are textures."""
+def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, saturation, diffuse_problem):
+    """`fit` of scenes whose rho_d and rho_s and/or shininess are textures.
+    `diffuse_problem`: `_textured._Problem` (rho_d's normal equations), passed in by
+    the caller so that the two modules do not import each other."""
     from scipy.sparse.linalg import splu
-
-    from ._textured import _Problem
 
     check(scenes, names)
     m0 = scenes[0].material
@@ -538,7 +538,7 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     ts = time.perf_counter()
     free = [n for n in names if n != "rho_d"]
     # rho_d's determined texels and standard errors: the diffuse normal equations
-    diffuse = _Problem(views, start, {}, [])
+    diffuse = diffuse_problem(views, start, {}, [])
     prob = _Joint(views, start, set(names))
     history = []
     if prob.u_free and (isinstance(start["rho_s"], Texture) or isinstance(start["shininess"], Texture)):

@@ -458,7 +458,8 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
     if any(isinstance(getattr(s.material, k), Texture) for s in scenes for k in ("rho_s", "shininess")):
         from ._texshine import fit_specular_textures  # textured rho_s / shininess: a joint LM
 
-        return fit_specular_textures(scenes, targets, masks, names, dt=dt, max_steps=max_steps, saturation=saturation)
+        return fit_specular_textures(scenes, targets, masks, names, dt=dt, max_steps=max_steps, saturation=saturation,
+                                     diffuse_problem=_Problem)
     m0 = scenes[0].material
     start = {"rho_a": m0.rho_a, "rho_d": m0.rho_d, "rho_s": m0.rho_s, "shininess": m0.shininess}
     fixed = {k: (np.asarray(v, np.float64) if k != "rho_d" else None) for k, v in start.items()}
