@@ -135,3 +135,114 @@ def test_banded_gradients_in_the_normal_maps_texels_are_the_whole_images(monkeyp
     assert np.all(np.isfinite(rev)) and np.abs(rev).max() > 0
     np.testing.assert_allclose(rev, want, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(float(fwd), float(np.sum(want * np.asarray(direction))), rtol=1e-10)
+
+
+# -- the material textures' packed quad table (`_texture.PackedQuads`, `_prepare.packed_quads`)
+
+from phongfit._prepare import packed_quads  # noqa: E402
+from phongfit._texture import PackedQuads  # noqa: E402
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
+@pytest.mark.parametrize("wrap", ("repeat", "clamp"))
+def test_packed_quads_are_each_textures_taps_bit_for_bit(wrap, dtype):
+    with jax.enable_x64(dtype == jnp.float64):
+        rng = np.random.default_rng(7)
+        texs = {k: Texture(jnp.asarray(rng.uniform(-1, 1, (5, 7, c)), dtype), wrap) for k, c in
+                (("rho_a", 1), ("rho_d", 3), ("rho_s", 3), ("shininess", 1))}
+        u = jnp.asarray(np.r_[rng.uniform(-1.5, 2.5, 200), 0, 1, 0.5 / 7, -0.5 / 7, 1 + 0.5 / 7], dtype)
+        v = jnp.asarray(np.r_[rng.uniform(-1.5, 2.5, 200), 0, 1, 0.5 / 5, 1 - 0.5 / 5, -2.0], dtype)
+        packed = PackedQuads.of(texs)
+        assert packed.table.shape == ((35, 32) if wrap == "repeat" else (48, 32)) and packed.table.dtype == dtype
+        got = packed.sample(u, v)
+        for k, t in texs.items():
+            assert got[k].dtype == dtype and got[k].shape == (205, t.channels)
+            np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(sample_at(t, u, v)))
+        with pytest.raises(pf.SceneError, match="differ in size or wrap"):
+            PackedQuads.of({"rho_d": texs["rho_d"], "rho_a": Texture(jnp.ones((5, 6, 1), dtype), wrap)})
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
+def test_packed_quads_gradients_in_the_texels_are_the_taps(dtype):
+    """The table built inside the trace from traced texels: reverse and forward mode
+    give the tap-by-tap lookup's derivative."""
+    with jax.enable_x64(dtype == jnp.float64):
+        rng = np.random.default_rng(8)
+        u, v = (jnp.asarray(rng.uniform(-0.5, 1.5, 40), dtype) for _ in range(2))
+        ts = (jnp.asarray(rng.uniform(0, 1, (4, 6, 1)), dtype), jnp.asarray(rng.uniform(0, 1, (4, 6, 3)), dtype))
+        ws = (jnp.asarray(rng.normal(size=(40, 1)), dtype), jnp.asarray(rng.normal(size=(40, 3)), dtype))
+
+        def loss(a, d, packed):
+            texs = {"shininess": Texture(a, "clamp"), "rho_d": Texture(d, "clamp")}
+            got = PackedQuads.of(texs).sample(u, v) if packed else {k: sample_at(t, u, v) for k, t in texs.items()}
+            return jnp.sum(ws[0] * got["shininess"] ** 2) + jnp.sum(ws[1] * got["rho_d"])
+
+        want = jax.grad(loss, (0, 1))(*ts, False)
+        got = jax.grad(loss, (0, 1))(*ts, True)
+        tol = 1e-6 if dtype == jnp.float32 else 1e-13
+        for g, w in zip(got, want):
+            assert g.dtype == dtype and np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(g)).max() > 0
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=tol, atol=tol)
+        dirs = tuple(jnp.asarray(rng.normal(size=t.shape), dtype) for t in ts)
+        _, fwd = jax.jvp(lambda a, d: loss(a, d, True), ts, dirs)
+        _, fwd_taps = jax.jvp(lambda a, d: loss(a, d, False), ts, dirs)
+        np.testing.assert_allclose(float(fwd), float(fwd_taps), rtol=tol * 10)
+
+
+def _textured_sphere(size=(23, 31), texture=(6, 10)):
+    """A new scene (new texture objects: a new packed table) with all four textures."""
+    rng = np.random.default_rng(9)
+    h, w = texture
+    scene = _mapped_sphere(size)
+    m = scene.mesh
+    return scene.replace(mesh=pf.Mesh(m.positions, m.faces, m.normals, uv=m.uv), material={
+        "rho_a": Texture(rng.uniform(0.1, 0.5, (h, w))), "rho_d": Texture(rng.uniform(0.1, 0.9, (h, w, 3))),
+        "rho_s": Texture(rng.uniform(0.2, 0.9, (h, w, 3)), "clamp"), "shininess": Texture(rng.uniform(5, 50, (h, w))),
+    })
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
+@pytest.mark.parametrize("shading", ("phong", "gouraud"))
+def test_material_textures_through_packed_tables_render_bit_for_bit_the_taps(monkeypatch, shading, dtype):
+    monkeypatch.setattr(sources, "QUAD_TEXELS", 0)
+    frame = prepare(_textured_sphere(), dtype=dtype)
+    assert frame.quads == ()
+    want = np.asarray(pf.render(_textured_sphere(), shading=shading, dtype=dtype))
+    assert np.all(np.isfinite(want)) and want[..., 3].mean() > 0.3
+    monkeypatch.setattr(sources, "QUAD_TEXELS", 10**6)
+    frame = prepare(_textured_sphere(), shading=shading, dtype=dtype)
+    # per-pixel shading only; rho_s wraps by clamping: a table of its own, the other three share one
+    assert sorted((q.names, q.table.dtype) for q in frame.quads) == ([
+        (("rho_a", "rho_d", "shininess"), dtype), (("rho_s",), dtype)] if shading == "phong" else [])
+    got = np.asarray(pf.render(_textured_sphere(), shading=shading, dtype=dtype))
+    np.testing.assert_array_equal(got, want)
+    # and the textures do change the image (the test can fail)
+    plain = np.asarray(pf.render(_mapped_sphere((23, 31)).replace(mesh=_textured_sphere().mesh), shading=shading, dtype=dtype))
+    assert np.abs(plain - got).max() > 1e-2
+
+
+def test_packed_tables_are_bounded_made_once_and_skip_traced_texels(monkeypatch):
+    scene = _textured_sphere()
+    frame = prepare(scene, dtype=jnp.float32)
+    again = prepare(scene.replace(camera={"eye": [0.2, 0.6, 3.0]}), dtype=jnp.float32)
+    assert len(frame.quads) == 2 and all(a is b for a, b in zip(frame.quads, again.quads))  # kept with the textures
+    # a term left out: its textures are not packed
+    (q,) = prepare(scene, dtype=jnp.float32, components=("diffuse",)).quads
+    assert q.names == ("rho_d",) and q.table.shape == (60, 12)
+    # the limit: 4 * 3 * QUAD_TEXELS values a table; rho_d (3 channels) fits a table of its own only
+    monkeypatch.setattr(sources, "QUAD_TEXELS", 60)  # 720 values: 4 * 60 * 3
+    names = sorted(q.names for q in prepare(_textured_sphere(), dtype=jnp.float32).quads)
+    assert names == [("rho_a", "shininess"), ("rho_d",), ("rho_s",)]  # the first table with room
+    monkeypatch.setattr(sources, "QUAD_TEXELS", 59)
+    assert {q.names for q in prepare(_textured_sphere(), dtype=jnp.float32).quads} == {("rho_a", "shininess")}
+    # traced texels are read tap by tap (no table in the trace)
+    seen = []
+
+    def traced(t):
+        sc = scene.replace(material={"rho_d": Texture(t)})
+        seen.append(packed_quads(sc.material.textures, prepare(sc).textures, ("diffuse",), jnp.float32))
+        return pf.render(sc)[..., :3].sum()
+
+    g = jax.grad(traced)(jnp.asarray(scene.material.rho_d.texels, jnp.float32))
+    assert seen and all(not any("rho_d" in q.names for q in s) for s in seen)
+    assert np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(g)).max() > 0
