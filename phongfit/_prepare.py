@@ -26,7 +26,6 @@ a function of a frame, one program per static shape; inside the program
 `jit` or `grad`) gives a traced frame, and the same lines run inline.
 """
 
-import weakref
 from typing import NamedTuple
 
 import equinox as eqx
@@ -35,14 +34,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from . import _sources
 from ._cache import Program
 from ._scene import SceneError, check_components, check_shading
 from ._scene_io import Scene
 from ._schemes import AbstractScheme, ShadingPoints
 from ._shading import group_lights, raster_order_material
 from ._sources import AbstractSource, source_of
-from ._texture import PackedQuads, Texture
+from ._texture import Texture
 from ._typing import Leaf
 
 
@@ -187,11 +185,6 @@ class Frame(eqx.Module):
       device in the frame's dtype (made once per texture object and dtype), kept
       out of `rest` (whose material holds None in their place): `material` puts
       them back. Empty for an untextured scene.
-    - `quads`: for Phong shading, `_texture.PackedQuads` tables of the concrete
-      textures the frame samples, those of one size and wrap side by side (`packed_quads`: made once
-      per set of texture objects and dtype, bounded by `_sources.QUAD_TEXELS`), so
-      that one gather per sample reads them all; a traced texture (a fit's or a
-      user's gradient in the texels) is read tap by tap. Empty for an untextured scene.
     """
 
     source: AbstractSource
@@ -199,7 +192,6 @@ class Frame(eqx.Module):
     rest: Leaf
     vis: Array
     textures: dict
-    quads: tuple
     spec: RenderSpec = eqx.field(static=True)
     view_layout: Layout = eqx.field(static=True)
     layout: Layout = eqx.field(static=True)
@@ -252,10 +244,10 @@ class Frame(eqx.Module):
         xp = jnp if is_traced(lights) else np
         _, material, background = self.layout.unpack(self.rest)
         rest, layout = pack((group_lights(lights, xp), material, background), self.dtype, xp)
-        return _frame(self.source, self.view, rest, self.vis, self.textures, self.quads, self.spec, self.view_layout, layout)
+        return _frame(self.source, self.view, rest, self.vis, self.textures, self.spec, self.view_layout, layout)
 
 
-_FIELDS = ("source", "view", "rest", "vis", "textures", "quads", "spec", "view_layout", "layout")
+_FIELDS = ("source", "view", "rest", "vis", "textures", "spec", "view_layout", "layout")
 
 
 def _with_fields(module, fields: dict):
@@ -284,58 +276,6 @@ def _texture_on_device(texture: Texture, dtype) -> Texture:
     return cached
 
 
-#: The terms whose lookup reads each material texture (`shininess`: the specular lobe).
-_READ_BY = {"rho_a": "ambient", "rho_d": "diffuse", "rho_s": "specular", "shininess": "specular"}
-
-
-#: Which textures share a table (the A/B of `experiments/ab_material_quads.py`):
-#: "all" (those of one size and wrap), "stage" (shininess apart from the
-#: reflectances) or "each" (a table per texture).
-PACK = "all"
-
-
-def packed_quads(originals: dict, textures: dict, components, dtype) -> tuple:
-    """The `PackedQuads` tables of a frame's textures (`textures`: their device copies;
-    `originals`: the scene's own `Texture` objects, where the tables are kept): the
-    textures that `components` reads, of concrete read-only texels (those kept on the
-    device once per object), grouped by size and wrap in parameter order, each table
-    at most the normal map's largest (`4 * 3 * QUAD_TEXELS` values, 48 MiB in float32;
-    a texture goes to the first table of its group with room, else starts one; one
-    that does not fit alone is read tap by tap). A table is made once per set of texture objects and
-    dtype and kept with the first of them (the last set it served, per dtype)."""
-    limit = 12 * _sources.QUAD_TEXELS
-    groups: dict = {}
-    for name, tex in textures.items():
-        orig = originals[name]
-        if _READ_BY[name] not in components or orig.__dict__.get("_device_" + np.dtype(dtype).name) is None:
-            continue  # not read, or not concrete and kept (traced, or a JAX array: tap by tap)
-        h, w, c = tex.shape
-        if 4 * h * w * c > limit:
-            continue
-        stage = name if PACK == "each" else (name == "shininess" if PACK == "stage" else 0)
-        bins = groups.setdefault((h, w, tex.wrap, stage), [])
-        room = [b for b in bins if 4 * h * w * (c + sum(t.channels for _, t, _ in b)) <= limit]
-        if not room:
-            bins.append([])
-            room = bins[-1:]
-        room[0].append((name, tex, orig))
-    out = []
-    for bins in groups.values():
-        for members in bins:
-            key = "_quads_" + np.dtype(dtype).name
-            first = members[0][2]
-            held = first.__dict__.get(key)
-            if held is not None and len(held[0]) == len(members) and all(
-                n == m[0] and r() is m[2] for (n, r), m in zip(held[0], members, strict=True)
-            ):
-                out.append(held[1])
-                continue
-            table = PackedQuads.of({n: t for n, t, _ in members})
-            object.__setattr__(first, key, (tuple((n, weakref.ref(o)) for n, _, o in members), table))
-            out.append(table)
-    return tuple(out)
-
-
 def split_textures(material, dtype) -> tuple:
     """`(material with None for its textured parameters, {name: device Texture})`."""
     textures = {k: _texture_on_device(t, dtype) for k, t in material.textures.items()}
@@ -358,8 +298,8 @@ class FrameProgram:
     `args`) is traced inline, as `Program` does."""
 
     def __init__(self, fn):
-        def run(source, view, rest, vis, textures, quads, args, *, spec, view_layout, layout):
-            return fn(_frame(source, view, rest, vis, textures, quads, spec, view_layout, layout), *args)
+        def run(source, view, rest, vis, textures, args, *, spec, view_layout, layout):
+            return fn(_frame(source, view, rest, vis, textures, spec, view_layout, layout), *args)
 
         run.__module__, run.__qualname__ = fn.__module__, fn.__qualname__
         self.fn = fn
@@ -367,7 +307,7 @@ class FrameProgram:
 
     def __call__(self, frame: "Frame", *args):
         f = frame
-        return self._program(f.source, f.view, f.rest, f.vis, f.textures, f.quads, args, spec=f.spec, view_layout=f.view_layout, layout=f.layout)
+        return self._program(f.source, f.view, f.rest, f.vis, f.textures, args, spec=f.spec, view_layout=f.view_layout, layout=f.layout)
 
     def _cache_size(self) -> int:
         return self._program._cache_size()
@@ -402,10 +342,7 @@ def prepare(scene: Scene, *, shading=None, components=None, dtype=None, lights=N
     k = spec.supersample
     source = source_of(scene.mesh, dt, textured=is_textured(scene))
     vis = source.visibility(view, view_layout, (scene.camera.height * k, scene.camera.width * k))
-    # per-pixel shading only: there the packed lookups are bit for bit the tap-by-tap
-    # ones; under Gouraud XLA's fusion of the two differs by an ulp in float32
-    quads = packed_quads(scene.material.textures, textures, spec.components, dt) if spec.shading == "phong" else ()
-    return _frame(source, view, rest, vis, textures, quads, spec, view_layout, layout)
+    return _frame(source, view, rest, vis, textures, spec, view_layout, layout)
 
 
 def is_textured(scene: Scene) -> bool:
@@ -435,4 +372,4 @@ def prepare_shared(scenes, dtype) -> list[tuple[list[int], Frame]]:
     return out
 
 
-__all__ = ["Frame", "FrameProgram", "Layout", "Points", "RenderSpec", "pack", "prepare", "prepare_shared", "view_key", "check_dtype", "float_dtype", "is_textured", "packed_quads", "to_device", "to_jax"]
+__all__ = ["Frame", "FrameProgram", "Layout", "Points", "RenderSpec", "pack", "prepare", "prepare_shared", "view_key", "check_dtype", "float_dtype", "is_textured", "to_device", "to_jax"]

@@ -233,4 +233,4 @@ def source_of(geometry, dtype, textured: bool = False) -> AbstractSource:
     return cached
 
 
-__all__ = ["AbstractSource", "MeshSource", "NormalMapSource", "QUAD_TEXELS", "SOURCES", "source_of"]
+__all__ = ["AbstractSource", "MeshSource", "NormalMapSource", "SOURCES", "source_of"]

@@ -260,14 +260,9 @@ def sample_quads(texture: Texture, u, v, quads=None) -> Array:
     where the sample is consumed by several expressions (a normal map's texel)."""
     h, w, c = texture.texels.shape
     quads = quad_table(texture) if quads is None else quads
-    return _lerp_quads(quads, (h, w), c, texture.wrap, u, v)
-
-
-def _lerp_quads(quads, size, c: int, wrap: str, u, v):
-    h, w = size
     x0, fx = _floor_frac(u * w - 0.5)
     y0, fy = _floor_frac(v * h - 0.5)
-    if wrap == "repeat":
+    if texture.wrap == "repeat":
         kx, ky, kw = jnp.mod(x0, w), jnp.mod(y0, h), w
     else:
         kx, ky, kw = jnp.clip(x0, -1, w - 1) + 1, jnp.clip(y0, -1, h - 1) + 1, w + 1
@@ -277,38 +272,6 @@ def _lerp_quads(quads, size, c: int, wrap: str, u, v):
     bottom = t00 + fx * (t10 - t00)
     top = t01 + fx * (t11 - t01)
     return bottom + fy * (top - bottom)
-
-
-class PackedQuads(eqx.Module):
-    """Several textures of one size and wrap read by one gather per sample: the
-    `quad_table` of their texels side by side along the channels (`(cells, 4 C)`,
-    C the sum of their channels). `names` (static) says whose channels are where
-    (`channels`, static, in order). `sample(u, v)` gives each texture's value, the
-    same arithmetic per channel as `sample_at`, so the same values bit for bit."""
-
-    table: Float[Array, "K C4"]
-    names: tuple = eqx.field(static=True)
-    channels: tuple = eqx.field(static=True)
-    size: tuple = eqx.field(static=True)
-    wrap: str = eqx.field(static=True)
-
-    @classmethod
-    def of(cls, textures: dict) -> "PackedQuads":
-        """The packed table of `{name: Texture}` (one size and wrap; their texels
-        concrete or traced)."""
-        first = next(iter(textures.values()))
-        h, w, _ = first.texels.shape
-        if any(t.texels.shape[:2] != (h, w) or t.wrap != first.wrap for t in textures.values()):
-            raise SceneError("PackedQuads: the textures differ in size or wrap")
-        texels = jnp.concatenate([jnp.asarray(t.texels) for t in textures.values()], -1)
-        table = quad_table(Texture(texels, first.wrap))
-        return cls(table, tuple(textures), tuple(t.channels for t in textures.values()), (h, w), first.wrap)
-
-    def sample(self, u, v) -> dict:
-        """`{name: value}` at `u`, `v` (arrays of one shape), each that shape plus its `(C,)`."""
-        out = _lerp_quads(self.table, self.size, sum(self.channels), self.wrap, u, v)
-        offsets = np.cumsum((0,) + self.channels)
-        return {k: out[..., offsets[i] : offsets[i + 1]] for i, k in enumerate(self.names)}
 
 
 def _floor_frac(x):
@@ -332,4 +295,4 @@ def sample(texture: Texture, uv: Float[ArrayLike, "*batch 2"]) -> Float[Array, "
     return bilinear(texture.texels, uv, texture.wrap)
 
 
-__all__ = ["MAX_TEXTURE_SIDE", "WRAPS", "PackedQuads", "Taps", "Texture", "bilinear", "quad_table", "sample", "sample_at", "sample_channels", "sample_quads", "taps"]
+__all__ = ["MAX_TEXTURE_SIDE", "WRAPS", "Taps", "Texture", "bilinear", "quad_table", "sample", "sample_at", "sample_channels", "sample_quads", "taps"]

@@ -96,40 +96,13 @@ class FragmentTerms(NamedTuple):
     uv: tuple | None
 
 
-class Lookups:
-    """A frame's material textures at texture coordinates: `lookups(name, uv)`, a
-    texture sampled at `uv` (`(u, v)`), `uv`'s shape plus `(C,)`. The textures that
-    share one of the frame's `PackedQuads` tables are read together, one gather per
-    sample for all of them, once per `uv` object (Phong's shininess at the points and
-    its reflectances at the samples: the same `uv`); the others tap by tap
-    (`sample_at`). The same values either way, bit for bit."""
-
-    def __init__(self, material, quads=()):
-        self.material = material
-        self.table = {name: q for q in quads for name in q.names}
-        self.read = []  # (table, uv, {name: value}) already sampled
-
-    def __call__(self, name: str, uv):
-        q = self.table.get(name)
-        if q is None:
-            return evaluate(getattr(self.material, name), uv)
-        for held, at, values in self.read:
-            if held is q and at is uv:
-                return values[name]
-        values = q.sample(*uv)
-        self.read.append((q, uv, values))
-        return values[name]
-
-
-def fragment_terms(frame, at=None, lookups=None) -> FragmentTerms:
+def fragment_terms(frame, at=None) -> FragmentTerms:
     """The lighting factors of a textured frame at its samples (see the module
     docstring); `at`: the frame's points (default `frame.points()`; `shade` passes
-    one band of rows at a time); `lookups`: how textures are sampled (`Lookups`,
-    default the frame's own)."""
+    one band of rows at a time)."""
     spec, dtype = frame.spec, frame.dtype
     comps = spec.components
     groups, material = frame.light_groups, frame.material
-    lookups = Lookups(material, frame.quads) if lookups is None else lookups
     at = frame.points() if at is None else at
     pts, raster = at.points, at.raster
     lit = bool(groups) and ("diffuse" in comps or "specular" in comps)
@@ -140,7 +113,7 @@ def fragment_terms(frame, at=None, lookups=None) -> FragmentTerms:
         n = perturb(n, pts.tangent, pts.uv, raster.normal_map, getattr(raster, "normal_quads", None))
     s = material.shininess
     if isinstance(s, Texture) and "specular" in comps:
-        s = lookups("shininess", pts.uv)[..., 0]
+        s = evaluate(s, pts.uv)[..., 0]
     e = frame.camera.eye_direction(pts.p) if "specular" in comps and lit else None
     factors = term_factors(pts.p, n, e, groups, s, comps, spec.specular_gate, dtype)
     shape = pts.shape
@@ -208,14 +181,14 @@ def _banded_points(frame, raster, recipe) -> Points:
 
 
 def _shade_at(frame, at, channels):
-    lookups = Lookups(frame.material, frame.quads)
-    terms = fragment_terms(frame, at, lookups)
+    terms = fragment_terms(frame, at)
+    material = frame.material
     out = terms.base
     for k, factor in terms.factors.items():
-        out = out + lookups(k, terms.uv).astype(out.dtype) * factor
+        out = out + evaluate(getattr(material, k), terms.uv).astype(out.dtype) * factor
     if channels > 3:
         out = jnp.concatenate([out, jnp.zeros(out.shape[:-1] + (channels - 3,), out.dtype)], -1)
     return out
 
 
-__all__ = ["FLAT_FACE_NORMAL_MAP", "FragmentTerms", "Lookups", "TERMS", "evaluate", "fragment_terms", "is_textured", "perturb", "shade"]
+__all__ = ["FLAT_FACE_NORMAL_MAP", "FragmentTerms", "TERMS", "evaluate", "fragment_terms", "is_textured", "perturb", "shade"]
