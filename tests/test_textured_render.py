@@ -253,7 +253,7 @@ def test_what_is_refused_in_one_line():
         jax.grad(lambda p: pf.render(eqx.tree_at(lambda s: s.mesh.positions, scene, p))[..., 0].sum())(jnp.asarray(scene.mesh.positions))
     textured = _sphere(material={"shininess": {"texels": [[10.0]]}})
     target = np.zeros((40, 40, 3))
-    with pytest.raises(pf.FitError, match=r"^material.shininess: pf.fit fits a rho_d texture only"):
+    with pytest.raises(pf.FitError, match=r"^material.shininess: a shininess texture is fitted beside a rho_d texture: give rho_d as a texture too"):
         pf.fit(textured, target)
     with pytest.raises(pf.FitError, match=r"^mesh.normal_map: pf.fit does not take a normal-mapped mesh yet"):
         pf.fit(scene, target)

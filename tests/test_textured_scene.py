@@ -423,12 +423,13 @@ def test_the_command_line_exits_2_writing_nothing(tmp_path):
 
 
 def test_fit_refuses_a_textured_material_in_one_line(tmp_path):
-    """pf.fit fits rho_d textures only (docs/textures.md, "Fitting textures"): another
-    texture is one line, no crash; render samples it (tests/test_textured_render.py)."""
+    """pf.fit fits rho_s and shininess textures beside a rho_d texture only
+    (docs/textures.md, "Fitting textures"): alone they are one line, no crash;
+    render samples them (tests/test_textured_render.py)."""
     scene = pf.Scene.from_dict(_scene_dict(material={"rho_s": {"texels": [[[0.5, 0.5, 0.5]]]}}))
     assert np.all(np.isfinite(np.asarray(pf.render(scene))))
     target = np.zeros((scene.camera.height, scene.camera.width, 3))
-    with pytest.raises(pf.FitError, match=r"^material.rho_s: pf.fit fits a rho_d texture only"):
+    with pytest.raises(pf.FitError, match=r"^material.rho_s: a rho_s texture is fitted beside a rho_d texture: give rho_d as a texture too"):
         pf.fit(scene, target)
 
 

@@ -115,6 +115,10 @@ def _check(scenes, free, solver, truth, progress, max_steps):
         if isinstance(m.rho_a, Texture):
             raise FitError("material.rho_a: pf.fit does not fit a rho_a texture (a rho_a texture is rendered, not fitted yet)")
         if not isinstance(m.rho_d, Texture):
+            other = next((k for k in ("rho_s", "shininess") if isinstance(getattr(m, k), Texture)), None)
+            if other is not None:
+                raise FitError(f"material.{other}: a {other} texture is fitted beside a rho_d texture: "
+                               "give rho_d as a texture too (a pf.Texture start)")
             raise FitError("material.rho_d: a joint textured fit needs the same rho_d texture in every scene")
         if m.rho_d.shape != first.shape or m.rho_d.wrap != first.wrap:
             raise FitError(f"material.rho_d: scene {i}'s texture is {m.rho_d.shape} ({m.rho_d.wrap}), scene 0's "
