@@ -605,14 +605,57 @@ def test_tiled_matches_untiled_float64(synthetic):
     _check_tiled_matches(a, b, synthetic)
 
 
+GUARDED_TILES = '''\
+import sys
+
+import numpy as np
+
+import phongfit as pf
+
+
+def main(folder, out, how):
+    options = {"smooth": 0.0, "anchors": False, "tile": 400}
+    inline = pf.photometric_stereo(folder, **options)
+    if how == "client":  # a Client the caller made (threads), passed as the scheduler
+        import distributed
+
+        with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                      dashboard_address=None) as c, distributed.Client(c) as client:
+            got = pf.photometric_stereo(folder, executor="dask", scheduler=client, **options)
+            assert client.status == "running"
+    else:  # phongfit's own local cluster
+        got = pf.photometric_stereo(folder, executor="dask", workers=1, **options)
+        assert got.options["executor"] == "dask"
+    np.savez(out, inline_normals=inline.normals, dask_normals=got.normals, inline_rho_d=inline.rho_d,
+             dask_rho_d=got.rho_d, inline_mask=inline.mask, dask_mask=got.mask)
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:])
+'''
+
+
+def _tiles_on_dask(folder, tmp_path, how):
+    """The tiles on Dask from a guarded script in a process of its own (the test
+    process keeps no Dask scheduler, threads or worker programs), against inline."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("distributed")
+    script = tmp_path / "guarded.py"
+    script.write_text(GUARDED_TILES)
+    proc = subprocess.run([sys.executable, str(script), str(folder), str(tmp_path / "out.npz"), how], capture_output=True,
+                          text=True, cwd=tmp_path, env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = np.load(tmp_path / "out.npz")
+    assert np.array_equal(out["inline_mask"], out["dask_mask"])
+    np.testing.assert_allclose(out["dask_normals"], out["inline_normals"], atol=1e-5)
+    np.testing.assert_allclose(out["dask_rho_d"], out["inline_rho_d"], atol=1e-5)
+
+
 @pytest.mark.slow
-def test_tiled_on_dask_matches_inline(synthetic):
-    inline = pf.photometric_stereo(synthetic["folder"], tile=400, **NO_PRIOR)
-    on_dask = pf.photometric_stereo(synthetic["folder"], tile=400, executor="dask", workers=1, **NO_PRIOR)
-    assert on_dask.options["executor"] == "dask"
-    assert np.array_equal(inline.mask, on_dask.mask)
-    np.testing.assert_allclose(on_dask.normals, inline.normals, atol=1e-5)
-    np.testing.assert_allclose(on_dask.rho_d, inline.rho_d, atol=1e-5)
+def test_tiled_on_dask_matches_inline(synthetic, tmp_path):
+    _tiles_on_dask(synthetic["folder"], tmp_path, "local")
 
 
 def test_tiled_cli(synthetic, tmp_path, capsys):
@@ -695,14 +738,6 @@ def test_tiles_on_dask_at_the_top_level_of_a_plain_script(tmp_path):
     np.testing.assert_allclose(out["dask_rho_d"], out["inline_rho_d"], atol=1e-5)
 
 
-def test_tiles_on_a_client_the_caller_made(synthetic):
+def test_tiles_on_a_client_the_caller_made(synthetic, tmp_path):
     """A `distributed.Client` passed as `scheduler` runs the tiles and stays open."""
-    distributed = pytest.importorskip("distributed")
-    inline = pf.photometric_stereo(synthetic["folder"], tile=400, **NO_PRIOR)
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as c, \
-            distributed.Client(c) as client:
-        got = pf.photometric_stereo(synthetic["folder"], tile=400, executor="dask", scheduler=client, **NO_PRIOR)
-        assert client.status == "running"
-    assert np.array_equal(inline.mask, got.mask)
-    np.testing.assert_allclose(got.normals, inline.normals, atol=1e-5)
-    np.testing.assert_allclose(got.rho_d, inline.rho_d, atol=1e-5)
+    _tiles_on_dask(synthetic["folder"], tmp_path, "client")
