@@ -13,6 +13,17 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 import pytest  # noqa: E402
 
+# Each pytest-xdist worker keeps a phongfit cache of its own (the folder named by
+# PHONGFIT_CACHE_DIR, or the default, with "-gw0", "-gw1" appended), and so do the
+# children it starts: two workers never write and read one program or XLA entry at
+# once. (A full suite's first worker died without a word three times in
+# tests/test_photometric_stereo.py while both shared ~/.cache/phongfit; the cause
+# is not established, this takes the shared folder out of the picture.)
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER")
+_CACHE = os.environ.get("PHONGFIT_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "phongfit"))
+if _WORKER and _CACHE.strip().lower() not in ("", "0", "off", "false", "no", "none"):
+    os.environ["PHONGFIT_CACHE_DIR"] = os.path.abspath(os.path.expanduser(_CACHE)).rstrip(os.sep) + "-" + _WORKER
+
 DATA = os.path.join(os.path.dirname(__file__), "data")
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
