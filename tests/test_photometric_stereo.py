@@ -16,7 +16,7 @@ import phongfit as pf
 from phongfit._cli import main
 from phongfit.photometric import CaptureError, read_capture, woodham
 from phongfit.photometric import _solve as solve_mod
-from phongfit.testing import check_gradients
+from phongfit.testing import check_gradients, sphere_normals
 
 TRUTH = {"rho_s": [0.5, 0.45, 0.4], "shininess": 60.0}
 
@@ -27,17 +27,7 @@ def _png16(path, codes):
     path.write_bytes(imagecodecs.png_encode(np.ascontiguousarray(codes)))
 
 
-def sphere(h, w, bumps=0.0):
-    """A sphere (optionally with a bump pattern, so the normals are not a sphere's)
-    filling most of an h x w orthographic view, top row first."""
-    j, i = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
-    r = 0.45 * min(h, w)
-    x, y = (i - w / 2) / r, -(j - h / 2) / r
-    mask = x * x + y * y < 0.96
-    z = np.sqrt(np.maximum(1 - x * x - y * y, 0))
-    n = np.stack([x + bumps * np.sin(7 * y), y + bumps * np.cos(5 * x), z], -1)
-    n /= np.linalg.norm(n, axis=-1, keepdims=True)
-    return np.where(mask[..., None], n, 0.0), mask
+sphere = sphere_normals
 
 
 def albedo(h, w):

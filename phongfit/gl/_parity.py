@@ -312,8 +312,11 @@ def textured_parity_scene_dicts(tmp_dir: str) -> dict:
     }
 
 
-def _bumpy_sphere(h, w, bumps=0.15):
-    """Unit camera-space normals of a bumpy sphere filling most of an h x w view, and its mask."""
+def sphere_normals(h: int, w: int, bumps: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Unit camera-space normals `(h, w, 3)` of a sphere filling most of an h x w
+    orthographic view (optionally with a bump pattern of amplitude `bumps`, so the
+    normals are not a sphere's), top row first, and its mask `(h, w)`; zero
+    outside the mask."""
     j, i = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
     r = 0.45 * min(h, w)
     x, y = (i - w / 2) / r, -(j - h / 2) / r
@@ -329,7 +332,7 @@ def normal_map_parity_scene_dicts(tmp_dir: str) -> dict:
     in tmp_dir), with a per-pixel rho_d map (RGB from a file, grey inline) or none."""
     rng = np.random.default_rng(21)
     h, w = 72, 96
-    normals, mask = _bumpy_sphere(h, w)
+    normals, mask = sphere_normals(h, w, bumps=0.15)
     np.save(os.path.join(tmp_dir, "normals.npy"), normals)
     np.save(os.path.join(tmp_dir, "mask.npy"), mask)
     np.save(os.path.join(tmp_dir, "rho_d.npy"), _smooth_texture(rng, h, w, 3, 0.1, 0.9))

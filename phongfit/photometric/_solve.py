@@ -274,6 +274,36 @@ def _shared(n, Y, w, lights, E, p, cfg, fit_p):
 # -- per pixel ---------------------------------------------------------------------
 
 
+def pixel_system(r, ju, jv, lam):
+    """Each pixel's damped 2 x 2 Gauss-Newton system in its tangent-plane step
+    (u, v): the gradient `(gu, gv)` and `solve2(bu, bv)`, the damped block's inverse
+    applied per pixel (0 where the block is singular). `ju`, `jv`, `r`: (images,
+    channels, pixels)-shaped Jacobian columns and residual; `lam` per pixel."""
+    huu, huv, hvv = (jnp.sum(a * b, (0, 1)) for a, b in ((ju, ju), (ju, jv), (jv, jv)))
+    gu, gv = jnp.sum(ju * r, (0, 1)), jnp.sum(jv * r, (0, 1))
+    tiny = 1e-12 * (huu + hvv) + 1e-30
+    duu, dvv = huu * (1 + lam) + tiny, hvv * (1 + lam) + tiny
+    det = duu * dvv - huv * huv
+    ok = det > 0
+    det = jnp.where(ok, det, 1)
+
+    def solve2(bu, bv):
+        return jnp.where(ok, (dvv * bu - huv * bv) / det, 0), jnp.where(ok, (duu * bv - huv * bu) / det, 0)
+
+    return gu, gv, solve2
+
+
+def pixel_step(f, n, t1, t2, lam):
+    """Every pixel's damped Gauss-Newton step of its normal `n` (3, P) in its tangent
+    plane `t1`, `t2`: `(r, m)`, the residual `f(n)` and the stepped (not yet
+    normalised) normals."""
+    z = jnp.zeros((2, n.shape[1]), n.dtype)
+    r, lin = jax.linearize(lambda uv: f(n + uv[0:1] * t1 + uv[1:2] * t2), z)
+    gu, gv, solve2 = pixel_system(r, lin(z.at[0].set(1)), lin(z.at[1].set(1)), lam)
+    du, dv = solve2(gu, gv)
+    return r, n - du[None] * t1 - dv[None] * t2
+
+
 def _basis(n):
     """Two unit tangents of unit normals `n` (3, P)."""
     dt = n.dtype
@@ -330,19 +360,6 @@ def _lm(n0, Y, w, lights, E, theta, steps, names, idx):
     def model(n, th, Y=Y, w=w):
         return pixel_model(n, Y, w, lights, E, th.get("rho_s"), *_lobes(th))[0]
 
-    def normal_system(r, ju, jv, lam):
-        huu, huv, hvv = (jnp.sum(a * b, (0, 1)) for a, b in ((ju, ju), (ju, jv), (jv, jv)))
-        gu, gv = jnp.sum(ju * r, (0, 1)), jnp.sum(jv * r, (0, 1))
-        tiny = 1e-12 * (huu + hvv) + 1e-30
-        duu, dvv = huu * (1 + lam) + tiny, hvv * (1 + lam) + tiny
-        det = duu * dvv - huv * huv
-        ok = det > 0
-        det = jnp.where(ok, det, 1)
-
-        def solve2(bu, bv):  # per pixel: D^-1 [bu, bv]
-            return jnp.where(ok, (dvv * bu - huv * bv) / det, 0), jnp.where(ok, (duu * bv - huv * bu) / det, 0)
-
-        return gu, gv, solve2
 
     def shared_step(n0, t1, t2, th, lam, mu):
         """The shared step from the subset's joint system (its Schur complement)."""
@@ -358,7 +375,7 @@ def _lm(n0, Y, w, lights, E, theta, steps, names, idx):
         r, lin = jax.linearize(f, (jnp.zeros((2, Ps), dt), jnp.zeros(q, dt)))
         ju = lin((jnp.zeros((2, Ps), dt).at[0].set(1), jnp.zeros(q, dt)))
         jv = lin((jnp.zeros((2, Ps), dt).at[1].set(1), jnp.zeros(q, dt)))
-        gu, gv, solve2 = normal_system(r, ju, jv, lam[idx])
+        gu, gv, solve2 = pixel_system(r, ju, jv, lam[idx])
         jt = [lin((jnp.zeros((2, Ps), dt), jnp.zeros(q, dt).at[i].set(1))) for i in range(q)]
         hut = jnp.stack([jnp.sum(ju * a, (0, 1)) for a in jt])  # (q, Ps)
         hvt = jnp.stack([jnp.sum(jv * a, (0, 1)) for a in jt])
@@ -381,12 +398,7 @@ def _lm(n0, Y, w, lights, E, theta, steps, names, idx):
         t1, t2 = _basis(n0)
         th_new = shared_step(n0, t1, t2, th, lam, mu) if names else th
         r0 = model(n0, th)
-        r, lin = jax.linearize(lambda uv: model(n0 + uv[0:1] * t1 + uv[1:2] * t2, th_new), jnp.zeros((2, P), dt))
-        ju = lin(jnp.zeros((2, P), dt).at[0].set(1))
-        jv = lin(jnp.zeros((2, P), dt).at[1].set(1))
-        gu, gv, solve2 = normal_system(r, ju, jv, lam)
-        du, dv = solve2(gu, gv)
-        m = n0 - du[None] * t1 - dv[None] * t2
+        _, m = pixel_step(lambda n: model(n, th_new), n0, t1, t2, lam)
         r1 = model(m, th_new)
         old, new = jnp.sum(r0 * r0, (0, 1)), jnp.sum(r1 * r1, (0, 1))
         better = (new < old) & jnp.all(jnp.isfinite(r1), (0, 1))

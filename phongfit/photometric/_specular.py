@@ -47,7 +47,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._solve import LOG_S_RANGE, SolveConfig, _lights, _rows, _safe_div, _shared, _terms, numerics
+from ._solve import (
+    LOG_S_RANGE,
+    SolveConfig,
+    _lights,
+    _rows,
+    _safe_div,
+    _shared,
+    _terms,
+    numerics,
+    pixel_step,
+    pixel_system,
+)
 
 __all__ = ["cluster_material", "pixel_material", "pixel_model", "K_MAX"]
 
@@ -111,19 +122,7 @@ def _refine_normals(n0, Y, w, d, E, rho_s, s, p, fitted):
     def step(_, st):
         n, lam = st
         t1, t2 = _basis(n)
-        r, lin = jax.linearize(lambda uv: model(n + uv[0:1] * t1 + uv[1:2] * t2), jnp.zeros((2, P), dt))
-        ju = lin(jnp.zeros((2, P), dt).at[0].set(1))
-        jv = lin(jnp.zeros((2, P), dt).at[1].set(1))
-        huu, huv, hvv = (jnp.sum(a * b, (0, 1)) for a, b in ((ju, ju), (ju, jv), (jv, jv)))
-        gu, gv = jnp.sum(ju * r, (0, 1)), jnp.sum(jv * r, (0, 1))
-        tiny = 1e-12 * (huu + hvv) + 1e-30
-        duu, dvv = huu * (1 + lam) + tiny, hvv * (1 + lam) + tiny
-        det = duu * dvv - huv * huv
-        ok = det > 0
-        det = jnp.where(ok, det, 1)
-        du = jnp.where(ok, (dvv * gu - huv * gv) / det, 0)
-        dv = jnp.where(ok, (duu * gv - huv * gu) / det, 0)
-        m = n - du[None] * t1 - dv[None] * t2
+        r, m = pixel_step(model, n, t1, t2, lam)
         m = m / jnp.linalg.norm(m, axis=0, keepdims=True)
         r1 = model(m)
         better = (jnp.sum(r1 * r1, (0, 1)) < jnp.sum(r * r, (0, 1))) & jnp.all(jnp.isfinite(r1), (0, 1)) & fitted
@@ -153,19 +152,6 @@ def _joint_clusters(n0, Y, w, d, E, rho_s, log_s, p, labels, idx, fitted):
         rs, ls = jnp.maximum(v[: 3 * C].reshape(C, 3), 0), v[3 * C :]
         return _residual(n, Y, w, lights, E, rs[lab].T, jnp.exp(ls[lab]), p)
 
-    def blocks(ju, jv, r, lam):
-        huu, huv, hvv = (jnp.sum(a * b, (0, 1)) for a, b in ((ju, ju), (ju, jv), (jv, jv)))
-        gu, gv = jnp.sum(ju * r, (0, 1)), jnp.sum(jv * r, (0, 1))
-        tiny = 1e-12 * (huu + hvv) + 1e-30
-        duu, dvv = huu * (1 + lam) + tiny, hvv * (1 + lam) + tiny
-        det = duu * dvv - huv * huv
-        ok = det > 0
-        det = jnp.where(ok, det, 1)
-
-        def solve2(bu, bv):
-            return jnp.where(ok, (dvv * bu - huv * bv) / det, 0), jnp.where(ok, (duu * bv - huv * bu) / det, 0)
-
-        return gu, gv, solve2
 
     def step(_, st):
         n, v, lam, mu = st
@@ -177,7 +163,7 @@ def _joint_clusters(n0, Y, w, d, E, rho_s, log_s, p, labels, idx, fitted):
         r, lin = jax.linearize(f, (jnp.zeros((2, Ps), dt), jnp.zeros(q, dt)))
         ju = lin((jnp.zeros((2, Ps), dt).at[0].set(1), jnp.zeros(q, dt)))
         jv = lin((jnp.zeros((2, Ps), dt).at[1].set(1), jnp.zeros(q, dt)))
-        gu, gv, solve2 = blocks(ju, jv, r, lam[idx])
+        gu, gv, solve2 = pixel_system(r, ju, jv, lam[idx])
         jt = jax.vmap(lambda e: lin((jnp.zeros((2, Ps), dt), e)))(jnp.eye(q, dtype=dt))  # (q, 3, K, Ps)
         hut, hvt = jnp.sum(ju[None] * jt, (1, 2)), jnp.sum(jv[None] * jt, (1, 2))
         flat_t = jt.reshape(q, -1)
@@ -192,12 +178,7 @@ def _joint_clusters(n0, Y, w, d, E, rho_s, log_s, p, labels, idx, fitted):
         v_new = v_new.at[3 * C :].set(jnp.clip(v_new[3 * C :], LOG_S_RANGE[0], LOG_S_RANGE[1]))
         # Every pixel's step at the new lobes.
         r0 = model(n, v)
-        r, lin = jax.linearize(lambda uv: model(n + uv[0:1] * t1 + uv[1:2] * t2, v_new), jnp.zeros((2, P), dt))
-        ju = lin(jnp.zeros((2, P), dt).at[0].set(1))
-        jv = lin(jnp.zeros((2, P), dt).at[1].set(1))
-        gu, gv, solve2 = blocks(ju, jv, r, lam)
-        du, dv2 = solve2(gu, gv)
-        m = n - du[None] * t1 - dv2[None] * t2
+        _, m = pixel_step(lambda x: model(x, v_new), n, t1, t2, lam)
         m = m / jnp.linalg.norm(m, axis=0, keepdims=True)
         r1 = model(m, v_new)
         old, new = jnp.sum(r0 * r0, (0, 1)), jnp.sum(r1 * r1, (0, 1))

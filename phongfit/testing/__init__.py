@@ -18,5 +18,6 @@ from ._gradients import check_gradients as check_gradients
 from ._images import assert_images_close as assert_images_close
 from ._scenes import SMALL_SCENE as SMALL_SCENE
 from ._scenes import small_scene as small_scene
+from ._scenes import sphere_normals as sphere_normals
 
-__all__ = ["SMALL_SCENE", "assert_images_close", "check_gradients", "small_scene"]
+__all__ = ["SMALL_SCENE", "assert_images_close", "check_gradients", "small_scene", "sphere_normals"]

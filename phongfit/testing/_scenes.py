@@ -1,6 +1,8 @@
-"""A tiny scene to build test cases from (the `phongfit_scene` fixture)."""
+"""A tiny scene to build test cases from (the `phongfit_scene` fixture), and the
+normals of a sphere for normal-map and photometric cases."""
 
 from .._scene_io import Scene
+from ..gl._parity import sphere_normals as sphere_normals
 
 #: The scene dict of `small_scene()`: an icosphere with 42 vertices and 80
 #: triangles covering 152 of the 256 pixels of a 16x16 image, one attenuated
@@ -47,3 +49,4 @@ def small_scene(**changes) -> Scene:
     """
     scene = Scene.from_dict(SMALL_SCENE)
     return scene.replace(**changes) if changes else scene
+
