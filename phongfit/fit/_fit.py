@@ -308,6 +308,7 @@ def fit(
     atol: float | None = None,
     saturation: float | None = None,
     progress: Callable[[dict], None] | None = None,
+    texture_smoothness: float | None = None,
 ) -> FitResult:
     r"""Fit the scene's material (and optionally its lights' colours) to a target image.
 
@@ -333,7 +334,11 @@ def fit(
 
     A scene whose `rho_d` is a `Texture` has its texels fitted (docs/textures.md,
     "Fitting textures"; `phongfit.fit._textured`): from one view or several (a list of
-    scenes sharing one texture), with the solver `"varpro"`.
+    scenes sharing one texture), with the solver `"varpro"`; a textured `rho_a` beside
+    it too. `texture_smoothness`: None (default: no prior; texels no view determines
+    keep their start values) or a number > 0, the weight of a smoothness prior on the
+    `rho_d` / `rho_a` texels relative to the data (docs/textures.md, "The smoothness
+    prior"): texels no view determines are then filled from their neighbours.
 
     **Returns:** a `FitResult`.
     """
@@ -346,7 +351,10 @@ def fit(
         if len(masks) != len(scenes):
             raise FitError(f"mask: {len(scenes)} scene(s) but {len(masks)} mask(s)")
         return fit_textured(scenes, targets, masks, free=free, solver=solver, dtype=dtype, truth=truth,
-                            max_steps=max_steps, rtol=rtol, atol=atol, saturation=saturation, progress=progress)
+                            max_steps=max_steps, rtol=rtol, atol=atol, saturation=saturation, progress=progress,
+                            texture_smoothness=texture_smoothness)
+    if texture_smoothness is not None:
+        raise FitError("texture_smoothness: applies to a textured fit only (a pf.Texture rho_d)")
     p = setup(scene, target, free=free, solver=solver, mask=mask, dtype=dtype, truth=truth, max_steps=max_steps,
               rtol=rtol, atol=atol, saturation=saturation, progress=progress)
     live = progress is not None

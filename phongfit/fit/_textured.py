@@ -95,7 +95,12 @@ def _texture_factors(frame):
     tex = frame.material.rho_d
     h, w = tex.texels.shape[0], tex.texels.shape[1]
     tp = taps((h, w), u, v, tex.wrap)
-    return cosd, sw, logx, idx, wts, covered, jnp.stack(tp.index), jnp.stack(tp.weight)
+    out = (cosd, sw, logx, idx, wts, covered, jnp.stack(tp.index), jnp.stack(tp.weight))
+    amb = frame.material.rho_a
+    if isinstance(amb, Texture):  # a textured rho_a: its own taps (its size and wrap)
+        ta = taps((amb.texels.shape[0], amb.texels.shape[1]), u, v, amb.wrap)
+        out = out + (jnp.stack(ta.index), jnp.stack(ta.weight))
+    return out
 
 
 _texture_program = FrameProgram(_texture_factors)
@@ -112,8 +117,12 @@ def _check(scenes, free, solver, truth, progress, max_steps):
     first = scenes[0].material.rho_d
     for i, s in enumerate(scenes):
         m = s.material
-        if isinstance(m.rho_a, Texture):
-            raise FitError("material.rho_a: pf.fit does not fit a rho_a texture (a rho_a texture is rendered, not fitted yet)")
+        amb = scenes[0].material.rho_a
+        if isinstance(m.rho_a, Texture) != isinstance(amb, Texture) or (
+                isinstance(amb, Texture) and (m.rho_a.shape != amb.shape or m.rho_a.wrap != amb.wrap)):
+            what = lambda a: f"{a.shape} ({a.wrap})" if isinstance(a, Texture) else "a value"  # noqa: E731
+            raise FitError(f"material.rho_a: scene {i}'s is {what(m.rho_a)}, scene 0's {what(amb)}: "
+                           "a joint fit shares one rho_a")
         if not isinstance(m.rho_d, Texture):
             other = next((k for k in ("rho_s", "shininess") if isinstance(getattr(m, k), Texture)), None)
             if other is not None:
@@ -129,8 +138,10 @@ def _check(scenes, free, solver, truth, progress, max_steps):
             raise FitError(f"supersample: a textured fit takes one sample per pixel, got {s.supersample}")
         if "diffuse" not in s.components or not s.lights:
             raise FitError("material.rho_d: a texture is fitted through the diffuse term: the scene needs lights and the diffuse component")
-    if first.channels not in (1, 3):
-        raise FitError(f"material.rho_d: a {first.channels}-channel texture is not fitted (give 1, grey, or 3, RGB)")
+    for name in ("rho_d", "rho_a"):
+        tex = getattr(scenes[0].material, name)
+        if isinstance(tex, Texture) and tex.channels not in (1, 3):
+            raise FitError(f"material.{name}: a {tex.channels}-channel texture is not fitted (give 1, grey, or 3, RGB)")
     names = parse_free_names(("rho_a", "rho_d", "rho_s", "shininess") if free is None else free)
     bad = [n for n in names if n not in ("rho_a", "rho_d", "rho_s", "shininess")]
     if bad:
@@ -161,7 +172,7 @@ class _View:
         out = [np.asarray(a) for a in _texture_program(frame)]
         # A call that built its program (compiled, or loaded from the persistent cache).
         self.compile_seconds = time.perf_counter() - t0 if _texture_program._cache_size() > programs else 0.0
-        cosd, sw, logx, idx, wts, cov, tidx, twt = out
+        cosd, sw, logx, idx, wts, cov, tidx, twt = out[:8]
         back = np.argsort(np.asarray(group_order(scene.lights)))
         cosd, sw, logx = cosd[back], sw[back], logx[back]
         H, W = scene.camera.height, scene.camera.width
@@ -184,6 +195,9 @@ class _View:
         self.L_s = L_s
         self.taps = np.stack([a[::-1].ravel()[sel] for a in tidx], 1).astype(np.int64)  # (n, 4)
         self.weights = np.stack([a[::-1].ravel()[sel] for a in twt], 1).astype(np.float64)
+        if len(out) > 8:  # a textured rho_a's taps
+            self.taps_a = np.stack([a[::-1].ravel()[sel] for a in out[8]], 1).astype(np.int64)
+            self.weights_a = np.stack([a[::-1].ravel()[sel] for a in out[9]], 1).astype(np.float64)
         rows = tgt.reshape(H * W, tgt.shape[2])[sel, :3].astype(np.float64)
         self.y = rows - np.asarray(scene.background, np.float64) * (1 - cov_p.ravel()[sel])[:, None]
         self.n = len(sel)
@@ -445,13 +459,251 @@ def _nnls(G, b):
     return best
 
 
-def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_steps, rtol, atol, saturation, progress):
+class _Block:
+    """One textured linear parameter (`rho_d`, a textured `rho_a`): its start texels,
+    the fitted pixels' taps into it and the factor each tap's weight multiplies."""
+
+    def __init__(self, name, texture, taps_, weights, factor):
+        self.name, self.wrap = name, texture.wrap
+        self.h, self.w, self.C = texture.shape
+        self.K = self.h * self.w
+        self.t0 = np.asarray(texture.texels, np.float64).reshape(self.K, self.C)
+        self.taps, self.weights, self.factor = taps_, weights, factor  # (N, 4), (N, 4), (N, 3)
+
+
+def _laplacian(h, w, wrap):
+    """The graph Laplacian of the texel grid's 4-neighbour edges (across the edges of
+    the image with `repeat`, not with `clamp`), sparse (h w, h w): `x^T L x` is the
+    sum over the edges of the squared differences."""
+    import scipy.sparse as sp
+
+    k = np.arange(h * w).reshape(h, w)
+    if wrap == "repeat":
+        pairs = [(k, np.roll(k, -1, 1)), (k, np.roll(k, -1, 0))]
+    else:
+        pairs = [(k[:, :-1], k[:, 1:]), (k[:-1], k[1:])]
+    a = np.concatenate([p[0].ravel() for p in pairs])
+    b = np.concatenate([p[1].ravel() for p in pairs])
+    a, b = a[a != b], b[a != b]  # (a 1-texel-wide repeat texture: no self edges)
+    # (a 2-texel-wide repeat texture has each edge twice, as its two wraps: both kept)
+    n = h * w
+    adj = sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
+    adj = (adj + adj.T).tocsr()
+    return (sp.diags(np.asarray(adj.sum(1)).ravel()) - adj).tocsc()
+
+
+class _Linear:
+    """The joint exact linear solve of several textured parameters (`rho_d`, and a
+    free textured `rho_a`), the free values by Schur complement, and an optional
+    smoothness prior: the general form of `_Problem` (module docstring, "A textured
+    rho_a" and "The smoothness prior")."""
+
+    def __init__(self, views, blocks, fixed, free, offset, smoothness):
+        import scipy.sparse as sp
+        from scipy.sparse.linalg import splu
+
+        self.views, self.blocks, self.fixed, self.free = views, blocks, fixed, free
+        cat = lambda f: np.concatenate([f(v) for v in views])  # noqa: E731
+        self.D, self.A, self.y = cat(lambda v: v.D), cat(lambda v: v.A), cat(lambda v: v.y) - offset
+        N = self.N = len(self.y)
+        # The unknowns: block b's texel channel tc at column off[b] + tc K_b + k.
+        self.off = np.cumsum([0] + [b.K * b.C for b in blocks])
+        n = self.n = int(self.off[-1])
+        rows, cols, vals = [], [], []
+        for c in range(3):
+            for b, o in zip(blocks, self.off):
+                tc = c if b.C == 3 else 0
+                rows.append(np.repeat(c * N + np.arange(N), 4))
+                cols.append((o + tc * b.K + b.taps).ravel())
+                vals.append((b.weights * b.factor[:, c : c + 1]).ravel())
+        # J: the stacked colour channels' rows (3N, n); J^T J its normal matrix.
+        self.J = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * N, n))
+        self.JT = self.J.T.tocsr()
+        NJ = (self.JT @ self.J).tocsc()
+        diag = NJ.diagonal()
+        # Independent groups of unknowns: one per colour channel when every block is
+        # RGB, else one (a grey texel couples the channels).
+        col_c = [np.concatenate([o + c * b.K + np.arange(b.K) for b, o in zip(blocks, self.off)]) for c in range(3)]
+        self.groups = col_c if all(b.C == 3 for b in blocks) else [np.arange(n)]
+        tiny = np.finfo(np.float64).tiny
+        med = np.zeros(n)  # each column's block-and-channel median diagonal (over touched texels)
+        for b, o in zip(blocks, self.off):
+            for tc in range(b.C):
+                sl = slice(o + tc * b.K, o + (tc + 1) * b.K)
+                d = diag[sl]
+                med[sl] = np.median(d[d > 0]) if np.any(d > 0) else 0.0
+        self.diag, self.med = diag, med
+        self.lam = TIKHONOV * med
+        touched = diag > 0
+        seen = touched & (diag >= DETERMINED * np.maximum(med, tiny))
+        # The data's own factorisations over the touched unknowns, and each unknown's
+        # variance inflation from them (Hutchinson, as `_Problem`).
+        rng = np.random.default_rng(0)
+        self.inv_diag = np.zeros(n)
+        inflation = np.full(n, np.inf)
+        data_lus = []
+        for g in self.groups:
+            F = g[touched[g]]
+            lu = _spd_lu(splu, NJ[F][:, F] + sp.diags(self.lam[F]).tocsc()) if len(F) else None
+            data_lus.append((F, lu))
+            if lu is None:
+                continue
+            probes = rng.choice(np.array([-1.0, 1.0]), size=(len(F), PROBES))
+            each = probes * _lu_solve(lu, probes)
+            est, err = np.mean(each, 1), np.std(each, 1, ddof=1) / math.sqrt(PROBES)
+            self.inv_diag[F] = est
+            inflation[F] = diag[F] * (est + 2 * err)
+        ok = seen & (inflation <= MAX_INFLATION)
+        # A texel is determined when every channel of it is.
+        self.determined = []
+        for b, o in zip(blocks, self.off):
+            self.determined.append(np.all(ok[o : o + b.K * b.C].reshape(b.C, b.K), 0))
+        det_col = np.concatenate([np.tile(d, b.C) for d, b in zip(self.determined, blocks)])
+        self.det_col = det_col
+        self.smoothness = smoothness
+        if smoothness is None:
+            self.lus = data_lus
+        else:
+            # The prior: lam_b sum_edges (t_i - t_j)^2 per block and texel channel, lam_b
+            # `smoothness` times that channel's median data diagonal; every texel solved.
+            P = sp.block_diag([sp.kron(sp.identity(b.C), _laplacian(b.h, b.w, b.wrap)) for b in blocks]).tocsr()
+            P = sp.diags(smoothness * med) @ P  # (the row scale: per block and channel, so symmetric)
+            # (a block or channel no pixel touches has med 0: its prior is 0, and the
+            # unit Tikhonov below holds it at its start)
+            M = (NJ + P).tocsc()
+            self.lus = []
+            for g in self.groups:
+                lam_g = np.where(med[g] > 0, self.lam[g], 1.0)
+                self.lus.append((g, _spd_lu(splu, M[g][:, g] + sp.diags(lam_g).tocsc())))
+            self.lam = np.where(med > 0, self.lam, 1.0)
+        self.S_cols = np.concatenate([F for F, _ in self.lus]) if self.lus else np.zeros(0, np.int64)
+        self.x0 = np.concatenate([b.t0.T.ravel() for b in blocks])  # column order: tc-major per block
+        solved = np.zeros(n, bool)
+        solved[self.S_cols] = True
+        held = self.x0 * ~solved
+        self.held_part = _unstack(self.J @ held, N)
+        self._x0 = None
+
+    def solve_groups(self, rhs):
+        """`M^-1 rhs` over the solved unknowns, rhs (n, k) (only the solved rows read)."""
+        out = np.zeros(rhs.shape)
+        for F, lu in self.lus:
+            if lu is not None and len(F):
+                out[F] = _lu_solve(lu, rhs[F]).reshape(out[F].shape)
+        return out
+
+    def jt(self, x):
+        """J^T x for per-pixel, per-colour x (N, 3) or (N, 3, k): (n,) or (n, k)."""
+        flat = np.moveaxis(x, 1, 0).reshape((3 * self.N,) + x.shape[2:])
+        return self.JT @ flat
+
+    def columns(self, S):
+        cols, names = [], []
+        for name, basis in (("rho_a", self.A), ("rho_s", S)):
+            if name not in self.free:
+                continue
+            if np.ndim(self.fixed[name]) == 0:
+                cols.append(basis)
+                names.append((name, None))
+            else:
+                for ch in range(3):
+                    z = np.zeros_like(basis)
+                    z[:, ch] = basis[:, ch]
+                    cols.append(z)
+                    names.append((name, ch))
+        return cols, names
+
+    def solve(self, s, full=True):
+        """As `_Problem.solve`: `(rss, texels (n,), values, (Schur complement, its
+        unknowns), residual (N, 3))`, the texels in the column order; without the
+        prior the undetermined ones back at their start; `full=False`: the profile
+        objective (the data's RSS, plus the prior's penalty when there is one)."""
+        S = np.zeros_like(self.D) if s is None else np.concatenate([v.spec(s) for v in self.views])
+        s_dependent = "rho_s" not in self.free and s is not None
+        mask = np.zeros(self.n, bool)
+        mask[self.S_cols] = True
+        if self._x0 is not None and not s_dependent:
+            target = self._x0[3]
+        else:
+            target = self.y - self.held_part
+            for name, basis in (("rho_a", self.A), ("rho_s", S)):
+                if name not in self.free and name in self.fixed and self.fixed[name] is not None:
+                    target = target - np.broadcast_to(np.asarray(self.fixed[name], np.float64), (3,)) * basis
+        cols, names = self.columns(S)
+        m = len(cols)
+        E = np.array([[np.sum(a * b) for b in cols] for a in cols]).reshape(m, m)
+        hvec = np.array([np.sum(a * target) for a in cols])
+        h0 = hvec.copy()
+        R = self.jt(np.stack(cols, -1)) * mask[:, None] if m else np.zeros((self.n, 0))
+        if self._x0 is None or s_dependent:
+            g = self.jt(target) * mask
+            g_t = g + self.lam * self.x0 * mask  # Tikhonov: towards the start
+            x_t = self.solve_groups(g_t[:, None])[:, 0]
+            if not s_dependent:
+                self._x0 = (x_t, g, float(np.sum(target * target)), target)
+        else:
+            x_t, g = self._x0[:2]
+        X = self.solve_groups(R) if m else np.zeros((self.n, 0))
+        if m:
+            E = E - R.T @ X
+            hvec = hvec - R.T @ x_t
+        z = _nnls(E, hvec) if m else np.zeros(0)
+        x = x_t - X @ z
+        if not full:
+            yy = self._x0[2] if self._x0 is not None and not s_dependent else float(np.sum(target * target))
+            return float(yy - g @ x - h0 @ z)
+        t = self.x0.copy()
+        t[mask] = x[mask]
+        final = t.copy()
+        if self.smoothness is None:
+            final[~self.det_col] = self.x0[~self.det_col]
+        pred = _unstack(self.J @ t, self.N) + sum((zj * cj for zj, cj in zip(z, cols)), np.zeros_like(self.D))
+        for name, basis in (("rho_a", self.A), ("rho_s", S)):
+            if name not in self.free and name in self.fixed and self.fixed[name] is not None:
+                pred = pred + np.broadcast_to(np.asarray(self.fixed[name], np.float64), (3,)) * basis
+        res = pred - self.y
+        values = {}
+        for (name, ch), zj in zip(names, z):
+            if ch is None:
+                values[name] = float(zj)
+            else:
+                values.setdefault(name, [0.0, 0.0, 0.0])[ch] = float(zj)
+        return float(np.sum(res * res)), final, values, (E, names), res + _unstack(self.J @ (final - t), self.N)
+
+    def texels(self, x, i):
+        """Block i's texels (K, C) from the unknowns x (n,)."""
+        b, o = self.blocks[i], self.off[i]
+        return x[o : o + b.K * b.C].reshape(b.C, b.K).T
+
+
+def _unstack(v, N):
+    """(3N,) stacked colour channels -> (N, 3)."""
+    return v.reshape(3, N).T
+
+
+def _spd_lu(splu, M):
+    return splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+
+
+def check_smoothness(value):
+    """`texture_smoothness`: None (no prior) or a finite number > 0 (one line otherwise)."""
+    if value is None:
+        return None
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not ok or not math.isfinite(float(value)) or float(value) <= 0:
+        raise FitError(f"texture_smoothness: expected a finite number > 0 (or None: no prior), got {value!r}")
+    return float(value)
+
+
+def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_steps, rtol, atol, saturation, progress,
+                 texture_smoothness=None):
     """`fit` of scenes whose `rho_d` is a texture (see the module docstring)."""
     from scipy.optimize import minimize_scalar
 
     from .._prepare import check_dtype
     from .._scene import SceneError
 
+    smoothness = check_smoothness(texture_smoothness)
     names = _check(scenes, free, solver, truth, progress, max_steps)
     try:
         dt = check_dtype(dtype)
@@ -460,13 +712,17 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
     if len(targets) != len(scenes):
         raise FitError(f"target: {len(scenes)} scene(s) but {len(targets)} target(s)")
     if any(isinstance(getattr(s.material, k), Texture) for s in scenes for k in ("rho_s", "shininess")):
+        if isinstance(scenes[0].material.rho_a, Texture):
+            raise FitError("material.rho_a: a rho_a texture is fitted beside rho_s and shininess values, not textures")
+        if smoothness is not None:
+            raise FitError("texture_smoothness: not taken with rho_s / shininess textures (rho_d and rho_a textures only)")
         from ._texshine import fit_specular_textures  # textured rho_s / shininess: a joint LM
 
         return fit_specular_textures(scenes, targets, masks, names, dt=dt, max_steps=max_steps, saturation=saturation,
                                      diffuse_problem=_Problem)
     m0 = scenes[0].material
     start = {"rho_a": m0.rho_a, "rho_d": m0.rho_d, "rho_s": m0.rho_s, "shininess": m0.shininess}
-    fixed = {k: (np.asarray(v, np.float64) if k != "rho_d" else None) for k, v in start.items()}
+    fixed = {k: (np.asarray(v, np.float64) if not isinstance(v, Texture) else None) for k, v in start.items()}
     fixed = {k: (float(v) if v is not None and v.ndim == 0 else v) for k, v in fixed.items()}
     t0 = time.perf_counter()
     whats = ["target"] if len(scenes) == 1 else [f"target[{i}]" for i in range(len(scenes))]
@@ -477,7 +733,22 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
     compile_seconds = sum(v.compile_seconds for v in views)
     raster_seconds = time.perf_counter() - t0 - compile_seconds
     ts = time.perf_counter()
-    prob = _Problem(views, start, fixed, [n for n in names if n != "rho_d"])
+    values_free = [n for n in names if n not in ("rho_d", "shininess") and not isinstance(start[n], Texture)]
+    ambient_texture = isinstance(start["rho_a"], Texture)
+    if ambient_texture or smoothness is not None:
+        cat = lambda f: np.concatenate([f(v) for v in views])  # noqa: E731
+        blocks = [_Block("rho_d", start["rho_d"], cat(lambda v: v.taps), cat(lambda v: v.weights), cat(lambda v: v.D))]
+        offset = np.zeros((sum(v.n for v in views), 3))
+        if ambient_texture:
+            amb = _Block("rho_a", start["rho_a"], cat(lambda v: v.taps_a), cat(lambda v: v.weights_a), cat(lambda v: v.A))
+            if "rho_a" in names:
+                blocks.append(amb)
+            else:  # a fixed rho_a texture: its share of the image is subtracted
+                t = amb.t0 if amb.C == 3 else np.repeat(amb.t0, 3, 1)
+                offset = amb.factor * np.einsum("na,nac->nc", amb.weights, t[amb.taps])
+        prob = _Linear(views, blocks, fixed, values_free, offset, smoothness)
+    else:
+        prob = _Problem(views, start, fixed, values_free)
     s_free = "shininess" in names
     any_spec = any(v.specular for v in views)
     history = []
@@ -513,15 +784,28 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
     rss_reported = float(np.sum(res * res))
     fit_seconds = time.perf_counter() - ts
     n_values = 3 * len(prob.y)
-    p = prob.C * int(prob.determined.sum()) + len(znames) + int(s_free)
+    # Per fitted texture: (name, its Texture start, determined (K,), final texels (K, C),
+    # standard errors (K, C); the data's inverse diagonal and J^T J diagonal).
+    if isinstance(prob, _Linear):
+        fitted = []
+        for i, b in enumerate(prob.blocks):
+            fitted.append((b, prob.determined[i], prob.texels(t, i), prob.texels(prob.inv_diag, i),
+                           prob.texels(prob.diag, i)))
+    else:
+        inv_d = np.zeros((prob.K, prob.C))
+        inv_d[prob.F] = prob.inv_diag
+        fitted = [(_Block("rho_d", start["rho_d"], None, None, None), prob.determined, t, inv_d, prob.diag)]
+    p = sum(b.C * int(det.sum()) for b, det, *_ in fitted) + len(znames) + int(s_free)
     sigma2 = rss / max(n_values - p, 1)
     if not np.isfinite(rss):
         converged, reason = False, "a value is not finite"
     # Standard errors (see the module docstring).
-    se_tex = np.full((prob.K, prob.C), np.inf)
-    se_tex[prob.F] = np.sqrt(sigma2 * np.maximum(prob.inv_diag, 1 / prob.diag_F))
-    se_tex[~prob.determined] = np.inf
-    se = {"rho_d": se_tex.reshape(prob.h, prob.w, prob.C)}
+    se = {}
+    for b, det, _, inv_d, diag in fitted:
+        se_tex = np.full((b.K, b.C), np.inf)
+        with np.errstate(divide="ignore"):
+            se_tex[det] = np.sqrt(sigma2 * np.maximum(inv_d[det], 1 / diag[det]))
+        se[b.name] = se_tex.reshape(b.h, b.w, b.C)
     if znames:
         try:
             cov = sigma2 * np.linalg.inv(schur)
@@ -538,23 +822,43 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
         mid = prob.solve(s, full=False)
         curv = (prob.solve(math.exp(u + hstep), full=False) - 2 * mid + prob.solve(math.exp(u - hstep), full=False)) / hstep**2
         se["shininess"] = s * math.sqrt(2 * sigma2 / curv) if curv > 0 else math.inf
-    negative = int(np.count_nonzero(t[prob.determined] < 0))
-    texels = np.maximum(t, 0).reshape(prob.h, prob.w, prob.C)
-    material = {k: (fixed[k] if k != "rho_d" else None) for k in start}
+    material = {k: fixed[k] for k in start}
     material.update(values)
-    material["rho_d"] = texels
     material["shininess"] = s
+    textures, warnings = {}, []
+    for b, det, tex, *_ in fitted:
+        solved = det if smoothness is None else np.ones(b.K, bool)
+        negative = int(np.count_nonzero(tex[solved] < 0))
+        material[b.name] = np.maximum(tex, 0).reshape(b.h, b.w, b.C)
+        undetermined = ~det.reshape(b.h, b.w)
+        n_und = int(undetermined.sum())
+        if n_und:
+            what = ("filled from their neighbours by the smoothness prior" if smoothness is not None
+                    else "kept at their start values")
+            warnings.append(f"{b.name}: {n_und} of {b.K} texels are not determined by the views "
+                            f"({what}; result.textures['{b.name}']['undetermined_map'])")
+        if negative:
+            warnings.append(f"{b.name}: {negative} fitted texels came out below 0 and are clipped to 0")
+        info = {
+            "shape": [b.h, b.w, b.C],
+            "wrap": b.wrap,
+            "determined": int(det.sum()),
+            "undetermined": n_und,
+            "undetermined_map": undetermined,
+            "threshold": DETERMINED,
+            "tikhonov": TIKHONOV,
+            "clipped": negative,
+        }
+        if smoothness is not None:
+            info["smoothness"] = smoothness
+            info["filled"] = n_und  # (every undetermined texel: the prior solves them all)
+        textures[b.name] = info
+    if ambient_texture and "rho_a" not in names:
+        material["rho_a"] = np.asarray(start["rho_a"].texels, np.float64)
     material = {k: (v.tolist() if isinstance(v, np.ndarray) and v.ndim == 1 else v) for k, v in material.items()}
-    undetermined = ~prob.determined.reshape(prob.h, prob.w)
-    warnings = []
-    if undetermined.any():
-        warnings.append(f"rho_d: {int(undetermined.sum())} of {prob.K} texels are not determined by the views "
-                        f"(kept at their start values; result.textures['rho_d']['undetermined_map'])")
-    if negative:
-        warnings.append(f"rho_d: {negative} fitted texels came out below 0 and are clipped to 0")
     sizes = [v.n for v in views]
     offs = np.cumsum([0] + sizes)
-    pred = res + prob.y
+    pred = res + prob.y + (offset if isinstance(prob, _Linear) else 0.0)
 
     def model_fn(i):
         def image():
@@ -586,19 +890,10 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
         free=list(names),
         dtype=str(np.dtype(dt)),
         start=start_material,
-        textures={"rho_d": {
-            "shape": [prob.h, prob.w, prob.C],
-            "wrap": start["rho_d"].wrap,
-            "determined": int(prob.determined.sum()),
-            "undetermined": int(undetermined.sum()),
-            "undetermined_map": undetermined,
-            "threshold": DETERMINED,
-            "tikhonov": TIKHONOV,
-            "clipped": negative,
-        }},
+        textures=textures,
         _model=[model_fn(i) for i in range(len(views))],
         _scene=scenes[0],
     )
 
 
-__all__ = ["DETERMINED", "SCAN_POINTS", "TIKHONOV", "fit_textured", "is_texture_fit"]
+__all__ = ["DETERMINED", "SCAN_POINTS", "TIKHONOV", "check_smoothness", "fit_textured", "is_texture_fit"]
