@@ -1,6 +1,7 @@
 """`pf.fit` of a textured `rho_d` (docs/textures.md, "Fitting textures";
 phongfit/fit/_textured.py): texels from several views of phongfit's own renders,
-the free shininess and rho_s with them, the undetermined texels reported."""
+the free shininess and rho_s with them, the undetermined texels reported; a
+textured `rho_a` beside it; the smoothness prior."""
 
 import json
 import os
@@ -212,8 +213,10 @@ def test_what_a_textured_fit_refuses_in_one_line(views):
         pf.fit(sc.replace(material={"rho_d": Texture(np.full((8, 8, 2), 0.5))}), tg)
     with pytest.raises(pf.FitError, match=r"^supersample: a textured fit takes one sample per pixel"):
         pf.fit(sc.replace(supersample=2), tg)
-    with pytest.raises(pf.FitError, match=r"^material.rho_a: pf.fit does not fit a rho_a texture"):
-        pf.fit(sc.replace(material={"rho_a": Texture(np.full((4, 4), 0.2))}), tg)
+    with pytest.raises(pf.FitError, match=r"^material.rho_a: scene 1's is \(8, 8, 1\) \(repeat\), scene 0's a value"):
+        pf.fit([sc, sc.replace(material={"rho_a": Texture(np.full((8, 8), 0.2))})], [tg, tg])
+    with pytest.raises((pf.FitError, pf.SceneError), match=r"^material.rho_a: .*2"):
+        pf.fit(sc.replace(material={"rho_a": Texture(np.full((8, 8, 2), 0.2))}), tg)
     with pytest.raises(pf.FitError, match=r"^target: expected 64x64 pixels"):
         pf.fit(sc, tg[:10])
 
@@ -392,3 +395,196 @@ def test_save_of_an_untextured_result_writes_the_json_alone(tmp_path):
     assert [p.name for p in (tmp_path / "out").iterdir()] == ["result.json"]
     data = json.loads((tmp_path / "out" / "result.json").read_text())
     assert data == r.to_dict() and data["standard_errors"]["rho_d"][0] is None
+
+
+def _lit_views(n, size, rho_d, rho_a, lights=3):
+    """n cameras around a textured uv sphere, each under `lights` point lights one at
+    a time (one scene each: the diffuse factor varies across a texel's scenes, so
+    ambient and diffuse separate)."""
+    out = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        eye = np.array([3.2 * np.sin(a), 0.8 * np.cos(3 * a), 3.2 * np.cos(a)])
+        side = np.cross(eye, [0.0, 1.0, 0.0])
+        side /= np.linalg.norm(side)
+        for j in range(lights):
+            pos = eye * 0.8 + [side * 3, np.array([0, 3.0, 0]), -side * 3 + [0, -1.5, 0]][j]
+            d = {
+                "mesh": {"builtin": "uv_sphere", "rings": 16, "segments": 32},
+                "camera": {"eye": eye.tolist(), "target": [0, 0, 0], "up": [0, 1, 0], "width": size, "height": size,
+                           "fov_y": 40},
+                "lights": [{"type": "point", "position": pos.tolist(), "L_a": [0.3, 0.3, 0.3], "L_d": [0.8, 0.7, 0.9],
+                            "L_s": [0.6, 0.6, 0.6]}],
+                "material": {"rho_a": 0.2, "rho_d": 0.5, "rho_s": 0.4, "shininess": 20.0},
+            }
+            out.append(pf.Scene.from_dict(d).replace(material={"rho_d": Texture(rho_d), "rho_a": Texture(rho_a)}))
+    return out
+
+
+def _ambient(h, w, channels=3, seed=9):
+    return np.clip(0.3 + 0.2 * _texels(h, w, seed=seed)[..., ::-1][..., :channels], 0.0, 1.0)
+
+
+@pytest.mark.parametrize("dtype, ambient", [(jnp.float64, (16, 16, 3)), (jnp.float32, (16, 16, 3)),
+                                            (jnp.float64, (8, 12, 1))], ids=["f64-same", "f32-same", "f64-grey-8x12"])
+def test_rho_a_and_rho_d_textures_are_recovered_jointly(dtype, ambient):
+    """A textured rho_a beside the rho_d texture (the same size, or another size and
+    grey), with rho_s and s, from 4 cameras x 3 lights: the texels the views
+    determine of both to rounding; the rest kept at their start values."""
+    truth_d, truth_a = _texels(16, 16, seed=2), _ambient(*ambient)
+    scenes = _lit_views(4, 48, truth_d, truth_a)
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    start_a = np.full(truth_a.shape, 0.1)
+    starts = [sc.replace(material={"rho_d": Texture(np.full(truth_d.shape, 0.3)), "rho_a": Texture(start_a),
+                                   "rho_s": 0.1, "shininess": 5.0}) for sc in scenes]
+    r = pf.fit(starts, targets, free=("rho_a", "rho_d", "rho_s", "shininess"), dtype=dtype)
+    tol = 1e-6 if dtype == jnp.float64 else 1e-3
+    for name, truth in (("rho_d", truth_d), ("rho_a", truth_a)):
+        info = r.textures[name]
+        det = ~info["undetermined_map"]
+        fitted = np.asarray(r.material[name])
+        assert fitted.shape == truth.shape and info["shape"] == list(truth.shape)
+        assert det.sum() > 0.4 * det.size and info["undetermined"] > 0  # (the poles, the back of some views)
+        assert _relative_rms(fitted, truth, det) <= tol, name
+        start = np.full(truth.shape, 0.3 if name == "rho_d" else 0.1)
+        np.testing.assert_array_equal(fitted[~det], start[~det])
+        se = np.asarray(r.standard_errors[name])
+        assert np.all(np.isfinite(se[det])) and np.all(np.isinf(se[~det]))
+    assert r.converged, r.reason
+    assert abs(r.material["shininess"] / 20.0 - 1) < 1e-3 and abs(r.material["rho_s"] / 0.4 - 1) < 1e-3
+    assert any(w.startswith("rho_a: ") and "not determined" in w for w in r.warnings)
+    assert r.texture("rho_a").shape == truth_a.shape
+    json.dumps(r.to_dict())
+
+
+def test_a_fixed_rho_a_texture_is_subtracted():
+    """rho_a a texture but not free: its share of the image is taken out, the rho_d
+    texels fitted beside it, and the result returns the rho_a texels as given."""
+    truth_d, truth_a = _texels(16, 16, seed=2), _ambient(8, 8)
+    scenes = _lit_views(3, 48, truth_d, truth_a, lights=1)
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    starts = [sc.replace(material={"rho_d": Texture(np.full(truth_d.shape, 0.3))}) for sc in scenes]
+    r = pf.fit(starts, targets, free=("rho_d",), dtype=jnp.float64)
+    det = ~r.textures["rho_d"]["undetermined_map"]
+    assert det.sum() > 0.3 * det.size and "rho_a" not in r.textures
+    assert _relative_rms(np.asarray(r.material["rho_d"]), truth_d, det) <= 1e-6
+    np.testing.assert_array_equal(np.asarray(r.material["rho_a"]), truth_a)
+    # a wrong fixed rho_a texture shows: the texels come out wrong
+    wrong = [sc.replace(material={"rho_a": Texture(truth_a * 0.5)}) for sc in starts]
+    r2 = pf.fit(wrong, targets, free=("rho_d",), dtype=jnp.float64)
+    det2 = det & ~r2.textures["rho_d"]["undetermined_map"]
+    assert _relative_rms(np.asarray(r2.material["rho_d"]), truth_d, det2) > 0.01
+
+
+def test_one_view_under_one_light_leaves_ambient_and_diffuse_undetermined():
+    """One camera, one light: at a texel the ambient and the diffuse columns differ
+    only by the diffuse factor's variation over its few pixels, so the joint
+    system's variance inflation calls (nearly) every texel of both undetermined;
+    what is reported is either the start (undetermined) or right (determined),
+    never a trade-off's garbage."""
+    truth_d, truth_a = _texels(16, 16, seed=2), _ambient(16, 16)
+    scene = _views(1, 64, truth_d)[0].replace(material={"rho_a": Texture(truth_a)})
+    target = np.asarray(pf.render(scene, dtype=jnp.float64))
+    start = scene.replace(material={"rho_d": Texture(np.full(truth_d.shape, 0.3)), "rho_a": Texture(np.full(truth_a.shape, 0.1))})
+    r = pf.fit(start, target, free=("rho_a", "rho_d"), dtype=jnp.float64)
+    # the same view fits rho_d alone: its visible texels are determined there
+    alone = pf.fit(start.replace(material={"rho_a": Texture(truth_a)}), target, free=("rho_d",), dtype=jnp.float64)
+    seen = ~alone.textures["rho_d"]["undetermined_map"]
+    assert seen.sum() > 0.15 * seen.size
+    for name, truth, s0 in (("rho_d", truth_d, 0.3), ("rho_a", truth_a, 0.1)):
+        und = r.textures[name]["undetermined_map"]
+        assert und[seen].mean() > 0.9, name  # the trade-off is caught
+        fitted = np.asarray(r.material[name])
+        np.testing.assert_array_equal(fitted[und], np.full(truth.shape, s0)[und])
+        if (~und).any():
+            assert _relative_rms(fitted, truth, ~und) <= 0.01
+    # the smoothness prior fills them all (finite, non-negative), the map unchanged
+    rp = pf.fit(start, target, free=("rho_a", "rho_d"), dtype=jnp.float64, texture_smoothness=1e-2)
+    for name in ("rho_d", "rho_a"):
+        info = rp.textures[name]
+        np.testing.assert_array_equal(info["undetermined_map"], r.textures[name]["undetermined_map"])
+        assert info["filled"] == info["undetermined"] and info["smoothness"] == 1e-2
+        assert np.all(np.isfinite(np.asarray(rp.material[name])))
+
+
+def _ramp_plane(wrap="clamp", size=32, side=8):
+    """An orthographic face-on view of a plane textured with a linear ramp (a
+    harmonic function: the prior's fill of a hole in it is the ramp itself)."""
+    y, x = np.mgrid[0:side, 0:side] / (side - 1)
+    ramp = np.stack([0.2 + 0.6 * x, 0.3 + 0.4 * y, 0.2 + 0.3 * x + 0.3 * y], -1)
+    d = {
+        "mesh": {"builtin": "plane", "size": 2.0, "subdivisions": 2},
+        "camera": {"projection": "orthographic", "eye": [0, 0, 3], "target": [0, 0, 0], "up": [0, 1, 0],
+                   "height_world": 2.0, "near": 0.5, "far": 10.0, "width": size, "height": size},
+        "lights": [{"type": "directional", "direction": [0.3, -0.2, -1.0], "L_a": [0, 0, 0], "L_d": [0.5, 0.25, 1.0],
+                    "L_s": [0, 0, 0]}],
+        "material": {"rho_a": 0.0, "rho_d": 1.0, "rho_s": 0.0, "shininess": 10.0},
+        "components": ["diffuse"],
+    }
+    scene = pf.Scene.from_dict(d).replace(material={"rho_d": Texture(ramp, wrap)})
+    return scene, ramp
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
+def test_the_smoothness_prior_fills_an_unseen_patch_of_a_ramp(dtype):
+    """A masked square of pixels leaves a patch of texels undetermined; with the
+    prior they are filled from their neighbours, to the ramp; the determined
+    texels do not move measurably; without it (None, the default) the patch keeps
+    its start values, bit for bit the fit without the keyword."""
+    scene, ramp = _ramp_plane()
+    target = np.asarray(pf.render(scene, dtype=jnp.float64))
+    mask = np.ones((32, 32), bool)
+    mask[10:22, 10:22] = False
+    start = scene.replace(material={"rho_d": Texture(np.full(ramp.shape, 0.9), "clamp")})
+    plain = pf.fit(start, target, mask=mask, dtype=dtype)
+    same = pf.fit(start, target, mask=mask, dtype=dtype, texture_smoothness=None)
+    np.testing.assert_array_equal(np.asarray(same.material["rho_d"]), np.asarray(plain.material["rho_d"]))
+    assert same.textures["rho_d"].keys() == plain.textures["rho_d"].keys()
+    assert all(np.array_equal(same.textures["rho_d"][k], plain.textures["rho_d"][k]) for k in plain.textures["rho_d"])
+    und = plain.textures["rho_d"]["undetermined_map"]
+    assert 4 <= und.sum() <= 16 and "filled" not in plain.textures["rho_d"]
+    np.testing.assert_array_equal(np.asarray(plain.material["rho_d"])[und], 0.9)
+    tol = 1e-6 if dtype == jnp.float64 else 1e-4
+    for lam in (1e-5, 1.0):
+        r = pf.fit(start, target, mask=mask, dtype=dtype, texture_smoothness=lam)
+        info = r.textures["rho_d"]
+        np.testing.assert_array_equal(info["undetermined_map"], und)  # the data's own verdict
+        assert info["filled"] == und.sum() and info["smoothness"] == lam
+        fitted = np.asarray(r.material["rho_d"])
+        np.testing.assert_allclose(fitted[und], ramp[und], rtol=0, atol=1e-3)
+        assert np.abs(fitted[und] - 0.9).min() > 0.2  # (not the start)
+        np.testing.assert_allclose(fitted[~und], np.asarray(plain.material["rho_d"])[~und], rtol=0,
+                                   atol=tol if lam < 0.1 else 0.05)  # (lam 1: as strong as the data)
+        assert any("filled from their neighbours" in w for w in r.warnings)
+
+
+def test_a_small_prior_leaves_the_determined_texels_of_a_rough_texture(views):
+    """On the six views of the noisy texture (its Laplacian is large), a prior of
+    1e-5 moves the determined texels by less than 1e-4 relative (the bias grows
+    like the weight times the texture's Laplacian), and fills the poles with finite
+    values inside the texture's range."""
+    truth, scenes, targets = views
+    starts = [sc.replace(material={"rho_d": Texture(np.full(truth.shape, 0.3))}) for sc in scenes]
+    plain = pf.fit(starts, targets, free=("rho_d",), dtype=jnp.float64)
+    r = pf.fit(starts, targets, free=("rho_d",), dtype=jnp.float64, texture_smoothness=1e-5)
+    und = plain.textures["rho_d"]["undetermined_map"]
+    np.testing.assert_array_equal(r.textures["rho_d"]["undetermined_map"], und)
+    a, b = np.asarray(r.material["rho_d"]), np.asarray(plain.material["rho_d"])
+    assert 0 < _relative_rms(a, b, ~und) < 1e-4
+    assert np.all(np.isfinite(a[und])) and a[und].min() >= 0 and a[und].max() <= 1.2
+    assert np.abs(a[und] - 0.3).max() > 0.05  # filled: not the start
+
+
+def test_texture_smoothness_refuses_bad_values_in_one_line(views):
+    truth, scenes, targets = views
+    sc, tg = scenes[0], targets[0]
+    for bad in (-1.0, 0.0, float("nan"), float("inf"), "1", True):
+        with pytest.raises(pf.FitError, match=r"^texture_smoothness: expected a finite number > 0 \(or None: no prior\), got "):
+            pf.fit(sc, tg, free=("rho_d",), texture_smoothness=bad)
+    plain = pf.Scene.from_dict({**sc.to_dict(), "material": {"rho_a": 0.2, "rho_d": 0.5, "rho_s": 0.4, "shininess": 20.0}})
+    with pytest.raises(pf.FitError, match=r"^texture_smoothness: applies to a textured fit only"):
+        pf.fit(plain, tg, texture_smoothness=1.0)
+    with pytest.raises(pf.FitError, match=r"^texture_smoothness: not taken with rho_s / shininess textures"):
+        pf.fit(sc.replace(material={"rho_s": Texture(np.full((8, 8), 0.4))}), tg, texture_smoothness=1.0)
+    with pytest.raises(pf.FitError, match=r"^material.rho_a: a rho_a texture is fitted beside rho_s and shininess values"):
+        pf.fit(sc.replace(material={"rho_s": Texture(np.full((8, 8), 0.4)), "rho_a": Texture(np.full((8, 8), 0.2))}), tg)

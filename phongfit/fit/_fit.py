@@ -308,7 +308,7 @@ def fit(
     atol: float | None = None,
     saturation: float | None = None,
     progress: Callable[[dict], None] | None = None,
-    texture_smoothness: float | None = None,
+    texture_smoothness=None,
 ) -> FitResult:
     r"""Fit the scene's material (and optionally its lights' colours) to a target image.
 

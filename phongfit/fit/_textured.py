@@ -534,11 +534,21 @@ class _Linear:
                 med[sl] = np.median(d[d > 0]) if np.any(d > 0) else 0.0
         self.diag, self.med = diag, med
         self.lam = TIKHONOV * med
-        touched = diag > 0
-        seen = touched & (diag >= DETERMINED * np.maximum(med, tiny))
-        # The data's own factorisations over the touched unknowns, and each unknown's
-        # variance inflation from them (Hutchinson, as `_Problem`).
+        seen = (diag > 0) & (diag >= DETERMINED * np.maximum(med, tiny))
+        # The unknowns solved from the data: the texels some pixel touches in every
+        # channel (as `_Problem`), each block's with one set of random +-1 probes
+        # (drawn as `_Problem` draws them: the same verdicts for a rho_d alone).
         rng = np.random.default_rng(0)
+        touched = np.zeros(n, bool)
+        probe_of = np.zeros((n, PROBES))
+        for b, o in zip(blocks, self.off):
+            Fb = np.flatnonzero(np.all(diag[o : o + b.K * b.C].reshape(b.C, b.K) > 0, 0))
+            pb = rng.choice(np.array([-1.0, 1.0]), size=(len(Fb), PROBES))
+            for tc in range(b.C):
+                touched[o + tc * b.K + Fb] = True
+                probe_of[o + tc * b.K + Fb] = pb
+        # The data's own factorisations over them, and each unknown's variance
+        # inflation from them (Hutchinson, as `_Problem`).
         self.inv_diag = np.zeros(n)
         inflation = np.full(n, np.inf)
         data_lus = []
@@ -548,7 +558,7 @@ class _Linear:
             data_lus.append((F, lu))
             if lu is None:
                 continue
-            probes = rng.choice(np.array([-1.0, 1.0]), size=(len(F), PROBES))
+            probes = probe_of[F]
             each = probes * _lu_solve(lu, probes)
             est, err = np.mean(each, 1), np.std(each, 1, ddof=1) / math.sqrt(PROBES)
             self.inv_diag[F] = est
