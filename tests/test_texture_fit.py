@@ -586,5 +586,5 @@ def test_texture_smoothness_refuses_bad_values_in_one_line(views):
         pf.fit(plain, tg, texture_smoothness=1.0)
     with pytest.raises(pf.FitError, match=r"^texture_smoothness: not taken with rho_s / shininess textures"):
         pf.fit(sc.replace(material={"rho_s": Texture(np.full((8, 8), 0.4))}), tg, texture_smoothness=1.0)
-    with pytest.raises(pf.FitError, match=r"^material.rho_a: a rho_a texture is fitted beside rho_s and shininess values"):
+    with pytest.raises(pf.FitError, match=r"^material.rho_a: pf.fit does not fit a rho_a texture beside rho_s / shininess textures"):
         pf.fit(sc.replace(material={"rho_s": Texture(np.full((8, 8), 0.4)), "rho_a": Texture(np.full((8, 8), 0.2))}), tg)

@@ -723,7 +723,8 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
         raise FitError(f"target: {len(scenes)} scene(s) but {len(targets)} target(s)")
     if any(isinstance(getattr(s.material, k), Texture) for s in scenes for k in ("rho_s", "shininess")):
         if isinstance(scenes[0].material.rho_a, Texture):
-            raise FitError("material.rho_a: a rho_a texture is fitted beside rho_s and shininess values, not textures")
+            raise FitError("material.rho_a: pf.fit does not fit a rho_a texture beside rho_s / shininess textures "
+                           "(beside their values it does)")
         if smoothness is not None:
             raise FitError("texture_smoothness: not taken with rho_s / shininess textures (rho_d and rho_a textures only)")
         from ._texshine import fit_specular_textures  # textured rho_s / shininess: a joint LM
