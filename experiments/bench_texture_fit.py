@@ -32,6 +32,17 @@ included) and the fit's numbers.
     python experiments/bench_texture_fit.py --mitsuba    # the sweep from Mitsuba renders
     python experiments/bench_texture_fit.py --memory     # peak memory of the 1024^2 / 12-view fit
     python experiments/bench_texture_fit.py --free-textures rho_d,rho_s,shininess   # textured rho_s and shininess too
+    python experiments/bench_texture_fit.py --ambient-texture --sizes 8x256x256       # rho_a and rho_d textures
+    python experiments/bench_texture_fit.py --ambient-texture --smoothness 1e-3 --sizes 8x256x256   # and the prior's cost
+
+With `--ambient-texture` rho_a is a texture too (`ambient_texels`, the rho_d
+texture's size, started at 0.1), fitted jointly with rho_d (and rho_s, s); each
+view is lit by three point lights one at a time (three images per camera:
+`one_light_each`), since one light per view leaves ambient and diffuse
+inseparable at most texels. With `--smoothness LAM`, after the compiling call,
+`--rounds` interleaved pairs of fits without and with `texture_smoothness=LAM`:
+the median ratio of their fit seconds, the filled texels' error against the
+truth and how far the prior moves the determined texels.
 
 With `--free-textures rho_d,rho_s,shininess` (or `rho_d,shininess`, `rho_d,rho_s`)
 those parameters are textures too, all fitted (`phongfit.fit._texshine`): a grey
@@ -145,11 +156,44 @@ def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True):
     return row
 
 
-def run(pf, n_views, size, tex_side, dtype, mitsuba=False, repeat=True):
+def ambient_texels(h, w):
+    """The rho_a texture of `--ambient-texture`: 0.3 to 0.5, another pattern than rho_d's."""
+    return np.clip(0.3 + 0.2 * texels(h, w, seed=9)[..., ::-1], 0.0, 1.0)
+
+
+def one_light_each(pf, scenes):
+    """`--ambient-texture`: each view under three point lights one at a time (three
+    scenes per camera: the one near it, one to its left, one above), so that the
+    diffuse factor at a texel varies across its scenes and ambient and diffuse separate."""
+    out = []
+    for sc in scenes:
+        eye = np.asarray(sc.camera.eye, np.float64)
+        side = np.cross(eye, [0.0, 1.0, 0.0])
+        side /= np.linalg.norm(side)
+        near = sc.to_dict()["lights"][0]
+        for pos in (np.asarray(near["position"]), eye * 0.8 + side * 3, eye * 0.8 + np.array([0.0, 3.0, 0.0])):
+            out.append(sc.replace(lights=[{**near, "position": pos.tolist()}]))
+    return out
+
+
+def _texel_rms(r, name, truth):
+    det = ~r.textures[name]["undetermined_map"]
+    fitted = np.asarray(r.material[name])
+    return float(np.sqrt(np.sum((fitted - truth)[det] ** 2) / np.sum(truth[det] ** 2))), int(det.sum())
+
+
+def run(pf, n_views, size, tex_side, dtype, mitsuba=False, repeat=True, ambient=False, smoothness=None, rounds=3):
+    """One configuration. `ambient`: rho_a a texture too (its truth `ambient_texels`,
+    the texture's size; fitted from 0.1), the views under one light at a time
+    (`one_light_each`). `smoothness`: after the compiling call, `rounds` interleaved
+    pairs of fits without and with `texture_smoothness=smoothness` (medians, ratio)."""
     from phongfit._texture import Texture
 
     truth = texels(tex_side, tex_side)
+    truth_a = ambient_texels(tex_side, tex_side) if ambient else None
     scenes = views(pf, n_views, size, truth)
+    if ambient:
+        scenes = [sc.replace(material={"rho_a": Texture(truth_a)}) for sc in one_light_each(pf, scenes)]
     t0 = time.perf_counter()
     if mitsuba:
         import phongfit.mitsuba as pfm
@@ -158,26 +202,55 @@ def run(pf, n_views, size, tex_side, dtype, mitsuba=False, repeat=True):
     else:
         targets = [np.asarray(pf.render(sc, dtype=np.float64)) for sc in scenes]
     render_seconds = time.perf_counter() - t0
-    starts = [sc.replace(material={"rho_d": Texture(np.full(truth.shape, 0.3)), "rho_s": 0.1, "shininess": 5.0}) for sc in scenes]
+    mat = {"rho_d": Texture(np.full(truth.shape, 0.3)), "rho_s": 0.1, "shininess": 5.0}
+    free = ("rho_d", "rho_s", "shininess")
+    if ambient:
+        mat["rho_a"] = Texture(np.full(truth_a.shape, 0.1))
+        free = ("rho_a",) + free
+    starts = [sc.replace(material=mat) for sc in scenes]
     t0 = time.perf_counter()
-    first = r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype)
-    if repeat:
+    first = r = pf.fit(starts, targets, free=free, dtype=dtype)
+    prior = {}
+    if smoothness is not None:
+        plain_s, prior_s = [], []
+        for _ in range(rounds):  # interleaved A/B: the load drifts alike for both
+            r = pf.fit(starts, targets, free=free, dtype=dtype)
+            plain_s.append(r.fit_seconds)
+            rp = pf.fit(starts, targets, free=free, dtype=dtype, texture_smoothness=smoothness)
+            prior_s.append(rp.fit_seconds)
+        prior = {"smoothness": smoothness, "rounds": rounds, "fit_seconds_plain": plain_s, "fit_seconds_prior": prior_s,
+                 "prior_over_plain": float(np.median(np.asarray(prior_s) / np.asarray(plain_s)))}
+        for name, t in (("rho_d", truth), ("rho_a", truth_a)):
+            if t is None:
+                continue
+            fitted = np.asarray(rp.material[name])
+            und = rp.textures[name]["undetermined_map"]
+            det_plain = np.asarray(r.material[name])
+            prior[name] = {"filled": rp.textures[name]["filled"],
+                           "filled_rel_rms": float(np.sqrt(np.sum((fitted - t)[und] ** 2) / np.sum(t[und] ** 2))) if und.any() else 0.0,
+                           "determined_change_rel_rms": float(np.sqrt(np.sum((fitted - det_plain)[~und] ** 2)
+                                                                      / np.sum(det_plain[~und] ** 2))),
+                           "determined_rel_rms": _texel_rms(rp, name, t)[0]}
+    elif repeat:
         t0 = time.perf_counter()
-        r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype)
+        r = pf.fit(starts, targets, free=free, dtype=dtype)
     wall = time.perf_counter() - t0
-    det = ~r.textures["rho_d"]["undetermined_map"]
-    fitted = np.asarray(r.material["rho_d"])
-    err = float(np.sqrt(np.sum((fitted - truth)[det] ** 2) / np.sum(truth[det] ** 2)))
-    return {
+    err, n_det = _texel_rms(r, "rho_d", truth)
+    row = {
         "targets": "mitsuba" if mitsuba else "phongfit", "render_seconds": render_seconds,
-        "views": n_views, "size": size, "texture": tex_side, "dtype": np.dtype(dtype).name,
-        "texel_rel_rms": err, "determined": int(det.sum()), "texels": int(det.size),
+        "views": n_views, "images": len(scenes), "size": size, "texture": tex_side, "dtype": np.dtype(dtype).name,
+        "texel_rel_rms": err, "determined": n_det, "texels": int(truth.shape[0] * truth.shape[1]),
         "shininess": r.material["shininess"], "shininess_rel_error": abs(r.material["shininess"] / 20.0 - 1),
         "rho_s": r.material["rho_s"], "image_rmse": r.rmse, "converged": r.converged,
         "fit_seconds": r.fit_seconds, "raster_seconds": r.raster_seconds, "wall_seconds": wall,
         "compile_seconds_first_call": first.compile_seconds, "profile_evaluations": r.iterations,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
+    if ambient:
+        row["rho_a"] = dict(zip(("texel_rel_rms", "determined"), _texel_rms(r, "rho_a", truth_a)))
+    if prior:
+        row["prior"] = prior
+    return row
 
 
 def main(argv=None):
@@ -194,6 +267,12 @@ def main(argv=None):
                     help="with --free-textures: VIEWSxIMAGExTEXTURE,... (e.g. 4x64x32,8x128x64) instead of the sweep")
     ap.add_argument("--rtol", type=float, default=None,
                     help="with --free-textures: phongfit.fit._texshine.RTOL (the relative RSS decrease that stops the iterations)")
+    ap.add_argument("--ambient-texture", action="store_true",
+                    help="rho_a a texture too, fitted with rho_d (each view under three lights one at a time)")
+    ap.add_argument("--smoothness", type=float, default=None, metavar="LAM",
+                    help="also fit with texture_smoothness=LAM, in interleaved A/B rounds with the plain fit (its cost)")
+    ap.add_argument("--rounds", type=int, default=3, help="with --smoothness: A/B rounds (default 3)")
+    ap.add_argument("--sizes", default=None, help="VIEWSxIMAGExTEXTURE,... for the rho_d / --ambient-texture sweep")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     names = [n.strip() for n in args.free_textures.split(",") if n.strip()]
@@ -238,15 +317,35 @@ def main(argv=None):
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / f"results_{'_'.join(names)}.json").write_text(json.dumps({"seed": SEED, "load": os.getloadavg(), "rows": rows}, indent=1))
         return rows
+    if args.mitsuba and args.ambient_texture:
+        ap.error("--ambient-texture with --mitsuba: not measured (phongfit's renders only)")
+    if args.sizes:
+        configs = [tuple(int(x) for x in c.split("x")) for c in args.sizes.split(",")]
     for n_views, size, tex in configs:
-        row = run(pf, n_views, size, tex, args.dtype, mitsuba=args.mitsuba)
+        row = run(pf, n_views, size, tex, args.dtype, mitsuba=args.mitsuba, ambient=args.ambient_texture,
+                  smoothness=args.smoothness, rounds=args.rounds)
         rows.append(row)
-        print(f"{row['targets']}: {n_views} views {size}^2, texture {tex}^2: texel rel RMS {row['texel_rel_rms']:.2e} "
-              f"({row['determined']}/{row['texels']} determined), s error {row['shininess_rel_error']:.1e}, "
+        amb = (f"rho_a texel rel RMS {row['rho_a']['texel_rel_rms']:.2e} ({row['rho_a']['determined']} determined), "
+               if "rho_a" in row else "")
+        print(f"{row['targets']}: {n_views} views {size}^2 ({row['images']} images), texture {tex}^2: texel rel RMS "
+              f"{row['texel_rel_rms']:.2e} ({row['determined']}/{row['texels']} determined), {amb}"
+              f"s error {row['shininess_rel_error']:.1e}, "
               f"image RMSE {row['image_rmse']:.2e}, fit {row['fit_seconds']:.2f} s + raster {row['raster_seconds']:.2f} s "
-              f"(first call's compile {row['compile_seconds_first_call']:.2f} s), peak RSS {row['peak_rss_mib']:.0f} MiB")
+              f"(first call's compile {row['compile_seconds_first_call']:.2f} s), peak RSS {row['peak_rss_mib']:.0f} MiB, "
+              f"load {os.getloadavg()[0]:.1f}", flush=True)
+        if "prior" in row:
+            pr = row["prior"]
+            each = "; ".join(f"{k}: {v['filled']} filled, their rel RMS {v['filled_rel_rms']:.2e}, determined texels moved "
+                             f"{v['determined_change_rel_rms']:.1e} (rel RMS to truth {v['determined_rel_rms']:.2e})"
+                             for k, v in pr.items() if isinstance(v, dict))
+            print(f"  prior {pr['smoothness']:g}: fit seconds with/without, median of {pr['rounds']} interleaved rounds "
+                  f"{pr['prior_over_plain']:.2f}x (with {np.median(pr['fit_seconds_prior']):.2f} s, without "
+                  f"{np.median(pr['fit_seconds_plain']):.2f} s); {each}", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     name = "results_mitsuba.json" if args.mitsuba else "results.json"
+    if args.ambient_texture or args.smoothness is not None:
+        name = name.replace(".json", ("_ambient" if args.ambient_texture else "") +
+                            (f"_smooth{args.smoothness:g}" if args.smoothness is not None else "") + ".json")
     (args.out / name).write_text(json.dumps({"seed": SEED, "load": os.getloadavg(), "rows": rows}, indent=1))
     return rows
 
