@@ -49,8 +49,34 @@ $\sqrt{\sigma^2 / (J^T J)_{kk}}$, the error it would have were its neighbours kn
 the free values' from the Schur complement at the fitted $s$ (s held fixed); the
 shininess's from the curvature of the profile RSS in $u$ (the profile-likelihood
 standard error). Textured `rho_s` and `shininess` (beside the rho_d texture) go to
-`_texshine` (a joint Levenberg-Marquardt over every texel). Not done: a textured
-`rho_a` as a fit parameter, normal-mapped meshes, supersampling, free light colours.
+`_texshine` (a joint Levenberg-Marquardt over every texel).
+
+**A textured rho_a** (`_Linear`) is sampled per fragment and multiplies the
+ambient factor $A_c$: $I_{pc}$ gains $A_c \sum_a w'_{pa} t'_{k'_{pa} c}$ with the
+taps $(k', w')$ of the same texture coordinates in the rho_a texture (its own size
+and wrap), so the image stays linear in both textures' texels. They are solved
+jointly and exactly: the unknowns of both blocks in one sparse $J$ (the three
+colour channels' rows stacked), $J^T J$ by a sparse product (per channel a 2x2
+block system of stencils, rho_d-rho_d, rho_d-rho_a, rho_a-rho_a), factored once
+per channel (once in all when a texture is grey: a grey texel couples the
+channels), the free values by Schur complement and the shininess by varpro as
+above. The undetermined rule is `_Problem`'s over the joint system: the
+variance inflation sees ambient and diffuse trade off at a texel whose diffuse
+factor hardly varies over the pixels that see it (one view under one light),
+and calls both texels undetermined. A fixed (not free) rho_a texture's share of
+the image is subtracted from the targets.
+
+**The smoothness prior** (`texture_smoothness=lam`, `_Linear`): the penalty
+$\lambda_b \sum_{(i,j)} \lVert t_i - t_j \rVert^2$ over the 4-neighbour edges of
+each textured block's texel grid (across the image's edges with `repeat`, not
+with `clamp`) is added to the normal equations, $\lambda_b$ = `lam` times that
+block's (and texel channel's) median diagonal of $J^T J$, so one value means the
+same at every size and exposure. Every texel is then solved (a second
+factorisation, of $J^T J + \lambda L$ over all texels), and the undetermined ones
+(decided from the data alone, as without the prior, from the factorisation of
+$J^T J$) are filled from their neighbours and counted as `filled`. Without it
+(None) and without a rho_a texture the fit is `_Problem`'s, unchanged. Not done: normal-mapped meshes,
+supersampling, free light colours.
 """
 
 import math
