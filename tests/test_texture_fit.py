@@ -427,7 +427,7 @@ def _ambient(h, w, channels=3, seed=9):
 
 @pytest.mark.parametrize("dtype, ambient", [(jnp.float64, (16, 16, 3)), (jnp.float32, (16, 16, 3)),
                                             (jnp.float64, (8, 12, 1))], ids=["f64-same", "f32-same", "f64-grey-8x12"])
-def test_rho_a_and_rho_d_textures_are_recovered_jointly(dtype, ambient):
+def test_rho_a_and_rho_d_textures_are_recovered_jointly(dtype, ambient, tmp_path):
     """A textured rho_a beside the rho_d texture (the same size, or another size and
     grey), with rho_s and s, from 4 cameras x 3 lights: the texels the views
     determine of both to rounding; the rest kept at their start values."""
@@ -455,6 +455,13 @@ def test_rho_a_and_rho_d_textures_are_recovered_jointly(dtype, ambient):
     assert any(w.startswith("rho_a: ") and "not determined" in w for w in r.warnings)
     assert r.texture("rho_a").shape == truth_a.shape
     json.dumps(r.to_dict())
+    if dtype == jnp.float64:  # saved beside rho_d's, and the scene file reads both back
+        r.save(tmp_path / "fit")
+        names = {p.name for p in (tmp_path / "fit").iterdir()}
+        assert {"rho_a.exr", "rho_a.png", "rho_a_se.exr", "rho_a_undetermined.png", "rho_d.exr"} <= names
+        back = pf.load_scene(tmp_path / "fit" / "scene.json").material
+        np.testing.assert_allclose(np.asarray(back.rho_a.texels), np.asarray(r.material["rho_a"]), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(back.rho_d.texels), np.asarray(r.material["rho_d"]), rtol=1e-6)
 
 
 def test_a_fixed_rho_a_texture_is_subtracted():
