@@ -575,18 +575,41 @@ class _Linear:
                 probe_of[o + tc * b.K + Fb] = pb
         # The data's own factorisations over them, and each unknown's variance
         # inflation from them (Hutchinson, as `_Problem`).
+        # Channels whose factors (every block's) are proportional, beta times an
+        # earlier channel's (white lights), have beta^2 times its matrices: they share
+        # its factorisations (as `_Problem`'s channels do).
+        self.share = [None] * len(self.groups)  # (earlier group, beta^2) or None
+        if len(self.groups) == 3:
+            fac = [np.concatenate([b.factor[:, c] for b in blocks]) for c in range(3)]
+            for c in range(1, 3):
+                for j in range(c):
+                    if self.share[j] is not None:
+                        continue
+                    beta = np.sum(fac[c] * fac[j]) / max(np.sum(fac[j] ** 2), tiny)
+                    if beta > 0 and np.max(np.abs(fac[c] - beta * fac[j])) <= 1e-12 * np.max(np.abs(fac[c])) and \
+                            (smoothness is None or np.all(med[self.groups[j]] > 0)):
+                        self.share[c] = (j, beta**2)
+                        break
         self.inv_diag = np.zeros(n)
         inflation = np.full(n, np.inf)
-        data_lus = []
-        for g in self.groups:
+        data_lus, inv_err = [], {}
+        for i, g in enumerate(self.groups):
             F = g[touched[g]]
-            lu = _spd_lu(splu, NJ[F][:, F] + sp.diags(self.lam[F]).tocsc()) if len(F) else None
-            data_lus.append((F, lu))
-            if lu is None:
-                continue
-            probes = probe_of[F]
-            each = probes * _lu_solve(lu, probes)
-            est, err = np.mean(each, 1), np.std(each, 1, ddof=1) / math.sqrt(PROBES)
+            if self.share[i] is not None:
+                j, scale = self.share[i]
+                data_lus.append((F, data_lus[j][1], scale))
+                if j not in inv_err:  # (no texel touched)
+                    continue
+                est, err = self.inv_diag[data_lus[j][0]] / scale, inv_err[j] / scale
+            else:
+                lu = _spd_lu(splu, NJ[F][:, F] + sp.diags(self.lam[F]).tocsc()) if len(F) else None
+                data_lus.append((F, lu, 1.0))
+                if lu is None:
+                    continue
+                probes = probe_of[F]
+                each = probes * _lu_solve(lu, probes)
+                est, err = np.mean(each, 1), np.std(each, 1, ddof=1) / math.sqrt(PROBES)
+            inv_err[i] = err
             self.inv_diag[F] = est
             inflation[F] = diag[F] * (est + 2 * err)
         ok = seen & (inflation <= MAX_INFLATION)
@@ -608,11 +631,15 @@ class _Linear:
             # unit Tikhonov below holds it at its start)
             M = (NJ + P).tocsc()
             self.lus = []
-            for g in self.groups:
+            for i, g in enumerate(self.groups):
+                if self.share[i] is not None:
+                    j, scale = self.share[i]
+                    self.lus.append((g, self.lus[j][1], scale))
+                    continue
                 lam_g = np.where(med[g] > 0, self.lam[g], 1.0)
-                self.lus.append((g, _spd_lu(splu, M[g][:, g] + sp.diags(lam_g).tocsc())))
+                self.lus.append((g, _spd_lu(splu, M[g][:, g] + sp.diags(lam_g).tocsc()), 1.0))
             self.lam = np.where(med > 0, self.lam, 1.0)
-        self.S_cols = np.concatenate([F for F, _ in self.lus]) if self.lus else np.zeros(0, np.int64)
+        self.S_cols = np.concatenate([F for F, _, _ in self.lus]) if self.lus else np.zeros(0, np.int64)
         self.x0 = np.concatenate([b.t0.T.ravel() for b in blocks])  # column order: tc-major per block
         solved = np.zeros(n, bool)
         solved[self.S_cols] = True
@@ -623,9 +650,9 @@ class _Linear:
     def solve_groups(self, rhs):
         """`M^-1 rhs` over the solved unknowns, rhs (n, k) (only the solved rows read)."""
         out = np.zeros(rhs.shape)
-        for F, lu in self.lus:
+        for F, lu, scale in self.lus:
             if lu is not None and len(F):
-                out[F] = _lu_solve(lu, rhs[F]).reshape(out[F].shape)
+                out[F] = _lu_solve(lu, rhs[F]).reshape(out[F].shape) / scale
         return out
 
     def jt(self, x):
