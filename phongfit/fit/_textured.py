@@ -58,8 +58,8 @@ and wrap), so the image stays linear in both textures' texels. They are solved
 jointly and exactly: the unknowns of both blocks in one sparse $J$ (the three
 colour channels' rows stacked), $J^T J$ by a sparse product (per channel a 2x2
 block system of stencils, rho_d-rho_d, rho_d-rho_a, rho_a-rho_a), factored once
-per channel (once in all when a texture is grey: a grey texel couples the
-channels), the free values by Schur complement and the shininess by varpro as
+per channel (shared by channels whose factors are proportional, as above;
+once in all when a texture is grey: a grey texel couples the channels), the free values by Schur complement and the shininess by varpro as
 above. The undetermined rule is `_Problem`'s over the joint system: the
 variance inflation sees ambient and diffuse trade off at a texel whose diffuse
 factor hardly varies over the pixels that see it (one view under one light),
