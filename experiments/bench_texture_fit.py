@@ -107,11 +107,14 @@ def views(pf, n, size, tex, lights=1, extra=None):
     return out
 
 
-def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True):
+def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True, solver="reduced"):
     """`--free-textures`: rho_d and the textured ones of rho_s / shininess, from three
-    lights per view; every texel error on the determined texels of its parameter."""
+    lights per view; every texel error on the determined texels of its parameter.
+    `solver`: `_texshine.SOLVER` for this run ("reduced" or "joint")."""
     from phongfit._texture import Texture
     from phongfit.fit import _texshine
+
+    _texshine.SOLVER = solver
 
     truth = {"rho_d": texels(tex_side, tex_side)}
     if "rho_s" in names:
@@ -129,11 +132,12 @@ def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True):
     first = r = pf.fit(starts, targets, free=free, dtype=dtype)
     if repeat:
         r = pf.fit(starts, targets, free=free, dtype=dtype)
-    row = {"targets": "phongfit", "free_textures": list(truth), "views": n_views, "size": size, "texture": tex_side,
+    row = {"targets": "phongfit", "solver": solver, "free_textures": list(truth), "views": n_views, "size": size, "texture": tex_side,
            "dtype": np.dtype(dtype).name, "render_seconds": render_seconds, "image_rmse": r.rmse, "converged": r.converged,
            "iterations": r.iterations, "rtol": _texshine.RTOL, "fit_seconds": r.fit_seconds, "raster_seconds": r.raster_seconds,
            "compile_seconds_first_call": first.compile_seconds,
-           "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+           "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+           "load_after": os.getloadavg()[0]}
     for k, t in truth.items():
         det = ~r.textures[k]["undetermined_map"]
         fitted = np.asarray(r.material[k])
@@ -194,6 +198,9 @@ def main(argv=None):
                     help="with --free-textures: VIEWSxIMAGExTEXTURE,... (e.g. 4x64x32,8x128x64) instead of the sweep")
     ap.add_argument("--rtol", type=float, default=None,
                     help="with --free-textures: phongfit.fit._texshine.RTOL (the relative RSS decrease that stops the iterations)")
+    ap.add_argument("--solver", default="reduced",
+                    help="with --free-textures: reduced (default), joint (the reference), or both, in turn "
+                         "(phongfit.fit._texshine.SOLVER); a comma list, e.g. reduced,joint, runs each per config")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     names = [n.strip() for n in args.free_textures.split(",") if n.strip()]
@@ -226,12 +233,13 @@ def main(argv=None):
             _texshine.RTOL = args.rtol
         if args.configs:
             configs = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
-        for n_views, size, tex in configs:
-            row = run_specular(pf, n_views, size, tex, args.dtype, names)
+        solvers = ["reduced", "joint"] if args.solver == "both" else args.solver.split(",")
+        for (n_views, size, tex), solver in ((c, s) for c in configs for s in solvers):
+            row = run_specular(pf, n_views, size, tex, args.dtype, names, solver=solver)
             rows.append(row)
             errs = ", ".join(f"{k} {row[k]['texel_rel_rms']:.2e} ({row[k]['determined']}/{row[k]['texels']} determined)"
                              for k in names)
-            print(f"{n_views} views {size}^2, textures {tex}^2: texel rel RMS {errs}; image RMSE {row['image_rmse']:.2e}, "
+            print(f"{solver}: {n_views} views {size}^2, textures {tex}^2: texel rel RMS {errs}; image RMSE {row['image_rmse']:.2e}, "
                   f"{row['iterations']} iterations, fit {row['fit_seconds']:.2f} s + raster {row['raster_seconds']:.2f} s "
                   f"(first call's compile {row['compile_seconds_first_call']:.2f} s), converged {row['converged']}, "
                   f"peak RSS {row['peak_rss_mib']:.0f} MiB, load {os.getloadavg()[0]:.1f}", flush=True)

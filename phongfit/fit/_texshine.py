@@ -102,6 +102,10 @@ REFINE = 2
 DAMP_FLOOR = 1e-2
 #: The largest step in u per iteration.
 MAX_DU = 2.0
+#: The solver: "reduced" (`_texreduced`: the rho_d texels eliminated with one constant
+#: factorisation, conjugate gradients on the rest) or "joint" (the reference: one
+#: sparse factorisation of the whole joint J^T J per iteration).
+SOLVER = "reduced"
 
 
 def _factors(frame):
@@ -522,8 +526,6 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     """`fit` of scenes whose rho_d and rho_s and/or shininess are textures.
     `diffuse_problem`: `_textured._Problem` (rho_d's normal equations), passed in by
     the caller so that the two modules do not import each other."""
-    from scipy.sparse.linalg import splu
-
     check(scenes, names)
     m0 = scenes[0].material
     start = {"rho_a": m0.rho_a, "rho_d": m0.rho_d, "rho_s": m0.rho_s, "shininess": m0.shininess}
@@ -541,77 +543,12 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     diffuse = diffuse_problem(views, start, {}, [])
     prob = _Joint(views, start, set(names))
     history = []
-    if prob.u_free and (isinstance(start["rho_s"], Texture) or isinstance(start["shininess"], Texture)):
-        # Stage 1: one rho_s and one shininess value (the textures' means) with the
-        # texels of rho_d, to start the texels' iterations near the highlights' shape.
-        start1 = dict(start)
-        for name in ("rho_s", "shininess"):
-            if isinstance(start[name], Texture):
-                t = np.asarray(start[name].texels, np.float64).reshape(-1, start[name].channels)
-                start1[name] = float(np.exp(np.mean(np.log(t)))) if name == "shininess" else (
-                    float(t.mean()) if t.shape[1] == 1 else t.mean(0).tolist())
-        prob1 = _Joint(views, start1, set(names))
-        state1, _, _, it1 = _lm(prob1, _start_state(prob1), max_steps, ts, history, rtol=STAGE1_RTOL)
-        state = _start_state(prob)
-        state = {k: v.copy() for k, v in state.items()}
-        state["rho_d"] = state1["rho_d"]
-        if "rho_a" in state1:
-            state["rho_a"] = state1["rho_a"]
-        state["rho_s"] = np.broadcast_to(state1["rho_s"].reshape(1, -1), state["rho_s"].shape).copy()
-        state["u"] = np.full(state["u"].shape, state1["u"][0])
-    else:
-        state, it1 = {k: v.copy() for k, v in _start_state(prob).items()}, 0
-    state, converged, reason, iterations = _lm(prob, state, max_steps, ts, history)
-    iterations += it1
-    if not np.isfinite(prob.rss(state)[0]):
-        converged, reason = False, "a value is not finite"
-    # Which specular texels the views determine, at the fitted values.
-    H, g, _, _ = prob.gram(state)
-    diag = H.diagonal()
-    active = prob.touched
-    lam = _block_lam(prob, diag)
-    und = {}
-    d_s = d_u = None
-    if "rho_s" in prob.blocks and isinstance(start["rho_s"], Texture):
-        o, b = prob.offs["rho_s"], prob.blocks["rho_s"]
-        d_s = diag[o : o + b.K * b.C].reshape(b.K, b.C)
-    if prob.u_free and isinstance(start["shininess"], Texture):
-        d_u = diag[prob.n_lin :]
-    if d_s is not None and d_u is not None and len(d_s) == len(d_u):
-        # Each texel's own rho_s and u trade off (a highlight's height and width):
-        # judge each by its diagonal conditional on the other at the same texel.
-        k = np.arange(len(d_u))
-        h = np.stack([np.asarray(H[o + k * b.C + c, prob.n_lin + k]).ravel() for c in range(b.C)], 1)  # (K, C)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            d_u_s = d_u - np.sum(np.where(d_s > 0, h**2 / d_s, 0), 1)
-            d_s_u = d_s - np.where(d_u[:, None] > 0, h**2 / d_u[:, None], 0)
-        d_s, d_u = np.maximum(d_s_u, 0), np.maximum(d_u_s, 0)
-    if d_s is not None:
-        und["rho_s"] = ~_specular_determined(d_s.min(1))
-    if d_u is not None:
-        und["shininess"] = ~_specular_determined(d_u)
-    # The linear unknowns again, exactly, at the final u: an undamped Gauss-Newton
-    # step, refined (J^T J leaves out the entries below DROP; the gradient is exact).
-    lin = [n for n in prob.blocks]
-    act_l = active.copy()
-    act_l[prob.n_lin :] = False
-    x0 = prob.pack(_start_state(prob))
-    lu = None
-    for _ in range(1 + REFINE):
-        Hl, gl, _, _ = prob.gram(state, which=lin)
-        x = prob.pack(state)
-        if lu is None:
-            step, lu, idx = _solve_step(Hl, gl + lam * (x - x0), act_l, 0.0, lam)
-        else:
-            step = np.zeros(len(x))
-            step[idx] = -lu.solve((gl + lam * (x - x0))[idx])
-        state = prob.unpack(x + step, state)
-    state["rho_d"][~diffuse.determined] = prob.blocks["rho_d"].t0[~diffuse.determined]
-    if "rho_s" in und:
-        state["rho_s"][und["rho_s"]] = prob.rho_s.t0[und["rho_s"]]
-    if "shininess" in und:
-        state["u"] = np.where(und["shininess"], prob.u0, state["u"])
+    solve = _solve_reduced if SOLVER == "reduced" else _solve_joint
+    state, converged, reason, iterations, und, diag_i, inv_scalars = solve(
+        prob, views, start, names, diffuse, max_steps, ts, history)
     rss, res = prob.rss(state)
+    if not np.isfinite(rss):
+        converged, reason = False, "a value is not finite"
     fit_seconds = time.perf_counter() - ts
     # Statistics (module docstring).
     n_values = 3 * prob.N
@@ -620,8 +557,6 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     scalars = [n for n in free if not isinstance(start[n], Texture)]
     p += sum(prob.blocks[n].C if n in prob.blocks else 1 for n in scalars)
     sigma2 = rss / max(n_values - p, 1)
-    H, _, _, _ = prob.gram(state)
-    diag = H.diagonal()
     se = {}
     se_d = np.full((diffuse.K, diffuse.C), np.inf)
     se_d[diffuse.F] = np.sqrt(sigma2 * np.maximum(diffuse.inv_diag, 1 / diffuse.diag_F))
@@ -629,32 +564,18 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     se["rho_d"] = se_d.reshape(start["rho_d"].shape)
     with np.errstate(divide="ignore"):
         if "rho_s" in und:
-            o, b = prob.offs["rho_s"], prob.blocks["rho_s"]
-            e = np.sqrt(sigma2 / diag[o : o + b.K * b.C]).reshape(b.K, b.C)
+            b = prob.blocks["rho_s"]
+            e = np.sqrt(sigma2 / diag_i["rho_s"]).reshape(b.K, b.C)
             e[und["rho_s"]] = np.inf
             se["rho_s"] = e.reshape(start["rho_s"].shape)
         if "shininess" in und:
-            e = np.exp(state["u"]) * np.sqrt(sigma2 / diag[prob.n_lin :])
+            e = np.exp(state["u"]) * np.sqrt(sigma2 / diag_i["shininess"])
             e[und["shininess"]] = np.inf
             se["shininess"] = e.reshape(prob.u_shape)
-    if scalars:
-        idx = np.flatnonzero(diag > 0)
-        lu = splu(H[idx][:, idx].tocsc() + _diag_csc(lam[idx]))
-        pos = {j: i for i, j in enumerate(idx)}
-        for name in scalars:
-            o = prob.offs[name] if name in prob.blocks else prob.n_lin
-            C = prob.blocks[name].C if name in prob.blocks else 1
-            vals = []
-            for c in range(C):
-                if o + c not in pos:
-                    vals.append(math.inf)
-                    continue
-                e = np.zeros(len(idx))
-                e[pos[o + c]] = 1.0
-                v = lu.solve(e)[pos[o + c]]
-                vals.append(math.sqrt(sigma2 * v) if v > 0 else math.inf)
-            vals = [vals[0] * (math.exp(state["u"][0]) if name == "shininess" else 1.0)] if C == 1 else vals
-            se[name] = vals[0] if C == 1 else vals
+    for name in scalars:
+        vals = [math.sqrt(sigma2) * v for v in inv_scalars.get(name, [math.inf])]
+        vals = [vals[0] * (math.exp(state["u"][0]) if name == "shininess" else 1.0)] if len(vals) == 1 else vals
+        se[name] = vals[0] if len(vals) == 1 else vals
     # The material.
     material = {}
     warnings = []
@@ -718,6 +639,189 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
         pixels=[v.counts for v in views], solver="varpro", free=list(names), dtype=str(np.dtype(dt)),
         start=start_material, textures=textures, _model=[model_fn(i) for i in range(len(views))], _scene=scenes[0],
     )
+
+
+def _stage1(views, start, names):
+    """The first stage's start: one rho_s and one shininess value (the textures' means),
+    or None when there is no first stage."""
+    if "shininess" not in names or not (isinstance(start["rho_s"], Texture) or isinstance(start["shininess"], Texture)):
+        return None
+    start1 = dict(start)
+    for name in ("rho_s", "shininess"):
+        if isinstance(start[name], Texture):
+            t = np.asarray(start[name].texels, np.float64).reshape(-1, start[name].channels)
+            start1[name] = float(np.exp(np.mean(np.log(t)))) if name == "shininess" else (
+                float(t.mean()) if t.shape[1] == 1 else t.mean(0).tolist())
+    return _Joint(views, start1, set(names))
+
+
+def _from_stage1(prob, state1):
+    state = {k: v.copy() for k, v in _start_state(prob).items()}
+    state["rho_d"] = state1["rho_d"]
+    if "rho_a" in state1:
+        state["rho_a"] = state1["rho_a"]
+    state["rho_s"] = np.broadcast_to(state1["rho_s"].reshape(1, -1), state["rho_s"].shape).copy()
+    state["u"] = np.full(state["u"].shape, state1["u"][0])
+    return state
+
+
+def _undetermined(prob, start, d_s, d_u, h):
+    """The rho_s and shininess texels the views do not determine (module docstring),
+    from the diagonals d_s (K, C), d_u (K,) of J^T J and, when the textures have one
+    size, their cross terms h (K, C)."""
+    und = {}
+    if not (isinstance(start["rho_s"], Texture) and "rho_s" in prob.blocks):
+        d_s = None
+    if not (prob.u_free and isinstance(start["shininess"], Texture)):
+        d_u = None
+    if d_s is not None and d_u is not None and len(d_s) == len(d_u):
+        # Each texel's own rho_s and u trade off (a highlight's height and width):
+        # judge each by its diagonal conditional on the other at the same texel.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d_u_s = d_u - np.sum(np.where(d_s > 0, h**2 / d_s, 0), 1)
+            d_s_u = d_s - np.where(d_u[:, None] > 0, h**2 / d_u[:, None], 0)
+        d_s, d_u = np.maximum(d_s_u, 0), np.maximum(d_u_s, 0)
+    if d_s is not None:
+        und["rho_s"] = ~_specular_determined(d_s.min(1))
+    if d_u is not None:
+        und["shininess"] = ~_specular_determined(d_u)
+    return und
+
+
+def _reset(prob, diffuse, state, und):
+    state = dict(state)
+    state["rho_d"] = state["rho_d"].copy()
+    state["rho_d"][~diffuse.determined] = prob.blocks["rho_d"].t0[~diffuse.determined]
+    if "rho_s" in und:
+        state["rho_s"] = state["rho_s"].copy()
+        state["rho_s"][und["rho_s"]] = prob.rho_s.t0[und["rho_s"]]
+    if "shininess" in und:
+        state["u"] = np.where(und["shininess"], prob.u0, state["u"])
+    return state
+
+
+def _solve_reduced(prob, views, start, names, diffuse, max_steps, ts, history):
+    """The fast solver (`_texreduced`): `(state, converged, reason, iterations, und,
+    diag_i, inv_scalars)`: the fitted state (undetermined texels reset), the iterated
+    unknowns' diagonal of J^T J there, the free values' unit standard errors."""
+    from . import _texreduced as tr
+
+    opts = dict(rtol=RTOL, xtol=XTOL, rss_floor=RSS_FLOOR, max_du=MAX_DU, damp_floor=DAMP_FLOOR, quantile=SPECULAR_QUANTILE)
+    prob1 = _stage1(views, start, names)
+    it1 = 0
+    if prob1 is not None:
+        red1 = tr.Reduced(prob1, diffuse, set(names))
+        state1, _, _, it1 = tr.lm(red1, _start_state(prob1), max_steps, ts, history, **dict(opts, rtol=STAGE1_RTOL))
+        state = _from_stage1(prob, state1)
+    else:
+        state = {k: v.copy() for k, v in _start_state(prob).items()}
+    red = tr.Reduced(prob, diffuse, set(names))
+    state, converged, reason, iterations = tr.lm(red, state, max_steps, ts, history, **opts)
+    iterations += it1
+    # Which specular texels the views determine, at the fitted values.
+    d_s, d_u, h = _reduced_diagonals(red, state)
+    und = _undetermined(prob, start, d_s, d_u, h)
+    state = tr.final_linear(red, state)
+    state = _reset(prob, diffuse, state, und)
+    d_s, d_u, _ = _reduced_diagonals(red, state, cross=False)
+    diag_i = {"rho_s": None if d_s is None else d_s.ravel(), "shininess": d_u}
+    scalars = [n for n in names if n != "rho_d" and not isinstance(start[n], Texture)]
+    inv = tr.inverse_diagonal(red, state, scalars) if scalars else {}
+    prob.cg_iterations = red.cg_iterations + (red1.cg_iterations if prob1 is not None else [])
+    return state, converged, reason, iterations, und, diag_i, inv
+
+
+def _reduced_diagonals(red, state, cross=True):
+    """The unprojected diagonal of J^T J over rho_s (K, C) and u (K,), and the rho_s-u
+    cross terms at the same texel (K, C) when the two have one size."""
+    S, Gq = red.specular(state)
+    vals = red.jacobian(state, S, Gq) if red.n2 else np.zeros((red.N, 3, 0))
+    norms = red.column_norms(vals)
+    rs = red.j.rho_s
+    d_s = norms[: red.n_s].reshape(rs.K, rs.C) if red.s_free else None
+    d_u = norms[red.n_s :] if red.u_free else None
+    h = None
+    if cross and d_s is not None and d_u is not None and len(d_s) == len(d_u):
+        J = red.matrix(vals, np.ones(red.n2, bool))
+        X = (J[:, : red.n_s].T @ J[:, red.n_s : red.n2]).tocsr()
+        k = np.arange(len(d_u))
+        h = np.stack([np.asarray(X[k * rs.C + c, k]).ravel() for c in range(rs.C)], 1)
+    return d_s, d_u, h
+
+
+def _solve_joint(prob, views, start, names, diffuse, max_steps, ts, history):
+    """The reference solver (one factorisation of the joint J^T J per iteration):
+    `_solve_reduced`'s outputs."""
+    from scipy.sparse.linalg import splu
+
+    prob1 = _stage1(views, start, names)
+    if prob1 is not None:
+        state1, _, _, it1 = _lm(prob1, _start_state(prob1), max_steps, ts, history, rtol=STAGE1_RTOL)
+        state = _from_stage1(prob, state1)
+    else:
+        state, it1 = {k: v.copy() for k, v in _start_state(prob).items()}, 0
+    state, converged, reason, iterations = _lm(prob, state, max_steps, ts, history)
+    iterations += it1
+    # Which specular texels the views determine, at the fitted values.
+    H, g, _, _ = prob.gram(state)
+    diag = H.diagonal()
+    active = prob.touched
+    lam = _block_lam(prob, diag)
+    d_s = d_u = h = None
+    if "rho_s" in prob.blocks:
+        o, b = prob.offs["rho_s"], prob.blocks["rho_s"]
+        d_s = diag[o : o + b.K * b.C].reshape(b.K, b.C)
+    if prob.u_free:
+        d_u = diag[prob.n_lin :]
+    if d_s is not None and d_u is not None and len(d_s) == len(d_u):
+        k = np.arange(len(d_u))
+        h = np.stack([np.asarray(H[o + k * b.C + c, prob.n_lin + k]).ravel() for c in range(b.C)], 1)  # (K, C)
+    und = _undetermined(prob, start, d_s, d_u, h)
+    # The linear unknowns again, exactly, at the final u: an undamped Gauss-Newton
+    # step, refined (J^T J leaves out the entries below DROP; the gradient is exact).
+    lin = [n for n in prob.blocks]
+    act_l = active.copy()
+    act_l[prob.n_lin :] = False
+    x0 = prob.pack(_start_state(prob))
+    lu = None
+    for _ in range(1 + REFINE):
+        Hl, gl, _, _ = prob.gram(state, which=lin)
+        x = prob.pack(state)
+        if lu is None:
+            step, lu, idx = _solve_step(Hl, gl + lam * (x - x0), act_l, 0.0, lam)
+        else:
+            step = np.zeros(len(x))
+            step[idx] = -lu.solve((gl + lam * (x - x0))[idx])
+        state = prob.unpack(x + step, state)
+    state = _reset(prob, diffuse, state, und)
+    H, _, _, _ = prob.gram(state)
+    diag = H.diagonal()
+    diag_i = {"rho_s": None, "shininess": None}
+    if "rho_s" in prob.blocks:
+        o, b = prob.offs["rho_s"], prob.blocks["rho_s"]
+        diag_i["rho_s"] = diag[o : o + b.K * b.C]
+    if prob.u_free:
+        diag_i["shininess"] = diag[prob.n_lin :]
+    inv = {}
+    scalars = [n for n in names if n != "rho_d" and not isinstance(start[n], Texture)]
+    if scalars:
+        idx = np.flatnonzero(diag > 0)
+        lu = splu(H[idx][:, idx].tocsc() + _diag_csc(lam[idx]))
+        pos = {j: i for i, j in enumerate(idx)}
+        for name in scalars:
+            o = prob.offs[name] if name in prob.blocks else prob.n_lin
+            C = prob.blocks[name].C if name in prob.blocks else 1
+            vals = []
+            for c in range(C):
+                if o + c not in pos:
+                    vals.append(math.inf)
+                    continue
+                e = np.zeros(len(idx))
+                e[pos[o + c]] = 1.0
+                v = lu.solve(e)[pos[o + c]]
+                vals.append(math.sqrt(v) if v > 0 else math.inf)
+            inv[name] = vals
+    return state, converged, reason, iterations, und, diag_i, inv
 
 
 def _diag_csc(d):

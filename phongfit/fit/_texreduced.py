@@ -1,0 +1,422 @@
+r"""The fast solver of textured `rho_s` / `shininess` fits: the `rho_d` texels
+(and a free `rho_a`) eliminated exactly with one constant factorisation, a
+Levenberg-Marquardt on the rest by preconditioned conjugate gradients.
+
+`_texshine.fit_specular_textures` comes here by default (`_texshine.SOLVER =
+"reduced"`; `"joint"` is the reference: one sparse factorisation of the whole
+joint $J^T J$ per iteration). The model and the unknowns are `_texshine`'s.
+
+**The two blocks.** The *linear block* $l$ is the unknowns whose columns of $J$
+do not depend on the others: the `rho_d` texels (every texel some pixel touches)
+and a free `rho_a` value. Its normal matrix $H_{ll}$ is the 9-point stencil of
+`_textured._Problem`, factored once per channel (SuperLU, float64; channels with
+proportional diffuse factors share one factorisation) with `_textured`'s
+Tikhonov term, and a free `rho_a` by its small Schur complement: $H_{ll}^{-1}$ is
+a few triangular solves, the same for every iteration. The *iterated block* $i$
+is the rest: the `rho_s` texels or value (when free) and $u = \log s$ per
+shininess texel (or one $u$ for a value). Its columns are
+$\partial I_{pc}/\partial \rho_{s,k} = S_{pc}\, w_{pa}$ and
+$\partial I_{pc}/\partial u_j = \rho_s(p)_c \sum_k \pi_{pk}\, G_{q c}\, \omega_{qa} e^{u_j}$
+($G = \sum_l L_s w \log x\, x^s$ at point $q = q_{pk}$), a fixed sparsity pattern
+whose values are recomputed each iteration (vectorised; one CSR matrix).
+
+**The step.** For a given iterated state the linear block is solved exactly (its
+right-hand side changes, its matrix does not), so the residual $r$ is
+orthogonal to the linear columns. The joint Gauss-Newton step with the linear
+block eliminated (the Kaufman step of variable projection) is
+$(J_i^T (I - P) J_i + \mu\,\mathrm{diag}) \delta = J_i^T r$ with $P = J_l H_{ll}^{-1}
+J_l^T$ the projection onto the linear columns. It is solved matrix-free by
+preconditioned conjugate gradients (`CG_RTOL`, at most `CG_MAXITER`): a product is
+$J_i v$, $J_l^T$ of it, $H_{ll}^{-1}$ (triangular solves), $J_l$, $J_i^T$. The
+preconditioner is the unprojected $J_i^T J_i + \mu\,\mathrm{diag}$, formed
+sparse (a highlight pixel couples its taps: a 9-point stencil in $u$ for Phong)
+and factored by SuperLU; as $P$ only removes, the preconditioned spectrum lies
+in $(0, 1]$. Only the *active* iterated unknowns take part: those whose column
+norm $\|J_{:k}\|^2$ is at least `ACTIVE` times the `SPECULAR_QUANTILE` quantile of
+their block's (recomputed at every iteration; the highlights reach a small part
+of the texture), the rest keep their values. The damping, its floor, the step
+limits, the acceptance rule and the stopping rule are `_texshine`'s.
+
+**The end.** As in `_texshine`: a first stage of one `rho_s` and one shininess
+value, then every texel; after it the iterated linear unknowns (`rho_s`) are
+solved again at the final $u$ (a CG solve to `FINAL_CG_RTOL`), the linear block
+exactly, then the undetermined texels go back to the start. The determined
+rule and the per-texel standard errors use the unprojected diagonal of $J^T J$
+at the fitted values, as `_texshine`; the free values' standard errors
+$[(J^T J)^{-1}]_{kk}$ by block elimination (a CG solve of the reduced system).
+"""
+
+import math
+import time
+
+import numpy as np
+
+#: An iterated unknown takes part in an iteration when its column norm is at least
+#: this fraction of the SPECULAR_QUANTILE quantile of its block's.
+ACTIVE = 1e-12
+#: The conjugate gradients' relative residual and iteration limit per step.
+CG_RTOL = 1e-3
+CG_MAXITER = 100
+#: ... for the final solve of the iterated linear unknowns and the standard errors.
+FINAL_CG_RTOL = 1e-10
+FINAL_CG_MAXITER = 500
+
+
+def _pcg(apply, precond, b, rtol, maxiter):
+    """Preconditioned conjugate gradients from 0: `(x, iterations)`."""
+    x = np.zeros_like(b)
+    r = b.copy()
+    bn = float(np.linalg.norm(b))
+    if bn == 0 or not np.isfinite(bn):
+        return x, 0
+    z = precond(r)
+    p = z.copy()
+    rz = float(r @ z)
+    for it in range(1, maxiter + 1):
+        q = apply(p)
+        pq = float(p @ q)
+        if not pq > 0:
+            return x, it
+        a = rz / pq
+        x += a * p
+        r -= a * q
+        if float(np.linalg.norm(r)) <= rtol * bn:
+            return x, it
+        z = precond(r)
+        rz_new = float(r @ z)
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return x, maxiter
+
+
+class Reduced:
+    """The linear block of a `_texshine._Joint` eliminated with `_textured._Problem`'s
+    factorisations (module docstring). `free`: the fit's free names."""
+
+    def __init__(self, joint, diffuse, free):
+        self.j, self.d = joint, diffuse
+        A = joint.A
+        N = self.N = joint.N
+        start = joint.start
+        # The linear block's free values (rho_a), as columns (N, 3, m).
+        cols = []
+        if "rho_a" in free:
+            if np.ndim(start["rho_a"]) == 0:
+                cols.append(A)
+            else:
+                for c in range(3):
+                    z = np.zeros_like(A)
+                    z[:, c] = A[:, c]
+                    cols.append(z)
+        self.m = len(cols)
+        self.rho_a_scalar = "rho_a" in free and np.ndim(start["rho_a"]) == 0
+        self.cols = np.stack(cols, -1) if cols else np.zeros((N, 3, 0))
+        self.JwF = diffuse.Jw[:, diffuse.F].tocsr()
+        self.B = diffuse.jt(self.cols)
+        self.Y = diffuse.solve_channels(self.B) if self.m else None
+        if self.m:
+            Sa = np.einsum("ncm,nck->mk", self.cols, self.cols) - sum(b.T @ y for b, y in zip(self.B, self.Y))
+            self.Sa_inv = np.linalg.inv(Sa)
+        base = joint.y - diffuse.held_part
+        if joint.rho_a_fixed is not None:
+            base = base - A * joint.rho_a_fixed
+        self.base = base
+        self.g_base = [x[:, 0] + diffuse.lam[ch] * diffuse.t0F[:, ch] for ch, x in enumerate(diffuse.jt(base[:, :, None]))]
+        self.a_base = np.einsum("ncm,nc->m", self.cols, base)
+        # The iterated block: rho_s (when free) then u (when free); a fixed pattern.
+        rs = joint.rho_s
+        self.s_free = "rho_s" in joint.blocks
+        self.u_free = joint.u_free
+        self.n_s = rs.K * rs.C if self.s_free else 0
+        self.n_u = joint.n_u
+        self.n2 = self.n_s + self.n_u
+        parts = []
+        if self.s_free:
+            ch = np.arange(3) if rs.C == 3 else np.zeros(3, np.int64)
+            parts.append(rs.taps[:, None, :] * rs.C + ch[None, :, None])  # (N, 3, 4)
+        if self.u_free:
+            colu = self.n_s + joint.u_taps[joint.q]  # (N, K, 4)
+            self.wq = joint.pw[:, :, None] * joint.u_weights[joint.q]
+            Kq = colu.shape[1]
+            parts.append(np.broadcast_to(colu.reshape(N, 1, Kq * 4), (N, 3, Kq * 4)))
+        self.cols2 = np.concatenate(parts, -1) if parts else np.zeros((N, 3, 0), np.int64)
+        self.nnz = self.cols2.shape[-1]
+        self.indptr = np.arange(3 * N + 1, dtype=np.int64) * self.nnz
+        self.cg_iterations = []
+
+    # -- the linear block -----------------------------------------------------
+    def solve_ll(self, g_tex, g_a):
+        """H_ll^-1 [g_tex; g_a]: texels (one (|F|, k) array per texel channel), values (m, k)."""
+        x = self.d.solve_channels(g_tex)
+        if not self.m:
+            return x, np.zeros((0,) + g_tex[0].shape[1:])
+        z = self.Sa_inv @ (g_a - sum(b.T @ xc for b, xc in zip(self.B, x)))
+        return [xc - y @ z for xc, y in zip(x, self.Y)], z
+
+    def image_ll(self, x, z):
+        """J_l [x; z] at the pixels, (N, 3, k)."""
+        D = self.j.D
+        if self.d.C == 1:
+            out = D[:, :, None] * (self.JwF @ x[0])[:, None, :]
+        else:
+            out = np.stack([D[:, c, None] * (self.JwF @ x[c]) for c in range(3)], 1)
+        if self.m:
+            out = out + np.einsum("ncm,mk->nck", self.cols, z)
+        return out
+
+    def project_out(self, w):
+        """(I - P) w for w (N, 3, k)."""
+        x, z = self.solve_ll(self.d.jt(w), np.einsum("ncm,nck->mk", self.cols, w))
+        return w - self.image_ll(x, z)
+
+    # -- the iterated block ---------------------------------------------------
+    def specular(self, state):
+        """(S (N, 3), G at the pixels' points (N, K, 3)): the specular factor and its
+        derivative factor at state's u."""
+        E, G = self.j.lobes(state["u"])
+        return self.j.specular(E), G[self.j.q]
+
+    def residual(self, state, S=None):
+        """The linear block solved exactly at state's iterated unknowns: `(rss, e =
+        y - model (N, 3), texels (list per channel, (|F|,)), values (m,))`."""
+        if S is None:
+            S = self.specular(state)[0]
+        spec = S * np.broadcast_to(self.j.rho_s.sample(state["rho_s"]), S.shape)
+        g = [gb - x[:, 0] for gb, x in zip(self.g_base, self.d.jt(spec[:, :, None]))]
+        ga = self.a_base - np.einsum("ncm,nc->m", self.cols, spec)
+        x, z = self.solve_ll([gc[:, None] for gc in g], ga[:, None])
+        e = self.base - spec - self.image_ll(x, z)[:, :, 0]
+        return float(np.sum(e * e)), e, [xc[:, 0] for xc in x], z[:, 0]
+
+    def jacobian(self, state, S, Gq):
+        """J_i's values (N, 3, nnz) on the fixed pattern `cols2`."""
+        parts = []
+        rs = self.j.rho_s
+        if self.s_free:
+            parts.append(S[:, :, None] * rs.weights[:, None, :])
+        if self.u_free:
+            R = np.broadcast_to(rs.sample(state["rho_s"]), S.shape)
+            base = self.wq * np.exp(state["u"])[self.j.u_taps[self.j.q]]  # (N, K, 4)
+            v = np.einsum("nc,nkc,nka->ncka", R, Gq, base)
+            parts.append(v.reshape(self.N, 3, -1))
+        return np.concatenate(parts, -1)
+
+    def column_norms(self, vals):
+        return np.bincount(self.cols2.ravel(), weights=(vals * vals).ravel(), minlength=self.n2)
+
+    def matrix(self, vals, active):
+        """J_i restricted to the active unknowns, CSR (3N, n_active + 1): inactive
+        columns go to the last one (dropped)."""
+        import scipy.sparse as sp
+
+        cmap = np.full(self.n2, int(active.sum()), np.int64)
+        cmap[active] = np.arange(int(active.sum()))
+        return sp.csr_matrix((vals.ravel(), cmap[self.cols2].ravel(), self.indptr),
+                             shape=(3 * self.N, int(active.sum()) + 1))
+
+    def pack(self, state):
+        parts = []
+        if self.s_free:
+            parts.append(state["rho_s"].ravel())
+        if self.u_free:
+            parts.append(state["u"])
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def unpack(self, x2, state):
+        out = dict(state)
+        if self.s_free:
+            out["rho_s"] = x2[: self.n_s].reshape(state["rho_s"].shape)
+        if self.u_free:
+            out["u"] = np.clip(x2[self.n_s :], self.j.lo, self.j.hi)
+        return out
+
+    def spans(self):
+        out = []
+        if self.s_free:
+            out.append((0, self.n_s))
+        if self.u_free:
+            out.append((self.n_s, self.n2))
+        return out
+
+    def active_of(self, norms, quantile):
+        act = np.zeros(self.n2, bool)
+        for a, b in self.spans():
+            d = norms[a:b]
+            touched = d > 0
+            if touched.any():
+                act[a:b] = touched & (d >= ACTIVE * np.quantile(d[touched], quantile))
+        return act
+
+    def floor_of(self, norms, frac, quantile):
+        out = np.zeros(self.n2)
+        for a, b in self.spans():
+            d = norms[a:b]
+            touched = d > 0
+            out[a:b] = frac * (np.quantile(d[touched], quantile) if touched.any() else 0.0)
+        return out
+
+    def step(self, J, e, damp, rtol, maxiter):
+        """The damped reduced Gauss-Newton step over the columns of J (the last one
+        dropped): `(J_i^T (I - P) J_i + diag(damp))^-1 J_i^T e`, by PCG."""
+        import scipy.sparse as sp
+        from scipy.sparse.linalg import splu
+
+        na = J.shape[1] - 1
+        Ja = J[:, :na] if na < J.shape[1] else J
+        JT = Ja.T.tocsr()
+        g = JT @ e.ravel()
+        Mp = (JT @ Ja).tocsc() + sp.diags(damp)
+        try:
+            lu = splu(Mp.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            precond = lu.solve
+        except RuntimeError:  # a singular preconditioner: Jacobi
+            dd = Mp.diagonal()
+            precond = lambda r: r / np.where(dd > 0, dd, 1.0)  # noqa: E731
+
+        def apply(v):
+            w = (Ja @ v).reshape(self.N, 3, 1)
+            return JT @ self.project_out(w).ravel() + damp * v
+
+        x, its = _pcg(apply, precond, g, rtol, maxiter)
+        self.cg_iterations.append(its)
+        return x, apply, precond
+
+    def texels(self, x):
+        """The full rho_d texels (K, C) from the solved ones."""
+        t = self.d.t0.copy()
+        for ch in range(self.d.C):
+            t[self.d.F, ch] = x[ch]
+        return t
+
+
+def _state_out(red, state, x, z):
+    """The _Joint state of an iterated state and its linear solve."""
+    out = dict(state)
+    out["rho_d"] = red.texels(x)
+    if red.m:
+        out["rho_a"] = z.reshape(1, -1) if not red.rho_a_scalar else z.reshape(1, 1)
+    return out
+
+
+def lm(red, state, max_steps, ts, history, *, rtol, xtol, rss_floor, max_du, damp_floor, quantile):
+    """Levenberg-Marquardt on the iterated block (module docstring): `(state,
+    converged, reason, iterations)`; state carries the exact linear block."""
+    yy = float(np.sum(red.j.y ** 2))
+    linear_only = not red.u_free
+    mu = 0.0 if linear_only else 1e-3
+    converged, reason = False, f"the maximum number of steps was reached (max_steps={max_steps})"
+    iterations = 0
+    S, Gq = red.specular(state)
+    rss, e, x, z = red.residual(state, S)
+    state = _state_out(red, state, x, z)
+    need = True
+    while iterations < max_steps and red.n2:
+        iterations += 1
+        if need:
+            vals = red.jacobian(state, S, Gq)
+            norms = red.column_norms(vals)
+            active = red.active_of(norms, quantile)
+            floor = red.floor_of(norms, damp_floor, quantile)
+            J = red.matrix(vals, active)
+            dscale = np.maximum(norms, floor)[active]
+            need = False
+        x2 = red.pack(state)
+        d, _, _ = red.step(J, e, mu * dscale + (0 if mu else 1e-300), CG_RTOL if mu else FINAL_CG_RTOL,
+                           CG_MAXITER if mu else FINAL_CG_MAXITER)
+        full = np.zeros(red.n2)
+        full[active] = d
+        if red.u_free:
+            full[red.n_s :] = np.clip(full[red.n_s :], -max_du, max_du)
+        cand = red.unpack(x2 + full, state)
+        S_c, Gq_c = red.specular(cand)
+        rss_new, e_c, x_c, z_c = red.residual(cand, S_c)
+        history.append({"t": time.perf_counter() - ts, "rmse": math.sqrt(max(min(rss, rss_new), 0) / (3 * red.N))})
+        if np.isfinite(rss_new) and rss_new <= rss:
+            moved = float(np.max(np.abs(red.pack(cand) - x2), initial=0.0))
+            small = rss - rss_new <= rtol * rss
+            state, rss, e, S, Gq = _state_out(red, cand, x_c, z_c), rss_new, e_c, S_c, Gq_c
+            mu = mu / 3
+            need = True
+            if linear_only or moved < xtol or small or rss <= rss_floor * yy:
+                converged, reason = True, "the solver met its tolerances"
+                break
+        else:
+            mu = max(mu * 4, 1e-6)
+            if mu > 1e12 or rss <= 1e4 * rss_floor * yy:
+                converged, reason = True, "the solver met its tolerances (no step lowers the RSS)"
+                break
+    if not red.n2:
+        converged, reason = True, "the solver met its tolerances"
+    return state, converged, reason, iterations
+
+
+def final_linear(red, state):
+    """The iterated linear unknowns (rho_s) solved again at state's u, then the linear
+    block exactly: a reduced Gauss-Newton step over rho_s alone, to FINAL_CG_RTOL."""
+    S, Gq = red.specular(state)
+    _, e, x, z = red.residual(state, S)
+    if red.s_free:
+        vals = red.jacobian(state, S, Gq)
+        norms = red.column_norms(vals)
+        active = np.zeros(red.n2, bool)
+        active[: red.n_s] = norms[: red.n_s] > 0
+        if active.any():
+            J = red.matrix(vals, active)
+            lam = 1e-10 * np.median(norms[active])
+            for _ in range(2):
+                d, _, _ = red.step(J, e, np.full(int(active.sum()), lam), FINAL_CG_RTOL, FINAL_CG_MAXITER)
+                full = np.zeros(red.n2)
+                full[active] = d
+                state = red.unpack(red.pack(state) + full, state)
+                _, e, x, z = red.residual(state, S)
+    return _state_out(red, state, x, z)
+
+
+def inverse_diagonal(red, state, names):
+    """Unit standard errors (the square root of [(J^T J)^-1]_kk) of the free values
+    `names` (rho_a in the linear block; rho_s and shininess values in the
+    iterated one), by block elimination: {name: [per channel]}."""
+    S, Gq = red.specular(state)
+    vals = red.jacobian(state, S, Gq) if red.n2 else np.zeros((red.N, 3, 0))
+    norms = red.column_norms(vals)
+    active = norms > 0
+    J = red.matrix(vals, active)
+    na = int(active.sum())
+    pos = np.full(red.n2, -1)
+    pos[active] = np.arange(na)
+    lam = np.full(na, 1e-10 * (np.median(norms[active]) if na else 0.0))
+    out = {}
+    if na:
+        Ja = J[:, :na]
+        JT = Ja.T.tocsr()
+        _, apply, precond = red.step(J, np.zeros((red.N, 3)), lam, FINAL_CG_RTOL, 1)
+
+    def iterated(k):
+        if k < 0:
+            return math.inf
+        b = np.zeros(na)
+        b[k] = 1.0
+        y, _ = _pcg(apply, precond, b, FINAL_CG_RTOL, FINAL_CG_MAXITER)
+        return math.sqrt(y[k]) if y[k] > 0 else math.inf
+
+    if "rho_a" in names and red.m:
+        vals_a = []
+        for a in range(red.m):
+            ea = np.zeros((red.m, 1))
+            ea[a] = 1.0
+            x, z = red.solve_ll([np.zeros((len(red.d.F), 1)) for _ in range(red.d.C)], ea)
+            v = float(z[a, 0])
+            if na:
+                b = JT @ red.image_ll(x, z).ravel()
+                y, _ = _pcg(apply, precond, b, FINAL_CG_RTOL, FINAL_CG_MAXITER)
+                v += float(b @ y)
+            vals_a.append(math.sqrt(v) if v > 0 else math.inf)
+        out["rho_a"] = vals_a
+    if "rho_s" in names and red.s_free:
+        out["rho_s"] = [iterated(int(pos[c])) for c in range(red.n_s)]
+    if "shininess" in names and red.u_free:
+        out["shininess"] = [iterated(int(pos[red.n_s]))]
+    return out
+
+
+__all__ = ["ACTIVE", "CG_MAXITER", "CG_RTOL", "Reduced", "final_linear", "inverse_diagonal", "lm"]
