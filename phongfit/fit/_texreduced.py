@@ -51,39 +51,48 @@ import time
 
 import numpy as np
 
+#: Entries of J_i below this fraction of their block's largest are left out of the
+#: step's operator (not of the gradient).
+DROP = 1e-8
 #: An iterated unknown takes part in an iteration when its column norm is at least
-#: this fraction of the SPECULAR_QUANTILE quantile of its block's.
+#: this fraction of the SPECULAR_QUANTILE quantile of its block's: ACTIVE for u,
+#: ACTIVE_RHO_S for rho_s (its value error scales as its column: every touched one).
 ACTIVE = 1e-12
+ACTIVE_RHO_S = 1e-12
 #: The conjugate gradients' relative residual and iteration limit per step.
 CG_RTOL = 1e-3
 CG_MAXITER = 100
 #: ... for the final solve of the iterated linear unknowns and the standard errors.
 FINAL_CG_RTOL = 1e-10
 FINAL_CG_MAXITER = 500
+#: ... for the free values' standard errors.
+SE_CG_RTOL = 1e-6
+#: The damping's factor down after an accepted step (up after a refused one: x 4).
+MU_DOWN = 3.0
 
 
 def _pcg(apply, precond, b, rtol, maxiter):
     """Preconditioned conjugate gradients from 0: `(x, iterations)`."""
     x = np.zeros_like(b)
     r = b.copy()
-    bn = float(np.linalg.norm(b))
+    bn = math.sqrt(float(np.sum(b * b)))  # (not BLAS: its threads spin on a loaded machine)
     if bn == 0 or not np.isfinite(bn):
         return x, 0
     z = precond(r)
     p = z.copy()
-    rz = float(r @ z)
+    rz = float(np.sum(r * z))
     for it in range(1, maxiter + 1):
         q = apply(p)
-        pq = float(p @ q)
+        pq = float(np.sum(p * q))
         if not pq > 0:
             return x, it
         a = rz / pq
         x += a * p
         r -= a * q
-        if float(np.linalg.norm(r)) <= rtol * bn:
+        if math.sqrt(float(np.sum(r * r))) <= rtol * bn:
             return x, it
         z = precond(r)
-        rz_new = float(r @ z)
+        rz_new = float(np.sum(r * z))
         p = z + (rz_new / rz) * p
         rz = rz_new
     return x, maxiter
@@ -197,22 +206,63 @@ class Reduced:
         if self.u_free:
             R = np.broadcast_to(rs.sample(state["rho_s"]), S.shape)
             base = self.wq * np.exp(state["u"])[self.j.u_taps[self.j.q]]  # (N, K, 4)
-            v = np.einsum("nc,nkc,nka->ncka", R, Gq, base)
+            v = (R[:, :, None] * Gq.transpose(0, 2, 1))[:, :, :, None] * base[:, None, :, :]  # (N, 3, K, 4)
             parts.append(v.reshape(self.N, 3, -1))
         return np.concatenate(parts, -1)
 
     def column_norms(self, vals):
         return np.bincount(self.cols2.ravel(), weights=(vals * vals).ravel(), minlength=self.n2)
 
-    def matrix(self, vals, active):
-        """J_i restricted to the active unknowns, CSR (3N, n_active + 1): inactive
-        columns go to the last one (dropped)."""
+    def gradient(self, vals, e):
+        """J_i^T e (n2,), exact (every entry)."""
+        return np.bincount(self.cols2.ravel(), weights=(vals * e[:, :, None]).ravel(), minlength=self.n2)
+
+    def full_matrix(self, vals):
+        """J_i, every entry, CSR (3N, n2)."""
         import scipy.sparse as sp
 
-        cmap = np.full(self.n2, int(active.sum()), np.int64)
-        cmap[active] = np.arange(int(active.sum()))
-        return sp.csr_matrix((vals.ravel(), cmap[self.cols2].ravel(), self.indptr),
-                             shape=(3 * self.N, int(active.sum()) + 1))
+        return sp.csr_matrix((vals.ravel(), self.cols2.ravel(), self.indptr), shape=(3 * self.N, self.n2))
+
+    def operator(self, vals, active):
+        """J_i over the active unknowns on the rows it reaches: its entries below DROP
+        times their block's largest left out (they change the step, not the fixed
+        point: the gradient is exact). Sets the rows R and the linear block's
+        columns there, for `project_out_rows`; returns J_i as CSR (3 |R|, n_active)."""
+        import scipy.sparse as sp
+
+        na = int(active.sum())
+        keep = active[self.cols2]
+        mag = np.abs(vals)
+        for a, b in self.spans():
+            inb = (self.cols2 >= a) & (self.cols2 < b) & keep
+            top = np.max(mag[inb], initial=0.0)
+            keep &= ~inb | (mag > DROP * max(top, np.finfo(np.float64).tiny))
+        R = np.flatnonzero(keep.any((1, 2)))
+        cmap = np.zeros(self.n2, np.int64)
+        cmap[active] = np.arange(na)
+        data = np.where(keep[R], vals[R], 0.0)
+        n = len(R)
+        self.R = R
+        self.D_R, self.cols_R = self.j.D[R], self.cols[R]
+        self.JwF_R = self.JwF[R]
+        return sp.csr_matrix((data.ravel(), cmap[self.cols2[R]].ravel(), np.arange(3 * n + 1, dtype=np.int64) * self.nnz),
+                             shape=(3 * n, na))
+
+    def project_out_rows(self, w):
+        """(I - P) w on the rows R, for w (|R|, 3, k) zero off R."""
+        D, Jw = self.D_R, self.JwF_R
+        if self.d.C == 1:
+            g = [Jw.T @ np.einsum("nc,nck->nk", D, w)]
+        else:
+            g = [Jw.T @ (D[:, c, None] * w[:, c]) for c in range(3)]
+        x, z = self.solve_ll(g, np.einsum("ncm,nck->mk", self.cols_R, w))
+        if self.d.C == 1:
+            out = D[:, :, None] * (Jw @ x[0])[:, None, :]
+        else:
+            out = np.stack([D[:, c, None] * (Jw @ x[c]) for c in range(3)], 1)
+        if self.m:
+            out = out + np.einsum("ncm,mk->nck", self.cols_R, z)
+        return w - out
 
     def pack(self, state):
         parts = []
@@ -243,8 +293,9 @@ class Reduced:
         for a, b in self.spans():
             d = norms[a:b]
             touched = d > 0
+            frac = ACTIVE_RHO_S if (self.s_free and a == 0) else ACTIVE
             if touched.any():
-                act[a:b] = touched & (d >= ACTIVE * np.quantile(d[touched], quantile))
+                act[a:b] = touched & (d >= frac * np.quantile(d[touched], quantile))
         return act
 
     def floor_of(self, norms, frac, quantile):
@@ -255,27 +306,25 @@ class Reduced:
             out[a:b] = frac * (np.quantile(d[touched], quantile) if touched.any() else 0.0)
         return out
 
-    def step(self, J, e, damp, rtol, maxiter):
-        """The damped reduced Gauss-Newton step over the columns of J (the last one
-        dropped): `(J_i^T (I - P) J_i + diag(damp))^-1 J_i^T e`, by PCG."""
+    def step(self, J, g, damp, rtol, maxiter):
+        """The damped reduced Gauss-Newton step `(J_i^T (I - P) J_i + diag(damp))^-1 g`
+        over J's columns (`operator`: its rows R), by PCG: `(step, apply, precond)`."""
         import scipy.sparse as sp
         from scipy.sparse.linalg import splu
 
-        na = J.shape[1] - 1
-        Ja = J[:, :na] if na < J.shape[1] else J
-        JT = Ja.T.tocsr()
-        g = JT @ e.ravel()
-        Mp = (JT @ Ja).tocsc() + sp.diags(damp)
+        JT = J.T.tocsr()
+        Mp = (JT @ J).tocsc() + sp.diags(damp)
         try:
-            lu = splu(Mp.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            lu = splu(Mp, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
             precond = lu.solve
         except RuntimeError:  # a singular preconditioner: Jacobi
             dd = Mp.diagonal()
             precond = lambda r: r / np.where(dd > 0, dd, 1.0)  # noqa: E731
+        n = len(self.R)
 
         def apply(v):
-            w = (Ja @ v).reshape(self.N, 3, 1)
-            return JT @ self.project_out(w).ravel() + damp * v
+            w = (J @ v).reshape(n, 3, 1)
+            return JT @ self.project_out_rows(w).ravel() + damp * v
 
         x, its = _pcg(apply, precond, g, rtol, maxiter)
         self.cg_iterations.append(its)
@@ -317,11 +366,12 @@ def lm(red, state, max_steps, ts, history, *, rtol, xtol, rss_floor, max_du, dam
             norms = red.column_norms(vals)
             active = red.active_of(norms, quantile)
             floor = red.floor_of(norms, damp_floor, quantile)
-            J = red.matrix(vals, active)
+            J = red.operator(vals, active)
+            g = red.gradient(vals, e)[active]
             dscale = np.maximum(norms, floor)[active]
             need = False
         x2 = red.pack(state)
-        d, _, _ = red.step(J, e, mu * dscale + (0 if mu else 1e-300), CG_RTOL if mu else FINAL_CG_RTOL,
+        d, _, _ = red.step(J, g, mu * dscale + (0 if mu else 1e-300), CG_RTOL if mu else FINAL_CG_RTOL,
                            CG_MAXITER if mu else FINAL_CG_MAXITER)
         full = np.zeros(red.n2)
         full[active] = d
@@ -335,7 +385,7 @@ def lm(red, state, max_steps, ts, history, *, rtol, xtol, rss_floor, max_du, dam
             moved = float(np.max(np.abs(red.pack(cand) - x2), initial=0.0))
             small = rss - rss_new <= rtol * rss
             state, rss, e, S, Gq = _state_out(red, cand, x_c, z_c), rss_new, e_c, S_c, Gq_c
-            mu = mu / 3
+            mu = mu / MU_DOWN
             need = True
             if linear_only or moved < xtol or small or rss <= rss_floor * yy:
                 converged, reason = True, "the solver met its tolerances"
@@ -361,10 +411,11 @@ def final_linear(red, state):
         active = np.zeros(red.n2, bool)
         active[: red.n_s] = norms[: red.n_s] > 0
         if active.any():
-            J = red.matrix(vals, active)
+            J = red.operator(vals, active)
             lam = 1e-10 * np.median(norms[active])
             for _ in range(2):
-                d, _, _ = red.step(J, e, np.full(int(active.sum()), lam), FINAL_CG_RTOL, FINAL_CG_MAXITER)
+                g = red.gradient(vals, e)[active]
+                d, _, _ = red.step(J, g, np.full(int(active.sum()), lam), FINAL_CG_RTOL, FINAL_CG_MAXITER)
                 full = np.zeros(red.n2)
                 full[active] = d
                 state = red.unpack(red.pack(state) + full, state)
@@ -380,23 +431,22 @@ def inverse_diagonal(red, state, names):
     vals = red.jacobian(state, S, Gq) if red.n2 else np.zeros((red.N, 3, 0))
     norms = red.column_norms(vals)
     active = norms > 0
-    J = red.matrix(vals, active)
     na = int(active.sum())
     pos = np.full(red.n2, -1)
     pos[active] = np.arange(na)
     lam = np.full(na, 1e-10 * (np.median(norms[active]) if na else 0.0))
     out = {}
     if na:
-        Ja = J[:, :na]
-        JT = Ja.T.tocsr()
-        _, apply, precond = red.step(J, np.zeros((red.N, 3)), lam, FINAL_CG_RTOL, 1)
+        J = red.operator(vals, active)
+        JT = J.T.tocsr()
+        _, apply, precond = red.step(J, np.zeros(na), lam, FINAL_CG_RTOL, 1)
 
     def iterated(k):
         if k < 0:
             return math.inf
         b = np.zeros(na)
         b[k] = 1.0
-        y, _ = _pcg(apply, precond, b, FINAL_CG_RTOL, FINAL_CG_MAXITER)
+        y, _ = _pcg(apply, precond, b, SE_CG_RTOL, FINAL_CG_MAXITER)
         return math.sqrt(y[k]) if y[k] > 0 else math.inf
 
     if "rho_a" in names and red.m:
@@ -407,8 +457,8 @@ def inverse_diagonal(red, state, names):
             x, z = red.solve_ll([np.zeros((len(red.d.F), 1)) for _ in range(red.d.C)], ea)
             v = float(z[a, 0])
             if na:
-                b = JT @ red.image_ll(x, z).ravel()
-                y, _ = _pcg(apply, precond, b, FINAL_CG_RTOL, FINAL_CG_MAXITER)
+                b = JT @ red.image_ll(x, z)[red.R].ravel()
+                y, _ = _pcg(apply, precond, b, SE_CG_RTOL, FINAL_CG_MAXITER)
                 v += float(b @ y)
             vals_a.append(math.sqrt(v) if v > 0 else math.inf)
         out["rho_a"] = vals_a

@@ -742,7 +742,7 @@ def _reduced_diagonals(red, state, cross=True):
     d_u = norms[red.n_s :] if red.u_free else None
     h = None
     if cross and d_s is not None and d_u is not None and len(d_s) == len(d_u):
-        J = red.matrix(vals, np.ones(red.n2, bool))
+        J = red.full_matrix(vals)
         X = (J[:, : red.n_s].T @ J[:, red.n_s : red.n2]).tocsr()
         k = np.arange(len(d_u))
         h = np.stack([np.asarray(X[k * rs.C + c, k]).ravel() for c in range(rs.C)], 1)
