@@ -300,3 +300,47 @@ def test_a_rho_s_texture_under_a_fixed_shininess_is_a_linear_solve():
     for name, truth in (("rho_d", rd), ("rho_s", rs)):
         und = r.textures[name]["undetermined_map"]
         assert (~und).sum() > 4 and _rel(r.material[name], truth, ~und) <= 1e-6
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
+@pytest.mark.parametrize("case", ["textures", "values"])
+def test_the_reduced_solver_matches_the_joint_reference(dtype, case, monkeypatch):
+    """`_texshine.SOLVER = "reduced"` (the default: rho_d eliminated with its constant
+    factorisation, conjugate gradients on rho_s and u) and `"joint"` (one factorisation
+    of the whole joint J^T J per iteration) fit the same texels, the same undetermined
+    maps and the same standard errors from an exact target. "values": a shininess
+    texture with free rho_s and rho_a values (their standard errors by block
+    elimination in the reduced solver)."""
+    rd = _albedo(16, 16, seed=11)
+    rs, s = (_spec(16, 16), _gloss(16, 16)) if case == "textures" else (0.4, _gloss(16, 16))
+    scenes = _views(4, 48, rd, rs, s)
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    free = ("rho_d", "rho_s", "shininess") if case == "textures" else ("rho_a", "rho_d", "rho_s", "shininess")
+    starts = _starts(scenes, rd, rs, s)
+    if case == "values":
+        starts = [sc.replace(material={"rho_a": 0.05}) for sc in starts]
+    out = {}
+    for solver in ("joint", "reduced"):
+        monkeypatch.setattr(_texshine, "SOLVER", solver)
+        out[solver] = pf.fit(starts, targets, free=free, dtype=dtype)
+        assert out[solver].converged, (solver, out[solver].reason)
+    a, b = out["joint"], out["reduced"]
+    tol = 1e-6 if dtype == jnp.float64 else 1e-4
+    assert set(a.textures) == set(b.textures)
+    for name in a.textures:
+        und_a, und_b = a.textures[name]["undetermined_map"], b.textures[name]["undetermined_map"]
+        # the rule is a threshold: a texel at it may flip (the joint J^T J drops its entries
+        # below DROP, the reduced solver takes exact column norms; float32 fits differ by 1e-5)
+        assert np.count_nonzero(und_a != und_b) <= und_a.size // (64 if dtype == jnp.float64 else 32), name
+        both = ~und_a & ~und_b
+        assert both.sum() > 20
+        assert _rel(b.material[name], np.asarray(a.material[name]), both) <= tol, name
+        se_a, se_b = np.asarray(a.standard_errors[name]), np.asarray(b.standard_errors[name])
+        np.testing.assert_array_equal(np.isinf(se_a[both]), np.isinf(se_b[both]))
+        assert not np.isinf(se_b[both]).any() and np.isinf(se_b[und_b]).all()
+    for name in ("rho_a", "rho_s", "shininess"):
+        if name in a.textures or name not in free:
+            continue
+        assert abs(np.asarray(b.material[name]) / np.asarray(a.material[name]) - 1).max() <= tol, name
+        assert np.isfinite(b.standard_errors[name])
+    assert b.rmse == pytest.approx(a.rmse, rel=1e-3, abs=1e-9)
