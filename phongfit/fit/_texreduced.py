@@ -67,6 +67,8 @@ FINAL_CG_RTOL = 1e-10
 FINAL_CG_MAXITER = 500
 #: ... for the free values' standard errors.
 SE_CG_RTOL = 1e-6
+#: The preconditioner's factorisation is reused for this many steps over one active set.
+REFACTOR = 4
 #: The damping's factor down after an accepted step (up after a refused one: x 4).
 MU_DOWN = 3.0
 
@@ -139,19 +141,30 @@ class Reduced:
         self.n_s = rs.K * rs.C if self.s_free else 0
         self.n_u = joint.n_u
         self.n2 = self.n_s + self.n_u
-        parts = []
+        # The pixels the specular term reaches (some light's weight > 0 at a point);
+        # elsewhere J_i's rows are 0.
+        self.P = np.flatnonzero(np.any(np.concatenate([v.sw > 0 for v in joint.views], 1).T[joint.q], (1, 2)))
+        P = self.P
+        self.qP = joint.q[P]
+        self.s_wP, self.s_tP = rs.weights[P], rs.taps[P]
+        parts, self.block_of = [], []
         if self.s_free:
             ch = np.arange(3) if rs.C == 3 else np.zeros(3, np.int64)
-            parts.append(rs.taps[:, None, :] * rs.C + ch[None, :, None])  # (N, 3, 4)
+            parts.append(self.s_tP[:, None, :] * rs.C + ch[None, :, None])  # (|P|, 3, 4)
+            self.block_of += [0] * 4
         if self.u_free:
-            colu = self.n_s + joint.u_taps[joint.q]  # (N, K, 4)
-            self.wq = joint.pw[:, :, None] * joint.u_weights[joint.q]
+            self.u_tq = joint.u_taps[self.qP]  # (|P|, K, 4)
+            colu = self.n_s + self.u_tq
+            self.wq = joint.pw[P, :, None] * joint.u_weights[self.qP]
             Kq = colu.shape[1]
-            parts.append(np.broadcast_to(colu.reshape(N, 1, Kq * 4), (N, 3, Kq * 4)))
-        self.cols2 = np.concatenate(parts, -1) if parts else np.zeros((N, 3, 0), np.int64)
+            parts.append(np.broadcast_to(colu.reshape(len(P), 1, Kq * 4), (len(P), 3, Kq * 4)))
+            self.block_of += [1] * (Kq * 4)
+        self.block_of = np.asarray(self.block_of, np.int64)
+        self.cols2 = np.concatenate(parts, -1) if parts else np.zeros((len(P), 3, 0), np.int64)
         self.nnz = self.cols2.shape[-1]
-        self.indptr = np.arange(3 * N + 1, dtype=np.int64) * self.nnz
+        self.indptr = np.arange(3 * len(P) + 1, dtype=np.int64) * self.nnz
         self.cg_iterations = []
+        self.sizes = []  # (active unknowns, rows) per step
 
     # -- the linear block -----------------------------------------------------
     def solve_ll(self, g_tex, g_a):
@@ -180,10 +193,10 @@ class Reduced:
 
     # -- the iterated block ---------------------------------------------------
     def specular(self, state):
-        """(S (N, 3), G at the pixels' points (N, K, 3)): the specular factor and its
-        derivative factor at state's u."""
+        """(S (N, 3), G at the points of the pixels P (|P|, K, 3)): the specular factor
+        and its derivative factor at state's u."""
         E, G = self.j.lobes(state["u"])
-        return self.j.specular(E), G[self.j.q]
+        return self.j.specular(E), G[self.qP]
 
     def residual(self, state, S=None):
         """The linear block solved exactly at state's iterated unknowns: `(rss, e =
@@ -198,30 +211,30 @@ class Reduced:
         return float(np.sum(e * e)), e, [xc[:, 0] for xc in x], z[:, 0]
 
     def jacobian(self, state, S, Gq):
-        """J_i's values (N, 3, nnz) on the fixed pattern `cols2`."""
+        """J_i's values at the pixels P, (|P|, 3, nnz), on the fixed pattern `cols2`."""
         parts = []
-        rs = self.j.rho_s
+        SP = S[self.P]
         if self.s_free:
-            parts.append(S[:, :, None] * rs.weights[:, None, :])
+            parts.append(SP[:, :, None] * self.s_wP[:, None, :])
         if self.u_free:
-            R = np.broadcast_to(rs.sample(state["rho_s"]), S.shape)
-            base = self.wq * np.exp(state["u"])[self.j.u_taps[self.j.q]]  # (N, K, 4)
-            v = (R[:, :, None] * Gq.transpose(0, 2, 1))[:, :, :, None] * base[:, None, :, :]  # (N, 3, K, 4)
-            parts.append(v.reshape(self.N, 3, -1))
-        return np.concatenate(parts, -1)
+            R = np.broadcast_to(np.einsum("na,nac->nc", self.s_wP, state["rho_s"][self.s_tP]), SP.shape)
+            base = self.wq * np.exp(state["u"])[self.u_tq]  # (|P|, K, 4)
+            v = (R[:, :, None] * Gq.transpose(0, 2, 1))[:, :, :, None] * base[:, None, :, :]  # (|P|, 3, K, 4)
+            parts.append(v.reshape(len(self.P), 3, -1))
+        return np.concatenate(parts, -1) if parts else np.zeros((len(self.P), 3, 0))
 
     def column_norms(self, vals):
         return np.bincount(self.cols2.ravel(), weights=(vals * vals).ravel(), minlength=self.n2)
 
     def gradient(self, vals, e):
         """J_i^T e (n2,), exact (every entry)."""
-        return np.bincount(self.cols2.ravel(), weights=(vals * e[:, :, None]).ravel(), minlength=self.n2)
+        return np.bincount(self.cols2.ravel(), weights=(vals * e[self.P, :, None]).ravel(), minlength=self.n2)
 
     def full_matrix(self, vals):
-        """J_i, every entry, CSR (3N, n2)."""
+        """J_i, every entry, on the rows of P: CSR (3 |P|, n2)."""
         import scipy.sparse as sp
 
-        return sp.csr_matrix((vals.ravel(), self.cols2.ravel(), self.indptr), shape=(3 * self.N, self.n2))
+        return sp.csr_matrix((vals.ravel(), self.cols2.ravel(), self.indptr), shape=(3 * len(self.P), self.n2))
 
     def operator(self, vals, active):
         """J_i over the active unknowns on the rows it reaches: its entries below DROP
@@ -231,21 +244,24 @@ class Reduced:
         import scipy.sparse as sp
 
         na = int(active.sum())
-        keep = active[self.cols2]
         mag = np.abs(vals)
-        for a, b in self.spans():
-            inb = (self.cols2 >= a) & (self.cols2 < b) & keep
-            top = np.max(mag[inb], initial=0.0)
-            keep &= ~inb | (mag > DROP * max(top, np.finfo(np.float64).tiny))
+        thr = np.zeros(self.nnz)
+        for blk in (0, 1):
+            on = self.block_of == blk
+            if on.any():
+                thr[on] = DROP * max(float(np.max(mag[:, :, on], initial=0.0)), np.finfo(np.float64).tiny)
+        keep = (mag > thr) & active[self.cols2]
         R = np.flatnonzero(keep.any((1, 2)))
         cmap = np.zeros(self.n2, np.int64)
         cmap[active] = np.arange(na)
         data = np.where(keep[R], vals[R], 0.0)
         n = len(R)
+        cols = self.cols2[R]
+        R = self.P[R]  # (into the pixels)
         self.R = R
         self.D_R, self.cols_R = self.j.D[R], self.cols[R]
         self.JwF_R = self.JwF[R]
-        return sp.csr_matrix((data.ravel(), cmap[self.cols2[R]].ravel(), np.arange(3 * n + 1, dtype=np.int64) * self.nnz),
+        return sp.csr_matrix((data.ravel(), cmap[cols].ravel(), np.arange(3 * n + 1, dtype=np.int64) * self.nnz),
                              shape=(3 * n, na))
 
     def project_out_rows(self, w):
@@ -306,20 +322,22 @@ class Reduced:
             out[a:b] = frac * (np.quantile(d[touched], quantile) if touched.any() else 0.0)
         return out
 
-    def step(self, J, g, damp, rtol, maxiter):
+    def step(self, J, g, damp, rtol, maxiter, precond=None):
         """The damped reduced Gauss-Newton step `(J_i^T (I - P) J_i + diag(damp))^-1 g`
-        over J's columns (`operator`: its rows R), by PCG: `(step, apply, precond)`."""
+        over J's columns (`operator`: its rows R), by PCG: `(step, apply, precond)`;
+        `precond` (from an earlier step over the same unknowns) is reused when given."""
         import scipy.sparse as sp
         from scipy.sparse.linalg import splu
 
         JT = J.T.tocsr()
-        Mp = (JT @ J).tocsc() + sp.diags(damp)
-        try:
-            lu = splu(Mp, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-            precond = lu.solve
-        except RuntimeError:  # a singular preconditioner: Jacobi
-            dd = Mp.diagonal()
-            precond = lambda r: r / np.where(dd > 0, dd, 1.0)  # noqa: E731
+        if precond is None:
+            Mp = (JT @ J).tocsc() + sp.diags(damp)
+            try:
+                lu = splu(Mp, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+                precond = lu.solve
+            except RuntimeError:  # a singular preconditioner: Jacobi
+                dd = Mp.diagonal()
+                precond = lambda r: r / np.where(dd > 0, dd, 1.0)  # noqa: E731
         n = len(self.R)
 
         def apply(v):
@@ -328,6 +346,7 @@ class Reduced:
 
         x, its = _pcg(apply, precond, g, rtol, maxiter)
         self.cg_iterations.append(its)
+        self.sizes.append((J.shape[1], n))
         return x, apply, precond
 
     def texels(self, x):
@@ -359,20 +378,28 @@ def lm(red, state, max_steps, ts, history, *, rtol, xtol, rss_floor, max_du, dam
     rss, e, x, z = red.residual(state, S)
     state = _state_out(red, state, x, z)
     need = True
+    pre, pre_active, pre_age = None, None, 0
     while iterations < max_steps and red.n2:
         iterations += 1
         if need:
             vals = red.jacobian(state, S, Gq)
             norms = red.column_norms(vals)
             active = red.active_of(norms, quantile)
+            if pre_active is not None:
+                active |= pre_active & (norms > 0)  # once taken part, kept (the preconditioner reused)
+            if pre is not None and (pre_age >= REFACTOR or not np.array_equal(active, pre_active)):
+                pre = None
             floor = red.floor_of(norms, damp_floor, quantile)
             J = red.operator(vals, active)
             g = red.gradient(vals, e)[active]
             dscale = np.maximum(norms, floor)[active]
             need = False
         x2 = red.pack(state)
-        d, _, _ = red.step(J, g, mu * dscale + (0 if mu else 1e-300), CG_RTOL if mu else FINAL_CG_RTOL,
-                           CG_MAXITER if mu else FINAL_CG_MAXITER)
+        d, _, used = red.step(J, g, mu * dscale + (0 if mu else 1e-300), CG_RTOL if mu else FINAL_CG_RTOL,
+                              CG_MAXITER if mu else FINAL_CG_MAXITER, precond=pre)
+        if used is not pre:
+            pre, pre_active, pre_age = used, active, 0
+        pre_age += 1
         full = np.zeros(red.n2)
         full[active] = d
         if red.u_free:
@@ -428,7 +455,7 @@ def inverse_diagonal(red, state, names):
     `names` (rho_a in the linear block; rho_s and shininess values in the
     iterated one), by block elimination: {name: [per channel]}."""
     S, Gq = red.specular(state)
-    vals = red.jacobian(state, S, Gq) if red.n2 else np.zeros((red.N, 3, 0))
+    vals = red.jacobian(state, S, Gq)
     norms = red.column_norms(vals)
     active = norms > 0
     na = int(active.sum())

@@ -735,7 +735,7 @@ def _reduced_diagonals(red, state, cross=True):
     """The unprojected diagonal of J^T J over rho_s (K, C) and u (K,), and the rho_s-u
     cross terms at the same texel (K, C) when the two have one size."""
     S, Gq = red.specular(state)
-    vals = red.jacobian(state, S, Gq) if red.n2 else np.zeros((red.N, 3, 0))
+    vals = red.jacobian(state, S, Gq)
     norms = red.column_norms(vals)
     rs = red.j.rho_s
     d_s = norms[: red.n_s].reshape(rs.K, rs.C) if red.s_free else None
