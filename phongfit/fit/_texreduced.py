@@ -67,8 +67,6 @@ FINAL_CG_RTOL = 1e-10
 FINAL_CG_MAXITER = 500
 #: ... for the free values' standard errors.
 SE_CG_RTOL = 1e-6
-#: The preconditioner's factorisation is reused for this many steps over one active set.
-REFACTOR = 4
 #: The damping's factor down after an accepted step (up after a refused one: x 4).
 MU_DOWN = 3.0
 
@@ -378,17 +376,14 @@ def lm(red, state, max_steps, ts, history, *, rtol, xtol, rss_floor, max_du, dam
     rss, e, x, z = red.residual(state, S)
     state = _state_out(red, state, x, z)
     need = True
-    pre, pre_active, pre_age = None, None, 0
+    pre = None
     while iterations < max_steps and red.n2:
         iterations += 1
         if need:
             vals = red.jacobian(state, S, Gq)
             norms = red.column_norms(vals)
             active = red.active_of(norms, quantile)
-            if pre_active is not None:
-                active |= pre_active & (norms > 0)  # once taken part, kept (the preconditioner reused)
-            if pre is not None and (pre_age >= REFACTOR or not np.array_equal(active, pre_active)):
-                pre = None
+            pre = None  # a new J: a new preconditioner (a stale one took 5-10x the CG iterations)
             floor = red.floor_of(norms, damp_floor, quantile)
             J = red.operator(vals, active)
             g = red.gradient(vals, e)[active]
@@ -397,9 +392,7 @@ def lm(red, state, max_steps, ts, history, *, rtol, xtol, rss_floor, max_du, dam
         x2 = red.pack(state)
         d, _, used = red.step(J, g, mu * dscale + (0 if mu else 1e-300), CG_RTOL if mu else FINAL_CG_RTOL,
                               CG_MAXITER if mu else FINAL_CG_MAXITER, precond=pre)
-        if used is not pre:
-            pre, pre_active, pre_age = used, active, 0
-        pre_age += 1
+        pre = used  # reused after a refused step (the same J, more damping)
         full = np.zeros(red.n2)
         full[active] = d
         if red.u_free:

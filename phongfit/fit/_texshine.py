@@ -1,5 +1,12 @@
-r"""Fitting textured `rho_s` and `shininess` with a textured `rho_d`: a joint
-Levenberg-Marquardt over every texel, on the host with sparse direct solves.
+r"""Fitting textured `rho_s` and `shininess` with a textured `rho_d`: a
+Levenberg-Marquardt of the joint problem, on the host.
+
+Two solvers share the model, the start, the stopping rule, the determined rule
+and the result (`SOLVER`): `"reduced"` (the default, `_texreduced`: the `rho_d`
+texels and a free `rho_a` eliminated exactly with the constant factorisation of
+`_textured._Problem`, the step on `rho_s` and $u$ by preconditioned conjugate
+gradients) and `"joint"`, described here (the reference: one sparse direct solve
+of the whole joint system per iteration).
 
 `fit_textured` (`_textured.py`) comes here when the start material's `rho_s` or
 `shininess` is a `Texture` (docs/textures.md, "Fitting textures"). At a fitted
@@ -43,9 +50,10 @@ texels start from its values. At the end the linear unknowns are solved again
 exactly at the final $u$ (one undamped Gauss-Newton step is exact for them), and
 the undetermined texels of every texture go back to the start.
 
-**Cost**: one sparse factorisation of the joint system per iteration; at 256^2
-textures (327k unknowns) that is minutes on a 2-core machine: docs/textures.md
-says what a faster solver would need.
+**Cost** of `"joint"`: one sparse factorisation of the joint system per
+iteration; at 256^2 textures (327k unknowns) that is tens of minutes on a 2-core
+machine. `"reduced"` factors only the rho_d stencil, once (docs/textures.md,
+"Error against run time").
 
 **Undetermined texels**: `rho_d` by `_textured`'s rule (the diffuse normal
 equations' diagonal and variance inflation). A `rho_s` or shininess texel is
