@@ -39,7 +39,13 @@ rho_s texture from 0.3 to 0.5 and a smooth shininess texture from 10 to 200
 (started at 0.1 and 30), three point lights per view spread around its camera so
 that the highlights cover more of the texture; the parameters left out are values,
 free (rho_s 0.4, shininess 20). It prints each texture's relative RMS error on its
-determined texels and their counts, the iterations and the seconds.
+determined texels and their counts, the iterations and the seconds. `--solver`
+picks `phongfit.fit._texshine.SOLVER`: reduced (the default), joint (the
+reference), or a comma list (e.g. reduced,joint: each in turn per config, in one
+process, for a paired comparison).
+
+    python experiments/bench_texture_fit.py --free-textures rho_d,shininess --configs 8x256x256
+    python experiments/bench_texture_fit.py --free-textures rho_d,rho_s,shininess --configs 8x128x64 --solver reduced,joint
 """
 
 import argparse
@@ -199,8 +205,8 @@ def main(argv=None):
     ap.add_argument("--rtol", type=float, default=None,
                     help="with --free-textures: phongfit.fit._texshine.RTOL (the relative RSS decrease that stops the iterations)")
     ap.add_argument("--solver", default="reduced",
-                    help="with --free-textures: reduced (default), joint (the reference), or both, in turn "
-                         "(phongfit.fit._texshine.SOLVER); a comma list, e.g. reduced,joint, runs each per config")
+                    help="with --free-textures: phongfit.fit._texshine.SOLVER, reduced (default) or joint (the "
+                         "reference); a comma list, e.g. reduced,joint, runs each in turn per config")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     names = [n.strip() for n in args.free_textures.split(",") if n.strip()]
@@ -233,7 +239,9 @@ def main(argv=None):
             _texshine.RTOL = args.rtol
         if args.configs:
             configs = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
-        solvers = ["reduced", "joint"] if args.solver == "both" else args.solver.split(",")
+        solvers = [x.strip() for x in args.solver.split(",")]
+        if not solvers or not set(solvers) <= {"reduced", "joint"}:
+            ap.error("--solver: reduced, joint, or a comma list of them")
         for (n_views, size, tex), solver in ((c, s) for c in configs for s in solvers):
             row = run_specular(pf, n_views, size, tex, args.dtype, names, solver=solver)
             rows.append(row)

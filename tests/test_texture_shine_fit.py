@@ -344,3 +344,21 @@ def test_the_reduced_solver_matches_the_joint_reference(dtype, case, monkeypatch
         assert abs(np.asarray(b.material[name]) / np.asarray(a.material[name]) - 1).max() <= tol, name
         assert np.isfinite(b.standard_errors[name])
     assert b.rmse == pytest.approx(a.rmse, rel=1e-3, abs=1e-9)
+
+
+@pytest.mark.slow
+def test_the_reduced_solvers_final_rho_s_solve_does_not_blow_up():
+    """32^2 rho_s and shininess textures from 4 views of 64^2 (the benchmark's smallest
+    case): the final re-solve of the rho_s texels at the fitted u once sent weakly
+    seen texels to 1e8 (and rho_d with them); each of its steps is now kept only
+    when it lowers the RSS."""
+    rd, rs, s = _albedo(32, 32), _spec(32, 32), _gloss(32, 32)
+    scenes = _views(4, 64, rd, rs, s)
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    r = pf.fit(_starts(scenes, rd, rs, s), targets, free=("rho_d", "rho_s", "shininess"), dtype=jnp.float64)
+    assert r.converged, r.reason
+    assert r.rmse < 0.1
+    for name, truth in (("rho_d", rd), ("rho_s", rs), ("shininess", s)):
+        und = r.textures[name]["undetermined_map"]
+        assert (~und).sum() > 20
+        assert _rel(r.material[name], truth, ~und) <= 1e-4, name

@@ -420,26 +420,31 @@ def lm(red, state, max_steps, ts, history, *, rtol, xtol, rss_floor, max_du, dam
     return state, converged, reason, iterations
 
 
-def final_linear(red, state):
+def final_linear(red, state, quantile):
     """The iterated linear unknowns (rho_s) solved again at state's u, then the linear
-    block exactly: a reduced Gauss-Newton step over rho_s alone, to FINAL_CG_RTOL."""
+    block exactly: reduced Gauss-Newton steps over rho_s alone (the unknowns `lm`
+    takes part, a 1e-10 Tikhonov term of the 90th-percentile column norm), to
+    FINAL_CG_RTOL, each kept only when it lowers the RSS."""
     S, Gq = red.specular(state)
-    _, e, x, z = red.residual(state, S)
+    rss, e, x, z = red.residual(state, S)
     if red.s_free:
         vals = red.jacobian(state, S, Gq)
         norms = red.column_norms(vals)
-        active = np.zeros(red.n2, bool)
-        active[: red.n_s] = norms[: red.n_s] > 0
+        active = red.active_of(norms, quantile)
+        active[red.n_s :] = False
         if active.any():
             J = red.operator(vals, active)
-            lam = 1e-10 * np.median(norms[active])
+            lam = 1e-10 * np.quantile(norms[active], quantile)
             for _ in range(2):
                 g = red.gradient(vals, e)[active]
                 d, _, _ = red.step(J, g, np.full(int(active.sum()), lam), FINAL_CG_RTOL, FINAL_CG_MAXITER)
                 full = np.zeros(red.n2)
                 full[active] = d
-                state = red.unpack(red.pack(state) + full, state)
-                _, e, x, z = red.residual(state, S)
+                cand = red.unpack(red.pack(state) + full, state)
+                rss_c, e_c, x_c, z_c = red.residual(cand, S)
+                if not (np.isfinite(rss_c) and rss_c <= rss):
+                    break
+                state, rss, e, x, z = cand, rss_c, e_c, x_c, z_c
     return _state_out(red, state, x, z)
 
 

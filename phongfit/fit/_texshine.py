@@ -729,7 +729,7 @@ def _solve_reduced(prob, views, start, names, diffuse, max_steps, ts, history):
     # Which specular texels the views determine, at the fitted values.
     d_s, d_u, h = _reduced_diagonals(red, state)
     und = _undetermined(prob, start, d_s, d_u, h)
-    state = tr.final_linear(red, state)
+    state = tr.final_linear(red, state, SPECULAR_QUANTILE)
     state = _reset(prob, diffuse, state, und)
     d_s, d_u, _ = _reduced_diagonals(red, state, cross=False)
     diag_i = {"rho_s": None if d_s is None else d_s.ravel(), "shininess": d_u}
