@@ -30,7 +30,9 @@ preconditioned conjugate gradients (`CG_RTOL`, at most `CG_MAXITER`): a product 
 $J_i v$, $J_l^T$ of it, $H_{ll}^{-1}$ (triangular solves), $J_l$, $J_i^T$. The
 preconditioner is the unprojected $J_i^T J_i + \mu\,\mathrm{diag}$, formed
 sparse (a highlight pixel couples its taps: a 9-point stencil in $u$ for Phong)
-and factored by SuperLU; as $P$ only removes, the preconditioned spectrum lies
+and factored by SuperLU for each new $J_i$ (kept after a refused step: a stale
+one from an earlier iterate took 5-10x the iterations at 256^2); as $P$ only
+removes, the preconditioned spectrum lies
 in $(0, 1]$. Only the *active* iterated unknowns take part: those whose column
 norm $\|J_{:k}\|^2$ is at least `ACTIVE` times the `SPECULAR_QUANTILE` quantile of
 their block's (recomputed at every iteration; the highlights reach a small part
@@ -39,11 +41,18 @@ limits, the acceptance rule and the stopping rule are `_texshine`'s.
 
 **The end.** As in `_texshine`: a first stage of one `rho_s` and one shininess
 value, then every texel; after it the iterated linear unknowns (`rho_s`) are
-solved again at the final $u$ (a CG solve to `FINAL_CG_RTOL`), the linear block
+solved again at the final $u$ (CG solves to `FINAL_CG_RTOL`, each step kept only
+when it lowers the RSS: unguarded, weakly seen texels went to 1e8), the linear block
 exactly, then the undetermined texels go back to the start. The determined
 rule and the per-texel standard errors use the unprojected diagonal of $J^T J$
 at the fitted values, as `_texshine`; the free values' standard errors
 $[(J^T J)^{-1}]_{kk}$ by block elimination (a CG solve of the reduced system).
+
+**Cost** (docs/textures.md, "Error against run time"): at 8 views of 256^2 and
+256^2 textures, a rho_d and a shininess texture, most of the time is the
+constant factorisation's triangular solves (two per CG iteration); with a rho_s
+texture the CG iterations grow (its columns lie close to rho_d's on the same
+pixels, and the unprojected preconditioner is poor there).
 """
 
 import math
