@@ -171,11 +171,14 @@ def test_other_schemes_evaluate_the_shininess_at_their_points(shading):
         assert _rel(r.material[name], truth, ~und) <= 1e-5, name
 
 
+@pytest.mark.parametrize(("dtype", "solver"), [(jnp.float64, "reduced"), (jnp.float32, "reduced"), (jnp.float64, "joint")],
+                         ids=["float64-reduced", "float32-reduced", "float64-joint"])
 @pytest.mark.parametrize("s_start", [1e-3, 1e5])
-def test_no_nan_from_starts_at_the_ends_of_the_shininess_range(shiny, s_start):
+def test_no_nan_from_starts_at_the_ends_of_the_shininess_range(shiny, s_start, dtype, solver, monkeypatch):
+    monkeypatch.setattr(_texshine, "SOLVER", solver)
     rd, rs, s, scenes, targets = shiny
     starts = [sc.replace(material={"shininess": Texture(np.full(s.shape, s_start))}) for sc in _starts(scenes, rd, rs, s)]
-    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=jnp.float64, max_steps=30)
+    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype, max_steps=30)
     for name in ("rho_d", "rho_s", "shininess"):
         assert np.all(np.isfinite(np.asarray(r.material[name])))
         se = np.asarray(r.standard_errors[name])
