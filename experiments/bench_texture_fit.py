@@ -50,7 +50,13 @@ rho_s texture from 0.3 to 0.5 and a smooth shininess texture from 10 to 200
 (started at 0.1 and 30), three point lights per view spread around its camera so
 that the highlights cover more of the texture; the parameters left out are values,
 free (rho_s 0.4, shininess 20). It prints each texture's relative RMS error on its
-determined texels and their counts, the iterations and the seconds.
+determined texels and their counts, the iterations and the seconds. `--solver`
+picks `phongfit.fit._texshine.SOLVER`: reduced (the default), joint (the
+reference), or a comma list (e.g. reduced,joint: each in turn per config, in one
+process, for a paired comparison).
+
+    python experiments/bench_texture_fit.py --free-textures rho_d,shininess --configs 8x256x256
+    python experiments/bench_texture_fit.py --free-textures rho_d,rho_s,shininess --configs 8x128x64 --solver reduced,joint
 """
 
 import argparse
@@ -118,11 +124,14 @@ def views(pf, n, size, tex, lights=1, extra=None):
     return out
 
 
-def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True):
+def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True, solver="reduced"):
     """`--free-textures`: rho_d and the textured ones of rho_s / shininess, from three
-    lights per view; every texel error on the determined texels of its parameter."""
+    lights per view; every texel error on the determined texels of its parameter.
+    `solver`: `_texshine.SOLVER` for this run ("reduced" or "joint")."""
     from phongfit._texture import Texture
     from phongfit.fit import _texshine
+
+    _texshine.SOLVER = solver
 
     truth = {"rho_d": texels(tex_side, tex_side)}
     if "rho_s" in names:
@@ -140,11 +149,12 @@ def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True):
     first = r = pf.fit(starts, targets, free=free, dtype=dtype)
     if repeat:
         r = pf.fit(starts, targets, free=free, dtype=dtype)
-    row = {"targets": "phongfit", "free_textures": list(truth), "views": n_views, "size": size, "texture": tex_side,
+    row = {"targets": "phongfit", "solver": solver, "free_textures": list(truth), "views": n_views, "size": size, "texture": tex_side,
            "dtype": np.dtype(dtype).name, "render_seconds": render_seconds, "image_rmse": r.rmse, "converged": r.converged,
            "iterations": r.iterations, "rtol": _texshine.RTOL, "fit_seconds": r.fit_seconds, "raster_seconds": r.raster_seconds,
            "compile_seconds_first_call": first.compile_seconds,
-           "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+           "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+           "load_after": os.getloadavg()[0]}
     for k, t in truth.items():
         det = ~r.textures[k]["undetermined_map"]
         fitted = np.asarray(r.material[k])
@@ -273,6 +283,9 @@ def main(argv=None):
                     help="also fit with texture_smoothness=LAM, in interleaved A/B rounds with the plain fit (its cost)")
     ap.add_argument("--rounds", type=int, default=3, help="with --smoothness: A/B rounds (default 3)")
     ap.add_argument("--sizes", default=None, help="VIEWSxIMAGExTEXTURE,... for the rho_d / --ambient-texture sweep")
+    ap.add_argument("--solver", default="reduced",
+                    help="with --free-textures: phongfit.fit._texshine.SOLVER, reduced (default) or joint (the "
+                         "reference); a comma list, e.g. reduced,joint, runs each in turn per config")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     names = [n.strip() for n in args.free_textures.split(",") if n.strip()]
@@ -305,12 +318,15 @@ def main(argv=None):
             _texshine.RTOL = args.rtol
         if args.configs:
             configs = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
-        for n_views, size, tex in configs:
-            row = run_specular(pf, n_views, size, tex, args.dtype, names)
+        solvers = [x.strip() for x in args.solver.split(",")]
+        if not solvers or not set(solvers) <= {"reduced", "joint"}:
+            ap.error("--solver: reduced, joint, or a comma list of them")
+        for (n_views, size, tex), solver in ((c, s) for c in configs for s in solvers):
+            row = run_specular(pf, n_views, size, tex, args.dtype, names, solver=solver)
             rows.append(row)
             errs = ", ".join(f"{k} {row[k]['texel_rel_rms']:.2e} ({row[k]['determined']}/{row[k]['texels']} determined)"
                              for k in names)
-            print(f"{n_views} views {size}^2, textures {tex}^2: texel rel RMS {errs}; image RMSE {row['image_rmse']:.2e}, "
+            print(f"{solver}: {n_views} views {size}^2, textures {tex}^2: texel rel RMS {errs}; image RMSE {row['image_rmse']:.2e}, "
                   f"{row['iterations']} iterations, fit {row['fit_seconds']:.2f} s + raster {row['raster_seconds']:.2f} s "
                   f"(first call's compile {row['compile_seconds_first_call']:.2f} s), converged {row['converged']}, "
                   f"peak RSS {row['peak_rss_mib']:.0f} MiB, load {os.getloadavg()[0]:.1f}", flush=True)
