@@ -51,7 +51,7 @@ rho_s texture from 0.3 to 0.5 and a smooth shininess texture from 10 to 200
 that the highlights cover more of the texture; the parameters left out are values,
 free (rho_s 0.4, shininess 20). It prints each texture's relative RMS error on its
 determined texels and their counts, the iterations and the seconds. `--solver`
-picks `phongfit.fit._texshine.SOLVER`: reduced (the default), joint (the
+picks `phongfit.fit._texshine.SOLVER`: auto (the default), reduced, joint (the
 reference), or a comma list (e.g. reduced,joint: each in turn per config, in one
 process, for a paired comparison).
 
@@ -124,10 +124,10 @@ def views(pf, n, size, tex, lights=1, extra=None):
     return out
 
 
-def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True, solver="reduced"):
+def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True, solver="auto"):
     """`--free-textures`: rho_d and the textured ones of rho_s / shininess, from three
     lights per view; every texel error on the determined texels of its parameter.
-    `solver`: `_texshine.SOLVER` for this run ("reduced" or "joint")."""
+    `solver`: `_texshine.SOLVER` for this run ("auto", "reduced" or "joint")."""
     from phongfit._texture import Texture
     from phongfit.fit import _texshine
 
@@ -283,8 +283,8 @@ def main(argv=None):
                     help="also fit with texture_smoothness=LAM, in interleaved A/B rounds with the plain fit (its cost)")
     ap.add_argument("--rounds", type=int, default=3, help="with --smoothness: A/B rounds (default 3)")
     ap.add_argument("--sizes", default=None, help="VIEWSxIMAGExTEXTURE,... for the rho_d / --ambient-texture sweep")
-    ap.add_argument("--solver", default="reduced",
-                    help="with --free-textures: phongfit.fit._texshine.SOLVER, reduced (default) or joint (the "
+    ap.add_argument("--solver", default="auto",
+                    help="with --free-textures: phongfit.fit._texshine.SOLVER, auto (default), reduced or joint (the "
                          "reference); a comma list, e.g. reduced,joint, runs each in turn per config")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)

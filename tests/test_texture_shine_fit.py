@@ -365,3 +365,22 @@ def test_the_reduced_solvers_final_rho_s_solve_does_not_blow_up():
         und = r.textures[name]["undetermined_map"]
         assert (~und).sum() > 20
         assert _rel(r.material[name], truth, ~und) <= 1e-4, name
+
+
+def test_auto_solver_takes_the_joint_one_for_a_small_rho_s_texture(monkeypatch):
+    """`SOLVER = "auto"`: joint for a free rho_s texture up to JOINT_MAX_UNKNOWNS
+    unknowns, reduced beyond and for a rho_s value."""
+
+    class P:
+        def __init__(self, n):
+            self.n = n
+
+    tex = {"rho_s": Texture(np.full((4, 4, 1), 0.2))}
+    val = {"rho_s": 0.2}
+    monkeypatch.setattr(_texshine, "SOLVER", "auto")
+    small, big = _texshine.JOINT_MAX_UNKNOWNS, _texshine.JOINT_MAX_UNKNOWNS + 1
+    assert _texshine._solver(P(small), tex) == "joint"
+    assert _texshine._solver(P(big), tex) == "reduced"
+    assert _texshine._solver(P(small), val) == "reduced"
+    monkeypatch.setattr(_texshine, "SOLVER", "joint")
+    assert _texshine._solver(P(big), val) == "joint"

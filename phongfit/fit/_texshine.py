@@ -2,11 +2,13 @@ r"""Fitting textured `rho_s` and `shininess` with a textured `rho_d`: a
 Levenberg-Marquardt of the joint problem, on the host.
 
 Two solvers share the model, the start, the stopping rule, the determined rule
-and the result (`SOLVER`): `"reduced"` (the default, `_texreduced`: the `rho_d`
+and the result (`SOLVER`): `"reduced"` (`_texreduced`: the `rho_d`
 texels and a free `rho_a` eliminated exactly with the constant factorisation of
 `_textured._Problem`, the step on `rho_s` and $u$ by preconditioned conjugate
 gradients) and `"joint"`, described here (the reference: one sparse direct solve
-of the whole joint system per iteration).
+of the whole joint system per iteration); the default, `"auto"`, takes the joint
+one for a free `rho_s` texture in a small problem (`JOINT_MAX_UNKNOWNS`), the
+reduced one otherwise.
 
 `fit_textured` (`_textured.py`) comes here when the start material's `rho_s` or
 `shininess` is a `Texture` (docs/textures.md, "Fitting textures"). At a fitted
@@ -111,9 +113,23 @@ DAMP_FLOOR = 1e-2
 #: The largest step in u per iteration.
 MAX_DU = 2.0
 #: The solver: "reduced" (`_texreduced`: the rho_d texels eliminated with one constant
-#: factorisation, conjugate gradients on the rest) or "joint" (the reference: one
-#: sparse factorisation of the whole joint J^T J per iteration).
-SOLVER = "reduced"
+#: factorisation, conjugate gradients on the rest), "joint" (the reference: one
+#: sparse factorisation of the whole joint J^T J per iteration) or "auto" (the
+#: default): "joint" for a free rho_s texture with at most JOINT_MAX_UNKNOWNS
+#: unknowns in all, where the reduced solver's conjugate gradients need 25 to 100
+#: iterations a step for want of a preconditioner of the rho_s texels (4 views of
+#: 64², 32² textures: 2.7 s joint, 19.6 s reduced), else "reduced" (a shininess
+#: texture beside a rho_s value: reduced 0.85 s against 1.35 s at that size, 5.5 s
+#: against 24.7 s at 8 x 128², 64²).
+SOLVER = "auto"
+JOINT_MAX_UNKNOWNS = 25_000
+
+
+def _solver(prob, start):
+    """The solver `SOLVER` names ("auto": see `SOLVER`)."""
+    if SOLVER != "auto":
+        return SOLVER
+    return "joint" if isinstance(start["rho_s"], Texture) and prob.n <= JOINT_MAX_UNKNOWNS else "reduced"
 
 
 def _factors(frame):
@@ -551,7 +567,7 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     diffuse = diffuse_problem(views, start, {}, [])
     prob = _Joint(views, start, set(names))
     history = []
-    solve = _solve_reduced if SOLVER == "reduced" else _solve_joint
+    solve = _solve_reduced if _solver(prob, start) == "reduced" else _solve_joint
     state, converged, reason, iterations, und, diag_i, inv_scalars = solve(
         prob, views, start, names, diffuse, max_steps, ts, history)
     rss, res = prob.rss(state)
