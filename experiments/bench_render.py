@@ -281,7 +281,10 @@ def stages(frames, n):
     s0 = scenes[0]
     c0 = pf.to_jax(s0)
     h, w = s0.camera.height, s0.camera.width
-    cand = int(pf.fragment_count(pf.transform(c0).pos_clip, c0.mesh.faces, (h, w)))
+    from phongfit._raster import candidate_count
+
+    # the pixels of the triangles' bands of rows, which the visibility pass tests
+    cand = candidate_count(pf.transform(c0).pos_clip, c0.mesh.faces, (h, w))
     return {"stage_ms": {k: 1e3 * float(np.median(v)) for k, v in times.items()}, "pixels": h * w,
             "candidates": cand, "covered": int(np.asarray(img)[..., 3].sum())}
 

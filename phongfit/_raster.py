@@ -81,7 +81,7 @@ _SUBPIXEL = 256.0  # llvmpipe's 8 sub-pixel bits
 _SNAP_LIMIT = 32768.0  # window coordinates beyond this take the homogeneous path
 
 
-def _setup(pos_clip, faces, width, height):
+def _setup(pos_clip, faces, width, height, corners=False):
     """Per-triangle edge functions, depth plane and pixel bounding box (no gradient).
 
     Everything is in sub-pixel units (1/256 pixel), where a pixel centre is the
@@ -149,49 +149,123 @@ def _setup(pos_clip, faces, width, height):
     ok = (det != 0) & ~outside & jnp.all(jnp.isfinite(f.reshape(-1, 9)), 1)
     bw = jnp.where(ok, jnp.maximum(i1 - i0 + 1, 0), 0)
     bh = jnp.where(ok, jnp.maximum(j1 - j0 + 1, 0), 0)
+    if corners:  # and what `_bands` needs: the window corners (pixels), snapped or not
+        return f, zplane, i0, j0, bw, bw * bh, px, py, snap[:, 0]
     return f, zplane, i0, j0, bw, bw * bh
+
+
+def _bands(px, py, snapped, i0, j0, bw, bh, k: int, ty: int):
+    """Each triangle's bounding box cut into `k` bands of rows (whole tile rows,
+    `ty` each), each band as narrow as the triangle is on its rows: `(i0, j0, bw, bh)`
+    of the `k` bands, `(F, k)` each, triangle-major.
+
+    Conservative: a pixel whose centre is in the closed triangle is in the band
+    of its row. The part of the triangle between two rows' centres (y = ya and
+    y = yb) is convex, so its x-extent is reached at its corners: the triangle's
+    vertices with ya <= y <= yb and the points where an edge crosses y = ya or
+    y = yb, all computed from the snapped window positions (multiples of 1/256
+    pixel); the rounding of an edge's crossing (a few ulps of a coordinate below
+    2^15) is far below the 1/512 pixel the bounding box already adds. A triangle
+    that is not snapped (clipped, or beyond the snap limit) keeps its whole box
+    in the first band. Every band of a triangle tests its own rows only, so the
+    candidates that are inside, and the keys they carry, are the one-band
+    pass's: the same depth test, the same pixels.
+    """
+    eps = 1.0 / 512
+    i1 = i0 + bw - 1
+    rows = (bh + ty - 1) // ty
+    per = jnp.maximum((rows + k - 1) // k, 1) * ty  # rows per band, whole tiles
+    xs, ys = (px[:, m] for m in range(3)), (py[:, m] for m in range(3))
+    xs, ys = list(xs), list(ys)
+    out = ([], [], [], [])
+    for b in range(k):
+        ja = j0 + b * per
+        jb = jnp.minimum(ja + per - 1, j0 + bh - 1)
+        ya, yb = (ja.astype(px.dtype) + 0.5)[:, None], (jb.astype(px.dtype) + 0.5)[:, None]
+        big = jnp.asarray(np.inf, px.dtype)
+        lo, hi = jnp.full_like(px[:, 0], big), jnp.full_like(px[:, 0], -big)
+        for m in range(3):
+            inside = (ys[m] >= ya[:, 0]) & (ys[m] <= yb[:, 0])
+            lo = jnp.where(inside, jnp.minimum(lo, xs[m]), lo)
+            hi = jnp.where(inside, jnp.maximum(hi, xs[m]), hi)
+            n = (m + 1) % 3
+            x1, y1, x2, y2 = xs[m], ys[m], xs[n], ys[n]
+            dy = jnp.where(y1 == y2, 1, y2 - y1)
+            for yl in (ya[:, 0], yb[:, 0]):
+                cross = (jnp.minimum(y1, y2) <= yl) & (yl <= jnp.maximum(y1, y2)) & (y1 != y2)
+                x = x1 + (yl - y1) * ((x2 - x1) / dy)
+                lo = jnp.where(cross, jnp.minimum(lo, x), lo)
+                hi = jnp.where(cross, jnp.maximum(hi, x), hi)
+        ia = jnp.maximum(i0, jnp.ceil(jnp.clip(lo, -1.0, 1.0 * 2**24) - 0.5 - eps).astype(jnp.int32))
+        ib = jnp.minimum(i1, jnp.floor(jnp.clip(hi, -1.0, 1.0 * 2**24) - 0.5 + eps).astype(jnp.int32))
+        whole = ~snapped
+        ia = jnp.where(whole, i0, ia)
+        ib = jnp.where(whole, i1, ib)
+        live = jnp.where(whole, (b == 0) & (bw > 0), (ja <= jb) & (ib >= ia) & (bw > 0))
+        out[0].append(ia)
+        out[1].append(jnp.where(live, ja, j0))
+        out[2].append(jnp.where(live, ib - ia + 1, 0))
+        out[3].append(jnp.where(live, jnp.where(whole, bh, jb - ja + 1), 0))
+    return tuple(jnp.stack(o, 1) for o in out)
 
 
 
 
 _TILE = (4, 2)  # (columns, rows) of the pixel tiles candidates are tested in
 _TILE_CHUNK = 1 << 14  # tiles per step of the fragment loop
+_BANDS = (4, 2)  # bands of rows per triangle (`_bands`) for meshes of at most ...
+_BANDS_UP_TO = (4096, 8192)  # ... this many triangles; larger meshes: 1 (whole boxes)
 
 
-def visibility64(pos_clip, faces, width: int, height: int):
+def bands_for(num_faces: int) -> int:
+    """How many bands of rows `visibility64` cuts each triangle's box into, by mesh
+    size (static): small meshes have big triangles, whose boxes are half empty;
+    a band per tile row of a small triangle only adds set-up work."""
+    return _BANDS[0] if num_faces <= _BANDS_UP_TO[0] else _BANDS[1] if num_faces <= _BANDS_UP_TO[1] else 1
+
+
+def visibility64(pos_clip, faces, width: int, height: int, bands: int | None = None):
     """The visible triangle of every pixel (float64 and int64: call under x64).
 
     Returns `(tri_id (H, W) int32, candidates, tiles)`. Tile sizes: 4 x 2 was the
     fastest of 2x2 ... 16x8 for icospheres of 1280 to 81920 triangles at 512x512
     (mean bounding box 400 to 6 pixels); bigger tiles test more empty candidates
-    than they save in per-tile reads.
+    than they save in per-tile reads. `bands` (default `bands_for(F)`): each
+    triangle's box is cut into that many bands of rows (`_bands`); the pixels are
+    the same for every value (1: the whole bounding box).
     """
-    f, zplane, i0, j0, bw, count = _setup(pos_clip, faces, width, height)
     num_faces = faces.shape[0]
-    dtype = f.dtype
+    nb = bands_for(num_faces) if bands is None else int(bands)
     tx, ty = _TILE
-    chunk = _TILE_CHUNK
+    f, zplane, i0, j0, bw, count, cpx, cpy, snapped = _setup(pos_clip, faces, width, height, corners=True)
     bh = jnp.where(bw > 0, count // jnp.maximum(bw, 1), 0)
+    if nb > 1:  # items: (triangle, band), triangle-major, so draw order is kept
+        i0, j0, bw, bh = (a.reshape(-1) for a in _bands(cpx, cpy, snapped, i0, j0, bw, bh, nb, ty))
+    num_items = num_faces * nb
+    dtype = f.dtype
+    chunk = _TILE_CHUNK
     ntx = (bw + tx - 1) // tx
     ntiles = (ntx * ((bh + ty - 1) // ty)).astype(jnp.int64)
     starts = jnp.cumsum(ntiles) - ntiles
     num_tiles = jnp.sum(ntiles)
-    # The triangles that have tiles, in draw order, and their first tile: the
+    # The items that have tiles, in draw order, and their first tile: the
     # tiles of a chunk belong to a contiguous run of at most chunk + 1 of them.
     has = ntiles > 0
-    size = num_faces + chunk + 1
+    size = num_items + chunk + 1
     slot = jnp.where(has, jnp.cumsum(has.astype(jnp.int32)) - 1, size)  # out of bounds: dropped
     sentinel = jnp.iinfo(jnp.int64).max
-    c_tri = jnp.zeros(size, jnp.int32).at[slot].set(jnp.arange(num_faces, dtype=jnp.int32), mode="drop")
+    c_tri = jnp.zeros(size, jnp.int32).at[slot].set(jnp.arange(num_items, dtype=jnp.int32), mode="drop")
     c_start = jnp.full(size, sentinel, jnp.int64).at[slot].set(starts, mode="drop")
     num_chunks = (num_tiles + chunk - 1) // chunk
-    # Per-triangle numbers, gathered once per tile: edge functions and depth
-    # plane (float), bounding box and tile layout (int).
+    # Per-item numbers, gathered once per tile: edge functions and depth
+    # plane (float), bounding box and tile layout (int), and the triangle's id.
     ftab = jnp.concatenate([f.reshape(num_faces, 9), zplane], 1)  # (F, 12)
     tie = (f[..., 0] > 0) | ((f[..., 0] == 0) & (f[..., 1] > 0))  # (F, 3)
-    itab = jnp.stack(
-        [i0, j0, i0 + bw - 1, j0 + bh - 1, ntx, tie[:, 0], tie[:, 1], tie[:, 2]], 1, dtype=jnp.int32
-    )  # (F, 8)
+    cols = [i0, j0, i0 + bw - 1, j0 + bh - 1, ntx, tie[:, 0], tie[:, 1], tie[:, 2]]
+    if nb > 1:  # per band: the triangle's numbers, and its id (the item's is not)
+        ftab = jnp.repeat(ftab, nb, axis=0)
+        cols[5:] = [jnp.repeat(tie[:, m], nb) for m in range(3)] + [jnp.repeat(jnp.arange(num_faces), nb)]
+    itab = jnp.stack(cols, 1, dtype=jnp.int32)  # (items, 8 or 9)
     npix = width * height
     u = jnp.arange(tx, dtype=jnp.int32)
     v = jnp.arange(ty, dtype=jnp.int32)
@@ -206,15 +280,15 @@ def visibility64(pos_clip, faces, width: int, height: int):
         base = jnp.searchsorted(c_start, first, side="right").astype(jnp.int64) - 1
         run = jax.lax.dynamic_slice(c_start, (base + 1,), (chunk,)) - first  # later starts, local
         marks = jnp.zeros(chunk, jnp.int32).at[jnp.where(run < chunk, run, chunk)].add(1, mode="drop")
-        k = base + jnp.cumsum(marks).astype(jnp.int64)
-        return c_tri[jnp.clip(k, 0, num_faces - 1)], first + lane
+        run_of = base + jnp.cumsum(marks).astype(jnp.int64)
+        return c_tri[jnp.clip(run_of, 0, num_items - 1)], first + lane
 
     def key_pass(c, zkey):
         t, g = tiles_of(c)
-        it = itab[t]  # (chunk, 8)
+        it = itab[t]  # (chunk, 8 or 9)
         ft = ftab[t]  # (chunk, 12)
         local = (g - starts[t]).astype(jnp.int32)
-        row = local // jnp.maximum(it[:, 4], 1)
+        row = jax.lax.div(local, jnp.maximum(it[:, 4], 1))  # both >= 0: floor division
         col = local - row * it[:, 4]
         px = (it[:, 0] + col * tx)[:, None, None] + u[None, None, :]  # (chunk, ty, tx)
         py = (it[:, 1] + row * ty)[:, None, None] + v[None, :, None]
@@ -238,7 +312,8 @@ def visibility64(pos_clip, faces, width: int, height: int):
         # multiple of 2^-depth_bits (2^-45 for 2^17 triangles, far finer than a GL
         # depth buffer), the triangle id in the low bits (draw order breaks ties).
         q = jnp.floor(depth * float(2**depth_bits)).astype(jnp.int64).reshape(-1)
-        key = (q << id_bits) | jnp.broadcast_to(t[:, None], (chunk, tx * ty)).reshape(-1).astype(jnp.int64)
+        tid = it[:, 8] if nb > 1 else t
+        key = (q << id_bits) | jnp.broadcast_to(tid[:, None], (chunk, tx * ty)).reshape(-1).astype(jnp.int64)
         key = jnp.where(inside.reshape(-1), key, empty)
         return zkey.at[pix].min(key, mode="drop")
 
@@ -307,11 +382,34 @@ def visibility_of_clip(pos_clip: Float[Array, "V 4"], faces: Int[Array, "F 3"], 
 
 
 def fragment_count(pos_clip: Float[Leaf, "V 4"], faces: Int[Leaf, "F 3"], resolution: tuple[int, int]) -> int:
-    """The number of candidate fragments (bounding-box pixels) `rasterize` tests."""
+    """The number of pixels in the triangles' bounding boxes (`rasterize` tests
+    those of them in each triangle's bands: `candidate_count`)."""
     height, width = resolution
     with jax.enable_x64(True):
         *_, count = _setup(jnp.asarray(pos_clip, jnp.float64), jnp.asarray(faces, jnp.int32), width, height)
         return int(jnp.sum(count))
+
+
+@functools.partial(jax.jit, static_argnames=("width", "height", "bands"))
+def _candidates(pos, faces, *, width, height, bands):
+    _, _, i0, j0, bw, count, px, py, snapped = _setup(pos, faces, width, height, corners=True)
+    if bands > 1:
+        bh = jnp.where(bw > 0, count // jnp.maximum(bw, 1), 0)
+        _, _, bw, bh = _bands(px, py, snapped, i0, j0, bw, bh, bands, _TILE[1])
+        count = bw * bh
+    return jnp.sum(count.astype(jnp.int64))
+
+
+def candidate_count(pos_clip, faces, resolution: tuple[int, int], bands: int | None = None) -> int:
+    """The number of candidate pixels the visibility pass tests: those of the
+    triangles' bands (`_bands`, `bands_for(F)` of them by default), before they are
+    rounded up to whole tiles."""
+    height, width = resolution
+    faces = np.asarray(faces, np.int32)
+    k = bands_for(faces.shape[0]) if bands is None else int(bands)
+    with jax.enable_x64(True):
+        pos = jnp.asarray(np.asarray(pos_clip, np.float64))
+        return int(_candidates(pos, jnp.asarray(faces), width=int(width), height=int(height), bands=k))
 
 
 # -- barycentrics and attributes ----------------------------------------------------
