@@ -3,9 +3,10 @@ r"""Rasterization with OpenGL's rules, and attribute interpolation.
 `rasterize` works in two stages, as nvdiffrast does:
 
 1. *Visibility* (not differentiable: coverage and the depth test are piecewise
-   constant). Each triangle's pixel bounding box is cut into small tiles, and
-   every candidate pixel of a tile is tested with homogeneous (2D-projective)
-   edge functions (Olano & Greer 1997), which makes clipping exact and implicit:
+   constant). Each triangle's pixel bounding box (for a small mesh, each of
+   the bands of rows it is cut into, as narrow as the triangle is on their rows:
+   `_bands`) is cut into small tiles, and every candidate pixel of a tile is
+   tested with homogeneous (2D-projective) edge functions (Olano & Greer 1997), which makes clipping exact and implicit:
    a pixel is covered by the part of the triangle with $w > 0$ and
    $-w \le z \le w$, exactly what OpenGL's clipper keeps. Centres exactly on an
    edge are settled by a tie rule that is a function of the edge alone, evaluated
