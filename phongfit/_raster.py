@@ -214,15 +214,20 @@ def _bands(px, py, snapped, i0, j0, bw, bh, k: int, ty: int):
 
 _TILE = (4, 2)  # (columns, rows) of the pixel tiles candidates are tested in
 _TILE_CHUNK = 1 << 14  # tiles per step of the fragment loop
-_BANDS = (4, 2)  # bands of rows per triangle (`_bands`) for meshes of at most ...
-_BANDS_UP_TO = (4096, 8192)  # ... this many triangles; larger meshes: 1 (whole boxes)
+#: Bands of rows per triangle (`_bands`) for meshes of at most `_BANDS_UP_TO`
+#: triangles; larger meshes: 1 (whole boxes). 2 bands up to 8,192 triangles gave
+#: 0.80x the visibility time at 5,120 but compiled 6.7 s against 4.0 s with whole
+#: boxes, and the README's job (5,120 triangles) would pay it on its first run
+#: (issue 23's cold-start bar), so meshes above 4,096 keep whole boxes.
+_BANDS = 4
+_BANDS_UP_TO = 4096
 
 
 def bands_for(num_faces: int) -> int:
     """How many bands of rows `visibility64` cuts each triangle's box into, by mesh
     size (static): small meshes have big triangles, whose boxes are half empty;
     a band per tile row of a small triangle only adds set-up work."""
-    return _BANDS[0] if num_faces <= _BANDS_UP_TO[0] else _BANDS[1] if num_faces <= _BANDS_UP_TO[1] else 1
+    return _BANDS if num_faces <= _BANDS_UP_TO else 1
 
 
 def visibility64(pos_clip, faces, width: int, height: int, bands: int | None = None):
