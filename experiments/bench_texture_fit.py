@@ -319,8 +319,8 @@ def main(argv=None):
         if args.configs:
             configs = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
         solvers = [x.strip() for x in args.solver.split(",")]
-        if not solvers or not set(solvers) <= {"reduced", "joint"}:
-            ap.error("--solver: reduced, joint, or a comma list of them")
+        if not solvers or not set(solvers) <= {"auto", "reduced", "joint"}:
+            ap.error("--solver: auto, reduced, joint, or a comma list of them")
         for (n_views, size, tex), solver in ((c, s) for c in configs for s in solvers):
             row = run_specular(pf, n_views, size, tex, args.dtype, names, solver=solver)
             rows.append(row)

@@ -187,6 +187,26 @@ def _check(scenes, free, solver, truth, progress, max_steps):
     return names
 
 
+def _value_columns(free, fixed, A, S):
+    """The free values' columns (rho_a on the ambient factor `A`, rho_s on the
+    specular factor `S`, (N, 3) each: one for a grey value, one per channel for an
+    RGB one), and their names and channels."""
+    cols, names = [], []
+    for name, basis in (("rho_a", A), ("rho_s", S)):
+        if name not in free:
+            continue
+        if np.ndim(fixed[name]) == 0:
+            cols.append(basis)
+            names.append((name, None))
+        else:
+            for ch in range(3):
+                z = np.zeros_like(basis)
+                z[:, ch] = basis[:, ch]
+                cols.append(z)
+                names.append((name, ch))
+    return cols, names
+
+
 class _View:
     """One scene's fitted pixels: factors, taps and target (host, float64)."""
 
@@ -373,20 +393,7 @@ class _Problem:
 
     def columns(self, S):
         """The free values' columns, (N, 3) each, and their names and channels."""
-        cols, names = [], []
-        for name, basis in (("rho_a", self.A), ("rho_s", S)):
-            if name not in self.free:
-                continue
-            if np.ndim(self.fixed[name]) == 0:
-                cols.append(basis)
-                names.append((name, None))
-            else:
-                for ch in range(3):
-                    z = np.zeros_like(basis)
-                    z[:, ch] = basis[:, ch]
-                    cols.append(z)
-                    names.append((name, ch))
-        return cols, names
+        return _value_columns(self.free, self.fixed, self.A, S)
 
     def solve(self, s, full=True):
         """The exact linear solve at shininess s: `(rss, texels (K, 3), values, (Schur
@@ -661,20 +668,8 @@ class _Linear:
         return self.JT @ flat
 
     def columns(self, S):
-        cols, names = [], []
-        for name, basis in (("rho_a", self.A), ("rho_s", S)):
-            if name not in self.free:
-                continue
-            if np.ndim(self.fixed[name]) == 0:
-                cols.append(basis)
-                names.append((name, None))
-            else:
-                for ch in range(3):
-                    z = np.zeros_like(basis)
-                    z[:, ch] = basis[:, ch]
-                    cols.append(z)
-                    names.append((name, ch))
-        return cols, names
+        """The free values' columns, (N, 3) each, and their names and channels."""
+        return _value_columns(self.free, self.fixed, self.A, S)
 
     def solve(self, s, full=True):
         """As `_Problem.solve`: `(rss, texels (n,), values, (Schur complement, its
