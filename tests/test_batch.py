@@ -464,16 +464,46 @@ def test_unguarded_caller_reads_the_main_guard(tmp_path):
     assert proc.stdout.strip() == "False"  # no file to re-run
 
 
-def test_fit_many_on_a_client_the_caller_made():
-    """A `distributed.Client` passed as `scheduler` takes the jobs and stays open."""
-    _require_distributed()
-    import distributed
+CLIENT = r"""
+import json, sys
+sys.path.insert(0, sys.argv[1])
+from test_batch import memory_jobs
+import distributed
+import phongfit as pf
 
+
+def main():
     jobs, _ = memory_jobs(2)
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as c, \
             distributed.Client(c) as client:
-        lines = fit_many(jobs, executor="dask", scheduler=client)
-        assert client.status == "running"
-    for line, job in zip(lines, jobs):
-        assert line["id"] == job["id"] and "error" not in line
-        assert_same_fit(line, pf.fit(job["scene"], job["target"]))
+        lines = pf.fit_many(jobs, executor="dask", scheduler=client)
+        running = client.status == "running"
+    ref = [pf.fit(j["scene"], j["target"]) for j in jobs]
+    out = [{"id": l["id"], "want": j["id"], "error": l.get("error"), "material": l.get("material"),
+            "ref": r.material, "running": running} for l, j, r in zip(lines, jobs, ref)]
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
+"""
+
+
+def test_fit_many_on_a_client_the_caller_made(tmp_path):
+    """A `distributed.Client` passed as `scheduler` takes the jobs and stays open.
+    In a process of its own: an in-process Dask worker left in the test process
+    can end it later (`distributed.worker` calls `os._exit(1)` when closing a
+    broken worker with no scheduler in the process), which killed xdist workers
+    at random later tests."""
+    _require_distributed()
+    script = tmp_path / "client.py"
+    script.write_text(CLIENT)
+    proc = subprocess.run([sys.executable, str(script), os.path.dirname(__file__)], capture_output=True, text=True,
+                          timeout=600, env=_env())
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert len(out) == 2
+    for line in out:
+        assert line["id"] == line["want"] and line["error"] is None and line["running"]
+        for k, want in line["ref"].items():
+            np.testing.assert_allclose(line["material"][k], want, rtol=1e-6, atol=1e-12, err_msg=k)
