@@ -207,6 +207,17 @@ def _value_columns(free, fixed, A, S):
     return cols, names
 
 
+def _values(names, z):
+    """The solved free values by name: a float, or [r, g, b] per channel."""
+    values = {}
+    for (name, ch), zj in zip(names, z):
+        if ch is None:
+            values[name] = float(zj)
+        else:
+            values.setdefault(name, [0.0, 0.0, 0.0])[ch] = float(zj)
+    return values
+
+
 class _View:
     """One scene's fitted pixels: factors, taps and target (host, float64)."""
 
@@ -447,12 +458,7 @@ class _Problem:
             if name not in self.free:
                 pred = pred + np.broadcast_to(np.asarray(self.fixed[name], np.float64), (3,)) * basis
         res = pred - self.y
-        values = {}
-        for (name, ch), zj in zip(names, z):
-            if ch is None:
-                values[name] = float(zj)
-            else:
-                values.setdefault(name, [0.0, 0.0, 0.0])[ch] = float(zj)
+        values = _values(names, z)
         # (res: of the joint least-squares texels, as the profile over s needs; the
         # residual of the reported texels adds the reset ones' change.)
         return float(np.sum(res * res)), final, values, (E, names), res + self.texel_image(final - t)
@@ -720,12 +726,7 @@ class _Linear:
             if name not in self.free and name in self.fixed and self.fixed[name] is not None:
                 pred = pred + np.broadcast_to(np.asarray(self.fixed[name], np.float64), (3,)) * basis
         res = pred - self.y
-        values = {}
-        for (name, ch), zj in zip(names, z):
-            if ch is None:
-                values[name] = float(zj)
-            else:
-                values.setdefault(name, [0.0, 0.0, 0.0])[ch] = float(zj)
+        values = _values(names, z)
         return float(np.sum(res * res)), final, values, (E, names), res + _unstack(self.J @ (final - t), self.N)
 
     def texels(self, x, i):
