@@ -18,6 +18,7 @@ from ._version import __version__ as __version__
 
 if TYPE_CHECKING:  # pragma: no cover
     from . import io as io
+    from ._cache import clear_caches as clear_caches
     from ._errors import PhongfitError as PhongfitError
     from ._fitplot import plot_fit_report as plot_fit_report
     from ._geometry import Geometry as Geometry
@@ -67,6 +68,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 #: module -> the public names it defines (the same as the block above).
 _EXPORTS = {
+    "._cache": ('clear_caches',),
     "._errors": ('PhongfitError',),
     "._fitplot": ('plot_fit_report',),
     "._geometry": ('Geometry', 'transform',),

@@ -55,6 +55,7 @@ import functools
 import hashlib
 import importlib
 import inspect
+import itertools
 import json
 import logging
 import os
@@ -62,6 +63,7 @@ import stat
 import threading
 import time
 import warnings
+import weakref
 
 import jax
 import numpy as np
@@ -652,30 +654,118 @@ def _aval(x):
     return (tuple(shape), str(dtype), bool(getattr(x, "weak_type", False)))
 
 
+#: Every `ProgramCache`, for `clear_caches` and `_relieve`.
+_ALL_CACHES: "weakref.WeakSet[ProgramCache]" = weakref.WeakSet()
+#: The last use of an entry, for the least recently used across all caches.
+_USES = itertools.count()
+#: Programs built by all caches; the maps are counted on every `_CHECK_EVERY`-th
+#: (reading /proc/self/maps costs ~1 ms per 1,000 maps; a program holds ~100-3,000).
+_BUILDS = itertools.count(1)
+_CHECK_EVERY = 4
+
+
+def clear_caches() -> None:
+    """Drop every compiled program this process keeps in memory: phongfit's own
+    (each `Program`'s and the fit's) and JAX's (`jax.clear_caches`). The programs
+    stored on disk stay, so the next call loads its program instead of tracing it.
+
+    Each compiled program holds its machine code in memory maps of its own (a
+    render of the default scene: about 500), and Linux allows a process
+    `vm.max_map_count` of them (65,530 by default). A process that keeps more
+    than about a hundred such programs runs out, and then XLA and `malloc` fail
+    (`Failed to materialize symbols`, `SystemError`, a silent exit). phongfit
+    drops its own least recently used programs by itself when the process's maps
+    pass half that limit (`MAP_BUDGET`); call this to drop JAX's as well, e.g.
+    between unrelated batches of work in a long-running process."""
+    for cache in list(_ALL_CACHES):
+        cache.clear()
+    jax.clear_caches()
+
+
+def _map_limit() -> int | None:
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return None
+
+
+#: The number of memory maps above which phongfit drops compiled programs (half
+#: of Linux's `vm.max_map_count`; None where there is no such limit to read).
+MAP_BUDGET = None if (_limit := _map_limit()) is None else _limit // 2
+
+
+def maps_in_use() -> int | None:
+    """How many memory maps this process holds (Linux), else None."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return None
+
+
+def _relieve() -> None:
+    """Where the process holds more than `MAP_BUDGET` memory maps, drop the least
+    recently used half of phongfit's compiled programs (all caches together), and,
+    if that is not enough, JAX's caches too (`clear_caches`), logging one line."""
+    if MAP_BUDGET is None:
+        return
+    used = maps_in_use()
+    if used is None or used <= MAP_BUDGET:
+        return
+    entries = sorted(((use, key, cache) for cache in list(_ALL_CACHES) for key, use in cache._uses()), key=lambda e: e[0])
+    for _, key, cache in entries[: (len(entries) + 1) // 2]:
+        cache._drop(key)
+    after = maps_in_use()
+    if after is not None and after > MAP_BUDGET:
+        clear_caches()
+        after = maps_in_use()
+    LOG.info("%d memory maps in use (budget %d): compiled programs dropped, %s now", used, MAP_BUDGET, after)
+
+
 class ProgramCache:
     """Compiled programs in memory, keyed by everything static (thread-safe; the
-    oldest is dropped beyond `maxsize`): the fit's (`fit._solve.PROGRAMS`) and each
-    `Program`'s."""
+    oldest is dropped beyond `maxsize`, and the least recently used of all caches
+    when the process's memory maps pass `MAP_BUDGET`): the fit's
+    (`fit._solve.PROGRAMS`) and each `Program`'s."""
 
     def __init__(self, maxsize: int = 64):
         self._lock = threading.Lock()
         self._items: dict = {}
+        self._used: dict = {}
         self._maxsize = maxsize
+        _ALL_CACHES.add(self)
 
     def get(self, key, build):
         """`(compiled, seconds spent compiling now)`: built on the first use of `key`."""
         with self._lock:
             hit = self._items.get(key)
-        if hit is not None:
-            return hit, 0.0
+            if hit is not None:
+                self._used[key] = next(_USES)
+                return hit, 0.0
         t0 = time.perf_counter()
         compiled = build()
         seconds = time.perf_counter() - t0
         with self._lock:
             if len(self._items) >= self._maxsize:
-                self._items.pop(next(iter(self._items)))
+                self._drop_locked(next(iter(self._items)))
             self._items[key] = compiled
+            self._used[key] = next(_USES)
+        if next(_BUILDS) % _CHECK_EVERY == 0:
+            _relieve()
         return compiled, seconds
+
+    def _uses(self) -> list:
+        with self._lock:
+            return list(self._used.items())
+
+    def _drop_locked(self, key) -> None:
+        self._items.pop(key, None)
+        self._used.pop(key, None)
+
+    def _drop(self, key) -> None:
+        with self._lock:
+            self._drop_locked(key)
 
     def __len__(self) -> int:
         return len(self._items)
@@ -683,6 +773,7 @@ class ProgramCache:
     def clear(self) -> None:
         with self._lock:
             self._items.clear()
+            self._used.clear()
 
 
 class Program:

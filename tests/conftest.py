@@ -16,9 +16,8 @@ import pytest  # noqa: E402
 # Each pytest-xdist worker keeps a phongfit cache of its own (the folder named by
 # PHONGFIT_CACHE_DIR, or the default, with "-gw0", "-gw1" appended), and so do the
 # children it starts: two workers never write and read one program or XLA entry at
-# once. (A full suite's first worker died without a word three times in
-# tests/test_photometric_stereo.py while both shared ~/.cache/phongfit; the cause
-# is not established, this takes the shared folder out of the picture.)
+# once. (The silent worker deaths of earlier full runs, first suspected here,
+# were memory maps running out: see `_bounded_memory_maps` below.)
 _WORKER = os.environ.get("PYTEST_XDIST_WORKER")
 _CACHE = os.environ.get("PHONGFIT_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "phongfit"))
 if _WORKER and _CACHE.strip().lower() not in ("", "0", "off", "false", "no", "none"):
@@ -73,6 +72,26 @@ def mitsuba_available():
             raise
         pytest.skip(f"Mitsuba unavailable: {err}")
     return True
+
+
+# Each compiled program holds memory maps of its own (a render: ~500), and a
+# process may hold 65,530 (vm.max_map_count): an xdist worker that keeps every
+# program of ~600 tests passes it, and then XLA ("Failed to materialize symbols"),
+# malloc (SystemError) and finally the worker itself (a silent exit) fail -- the
+# random "node down" of earlier full runs. phongfit drops its own programs at half
+# the limit (`_cache.MAP_BUDGET`); the tests' own jits are JAX's to keep, so after
+# any test that leaves the worker above this many maps, every cache is cleared.
+_MAPS_AFTER_A_TEST = 16_000
+
+
+@pytest.fixture(autouse=True)
+def _bounded_memory_maps():
+    yield
+    from phongfit import _cache
+
+    used = _cache.maps_in_use()
+    if used is not None and used > _MAPS_AFTER_A_TEST:
+        _cache.clear_caches()
 
 
 def pytest_collection_modifyitems(config, items):

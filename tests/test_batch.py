@@ -491,10 +491,9 @@ if __name__ == "__main__":
 
 def test_fit_many_on_a_client_the_caller_made(tmp_path):
     """A `distributed.Client` passed as `scheduler` takes the jobs and stays open.
-    In a process of its own: an in-process Dask worker left in the test process
-    can end it later (`distributed.worker` calls `os._exit(1)` when closing a
-    broken worker with no scheduler in the process), which killed xdist workers
-    at random later tests."""
+    In a process of its own, so that no in-process Dask worker is left in the
+    test process (`distributed.worker` may `os._exit(1)` when closing a broken
+    one with no scheduler in the process)."""
     _require_distributed()
     script = tmp_path / "client.py"
     script.write_text(CLIENT)

@@ -398,3 +398,53 @@ def test_off_leaves_jax_alone(tmp_path):
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "None"
     assert _files(tmp_path) == []
+
+
+# --- memory maps: compiled programs are dropped before the process runs out ---
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="memory maps are counted on Linux")
+def test_clear_caches_frees_the_maps_of_compiled_programs():
+    """A render's compiled program holds hundreds of memory maps; `pf.clear_caches`
+    gives them back (a process may hold only vm.max_map_count of them)."""
+    import gc
+
+    import numpy as np
+
+    import phongfit as pf
+    from phongfit import _cache
+
+    # a shape no other test renders, so that a program is compiled here
+    scene = pf.default_scene(camera={"width": 37, "height": 29})
+    pf.clear_caches()
+    gc.collect()
+    before = _cache.maps_in_use()
+    np.asarray(pf.render(scene))
+    held = _cache.maps_in_use()
+    assert held > before + 100
+    pf.clear_caches()
+    gc.collect()
+    assert _cache.maps_in_use() < held - 100
+
+
+def test_past_the_map_budget_the_least_recently_used_half_is_dropped(monkeypatch, caplog):
+    from phongfit import _cache
+
+    a, b = _cache.ProgramCache(), _cache.ProgramCache()
+    for i in range(3):
+        a.get(("a", i), lambda: object())
+        b.get(("b", i), lambda: object())
+    a.get(("a", 0), lambda: pytest.fail("a hit builds nothing"))  # now the most recent
+    monkeypatch.setattr(_cache, "MAP_BUDGET", 10**9)
+    _cache._relieve()
+    assert len(a) == len(b) == 3  # under the budget: nothing dropped
+    monkeypatch.setattr(_cache, "MAP_BUDGET", 1)
+    cleared = []
+    monkeypatch.setattr(_cache, "clear_caches", lambda: cleared.append(True))
+    with caplog.at_level("INFO", logger="phongfit.cache"):
+        _cache._relieve()
+    # built a0 b0 a1 b1 a2 b2, then a0 used: the oldest three are b0, a1 and b1
+    assert sorted(k for k, _ in a._uses()) == [("a", 0), ("a", 2)]
+    assert sorted(k for k, _ in b._uses()) == [("b", 2)]
+    assert cleared == [True]  # still over the budget of one map: JAX's caches too
+    assert "memory maps in use" in caplog.text
