@@ -81,11 +81,31 @@ def shiny():
     return rd, rs, s, scenes, targets
 
 
+def test_the_default_stop_ends_the_polishing_tail_of_exact_targets(shiny):
+    """The default `atol` (1e-12 of the targets' sum of squares) stops once a step
+    changes the images by less than 1e-6 of their RMS: fewer iterations than going
+    on to the rounding floor (`atol=0`), every texel still within 1e-4 (a float32
+    fit's tolerance here)."""
+    rd, rs, s, scenes, targets = shiny
+    free = ("rho_d", "rho_s", "shininess")
+    r = pf.fit(_starts(scenes, rd, rs, s), targets, free=free, dtype=jnp.float64)
+    full = pf.fit(_starts(scenes, rd, rs, s), targets, free=free, dtype=jnp.float64, atol=0.0)
+    assert r.converged and full.converged
+    assert r.iterations < full.iterations
+    for name, truth in (("rho_d", rd), ("rho_s", rs), ("shininess", s)):
+        assert _rel(r.material[name], truth, ~r.textures[name]["undetermined_map"]) <= 1e-4, name
+    with pytest.raises(pf.FitError, match="atol: expected a finite number >= 0"):
+        pf.fit(_starts(scenes, rd, rs, s), targets, free=free, atol=-1.0)
+
+
 @pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
 def test_rho_d_rho_s_and_shininess_textures_are_recovered_exactly(shiny, dtype):
+    """Exact targets: in float64 with atol=0 (the iterations go on to the rounding
+    floor) to 1e-6; in float32 with the default stopping rule to 1e-4."""
     rd, rs, s, scenes, targets = shiny
     starts = _starts(scenes, rd, rs, s)
-    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype)
+    atol = 0.0 if dtype == jnp.float64 else None
+    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype, atol=atol)
     assert r.converged, r.reason
     assert r.free == ["rho_d", "rho_s", "shininess"] and r.dtype == np.dtype(dtype).name
     tol = 1e-6 if dtype == jnp.float64 else 1e-4
@@ -136,7 +156,7 @@ def test_other_combinations_are_recovered(which):
     starts = _starts(scenes, rd, rs, s)
     if which == "shininess_value":
         starts = [sc.replace(material={"rho_a": 0.05}) for sc in starts]
-    r = pf.fit(starts, targets, free=free, dtype=jnp.float64)
+    r = pf.fit(starts, targets, free=free, dtype=jnp.float64, atol=0.0)  # exact targets: to the floor
     assert r.converged, r.reason
     und = r.textures["rho_d"]["undetermined_map"]
     assert _rel(r.material["rho_d"], rd, ~und) <= 1e-6
@@ -325,7 +345,7 @@ def test_the_reduced_solver_matches_the_joint_reference(dtype, case, monkeypatch
     out = {}
     for solver in ("joint", "reduced"):
         monkeypatch.setattr(_texshine, "SOLVER", solver)
-        out[solver] = pf.fit(starts, targets, free=free, dtype=dtype)
+        out[solver] = pf.fit(starts, targets, free=free, dtype=dtype, atol=0.0)
         assert out[solver].converged, (solver, out[solver].reason)
     a, b = out["joint"], out["reduced"]
     tol = 1e-6 if dtype == jnp.float64 else 1e-4

@@ -35,7 +35,7 @@ from ._params import (
 from ._progress import REPORTERS
 from ._report import FitResult, jsonable, param_error, statistics, summary, verdict
 from ._solve import PROGRAMS, SOLVERS, program, shape_key
-from ._textured import fit_textured, is_texture_fit
+from ._textured import check_tolerances, fit_textured, is_texture_fit
 
 
 def _default_tols(dtype):
@@ -74,9 +74,7 @@ def _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol,
         raise FitError(str(err)) from None
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise FitError(f"max_steps: expected an integer >= 1, got {max_steps!r}")
-    for name, v in (("rtol", rtol), ("atol", atol)):
-        if v is not None and not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
-            raise FitError(f"{name}: expected a finite number >= 0, got {v!r}")
+    check_tolerances(rtol, atol)
     if saturation is not None and not (
         isinstance(saturation, (int, float, np.integer, np.floating)) and not isinstance(saturation, bool)
         and np.isfinite(saturation) and saturation > 0
@@ -329,6 +327,10 @@ def fit(
     - `truth`: a material dict (with an optional `"lights"` list) or a `Scene`: adds
       `param_error` (max relative error over the free parameters) to the history.
     - `max_steps`, `rtol`, `atol`: the solver's limits (defaults depend on the dtype).
+      A fit of `rho_s` / `shininess` textures stops when a step lowers the RSS by less
+      than `rtol` of itself or `atol` of the targets' sum of squares (defaults 1e-3
+      and 1e-12: the images then change by less than 1e-6 of their RMS; pass
+      `atol=0` on exact, rendered targets to go on to the rounding floor).
     - `progress`: called with `{"iteration", "t", "rmse"}` after each iteration (the
       program then reports to the host, and the history's times are measured).
 

@@ -373,7 +373,7 @@ def _state_out(red, state, x, z):
     return out
 
 
-def lm(red, state, max_steps, ts, history, *, rtol, xtol, rss_floor, max_du, damp_floor, quantile):
+def lm(red, state, max_steps, ts, history, *, rtol, atol, xtol, rss_floor, max_du, damp_floor, quantile):
     """Levenberg-Marquardt on the iterated block (module docstring): `(state,
     converged, reason, iterations)`; state carries the exact linear block."""
     yy = float(np.sum(red.j.y ** 2))
@@ -412,7 +412,7 @@ def lm(red, state, max_steps, ts, history, *, rtol, xtol, rss_floor, max_du, dam
         history.append({"t": time.perf_counter() - ts, "rmse": math.sqrt(max(min(rss, rss_new), 0) / (3 * red.N))})
         if np.isfinite(rss_new) and rss_new <= rss:
             moved = float(np.max(np.abs(red.pack(cand) - x2), initial=0.0))
-            small = rss - rss_new <= rtol * rss
+            small = rss - rss_new <= max(rtol * rss, atol * yy)
             state, rss, e, S, Gq = _state_out(red, cand, x_c, z_c), rss_new, e_c, S_c, Gq_c
             mu = mu / MU_DOWN
             need = True

@@ -100,11 +100,17 @@ DROP = 1e-8
 TIKHONOV = 1e-10
 #: The largest step (in u = log s and in the texels) at which the iterations stop.
 XTOL = 1e-9
-#: The iterations stop when an accepted step lowers the RSS by less than this fraction
-#: (the first stage, one rho_s and one shininess value, by STAGE1_RTOL), or the RSS is
-#: below RSS_FLOOR times the targets' sum of squares (1e4 times that after a refused step).
+#: The iterations stop when an accepted step lowers the RSS by less than RTOL of
+#: itself (the first stage, one rho_s and one shininess value, by STAGE1_RTOL) or by
+#: less than ATOL times the targets' sum of squares, or when the RSS is below
+#: RSS_FLOOR times that sum (1e4 times that after a refused step). ATOL = 1e-12: the
+#: step changes the images by less than 1e-6 of their RMS, below a 16-bit image's
+#: quantisation (1.5e-5) and near a float32 fit's rounding floor, where further
+#: steps on exact (rendered) targets only polish texels well past any bar (on 8
+#: views of 128^2, 64^2 textures in float32 they took 7 of 22 iterations).
 RTOL = 1e-3
 STAGE1_RTOL = 1e-3
+ATOL = 1e-12
 RSS_FLOOR = 1e-18
 #: Refinement steps of the final linear solve (with its one factorisation).
 REFINE = 2
@@ -426,10 +432,11 @@ class _Joint:
         return out
 
 
-def _lm(prob, state, max_steps, ts, history, rtol=None):
+def _lm(prob, state, max_steps, ts, history, rtol=None, atol=None):
     """Levenberg-Marquardt from `state` (module docstring): `(state, converged, reason,
-    iterations)`; `rtol` defaults to `RTOL` (read at the call)."""
+    iterations)`; `rtol`, `atol` default to `RTOL`, `ATOL` (read at the call)."""
     rtol = RTOL if rtol is None else rtol
+    atol = ATOL if atol is None else atol
     yy = float(np.sum(prob.y**2))
     linear_only = not prob.u_free
     mu = 0.0 if linear_only else 1e-3
@@ -457,7 +464,7 @@ def _lm(prob, state, max_steps, ts, history, rtol=None):
         history.append({"t": time.perf_counter() - ts, "rmse": math.sqrt(max(min(rss, rss_new), 0) / (3 * prob.N))})
         if np.isfinite(rss_new) and rss_new <= rss:
             moved = float(np.max(np.abs(prob.pack(cand) - x), initial=0.0))
-            small = rss - rss_new <= rtol * rss
+            small = rss - rss_new <= max(rtol * rss, atol * yy)
             state, rss = cand, rss_new
             mu = mu / 3
             if linear_only or moved < XTOL or small or rss <= RSS_FLOOR * yy:
@@ -546,10 +553,12 @@ def check(scenes, names):
                 raise FitError(f"material.rho_s: a {p0.channels}-channel texture is not fitted (give 1, grey, or 3, RGB)")
 
 
-def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, saturation, diffuse_problem):
+def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, saturation, diffuse_problem, rtol=None,
+                          atol=None):
     """`fit` of scenes whose rho_d and rho_s and/or shininess are textures.
     `diffuse_problem`: `_textured._Problem` (rho_d's normal equations), passed in by
-    the caller so that the two modules do not import each other."""
+    the caller so that the two modules do not import each other. `rtol`, `atol`:
+    the stopping rule's (`RTOL`, `ATOL` where None)."""
     check(scenes, names)
     m0 = scenes[0].material
     start = {"rho_a": m0.rho_a, "rho_d": m0.rho_d, "rho_s": m0.rho_s, "shininess": m0.shininess}
@@ -568,8 +577,9 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     prob = _Joint(views, start, set(names))
     history = []
     solve = _solve_reduced if _solver(prob, start) == "reduced" else _solve_joint
+    tols = (RTOL if rtol is None else float(rtol), ATOL if atol is None else float(atol))
     state, converged, reason, iterations, und, diag_i, inv_scalars = solve(
-        prob, views, start, names, diffuse, max_steps, ts, history)
+        prob, views, start, names, diffuse, max_steps, ts, history, tols)
     rss, res = prob.rss(state)
     if not np.isfinite(rss):
         converged, reason = False, "a value is not finite"
@@ -724,13 +734,13 @@ def _reset(prob, diffuse, state, und):
     return state
 
 
-def _solve_reduced(prob, views, start, names, diffuse, max_steps, ts, history):
+def _solve_reduced(prob, views, start, names, diffuse, max_steps, ts, history, tols):
     """The fast solver (`_texreduced`): `(state, converged, reason, iterations, und,
     diag_i, inv_scalars)`: the fitted state (undetermined texels reset), the iterated
     unknowns' diagonal of J^T J there, the free values' unit standard errors."""
     from . import _texreduced as tr
 
-    opts = dict(rtol=RTOL, xtol=XTOL, rss_floor=RSS_FLOOR, max_du=MAX_DU, damp_floor=DAMP_FLOOR, quantile=SPECULAR_QUANTILE)
+    opts = dict(rtol=tols[0], atol=tols[1], xtol=XTOL, rss_floor=RSS_FLOOR, max_du=MAX_DU, damp_floor=DAMP_FLOOR, quantile=SPECULAR_QUANTILE)
     prob1 = _stage1(views, start, names)
     it1 = 0
     if prob1 is not None:
@@ -773,18 +783,18 @@ def _reduced_diagonals(red, state, cross=True):
     return d_s, d_u, h
 
 
-def _solve_joint(prob, views, start, names, diffuse, max_steps, ts, history):
+def _solve_joint(prob, views, start, names, diffuse, max_steps, ts, history, tols):
     """The reference solver (one factorisation of the joint J^T J per iteration):
     `_solve_reduced`'s outputs."""
     from scipy.sparse.linalg import splu
 
     prob1 = _stage1(views, start, names)
     if prob1 is not None:
-        state1, _, _, it1 = _lm(prob1, _start_state(prob1), max_steps, ts, history, rtol=STAGE1_RTOL)
+        state1, _, _, it1 = _lm(prob1, _start_state(prob1), max_steps, ts, history, rtol=STAGE1_RTOL, atol=tols[1])
         state = _from_stage1(prob, state1)
     else:
         state, it1 = {k: v.copy() for k, v in _start_state(prob).items()}, 0
-    state, converged, reason, iterations = _lm(prob, state, max_steps, ts, history)
+    state, converged, reason, iterations = _lm(prob, state, max_steps, ts, history, *tols)
     iterations += it1
     # Which specular texels the views determine, at the fitted values.
     H, g, _, _ = prob.gram(state)

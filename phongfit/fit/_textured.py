@@ -137,6 +137,13 @@ def is_texture_fit(scenes) -> bool:
     return any(isinstance(s, Scene) and s.material.textures for s in scenes)
 
 
+def check_tolerances(rtol, atol) -> None:
+    """`fit`'s `rtol` and `atol`: None or a finite number >= 0 (else `FitError`)."""
+    for name, v in (("rtol", rtol), ("atol", atol)):
+        if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v >= 0):
+            raise FitError(f"{name}: expected a finite number >= 0, got {v!r}")
+
+
 def _check(scenes, free, solver, truth, progress, max_steps):
     if not all(isinstance(s, Scene) for s in scenes):
         raise FitError("scene: expected a phongfit Scene (or a list of them)")
@@ -764,6 +771,7 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
 
     smoothness = check_smoothness(texture_smoothness)
     names = _check(scenes, free, solver, truth, progress, max_steps)
+    check_tolerances(rtol, atol)
     try:
         dt = check_dtype(dtype)
     except SceneError as err:
@@ -779,7 +787,7 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
         from ._texshine import fit_specular_textures  # textured rho_s / shininess: a joint LM
 
         return fit_specular_textures(scenes, targets, masks, names, dt=dt, max_steps=max_steps, saturation=saturation,
-                                     diffuse_problem=_Problem)
+                                     diffuse_problem=_Problem, rtol=rtol, atol=atol)
     m0 = scenes[0].material
     start = {"rho_a": m0.rho_a, "rho_d": m0.rho_d, "rho_s": m0.rho_s, "shininess": m0.shininess}
     fixed = {k: (np.asarray(v, np.float64) if not isinstance(v, Texture) else None) for k, v in start.items()}
