@@ -124,7 +124,7 @@ def views(pf, n, size, tex, lights=1, extra=None):
     return out
 
 
-def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True, solver="auto"):
+def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True, solver="auto", atol=None):
     """`--free-textures`: rho_d and the textured ones of rho_s / shininess, from three
     lights per view; every texel error on the determined texels of its parameter.
     `solver`: `_texshine.SOLVER` for this run ("auto", "reduced" or "joint")."""
@@ -146,10 +146,10 @@ def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True, solver=
     mat = {k: (Texture(np.full(truth[k].shape, v)) if k in truth else v) for k, v in start.items()}
     starts = [sc.replace(material=mat) for sc in scenes]
     free = ("rho_d", "rho_s", "shininess")
-    first = r = pf.fit(starts, targets, free=free, dtype=dtype)
+    first = r = pf.fit(starts, targets, free=free, dtype=dtype, atol=atol)
     if repeat:
-        r = pf.fit(starts, targets, free=free, dtype=dtype)
-    row = {"targets": "phongfit", "solver": solver, "free_textures": list(truth), "views": n_views, "size": size, "texture": tex_side,
+        r = pf.fit(starts, targets, free=free, dtype=dtype, atol=atol)
+    row = {"targets": "phongfit", "solver": solver, "atol": _texshine.ATOL if atol is None else atol, "free_textures": list(truth), "views": n_views, "size": size, "texture": tex_side,
            "dtype": np.dtype(dtype).name, "render_seconds": render_seconds, "image_rmse": r.rmse, "converged": r.converged,
            "iterations": r.iterations, "rtol": _texshine.RTOL, "fit_seconds": r.fit_seconds, "raster_seconds": r.raster_seconds,
            "compile_seconds_first_call": first.compile_seconds,
@@ -277,6 +277,9 @@ def main(argv=None):
                     help="with --free-textures: VIEWSxIMAGExTEXTURE,... (e.g. 4x64x32,8x128x64) instead of the sweep")
     ap.add_argument("--rtol", type=float, default=None,
                     help="with --free-textures: phongfit.fit._texshine.RTOL (the relative RSS decrease that stops the iterations)")
+    ap.add_argument("--atol", default="default",
+                    help="with --free-textures: pf.fit's atol (the RSS decrease, relative to the targets' sum of "
+                         "squares, that stops the iterations), a comma list run in turn per config, e.g. default,0")
     ap.add_argument("--ambient-texture", action="store_true",
                     help="rho_a a texture too, fitted with rho_d (each view under three lights one at a time)")
     ap.add_argument("--smoothness", type=float, default=None, metavar="LAM",
@@ -321,12 +324,13 @@ def main(argv=None):
         solvers = [x.strip() for x in args.solver.split(",")]
         if not solvers or not set(solvers) <= {"auto", "reduced", "joint"}:
             ap.error("--solver: auto, reduced, joint, or a comma list of them")
-        for (n_views, size, tex), solver in ((c, s) for c in configs for s in solvers):
-            row = run_specular(pf, n_views, size, tex, args.dtype, names, solver=solver)
+        atols = [None if a.strip() == "default" else float(a) for a in args.atol.split(",")]
+        for (n_views, size, tex), solver, atol in ((c, s, a) for c in configs for s in solvers for a in atols):
+            row = run_specular(pf, n_views, size, tex, args.dtype, names, solver=solver, atol=atol)
             rows.append(row)
             errs = ", ".join(f"{k} {row[k]['texel_rel_rms']:.2e} ({row[k]['determined']}/{row[k]['texels']} determined)"
                              for k in names)
-            print(f"{solver}: {n_views} views {size}^2, textures {tex}^2: texel rel RMS {errs}; image RMSE {row['image_rmse']:.2e}, "
+            print(f"{solver}, atol {row['atol']:g}: {n_views} views {size}^2, textures {tex}^2: texel rel RMS {errs}; image RMSE {row['image_rmse']:.2e}, "
                   f"{row['iterations']} iterations, fit {row['fit_seconds']:.2f} s + raster {row['raster_seconds']:.2f} s "
                   f"(first call's compile {row['compile_seconds_first_call']:.2f} s), converged {row['converged']}, "
                   f"peak RSS {row['peak_rss_mib']:.0f} MiB, load {os.getloadavg()[0]:.1f}", flush=True)

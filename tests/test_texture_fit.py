@@ -299,6 +299,34 @@ def test_save_writes_textures_a_scene_that_renders_the_fit_and_the_json(views, t
     assert not (tmp_path / "missing").exists()
 
 
+def test_progress_reports_every_iteration_of_a_textured_fit(tmp_path, capsys, monkeypatch):
+    """`progress=` gets one `{"iteration", "t", "rmse"}` per history entry of a
+    textured fit (rho_d alone, and with a shininess texture), and `phongfit fit` on
+    a terminal (which passes it) fits a textured scene: it used to stop with
+    "progress: not taken by a textured fit"."""
+    from phongfit import _bars, _cli
+
+    truth = _texels(8, 16, seed=3)
+    scene = _views(1, 32, truth)[0]
+    target = np.asarray(pf.render(scene, dtype=jnp.float64))
+    start = scene.replace(material={"rho_d": Texture(np.full(truth.shape, 0.3))})
+    gloss = Texture(np.full((8, 16, 1), 30.0))
+    for sc, free in ((start, ("rho_d", "rho_s", "shininess")), (start.replace(material={"shininess": gloss}), ("rho_d", "shininess"))):
+        calls = []
+        r = pf.fit(sc, target, free=free, dtype=jnp.float64, progress=calls.append)
+        assert len(calls) == len(r.history) > 1
+        assert [c["iteration"] for c in calls] == list(range(1, len(calls) + 1))
+        assert [c["rmse"] for c in calls] == [h["rmse"] for h in r.history]
+        assert all(set(c) == {"iteration", "t", "rmse"} for c in calls)
+    pf.save_image(tmp_path / "target.exr", target.astype(np.float32))
+    pf.io.save_textured(start, tmp_path / "start")
+    monkeypatch.setattr(_bars, "enabled", lambda quiet=None, stream=None: True)  # as on a terminal
+    argv = ["fit", tmp_path / "start" / "scene.json", "--target", tmp_path / "target.exr", "--out", tmp_path / "fitted.json",
+            "--free", "rho_d"]
+    assert _cli.main([str(a) for a in argv]) == 0, capsys.readouterr().err
+    assert (tmp_path / "fitted" / "rho_d.exr").is_file()
+
+
 def test_cli_fit_of_a_textured_scene_writes_the_textures_beside_the_json(tmp_path, capsys):
     """`phongfit fit SCENE.json --target T.exr --out DIR/fitted.json` on a textured
     scene file: DIR/fitted.json names the files in DIR/fitted/ (save's layout), whose

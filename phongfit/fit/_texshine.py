@@ -554,11 +554,12 @@ def check(scenes, names):
 
 
 def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, saturation, diffuse_problem, rtol=None,
-                          atol=None):
+                          atol=None, history=None):
     """`fit` of scenes whose rho_d and rho_s and/or shininess are textures.
     `diffuse_problem`: `_textured._Problem` (rho_d's normal equations), passed in by
     the caller so that the two modules do not import each other. `rtol`, `atol`:
-    the stopping rule's (`RTOL`, `ATOL` where None)."""
+    the stopping rule's (`RTOL`, `ATOL` where None). `history`: the list the
+    iterations are appended to (`_textured.History`, which reports them)."""
     check(scenes, names)
     m0 = scenes[0].material
     start = {"rho_a": m0.rho_a, "rho_d": m0.rho_d, "rho_s": m0.rho_s, "shininess": m0.shininess}
@@ -575,7 +576,7 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     # rho_d's determined texels and standard errors: the diffuse normal equations
     diffuse = diffuse_problem(views, start, {}, [])
     prob = _Joint(views, start, set(names))
-    history = []
+    history = [] if history is None else history
     solve = _solve_reduced if _solver(prob, start) == "reduced" else _solve_joint
     tols = (RTOL if rtol is None else float(rtol), ATOL if atol is None else float(atol))
     state, converged, reason, iterations, und, diag_i, inv_scalars = solve(

@@ -137,6 +137,20 @@ def is_texture_fit(scenes) -> bool:
     return any(isinstance(s, Scene) and s.material.textures for s in scenes)
 
 
+class History(list):
+    """A fit's history (a list of `{"t", "rmse", ...}`), which also hands each entry
+    to `progress` (`pf.fit`'s) as it is appended, as `{"iteration", "t", "rmse"}`."""
+
+    def __init__(self, progress=None):
+        super().__init__()
+        self._progress = progress
+
+    def append(self, entry) -> None:
+        super().append(entry)
+        if self._progress is not None:
+            self._progress({"iteration": len(self), "t": entry["t"], "rmse": entry["rmse"]})
+
+
 def check_tolerances(rtol, atol) -> None:
     """`fit`'s `rtol` and `atol`: None or a finite number >= 0 (else `FitError`)."""
     for name, v in (("rtol", rtol), ("atol", atol)):
@@ -187,8 +201,10 @@ def _check(scenes, free, solver, truth, progress, max_steps):
         raise FitError(f"free: {gone}: the scenes' components leave its term out")
     if solver != "varpro":
         raise FitError(f"solver: a textured fit uses variable projection (solver='varpro'), got {solver!r}")
-    if truth is not None or progress is not None:
-        raise FitError("truth, progress: not taken by a textured fit yet")
+    if truth is not None:
+        raise FitError("truth: not taken by a textured fit yet")
+    if progress is not None and not callable(progress):
+        raise FitError(f"progress: expected a callable, got {type(progress).__name__}")
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise FitError(f"max_steps: expected an integer >= 1, got {max_steps!r}")
     return names
@@ -787,7 +803,7 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
         from ._texshine import fit_specular_textures  # textured rho_s / shininess: a joint LM
 
         return fit_specular_textures(scenes, targets, masks, names, dt=dt, max_steps=max_steps, saturation=saturation,
-                                     diffuse_problem=_Problem, rtol=rtol, atol=atol)
+                                     diffuse_problem=_Problem, rtol=rtol, atol=atol, history=History(progress))
     m0 = scenes[0].material
     start = {"rho_a": m0.rho_a, "rho_d": m0.rho_d, "rho_s": m0.rho_s, "shininess": m0.shininess}
     fixed = {k: (np.asarray(v, np.float64) if not isinstance(v, Texture) else None) for k, v in start.items()}
@@ -819,7 +835,7 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
         prob = _Problem(views, start, fixed, values_free)
     s_free = "shininess" in names
     any_spec = any(v.specular for v in views)
-    history = []
+    history = History(progress)
 
     def rss_u(u):
         rss = prob.solve(math.exp(u) if any_spec else None, full=False)
