@@ -111,6 +111,9 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--mask", metavar="IMG", help="image of the target's size: pixels whose mean RGB is > 0.5 are fitted")
     f.add_argument("--plot", metavar="REPORT.png", help="also write a report figure (.png, .pdf or .svg)")
     f.add_argument("--max-steps", type=_positive_int, metavar="N", help="solver step limit")
+    f.add_argument("--texture-smoothness", type=_positive_float, metavar="LAM", dest="texture_smoothness",
+                   help="a textured fit of rho_d (and rho_a): the smoothness prior's weight, which fills the texels "
+                   "no view determines from their neighbours (1e-5 to 1e-4 suggested; default: no prior)")
     f.add_argument("--quiet", action="store_true", help="no live progress (none is shown off a terminal anyway)")
     f.set_defaults(func=_fit)
 
@@ -143,6 +146,19 @@ def _int_at_least(lo: int):
 
 _positive_int = _int_at_least(1)
 _nonneg_int = _int_at_least(0)
+
+
+def _positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
+    return v
 
 
 def _components(text: str) -> tuple:
@@ -327,6 +343,10 @@ def _fit(args) -> int:
         kwargs["solver"] = args.solver
     if args.max_steps is not None:
         kwargs["max_steps"] = args.max_steps
+    if args.texture_smoothness is not None:
+        if photometric:
+            raise InputError("--texture-smoothness: applies to a textured scene's fit, not to --photometric-stereo")
+        kwargs["texture_smoothness"] = args.texture_smoothness
     fit = _import("phongfit.fit", "fit", "fitting")
     plot = _import("phongfit._fitplot", "plot_fit_report", "--plot") if args.plot is not None else None
 

@@ -327,6 +327,31 @@ def test_progress_reports_every_iteration_of_a_textured_fit(tmp_path, capsys, mo
     assert (tmp_path / "fitted" / "rho_d.exr").is_file()
 
 
+def test_cli_texture_smoothness_fills_the_undetermined_texels(tmp_path, capsys):
+    """`--texture-smoothness LAM` is pf.fit's texture_smoothness: the fitted JSON
+    records the prior and the texels it filled; with an untextured scene, one line
+    and exit 2, nothing written."""
+    from phongfit import _cli
+
+    truth = _texels(8, 16, seed=3)
+    scene = _views(1, 32, truth)[0]
+    pf.save_image(tmp_path / "target.exr", np.asarray(pf.render(scene, dtype=jnp.float64), np.float32))
+    pf.io.save_textured(scene.replace(material={"rho_d": Texture(np.full(truth.shape, 0.3))}), tmp_path / "start")
+    argv = ["fit", tmp_path / "start" / "scene.json", "--target", tmp_path / "target.exr", "--out", tmp_path / "fitted.json",
+            "--free", "rho_d", "--quiet", "--texture-smoothness", "1e-4"]
+    assert _cli.main([str(a) for a in argv]) == 0
+    info = json.loads((tmp_path / "fitted.json").read_text())["textures"]["rho_d"]
+    assert info["smoothness"] == 1e-4 and info["filled"] > 0
+    capsys.readouterr()
+    plain = tmp_path / "plain.json"
+    plain.write_text(json.dumps(pf.default_scene(camera={"width": 32, "height": 32}).to_dict()))
+    argv[1], argv[argv.index("--out") + 1] = plain, tmp_path / "no.json"
+    assert _cli.main([str(a) for a in argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "texture_smoothness: applies to a textured fit only" in err[0]
+    assert not (tmp_path / "no.json").exists()
+
+
 def test_cli_fit_of_a_textured_scene_writes_the_textures_beside_the_json(tmp_path, capsys):
     """`phongfit fit SCENE.json --target T.exr --out DIR/fitted.json` on a textured
     scene file: DIR/fitted.json names the files in DIR/fitted/ (save's layout), whose
