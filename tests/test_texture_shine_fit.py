@@ -255,13 +255,58 @@ def test_check_gradients_in_the_rho_s_and_shininess_texels():
         check_gradients(render, rs, s, max_entries=6)
 
 
+@pytest.mark.parametrize("fixed, free", [
+    (("shininess",), ("rho_d", "rho_s")),
+    (("rho_s",), ("rho_d", "shininess")),
+    (("rho_s", "shininess"), ("rho_d",)),
+    (("shininess",), ("rho_d", "rho_s_value")),
+    (("rho_s",), ("rho_d", "shininess_value")),
+], ids=lambda x: "+".join(x))
+def test_fixed_specular_textures_are_kept_and_the_rest_recovered(shiny, tmp_path, fixed, free):
+    """A rho_s or shininess texture that is not free is the scene's, used as it is:
+    the free texels (and values) are recovered from exact targets, the fixed
+    texture comes back unchanged, is not reported among the fitted textures, and
+    result.save's scene.json carries it."""
+    rd, rs, s, scenes, targets = shiny
+    truth = {"rho_s": rs, "shininess": s}
+    values = {"rho_s": 0.4, "shininess": 20.0}
+    if any(f.endswith("_value") for f in free):
+        name = next(f for f in free if f.endswith("_value"))[: -len("_value")]
+        scenes = [sc.replace(material={name: values[name]}) for sc in scenes]
+        targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    names = tuple(f.replace("_value", "") for f in free)
+    starts = []
+    for sc in scenes:
+        m = {"rho_d": Texture(np.full(np.shape(rd), 0.3))}
+        for k in ("rho_s", "shininess"):
+            if k in fixed:
+                m[k] = Texture(truth[k])
+            elif k in names:
+                m[k] = 0.1 if k == "rho_s" else 30.0
+                if f"{k}_value" not in free:
+                    m[k] = Texture(np.full(np.shape(truth[k]), m[k]))
+        starts.append(sc.replace(material=m))
+    r = pf.fit(starts, targets, free=names, dtype=jnp.float64, atol=0.0)
+    assert r.converged, r.reason
+    assert sorted(r.textures) == sorted(n for n in names if isinstance(getattr(starts[0].material, n), Texture))
+    assert _rel(r.material["rho_d"], rd, ~r.textures["rho_d"]["undetermined_map"]) <= 1e-6
+    for k in fixed:
+        np.testing.assert_array_equal(np.asarray(r.material[k]), truth[k])
+        assert k not in r.standard_errors
+    for k in names:
+        if k in r.textures and k != "rho_d":
+            assert _rel(r.material[k], truth[k], ~r.textures[k]["undetermined_map"]) <= 1e-5, k
+        elif k != "rho_d":
+            assert abs(r.material[k] / values[k] - 1) < 1e-6, k
+    r.save(tmp_path / "fit")
+    back = pf.load_scene(tmp_path / "fit" / "scene.json").material
+    for k in fixed:
+        np.testing.assert_allclose(np.asarray(getattr(back, k).texels), truth[k], rtol=1e-6)
+
+
 def test_what_a_specular_texture_fit_refuses_in_one_line(shiny):
     rd, rs, s, scenes, targets = shiny
     sc, tg = scenes[0], targets[0]
-    with pytest.raises(pf.FitError, match=r"^free: a shininess texture is fitted with the others: free needs shininess"):
-        pf.fit(sc, tg, free=("rho_d", "rho_s"))
-    with pytest.raises(pf.FitError, match=r"^free: a rho_s texture is fitted with the others: free needs rho_s"):
-        pf.fit(sc, tg, free=("rho_d", "shininess"))
     other = sc.replace(material={"shininess": Texture(np.full((8, 8, 1), 20.0))})
     with pytest.raises(pf.FitError, match=r"^material.shininess: scene 1's shininess is not scene 0's"):
         pf.fit([sc, other], [tg, tg])

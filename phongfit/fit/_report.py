@@ -200,10 +200,17 @@ class FitResult:
 
     def fitted_material(self) -> dict:
         """The fitted material as `scene.replace(material=...)` takes it (fitted
-        textures as `phongfit.Texture`s)."""
+        textures as `phongfit.Texture`s; a fixed texture is the scene's own)."""
+        from .._texture import Texture
+
         out = dict(self.material)
         for name in self.textures or ():
             out[name] = self.texture(name)
+        start = getattr(self._scene, "material", None)
+        for name in out:
+            given = getattr(start, name, None)
+            if isinstance(given, Texture) and name not in (self.textures or ()):
+                out[name] = given  # fixed, not fitted
         return out
 
     def save(self, folder) -> dict:

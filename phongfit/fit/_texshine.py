@@ -545,8 +545,6 @@ def check(scenes, names):
         if isinstance(p0, Texture):
             if not all("specular" in s.components for s in scenes):
                 raise FitError(f"material.{name}: a texture is fitted through the specular term: every scene needs the specular component")
-            if name not in names:
-                raise FitError(f"free: a {name} texture is fitted with the others: free needs {name} (a fixed {name} texture is not taken)")
             if name == "shininess" and p0.channels != 1:
                 raise FitError(f"material.shininess: a texture of the exponent s has 1 channel, this one has {p0.channels}")
             if name == "rho_s" and p0.channels not in (1, 3):
@@ -640,8 +638,8 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     material["shininess"] = s_fit.reshape(prob.u_shape) if isinstance(start["shininess"], Texture) else float(s_fit[0])
     und["rho_d"] = ~diffuse.determined
     for name in ("rho_d", "rho_s", "shininess"):
-        if not isinstance(start[name], Texture):
-            continue
+        if not isinstance(start[name], Texture) or name not in names:
+            continue  # (a fixed texture is the scene's, not fitted: nothing to report)
         tex = start[name]
         m = und[name].reshape(tex.shape[:2])
         textures[name] = {"shape": list(tex.shape), "wrap": tex.wrap, "determined": int((~m).sum()),
@@ -677,12 +675,13 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
 
 
 def _stage1(views, start, names):
-    """The first stage's start: one rho_s and one shininess value (the textures' means),
-    or None when there is no first stage."""
-    if "shininess" not in names or not (isinstance(start["rho_s"], Texture) or isinstance(start["shininess"], Texture)):
+    """The first stage's start: one rho_s and one shininess value (the free textures'
+    means; a fixed texture stays), or None when there is no first stage."""
+    free_textures = [n for n in ("rho_s", "shininess") if n in names and isinstance(start[n], Texture)]
+    if "shininess" not in names or not free_textures:
         return None
     start1 = dict(start)
-    for name in ("rho_s", "shininess"):
+    for name in free_textures:
         if isinstance(start[name], Texture):
             t = np.asarray(start[name].texels, np.float64).reshape(-1, start[name].channels)
             start1[name] = float(np.exp(np.mean(np.log(t)))) if name == "shininess" else (
@@ -695,7 +694,8 @@ def _from_stage1(prob, state1):
     state["rho_d"] = state1["rho_d"]
     if "rho_a" in state1:
         state["rho_a"] = state1["rho_a"]
-    state["rho_s"] = np.broadcast_to(state1["rho_s"].reshape(1, -1), state["rho_s"].shape).copy()
+    if "rho_s" in prob.blocks:  # (a fixed rho_s texture keeps its texels)
+        state["rho_s"] = np.broadcast_to(state1["rho_s"].reshape(1, -1), state["rho_s"].shape).copy()
     state["u"] = np.full(state["u"].shape, state1["u"][0])
     return state
 
