@@ -107,7 +107,7 @@ XTOL = 1e-9
 #: step changes the images by less than 1e-6 of their RMS, below a 16-bit image's
 #: quantisation (1.5e-5) and near a float32 fit's rounding floor, where further
 #: steps on exact (rendered) targets only polish texels well past any bar (on 8
-#: views of 128^2, 64^2 textures in float32 they took 7 of 22 iterations).
+#: views of 128^2, 64^2 textures in float32 they took 8 of 22 iterations).
 RTOL = 1e-3
 STAGE1_RTOL = 1e-3
 ATOL = 1e-12
