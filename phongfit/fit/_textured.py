@@ -241,6 +241,16 @@ def _values(names, z):
     return values
 
 
+def _fixed_values_image(free, fixed, A, S):
+    """The image of the fixed (not free) rho_a and rho_s values, (N, 3), from their
+    per-pixel bases A and S (a fixed texture is None in `fixed`: not here)."""
+    out = np.zeros_like(A)
+    for name, basis in (("rho_a", A), ("rho_s", S)):
+        if name not in free and fixed.get(name) is not None:
+            out = out + np.broadcast_to(np.asarray(fixed[name], np.float64), (3,)) * basis
+    return out
+
+
 class _View:
     """One scene's fitted pixels: factors, taps and target (host, float64)."""
 
@@ -439,9 +449,7 @@ class _Problem:
             target = self._x0[3]
         else:
             target = self.y - self.held_part
-            for name, basis in (("rho_a", self.A), ("rho_s", S)):
-                if name not in self.free:
-                    target = target - np.broadcast_to(np.asarray(self.fixed[name], np.float64), (3,)) * basis
+            target = target - _fixed_values_image(self.free, self.fixed, self.A, S)
         cols, names = self.columns(S)
         m = len(cols)
         E = np.array([[np.sum(a * b) for b in cols] for a in cols]).reshape(m, m)
@@ -477,9 +485,7 @@ class _Problem:
         final = t.copy()
         final[self.F[self.reset]] = self.t0[self.F[self.reset]]
         pred = self.texel_image(t) + sum((zj * cj for zj, cj in zip(z, cols)), np.zeros_like(self.D))
-        for name, basis in (("rho_a", self.A), ("rho_s", S)):
-            if name not in self.free:
-                pred = pred + np.broadcast_to(np.asarray(self.fixed[name], np.float64), (3,)) * basis
+        pred = pred + _fixed_values_image(self.free, self.fixed, self.A, S)
         res = pred - self.y
         values = _values(names, z)
         # (res: of the joint least-squares texels, as the profile over s needs; the
@@ -713,9 +719,7 @@ class _Linear:
             target = self._x0[3]
         else:
             target = self.y - self.held_part
-            for name, basis in (("rho_a", self.A), ("rho_s", S)):
-                if name not in self.free and name in self.fixed and self.fixed[name] is not None:
-                    target = target - np.broadcast_to(np.asarray(self.fixed[name], np.float64), (3,)) * basis
+            target = target - _fixed_values_image(self.free, self.fixed, self.A, S)
         cols, names = self.columns(S)
         m = len(cols)
         E = np.array([[np.sum(a * b) for b in cols] for a in cols]).reshape(m, m)
@@ -745,9 +749,7 @@ class _Linear:
         if self.smoothness is None:
             final[~self.det_col] = self.x0[~self.det_col]
         pred = _unstack(self.J @ t, self.N) + sum((zj * cj for zj, cj in zip(z, cols)), np.zeros_like(self.D))
-        for name, basis in (("rho_a", self.A), ("rho_s", S)):
-            if name not in self.free and name in self.fixed and self.fixed[name] is not None:
-                pred = pred + np.broadcast_to(np.asarray(self.fixed[name], np.float64), (3,)) * basis
+        pred = pred + _fixed_values_image(self.free, self.fixed, self.A, S)
         res = pred - self.y
         values = _values(names, z)
         return float(np.sum(res * res)), final, values, (E, names), res + _unstack(self.J @ (final - t), self.N)
