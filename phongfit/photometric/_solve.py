@@ -360,7 +360,6 @@ def _lm(n0, Y, w, lights, E, theta, steps, names, idx):
     def model(n, th, Y=Y, w=w):
         return pixel_model(n, Y, w, lights, E, th.get("rho_s"), *_lobes(th))[0]
 
-
     def shared_step(n0, t1, t2, th, lam, mu):
         """The shared step from the subset's joint system (its Schur complement)."""
         v0 = flat(th)

@@ -152,7 +152,6 @@ def _joint_clusters(n0, Y, w, d, E, rho_s, log_s, p, labels, idx, fitted):
         rs, ls = jnp.maximum(v[: 3 * C].reshape(C, 3), 0), v[3 * C :]
         return _residual(n, Y, w, lights, E, rs[lab].T, jnp.exp(ls[lab]), p)
 
-
     def step(_, st):
         n, v, lam, mu = st
         t1, t2 = _basis(n)

@@ -49,4 +49,3 @@ def small_scene(**changes) -> Scene:
     """
     scene = Scene.from_dict(SMALL_SCENE)
     return scene.replace(**changes) if changes else scene
-
