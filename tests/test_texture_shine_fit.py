@@ -13,7 +13,7 @@ import pytest
 
 import phongfit as pf
 from phongfit._texture import Texture
-from phongfit.fit import _texshine
+from phongfit.fit import _texreduced, _texshine
 from phongfit.testing import check_gradients
 
 DTYPES = (jnp.float32, jnp.float64)
@@ -37,7 +37,7 @@ def _spec(h, w, channels=1, seed=3):
     return (0.3 + 0.2 * _albedo(h, w, seed))[..., :channels]
 
 
-def _views(n, size, rho_d, rho_s, shininess, *, lights=3, shading="phong", colour=(0.5, 0.5, 0.5)):
+def _views(n, size, rho_d, rho_s, shininess, *, lights=3, shading="phong", colour=(0.5, 0.5, 0.5), specular=(0.6, 0.6, 0.6)):
     """n views of a textured uv sphere, each lit by `lights` point lights spread around
     its camera (so that the highlights cover much of the texture)."""
     out = []
@@ -48,7 +48,7 @@ def _views(n, size, rho_d, rho_s, shininess, *, lights=3, shading="phong", colou
         for j in range(lights):
             b = a + (j - (lights - 1) / 2) * 0.6
             ls.append({"type": "point", "position": [4 * np.sin(b), 1.5 * (j - 1), 4 * np.cos(b)], "L_a": [0.03] * 3,
-                       "L_d": list(colour), "L_s": [0.6, 0.6, 0.6]})
+                       "L_d": list(colour), "L_s": list(specular)})
         d = {"mesh": {"builtin": "uv_sphere", "rings": 16, "segments": 32},
              "camera": {"eye": eye, "target": [0, 0, 0], "up": [0, 1, 0], "width": size, "height": size, "fov_y": 40},
              "lights": ls, "material": {"rho_a": 0.2, "rho_d": 0.5, "rho_s": 0.4, "shininess": 20.0}, "shading": shading}
@@ -82,8 +82,8 @@ def shiny():
 
 
 def test_the_default_stop_ends_the_polishing_tail_of_exact_targets(shiny):
-    """The default `atol` (1e-12 of the targets' sum of squares) stops once a step
-    changes the images by less than 1e-6 of their RMS: fewer iterations than going
+    """The default `atol` (1e-10 of the targets' sum of squares) stops once a step
+    changes the images by less than 1e-5 of their RMS: fewer iterations than going
     on to the rounding floor (`atol=0`), every texel still within 1e-4 (a float32
     fit's tolerance here)."""
     rd, rs, s, scenes, targets = shiny
@@ -179,11 +179,11 @@ def test_other_combinations_are_recovered(which):
 def test_other_schemes_evaluate_the_shininess_at_their_points(shading):
     """Gouraud samples the shininess texture at the vertices and flat at the provoking
     vertex (`_texturing`); the fit's model does the same, so a fit of their renders
-    is exact too."""
+    is exact too (atol=0: on to the rounding floor)."""
     rd, rs, s = _albedo(8, 8, seed=6), _spec(8, 8), _gloss(8, 8)
     scenes = _views(4, 40, rd, rs, s, shading=shading)
     targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
-    r = pf.fit(_starts(scenes, rd, rs, s), targets, free=("rho_d", "rho_s", "shininess"), dtype=jnp.float64)
+    r = pf.fit(_starts(scenes, rd, rs, s), targets, free=("rho_d", "rho_s", "shininess"), dtype=jnp.float64, atol=0.0)
     assert r.converged, r.reason
     for name, truth in (("rho_d", rd), ("rho_s", rs), ("shininess", s)):
         und = r.textures[name]["undetermined_map"]
@@ -419,11 +419,11 @@ def test_the_reduced_solvers_final_rho_s_solve_does_not_blow_up():
     """32^2 rho_s and shininess textures from 4 views of 64^2 (the benchmark's smallest
     case): the final re-solve of the rho_s texels at the fitted u once sent weakly
     seen texels to 1e8 (and rho_d with them); each of its steps is now kept only
-    when it lowers the RSS."""
+    when it lowers the RSS (atol=0: on to the rounding floor)."""
     rd, rs, s = _albedo(32, 32), _spec(32, 32), _gloss(32, 32)
     scenes = _views(4, 64, rd, rs, s)
     targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
-    r = pf.fit(_starts(scenes, rd, rs, s), targets, free=("rho_d", "rho_s", "shininess"), dtype=jnp.float64)
+    r = pf.fit(_starts(scenes, rd, rs, s), targets, free=("rho_d", "rho_s", "shininess"), dtype=jnp.float64, atol=0.0)
     assert r.converged, r.reason
     assert r.rmse < 0.1
     for name, truth in (("rho_d", rd), ("rho_s", rs), ("shininess", s)):
@@ -449,3 +449,38 @@ def test_auto_solver_takes_the_joint_one_for_a_small_rho_s_texture(monkeypatch):
     assert _texshine._solver(P(small), val) == "reduced"
     monkeypatch.setattr(_texshine, "SOLVER", "joint")
     assert _texshine._solver(P(big), val) == "joint"
+
+
+@pytest.mark.parametrize("rho_s", ["value", "texture"])
+def test_grey_lights_keep_one_row_per_pixel_and_the_same_fit(monkeypatch, rho_s):
+    """Grey L_s, a grey rho_s and rho_d's colours sharing one factorisation: the reduced
+    solver keeps one row of J_i per pixel for the three equal ones (`_texreduced`,
+    "Grey"). The fit is the one the three rows give: the same iterations, the same
+    texels and standard errors. Coloured L_s takes the three rows."""
+    rd, s = _albedo(16, 16, seed=2), _gloss(16, 16)
+    rs = 0.4 if rho_s == "value" else _spec(16, 16)
+    monkeypatch.setattr(_texshine, "SOLVER", "reduced")
+    grey = _texreduced.Reduced._is_grey
+    seen = []
+    monkeypatch.setattr(_texreduced.Reduced, "_is_grey", lambda self, j, d: seen.append(grey(self, j, d)) or seen[-1])
+    free = ("rho_d", "rho_s", "shininess")
+
+    def fits(scenes):
+        targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+        starts = _starts(scenes, rd, rs, s)
+        a = pf.fit(starts, targets, free=free, dtype=jnp.float64, atol=0.0)
+        with monkeypatch.context() as m:
+            m.setattr(_texreduced.Reduced, "_is_grey", lambda self, j, d: False)
+            b = pf.fit(starts, targets, free=free, dtype=jnp.float64, atol=0.0)
+        return a, b
+
+    a, b = fits(_views(4, 48, rd, rs, s))
+    assert seen and all(seen)
+    assert a.converged and a.iterations == b.iterations
+    for name in free:
+        np.testing.assert_allclose(np.asarray(a.material[name]), np.asarray(b.material[name]), rtol=1e-7, atol=1e-10)
+        np.testing.assert_allclose(np.asarray(a.standard_errors[name]), np.asarray(b.standard_errors[name]), rtol=1e-5)
+    assert _rel(a.material["shininess"], s, ~a.textures["shininess"]["undetermined_map"]) <= 1e-6
+    seen.clear()
+    fits(_views(2, 32, rd, rs, s, specular=(0.6, 0.5, 0.4)))
+    assert seen and not any(seen)

@@ -39,6 +39,17 @@ their block's (recomputed at every iteration; the highlights reach a small part
 of the texture), the rest keep their values. The damping, its floor, the step
 limits, the acceptance rule and the stopping rule are `_texshine`'s.
 
+**Grey.** When every light's `L_s` is grey and `rho_s` is grey (a value or a
+one-channel texture), $J_i$'s three colour rows of a pixel are equal; when `rho_d`'s
+colours share one factorisation ($D_c = \beta_c D_0$, $H_c = \beta_c^2 H_0$) and no
+`rho_a` value is free, the projection is the same for each colour,
+$P_c = D_c J_w H_c^{-1} J_w^T D_c = P_0$. Then one row per pixel, $\sqrt 3$ times
+the colours' row, has their $J_i^T J_i$ and $J_i^T (I - P) J_i$: the CG products,
+the preconditioner's $J_i^T J_i$ and the projection (one right-hand side, not three)
+cost a third to a half, and the steps are the same (the gradient is formed from
+the three colours' residuals). The preconditioner's fill-reducing ordering is
+computed once and kept while the active unknowns barely change (`REORDER`).
+
 **The end.** As in `_texshine`: a first stage of one `rho_s` and one shininess
 value, then every texel; after it the iterated linear unknowns (`rho_s`) are
 solved again at the final $u$ (CG solves to `FINAL_CG_RTOL`, each step kept only
@@ -49,8 +60,9 @@ at the fitted values, as `_texshine`; the free values' standard errors
 $[(J^T J)^{-1}]_{kk}$ by block elimination (a CG solve of the reduced system).
 
 **Cost** (docs/textures.md, "Error against run time"): at 8 views of 256^2 and
-256^2 textures, a rho_d and a shininess texture, most of the time is the
-constant factorisation's triangular solves (two per CG iteration); with a rho_s
+256^2 textures, a rho_d and a shininess texture, grey lights, the time is spread
+over the constant factorisation's triangular solves (one per CG iteration), the
+preconditioner's factorisations and solves, and forming $J_i$; with a rho_s
 texture the CG iterations grow (its columns lie close to rho_d's on the same
 pixels, and the unprojected preconditioner is poor there).
 """
@@ -59,6 +71,8 @@ import math
 import time
 
 import numpy as np
+
+from ._textured import _lu_solve
 
 #: Entries of J_i below this fraction of their block's largest are left out of the
 #: step's operator (not of the gradient).
@@ -76,6 +90,9 @@ FINAL_CG_RTOL = 1e-10
 FINAL_CG_MAXITER = 500
 #: ... for the free values' standard errors.
 SE_CG_RTOL = 1e-6
+#: The preconditioner's ordering is computed again when more than this fraction of
+#: the active unknowns are new to it.
+REORDER = 0.05
 #: The damping's factor down after an accepted step (up after a refused one: x 4).
 MU_DOWN = 3.0
 
@@ -168,10 +185,27 @@ class Reduced:
             self.block_of += [1] * (Kq * 4)
         self.block_of = np.asarray(self.block_of, np.int64)
         self.cols2 = np.concatenate(parts, -1) if parts else np.zeros((len(P), 3, 0), np.int64)
+        # Grey (module docstring, "Grey"): J_i's rows equal across colours and the
+        # projection the same for each; one row per pixel stands for three.
+        self.grey = self._is_grey(joint, diffuse)
+        self.c = 1 if self.grey else 3
+        if self.grey:
+            self.cols2 = np.ascontiguousarray(self.cols2[:, :1])
+            ref = diffuse.lus[0][0]
+            self.D0, self.scale0, self.lu0 = joint.D[:, ref], diffuse.scale[ref], diffuse.lus[0][1]
         self.nnz = self.cols2.shape[-1]
-        self.indptr = np.arange(3 * len(P) + 1, dtype=np.int64) * self.nnz
+        self.indptr = np.arange(self.c * len(P) + 1, dtype=np.int64) * self.nnz
         self.cg_iterations = []
+        self._rank = None  # each unknown's place in the preconditioner's ordering
         self.sizes = []  # (active unknowns, rows) per step
+
+    def _is_grey(self, joint, diffuse):
+        """Whether J_i's three colour rows of a pixel are equal (every light's L_s grey,
+        a grey rho_s) and the linear block projects each colour alike (rho_d's colours
+        share one factorisation, their factors proportional; no rho_a value)."""
+        grey_s = joint.rho_s.C == 1 and all(np.all(v.L_s == v.L_s[:, :1]) for v in joint.views)
+        return bool(grey_s and diffuse.C == 3 and len(diffuse.lus) == 1 and diffuse.lus[0][1] is not None
+                    and self.m == 0)
 
     # -- the linear block -----------------------------------------------------
     def solve_ll(self, g_tex, g_a):
@@ -221,33 +255,41 @@ class Reduced:
         """J_i's values at the pixels P, (|P|, 3, nnz), on the fixed pattern `cols2`."""
         parts = []
         SP = S[self.P]
+        if self.grey:
+            SP, Gq = SP[:, :1], Gq[:, :, :1]
         if self.s_free:
             parts.append(SP[:, :, None] * self.s_wP[:, None, :])
         if self.u_free:
             R = np.broadcast_to(np.einsum("na,nac->nc", self.s_wP, state["rho_s"][self.s_tP]), SP.shape)
             base = self.wq * np.exp(state["u"])[self.u_tq]  # (|P|, K, 4)
             v = (R[:, :, None] * Gq.transpose(0, 2, 1))[:, :, :, None] * base[:, None, :, :]  # (|P|, 3, K, 4)
-            parts.append(v.reshape(len(self.P), 3, -1))
-        return np.concatenate(parts, -1) if parts else np.zeros((len(self.P), 3, 0))
+            parts.append(v.reshape(len(self.P), self.c, -1))
+        vals = np.concatenate(parts, -1) if parts else np.zeros((len(self.P), self.c, 0))
+        return vals * math.sqrt(3) if self.grey else vals  # one row for three: the same J^T J
 
     def column_norms(self, vals):
         return np.bincount(self.cols2.ravel(), weights=(vals * vals).ravel(), minlength=self.n2)
 
     def gradient(self, vals, e):
         """J_i^T e (n2,), exact (every entry)."""
-        return np.bincount(self.cols2.ravel(), weights=(vals * e[self.P, :, None]).ravel(), minlength=self.n2)
+        eP = e[self.P]
+        if self.grey:  # the three colours' rows are vals / sqrt(3)
+            eP = eP.sum(1, keepdims=True) / math.sqrt(3)
+        return np.bincount(self.cols2.ravel(), weights=(vals * eP[:, :, None]).ravel(), minlength=self.n2)
 
     def full_matrix(self, vals):
-        """J_i, every entry, on the rows of P: CSR (3 |P|, n2)."""
+        """J_i, every entry, on the rows of P: CSR (3 |P|, n2) (grey: (|P|, n2), with
+        J_i's J^T J)."""
         import scipy.sparse as sp
 
-        return sp.csr_matrix((vals.ravel(), self.cols2.ravel(), self.indptr), shape=(3 * len(self.P), self.n2))
+        return sp.csr_matrix((vals.ravel(), self.cols2.ravel(), self.indptr), shape=(self.c * len(self.P), self.n2))
 
     def operator(self, vals, active):
         """J_i over the active unknowns on the rows it reaches: its entries below DROP
         times their block's largest left out (they change the step, not the fixed
         point: the gradient is exact). Sets the rows R and the linear block's
-        columns there, for `project_out_rows`; returns J_i as CSR (3 |R|, n_active)."""
+        columns there, for `project_out_rows`; returns J_i as CSR (3 |R|, n_active)
+        (grey: (|R|, n_active), with J_i's J^T J)."""
         import scipy.sparse as sp
 
         na = int(active.sum())
@@ -265,15 +307,20 @@ class Reduced:
         n = len(R)
         cols = self.cols2[R]
         R = self.P[R]  # (into the pixels)
-        self.R = R
+        self.R, self.active = R, active.copy()
         self.D_R, self.cols_R = self.j.D[R], self.cols[R]
         self.JwF_R = self.JwF[R]
-        return sp.csr_matrix((data.ravel(), cmap[cols].ravel(), np.arange(3 * n + 1, dtype=np.int64) * self.nnz),
-                             shape=(3 * n, na))
+        return sp.csr_matrix((data.ravel(), cmap[cols].ravel(), np.arange(self.c * n + 1, dtype=np.int64) * self.nnz),
+                             shape=(self.c * n, na))
 
     def project_out_rows(self, w):
-        """(I - P) w on the rows R, for w (|R|, 3, k) zero off R."""
+        """(I - P) w on the rows R, for w (|R|, 3, k) zero off R (grey: (|R|, 1, k),
+        each colour's rows)."""
         D, Jw = self.D_R, self.JwF_R
+        if self.grey:
+            D0 = self.D0[self.R, None]
+            x = _lu_solve(self.lu0, Jw.T @ (D0 * w[:, 0])) / self.scale0
+            return w - (D0 * (Jw @ x))[:, None, :]
         if self.d.C == 1:
             g = [Jw.T @ np.einsum("nc,nck->nk", D, w)]
         else:
@@ -334,27 +381,51 @@ class Reduced:
         over J's columns (`operator`: its rows R), by PCG: `(step, apply, precond)`;
         `precond` (from an earlier step over the same unknowns) is reused when given."""
         import scipy.sparse as sp
-        from scipy.sparse.linalg import splu
 
         JT = J.T.tocsr()
         if precond is None:
             Mp = (JT @ J).tocsc() + sp.diags(damp)
             try:
-                lu = splu(Mp, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-                precond = lu.solve
+                precond = self._factor(Mp)
             except RuntimeError:  # a singular preconditioner: Jacobi
                 dd = Mp.diagonal()
                 precond = lambda r: r / np.where(dd > 0, dd, 1.0)  # noqa: E731
         n = len(self.R)
 
         def apply(v):
-            w = (J @ v).reshape(n, 3, 1)
+            w = (J @ v).reshape(n, self.c, 1)
             return JT @ self.project_out_rows(w).ravel() + damp * v
 
         x, its = _pcg(apply, precond, g, rtol, maxiter)
         self.cg_iterations.append(its)
         self.sizes.append((J.shape[1], n))
         return x, apply, precond
+
+    def _factor(self, M):
+        """The preconditioner's solve: SuperLU (symmetric mode, no pivoting) of M. The
+        fill-reducing ordering (half the factorisation's time at 256^2) is computed once
+        and kept for the next iterates, whose active unknowns barely change: they keep
+        its order, the few new ones go last; past REORDER new ones it is computed again."""
+        from scipy.sparse.linalg import splu
+
+        opts = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        cols = np.flatnonzero(self.active)
+        rank = None if self._rank is None else self._rank[cols]
+        if rank is None or np.count_nonzero(rank == np.iinfo(np.int64).max) > REORDER * len(cols):
+            lu = splu(M, permc_spec="MMD_AT_PLUS_A", **opts)
+            if np.array_equal(lu.perm_r, lu.perm_c):
+                self._rank = np.full(self.n2, np.iinfo(np.int64).max)
+                self._rank[cols] = lu.perm_c
+            return lu.solve
+        q = np.argsort(rank, kind="stable")  # the new ones (rank max) last, in index order
+        lu = splu(M[q][:, q].tocsc(), permc_spec="NATURAL", **opts)
+
+        def solve(r):
+            x = np.empty_like(r)
+            x[q] = lu.solve(r[q])
+            return x
+
+        return solve
 
     def texels(self, x):
         """The full rho_d texels (K, C) from the solved ones."""
