@@ -329,7 +329,7 @@ def fit(
     - `max_steps`, `rtol`, `atol`: the solver's limits (defaults depend on the dtype).
       A fit of `rho_s` / `shininess` textures stops when a step lowers the RSS by less
       than `rtol` of itself or `atol` of the targets' sum of squares (defaults 1e-3
-      and 1e-12: the images then change by less than 1e-6 of their RMS; pass
+      and 1e-10: the images then change by less than 1e-5 of their RMS; pass
       `atol=0` on exact, rendered targets to go on to the rounding floor).
     - `progress`: called with `{"iteration", "t", "rmse"}` after each iteration (the
       program then reports to the host, and the history's times are measured).

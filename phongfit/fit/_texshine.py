@@ -103,14 +103,15 @@ XTOL = 1e-9
 #: The iterations stop when an accepted step lowers the RSS by less than RTOL of
 #: itself (the first stage, one rho_s and one shininess value, by STAGE1_RTOL) or by
 #: less than ATOL times the targets' sum of squares, or when the RSS is below
-#: RSS_FLOOR times that sum (1e4 times that after a refused step). ATOL = 1e-12: the
-#: step changes the images by less than 1e-6 of their RMS, below a 16-bit image's
-#: quantisation (1.5e-5) and near a float32 fit's rounding floor, where further
-#: steps on exact (rendered) targets only polish texels well past any bar (on 8
-#: views of 128^2, 64^2 textures in float32 they took 8 of 22 iterations).
+#: RSS_FLOOR times that sum (1e4 times that after a refused step). ATOL = 1e-10: the
+#: step changes the images by less than 1e-5 of their RMS, below a 16-bit image's
+#: quantisation step (1.5e-5 of full scale), where further steps on exact (rendered)
+#: targets only polish texels well past any bar (8 views of 256^2, 256^2 rho_d and
+#: shininess textures: 13 iterations, shininess 4e-6 relative RMS; 1e-12 took 19 for
+#: 3e-8). The first stage only starts the second: STAGE1_RTOL = 1e-2.
 RTOL = 1e-3
-STAGE1_RTOL = 1e-3
-ATOL = 1e-12
+STAGE1_RTOL = 1e-2
+ATOL = 1e-10
 RSS_FLOOR = 1e-18
 #: Refinement steps of the final linear solve (with its one factorisation).
 REFINE = 2
