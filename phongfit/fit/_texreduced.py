@@ -88,8 +88,9 @@ CG_MAXITER = 100
 #: ... for the final solve of the iterated linear unknowns and the standard errors.
 FINAL_CG_RTOL = 1e-10
 FINAL_CG_MAXITER = 500
-#: ... for the free values' standard errors.
-SE_CG_RTOL = 1e-6
+#: ... for the free values' standard errors (at the bar case, 8 x 256^2, their value moves
+#: by 4e-5 relative between 1e-6 and 1e-3).
+SE_CG_RTOL = 1e-4
 #: The preconditioner's ordering is computed again when more than this fraction of
 #: the active unknowns are new to it.
 REORDER = 0.05

@@ -103,6 +103,8 @@ DETERMINED = 0.05
 MAX_INFLATION = 16.0
 #: estimated with this many random probes (Hutchinson's estimator of a diagonal).
 PROBES = 32
+#: The right-hand sides one SuperLU solve takes (`_lu_solve`).
+SOLVE_COLUMNS = 8
 #: The Tikhonov term (towards the start texels) added to the solved texels' diagonal,
 #: relative to the median diagonal.
 TIKHONOV = 1e-10
@@ -494,11 +496,11 @@ class _Problem:
 
 
 def _lu_solve(lu, b):
-    """`lu.solve(b)`, a column at a time beyond a few (SuperLU's many-column solve
-    runs 3x slower per column than one column at a time, measured at 42k texels)."""
-    if b.ndim == 1 or b.shape[1] <= 4:
+    """`lu.solve(b)`, SOLVE_COLUMNS columns at a time (at 54k texels 32 columns take
+    0.32 s one at a time, 0.14 s eight at a time, 0.18 s all at once)."""
+    if b.ndim == 1 or b.shape[1] <= SOLVE_COLUMNS:
         return lu.solve(b)
-    return np.column_stack([lu.solve(np.ascontiguousarray(b[:, i])) for i in range(b.shape[1])])
+    return np.column_stack([lu.solve(b[:, i : i + SOLVE_COLUMNS]) for i in range(0, b.shape[1], SOLVE_COLUMNS)])
 
 
 def _offset(d, size):
