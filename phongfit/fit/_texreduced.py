@@ -529,14 +529,20 @@ def final_linear(red, state, quantile):
     return _state_out(red, state, x, z)
 
 
-def inverse_diagonal(red, state, names):
+def inverse_diagonal(red, state, names, quantile):
     """Unit standard errors (the square root of [(J^T J)^-1]_kk) of the free values
     `names` (rho_a in the linear block; rho_s and shininess values in the
-    iterated one), by block elimination: {name: [per channel]}."""
+    iterated one), by block elimination: {name: [per channel]}. Over the unknowns
+    `lm` takes part (the others' columns are below 1e-12 of their block's: they
+    change nothing) and every touched value."""
     S, Gq = red.specular(state)
     vals = red.jacobian(state, S, Gq)
     norms = red.column_norms(vals)
-    active = norms > 0
+    active = red.active_of(norms, quantile)
+    if red.s_free and "rho_s" in names:
+        active[: red.n_s] |= norms[: red.n_s] > 0
+    if red.u_free and "shininess" in names:
+        active[red.n_s :] |= norms[red.n_s :] > 0
     na = int(active.sum())
     pos = np.full(red.n2, -1)
     pos[active] = np.arange(na)

@@ -762,7 +762,7 @@ def _solve_reduced(prob, views, start, names, diffuse, max_steps, ts, history, t
     d_s, d_u, _ = _reduced_diagonals(red, state, cross=False)
     diag_i = {"rho_s": None if d_s is None else d_s.ravel(), "shininess": d_u}
     scalars = [n for n in names if n != "rho_d" and not isinstance(start[n], Texture)]
-    inv = tr.inverse_diagonal(red, state, scalars) if scalars else {}
+    inv = tr.inverse_diagonal(red, state, scalars, SPECULAR_QUANTILE) if scalars else {}
     prob.cg_iterations = red.cg_iterations + (red1.cg_iterations if prob1 is not None else [])
     return state, converged, reason, iterations, und, diag_i, inv
 
