@@ -505,10 +505,11 @@ def final_linear(red, state, quantile):
     """The iterated linear unknowns (rho_s) solved again at state's u, then the linear
     block exactly: reduced Gauss-Newton steps over rho_s alone (the unknowns `lm`
     takes part, a 1e-10 Tikhonov term of the 90th-percentile column norm), to
-    FINAL_CG_RTOL, each kept only when it lowers the RSS."""
+    FINAL_CG_RTOL, each kept only when it lowers the RSS. A rho_s value is left as
+    `lm` fitted it (jointly with u, to its stopping rule)."""
     S, Gq = red.specular(state)
     rss, e, x, z = red.residual(state, S)
-    if red.s_free:
+    if red.s_free and red.j.rho_s.K > 1:
         vals = red.jacobian(state, S, Gq)
         norms = red.column_norms(vals)
         active = red.active_of(norms, quantile)

@@ -313,7 +313,7 @@ class _Joint:
 
     # -- the model --------------------------------------------------------------
     def lobes(self, u):
-        s = np.einsum("qa,qa->q", self.u_weights, np.exp(u[self.u_taps]))
+        s = np.einsum("qa,qa->q", self.u_weights, np.exp(u)[self.u_taps])
         E, G = zip(*(v.lobes(s[a:b]) for v, a, b in zip(self.views, self.qoffs[:-1], self.qoffs[1:])))
         return np.concatenate(E), np.concatenate(G)
 
