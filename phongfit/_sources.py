@@ -46,6 +46,7 @@ from ._raster import in_x64, visibility_of_clip
 from ._scene import Mesh, NormalMap, OrthographicCamera, SceneError, fail
 from ._schemes import MeshRaster, PixelRaster
 from ._tangents import tangents as mesh_tangents
+from ._tangents import tangents_traced
 from ._texture import Texture, quad_table
 
 #: The largest normal map (texels) whose quad table (`_texture.quad_table`: four times
@@ -183,10 +184,10 @@ def _mesh_source(mesh: Mesh, flt, put, xp, textured: bool = False) -> MeshSource
     tangents = normal_map = quads = None
     if mesh.normal_map is not None:
         arrays = (mesh.positions, mesh.normals, mesh.uv)
-        if any(isinstance(a, jax.core.Tracer) for a in arrays):
-            fail("mesh.normal_map", "tangent frames are computed on the host: with a normal map, the vertex "
-                 "positions, normals and uv cannot be traced (the map's texels can)")
-        tangents = flt(mesh_tangents(mesh))
+        if any(isinstance(a, jax.core.Tracer) for a in arrays):  # the geometry traced: the frames in JAX
+            tangents = tangents_traced(*(flt(a) for a in arrays), faces)
+        else:
+            tangents = flt(mesh_tangents(mesh))
         normal_map = jax.tree_util.tree_map(flt, mesh.normal_map)
         h, w, _ = normal_map.shape
         if h * w <= QUAD_TEXELS:

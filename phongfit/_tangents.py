@@ -83,9 +83,56 @@ def tangents(mesh) -> Float[np.ndarray, "V 4"]:
     return np.concatenate([t, np.where(orient < 0, -1.0, 1.0)[:, None]], axis=1)
 
 
+def tangents_traced(positions, normals, uv, faces):
+    """`tangents` in JAX, for traced vertex positions, normals or uv (`jax.grad`
+    through a normal-mapped mesh's geometry): the same frames (to rounding), with
+    finite gradients everywhere. The corner angle is `atan2(|e1 x e2|, e1 . e2)`
+    (`arccos` has an infinite derivative at 0 and pi); normalising is the safe one
+    of `_numerics`. The handedness and the fallback tangent are piecewise
+    constant (no gradient), as in any MikkTSpace implementation."""
+    import jax.numpy as jnp
+
+    from ._numerics import safe_normalize, sqrt_of_square
+
+    p, n, uv, f = jnp.asarray(positions), jnp.asarray(normals), jnp.asarray(uv), jnp.asarray(faces)
+
+    def project(v, nv):
+        return safe_normalize(v - jnp.sum(v * nv, axis=-1, keepdims=True) * nv)
+
+    p0, p1, p2 = p[f[:, 0]], p[f[:, 1]], p[f[:, 2]]
+    t0, t1, t2 = uv[f[:, 0]], uv[f[:, 1]], uv[f[:, 2]]
+    d1, d2 = p1 - p0, p2 - p0
+    s1, s2 = t1 - t0, t2 - t0
+    area = s1[:, 0] * s2[:, 1] - s1[:, 1] * s2[:, 0]
+    sign = jnp.where(area > 0, 1.0, -1.0).astype(p.dtype)
+    t_face = safe_normalize(sign[:, None] * (s2[:, 1:2] * d1 - s1[:, 1:2] * d2))
+    usable = area != 0
+    acc = jnp.zeros_like(p)
+    orient = jnp.zeros(p.shape[0], p.dtype)
+    for k in range(3):
+        v = f[:, k]
+        nv = n[v]
+        e1 = project(p[f[:, (k + 2) % 3]] - p[v], nv)
+        e2 = project(p[f[:, (k + 1) % 3]] - p[v], nv)
+        cross = jnp.cross(e1, e2)
+        c = jnp.sum(e1 * e2, axis=1)
+        both = (jnp.sum(e1 * e1, axis=1) > 0) & (jnp.sum(e2 * e2, axis=1) > 0)
+        # arccos(0) = pi / 2 where an edge projects to zero, as the host's clip(0)
+        angle = jnp.where(both, jnp.arctan2(sqrt_of_square(jnp.sum(cross * cross, axis=1)), jnp.where(both, c, 1.0)),
+                          jnp.pi / 2)
+        w = jnp.where(usable, angle, 0.0)
+        acc = acc.at[v].add(w[:, None] * project(t_face, nv))
+        orient = orient.at[v].add(w * sign)
+    t = project(acc, n)
+    lost = ~jnp.any(t != 0, axis=1)
+    axis = jnp.where(jnp.abs(n[:, 0:1]) < 0.9, jnp.asarray([1.0, 0.0, 0.0], p.dtype), jnp.asarray([0.0, 1.0, 0.0], p.dtype))
+    t = jnp.where(lost[:, None], project(axis, n), t)
+    return jnp.concatenate([t, jnp.where(orient < 0, -1.0, 1.0).astype(p.dtype)[:, None]], axis=1)
+
+
 def _project(v: np.ndarray, n: np.ndarray) -> np.ndarray:
     """`v` minus its component along the unit `n`, made unit (zero stays zero)."""
     return unit_rows_np(v - np.sum(v * n, axis=1, keepdims=True) * n)
 
 
-__all__ = ["tangents"]
+__all__ = ["tangents", "tangents_traced"]

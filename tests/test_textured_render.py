@@ -196,6 +196,40 @@ def test_gradients_in_texels_and_texture_coordinates():
         check_gradients(lambda n, shading=shading: mapped(n, shading), normal, max_entries=6)
 
 
+def test_tangent_frames_in_jax_are_the_hosts_and_carry_gradients():
+    """A normal-mapped mesh whose positions, normals or uv are traced gets its tangent
+    frames from `_tangents.tangents_traced`: the host's frames to rounding (builtins,
+    and a sphere with mirrored uv and a degenerate uv triangle), and the render's
+    gradients in the positions and uv pass float64 central differences."""
+    from phongfit._tangents import tangents, tangents_traced
+
+    meshes = [pf.Scene.from_dict({**_sphere().to_dict(), "mesh": m}).mesh for m in
+              ({"builtin": "uv_sphere", "rings": 8, "segments": 16}, {"builtin": "torus"}, {"builtin": "plane"})]
+    m = meshes[0]
+    uv = np.array(m.uv)
+    uv[:, 0] = 1 - uv[:, 0]  # mirrored uv: every frame left-handed (w = -1)
+    uv[m.faces[3]] = uv[m.faces[3][0]]  # one triangle of zero uv area
+    meshes.append(pf.Mesh(m.positions, m.faces, m.normals, uv=uv))
+    for mesh in meshes:
+        host = tangents(mesh)
+        traced = np.asarray(jax.jit(tangents_traced)(mesh.positions, mesh.normals, mesh.uv, mesh.faces))
+        np.testing.assert_allclose(traced, host, rtol=0, atol=1e-12)
+    rng = np.random.default_rng(1)
+    scene = _sphere(camera={"eye": [0.3, 0.6, 3.6], "target": [0, 0, 0], "up": [0, 1, 0], "width": 12, "height": 12})
+    normal = np.tile([0.0, 0.0, 1.0], (4, 4, 1)) + rng.uniform(-0.3, 0.3, (4, 4, 3))
+    mapped = _with_mesh(scene, normal_map=Texture(normal))
+
+    def render(positions, uv, shading):
+        mesh = eqx.tree_at(lambda m: (m.positions, m.uv), mapped.mesh, (positions, uv))
+        return pf.render(mapped.replace(mesh=mesh), shading=shading)[..., :3]
+
+    uv0 = scene.mesh.uv * 0.93 + 0.0123  # off the texel centres (the lookup's kink)
+    for shading in ("phong", "gouraud"):
+        check_gradients(lambda p, t, shading=shading: render(p, t, shading), scene.mesh.positions, uv0, max_entries=6)
+    g = jax.grad(lambda p: render(p, uv0, "phong").sum())(jnp.asarray(scene.mesh.positions))
+    assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
+
+
 def test_render_under_jit_and_grad_matches_the_concrete_render():
     scene = _sphere()
     texels = np.random.default_rng(1).uniform(0.1, 0.9, (4, 8, 3))
@@ -249,8 +283,6 @@ def test_what_is_refused_in_one_line():
     scene = _with_mesh(_sphere(), normal_map=Texture(np.tile([0.0, 0.0, 1.0], (2, 2, 1))))
     with pytest.raises(pf.SceneError, match=r'^mesh.normal_map: the "flat_face" scheme has no tangent frame for a normal map'):
         pf.render(scene, shading="flat_face")
-    with pytest.raises(pf.SceneError, match=r"^mesh.normal_map: tangent frames are computed on the host"):
-        jax.grad(lambda p: pf.render(eqx.tree_at(lambda s: s.mesh.positions, scene, p))[..., 0].sum())(jnp.asarray(scene.mesh.positions))
     textured = _sphere(material={"shininess": {"texels": [[10.0]]}})
     target = np.zeros((40, 40, 3))
     with pytest.raises(pf.FitError, match=r"^material.shininess: a shininess texture is fitted beside a rho_d texture: give rho_d as a texture too"):
