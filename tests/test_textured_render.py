@@ -287,8 +287,58 @@ def test_what_is_refused_in_one_line():
     target = np.zeros((40, 40, 3))
     with pytest.raises(pf.FitError, match=r"^material.shininess: a shininess texture is fitted beside a rho_d texture: give rho_d as a texture too"):
         pf.fit(textured, target)
-    with pytest.raises(pf.FitError, match=r"^mesh.normal_map: pf.fit does not take a normal-mapped mesh yet"):
-        pf.fit(scene, target)
+
+
+def test_fit_many_fits_normal_mapped_meshes_each_with_its_own_map():
+    """Jobs whose meshes share positions, normals and faces but not their normal maps
+    are not given one another's factors (`fit._batch.geometry_key` digests the uv and
+    the map too): each job's values come back exactly."""
+    from phongfit.batch import fit_many
+
+    rng = np.random.default_rng(5)
+    base = _sphere()
+    jobs, truths = [], []
+    for k in range(2):
+        normal = np.tile([0.0, 0.0, 1.0], (8, 16, 1)) + rng.uniform(-0.4, 0.4, (8, 16, 3))
+        scene = _with_mesh(base, normal_map=Texture(normal)).replace(material={"rho_d": [0.2 + 0.3 * k, 0.5, 0.6]})
+        target = np.asarray(pf.render(scene))
+        jobs.append({"id": str(k), "scene": scene.replace(material={"rho_d": [0.3, 0.3, 0.3]}), "target": target,
+                     "free": ["rho_d"]})
+        truths.append([0.2 + 0.3 * k, 0.5, 0.6])
+    lines = fit_many(jobs, workers=0)
+    for line, truth in zip(lines, truths):
+        assert "error" not in line, line
+        np.testing.assert_allclose(line["material"]["rho_d"], truth, rtol=1e-4)
+
+
+@pytest.mark.parametrize("shading", ["phong", "gouraud"])
+def test_a_normal_mapped_mesh_is_fitted_with_its_normals(shading):
+    """pf.fit of a normal-mapped mesh takes the map's normals where the scheme shades
+    (`_model.factors_at_points`, as `_texturing` does): the material values from a
+    render are recovered exactly, and a rho_d texture from two views; the same fit
+    without the map is not exact (the map matters)."""
+    rng = np.random.default_rng(4)
+    normal = np.tile([0.0, 0.0, 1.0], (8, 16, 1)) + rng.uniform(-0.4, 0.4, (8, 16, 3))
+    scene = _with_mesh(_sphere(shading=shading), normal_map=Texture(normal))
+    target = np.asarray(pf.render(scene, dtype=jnp.float64))
+    start = scene.replace(material={"rho_d": [0.3, 0.3, 0.3], "rho_s": 0.3, "shininess": 30.0})
+    free = ("rho_d", "rho_s", "shininess")
+    r = pf.fit(start, target, free=free, dtype=jnp.float64)
+    assert r.converged and r.rmse < 1e-9
+    np.testing.assert_allclose(r.material["rho_d"], [0.5, 0.6, 0.7], rtol=1e-7)
+    assert r.material["shininess"] == pytest.approx(12.0, rel=1e-7)
+    plain = pf.fit(_with_mesh(start, normal_map=None), target, free=free, dtype=jnp.float64)
+    assert plain.rmse > 1e3 * max(r.rmse, 1e-12)
+    # a rho_d texture beside it, two views
+    albedo = rng.uniform(0.2, 0.8, (8, 16, 3))
+    views = [scene.replace(material={"rho_d": Texture(albedo)}, camera={**scene.to_dict()["camera"], "eye": eye})
+             for eye in ([0.3, 0.6, 3.6], [-2.5, 0.3, 2.6])]
+    targets = [np.asarray(pf.render(v, dtype=jnp.float64)) for v in views]
+    starts = [v.replace(material={"rho_d": Texture(np.full(albedo.shape, 0.3))}) for v in views]
+    t = pf.fit(starts, targets, free=("rho_d",), dtype=jnp.float64)
+    det = ~t.textures["rho_d"]["undetermined_map"]
+    assert det.sum() > 40
+    np.testing.assert_allclose(np.asarray(t.material["rho_d"])[det], albedo[det], rtol=1e-6)
 
 
 def test_the_command_line_renders_a_textured_scene_file(tmp_path):

@@ -40,12 +40,17 @@ def _mesh_digest(mesh) -> bytes:
     if cached is not None:
         return cached
     h = hashlib.blake2b(digest_size=16)
-    for a in (mesh.positions, mesh.normals, mesh.faces):
+    nmap = getattr(mesh, "normal_map", None)
+    arrays = [mesh.positions, mesh.normals, mesh.faces]
+    # a textured source's shading points depend on the uv and the normal map too
+    arrays += [a for a in (getattr(mesh, "uv", None), None if nmap is None else nmap.texels) if a is not None]
+    for a in arrays:
         a = np.ascontiguousarray(a)
         h.update(str((a.dtype, a.shape)).encode())
         h.update(a.tobytes())
+    h.update(b"" if nmap is None else nmap.wrap.encode())
     digest = h.digest()
-    if all(isinstance(a, np.ndarray) and not a.flags.writeable for a in (mesh.positions, mesh.normals, mesh.faces)):
+    if all(isinstance(a, np.ndarray) and not a.flags.writeable for a in arrays):
         object.__setattr__(mesh, "_digest", digest)
     return digest
 

@@ -57,8 +57,6 @@ def _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol,
         if s.material.textures:
             name = next(iter(s.material.textures))
             raise FitError(f"material.{name}: a texture is fitted by pf.fit only (fit_many fits values)")
-        if getattr(s.mesh, "normal_map", None) is not None:
-            raise FitError("mesh.normal_map: pf.fit does not take a normal-mapped mesh yet (render does)")
     for name in ("rho_d", "rho_s", "shininess"):
         if any(np.ndim(getattr(s.material, name)) >= 2 for s in scenes if name not in s.material.textures):
             raise FitError(f"material.{name}: a per-pixel map is not fitted by pf.fit (pf.photometric_stereo fits maps)")
@@ -341,6 +339,7 @@ def fit(
     keep their start values) or a number > 0, the weight of a smoothness prior on the
     `rho_d` / `rho_a` texels relative to the data (docs/textures.md, "The smoothness
     prior"): texels no view determines are then filled from their neighbours.
+    A normal-mapped mesh is fitted with the map's normals (the map is not fitted).
 
     **Returns:** a `FitResult`.
     """

@@ -29,7 +29,9 @@ import numpy as np
 from .. import _prepare
 from .._prepare import Frame, FrameProgram, to_device
 from .._scene_io import LIMITS
+from .._scene import SceneError
 from .._shading import group_order, light_terms
+from .._texturing import FLAT_FACE_NORMAL_MAP, perturb
 from .._typing import Leaf
 from ._params import FitError, Params
 
@@ -431,6 +433,13 @@ def factors_at_points(frame: Frame, sel=None):
     shape = pts.shape
     want_d = "diffuse" in spec.components
     want_s = "specular" in spec.components
+    raster = at.raster
+    if getattr(raster, "normal_map", None) is not None and (want_d or want_s):
+        # a normal-mapped mesh: its normals at the points, as the renderer takes them
+        if spec.shading == "flat_face":
+            raise SceneError(FLAT_FACE_NORMAL_MAP)
+        n = perturb(pts.n, pts.tangent, pts.uv, raster.normal_map, getattr(raster, "normal_quads", None))
+        pts = eqx.tree_at(lambda q: q.n, pts, n)
 
     def factors(light):
         cos_d, (log_x, visible), att = light_terms(pts.p, pts.n, e, light, specular_gate=spec.specular_gate)

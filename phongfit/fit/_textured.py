@@ -181,8 +181,6 @@ def _check(scenes, free, solver, truth, progress, max_steps):
         if m.rho_d.shape != first.shape or m.rho_d.wrap != first.wrap:
             raise FitError(f"material.rho_d: scene {i}'s texture is {m.rho_d.shape} ({m.rho_d.wrap}), scene 0's "
                            f"{first.shape} ({first.wrap}): a joint fit shares one texture")
-        if getattr(s.mesh, "normal_map", None) is not None:
-            raise FitError("mesh.normal_map: pf.fit does not take a normal-mapped mesh yet (render does)")
         if s.supersample != 1:
             raise FitError(f"supersample: a textured fit takes one sample per pixel, got {s.supersample}")
         if "diffuse" not in s.components or not s.lights:
