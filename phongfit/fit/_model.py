@@ -28,8 +28,8 @@ import numpy as np
 
 from .. import _prepare
 from .._prepare import Frame, FrameProgram, to_device
-from .._scene_io import LIMITS
 from .._scene import SceneError
+from .._scene_io import LIMITS
 from .._shading import group_order, light_terms
 from .._texturing import FLAT_FACE_NORMAL_MAP, perturb
 from .._typing import Leaf
