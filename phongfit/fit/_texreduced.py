@@ -72,8 +72,6 @@ import time
 
 import numpy as np
 
-from ._textured import _lu_solve
-
 #: Entries of J_i below this fraction of their block's largest are left out of the
 #: step's operator (not of the gradient).
 DROP = 1e-8
@@ -192,8 +190,8 @@ class Reduced:
         self.c = 1 if self.grey else 3
         if self.grey:
             self.cols2 = np.ascontiguousarray(self.cols2[:, :1])
-            ref = diffuse.lus[0][0]
-            self.D0, self.scale0, self.lu0 = joint.D[:, ref], diffuse.scale[ref], diffuse.lus[0][1]
+            self.ref = diffuse.lus[0][0]
+            self.D0 = joint.D[:, self.ref]
         self.nnz = self.cols2.shape[-1]
         self.indptr = np.arange(self.c * len(P) + 1, dtype=np.int64) * self.nnz
         self.cg_iterations = []
@@ -320,7 +318,7 @@ class Reduced:
         D, Jw = self.D_R, self.JwF_R
         if self.grey:
             D0 = self.D0[self.R, None]
-            x = _lu_solve(self.lu0, Jw.T @ (D0 * w[:, 0])) / self.scale0
+            x = self.d.solve_channel(self.ref, Jw.T @ (D0 * w[:, 0]))
             return w - (D0 * (Jw @ x))[:, None, :]
         if self.d.C == 1:
             g = [Jw.T @ np.einsum("nc,nck->nk", D, w)]

@@ -423,6 +423,10 @@ class _Problem:
                 off += k
         return out
 
+    def solve_channel(self, ch, rhs):
+        """`A_ch^-1 rhs` for one texel channel (its factorisation must exist)."""
+        return _lu_solve(self.lus[self.which[ch]][1], rhs) / self.scale[ch]
+
     def jt(self, x):
         """J^T x over the solved texels, one `(|F|, k)` array per texel channel, for
         x `(N, 3, k)` per-pixel, per-colour values (a grey texel sums the colours)."""
