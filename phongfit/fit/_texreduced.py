@@ -308,6 +308,8 @@ class Reduced:
         R = self.P[R]  # (into the pixels)
         self.R, self.active = R, active.copy()
         self.D_R, self.cols_R = self.j.D[R], self.cols[R]
+        if self.grey:
+            self.D0_R = self.D0[R, None]  # (once per operator, not per CG product)
         self.JwF_R = self.JwF[R]
         return sp.csr_matrix((data.ravel(), cmap[cols].ravel(), np.arange(self.c * n + 1, dtype=np.int64) * self.nnz),
                              shape=(self.c * n, na))
@@ -317,7 +319,7 @@ class Reduced:
         each colour's rows)."""
         D, Jw = self.D_R, self.JwF_R
         if self.grey:
-            D0 = self.D0[self.R, None]
+            D0 = self.D0_R
             x = self.d.solve_channel(self.ref, Jw.T @ (D0 * w[:, 0]))
             return w - (D0 * (Jw @ x))[:, None, :]
         if self.d.C == 1:
