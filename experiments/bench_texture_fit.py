@@ -57,6 +57,14 @@ process, for a paired comparison).
 
     python experiments/bench_texture_fit.py --free-textures rho_d,shininess --configs 8x256x256
     python experiments/bench_texture_fit.py --free-textures rho_d,rho_s,shininess --configs 8x128x64 --solver reduced,joint
+
+`--ambient-texture` and `--smoothness LAM` go with `--free-textures` too: a free
+rho_a texture beside the specular ones (each camera's three lights one at a time,
+24 images for 8 cameras), and the prior on rho_d and rho_a (one fit with it; the
+filled texels' error against the truth is printed):
+
+    python experiments/bench_texture_fit.py --free-textures rho_d,shininess --ambient-texture --configs 8x128x64,8x256x256
+    python experiments/bench_texture_fit.py --free-textures rho_d,shininess --ambient-texture --smoothness 1e-4 --configs 8x256x256
 """
 
 import argparse
@@ -124,10 +132,13 @@ def views(pf, n, size, tex, lights=1, extra=None):
     return out
 
 
-def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True, solver="auto", atol=None):
+def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True, solver="auto", atol=None, ambient=False,
+                 smoothness=None):
     """`--free-textures`: rho_d and the textured ones of rho_s / shininess, from three
     lights per view; every texel error on the determined texels of its parameter.
-    `solver`: `_texshine.SOLVER` for this run ("auto", "reduced" or "joint")."""
+    `solver`: `_texshine.SOLVER` for this run ("auto", "reduced" or "joint").
+    `ambient`: rho_a a free texture too (`ambient_texels`), each view under its three
+    lights one at a time (`one_light_each`). `smoothness`: `texture_smoothness`."""
     from phongfit._texture import Texture
     from phongfit.fit import _texshine
 
@@ -139,17 +150,22 @@ def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True, solver=
     if "shininess" in names:
         truth["shininess"] = gloss(tex_side, tex_side)
     scenes = views(pf, n_views, size, truth["rho_d"], lights=3, extra={k: v for k, v in truth.items() if k != "rho_d"})
+    if ambient:
+        truth["rho_a"] = ambient_texels(tex_side, tex_side)
+        scenes = [sc.replace(material={"rho_a": Texture(truth["rho_a"])}) for sc in one_light_each(pf, scenes)]
     t0 = time.perf_counter()
     targets = [np.asarray(pf.render(sc, dtype=np.float64)) for sc in scenes]
     render_seconds = time.perf_counter() - t0
-    start = {"rho_d": 0.3, "rho_s": 0.1, "shininess": 30.0}
+    start = {"rho_d": 0.3, "rho_s": 0.1, "shininess": 30.0} | ({"rho_a": 0.1} if ambient else {})
     mat = {k: (Texture(np.full(truth[k].shape, v)) if k in truth else v) for k, v in start.items()}
     starts = [sc.replace(material=mat) for sc in scenes]
-    free = ("rho_d", "rho_s", "shininess")
-    first = r = pf.fit(starts, targets, free=free, dtype=dtype, atol=atol)
+    free = ("rho_d", "rho_s", "shininess") + (("rho_a",) if ambient else ())
+    kw = dict(free=free, dtype=dtype, atol=atol, texture_smoothness=smoothness)
+    first = r = pf.fit(starts, targets, **kw)
     if repeat:
-        r = pf.fit(starts, targets, free=free, dtype=dtype, atol=atol)
-    row = {"targets": "phongfit", "solver": solver, "atol": _texshine.ATOL if atol is None else atol, "free_textures": list(truth), "views": n_views, "size": size, "texture": tex_side,
+        r = pf.fit(starts, targets, **kw)
+    row = {"targets": "phongfit", "solver": solver, "atol": _texshine.ATOL if atol is None else atol, "free_textures": list(truth),
+           "images": len(scenes), "smoothness": smoothness, "views": n_views, "size": size, "texture": tex_side,
            "dtype": np.dtype(dtype).name, "render_seconds": render_seconds, "image_rmse": r.rmse, "converged": r.converged,
            "iterations": r.iterations, "rtol": _texshine.RTOL, "fit_seconds": r.fit_seconds, "raster_seconds": r.raster_seconds,
            "compile_seconds_first_call": first.compile_seconds,
@@ -160,6 +176,8 @@ def run_specular(pf, n_views, size, tex_side, dtype, names, repeat=True, solver=
         fitted = np.asarray(r.material[k])
         row[k] = {"texel_rel_rms": float(np.sqrt(np.sum((fitted - t)[det] ** 2) / np.sum(t[det] ** 2))),
                   "determined": int(det.sum()), "texels": int(det.size)}
+        if smoothness is not None and k in ("rho_d", "rho_a") and (~det).any():  # the filled texels against the truth
+            row[k]["filled_rel_rms"] = float(np.sqrt(np.sum((fitted - t)[~det] ** 2) / np.sum(t[~det] ** 2)))
     for k in ("rho_s", "shininess"):
         if k not in truth:
             row[k] = {"value": r.material[k]}
@@ -326,16 +344,18 @@ def main(argv=None):
             ap.error("--solver: auto, reduced, joint, or a comma list of them")
         atols = [None if a.strip() == "default" else float(a) for a in args.atol.split(",")]
         for (n_views, size, tex), solver, atol in ((c, s, a) for c in configs for s in solvers for a in atols):
-            row = run_specular(pf, n_views, size, tex, args.dtype, names, solver=solver, atol=atol)
+            row = run_specular(pf, n_views, size, tex, args.dtype, names, solver=solver, atol=atol, ambient=args.ambient_texture,
+                               smoothness=args.smoothness)
             rows.append(row)
             errs = ", ".join(f"{k} {row[k]['texel_rel_rms']:.2e} ({row[k]['determined']}/{row[k]['texels']} determined)"
-                             for k in names)
+                             for k in names + (["rho_a"] if args.ambient_texture else []))
             print(f"{solver}, atol {row['atol']:g}: {n_views} views {size}^2, textures {tex}^2: texel rel RMS {errs}; image RMSE {row['image_rmse']:.2e}, "
                   f"{row['iterations']} iterations, fit {row['fit_seconds']:.2f} s + raster {row['raster_seconds']:.2f} s "
                   f"(first call's compile {row['compile_seconds_first_call']:.2f} s), converged {row['converged']}, "
                   f"peak RSS {row['peak_rss_mib']:.0f} MiB, load {os.getloadavg()[0]:.1f}", flush=True)
         args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / f"results_{'_'.join(names)}.json").write_text(json.dumps({"seed": SEED, "load": os.getloadavg(), "rows": rows}, indent=1))
+        extra = ("_ambient" if args.ambient_texture else "") + (f"_smooth{args.smoothness:g}" if args.smoothness is not None else "")
+        (args.out / f"results_{'_'.join(names)}{extra}.json").write_text(json.dumps({"seed": SEED, "load": os.getloadavg(), "rows": rows}, indent=1))
         return rows
     if args.mitsuba and args.ambient_texture:
         ap.error("--ambient-texture with --mitsuba: not measured (phongfit's renders only)")

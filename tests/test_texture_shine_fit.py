@@ -37,9 +37,11 @@ def _spec(h, w, channels=1, seed=3):
     return (0.3 + 0.2 * _albedo(h, w, seed))[..., :channels]
 
 
-def _views(n, size, rho_d, rho_s, shininess, *, lights=3, shading="phong", colour=(0.5, 0.5, 0.5), specular=(0.6, 0.6, 0.6)):
+def _views(n, size, rho_d, rho_s, shininess, *, lights=3, shading="phong", colour=(0.5, 0.5, 0.5), specular=(0.6, 0.6, 0.6),
+           rho_a=None, ambient=0.03):
     """n views of a textured uv sphere, each lit by `lights` point lights spread around
-    its camera (so that the highlights cover much of the texture)."""
+    its camera (so that the highlights cover much of the texture); `rho_a`: a rho_a
+    texture's texels (else the value 0.2)."""
     out = []
     for k in range(n):
         a = 2 * np.pi * k / n
@@ -47,12 +49,14 @@ def _views(n, size, rho_d, rho_s, shininess, *, lights=3, shading="phong", colou
         ls = []
         for j in range(lights):
             b = a + (j - (lights - 1) / 2) * 0.6
-            ls.append({"type": "point", "position": [4 * np.sin(b), 1.5 * (j - 1), 4 * np.cos(b)], "L_a": [0.03] * 3,
+            ls.append({"type": "point", "position": [4 * np.sin(b), 1.5 * (j - 1), 4 * np.cos(b)], "L_a": [ambient] * 3,
                        "L_d": list(colour), "L_s": list(specular)})
         d = {"mesh": {"builtin": "uv_sphere", "rings": 16, "segments": 32},
              "camera": {"eye": eye, "target": [0, 0, 0], "up": [0, 1, 0], "width": size, "height": size, "fov_y": 40},
              "lights": ls, "material": {"rho_a": 0.2, "rho_d": 0.5, "rho_s": 0.4, "shininess": 20.0}, "shading": shading}
         mat = {"rho_d": Texture(rho_d)}
+        if rho_a is not None:
+            mat["rho_a"] = Texture(rho_a)
         for name, v in (("rho_s", rho_s), ("shininess", shininess)):
             mat[name] = Texture(v) if np.ndim(v) == 3 else v
         out.append(pf.Scene.from_dict(d).replace(material=mat))
@@ -322,8 +326,6 @@ def test_what_a_specular_texture_fit_refuses_in_one_line(shiny):
         pf.fit(sc.replace(components=["ambient", "diffuse"]), tg)
     with pytest.raises(pf.FitError, match=r"^free: rho_s: the scenes' components leave its term out$"):
         pf.fit(sc.replace(components=["ambient", "diffuse"]), tg, free=("rho_d", "rho_s", "shininess"))
-    with pytest.raises(pf.FitError, match=r"^material.rho_a: pf.fit does not fit a rho_a texture"):
-        pf.fit(sc.replace(material={"rho_a": Texture(np.full((4, 4, 1), 0.2))}), tg)
 
 
 def test_save_writes_the_specular_textures_and_a_scene_that_renders_the_fit(shiny, tmp_path):
@@ -484,3 +486,108 @@ def test_grey_lights_keep_one_row_per_pixel_and_the_same_fit(monkeypatch, rho_s)
     seen.clear()
     fits(_views(2, 32, rd, rs, s, specular=(0.6, 0.5, 0.4)))
     assert seen and not any(seen)
+
+
+def _ambient_case(rho_s, n=4):
+    """A rho_a texture (8 x 12, another size than rho_d's 16^2) beside textured rho_d,
+    shininess and rho_s (a value or a texture): n cameras, each under three lights one
+    at a time (one scene each) and a strong ambient light, so that ambient and
+    diffuse separate where a texel's diffuse factor varies over its scenes."""
+    rd, ra, s = _albedo(16, 16, seed=4), 0.3 + 0.2 * _albedo(8, 12, seed=5), _gloss(16, 16)
+    rs = _spec(16, 16) if rho_s == "texture" else 0.4
+    scenes = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        eye = np.array([3.2 * np.sin(a), 0.8 * np.cos(3 * a), 3.2 * np.cos(a)])
+        side = np.cross(eye, [0.0, 1.0, 0.0])
+        side /= np.linalg.norm(side)
+        for pos in (eye * 0.8 + side * 3, eye * 0.8 + [0, 3.0, 0], eye * 0.8 - side * 3 + [0, -1.5, 0]):
+            d = {"mesh": {"builtin": "uv_sphere", "rings": 16, "segments": 32},
+                 "camera": {"eye": eye.tolist(), "target": [0, 0, 0], "up": [0, 1, 0], "width": 48, "height": 48, "fov_y": 40},
+                 "lights": [{"type": "point", "position": pos.tolist(), "L_a": [0.3] * 3, "L_d": [0.7] * 3, "L_s": [0.6] * 3}],
+                 "material": {"rho_a": 0.2, "rho_d": 0.5, "rho_s": 0.4, "shininess": 20.0}}
+            mat = {"rho_d": Texture(rd), "rho_a": Texture(ra), "shininess": Texture(s),
+                   "rho_s": Texture(rs) if rho_s == "texture" else rs}
+            scenes.append(pf.Scene.from_dict(d).replace(material=mat))
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    starts = [sc.replace(material={"rho_a": Texture(np.full(ra.shape, 0.1))}) for sc in _starts(scenes, rd, rs, s)]
+    return {"rho_d": rd, "rho_a": ra, "rho_s": rs, "shininess": s}, starts, targets
+
+
+@pytest.mark.parametrize(("solver", "rho_s", "dtype"), [("reduced", "value", jnp.float64), ("joint", "value", jnp.float64),
+                                                       ("auto", "texture", jnp.float64), ("reduced", "value", jnp.float32)],
+                         ids=["reduced", "joint", "auto-rho_s-texture", "reduced-f32"])
+def test_a_rho_a_texture_is_fitted_beside_the_specular_textures(solver, rho_s, dtype, monkeypatch):
+    """rho_a's texels are linear unknowns beside rho_d's (`_textured._Linear`'s joint
+    normal equations, eliminated by the reduced solver; a block of the joint one):
+    every texture's determined texels recovered from exact targets, the undetermined
+    ones kept at their start, with inf standard errors."""
+    monkeypatch.setattr(_texshine, "SOLVER", solver)
+    truth, starts, targets = _ambient_case(rho_s)
+    r = pf.fit(starts, targets, dtype=dtype, atol=0.0)
+    assert r.converged, r.reason
+    tol = 1e-6 if dtype == jnp.float64 else 2e-3
+    start = {"rho_d": 0.3, "rho_a": 0.1, "rho_s": 0.1, "shininess": 30.0}
+    names = ("rho_d", "rho_a", "shininess") + (("rho_s",) if rho_s == "texture" else ())
+    assert set(r.textures) == set(names)
+    for name in names:
+        und = r.textures[name]["undetermined_map"]
+        fitted = np.asarray(r.material[name])
+        assert fitted.shape == truth[name].shape and (~und).sum() > 0.15 * und.size, name
+        assert _rel(fitted, truth[name], ~und) <= tol, name
+        np.testing.assert_array_equal(fitted[und], start[name])
+        se = np.asarray(r.standard_errors[name])
+        assert np.all(np.isfinite(se[~und])) and np.all(np.isinf(se[und])), name
+    assert r.textures["rho_a"]["undetermined"] > 0
+    if rho_s == "value":
+        assert abs(r.material["rho_s"] / 0.4 - 1) <= tol
+    json.dumps(r.to_dict())
+
+
+def test_the_smoothness_prior_beside_the_specular_textures_fills_rho_d_and_rho_a(monkeypatch):
+    """`texture_smoothness` beside a shininess texture: the prior on the rho_d and
+    rho_a textures (the reduced solver: its penalty in the objective), the texels the
+    views determine close to the fit without it, the undetermined ones filled from
+    their neighbours (not left at the start), the shininess texels as without it."""
+    truth, starts, targets = _ambient_case("value")
+    plain = pf.fit(starts, targets, dtype=jnp.float64)
+    r = pf.fit(starts, targets, dtype=jnp.float64, texture_smoothness=1e-5)
+    assert r.converged, r.reason
+    for name, start in (("rho_d", 0.3), ("rho_a", 0.1)):
+        info = r.textures[name]
+        und = info["undetermined_map"]
+        np.testing.assert_array_equal(und, plain.textures[name]["undetermined_map"])
+        assert info["smoothness"] == 1e-5 and info["filled"] == int(und.sum()) > 0
+        a = np.asarray(r.material[name])
+        assert 0 < _rel(a, np.asarray(plain.material[name]), ~und) < 1e-3, name
+        assert np.all(np.isfinite(a)) and a[und].min() >= 0 and a[und].max() <= 1.2
+        assert np.abs(a[und] - start).max() > 0.05, name  # filled: not the start
+        assert any(w.startswith(f"{name}: ") and "filled from their neighbours" in w for w in r.warnings)
+    und_s = r.textures["shininess"]["undetermined_map"]
+    assert _rel(r.material["shininess"], truth["shininess"], ~und_s) < 1e-2
+    monkeypatch.setattr(_texshine, "SOLVER", "joint")
+    with pytest.raises(pf.FitError, match=r"^texture_smoothness: beside rho_s / shininess textures the prior is taken by the reduced"):
+        pf.fit(starts, targets, texture_smoothness=1e-5)
+
+
+def test_the_prior_beside_a_one_texel_shininess_texture_is_the_prior_beside_its_value():
+    """A 1 x 1 shininess texture is a shininess value. With the smoothness prior the
+    specular-texture path (LM on u, the prior's penalty in its objective) and the
+    value's path (`_textured`: variable projection over u, Brent) minimise one
+    objective, and agree (the objective without the penalty moves rho_s and s by 2e-5
+    here)."""
+    truth, starts, _ = _ambient_case("value")
+    scenes = [sc.replace(material={"rho_d": Texture(truth["rho_d"]), "rho_a": Texture(truth["rho_a"]), "shininess": 20.0,
+                                   "rho_s": 0.4}) for sc in starts]
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    value = pf.fit([sc.replace(material={"shininess": 30.0}) for sc in starts], targets, dtype=jnp.float64,
+                   texture_smoothness=1e-2)
+    texture = pf.fit([sc.replace(material={"shininess": Texture(np.full((1, 1, 1), 30.0))}) for sc in starts], targets,
+                     dtype=jnp.float64, texture_smoothness=1e-2, atol=0.0)
+    assert value.converged and texture.converged
+    s = float(np.asarray(texture.material["shininess"]).ravel()[0])
+    assert abs(s / value.material["shininess"] - 1) < 1e-6 and abs(s / 20 - 1) > 1e-4  # (the prior's bias)
+    assert abs(texture.material["rho_s"] / value.material["rho_s"] - 1) < 1e-6
+    for name in ("rho_d", "rho_a"):
+        a, b = np.asarray(texture.material[name]), np.asarray(value.material[name])
+        assert _rel(a, b, np.ones(a.shape[:2], bool)) < 1e-6, name

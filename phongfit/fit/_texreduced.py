@@ -12,7 +12,13 @@ and a free `rho_a` value. Its normal matrix $H_{ll}$ is the 9-point stencil of
 `_textured._Problem`, factored once per channel (SuperLU, float64; channels with
 proportional diffuse factors share one factorisation) with `_textured`'s
 Tikhonov term, and a free `rho_a` by its small Schur complement: $H_{ll}^{-1}$ is
-a few triangular solves, the same for every iteration. The *iterated block* $i$
+a few triangular solves, the same for every iteration (`_ChannelTexels`). With a
+free `rho_a` texture or the smoothness prior the texels are `_textured._Linear`'s
+(`_JointTexels`: rho_d's and rho_a's in one sparse $J_l$, their $J_l^T J_l$ plus
+the prior $\lambda L$ factored once). The prior's rows do not involve the
+iterated block, so the step below keeps its form with
+$H_{ll} = J_l^T J_l + \lambda L$; the objective is then the RSS plus the penalty
+$x^T \lambda L x$ at the linear block's solve. The *iterated block* $i$
 is the rest: the `rho_s` texels or value (when free) and $u = \log s$ per
 shininess texel (or one $u$ for a value). Its columns are
 $\partial I_{pc}/\partial \rho_{s,k} = S_{pc}\, w_{pa}$ and
@@ -123,9 +129,115 @@ def _pcg(apply, precond, b, rtol, maxiter):
     return x, maxiter
 
 
+class _ChannelTexels:
+    """The linear block's texels as `_textured._Problem` solves them: the rho_d texels
+    some pixel touches, one array per texel channel (`_textured._Problem.F`)."""
+
+    def __init__(self, d, D):
+        self.d, self.D = d, D
+        self.JwF = d.Jw[:, d.F].tocsr()
+        self.held_part = d.held_part
+        self.tikhonov = [d.lam[ch] * d.t0F[:, ch] for ch in range(d.C)]
+
+    def jt(self, w):
+        """J_tex^T w for w (N, 3, k): one (|F|, k) array per texel channel."""
+        return self.d.jt(w)
+
+    def solve(self, g):
+        return self.d.solve_channels(g)
+
+    def zeros(self, k):
+        return [np.zeros((len(self.d.F), k)) for _ in range(self.d.C)]
+
+    def image(self, x, D=None, Jw=None):
+        """J_tex x at the pixels (N, 3, k) (or at the rows whose D and Jw are given)."""
+        D = self.D if D is None else D
+        Jw = self.JwF if Jw is None else Jw
+        if self.d.C == 1:
+            return D[:, :, None] * (Jw @ x[0])[:, None, :]
+        return np.stack([D[:, c, None] * (Jw @ x[c]) for c in range(3)], 1)
+
+    def rows(self, R):
+        """J_tex on the pixels R: `(jt, image)` for w (|R|, 3, k)."""
+        D, Jw = self.D[R], self.JwF[R]
+
+        def jt(w):
+            if self.d.C == 1:
+                return [Jw.T @ np.einsum("nc,nck->nk", D, w)]
+            return [Jw.T @ (D[:, c, None] * w[:, c]) for c in range(3)]
+
+        return jt, lambda x: self.image(x, D, Jw)
+
+    def penalty(self, x):
+        return 0.0
+
+    def texels(self, x):
+        """{"rho_d": the full texels (K, C)} from the solved ones."""
+        t = self.d.t0.copy()
+        for ch in range(self.d.C):
+            t[self.d.F, ch] = x[ch]
+        return {"rho_d": t}
+
+
+class _JointTexels:
+    """The linear block's texels as `_textured._Linear` solves them: rho_d's and a
+    free textured rho_a's jointly (and the smoothness prior, when given), as one
+    array over its solved unknowns (`_Linear.S_cols`)."""
+
+    def __init__(self, lin):
+        self.lin, self.N = lin, lin.N
+        self.S = lin.S_cols
+        self.JS = lin.J[:, self.S].tocsr()
+        self.JST = self.JS.T.tocsr()
+        self.held_part = lin.held_part
+        self.tikhonov = [lin.lam[self.S] * lin.x0[self.S]]
+        import scipy.sparse as sp
+
+        self.prior = None
+        if lin.smoothness is not None:  # (every unknown solved: S is all of them)
+            self.prior = sp.csr_matrix(lin.prior)[self.S][:, self.S]
+
+    def jt(self, w):
+        return [self.JST @ np.moveaxis(w, 1, 0).reshape((3 * len(w),) + w.shape[2:])]
+
+    def solve(self, g):
+        full = np.zeros((self.lin.n,) + g[0].shape[1:])
+        full[self.S] = g[0]
+        return [self.lin.solve_groups(full)[self.S]]
+
+    def zeros(self, k):
+        return [np.zeros((len(self.S), k))]
+
+    def image(self, x):
+        return np.moveaxis((self.JS @ x[0]).reshape(3, self.N, -1), 0, 1)
+
+    def rows(self, R):
+        n = len(R)
+        JR = self.JS[np.concatenate([c * self.N + R for c in range(3)])]
+        JRT = JR.T.tocsr()
+
+        def jt(w):
+            return [JRT @ np.moveaxis(w, 1, 0).reshape(3 * n, -1)]
+
+        return jt, lambda x: np.moveaxis((JR @ x[0]).reshape(3, n, -1), 0, 1)
+
+    def penalty(self, x):
+        """The prior's share of the objective, x^T P x (0 without a prior)."""
+        if self.prior is None:
+            return 0.0
+        v = x[0].reshape(len(self.S), -1)[:, 0]
+        return float(v @ (self.prior @ v))
+
+    def texels(self, x):
+        t = self.lin.x0.copy()
+        t[self.S] = x[0].reshape(len(self.S))
+        return {b.name: self.lin.texels(t, i) for i, b in enumerate(self.lin.blocks)}
+
+
 class Reduced:
-    """The linear block of a `_texshine._Joint` eliminated with `_textured._Problem`'s
-    factorisations (module docstring). `free`: the fit's free names."""
+    """The linear block of a `_texshine._Joint` eliminated with the factorisations of
+    `_textured._Problem` (rho_d) or `_textured._Linear` (rho_d and a textured rho_a,
+    the smoothness prior) (module docstring). `free`: the fit's free names."""
 
     def __init__(self, joint, diffuse, free):
         self.j, self.d = joint, diffuse
@@ -134,7 +246,7 @@ class Reduced:
         start = joint.start
         # The linear block's free values (rho_a), as columns (N, 3, m).
         cols = []
-        if "rho_a" in free:
+        if "rho_a" in free and "rho_a" not in getattr(diffuse, "names", ()):  # (a rho_a texture: in the texels)
             if np.ndim(start["rho_a"]) == 0:
                 cols.append(A)
             else:
@@ -143,19 +255,17 @@ class Reduced:
                     z[:, c] = A[:, c]
                     cols.append(z)
         self.m = len(cols)
-        self.rho_a_scalar = "rho_a" in free and np.ndim(start["rho_a"]) == 0
+        self.rho_a_scalar = self.m == 1
         self.cols = np.stack(cols, -1) if cols else np.zeros((N, 3, 0))
-        self.JwF = diffuse.Jw[:, diffuse.F].tocsr()
-        self.B = diffuse.jt(self.cols)
-        self.Y = diffuse.solve_channels(self.B) if self.m else None
+        self.T = _JointTexels(diffuse) if hasattr(diffuse, "blocks") else _ChannelTexels(diffuse, joint.D)
+        self.B = self.T.jt(self.cols)
+        self.Y = self.T.solve(self.B) if self.m else None
         if self.m:
             Sa = np.einsum("ncm,nck->mk", self.cols, self.cols) - sum(b.T @ y for b, y in zip(self.B, self.Y))
             self.Sa_inv = np.linalg.inv(Sa)
-        base = joint.y - diffuse.held_part
-        if joint.rho_a_fixed is not None:
-            base = base - A * joint.rho_a_fixed
+        base = joint.y - self.T.held_part - joint.ambient_fixed
         self.base = base
-        self.g_base = [x[:, 0] + diffuse.lam[ch] * diffuse.t0F[:, ch] for ch, x in enumerate(diffuse.jt(base[:, :, None]))]
+        self.g_base = [x[:, 0] + tk for x, tk in zip(self.T.jt(base[:, :, None]), self.T.tikhonov)]
         self.a_base = np.einsum("ncm,nc->m", self.cols, base)
         # The iterated block: rho_s (when free) then u (when free); a fixed pattern.
         rs = joint.rho_s
@@ -203,13 +313,13 @@ class Reduced:
         a grey rho_s) and the linear block projects each colour alike (rho_d's colours
         share one factorisation, their factors proportional; no rho_a value)."""
         grey_s = joint.rho_s.C == 1 and all(np.all(v.L_s == v.L_s[:, :1]) for v in joint.views)
-        return bool(grey_s and diffuse.C == 3 and len(diffuse.lus) == 1 and diffuse.lus[0][1] is not None
+        return bool(grey_s and isinstance(self.T, _ChannelTexels) and diffuse.C == 3 and len(diffuse.lus) == 1 and diffuse.lus[0][1] is not None
                     and self.m == 0)
 
     # -- the linear block -----------------------------------------------------
     def solve_ll(self, g_tex, g_a):
         """H_ll^-1 [g_tex; g_a]: texels (one (|F|, k) array per texel channel), values (m, k)."""
-        x = self.d.solve_channels(g_tex)
+        x = self.T.solve(g_tex)
         if not self.m:
             return x, np.zeros((0,) + g_tex[0].shape[1:])
         z = self.Sa_inv @ (g_a - sum(b.T @ xc for b, xc in zip(self.B, x)))
@@ -217,18 +327,14 @@ class Reduced:
 
     def image_ll(self, x, z):
         """J_l [x; z] at the pixels, (N, 3, k)."""
-        D = self.j.D
-        if self.d.C == 1:
-            out = D[:, :, None] * (self.JwF @ x[0])[:, None, :]
-        else:
-            out = np.stack([D[:, c, None] * (self.JwF @ x[c]) for c in range(3)], 1)
+        out = self.T.image(x)
         if self.m:
             out = out + np.einsum("ncm,mk->nck", self.cols, z)
         return out
 
     def project_out(self, w):
         """(I - P) w for w (N, 3, k)."""
-        x, z = self.solve_ll(self.d.jt(w), np.einsum("ncm,nck->mk", self.cols, w))
+        x, z = self.solve_ll(self.T.jt(w), np.einsum("ncm,nck->mk", self.cols, w))
         return w - self.image_ll(x, z)
 
     # -- the iterated block ---------------------------------------------------
@@ -239,16 +345,17 @@ class Reduced:
         return self.j.specular(E), G[self.qP]
 
     def residual(self, state, S=None):
-        """The linear block solved exactly at state's iterated unknowns: `(rss, e =
-        y - model (N, 3), texels (list per channel, (|F|,)), values (m,))`."""
+        """The linear block solved exactly at state's iterated unknowns: `(objective, e =
+        y - model (N, 3), texels (list, `T`'s), values (m,))`; the objective is the
+        RSS plus the smoothness prior's penalty, when there is one."""
         if S is None:
             S = self.specular(state)[0]
         spec = S * np.broadcast_to(self.j.rho_s.sample(state["rho_s"]), S.shape)
-        g = [gb - x[:, 0] for gb, x in zip(self.g_base, self.d.jt(spec[:, :, None]))]
+        g = [gb - x[:, 0] for gb, x in zip(self.g_base, self.T.jt(spec[:, :, None]))]
         ga = self.a_base - np.einsum("ncm,nc->m", self.cols, spec)
         x, z = self.solve_ll([gc[:, None] for gc in g], ga[:, None])
         e = self.base - spec - self.image_ll(x, z)[:, :, 0]
-        return float(np.sum(e * e)), e, [xc[:, 0] for xc in x], z[:, 0]
+        return float(np.sum(e * e)) + self.T.penalty(x), e, [xc[:, 0] for xc in x], z[:, 0]
 
     def jacobian(self, state, S, Gq):
         """J_i's values at the pixels P, (|P|, 3, nnz), on the fixed pattern `cols2`."""
@@ -307,30 +414,24 @@ class Reduced:
         cols = self.cols2[R]
         R = self.P[R]  # (into the pixels)
         self.R, self.active = R, active.copy()
-        self.D_R, self.cols_R = self.j.D[R], self.cols[R]
+        self.cols_R = self.cols[R]
         if self.grey:
             self.D0_R = self.D0[R, None]  # (once per operator, not per CG product)
-        self.JwF_R = self.JwF[R]
+            self.JwF_R = self.T.JwF[R]
+        else:
+            self.jt_R, self.image_R = self.T.rows(R)
         return sp.csr_matrix((data.ravel(), cmap[cols].ravel(), np.arange(self.c * n + 1, dtype=np.int64) * self.nnz),
                              shape=(self.c * n, na))
 
     def project_out_rows(self, w):
         """(I - P) w on the rows R, for w (|R|, 3, k) zero off R (grey: (|R|, 1, k),
         each colour's rows)."""
-        D, Jw = self.D_R, self.JwF_R
         if self.grey:
-            D0 = self.D0_R
+            D0, Jw = self.D0_R, self.JwF_R
             x = self.d.solve_channel(self.ref, Jw.T @ (D0 * w[:, 0]))
             return w - (D0 * (Jw @ x))[:, None, :]
-        if self.d.C == 1:
-            g = [Jw.T @ np.einsum("nc,nck->nk", D, w)]
-        else:
-            g = [Jw.T @ (D[:, c, None] * w[:, c]) for c in range(3)]
-        x, z = self.solve_ll(g, np.einsum("ncm,nck->mk", self.cols_R, w))
-        if self.d.C == 1:
-            out = D[:, :, None] * (Jw @ x[0])[:, None, :]
-        else:
-            out = np.stack([D[:, c, None] * (Jw @ x[c]) for c in range(3)], 1)
+        x, z = self.solve_ll(self.jt_R(w), np.einsum("ncm,nck->mk", self.cols_R, w))
+        out = self.image_R(x)
         if self.m:
             out = out + np.einsum("ncm,mk->nck", self.cols_R, z)
         return w - out
@@ -428,18 +529,12 @@ class Reduced:
 
         return solve
 
-    def texels(self, x):
-        """The full rho_d texels (K, C) from the solved ones."""
-        t = self.d.t0.copy()
-        for ch in range(self.d.C):
-            t[self.d.F, ch] = x[ch]
-        return t
 
 
 def _state_out(red, state, x, z):
     """The _Joint state of an iterated state and its linear solve."""
     out = dict(state)
-    out["rho_d"] = red.texels(x)
+    out.update(red.T.texels(x))
     if red.m:
         out["rho_a"] = z.reshape(1, -1) if not red.rho_a_scalar else z.reshape(1, 1)
     return out
@@ -567,7 +662,7 @@ def inverse_diagonal(red, state, names, quantile):
         for a in range(red.m):
             ea = np.zeros((red.m, 1))
             ea[a] = 1.0
-            x, z = red.solve_ll([np.zeros((len(red.d.F), 1)) for _ in range(red.d.C)], ea)
+            x, z = red.solve_ll(red.T.zeros(1), ea)
             v = float(z[a, 0])
             if na:
                 b = JT @ red.image_ll(x, z)[red.R].ravel()

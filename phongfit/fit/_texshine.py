@@ -27,10 +27,16 @@ sampled at the *point's* texture coordinates (`_texturing`: the lighting factors
 are computed where the scheme computes them; the reflectances are sampled per
 fragment). $u = \log s$ per texel, as the fitter fits log-shininess everywhere.
 
-**Unknowns**: the texels of `rho_d` and of a free textured `rho_s` (1 or 3
-channels), the log-shininess texels, and the free values (`rho_a`, a `rho_s` or
-`shininess` value: each a 1x1 "texture" whose one tap has weight 1). Given $u$ the
-image is linear in all but $u$.
+**Unknowns**: the texels of `rho_d`, of a free textured `rho_a` (sampled per
+fragment like `rho_d`, times the ambient factor $A_c$; its own size and wrap) and
+of a free textured `rho_s` (1 or 3 channels), the log-shininess texels, and the
+free values (`rho_a`, a `rho_s` or `shininess` value: each a 1x1 "texture" whose
+one tap has weight 1). Given $u$ the image is linear in all but $u$. A fixed
+`rho_a` (a value or a texture) is its share of the image, `_Joint.ambient_fixed`.
+
+**The smoothness prior** (`texture_smoothness`) on the `rho_d` and `rho_a`
+textures is the reduced solver's (`_texreduced`: the linear block's normal
+equations gain it, `_textured._Linear`); the joint one refuses it.
 
 **Why a joint LM, not alternation**: `rho_s` sets a highlight's height and $u$ its
 width at the same pixels, so alternating between them converges slowly; the joint
@@ -57,8 +63,9 @@ iteration; at 256^2 textures (327k unknowns) that is tens of minutes on a 2-core
 machine. `"reduced"` factors only the rho_d stencil, once (docs/textures.md,
 "Error against run time").
 
-**Undetermined texels**: `rho_d` by `_textured`'s rule (the diffuse normal
-equations' diagonal and variance inflation). A `rho_s` or shininess texel is
+**Undetermined texels**: `rho_d` (and a `rho_a` texture) by `_textured`'s rule
+(the diagonal and variance inflation of their normal equations, jointly over
+both: `linear_verdicts`); with the prior they are filled, not reset. A `rho_s` or shininess texel is
 undetermined when its diagonal of $J^T J$ (at the fitted values; when the two
 textures have one size, conditional on the other parameter at the same texel,
 $d_u - h^2 / d_s$ and $d_s - h^2 / d_u$: a highlight's height and width trade
@@ -132,11 +139,34 @@ SOLVER = "auto"
 JOINT_MAX_UNKNOWNS = 25_000
 
 
-def _solver(prob, start):
-    """The solver `SOLVER` names ("auto": see `SOLVER`)."""
+def _solver(prob, start, smoothness=None):
+    """The solver `SOLVER` names ("auto": see `SOLVER`); the smoothness prior is the
+    reduced solver's only."""
+    if smoothness is not None:
+        if SOLVER == "joint":
+            raise FitError("texture_smoothness: beside rho_s / shininess textures the prior is taken by the reduced solver only")
+        return "reduced"
     if SOLVER != "auto":
         return SOLVER
     return "joint" if isinstance(start["rho_s"], Texture) and prob.n <= JOINT_MAX_UNKNOWNS else "reduced"
+
+
+def linear_verdicts(diffuse):
+    """The textured linear parameters' verdicts from their normal equations
+    (`_textured._Problem` or `_Linear`): {name: (determined (K,), the unit variance
+    max([(J^T J)^-1]_kk, 1 / (J^T J)_kk) (K, C), inf off the solved texels)}."""
+    out = {}
+    if hasattr(diffuse, "blocks"):
+        for i, b in enumerate(diffuse.blocks):
+            inv, diag = diffuse.texels(diffuse.inv_diag, i), diffuse.texels(diffuse.diag, i)
+            with np.errstate(divide="ignore"):
+                unit = np.where(diag > 0, np.maximum(inv, 1 / np.where(diag > 0, diag, 1.0)), np.inf)
+            out[b.name] = (diffuse.determined[i], unit)
+        return out
+    unit = np.full((diffuse.K, diffuse.C), np.inf)
+    unit[diffuse.F] = np.maximum(diffuse.inv_diag, 1 / diffuse.diag_F)
+    out["rho_d"] = (diffuse.determined, unit)
+    return out
 
 
 def _factors(frame):
@@ -148,7 +178,7 @@ def _factors(frame):
     at = frame.points()
     m = frame.material
     u, v = at.recipe.fragment_uv(at.raster, at.points)
-    for name in ("rho_d", "rho_s"):
+    for name in ("rho_d", "rho_s", "rho_a"):
         tex = getattr(m, name)
         if isinstance(tex, Texture):
             tp = taps(tex.texels.shape[:2], u, v, tex.wrap)
@@ -213,6 +243,9 @@ class View:
             rest = rest[2:]
         else:
             self.s_taps, self.s_weights = _one_tap(len(sel))
+        if isinstance(m.rho_a, Texture):  # (the names `_textured`'s blocks read)
+            self.taps_a, self.weights_a = frag(rest[0]).astype(np.int64), frag(rest[1]).astype(np.float64)
+            rest = rest[2:]
         if isinstance(m.shininess, Texture):
             self.u_taps = np.stack([x[pts] for x in rest[0]], 1).astype(np.int64)  # (Q, 4)
             self.u_weights = np.stack([x[pts] for x in rest[1]], 1).astype(np.float64)
@@ -279,9 +312,15 @@ class _Joint:
         s_tex = isinstance(start["rho_s"], Texture)
         rs = start["rho_s"].texels if s_tex else start["rho_s"]
         rs_block = _Block("rho_s", rs, *((cat(lambda v: v.s_taps), cat(lambda v: v.s_weights)) if s_tex else ones))
+        a0 = start["rho_a"]
+        if isinstance(a0, Texture):
+            amb = _Block("rho_a", a0.texels, cat(lambda v: v.taps_a), cat(lambda v: v.weights_a))
+        else:
+            amb = _Block("rho_a", a0, *ones)
         if "rho_a" in free:
-            blocks["rho_a"] = _Block("rho_a", start["rho_a"], *ones)
-        self.rho_a_fixed = None if "rho_a" in free else np.broadcast_to(np.asarray(start["rho_a"], np.float64), (3,))
+            blocks["rho_a"] = amb
+        # A fixed rho_a (a value or a texture): its share of the image, (N, 3).
+        self.ambient_fixed = 0.0 if "rho_a" in free else self.A * amb.sample(amb.t0)
         self.rho_s = rs_block
         if "rho_s" in free:
             blocks["rho_s"] = rs_block
@@ -325,10 +364,10 @@ class _Joint:
         S = self.specular(E)
         pred = self.D * self.blocks["rho_d"].sample(state["rho_d"])
         pred = pred + S * self.rho_s.sample(state["rho_s"])
-        if self.rho_a_fixed is not None:
-            pred = pred + self.A * self.rho_a_fixed
-        else:
+        if "rho_a" in self.blocks:
             pred = pred + self.A * self.blocks["rho_a"].sample(state["rho_a"])
+        else:
+            pred = pred + self.ambient_fixed
         return pred
 
     def rss(self, state):
@@ -553,12 +592,14 @@ def check(scenes, names):
 
 
 def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, saturation, diffuse_problem, rtol=None,
-                          atol=None, history=None):
+                          atol=None, history=None, smoothness=None):
     """`fit` of scenes whose rho_d and rho_s and/or shininess are textures.
-    `diffuse_problem`: `_textured._Problem` (rho_d's normal equations), passed in by
-    the caller so that the two modules do not import each other. `rtol`, `atol`:
-    the stopping rule's (`RTOL`, `ATOL` where None). `history`: the list the
-    iterations are appended to (`_textured.History`, which reports them)."""
+    `diffuse_problem`: `_textured.linear_problem` (the normal equations of rho_d, and
+    of a free rho_a texture), passed in by the caller so that the two modules do not
+    import each other. `rtol`, `atol`: the stopping rule's (`RTOL`, `ATOL` where
+    None). `history`: the list the iterations are appended to (`_textured.History`,
+    which reports them). `smoothness`: the prior on the rho_d and rho_a textures
+    (`_textured`, "The smoothness prior"), or None."""
     check(scenes, names)
     m0 = scenes[0].material
     start = {"rho_a": m0.rho_a, "rho_d": m0.rho_d, "rho_s": m0.rho_s, "shininess": m0.shininess}
@@ -572,11 +613,14 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     raster_seconds = time.perf_counter() - t0 - compile_seconds
     ts = time.perf_counter()
     free = [n for n in names if n != "rho_d"]
-    # rho_d's determined texels and standard errors: the diffuse normal equations
-    diffuse = diffuse_problem(views, start, {}, [])
+    # rho_d's (and a rho_a texture's) determined texels and standard errors: their
+    # normal equations
+    diffuse = diffuse_problem(views, start, names, smoothness)
+    verdicts = linear_verdicts(diffuse)
     prob = _Joint(views, start, set(names))
+    prob.verdicts, prob.smoothness = verdicts, smoothness
     history = [] if history is None else history
-    solve = _solve_reduced if _solver(prob, start) == "reduced" else _solve_joint
+    solve = _solve_reduced if _solver(prob, start, smoothness) == "reduced" else _solve_joint
     tols = (RTOL if rtol is None else float(rtol), ATOL if atol is None else float(atol))
     state, converged, reason, iterations, und, diag_i, inv_scalars = solve(
         prob, views, start, names, diffuse, max_steps, ts, history, tols)
@@ -586,16 +630,16 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     fit_seconds = time.perf_counter() - ts
     # Statistics (module docstring).
     n_values = 3 * prob.N
-    p = diffuse.C * int(diffuse.determined.sum()) + sum(int((~m).sum()) * (prob.blocks["rho_s"].C if k == "rho_s" else 1)
-                                                        for k, m in und.items())
+    p = sum(prob.blocks[k].C * int(det.sum()) for k, (det, _) in verdicts.items())
+    p += sum(int((~m).sum()) * (prob.blocks["rho_s"].C if k == "rho_s" else 1) for k, m in und.items())
     scalars = [n for n in free if not isinstance(start[n], Texture)]
     p += sum(prob.blocks[n].C if n in prob.blocks else 1 for n in scalars)
     sigma2 = rss / max(n_values - p, 1)
     se = {}
-    se_d = np.full((diffuse.K, diffuse.C), np.inf)
-    se_d[diffuse.F] = np.sqrt(sigma2 * np.maximum(diffuse.inv_diag, 1 / diffuse.diag_F))
-    se_d[~diffuse.determined] = np.inf
-    se["rho_d"] = se_d.reshape(start["rho_d"].shape)
+    for name, (det, unit) in verdicts.items():
+        e = np.sqrt(sigma2 * unit)
+        e[~det] = np.inf
+        se[name] = e.reshape(start[name].shape)
     with np.errstate(divide="ignore"):
         if "rho_s" in und:
             b = prob.blocks["rho_s"]
@@ -619,8 +663,8 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
         if name in prob.blocks or name == "rho_s":
             t = state[name]
             neg = np.zeros(t.shape[0], bool) if name not in prob.blocks else np.any(t < 0, 1)
-            if name == "rho_d":
-                neg &= diffuse.determined
+            if name in verdicts:
+                neg &= verdicts[name][0] if smoothness is None else True
             elif name in und:
                 neg &= ~und[name]
             clipped[name] = int(np.count_nonzero(neg))
@@ -630,6 +674,8 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
             else:
                 v = t.reshape(-1)
                 material[name] = float(v[0]) if np.ndim(start[name]) == 0 else v.tolist()
+        elif isinstance(start[name], Texture):  # (a fixed texture: the scene's, as given)
+            material[name] = np.asarray(start[name].texels, np.float64)
         else:
             material[name] = jsonable(np.asarray(start[name], np.float64))
     s_fit = np.exp(state["u"]) if prob.u_free else np.asarray(
@@ -637,19 +683,25 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     if "shininess" in und:  # the start's texels exactly (not exp(log s))
         s_fit[und["shininess"]] = np.asarray(start["shininess"].texels, np.float64).reshape(-1)[und["shininess"]]
     material["shininess"] = s_fit.reshape(prob.u_shape) if isinstance(start["shininess"], Texture) else float(s_fit[0])
-    und["rho_d"] = ~diffuse.determined
-    for name in ("rho_d", "rho_s", "shininess"):
+    for name, (det, _) in verdicts.items():
+        und[name] = ~det
+    for name in ("rho_a", "rho_d", "rho_s", "shininess"):
         if not isinstance(start[name], Texture) or name not in names:
             continue  # (a fixed texture is the scene's, not fitted: nothing to report)
         tex = start[name]
         m = und[name].reshape(tex.shape[:2])
+        linear = name in verdicts
         textures[name] = {"shape": list(tex.shape), "wrap": tex.wrap, "determined": int((~m).sum()),
                           "undetermined": int(m.sum()), "undetermined_map": m,
-                          "threshold": 0.05 if name == "rho_d" else SPECULAR_DETERMINED, "tikhonov": TIKHONOV,
+                          "threshold": 0.05 if linear else SPECULAR_DETERMINED, "tikhonov": TIKHONOV,
                           "clipped": clipped.get(name, 0)}
+        filled = linear and smoothness is not None
+        if filled:
+            textures[name].update(smoothness=smoothness, filled=int(m.sum()))
         if m.any():
+            what = "filled from their neighbours by the smoothness prior" if filled else "kept at their start values"
             warnings.append(f"{name}: {int(m.sum())} of {m.size} texels are not determined by the views "
-                            f"(kept at their start values; result.textures['{name}']['undetermined_map'])")
+                            f"({what}; result.textures['{name}']['undetermined_map'])")
         if clipped.get(name):
             warnings.append(f"{name}: {clipped[name]} fitted texels came out below 0 and are clipped to 0")
     sizes = [v.n for v in views]
@@ -672,6 +724,7 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
         history=history, history_timing="measured", standard_errors=se, warnings=warnings,
         pixels=[v.counts for v in views], solver="varpro", free=list(names), dtype=str(np.dtype(dt)),
         start=start_material, textures=textures, _model=[model_fn(i) for i in range(len(views))], _scene=scenes[0],
+        _scenes=list(scenes),
     )
 
 
@@ -726,8 +779,10 @@ def _undetermined(prob, start, d_s, d_u, h):
 
 def _reset(prob, diffuse, state, und):
     state = dict(state)
-    state["rho_d"] = state["rho_d"].copy()
-    state["rho_d"][~diffuse.determined] = prob.blocks["rho_d"].t0[~diffuse.determined]
+    if prob.smoothness is None:  # (with the prior the undetermined rho_d, rho_a texels are filled)
+        for name, (det, _) in prob.verdicts.items():
+            state[name] = state[name].copy()
+            state[name][~det] = prob.blocks[name].t0[~det]
     if "rho_s" in und:
         state["rho_s"] = state["rho_s"].copy()
         state["rho_s"][und["rho_s"]] = prob.rho_s.t0[und["rho_s"]]

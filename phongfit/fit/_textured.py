@@ -575,6 +575,7 @@ class _Linear:
         from scipy.sparse.linalg import splu
 
         self.views, self.blocks, self.fixed, self.free = views, blocks, fixed, free
+        self.names = [b.name for b in blocks]
         cat = lambda f: np.concatenate([f(v) for v in views])  # noqa: E731
         self.D, self.A, self.y = cat(lambda v: v.D), cat(lambda v: v.A), cat(lambda v: v.y) - offset
         N = self.N = len(self.y)
@@ -666,6 +667,7 @@ class _Linear:
         det_col = np.concatenate([np.tile(d, b.C) for d, b in zip(self.determined, blocks)])
         self.det_col = det_col
         self.smoothness = smoothness
+        self.prior = None  # (the prior's matrix P: its penalty is x^T P x)
         if smoothness is None:
             self.lus = data_lus
         else:
@@ -673,6 +675,7 @@ class _Linear:
             # `smoothness` times that channel's median data diagonal; every texel solved.
             P = sp.block_diag([sp.kron(sp.identity(b.C), _laplacian(b.h, b.w, b.wrap)) for b in blocks]).tocsr()
             P = sp.diags(smoothness * med) @ P  # (the row scale: per block and channel, so symmetric)
+            self.prior = P
             # (a block or channel no pixel touches has med 0: its prior is 0, and the
             # unit Tikhonov below holds it at its start)
             M = (NJ + P).tocsc()
@@ -773,6 +776,20 @@ def _spd_lu(splu, M):
     return splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
 
 
+def linear_problem(views, start, names, smoothness):
+    """The normal equations of the textured linear parameters beside textured `rho_s` /
+    `shininess` (`_texshine`): `_Problem` (rho_d) or, with a free rho_a texture or the
+    smoothness prior, `_Linear` over rho_d's and rho_a's texels (no free values: the
+    caller eliminates them; a fixed rho_a is the caller's too)."""
+    if not (isinstance(start["rho_a"], Texture) and "rho_a" in names) and smoothness is None:
+        return _Problem(views, start, {}, [])
+    cat = lambda f: np.concatenate([f(v) for v in views])  # noqa: E731
+    blocks = [_Block("rho_d", start["rho_d"], cat(lambda v: v.taps), cat(lambda v: v.weights), cat(lambda v: v.D))]
+    if isinstance(start["rho_a"], Texture) and "rho_a" in names:
+        blocks.append(_Block("rho_a", start["rho_a"], cat(lambda v: v.taps_a), cat(lambda v: v.weights_a), cat(lambda v: v.A)))
+    return _Linear(views, blocks, {}, [], np.zeros((sum(v.n for v in views), 3)), smoothness)
+
+
 def check_smoothness(value):
     """`texture_smoothness`: None (no prior) or a finite number > 0 (one line otherwise)."""
     if value is None:
@@ -801,15 +818,11 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
     if len(targets) != len(scenes):
         raise FitError(f"target: {len(scenes)} scene(s) but {len(targets)} target(s)")
     if any(isinstance(getattr(s.material, k), Texture) for s in scenes for k in ("rho_s", "shininess")):
-        if isinstance(scenes[0].material.rho_a, Texture):
-            raise FitError("material.rho_a: pf.fit does not fit a rho_a texture beside rho_s / shininess textures "
-                           "(beside their values it does)")
-        if smoothness is not None:
-            raise FitError("texture_smoothness: not taken with rho_s / shininess textures (rho_d and rho_a textures only)")
         from ._texshine import fit_specular_textures  # textured rho_s / shininess: a joint LM
 
         return fit_specular_textures(scenes, targets, masks, names, dt=dt, max_steps=max_steps, saturation=saturation,
-                                     diffuse_problem=_Problem, rtol=rtol, atol=atol, history=History(progress))
+                                     diffuse_problem=linear_problem, rtol=rtol, atol=atol, history=History(progress),
+                                     smoothness=smoothness)
     m0 = scenes[0].material
     start = {"rho_a": m0.rho_a, "rho_d": m0.rho_d, "rho_s": m0.rho_s, "shininess": m0.shininess}
     fixed = {k: (np.asarray(v, np.float64) if not isinstance(v, Texture) else None) for k, v in start.items()}
@@ -983,6 +996,7 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
         textures=textures,
         _model=[model_fn(i) for i in range(len(views))],
         _scene=scenes[0],
+        _scenes=list(scenes),
     )
 
 
