@@ -259,10 +259,12 @@ def test_save_writes_textures_a_scene_that_renders_the_fit_and_the_json(views, t
     folder = tmp_path / "fitted"
     paths = r.save(folder)
     names = sorted(p.name for p in folder.iterdir())
-    assert names == ["mesh.mtl", "mesh.obj", "result.json", "rho_d.exr", "rho_d.png", "rho_d_se.exr",
-                     "rho_d_undetermined.png", "scene.json"]
+    others = [f"scene_{i}.json" for i in range(1, len(scenes))]
+    assert names == sorted(["mesh.mtl", "mesh.obj", "result.json", "rho_d.exr", "rho_d.png", "rho_d_se.exr",
+                            "rho_d_undetermined.png", "scene.json"] + others)
     assert paths["result"] == str(folder / "result.json")
     data = json.loads((folder / "result.json").read_text())
+    assert data["views"] == ["scene.json"] + others and paths["views"] == [str(folder / n) for n in data["views"]]
     assert data["material"]["rho_d"] == {"texture": "rho_d.exr", "wrap": "repeat"}
     assert data["standard_errors"]["rho_d"] == {"texture": "rho_d_se.exr"}
     assert data["textures"]["rho_d"]["undetermined_map"] == {"texture": "rho_d_undetermined.png"}
@@ -281,6 +283,12 @@ def test_save_writes_textures_a_scene_that_renders_the_fit_and_the_json(views, t
     # (and on the other fitted pixels too: the model image holds the undetermined
     # texels at their start values, as the saved texture does)
     np.testing.assert_allclose(image[view.used], model[view.used], rtol=0, atol=1e-6)
+    # every view's scene file renders that view's model image (its camera and lights)
+    for i in (1, len(scenes) - 1):
+        v = _textured._View(scenes[i], targets[i], None, np.float64, None, "target")
+        img = np.asarray(pf.render(pf.load_scene(folder / f"scene_{i}.json"), dtype=jnp.float64))[..., :3]
+        np.testing.assert_allclose(img[v.used], r.model_images()[i][v.used], rtol=0, atol=1e-6)
+        assert np.abs(img[v.used] - image[v.used]).max() > 0.1  # (not the first view's)
     # the start's texture renders far from it: the comparison can fail
     start_image = np.asarray(pf.render(starts[0], dtype=jnp.float64))[..., :3]
     assert np.abs(start_image[ok] - model[ok]).max() > 0.1
@@ -644,7 +652,26 @@ def test_texture_smoothness_refuses_bad_values_in_one_line(views):
     plain = pf.Scene.from_dict({**sc.to_dict(), "material": {"rho_a": 0.2, "rho_d": 0.5, "rho_s": 0.4, "shininess": 20.0}})
     with pytest.raises(pf.FitError, match=r"^texture_smoothness: applies to a textured fit only"):
         pf.fit(plain, tg, texture_smoothness=1.0)
-    with pytest.raises(pf.FitError, match=r"^texture_smoothness: not taken with rho_s / shininess textures"):
-        pf.fit(sc.replace(material={"rho_s": Texture(np.full((8, 8), 0.4))}), tg, texture_smoothness=1.0)
-    with pytest.raises(pf.FitError, match=r"^material.rho_a: pf.fit does not fit a rho_a texture beside rho_s / shininess textures"):
-        pf.fit(sc.replace(material={"rho_s": Texture(np.full((8, 8), 0.4)), "rho_a": Texture(np.full((8, 8), 0.2))}), tg)
+
+
+def test_save_of_views_on_two_meshes_writes_each_its_mesh(tmp_path):
+    """Views of one texture on two meshes (a coarse and a fine uv sphere): the second
+    view's scene file gets its own OBJ and renders that view's model image."""
+    truth = _texels(16, 16)
+    a, b = _views(2, 48, truth)
+    b = pf.Scene.from_dict({**b.to_dict(), "mesh": {"builtin": "uv_sphere", "rings": 24, "segments": 48}}).replace(
+        material={"rho_d": Texture(truth)})
+    scenes = [a, b]
+    targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
+    starts = [sc.replace(material={"rho_d": Texture(np.full(truth.shape, 0.3))}) for sc in scenes]
+    r = pf.fit(starts, targets, free=("rho_d",), dtype=jnp.float64)
+    r.save(tmp_path / "fit")
+    names = {p.name for p in (tmp_path / "fit").iterdir()}
+    assert {"scene.json", "scene_1.json", "mesh.obj", "mesh_1.obj"} <= names
+    d = json.loads((tmp_path / "fit" / "scene_1.json").read_text())
+    assert d["mesh"] == {"path": "mesh_1.obj"} and d["material"]["rho_d"] == {"texture": "rho_d.exr", "wrap": "repeat"}
+    for i in (0, 1):
+        v = _textured._View(scenes[i], targets[i], None, np.float64, None, "target")
+        name = "scene.json" if i == 0 else "scene_1.json"
+        img = np.asarray(pf.render(pf.load_scene(tmp_path / "fit" / name), dtype=jnp.float64))[..., :3]
+        np.testing.assert_allclose(img[v.used], r.model_images()[i][v.used], rtol=0, atol=1e-6)

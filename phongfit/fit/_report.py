@@ -181,6 +181,7 @@ class FitResult:
     textures: dict | None = None
     _model: Any = dataclasses.field(default=None, repr=False)
     _scene: Any = dataclasses.field(default=None, repr=False)
+    _scenes: Any = dataclasses.field(default=None, repr=False)  # (every view, for `save`)
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if not f.name.startswith("_")}
@@ -217,7 +218,7 @@ class FitResult:
         """Write the result to `folder`: `result.json` and, for a textured fit, the
         fitted textures (PNG sRGB 16-bit and EXR linear), their standard errors and
         undetermined maps, a `scene.json` that uses them (the first view's camera
-        and lights) and an OBJ + MTL, all together or none (`phongfit.fit._save`,
+        and lights; `scene_1.json`, ... the other views') and an OBJ + MTL, all together or none (`phongfit.fit._save`,
         docs/textures.md "Saving a textured fit"). **Returns:** the paths written."""
         from ._save import save_fit
 

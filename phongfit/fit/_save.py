@@ -7,6 +7,7 @@ r"""A textured fit written to files: `FitResult.save(folder)` and `phongfit fit
 | file | what |
 | --- | --- |
 | `rho_d.png`, `rho_d.exr`, `scene.json`, `mesh.obj`, `mesh.mtl` | `phongfit.io.save_textured` of the first view's scene with the fitted material (PNG sRGB 16-bit, EXR linear float32; `scene.json` names the EXR) |
+| `scene_1.json`, `scene_2.json`, ... | a fit of several views: the others (`phongfit.io._export.save_views`: their cameras and lights, the same material files; the result JSON's `views` lists every view's scene file) |
 | `rho_d_se.exr` | the texels' standard errors, linear float32 (`inf` where not determined) |
 | `rho_d_undetermined.png` | 8-bit, 255 where a texel is not determined (kept at its start value), 0 elsewhere; image order |
 | the result JSON | `to_dict()`, with the fitted texture, its standard errors and its undetermined map replaced by `{"texture": NAME}` (paths relative to the JSON file's folder) |
@@ -41,7 +42,7 @@ def save_fit(result, folder, json_path=None) -> dict:
     nothing written) when the folder cannot be written or the result has no scene
     to export."""
     from .._jsonio import jsonable
-    from ..io._export import ExportError, save_textured, write_exr
+    from ..io._export import ExportError, save_textured, save_views, write_exr
 
     folder = os.path.abspath(os.fspath(folder))
     json_path = os.path.join(folder, RESULT_FILE) if json_path is None else os.path.abspath(os.fspath(json_path))
@@ -66,6 +67,11 @@ def save_fit(result, folder, json_path=None) -> dict:
                 ref = lambda name: name if rel == "." else os.path.join(rel, name)  # noqa: E731
                 scene = result._scene.replace(material=result.fitted_material())
                 out.update(save_textured(scene, folder))
+                others = list(result._scenes or [])[1:]
+                if others:  # the other views: their cameras and lights, the same material files
+                    mat = result.fitted_material()
+                    out["views"] = [out["scene"]] + save_views(scene, [v.replace(material=mat) for v in others], folder)
+                    data["views"] = [ref(os.path.basename(p)) for p in out["views"]]
                 for name, info in result.textures.items():
                     se = os.path.join(folder, f"{name}_se.exr")
                     und = os.path.join(folder, f"{name}_undetermined.png")

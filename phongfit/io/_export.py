@@ -247,9 +247,78 @@ def save_textured(scene, folder, *, textures: str = "exr") -> dict:
     return written
 
 
+def _same_mesh(a: Mesh, b: Mesh) -> bool:
+    import jax
+
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(la) == len(lb) and all(np.shape(x) == np.shape(y) and np.array_equal(np.asarray(x), np.asarray(y))
+                                      for x, y in zip(la, lb))
+
+
+def save_views(first, others, folder, *, textures: str = "exr") -> list:
+    """Scene files `scene_1.json`, `scene_2.json`, ... for the other views of a fit
+    beside `save_textured(first, folder)`'s `scene.json` (call it first, in the same
+    `together()` block): each its own camera, lights and settings, the first's
+    material entries (the same texture files: `textures` as there); a view on the first's mesh names
+    `mesh.obj`, one on another mesh gets `mesh_I.obj` (and its normal map
+    `normal_map_I.exr`). **Returns:** the paths written."""
+    d0 = _file_dict(first, _entries(_textures(first), textures))
+    paths = []
+    for i, view in enumerate(others, 1):
+        if not isinstance(view.mesh, Mesh):
+            raise ExportError(f"view {i}: the scene has normal-map geometry; an OBJ needs a mesh")
+        d = _scene_dict(view)
+        d["material"] = d0["material"]
+        if _same_mesh(view.mesh, first.mesh):
+            d["mesh"] = d0["mesh"]
+        else:
+            obj = f"mesh_{i}.obj"
+            with atomic_path(os.path.join(folder, obj), ".obj") as tmp:
+                with open(tmp, "w", encoding="utf-8") as f:
+                    f.write(_obj_text(view.mesh))
+            d["mesh"] = {"path": obj}
+            nm = view.mesh.normal_map
+            if nm is not None:
+                exr = f"normal_map_{i}.exr"
+                with atomic_path(os.path.join(folder, exr), ".exr") as tmp:
+                    _write_exr(tmp, (np.asarray(nm.texels, np.float64) + 1.0) / 2.0)
+                d["mesh"]["normal_map"] = {"texture": exr, "wrap": nm.wrap}
+        path = os.path.join(folder, f"scene_{i}.json")
+        with atomic_path(path, ".json") as tmp:
+            with open(tmp, "w", encoding="utf-8") as f:
+                f.write(json.dumps(d, indent=2, allow_nan=False) + "\n")
+        paths.append(path)
+    return paths
+
+
+def _entries(maps: dict, textures: str) -> dict:
+    """The scene file's entry of each texture `_write_all` writes."""
+    entries = {}
+    for name, (tex, kind) in maps.items():
+        use_png = textures == "png" and kind != "scalar"
+        entry = {"texture": f"{name}.png" if use_png else f"{name}.exr", "wrap": tex.wrap}
+        if use_png:
+            entry["colorspace"] = "srgb" if kind == "colour" else "linear"
+        entries[name] = entry
+    return entries
+
+
+def _file_dict(scene, entries: dict) -> dict:
+    """The scene file of `scene` whose mesh is `mesh.obj` and whose textures are `entries`."""
+    d = _scene_dict(scene)
+    mesh = {"path": OBJ_FILE}
+    if "normal_map" in entries:
+        mesh["normal_map"] = entries["normal_map"]
+    d["mesh"] = mesh
+    for k in MATERIAL_PARAMETERS:
+        if k in entries:
+            d["material"][k] = entries[k]
+    return d
+
+
 def _write_all(scene, folder: str, maps: dict, textures: str) -> dict:
     pngs, files = {}, {}
-    entries = {}
+    entries = _entries(maps, textures)
     with together():
         for name, (tex, kind) in maps.items():
             texels = np.asarray(tex.texels, np.float64)
@@ -261,19 +330,7 @@ def _write_all(scene, folder: str, maps: dict, textures: str) -> dict:
                 _write_exr(tmp, stored)
             pngs[name] = png
             files[name] = {"png": os.path.join(folder, png), "exr": os.path.join(folder, exr)}
-            use_png = textures == "png" and kind != "scalar"
-            entry = {"texture": png if use_png else exr, "wrap": tex.wrap}
-            if use_png:
-                entry["colorspace"] = "srgb" if kind == "colour" else "linear"
-            entries[name] = entry
-        d = _scene_dict(scene)
-        mesh = {"path": OBJ_FILE}
-        if "normal_map" in entries:
-            mesh["normal_map"] = entries["normal_map"]
-        d["mesh"] = mesh
-        for k in MATERIAL_PARAMETERS:
-            if k in entries:
-                d["material"][k] = entries[k]
+        d = _file_dict(scene, entries)
         with atomic_path(os.path.join(folder, OBJ_FILE), ".obj") as tmp:
             with open(tmp, "w", encoding="utf-8") as f:
                 f.write(_obj_text(scene.mesh))
