@@ -272,12 +272,68 @@ def test_texture_from_mitsuba_refuses(mitsuba_available, tmp_path):
         pfm.texture_from_mitsuba(str(tmp_path / "bad.xml"))
 
 
-def test_normal_map_is_refused():
-    """Checked before Mitsuba is imported: one line, no Mitsuba needed."""
-    normal = pf.Texture(np.tile([0.0, 0.0, 1.0], (2, 2, 1)))
-    scene = pf.default_scene(mesh={"builtin": "plane", "normal_map": normal})
-    with pytest.raises(SceneError, match="mesh.normal_map: the Mitsuba bridge does not take"):
-        pfm.render_mitsuba(scene)
+def _bumpy(h, w, amp=0.4):
+    """A tangent-space normal map of tilted normals (unit, +z up)."""
+    y, x = np.mgrid[0:h, 0:w] / np.array([h, w])[:, None, None]
+    gx = amp * np.cos(2 * np.pi * 4 * x) * np.sin(2 * np.pi * 3 * y)
+    gy = amp * np.sin(2 * np.pi * 2 * x) * np.cos(2 * np.pi * 3 * y)
+    n = np.stack([gx, gy, np.ones_like(gx)], -1)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def _mapped_sphere(normal_map, bsdf=None):
+    scene = _sphere_scene({"rho_a": 0.3, "rho_d": [0.8, 0.5, 0.3], "rho_s": 0.6, "shininess": 20.0},
+                          ("ambient", "diffuse", "specular"))
+    d = scene.to_dict()
+    d["mesh"] = {"builtin": "uv_sphere", "rings": 12, "segments": 24, "normal_map": normal_map}
+    if bsdf is not None:
+        d["material"]["bsdf"] = bsdf
+    return pf.Scene.from_dict(d)
+
+
+def _inner_lit(a, r, scene):
+    """The pixels both cover, one pixel in from the silhouette, lit (as
+    `test_pixel_centres_match_phongfit_exactly`)."""
+    both = (a[..., 3] == 1) & (r[..., 3] == 1)
+    inner = both.copy()
+    inner[1:] &= both[:-1]
+    inner[:-1] &= both[1:]
+    inner[:, 1:] &= both[:, :-1]
+    inner[:, :-1] &= both[:, 1:]
+    return inner & (np.asarray(pf.render(scene, components=("diffuse",)))[..., 0] > 0.08)
+
+
+@pytest.mark.mitsuba
+def test_a_normal_map_renders_in_mitsuba_as_phongfit_renders_it(mitsuba_available):
+    """gl_phong perturbs the normal with phongfit's tangent frames (the mesh's
+    `vertex_tangent` / `vertex_handedness` attributes) and the map's texels: a
+    normal-mapped uv sphere (a model matrix, perspective) agrees with pf.render to
+    float32 rounding where both shade alike; the map itself changes the image by
+    far more."""
+    scene = _mapped_sphere(pf.Texture(_bumpy(32, 64)))
+    a = pfm.render_mitsuba(scene, pixel_centres=True)
+    r = np.asarray(pf.render(scene))
+    m = _inner_lit(a, r, scene)
+    assert m.sum() > 250
+    assert np.abs(a - r)[m][:, :3].max() < 1e-5
+    plain = pfm.render_mitsuba(_mapped_sphere(None), pixel_centres=True)
+    assert np.abs(plain - a)[m][:, :3].max() > 0.1
+
+
+@pytest.mark.mitsuba
+def test_a_physically_based_bsdf_takes_mitsubas_normalmap(mitsuba_available):
+    """With a physically based BSDF the normal map goes through Mitsuba's own
+    `normalmap` BSDF (texels (n + 1) / 2): a flat map renders as no map, a bumpy one
+    changes the image."""
+    bsdf = {"type": "roughplastic", "alpha": 0.2}
+    flat = pf.Texture(np.tile([0.0, 0.0, 1.0], (4, 8, 1)))
+    none = pfm.render_mitsuba(_mapped_sphere(None, bsdf), pixel_centres=True)
+    a = pfm.render_mitsuba(_mapped_sphere(flat, bsdf), pixel_centres=True)
+    b = pfm.render_mitsuba(_mapped_sphere(pf.Texture(_bumpy(32, 64)), bsdf), pixel_centres=True)
+    hit = none[..., 3] == 1
+    assert hit.sum() > 300
+    np.testing.assert_allclose(a, none, rtol=1e-4, atol=1e-5)
+    assert np.abs(b - none)[hit][:, :3].max() > 0.05
 
 
 @pytest.mark.mitsuba

@@ -20,6 +20,14 @@ The mapping (docs/mitsuba.md has the table):
   `filter_type: bilinear`, the texture's `wrap_mode`); the mesh's texture
   coordinates go to Mitsuba as `(u, 1 - v)`, since its bitmaps put v = 0 at the
   top row; `texture_from_mitsuba` reads a bitmap back.
+- a tangent-space normal map (`mesh.normal_map`): with `gl_phong`, a raw bitmap
+  of the decoded texels and the mesh's world tangent frames as the shape
+  attributes `vertex_tangent` (phongfit's `_tangents.tangents` through the model
+  matrix, made unit) and `vertex_handedness`, which gl_phong interpolates at the
+  hit point and perturbs the normal with as phongfit's renderer does; with a
+  physically based BSDF, Mitsuba's own `normalmap` BSDF around it (a bitmap of
+  (n + 1) / 2; its frame is built from each triangle's dp/du, not from
+  phongfit's per-vertex tangents, so the two agree only where those are close).
 
 `render_mitsuba` renders one light at a time and sums (Mitsuba would otherwise
 pick one light at random per sample), and with `gl_phong` folds L_d and L_s into
@@ -99,8 +107,9 @@ def _rgb(x) -> np.ndarray:
 def _check_mesh(scene: Scene) -> None:
     if not isinstance(scene.mesh, Mesh):
         raise SceneError("normal_map: Mitsuba traces rays against triangles; render a normal-map geometry with the jax backend")
-    if scene.mesh.normal_map is not None:
-        raise SceneError("mesh.normal_map: the Mitsuba bridge does not take tangent-space normal maps yet")
+    nm = scene.mesh.normal_map
+    if nm is not None and scene.mesh.uv is None:
+        raise SceneError("mesh.normal_map: a normal map needs the mesh's texture coordinates (uv)")
 
 
 def texture_dict(texture: Texture) -> dict:
@@ -127,6 +136,17 @@ def world_mesh(scene: Scene):
     _check_mesh(scene)
     p, n, f = world_mesh_np(scene)
     return p, n, f.astype(np.int64)
+
+
+def world_tangents(scene: Scene) -> np.ndarray:
+    """The mesh's world tangent frames, (V, 4): unit t through the model's 3x3 (as
+    `_sources` carries them), and the handedness w."""
+    from .._tangents import tangents
+
+    tw = np.asarray(tangents(scene.mesh), np.float64)
+    t = tw[:, :3] @ np.asarray(scene.model, np.float64)[:3, :3].T
+    norm = np.linalg.norm(t, axis=1, keepdims=True)
+    return np.concatenate([np.where(norm > 0, t / np.where(norm > 0, norm, 1), 0.0), tw[:, 3:]], 1)
 
 
 def _mitsuba_mesh(mi, scene: Scene, bsdf_obj, ambient_rgb, sampled=False):
@@ -156,6 +176,10 @@ def _mitsuba_mesh(mi, scene: Scene, bsdf_obj, ambient_rgb, sampled=False):
             mi.Point2f(mi.Float(uv[:, 0].astype(np.float32)), mi.Float((1.0 - uv[:, 1]).astype(np.float32)))
         )
     params["faces"] = dr.ravel(mi.Vector3u(*[mi.UInt32(f[:, i].astype(np.uint32)) for i in range(3)]))
+    if scene.mesh.normal_map is not None:  # (gl_phong's normal map reads them; harmless otherwise)
+        tw = world_tangents(scene).astype(np.float32)
+        mesh.add_attribute("vertex_tangent", 3, np.ascontiguousarray(tw[:, :3]).ravel().tolist())
+        mesh.add_attribute("vertex_handedness", 1, np.ascontiguousarray(tw[:, 3]).tolist())
     params.update()
     return mesh
 
@@ -215,6 +239,8 @@ def _gl_phong_dict(scene: Scene, bsdf: dict, light, components, *, fold=True) ->
         scale_s = scale_s * 0
     out = {"type": "gl_phong", "specular_gate": bool(scene.specular_gate)}
     out["shininess"] = texture_dict(s) if isinstance(s, Texture) else float(s)
+    if scene.mesh.normal_map is not None:
+        out["normal_map"] = texture_dict(scene.mesh.normal_map)
     if light is not None and fold:
         i = _intensity(light)
         safe = np.where(i > 0, i, 1.0)
@@ -262,7 +288,12 @@ def _build(mi, scene, spp, bsdf, lights, components, ambient, *, fold=True, pixe
                 f"components: a {bsdf['type']} BSDF cannot be split into diffuse and specular terms; "
                 "ask for both or neither"
             )
-        bsdf_obj = mi.load_dict(_pbr_dict(bsdf))
+        pbr = _pbr_dict(bsdf)
+        nm = scene.mesh.normal_map
+        if nm is not None:  # Mitsuba's own normal-map BSDF (module docstring): texels (n + 1) / 2
+            enc = Texture((np.asarray(nm.texels, np.float64) + 1.0) / 2.0, nm.wrap)
+            pbr = {"type": "normalmap", "normalmap": texture_dict(enc), "bsdf": pbr}
+        bsdf_obj = mi.load_dict(pbr)
         intensity = lambda l: np.asarray(l.L_d, np.float64)  # noqa: E731
         if "diffuse" not in components:
             lights = ()

@@ -33,6 +33,15 @@ one channel) in place of a value; `rho_d_scale` and `rho_s_scale` (RGB, default
 1) multiply the values or the texture lookups, so that `render_mitsuba` folds a
 light's colours into a pass without touching the texels.
 
+A tangent-space normal map (`normal_map`: a raw 3-channel `bitmap` of the
+decoded texels, in $[-1, 1]$) perturbs the shading normal as phongfit's renderer
+does (`_texturing.perturb`): with the mesh's per-vertex world tangent and
+handedness (the shape attributes `vertex_tangent`, `vertex_handedness`, from
+`_tangents.tangents`) interpolated at the hit point, in the local frame
+$n' = \mathrm{normalize}(m_x t + m_y\, w\,(n \times t) + m_z n)$ with $n = +z$,
+and the model above takes $n'$: $\max(n'\cdot w_o, 0)$ and the reflection of
+$w_o$ about $n'$.
+
 Optional properties `light_position` and `attenuation` $(k_c, k_l, k_q)$ undo
 Mitsuba's $1/d^2$ and apply the contract's $1/(k_c + k_l d + k_q d^2)$ instead,
 for a render with that one point light; the default $(0, 0, 1)$ changes nothing.
@@ -62,6 +71,7 @@ def register_gl_phong(mi):
             self.rho_s = _color(props, "rho_s", 1.0)
             self.rho_d_scale = _color(props, "rho_d_scale", 1.0)
             self.rho_s_scale = _color(props, "rho_s_scale", 1.0)
+            self.normal_map = props.get("normal_map", None)
             s = props.get("shininess", 10.0)
             self.shininess = s if isinstance(s, mi.Texture) else mi.Float(float(s))
             self.specular_gate = bool(props.get("specular_gate", False))
@@ -79,14 +89,28 @@ def register_gl_phong(mi):
             self.m_components = [flags]
             self.m_flags = flags
 
+        def _normal(self, si, active):
+            """The normal-mapped normal in the local shading frame (module docstring)."""
+            m = self.normal_map.eval(si, active)
+            t = si.to_local(mi.Vector3f(si.shape.eval_attribute_3("vertex_tangent", si, active)))
+            w = si.shape.eval_attribute_1("vertex_handedness", si, active)
+            b = mi.Vector3f(-t.y, t.x, 0.0) * w  # w (n x t), n = +z
+            return dr.normalize(m.x * t + m.y * b + m.z * mi.Vector3f(0.0, 0.0, 1.0))
+
         def _value(self, si, wo, active=True):
             wi = si.wi
-            cos_o = mi.Frame3f.cos_theta(wo)
+            if self.normal_map is None:
+                cos_o = mi.Frame3f.cos_theta(wo)
+                refl = mi.reflect(wo)
+            else:
+                n = self._normal(si, active)
+                cos_o = dr.dot(n, wo)
+                refl = 2.0 * cos_o * n - wo
             rho_d = self.rho_d.eval(si, active) if isinstance(self.rho_d, mi.Texture) else self.rho_d
             rho_s = self.rho_s.eval(si, active) if isinstance(self.rho_s, mi.Texture) else self.rho_s
             shininess = self.shininess.eval_1(si, active) if isinstance(self.shininess, mi.Texture) else self.shininess
             diffuse = self.rho_d_scale * rho_d * dr.maximum(cos_o, 0.0)
-            x = dr.maximum(dr.dot(mi.reflect(wo), wi), 0.0)
+            x = dr.maximum(dr.dot(refl, wi), 0.0)
             if self.specular_gate:
                 x = dr.select(cos_o > 0, x, 0.0)
             floor = 1e-19
