@@ -506,3 +506,51 @@ def test_fit_many_on_a_client_the_caller_made(tmp_path):
         assert line["id"] == line["want"] and line["error"] is None and line["running"]
         for k, want in line["ref"].items():
             np.testing.assert_allclose(line["material"][k], want, rtol=1e-6, atol=1e-12, err_msg=k)
+
+
+def test_textured_jobs_are_fitted_one_at_a_time_beside_the_stacks(tmp_path, capsys):
+    """A job whose scene file has a rho_d texture (and one with rho_d and shininess
+    textures) is fitted as `pf.fit` fits it, its line holding the fitted texture
+    inline (image order) and "batch" mode "host"; the untextured jobs still stack;
+    a bad textured job is one error line; a rerun skips them all."""
+    from phongfit._texture import Texture
+
+    path, jobs, truths = write_jobs(tmp_path, 2)
+    rng = np.random.default_rng(5)
+    truth = 0.3 + 0.5 * rng.uniform(size=(8, 8, 3))
+    gloss = np.full((4, 4, 1), 25.0)
+    d = pf.default_scene(mesh={"builtin": "uv_sphere", "rings": 12, "segments": 24}, camera={"width": 32, "height": 32},
+                         material=START).to_dict()
+    extra = []
+    for name, mat in (("tex", {"rho_d": Texture(truth)}), ("shine", {"rho_d": Texture(truth), "shininess": Texture(gloss)})):
+        scene = pf.Scene.from_dict(d).replace(material=mat)
+        np.save(tmp_path / f"{name}.npy", np.asarray(pf.render(scene)))
+        start = {"rho_d": Texture(np.full(truth.shape, 0.4))}
+        if name == "shine":
+            start["shininess"] = Texture(np.full(gloss.shape, 10.0))
+        pf.io.save_textured(scene.replace(material=start), tmp_path / name)
+        extra.append({"id": name, "scene": f"{name}/scene.json", "target": f"{name}.npy", "free": ["rho_d", "rho_s", "shininess"]})
+    extra.append({"id": "tex-lm", "scene": "tex/scene.json", "target": "tex.npy", "solver": "lm"})
+    with open(path, "a") as f:
+        f.write("".join(json.dumps(e) + "\n" for e in extra))
+    out = tmp_path / "results.jsonl"
+    assert _cli.main(["fit-many", str(path), "--out", str(out), "--workers", "0"]) == 0
+    by_id = {line["id"]: line for line in map(json.loads, out.read_text().splitlines())}
+    assert len(by_id) == 5
+    assert by_id["tex-lm"]["error"].startswith("solver: a textured fit uses variable projection")
+    for job in jobs:
+        assert by_id[job["id"]]["batch"]["mode"] in ("map", "vmap") and by_id[job["id"]]["batch"]["size"] == 2
+    for name in ("tex", "shine"):
+        line = by_id[name]
+        assert line["batch"] == {"size": 1, "devices": 1, "mode": "host"} and line["converged"], line.get("reason")
+        ref = pf.fit(pf.load_scene(tmp_path / name / "scene.json"), np.load(tmp_path / f"{name}.npy"),
+                     free=("rho_d", "rho_s", "shininess"))
+        fitted = np.asarray(line["material"]["rho_d"], np.float64)
+        assert fitted.shape == truth.shape
+        np.testing.assert_allclose(fitted, np.asarray(ref.material["rho_d"]), rtol=1e-6, atol=1e-9)
+        und = np.asarray(line["textures"]["rho_d"]["undetermined_map"], bool)
+        assert 0 < und.sum() < und.size and (~und).sum() > 10
+        assert np.max(np.abs(fitted - truth)[~und]) < 1e-3
+    before = out.read_text()
+    assert _cli.main(["fit-many", str(path), "--out", str(out), "--workers", "0"]) == 0
+    assert out.read_text() == before  # every id done: nothing fitted or written again

@@ -70,6 +70,10 @@ def fit_many(
     - `progress`: show a progress bar on stderr (default: when stderr is a terminal
       and `PHONGFIT_QUIET` is not set).
 
+    A job whose material has a texture is fitted alone, as `pf.fit` fits it, not
+    stacked; its line holds the fitted textures inline (docs/scale.md, "Textured
+    jobs").
+
     **Returns:** one result line per job, in the jobs' order: `{"id", ...RESULT.json's
     keys, "batch": {"size", "devices", "mode"}}`, or `{"id", "error"}` for a job that
     could not run (a bad scene, target or option: the other jobs go on).

@@ -3,7 +3,11 @@
 The jobs are taken `batch_size` at a time (a chunk). A chunk's jobs are loaded, the
 scenes among them that differ only in their lights are rasterized together
 (`fit._batch.shared_factors`), each is set up as `fit` sets it up, and those with
-one static shape are solved as one stack (`fit._batch.launch_batch`). The solve of
+one static shape are solved as one stack (`fit._batch.launch_batch`). A job whose
+material has a texture is fitted alone, as `pf.fit` fits it (`fit._textured`: sparse
+solves on the host, no stack), in the process that runs its chunk; its result line
+holds the fitted textures inline (`FitResult.to_dict()`: nested lists, image
+order) and `"batch": {"size": 1, "devices": 1, "mode": "host"}`. The solve of
 a chunk is dispatched before the results of the previous chunk are reported, so
 that the host's work (loading, preparing, reporting) overlaps the device's, and
 the next chunk's light factors are dispatched before the previous chunk is
@@ -44,6 +48,20 @@ def result_line(job: dict, result, launched) -> dict:
     line = {"id": job["id"]}
     line.update(result.to_dict())
     line["batch"] = {"size": launched.n, "devices": launched.devices, "mode": launched.mode}
+    return line
+
+
+def textured_line(job: dict, scene, target, kwargs) -> dict:
+    """A textured job's result line (module docstring), or its error line."""
+    from ..fit._fit import fit
+
+    try:
+        result = fit(scene, target, **kwargs)
+    except Exception as err:  # noqa: BLE001 -- one error line, the run goes on
+        return error_line(job, err)
+    line = {"id": job["id"]}
+    line.update(result.to_dict())
+    line["batch"] = {"size": 1, "devices": 1, "mode": "host"}
     return line
 
 
@@ -117,6 +135,8 @@ def run_jobs(jobs, *, batch_size: int = 32, mode: str | None = None, devices=Non
                 loaded.append((job, *load_job(job, scenes)))
             except Exception as err:  # noqa: BLE001 -- one error line, the run goes on
                 yield error_line(job, err)
+        textured = [x for x in loaded if x[1].material.textures]
+        loaded = [x for x in loaded if not x[1].material.textures]
         try:
             factors = dispatch_shared_factors([sc for _, sc, _, _ in loaded], float_dtype())
         except Exception:  # noqa: BLE001 -- each job then prepares alone and reports its own error
@@ -124,6 +144,8 @@ def run_jobs(jobs, *, batch_size: int = 32, mode: str | None = None, devices=Non
         launched, errors = _launch(ready, devices, mode)
         yield from errors
         yield from _finish(solving)
+        for job, scene, target, kwargs in textured:  # (on the host, while the stacks solve)
+            yield textured_line(job, scene, target, kwargs)
         try:
             factors = factors() if factors is not None else [None] * len(loaded)
         except Exception:  # noqa: BLE001

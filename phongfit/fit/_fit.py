@@ -56,7 +56,7 @@ def _check_options(scenes, targets, masks, solver, dtype, max_steps, rtol, atol,
     for s in scenes:
         if s.material.textures:
             name = next(iter(s.material.textures))
-            raise FitError(f"material.{name}: a texture is fitted by pf.fit only (fit_many fits values)")
+            raise FitError(f"material.{name}: a texture is fitted by the textured path (pf.fit, fit_many: one job at a time), not by a stacked solve")
     for name in ("rho_d", "rho_s", "shininess"):
         if any(np.ndim(getattr(s.material, name)) >= 2 for s in scenes if name not in s.material.textures):
             raise FitError(f"material.{name}: a per-pixel map is not fitted by pf.fit (pf.photometric_stereo fits maps)")
