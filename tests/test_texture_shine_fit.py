@@ -591,3 +591,22 @@ def test_the_prior_beside_a_one_texel_shininess_texture_is_the_prior_beside_its_
     for name in ("rho_d", "rho_a"):
         a, b = np.asarray(texture.material[name]), np.asarray(value.material[name])
         assert _rel(a, b, np.ones(a.shape[:2], bool)) < 1e-6, name
+
+
+def test_the_prior_beside_a_shininess_texture_with_a_free_rho_a_value(shiny):
+    """The prior on rho_d alone (rho_a a free value, eliminated beside the texels by
+    its Schur complement): rho_a and rho_s recovered close to the plain fit's, the
+    undetermined rho_d texels filled."""
+    rd, rs, s, scenes, targets = shiny
+    starts = [sc.replace(material={"rho_a": 0.05}) for sc in _starts(scenes, rd, 0.4, s)]
+    targets = [np.asarray(pf.render(sc.replace(material={"rho_s": 0.4}), dtype=jnp.float64)) for sc in scenes]
+    free = ("rho_a", "rho_d", "rho_s", "shininess")
+    plain = pf.fit(starts, targets, free=free, dtype=jnp.float64)
+    r = pf.fit(starts, targets, free=free, dtype=jnp.float64, texture_smoothness=1e-5)
+    assert r.converged, r.reason
+    assert abs(plain.material["rho_a"] / 0.2 - 1) < 1e-4
+    assert 0 < abs(r.material["rho_a"] / 0.2 - 1) < 1e-2 and abs(r.material["rho_s"] / 0.4 - 1) < 1e-2
+    und = r.textures["rho_d"]["undetermined_map"]
+    assert und.any() and r.textures["rho_d"]["filled"] == int(und.sum())
+    assert np.abs(np.asarray(r.material["rho_d"])[und] - 0.3).max() > 0.05
+    assert np.isfinite(r.standard_errors["rho_a"])

@@ -185,14 +185,14 @@ class _JointTexels:
     array over its solved unknowns (`_Linear.S_cols`)."""
 
     def __init__(self, lin):
+        import scipy.sparse as sp
+
         self.lin, self.N = lin, lin.N
         self.S = lin.S_cols
         self.JS = lin.J[:, self.S].tocsr()
         self.JST = self.JS.T.tocsr()
         self.held_part = lin.held_part
         self.tikhonov = [lin.lam[self.S] * lin.x0[self.S]]
-        import scipy.sparse as sp
-
         self.prior = None
         if lin.smoothness is not None:  # (every unknown solved: S is all of them)
             self.prior = sp.csr_matrix(lin.prior)[self.S][:, self.S]
@@ -528,7 +528,6 @@ class Reduced:
             return x
 
         return solve
-
 
 
 def _state_out(red, state, x, z):
