@@ -610,3 +610,21 @@ def test_the_prior_beside_a_shininess_texture_with_a_free_rho_a_value(shiny):
     assert und.any() and r.textures["rho_d"]["filled"] == int(und.sum())
     assert np.abs(np.asarray(r.material["rho_d"])[und] - 0.3).max() > 0.05
     assert np.isfinite(r.standard_errors["rho_a"])
+
+
+@pytest.mark.parametrize("solver", ["reduced", "joint"])
+def test_a_fixed_rho_a_texture_beside_a_shininess_texture_is_subtracted(solver, monkeypatch):
+    """A rho_a texture left out of `free` is its share of the image (`_Joint.ambient_fixed`):
+    the rest recovered exactly, the rho_a texels returned as given; a wrong one shows."""
+    monkeypatch.setattr(_texshine, "SOLVER", solver)
+    truth, starts, targets = _ambient_case("value")
+    free = ("rho_d", "rho_s", "shininess")
+    r = pf.fit([sc.replace(material={"rho_a": Texture(truth["rho_a"])}) for sc in starts], targets, free=free,
+               dtype=jnp.float64, atol=0.0)
+    assert r.converged and sorted(r.textures) == ["rho_d", "shininess"]
+    for name in ("rho_d", "shininess"):
+        assert _rel(r.material[name], truth[name], ~r.textures[name]["undetermined_map"]) < 1e-6, name
+    np.testing.assert_array_equal(np.asarray(r.material["rho_a"]), truth["rho_a"])
+    wrong = pf.fit([sc.replace(material={"rho_a": Texture(truth["rho_a"] * 0.5)}) for sc in starts], targets, free=free,
+                   dtype=jnp.float64)
+    assert _rel(wrong.material["rho_d"], truth["rho_d"], ~wrong.textures["rho_d"]["undetermined_map"]) > 0.05
