@@ -628,3 +628,25 @@ def test_a_fixed_rho_a_texture_beside_a_shininess_texture_is_subtracted(solver, 
     wrong = pf.fit([sc.replace(material={"rho_a": Texture(truth["rho_a"] * 0.5)}) for sc in starts], targets, free=free,
                    dtype=jnp.float64)
     assert _rel(wrong.material["rho_d"], truth["rho_d"], ~wrong.textures["rho_d"]["undetermined_map"]) > 0.05
+
+
+def test_grey_lights_keep_one_row_per_pixel_with_a_rho_a_texture(monkeypatch):
+    """The one-row-per-pixel path (`_texreduced`, "Grey") with `_textured._Linear`'s
+    texels (a rho_a texture beside rho_d's: every colour's unknowns share the first's
+    factorisation under grey lights): the same fit as the three rows, with and
+    without the prior."""
+    monkeypatch.setattr(_texshine, "SOLVER", "reduced")
+    grey = _texreduced.Reduced._is_grey
+    seen = []
+    monkeypatch.setattr(_texreduced.Reduced, "_is_grey", lambda self, j, d: seen.append(grey(self, j, d)) or seen[-1])
+    truth, starts, targets = _ambient_case("value")
+    for lam in (None, 1e-4):
+        a = pf.fit(starts, targets, dtype=jnp.float64, atol=0.0, texture_smoothness=lam)
+        with monkeypatch.context() as m:
+            m.setattr(_texreduced.Reduced, "_is_grey", lambda self, j, d: False)
+            b = pf.fit(starts, targets, dtype=jnp.float64, atol=0.0, texture_smoothness=lam)
+        assert a.converged and a.iterations == b.iterations
+        for name in ("rho_a", "rho_d", "rho_s", "shininess"):
+            np.testing.assert_allclose(np.asarray(a.material[name]), np.asarray(b.material[name]), rtol=1e-7, atol=1e-10)
+            np.testing.assert_allclose(np.asarray(a.standard_errors[name]), np.asarray(b.standard_errors[name]), rtol=1e-5)
+    assert seen and all(seen)

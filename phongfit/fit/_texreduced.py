@@ -168,6 +168,18 @@ class _ChannelTexels:
 
         return jt, lambda x: self.image(x, D, Jw)
 
+    def grey(self):
+        """Whether the texel channels project each colour alike (one factorisation
+        shared by the three colour channels, their diffuse factors proportional)."""
+        d = self.d
+        return d.C == 3 and len(d.lus) == 1 and d.lus[0][1] is not None
+
+    def grey_rows(self, R):
+        """(I - P_0) on the pixels R for one colour's rows, w (|R|, 1, k) (`Reduced`, "Grey")."""
+        ref = self.d.lus[0][0]
+        D0, Jw = self.D[R, ref][:, None], self.JwF[R]
+        return lambda w: w - (D0 * (Jw @ self.d.solve_channel(ref, Jw.T @ (D0 * w[:, 0]))))[:, None, :]
+
     def penalty(self, x):
         return 0.0
 
@@ -189,8 +201,7 @@ class _JointTexels:
 
         self.lin, self.N = lin, lin.N
         self.S = lin.S_cols
-        self.JS = lin.J[:, self.S].tocsr()
-        self.JST = self.JS.T.tocsr()
+        self.JS = lin.J[:, self.S].tocsr()  # (its transpose's products as CSC: no second copy)
         self.held_part = lin.held_part
         self.tikhonov = [lin.lam[self.S] * lin.x0[self.S]]
         self.prior = None
@@ -198,7 +209,7 @@ class _JointTexels:
             self.prior = sp.csr_matrix(lin.prior)[self.S][:, self.S]
 
     def jt(self, w):
-        return [self.JST @ np.moveaxis(w, 1, 0).reshape((3 * len(w),) + w.shape[2:])]
+        return [self.JS.T @ np.moveaxis(w, 1, 0).reshape((3 * len(w),) + w.shape[2:])]
 
     def solve(self, g):
         full = np.zeros((self.lin.n,) + g[0].shape[1:])
@@ -220,6 +231,20 @@ class _JointTexels:
             return [JRT @ np.moveaxis(w, 1, 0).reshape(3 * n, -1)]
 
         return jt, lambda x: np.moveaxis((JR @ x[0]).reshape(3, n, -1), 0, 1)
+
+    def grey(self):
+        """Whether every colour channel's unknowns share the first's factorisation (its
+        blocks' factors proportional, as under grey lights)."""
+        lin = self.lin
+        return (len(lin.groups) == 3 and all(sh is not None and sh[0] == 0 for sh in lin.share[1:])
+                and lin.lus[0][1] is not None)
+
+    def grey_rows(self, R):
+        """(I - P_0) on the pixels R for the first colour's rows, w (|R|, 1, k)."""
+        F0, lu, _ = self.lin.lus[0]
+        J0 = self.lin.J[R][:, F0].tocsr()  # (the first N rows: the first colour's)
+        J0T = J0.T.tocsr()
+        return lambda w: w - (J0 @ lu.solve(np.asfortranarray(J0T @ w[:, 0])))[:, None, :]
 
     def penalty(self, x):
         """The prior's share of the objective, x^T P x (0 without a prior)."""
@@ -300,8 +325,6 @@ class Reduced:
         self.c = 1 if self.grey else 3
         if self.grey:
             self.cols2 = np.ascontiguousarray(self.cols2[:, :1])
-            self.ref = diffuse.lus[0][0]
-            self.D0 = joint.D[:, self.ref]
         self.nnz = self.cols2.shape[-1]
         self.indptr = np.arange(self.c * len(P) + 1, dtype=np.int64) * self.nnz
         self.cg_iterations = []
@@ -313,8 +336,7 @@ class Reduced:
         a grey rho_s) and the linear block projects each colour alike (rho_d's colours
         share one factorisation, their factors proportional; no rho_a value)."""
         grey_s = joint.rho_s.C == 1 and all(np.all(v.L_s == v.L_s[:, :1]) for v in joint.views)
-        return bool(grey_s and isinstance(self.T, _ChannelTexels) and diffuse.C == 3 and len(diffuse.lus) == 1 and diffuse.lus[0][1] is not None
-                    and self.m == 0)
+        return bool(grey_s and self.T.grey() and self.m == 0)
 
     # -- the linear block -----------------------------------------------------
     def solve_ll(self, g_tex, g_a):
@@ -416,8 +438,7 @@ class Reduced:
         self.R, self.active = R, active.copy()
         self.cols_R = self.cols[R]
         if self.grey:
-            self.D0_R = self.D0[R, None]  # (once per operator, not per CG product)
-            self.JwF_R = self.T.JwF[R]
+            self.grey_R = self.T.grey_rows(R)  # (its rows gathered once per operator, not per CG product)
         else:
             self.jt_R, self.image_R = self.T.rows(R)
         return sp.csr_matrix((data.ravel(), cmap[cols].ravel(), np.arange(self.c * n + 1, dtype=np.int64) * self.nnz),
@@ -427,9 +448,7 @@ class Reduced:
         """(I - P) w on the rows R, for w (|R|, 3, k) zero off R (grey: (|R|, 1, k),
         each colour's rows)."""
         if self.grey:
-            D0, Jw = self.D0_R, self.JwF_R
-            x = self.d.solve_channel(self.ref, Jw.T @ (D0 * w[:, 0]))
-            return w - (D0 * (Jw @ x))[:, None, :]
+            return self.grey_R(w)
         x, z = self.solve_ll(self.jt_R(w), np.einsum("ncm,nck->mk", self.cols_R, w))
         out = self.image_R(x)
         if self.m:
