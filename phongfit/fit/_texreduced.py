@@ -49,7 +49,10 @@ limits, the acceptance rule and the stopping rule are `_texshine`'s.
 one-channel texture), $J_i$'s three colour rows of a pixel are equal; when `rho_d`'s
 colours share one factorisation ($D_c = \beta_c D_0$, $H_c = \beta_c^2 H_0$) and no
 `rho_a` value is free, the projection is the same for each colour,
-$P_c = D_c J_w H_c^{-1} J_w^T D_c = P_0$. Then one row per pixel, $\sqrt 3$ times
+$P_c = D_c J_w H_c^{-1} J_w^T D_c = P_0$ (with `_Linear`'s texels likewise, when
+every colour's unknowns share the first's factorisation: their blocks' factors,
+rho_d's and rho_a's, proportional across the colours, $J_c = \beta_c J_0$,
+$H_c = \beta_c^2 H_0$, the prior scaled alike). Then one row per pixel, $\sqrt 3$ times
 the colours' row, has their $J_i^T J_i$ and $J_i^T (I - P) J_i$: the CG products,
 the preconditioner's $J_i^T J_i$ and the projection (one right-hand side, not three)
 cost a third to a half, and the steps are the same (the gradient is formed from
