@@ -458,10 +458,10 @@ def test_save_of_an_untextured_result_writes_the_json_alone(tmp_path):
     assert data == r.to_dict() and data["standard_errors"]["rho_d"][0] is None
 
 
-def _lit_views(n, size, rho_d, rho_a, lights=3):
+def _lit_views(n, size, rho_d, rho_a, lights=3, L_d=(0.8, 0.7, 0.9)):
     """n cameras around a textured uv sphere, each under `lights` point lights one at
     a time (one scene each: the diffuse factor varies across a texel's scenes, so
-    ambient and diffuse separate)."""
+    ambient and diffuse separate); every light's L_d is `L_d`."""
     out = []
     for k in range(n):
         a = 2 * np.pi * k / n
@@ -474,7 +474,7 @@ def _lit_views(n, size, rho_d, rho_a, lights=3):
                 "mesh": {"builtin": "uv_sphere", "rings": 16, "segments": 32},
                 "camera": {"eye": eye.tolist(), "target": [0, 0, 0], "up": [0, 1, 0], "width": size, "height": size,
                            "fov_y": 40},
-                "lights": [{"type": "point", "position": pos.tolist(), "L_a": [0.3, 0.3, 0.3], "L_d": [0.8, 0.7, 0.9],
+                "lights": [{"type": "point", "position": pos.tolist(), "L_a": [0.3, 0.3, 0.3], "L_d": list(L_d),
                             "L_s": [0.6, 0.6, 0.6]}],
                 "material": {"rho_a": 0.2, "rho_d": 0.5, "rho_s": 0.4, "shininess": 20.0},
             }

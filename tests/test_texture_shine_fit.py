@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_texture_fit import _lit_views
 
 import phongfit as pf
 from phongfit._texture import Texture
@@ -495,20 +496,8 @@ def _ambient_case(rho_s, n=4):
     diffuse separate where a texel's diffuse factor varies over its scenes."""
     rd, ra, s = _albedo(16, 16, seed=4), 0.3 + 0.2 * _albedo(8, 12, seed=5), _gloss(16, 16)
     rs = _spec(16, 16) if rho_s == "texture" else 0.4
-    scenes = []
-    for k in range(n):
-        a = 2 * np.pi * k / n
-        eye = np.array([3.2 * np.sin(a), 0.8 * np.cos(3 * a), 3.2 * np.cos(a)])
-        side = np.cross(eye, [0.0, 1.0, 0.0])
-        side /= np.linalg.norm(side)
-        for pos in (eye * 0.8 + side * 3, eye * 0.8 + [0, 3.0, 0], eye * 0.8 - side * 3 + [0, -1.5, 0]):
-            d = {"mesh": {"builtin": "uv_sphere", "rings": 16, "segments": 32},
-                 "camera": {"eye": eye.tolist(), "target": [0, 0, 0], "up": [0, 1, 0], "width": 48, "height": 48, "fov_y": 40},
-                 "lights": [{"type": "point", "position": pos.tolist(), "L_a": [0.3] * 3, "L_d": [0.7] * 3, "L_s": [0.6] * 3}],
-                 "material": {"rho_a": 0.2, "rho_d": 0.5, "rho_s": 0.4, "shininess": 20.0}}
-            mat = {"rho_d": Texture(rd), "rho_a": Texture(ra), "shininess": Texture(s),
-                   "rho_s": Texture(rs) if rho_s == "texture" else rs}
-            scenes.append(pf.Scene.from_dict(d).replace(material=mat))
+    mat = {"shininess": Texture(s), "rho_s": Texture(rs) if rho_s == "texture" else rs}
+    scenes = [sc.replace(material=mat) for sc in _lit_views(n, 48, rd, ra, L_d=(0.7, 0.7, 0.7))]
     targets = [np.asarray(pf.render(sc, dtype=jnp.float64)) for sc in scenes]
     starts = [sc.replace(material={"rho_a": Texture(np.full(ra.shape, 0.1))}) for sc in _starts(scenes, rd, rs, s)]
     return {"rho_d": rd, "rho_a": ra, "rho_s": rs, "shininess": s}, starts, targets
