@@ -65,7 +65,7 @@ machine. `"reduced"` factors only the rho_d stencil, once (docs/textures.md,
 
 **Undetermined texels**: `rho_d` (and a `rho_a` texture) by `_textured`'s rule
 (the diagonal and variance inflation of their normal equations, jointly over
-both: `linear_verdicts`); with the prior they are filled, not reset. A `rho_s` or shininess texel is
+both: `_Problem.verdicts`, `_Linear.verdicts`); with the prior they are filled, not reset. A `rho_s` or shininess texel is
 undetermined when its diagonal of $J^T J$ (at the fitted values; when the two
 textures have one size, conditional on the other parameter at the same texel,
 $d_u - h^2 / d_s$ and $d_s - h^2 / d_u$: a highlight's height and width trade
@@ -149,24 +149,6 @@ def _solver(prob, start, smoothness=None):
     if SOLVER != "auto":
         return SOLVER
     return "joint" if isinstance(start["rho_s"], Texture) and prob.n <= JOINT_MAX_UNKNOWNS else "reduced"
-
-
-def linear_verdicts(diffuse):
-    """The textured linear parameters' verdicts from their normal equations
-    (`_textured._Problem` or `_Linear`): {name: (determined (K,), the unit variance
-    max([(J^T J)^-1]_kk, 1 / (J^T J)_kk) (K, C), inf off the solved texels)}."""
-    out = {}
-    if hasattr(diffuse, "blocks"):
-        for i, b in enumerate(diffuse.blocks):
-            inv, diag = diffuse.texels(diffuse.inv_diag, i), diffuse.texels(diffuse.diag, i)
-            with np.errstate(divide="ignore"):
-                unit = np.where(diag > 0, np.maximum(inv, 1 / np.where(diag > 0, diag, 1.0)), np.inf)
-            out[b.name] = (diffuse.determined[i], unit)
-        return out
-    unit = np.full((diffuse.K, diffuse.C), np.inf)
-    unit[diffuse.F] = np.maximum(diffuse.inv_diag, 1 / diffuse.diag_F)
-    out["rho_d"] = (diffuse.determined, unit)
-    return out
 
 
 def _factors(frame):
@@ -616,7 +598,7 @@ def fit_specular_textures(scenes, targets, masks, names, *, dt, max_steps, satur
     # rho_d's (and a rho_a texture's) determined texels and standard errors: their
     # normal equations
     diffuse = diffuse_problem(views, start, names, smoothness)
-    verdicts = linear_verdicts(diffuse)
+    verdicts = diffuse.verdicts()
     prob = _Joint(views, start, set(names))
     prob.verdicts, prob.smoothness = verdicts, smoothness
     history = [] if history is None else history

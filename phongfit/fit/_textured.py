@@ -406,6 +406,13 @@ class _Problem:
         self.JwT = self.Jw.T.tocsr()
         self._x0 = None
 
+    def verdicts(self) -> dict:
+        """{"rho_d": (determined (K,), the unit variance max([(J^T J)^-1]_kk, 1 / (J^T J)_kk)
+        (K, C), inf off the solved texels)}: the standard error over sigma, squared."""
+        unit = np.full((self.K, self.C), np.inf)
+        unit[self.F] = np.maximum(self.inv_diag, 1 / self.diag_F)
+        return {"rho_d": (self.determined, unit)}
+
     def solve_channels(self, rhs):
         """`A_c^-1 rhs[c]` for the texel channels (one call per factorisation)."""
         out = [None] * self.C
@@ -696,6 +703,16 @@ class _Linear:
         self.held_part = _unstack(self.J @ held, N)
         self._x0 = None
 
+    def verdicts(self) -> dict:
+        """As `_Problem.verdicts`, per block: {name: (determined (K,), unit variance (K, C))}."""
+        out = {}
+        for i, b in enumerate(self.blocks):
+            inv, diag = self.texels(self.inv_diag, i), self.texels(self.diag, i)
+            with np.errstate(divide="ignore"):
+                out[b.name] = (self.determined[i], np.where(diag > 0, np.maximum(inv, 1 / np.where(diag > 0, diag, 1.0)),
+                                                            np.inf))
+        return out
+
     def solve_groups(self, rhs):
         """`M^-1 rhs` over the solved unknowns, rhs (n, k) (only the solved rows read)."""
         out = np.zeros(rhs.shape)
@@ -887,27 +904,21 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
     rss_reported = float(np.sum(res * res))
     fit_seconds = time.perf_counter() - ts
     n_values = 3 * len(prob.y)
-    # Per fitted texture: (name, its Texture start, determined (K,), final texels (K, C),
-    # standard errors (K, C); the data's inverse diagonal and J^T J diagonal).
+    # Per fitted texture: (its block, determined (K,), final texels (K, C), unit variance (K, C)).
+    verdicts = prob.verdicts()
     if isinstance(prob, _Linear):
-        fitted = []
-        for i, b in enumerate(prob.blocks):
-            fitted.append((b, prob.determined[i], prob.texels(t, i), prob.texels(prob.inv_diag, i),
-                           prob.texels(prob.diag, i)))
+        fitted = [(b, *verdicts[b.name][:1], prob.texels(t, i), verdicts[b.name][1]) for i, b in enumerate(prob.blocks)]
     else:
-        inv_d = np.zeros((prob.K, prob.C))
-        inv_d[prob.F] = prob.inv_diag
-        fitted = [(_Block("rho_d", start["rho_d"], None, None, None), prob.determined, t, inv_d, prob.diag)]
+        fitted = [(_Block("rho_d", start["rho_d"], None, None, None), *verdicts["rho_d"][:1], t, verdicts["rho_d"][1])]
     p = sum(b.C * int(det.sum()) for b, det, *_ in fitted) + len(znames) + int(s_free)
     sigma2 = rss / max(n_values - p, 1)
     if not np.isfinite(rss):
         converged, reason = False, "a value is not finite"
     # Standard errors (see the module docstring).
     se = {}
-    for b, det, _, inv_d, diag in fitted:
+    for b, det, _, unit in fitted:
         se_tex = np.full((b.K, b.C), np.inf)
-        with np.errstate(divide="ignore"):
-            se_tex[det] = np.sqrt(sigma2 * np.maximum(inv_d[det], 1 / diag[det]))
+        se_tex[det] = np.sqrt(sigma2 * unit[det])
         se[b.name] = se_tex.reshape(b.h, b.w, b.C)
     if znames:
         try:
