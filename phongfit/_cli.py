@@ -105,7 +105,7 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument(
         "--free", metavar="LIST", help=f"parameters to fit (default: {','.join(FREE)} for a scene; the parameters of "
         "the components the scenes have, rho_d,rho_s,shininess, for --photometric-stereo; also L_a, L_d, L_s, "
-        "lights[i].L_d, ...)"
+        "lights[i].L_d, ...; normal_map: the mesh's normal map, beside a rho_d texture)"
     )
     f.add_argument("--solver", metavar="NAME", help="solver name (default: the fitter's)")
     f.add_argument("--mask", metavar="IMG", help="image of the target's size: pixels whose mean RGB is > 0.5 are fitted")
@@ -179,9 +179,11 @@ def _free(text: str) -> tuple:
     every light, lights[i].L_d for one), in the order given; the fitter refuses
     the sets it cannot identify."""
     from .fit._params import FitError, parse_free_names
+    from .fit._texnormal import split_free
 
     try:
-        return parse_free_names(text)
+        rest, wants_map = split_free(text)  # (the mesh's normal map: a textured fit's)
+        return (parse_free_names(rest) + ("normal_map",)) if wants_map else parse_free_names(text)
     except FitError as err:
         raise InputError("--" + str(err)) from None
 

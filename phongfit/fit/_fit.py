@@ -35,6 +35,7 @@ from ._params import (
 from ._progress import REPORTERS
 from ._report import FitResult, jsonable, param_error, statistics, summary, verdict
 from ._solve import PROGRAMS, SOLVERS, program, shape_key
+from ._texnormal import split_free
 from ._textured import check_tolerances, fit_textured, is_texture_fit
 
 
@@ -344,6 +345,9 @@ def fit(
     **Returns:** a `FitResult`.
     """
     scenes = list(scene) if isinstance(scene, (list, tuple)) else [scene]
+    if split_free(free)[1] and not is_texture_fit(scenes):
+        raise FitError("free: normal_map: the mesh's normal map is fitted beside a rho_d texture: give rho_d as a "
+                       "pf.Texture (1 x 1 for one value)")
     if is_texture_fit(scenes):
         if isinstance(target, (list, tuple)) and not isinstance(scene, (list, tuple)):
             raise FitError("target: a list of targets needs a list of scenes (one per target)")

@@ -179,13 +179,14 @@ class FitResult:
     truth: dict | None = None
     param_error: float | None = None
     textures: dict | None = None
+    normal_map: Any = None
     _model: Any = dataclasses.field(default=None, repr=False)
     _scene: Any = dataclasses.field(default=None, repr=False)
     _scenes: Any = dataclasses.field(default=None, repr=False)  # (every view, for `save`)
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if not f.name.startswith("_")}
-        for k in ("lights", "truth", "param_error", "textures"):
+        for k in ("lights", "truth", "param_error", "textures", "normal_map"):
             if d[k] is None:
                 del d[k]
         return jsonable(d)
@@ -197,6 +198,8 @@ class FitResult:
 
         if not self.textures or name not in self.textures:
             raise FitError(f"texture: {name} is not a fitted texture of this result")
+        if name == "normal_map":  # the mesh's, not the material's
+            return Texture(np.asarray(self.normal_map, np.float64), self.textures[name]["wrap"])
         return Texture(np.asarray(self.material[name], np.float64), self.textures[name]["wrap"])
 
     def fitted_material(self) -> dict:
@@ -206,7 +209,8 @@ class FitResult:
 
         out = dict(self.material)
         for name in self.textures or ():
-            out[name] = self.texture(name)
+            if name != "normal_map":
+                out[name] = self.texture(name)
         start = getattr(self._scene, "material", None)
         for name in out:
             given = getattr(start, name, None)

@@ -79,7 +79,8 @@ def save_fit(result, folder, json_path=None) -> dict:
                         write_exr(tmp, np.asarray(result.standard_errors[name], np.float64))
                     with atomic_path(und, ".png") as tmp:
                         _write_mask_png(tmp, np.asarray(info["undetermined_map"], bool))
-                    data["material"][name] = {"texture": ref(f"{name}.exr"), "wrap": info["wrap"]}
+                    where = data if name == "normal_map" else data["material"]  # (the mesh's map: beside the material)
+                    where[name] = {"texture": ref(f"{name}.exr"), "wrap": info["wrap"]}
                     data["standard_errors"][name] = {"texture": ref(f"{name}_se.exr")}
                     data["textures"][name]["undetermined_map"] = {"texture": ref(f"{name}_undetermined.png")}
                     data["textures"][name]["files"] = {k: ref(f"{name}{k}") for k in (".png", ".exr")}

@@ -826,6 +826,27 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
     from .._scene import SceneError
 
     smoothness = check_smoothness(texture_smoothness)
+    from ._texnormal import fit_normal_map, split_free
+
+    rest, wants_map = split_free(free)
+    if wants_map:  # the mesh's normal map too: rounds of the material and the map (`_texnormal`)
+
+        _check(scenes, rest, solver, truth, progress, max_steps)
+        check_tolerances(rtol, atol)
+        try:
+            dt = check_dtype(dtype)
+        except SceneError as err:
+            raise FitError(str(err)) from None
+        if len(targets) != len(scenes):
+            raise FitError(f"target: {len(scenes)} scene(s) but {len(targets)} target(s)")
+
+        def fit_material(views):
+            return fit_textured(views, targets, masks, free=rest, solver=solver, dtype=dt, truth=None, max_steps=max_steps,
+                                rtol=rtol, atol=atol, saturation=saturation, progress=None,
+                                texture_smoothness=texture_smoothness)
+
+        return fit_normal_map(scenes, targets, masks, fit_material=fit_material, dtype=dt, max_steps=max_steps,
+                              rtol=rtol, atol=atol, saturation=saturation, history=History(progress))
     names = _check(scenes, free, solver, truth, progress, max_steps)
     check_tolerances(rtol, atol)
     try:

@@ -1,0 +1,485 @@
+r"""Fitting a mesh's tangent-space normal map beside its material: the map's texels
+and the textures alternate, each solved given the other.
+
+`pf.fit(..., free=[..., "normal_map"])` comes here (through `_textured.fit_textured`)
+when the scenes' mesh carries a `normal_map` texture: its texels are fitted at its
+resolution (give a flat start, `pf.Texture(np.tile([0, 0, 1], (h, w, 1)))`, of the
+size you want), beside the material textures `_textured` and `_texshine` fit
+(docs/textures.md, "Fitting a normal map").
+
+**The unknowns.** Texel $j$ of the map is $t_j = (a_j, b_j, 1) / \|(a_j, b_j, 1)\|$:
+two unknowns a texel, a unit normal on the surface's side ($z > 0$), no scale to
+drift (the renderer normalises after the bilinear lookup, so a texel's length
+would otherwise matter only relative to its neighbours'). A start map is taken to
+this form ($a = x / z$, $b = y / z$): its texels must have $z > 0$.
+
+**The model** is the renderer's (`_texturing`): at a shading point $q$ (a pixel for
+Phong, a vertex for Gouraud, the provoking vertex for flat) the map is sampled,
+$m_q = \sum_k \omega_{qk} t_{j_{qk}}$ (`_texture.taps`), the normal is
+$\mathrm{normalize}(m_x t + m_y b + m_z n)$, and the diffuse and specular factors
+$D_q(m_q)$, $S_q(m_q)$ (3 colours each) are computed there; a pixel gathers them
+(`pixel_map`) and multiplies the reflectances sampled at its fragment:
+$I_{pc} = \sum_i \pi_{pi} [\rho_d(p)_c D_{q_i c} + \rho_s(p)_c S_{q_i c}] + \text{ambient}$.
+One compiled program per view (`_terms`) returns the image and the derivatives
+$\partial D_q / \partial m_q$, $\partial S_q / \partial m_q$ (three forward-mode
+products: $D_q$ depends on $m_q$ only), so the Jacobian in the texels' $(a, b)$ is
+assembled exactly and sparsely on the host (a pixel touches the 4 taps of each of
+its points).
+
+**The rounds.** From the start map: (1) the material is fitted given the map,
+exactly as without one (`_textured.fit_textured`: varpro, the specular LM, the
+priors); (2) the map is fitted given the material, by up to `MAP_STEPS`
+Levenberg-Marquardt steps (the damped Gauss-Newton system, a 9-point stencil of
+2 x 2 blocks, factored by SuperLU; a step only when it lowers the RSS; each texel's
+$(a, b)$ moves at most `MAX_STEP`). Both lower the RSS, so the rounds do; they stop
+when a round lowers it by less than `rtol` (default `RTOL`) of itself, when it is
+below `RSS_FLOOR` of the targets' sum of squares, or after `max_steps` rounds.
+Alternation, not a joint solve: at 256^2 textures the joint system of the map and
+the `rho_d` texels would be factored at every step (`_texshine`, "Cost"); the price
+is linear convergence where the albedo and the normal trade off (few lights).
+
+**Undetermined texels** (no view sees them, or one light only): a texel's 2 x 2
+block of $J^T J$ (at the fitted material, in the texel's own tangent plane) has
+its smaller eigenvalue below `DETERMINED` times the `QUANTILE` quantile of that
+eigenvalue over the touched texels; such a texel keeps its start. (No joint test
+with the albedo's texels.) **Standard errors:** the angle of each determined
+texel's normal, $\sigma / \sqrt{\lambda_{\min}}$ radians with $\sigma^2 =
+\mathrm{RSS} / (n - p)$ (its neighbours and the material known: a lower bound);
+`inf` for the undetermined.
+"""
+
+import dataclasses
+import hashlib
+import math
+import time
+
+import numpy as np
+
+from .. import _prepare
+from .._prepare import FrameProgram
+from .._scene import Material
+from .._texture import Texture, taps
+from ._model import check_target, used_pixels
+from ._params import FitError
+
+#: A round (or a step on the map) that lowers the RSS by less than RTOL of itself or ATOL
+#: times the targets' sum of squares ends the rounds (the steps); below RSS_FLOOR times
+#: that sum they end too (rtol=, atol= override RTOL, ATOL; ATOL: `_texshine.ATOL`).
+RTOL = 1e-6
+ATOL = 1e-10
+RSS_FLOOR = 1e-22
+#: Levenberg-Marquardt steps on the map (and the rho_d texels) per round, at most.
+MAP_STEPS = 30
+#: The largest change of a texel's (a, b) in one step, and the largest |(a, b)| (the
+#: tilt from the surface's normal: atan 4 = 76 degrees).
+MAX_STEP = 0.5
+MAX_TILT = 4.0
+#: A texel is determined when the smaller eigenvalue of its 2 x 2 block of J^T J is at
+#: least DETERMINED times the QUANTILE quantile of it over the touched texels.
+DETERMINED = 1e-3
+QUANTILE = 0.9
+#: Damping floor (relative to the QUANTILE quantile of the diagonal) and Tikhonov term.
+DAMP_FLOOR = 1e-6
+TIKHONOV = 1e-12
+
+
+def split_free(free):
+    """`free` without "normal_map", and whether it named it."""
+    if free is None:
+        return None, False
+    names = [f.strip() for f in free.split(",") if f.strip()] if isinstance(free, str) else free
+    if not isinstance(names, (list, tuple)) or "normal_map" not in names:
+        return free, False
+    rest = [n for n in names if n != "normal_map"]
+    return rest, True
+
+
+def check(scenes):
+    """The map every scene shares, or one line naming what is wrong."""
+    first = scenes[0].mesh.normal_map if scenes[0].mesh is not None else None
+    if first is None:
+        raise FitError("free: normal_map: the scenes' mesh has no normal map to fit: give it a start "
+                       "(mesh normal_map, e.g. pf.Texture(np.tile([0, 0, 1], (h, w, 1))))")
+    for i, s in enumerate(scenes):
+        nm = s.mesh.normal_map if s.mesh is not None else None
+        if nm is None or nm.shape != first.shape or nm.wrap != first.wrap:
+            raise FitError(f"mesh.normal_map: scene {i}'s is {'missing' if nm is None else f'{nm.shape} ({nm.wrap})'}, "
+                           f"scene 0's {first.shape} ({first.wrap}): a joint fit shares one normal map")
+        if s.shading == "flat_face":
+            raise FitError('mesh.normal_map: the "flat_face" scheme has no tangent frame for a normal map; '
+                           'use "flat", "gouraud" or "phong"')
+    t = np.asarray(first.texels, np.float64)
+    if not (t[..., 2] > 0).all():
+        raise FitError("mesh.normal_map: a fitted normal map's start texels need z > 0 "
+                       f"({int((t[..., 2] <= 0).sum())} have not)")
+    return first
+
+
+def texels(theta):
+    """The unit texels (T, 3) of `theta` (T, 2) and their derivatives (T, 3, 2)."""
+    v = np.concatenate([theta, np.ones((len(theta), 1))], 1)
+    norm = np.linalg.norm(v, axis=1)
+    t = v / norm[:, None]
+    P = (np.eye(3)[None] - t[:, :, None] * t[:, None, :]) / norm[:, None, None]
+    return t, P[:, :, :2]
+
+
+def _terms(frame):
+    """The image at the samples, the coverage, the points' D and S (Q, 3) and their
+    derivatives in the sampled map value (3, Q, 3), the map's taps at the points, the
+    pixel map and the reflectances at the fragments (module docstring)."""
+    import jax
+    import jax.numpy as jnp
+
+    from .._numerics import normalize
+    from .._shading import term_factors
+    from .._texturing import cross, evaluate, shade
+    from .._texture import sample_channels
+
+    spec, dtype = frame.spec, frame.dtype
+    comps = spec.components
+    at = frame.points()
+    pts, raster = at.points, at.raster
+    nm = raster.normal_map
+    material = frame.material
+    shape = pts.shape
+    s = material.shininess
+    if isinstance(s, Texture) and "specular" in comps:
+        s = evaluate(s, pts.uv)[..., 0]
+    e = frame.camera.eye_direction(pts.p) if "specular" in comps else None
+    t, w = pts.tangent
+    b = tuple(w * c for c in cross(pts.n, t))
+    lit = [k for k in ("diffuse", "specular") if k in comps]
+
+    def factors(m):
+        n = normalize(tuple(m[0] * t[c] + m[1] * b[c] + m[2] * pts.n[c] for c in range(3)))[0]
+        f = term_factors(pts.p, n, e, frame.light_groups, s, lit, spec.specular_gate, dtype)
+        z = jnp.zeros(shape + (3,), dtype)
+        return tuple(f.get(k, z).reshape(-1, 3) for k in ("diffuse", "specular"))
+
+    uv = tuple(jnp.broadcast_to(a, shape) for a in pts.uv)
+    m = sample_channels(nm, *uv)
+    one, zero = jnp.ones(shape, dtype), jnp.zeros(shape, dtype)
+    (D, S) = factors(m)
+    dD, dS = zip(*(jax.jvp(factors, (m,), (tuple(one if c == k else zero for c in range(3)),))[1] for k in range(3)))
+    tp = taps(nm.texels.shape[:2], uv[0].reshape(-1), uv[1].reshape(-1), nm.wrap)
+    idx, wts = at.pixel_map()
+    image = shade(frame, 3)
+    fuv = at.recipe.fragment_uv(raster, pts)
+    res = raster.resolution
+    rho = [jnp.broadcast_to(jnp.asarray(evaluate(getattr(material, k), fuv), dtype), (*res, 3)) for k in ("rho_d", "rho_s")]
+    rd = material.rho_d  # (a texture: `_textured._check`)
+    td = taps(rd.texels.shape[:2], *fuv, rd.wrap)
+    return (image, at.covered, D, S, jnp.stack(dD), jnp.stack(dS), jnp.stack(tp.index), jnp.stack(tp.weight),
+            idx, wts, *rho, jnp.stack(td.index, -1), jnp.stack(td.weight, -1))
+
+
+_program = FrameProgram(_terms)
+
+
+class _View:
+    """One scene's fitted pixels: which they are and their targets (fixed), and the
+    model and its map Jacobian at a material and map (`evaluate`)."""
+
+    def __init__(self, scene, target, mask, saturation, what):
+        self.tgt = check_target(scene, target, what)
+        self.mask, self.saturation = mask, saturation
+        self.H, self.W = scene.camera.height, scene.camera.width
+        self.bg = np.asarray(scene.background, np.float64)
+        self.sel = None
+
+    def evaluate(self, scene, dtype, jacobian=True):
+        """(pred (n, 3), y (n, 3), and with `jacobian` the COO triplets of the map's
+        (a, b) columns given `P` later: the per-pixel pieces)."""
+        frame = _prepare.prepare(scene, dtype=dtype)
+        programs = _program._cache_size()
+        t0 = time.perf_counter()
+        out = [np.asarray(a) for a in _program(frame)]
+        if _program._cache_size() > programs:  # (a call that built its program)
+            self.compile_seconds = getattr(self, "compile_seconds", 0.0) + time.perf_counter() - t0
+        image, cov, D, S, dD, dS, ti, tw, idx, wts, rd, rs, di, dw = out
+        H, W = self.H, self.W
+        flip = lambda a: a[::-1].reshape(H * W, *a.shape[2:])  # noqa: E731 -- raster order -> top first
+        if self.sel is None:
+            cov_p = cov[::-1].reshape(H, W).astype(np.float64)
+            used, self.counts = used_pixels(self.tgt, cov_p, self.mask, self.saturation, H, W)
+            self.used = used
+            self.sel = np.flatnonzero(used.ravel())
+            rows = self.tgt.reshape(H * W, self.tgt.shape[2])[self.sel, :3].astype(np.float64)
+            self.y = rows - self.bg * (1 - cov_p.ravel()[self.sel])[:, None]
+            self.n = len(self.sel)
+        sel = self.sel
+        pred = flip(image)[sel].astype(np.float64)
+        if not jacobian:
+            return pred
+        q = flip(idx)[sel].astype(np.int64)  # (n, K)
+        pw = flip(wts)[sel].astype(np.float64)
+        rd, rs = flip(rd)[sel].astype(np.float64), flip(rs)[sel].astype(np.float64)
+        K = q.shape[1]
+        # the rho_d texels' columns: their taps at the fragment times the gathered D
+        Dpix = np.einsum("nk,nkc->nc", pw, D[q].astype(np.float64))
+        albedo = (flip(di)[sel].astype(np.int64), flip(dw)[sel].astype(np.float64), Dpix)
+        pieces = []
+        for k in range(K):
+            qk = q[:, k]
+            # G[n, c, comp]: the pixel's channel c in the point's sampled map component comp
+            G = (rd[:, :, None] * np.moveaxis(dD[:, qk, :], 0, 2) + rs[:, :, None] * np.moveaxis(dS[:, qk, :], 0, 2))
+            G *= pw[:, k, None, None]
+            for a in range(4):
+                pieces.append((ti[a, qk].astype(np.int64), tw[a, qk].astype(np.float64)[:, None, None] * G))
+        return pred, pieces, albedo
+
+
+class _Map:
+    """The views and the map's (a, b) least squares given the material."""
+
+    def __init__(self, views, scenes, start, dtype):
+        self.views, self.dtype = views, dtype
+        self.start = start
+        self.shape = start.shape
+        h, w = self.shape[:2]
+        self.T = h * w
+        rd = scenes[0].material.rho_d
+        self.albedo_shape, self.albedo_wrap = rd.texels.shape, rd.wrap
+        self.C = rd.texels.shape[2]
+        self.n = 2 * self.T + rd.texels.size  # the map's (a, b), then the rho_d texels
+        t0 = np.asarray(start.texels, np.float64).reshape(-1, 3)
+        self.theta0 = t0[:, :2] / t0[:, 2:]
+        self.scenes = scenes
+        digest = lambda m: hashlib.sha1(b"".join(np.ascontiguousarray(a).tobytes()  # noqa: E731
+                                                 for a in (m.positions, m.faces, m.normals, m.uv))).hexdigest()
+        self.geometry = [digest(sc.mesh) for sc in scenes]
+
+    def with_albedo(self, materials, x):
+        """`materials` with the rho_d texels `x` (flat)."""
+        tex = Texture(x.reshape(self.albedo_shape), self.albedo_wrap)
+        made = {}
+        for m in materials:
+            if id(m) not in made:
+                d = dict(m) if isinstance(m, dict) else {k: getattr(m, k) for k in ("rho_a", "rho_d", "rho_s", "shininess")}
+                d["rho_d"] = tex
+                made[id(m)] = d
+        return [made[id(m)] for m in materials]
+
+    def scenes_at(self, theta, materials):
+        tex = Texture(texels(theta)[0].reshape(self.shape), self.start.wrap)
+        out, meshes, made = [], {}, {}
+        for s, key, mat in zip(self.scenes, self.geometry, materials):
+            m = s.mesh
+            if key not in meshes:  # (views of one geometry share one mesh: one source, one tangent frame)
+                meshes[key] = type(m)(m.positions, m.faces, m.normals, uv=m.uv, normal_map=tex)
+            if id(mat) not in made:  # (validated once: `replace` is the scene file's round trip)
+                made[id(mat)] = mat if isinstance(mat, Material) else s.replace(material=mat).material
+            out.append(dataclasses.replace(s, mesh=meshes[key], material=made[id(mat)]))  # (the mesh as it is)
+        return out
+
+    def rss(self, scenes):
+        preds = [v.evaluate(s, self.dtype, jacobian=False) for v, s in zip(self.views, scenes)]
+        return float(sum(np.sum((p - v.y) ** 2) for p, v in zip(preds, self.views)))
+
+    def gram(self, theta, scenes):
+        """(J^T J, J^T r, rss) in (a, b), every texel."""
+        import scipy.sparse as sp
+
+        _, P = texels(theta)
+        rows, cols, vals, rs = [], [], [], []
+        off = 0
+        rss = 0.0
+        for v, s in zip(self.views, scenes):
+            pred, pieces, (di, dw, Dpix) = v.evaluate(s, self.dtype)
+            r = pred - v.y
+            rss += float(np.sum(r * r))
+            rs.append(r.ravel())
+            p = np.arange(v.n)
+            for j, G in pieces:
+                Jv = np.einsum("ncm,nmi->nci", G, P[j])  # (n, 3, 2)
+                for c in range(3):
+                    for i in range(2):
+                        rows.append(off + 3 * p + c)
+                        cols.append(2 * j + i)
+                        vals.append(Jv[:, c, i])
+            for c in range(3):
+                for a in range(4):
+                    rows.append(off + 3 * p + c)
+                    cols.append(2 * self.T + di[:, a] * self.C + (c if self.C == 3 else 0))
+                    vals.append(dw[:, a] * Dpix[:, c])
+            off += 3 * v.n
+        J = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(off, self.n))
+        r = np.concatenate(rs)
+        return (J.T @ J).tocsc(), J.T @ r, rss
+
+
+def _blocks(H, T):
+    """Each texel's 2 x 2 block of H: (T, 2, 2)."""
+    d = H.diagonal()[: 2 * T]
+    off = np.asarray(H[np.arange(0, 2 * T, 2), np.arange(1, 2 * T, 2)]).ravel()
+    B = np.empty((T, 2, 2))
+    B[:, 0, 0], B[:, 1, 1], B[:, 0, 1], B[:, 1, 0] = d[0::2], d[1::2], off, off
+    return B
+
+
+def _tangent_blocks(B, theta):
+    """The blocks in each texel's own tangent plane (orthonormal coordinates: angles)."""
+    _, P = texels(theta)
+    R = np.linalg.qr(P)[1]  # P = E R, E orthonormal
+    Ri = np.linalg.inv(R)
+    return np.einsum("tji,tjk,tkl->til", Ri, B, Ri)
+
+
+def determined(B_angle):
+    """The texels whose block's smaller eigenvalue passes DETERMINED (module docstring),
+    and that eigenvalue."""
+    lmin = np.linalg.eigvalsh(B_angle)[:, 0]
+    touched = np.trace(B_angle, axis1=1, axis2=2) > 0
+    if not touched.any():
+        return np.zeros(len(lmin), bool), lmin
+    ref = np.quantile(lmin[touched], QUANTILE)
+    return touched & (lmin > 0) & (lmin >= DETERMINED * ref), lmin
+
+
+def _map_steps(prob, theta, materials, steps, mu, rtol, atol):
+    """Up to `steps` LM steps on the map and the rho_d texels together, until a step
+    lowers the RSS by less than `rtol` of itself or `atol` of the targets' sum of
+    squares, or the RSS is below `RSS_FLOOR` of it. Returns `(theta, materials, rss, mu)`."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    x = np.asarray(materials[0]["rho_d"].texels, np.float64).reshape(-1)
+    H, g, rss = prob.gram(theta, prob.scenes_at(theta, materials))
+    small = False
+    for _ in range(steps):
+        # every touched unknown moves (a weakly seen one is held by the damping's floor);
+        # the undetermined go back to the start at the end
+        idx = np.flatnonzero(H.diagonal() > 0)
+        if not len(idx):
+            break
+        Ha = H[idx][:, idx]
+        d = Ha.diagonal()
+        mapped = idx < 2 * prob.T
+        floor = np.where(mapped, DAMP_FLOOR * np.quantile(d[mapped], QUANTILE) if mapped.any() else 0.0,
+                         DAMP_FLOOR * np.quantile(d[~mapped], QUANTILE) if (~mapped).any() else 0.0)
+        lam = TIKHONOV * np.median(d)
+        while True:
+            M = (Ha + sp.diags(mu * np.maximum(d, floor) + lam)).tocsc()
+            try:
+                step = -splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                             options={"SymmetricMode": True}).solve(g[idx])
+            except RuntimeError:
+                mu = max(mu * 4, 1e-8)
+                continue
+            full = np.concatenate([theta.reshape(-1), x])
+            full[idx] += np.where(mapped, np.clip(step, -MAX_STEP, MAX_STEP), step)
+            cand = _bound(full[: 2 * prob.T].reshape(theta.shape))
+            cand_x = np.maximum(full[2 * prob.T :], 0.0)  # (a reflectance: projected onto >= 0)
+            cand_m = prob.with_albedo(materials, cand_x)
+            got = prob.gram(cand, prob.scenes_at(cand, cand_m))
+            if np.isfinite(got[2]) and got[2] <= rss:
+                small = rss - got[2] <= max(rtol * rss, atol * prob.yy) or got[2] <= RSS_FLOOR * prob.yy
+                theta, x, materials, mu, (H, g, rss) = cand, cand_x, cand_m, mu / 3, got
+                break
+            mu = max(mu * 4, 1e-8)
+            if mu > 1e10 or rss <= 1e4 * RSS_FLOOR * prob.yy:
+                return theta, materials, rss, mu
+        if small:
+            break
+    return theta, materials, rss, mu
+
+
+def _bound(theta):
+    """(a, b) inside the disc of radius MAX_TILT (the normal within atan(MAX_TILT) of
+    the surface's)."""
+    r = np.linalg.norm(theta, axis=1, keepdims=True)
+    return theta * np.minimum(1.0, MAX_TILT / np.maximum(r, 1e-300))
+
+
+def fit_normal_map(scenes, targets, masks, *, fit_material, dtype, max_steps, rtol, atol, saturation, history):
+    """`fit` with the mesh's normal map free (module docstring). `fit_material(scenes)`
+    fits the material of `scenes` (the map held) and returns its `FitResult`."""
+    start = check(scenes)
+    rtol = RTOL if rtol is None else rtol
+    atol = ATOL if atol is None else atol
+    whats = ["target"] if len(scenes) == 1 else [f"target[{i}]" for i in range(len(scenes))]
+    views = [_View(sc, tg, mk, saturation, w) for sc, tg, mk, w in zip(scenes, targets, masks, whats)]
+    prob = _Map(views, scenes, start, dtype)
+    ts = time.perf_counter()
+    prob.rss(prob.scenes_at(prob.theta0, [s.material for s in scenes]))  # (the views' pixels and targets)
+    prob.yy = float(sum(np.sum(v.y**2) for v in views))
+    theta = prob.theta0.copy()
+    materials = [s.material for s in scenes]
+    result = fit_material(prob.scenes_at(theta, materials))
+    compile_seconds = result.compile_seconds
+    materials = [result.fitted_material()] * len(scenes)
+    rss = prob.rss(prob.scenes_at(theta, materials))
+    yy = prob.yy
+    n_values = 3 * sum(v.n for v in views)
+    history.append({"t": time.perf_counter() - ts, "rmse": math.sqrt(rss / n_values)})
+    converged, reason = False, f"the maximum number of rounds was reached (max_steps={max_steps})"
+    mu = 1e-3
+    rounds = 0
+    while rounds < max_steps:
+        rounds += 1
+        if rss <= RSS_FLOOR * yy:
+            converged, reason = True, "the solver met its tolerances"
+            break
+        theta, stepped, _, mu = _map_steps(prob, theta, materials, MAP_STEPS, mu, rtol, atol)
+        result = fit_material(prob.scenes_at(theta, stepped))
+        materials = [result.fitted_material()] * len(scenes)
+        rss_new = prob.rss(prob.scenes_at(theta, materials))
+        history.append({"t": time.perf_counter() - ts, "rmse": math.sqrt(rss_new / n_values)})
+        small = rss - rss_new <= max(rtol * rss, atol * yy)
+        rss = min(rss, rss_new)
+        if small:
+            converged, reason = True, "the solver met its tolerances"
+            break
+    # the verdicts at the end; the undetermined texels back to the start
+    final = prob.scenes_at(theta, materials)
+    H, _, rss = prob.gram(theta, final)
+    B = _tangent_blocks(_blocks(H, prob.T), theta)
+    det, lmin = determined(B)
+    moved = ~det & (np.abs(theta - prob.theta0).max(1) > 0)
+    if moved.any():  # back to the start, and the material fitted again (the map's other texels kept)
+        theta = np.where(det[:, None], theta, prob.theta0)
+        result = fit_material(prob.scenes_at(theta, materials))
+        materials = [result.fitted_material()] * len(scenes)
+        rss = prob.rss(prob.scenes_at(theta, materials))
+    compile_seconds += sum(getattr(v, "compile_seconds", 0.0) for v in views)
+    fit_seconds = time.perf_counter() - ts - compile_seconds
+    p = 2 * int(det.sum()) + sum(int(i.get("determined", 0)) * i["shape"][2] for i in (result.textures or {}).values())
+    sigma = math.sqrt(rss / max(n_values - p, 1))
+    se = np.full(prob.T, np.inf)
+    se[det] = sigma / np.sqrt(lmin[det])
+    h, w = prob.shape[:2]
+    fitted = texels(theta)[0].reshape(h, w, 3)
+    und = ~det.reshape(h, w)
+    warnings = list(result.warnings)
+    if und.any():
+        warnings.append(f"normal_map: {int(und.sum())} of {prob.T} texels are not determined by the views "
+                        "(kept at their start values; result.textures['normal_map']['undetermined_map'])")
+    textures = dict(result.textures or {})
+    textures["normal_map"] = {"shape": [h, w, 3], "wrap": start.wrap, "determined": int(det.sum()),
+                              "undetermined": int(und.sum()), "undetermined_map": und, "threshold": DETERMINED,
+                              "rounds": rounds}
+    errors = dict(result.standard_errors)
+    errors["normal_map"] = se.reshape(h, w, 1)  # (radians: the angle of the normal)
+    final = prob.scenes_at(theta, materials)
+    preds = [v.evaluate(s, dtype, jacobian=False) for v, s in zip(views, final)]
+
+    def model_fn(i):
+        def image():
+            v = views[i]
+            out = np.full(v.used.shape + (3,), np.nan)
+            out[v.used] = preds[i]
+            return out
+
+        return image
+
+    return dataclasses.replace(
+        result, converged=bool(converged and result.converged), reason=reason if result.converged else result.reason,
+        iterations=rounds, fit_seconds=fit_seconds, compile_seconds=compile_seconds, rmse=math.sqrt(rss / n_values),
+        history=history, standard_errors=errors, warnings=warnings, textures=textures, free=list(result.free) + ["normal_map"],
+        normal_map=fitted, _model=[model_fn(i) for i in range(len(views))],
+        _scene=final[0].replace(material=scenes[0].material), _scenes=[s.replace(material=m.material) for s, m in zip(final, scenes)],
+    )
+
+
+__all__ = ["fit_normal_map", "split_free"]
