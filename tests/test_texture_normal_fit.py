@@ -8,11 +8,11 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_texture_fit import _texels
 
 import phongfit as pf
 from phongfit._texture import Texture
 from phongfit.fit import _texnormal
-from test_texture_fit import _texels
 
 
 def _bumps(h, w):
@@ -83,7 +83,7 @@ def test_the_map_jacobian_is_the_finite_difference_of_the_rss(shading):
     x = np.asarray(mats[0]["rho_d"].texels).reshape(-1)
     checked = 0
     for k in seen[:: max(len(seen) // 12, 1)]:
-        def rss_at(dk):
+        def rss_at(dk, k=k):
             th, xx = theta.reshape(-1).copy(), x.copy()
             if k < 2 * prob.T:
                 th[k] += dk

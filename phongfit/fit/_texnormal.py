@@ -133,8 +133,8 @@ def _terms(frame):
 
     from .._numerics import normalize
     from .._shading import term_factors
-    from .._texturing import cross, evaluate, shade
     from .._texture import sample_channels
+    from .._texturing import cross, evaluate, shade
 
     spec, dtype = frame.spec, frame.dtype
     comps = spec.components
