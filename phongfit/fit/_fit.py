@@ -318,7 +318,7 @@ def fit(
       saturated (any channel >= `saturation`, when given) or that the model does not
       cover are left out and counted in `result.pixels`.
     - `free`: names among `rho_a`, `rho_d`, `rho_s`, `shininess`, `L_a`, `L_d`, `L_s`
-      (every light's) and `lights[i].L_a` etc. Combinations that only enter as a
+      (every light's) and `lights[i].L_a` etc.; `normal_map` (the mesh's, in a textured fit). Combinations that only enter as a
       product are refused with `FitError`.
     - `solver`: `"varpro"` (default), `"lm"`, `"gauss_newton"`, `"dogleg"`, `"bfgs"`.
     - `mask`: `(H, W)` booleans, True where the pixel is fitted (a list for joint fits).
@@ -340,7 +340,9 @@ def fit(
     keep their start values) or a number > 0, the weight of a smoothness prior on the
     `rho_d` / `rho_a` texels relative to the data (docs/textures.md, "The smoothness
     prior"): texels no view determines are then filled from their neighbours.
-    A normal-mapped mesh is fitted with the map's normals (the map is not fitted).
+    A normal-mapped mesh is fitted with the map's normals; `"normal_map"` in `free`
+    fits the map's texels too, beside a `rho_d` texture (docs/textures.md, "Fitting a
+    normal map"; `result.normal_map`).
 
     **Returns:** a `FitResult`.
     """

@@ -11,7 +11,10 @@ size you want), beside the material textures `_textured` and `_texshine` fit
 two unknowns a texel, a unit normal on the surface's side ($z > 0$), no scale to
 drift (the renderer normalises after the bilinear lookup, so a texel's length
 would otherwise matter only relative to its neighbours'). A start map is taken to
-this form ($a = x / z$, $b = y / z$): its texels must have $z > 0$.
+this form ($a = x / z$, $b = y / z$): its texels must have $z > 0$. $(a, b)$ stays
+inside the disc of radius `MAX_TILT` (a normal leans at most atan 2 = 63.4 degrees
+from the surface's: beyond it, a texel seen at a grazing angle or shadowed wanders
+off and its neighbours fit around it).
 
 **The model** is the renderer's (`_texturing`): at a shading point $q$ (a pixel for
 Phong, a vertex for Gouraud, the provoking vertex for flat) the map is sampled,
@@ -38,13 +41,25 @@ Alternation, not a joint solve: at 256^2 textures the joint system of the map an
 the `rho_d` texels would be factored at every step (`_texshine`, "Cost"); the price
 is linear convergence where the albedo and the normal trade off (few lights).
 
-**Undetermined texels** (no view sees them, or one light only): a texel's 2 x 2
-block of $J^T J$ (at the fitted material, in the texel's own tangent plane) has
-its smaller eigenvalue below `DETERMINED` times the `QUANTILE` quantile of that
-eigenvalue over the touched texels; such a texel keeps its start. (No joint test
-with the albedo's texels.) **Standard errors:** the angle of each determined
+**Undetermined texels** (no view sees them, one light only, grazing angles): a
+texel's 2 x 2 block of $J^T J$ (at the fitted material, in the texel's own tangent
+plane; when the map and the rho_d texture have one size, with the same texel's
+albedo taken out, the Schur complement: at a grazing angle a tilt and the albedo
+trade off) has its smaller eigenvalue below `DETERMINED` times the `QUANTILE`
+quantile of that eigenvalue over the touched texels; the rho_d texel of an
+undetermined normal is then undetermined too. (No test against the neighbours'
+texels.) A texel no view sees keeps its start. The others move, with
+a pull towards the start of `PULL` times the quantile of the map's diagonal in the
+objective, so that a direction no view constrains stays where it started. They
+are not set back to the start at the end, as the material textures' undetermined
+texels are: such a texel still shades the pixels it is seen in, and its
+neighbours would fit around the reset value (a 16 x 32 uv sphere seen by 4
+cameras x 3 lights at 96^2, 32^2 textures, before the albedo entered the verdict:
+rho_d 1.0e-4 relative RMS as here, 2.2e-2 with the undetermined held at the
+start). **Standard errors:** the angle of each determined
 texel's normal, $\sigma / \sqrt{\lambda_{\min}}$ radians with $\sigma^2 =
-\mathrm{RSS} / (n - p)$ (its neighbours and the material known: a lower bound);
+\mathrm{RSS} / (n - p)$ and $\lambda_{\min}$ the verdict's (its own albedo free, its neighbours
+and the rest of the material known: a lower bound);
 `inf` for the undetermined.
 """
 
@@ -71,13 +86,19 @@ RSS_FLOOR = 1e-22
 #: Levenberg-Marquardt steps on the map (and the rho_d texels) per round, at most.
 MAP_STEPS = 30
 #: The largest change of a texel's (a, b) in one step, and the largest |(a, b)| (the
-#: tilt from the surface's normal: atan 4 = 76 degrees).
+#: tilt from the surface's normal: atan 2 = 63.4 degrees).
 MAX_STEP = 0.5
-MAX_TILT = 4.0
-#: A texel is determined when the smaller eigenvalue of its 2 x 2 block of J^T J is at
-#: least DETERMINED times the QUANTILE quantile of it over the touched texels.
-DETERMINED = 1e-3
+MAX_TILT = 2.0
+#: A texel is determined when the smaller eigenvalue of its 2 x 2 block of J^T J (its
+#: albedo taken out) is at least DETERMINED times the QUANTILE quantile of it over the
+#: touched texels (1e-3 let through texels 15 degrees off at a sphere's pole, from 4
+#: cameras; experiments/bench_normal_fit.py --configs 4x64x16).
+DETERMINED = 1e-2
 QUANTILE = 0.9
+#: The pull of the map's (a, b) towards the start: PULL times the QUANTILE quantile of
+#: the map's diagonal of J^T J (a weakly seen texel's unseen direction stays near its
+#: start instead of drifting, and the well seen ones move by a negligible bias).
+PULL = 1e-8
 #: Damping floor (relative to the QUANTILE quantile of the diagonal) and Tikhonov term.
 DAMP_FLOOR = 1e-6
 TIKHONOV = 1e-12
@@ -250,6 +271,17 @@ class _Map:
                                                  for a in (m.positions, m.faces, m.normals, m.uv))).hexdigest()
         self.geometry = [digest(sc.mesh) for sc in scenes]
 
+    pull = None
+
+    def penalty(self, theta):
+        """The pull towards the start map: PULL's term of the objective."""
+        return 0.0 if self.pull is None else float(self.pull * np.sum((theta - self.theta0) ** 2))
+
+    def x0(self, x):
+        """The pull's centre over every unknown: the start map, and `x` itself for the
+        rho_d texels (not pulled)."""
+        return np.concatenate([self.theta0.reshape(-1), x])
+
     def with_albedo(self, materials, x):
         """`materials` with the rho_d texels `x` (flat)."""
         tex = Texture(x.reshape(self.albedo_shape), self.albedo_wrap)
@@ -326,6 +358,26 @@ def _tangent_blocks(B, theta):
     return np.einsum("tji,tjk,tkl->til", Ri, B, Ri)
 
 
+def _joint_blocks(H, prob):
+    """Each map texel's 2 x 2 block of H with its own rho_d texel taken out (the Schur
+    complement: the normal's information once the albedo there is free too; at a
+    grazing angle a tilt and the albedo trade off) when the map and the rho_d texture
+    have one size (texel j over texel j), else the plain blocks; and whether it is
+    the joint one."""
+    B = _blocks(H, prob.T)
+    if tuple(prob.albedo_shape[:2]) != tuple(prob.shape[:2]):
+        return B, False
+    T, C = prob.T, prob.C
+    j = np.arange(T)
+    albedo = 2 * T + j[:, None] * C + np.arange(C)[None, :]  # (T, C)
+    entry = lambda r, c: np.asarray(H[r, c]).ravel()  # noqa: E731 -- paired indices: one entry each
+    cross = np.stack([np.stack([entry(2 * j + i, albedo[:, c]) for c in range(C)], -1) for i in range(2)], 1)
+    Bd = np.stack([np.stack([entry(albedo[:, a], albedo[:, c]) for c in range(C)], -1) for a in range(C)], 1)
+    scale = np.maximum(np.trace(Bd, axis1=1, axis2=2) / C, np.finfo(np.float64).tiny)
+    Bd = Bd + (1e-12 * scale)[:, None, None] * np.eye(C)
+    return B - np.einsum("tic,tck->tik", cross, np.linalg.solve(Bd, np.swapaxes(cross, 1, 2))), True
+
+
 def determined(B_angle):
     """The texels whose block's smaller eigenvalue passes DETERMINED (module docstring),
     and that eigenvalue."""
@@ -346,10 +398,13 @@ def _map_steps(prob, theta, materials, steps, mu, rtol, atol):
 
     x = np.asarray(materials[0]["rho_d"].texels, np.float64).reshape(-1)
     H, g, rss = prob.gram(theta, prob.scenes_at(theta, materials))
+    if prob.pull is None:  # (set once, from the first Gauss-Newton matrix)
+        d = H.diagonal()[: 2 * prob.T]
+        prob.pull = PULL * (np.quantile(d[d > 0], QUANTILE) if (d > 0).any() else 0.0)
+    rss = rss + prob.penalty(theta)  # (the objective: the RSS and the pull)
     small = False
     for _ in range(steps):
-        # every touched unknown moves (a weakly seen one is held by the damping's floor);
-        # the undetermined go back to the start at the end
+        # every touched unknown moves; the pull holds a weakly seen map texel near its start
         idx = np.flatnonzero(H.diagonal() > 0)
         if not len(idx):
             break
@@ -359,13 +414,18 @@ def _map_steps(prob, theta, materials, steps, mu, rtol, atol):
         floor = np.where(mapped, DAMP_FLOOR * np.quantile(d[mapped], QUANTILE) if mapped.any() else 0.0,
                          DAMP_FLOOR * np.quantile(d[~mapped], QUANTILE) if (~mapped).any() else 0.0)
         lam = TIKHONOV * np.median(d)
+        pull = np.zeros(prob.n)
+        pull[: 2 * prob.T] = prob.pull
+        grad = g + pull * (np.concatenate([theta.reshape(-1), x]) - prob.x0(x))
         while True:
-            M = (Ha + sp.diags(mu * np.maximum(d, floor) + lam)).tocsc()
+            M = (Ha + sp.diags(mu * np.maximum(d, floor) + lam + pull[idx])).tocsc()
             try:
                 step = -splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                             options={"SymmetricMode": True}).solve(g[idx])
-            except RuntimeError:
+                             options={"SymmetricMode": True}).solve(grad[idx])
+            except RuntimeError:  # (a singular damped matrix: more damping)
                 mu = max(mu * 4, 1e-8)
+                if mu > 1e10:
+                    return theta, materials, rss, mu
                 continue
             full = np.concatenate([theta.reshape(-1), x])
             full[idx] += np.where(mapped, np.clip(step, -MAX_STEP, MAX_STEP), step)
@@ -373,9 +433,10 @@ def _map_steps(prob, theta, materials, steps, mu, rtol, atol):
             cand_x = np.maximum(full[2 * prob.T :], 0.0)  # (a reflectance: projected onto >= 0)
             cand_m = prob.with_albedo(materials, cand_x)
             got = prob.gram(cand, prob.scenes_at(cand, cand_m))
-            if np.isfinite(got[2]) and got[2] <= rss:
-                small = rss - got[2] <= max(rtol * rss, atol * prob.yy) or got[2] <= RSS_FLOOR * prob.yy
-                theta, x, materials, mu, (H, g, rss) = cand, cand_x, cand_m, mu / 3, got
+            new = got[2] + prob.penalty(cand)
+            if np.isfinite(new) and new <= rss:
+                small = rss - new <= max(rtol * rss, atol * prob.yy) or new <= RSS_FLOOR * prob.yy
+                theta, x, materials, mu, (H, g, _), rss = cand, cand_x, cand_m, mu / 3, got, new
                 break
             mu = max(mu * 4, 1e-8)
             if mu > 1e10 or rss <= 1e4 * RSS_FLOOR * prob.yy:
@@ -408,6 +469,7 @@ def fit_normal_map(scenes, targets, masks, *, fit_material, dtype, max_steps, rt
     materials = [s.material for s in scenes]
     result = fit_material(prob.scenes_at(theta, materials))
     compile_seconds = result.compile_seconds
+    start_material = result.start  # (the later rounds start from the previous one's fit)
     materials = [result.fitted_material()] * len(scenes)
     rss = prob.rss(prob.scenes_at(theta, materials))
     yy = prob.yy
@@ -424,24 +486,18 @@ def fit_normal_map(scenes, targets, masks, *, fit_material, dtype, max_steps, rt
         theta, stepped, _, mu = _map_steps(prob, theta, materials, MAP_STEPS, mu, rtol, atol)
         result = fit_material(prob.scenes_at(theta, stepped))
         materials = [result.fitted_material()] * len(scenes)
-        rss_new = prob.rss(prob.scenes_at(theta, materials))
+        rss_new = prob.rss(prob.scenes_at(theta, materials)) + prob.penalty(theta)
         history.append({"t": time.perf_counter() - ts, "rmse": math.sqrt(rss_new / n_values)})
         small = rss - rss_new <= max(rtol * rss, atol * yy)
         rss = min(rss, rss_new)
         if small:
             converged, reason = True, "the solver met its tolerances"
             break
-    # the verdicts at the end; the undetermined texels back to the start
+    # the verdicts at the end (the texels stay where the fit left them: module docstring)
     final = prob.scenes_at(theta, materials)
     H, _, rss = prob.gram(theta, final)
-    B = _tangent_blocks(_blocks(H, prob.T), theta)
-    det, lmin = determined(B)
-    moved = ~det & (np.abs(theta - prob.theta0).max(1) > 0)
-    if moved.any():  # back to the start, and the material fitted again (the map's other texels kept)
-        theta = np.where(det[:, None], theta, prob.theta0)
-        result = fit_material(prob.scenes_at(theta, materials))
-        materials = [result.fitted_material()] * len(scenes)
-        rss = prob.rss(prob.scenes_at(theta, materials))
+    joint, with_albedo = _joint_blocks(H, prob)
+    det, lmin = determined(_tangent_blocks(joint, theta))
     compile_seconds += sum(getattr(v, "compile_seconds", 0.0) for v in views)
     fit_seconds = time.perf_counter() - ts - compile_seconds
     p = 2 * int(det.sum()) + sum(int(i.get("determined", 0)) * i["shape"][2] for i in (result.textures or {}).values())
@@ -454,13 +510,27 @@ def fit_normal_map(scenes, targets, masks, *, fit_material, dtype, max_steps, rt
     warnings = list(result.warnings)
     if und.any():
         warnings.append(f"normal_map: {int(und.sum())} of {prob.T} texels are not determined by the views "
-                        "(kept at their start values; result.textures['normal_map']['undetermined_map'])")
+                        "(those no view sees kept at their start, the weakly seen held near it; "
+                        "result.textures['normal_map']['undetermined_map'])")
     textures = dict(result.textures or {})
     textures["normal_map"] = {"shape": [h, w, 3], "wrap": start.wrap, "determined": int(det.sum()),
                               "undetermined": int(und.sum()), "undetermined_map": und, "threshold": DETERMINED,
                               "rounds": rounds}
     errors = dict(result.standard_errors)
     errors["normal_map"] = se.reshape(h, w, 1)  # (radians: the angle of the normal)
+    if with_albedo:  # a rho_d texel whose normal is not determined is not either (the same texel)
+        info = dict(textures["rho_d"])
+        more = und & ~info["undetermined_map"]
+        if more.any():
+            info["undetermined_map"] = info["undetermined_map"] | und
+            info["undetermined"] = int(info["undetermined_map"].sum())
+            info["determined"] = int((~info["undetermined_map"]).sum())
+            textures["rho_d"] = info
+            e = np.array(errors["rho_d"], np.float64)
+            e[more] = np.inf
+            errors["rho_d"] = e
+            warnings.append(f"rho_d: {int(more.sum())} more texels are not determined: their normals are not "
+                            "(the albedo and the tilt trade off there)")
     final = prob.scenes_at(theta, materials)
     preds = [v.evaluate(s, dtype, jacobian=False) for v, s in zip(views, final)]
 
@@ -476,7 +546,7 @@ def fit_normal_map(scenes, targets, masks, *, fit_material, dtype, max_steps, rt
     return dataclasses.replace(
         result, converged=bool(converged and result.converged), reason=reason if result.converged else result.reason,
         iterations=rounds, fit_seconds=fit_seconds, compile_seconds=compile_seconds, rmse=math.sqrt(rss / n_values),
-        history=history, standard_errors=errors, warnings=warnings, textures=textures, free=list(result.free) + ["normal_map"],
+        history=history, standard_errors=errors, start=start_material, warnings=warnings, textures=textures, free=list(result.free) + ["normal_map"],
         normal_map=fitted, _model=[model_fn(i) for i in range(len(views))],
         _scene=final[0].replace(material=scenes[0].material), _scenes=[s.replace(material=m.material) for s, m in zip(final, scenes)],
     )

@@ -831,6 +831,8 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
     rest, wants_map = split_free(free)
     if wants_map:  # the mesh's normal map too: rounds of the material and the map (`_texnormal`)
 
+        if rest is not None and "rho_d" not in rest:
+            raise FitError("free: a textured fit fits the rho_d texture: free needs rho_d (beside normal_map)")
         _check(scenes, rest, solver, truth, progress, max_steps)
         check_tolerances(rtol, atol)
         try:
