@@ -62,9 +62,16 @@ def test_texels_and_shininess_are_recovered_from_six_views(views, dtype):
     truth, scenes, targets = views
     start = np.full(truth.shape, 0.3)
     starts = [sc.replace(material={"rho_d": Texture(start), "shininess": 5.0, "rho_s": 0.1}) for sc in scenes]
-    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype)
+    r = pf.fit(starts, targets, free=("rho_d", "rho_s", "shininess"), dtype=dtype,
+               truth={"rho_d": truth, "rho_s": 0.4, "shininess": 20.0})
     fitted = np.asarray(r.material["rho_d"])
     info = r.textures["rho_d"]
+    # truth=: the largest relative error, the texture's over its determined texels
+    det = ~info["undetermined_map"]
+    assert info["truth_max_rel"] == pytest.approx(np.max(np.abs(fitted[det] - truth[det]) / truth[det]), rel=1e-12)
+    assert r.param_error == pytest.approx(max(info["truth_max_rel"], abs(r.material["shininess"] / 20 - 1),
+                                              abs(r.material["rho_s"] / 0.4 - 1)), rel=1e-12)
+    assert r.truth == {"rho_d": {"shape": list(truth.shape)}, "rho_s": 0.4, "shininess": 20.0}
     undetermined = info["undetermined_map"]
     assert fitted.shape == truth.shape and undetermined.shape == truth.shape[:2]
     assert np.all(np.isfinite(fitted))

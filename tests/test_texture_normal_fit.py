@@ -105,7 +105,8 @@ def fitted():
     scenes = _views(3, 40, albedo, normal)
     targets = [np.asarray(pf.render(s, dtype=jnp.float64)) for s in scenes]
     starts = _starts(scenes, albedo.shape, normal.shape)
-    r = pf.fit(starts, targets, free=["rho_d", "normal_map"], dtype=jnp.float64)
+    r = pf.fit(starts, targets, free=["rho_d", "normal_map"], dtype=jnp.float64,
+               truth={"rho_d": albedo, "normal_map": Texture(normal), "rho_s": 0.4})
     return albedo, normal, scenes, targets, starts, r
 
 
@@ -130,8 +131,17 @@ def test_the_normal_map_and_the_rho_d_texture_are_recovered_from_renders(fitted)
     both = det & ~r.textures["rho_d"]["undetermined_map"]
     fit_d = np.asarray(r.material["rho_d"])
     assert np.sqrt(np.mean((fit_d[both] - albedo[both]) ** 2) / np.mean(albedo[both] ** 2)) < 1e-2
-    flat_fit = pf.fit(starts, targets, free=["rho_d"], dtype=jnp.float64)
+    flat_fit = pf.fit(starts, targets, free=["rho_d"], dtype=jnp.float64, truth=scenes[0])
     assert flat_fit.rmse > 10 * r.rmse
+    # truth=: each texture's errors over its determined texels, and the largest of them
+    chord = np.linalg.norm(r.normal_map - normal, axis=-1)[det]
+    assert r.textures["normal_map"]["truth_max_rel"] == pytest.approx(chord.max(), rel=1e-12)
+    own = ~r.textures["rho_d"]["undetermined_map"]
+    assert r.textures["rho_d"]["truth_rel_rms"] == pytest.approx(
+        np.linalg.norm(fit_d[own] - albedo[own]) / np.linalg.norm(albedo[own]), rel=1e-12)
+    assert r.param_error == max(r.textures[k]["truth_max_rel"] for k in ("rho_d", "normal_map"))
+    assert r.truth == {"rho_d": {"shape": [8, 16, 3]}, "normal_map": {"shape": [8, 16, 3]}}  # (rho_s: not free)
+    assert flat_fit.param_error == flat_fit.textures["rho_d"]["truth_max_rel"] > 10 * r.textures["rho_d"]["truth_max_rel"]
     # the result's model images are the renders of its scenes
     np.testing.assert_allclose(np.linalg.norm(r.normal_map, axis=-1), 1.0, rtol=1e-12)
     assert isinstance(r.texture("normal_map"), Texture)
@@ -167,7 +177,16 @@ def test_refusals_name_what_is_wrong():
     down = np.tile([0.0, 0.0, -1.0], (2, 4, 1))
     with pytest.raises(pf.FitError, match=r"^mesh.normal_map: a fitted normal map's start texels need z > 0 \(8 have not\)"):
         pf.fit(_with_map(scene, down), target, free=["rho_d", "normal_map"])
+    with pytest.raises(pf.FitError, match=r"^truth: rho_d: a texture of shape \(4, 4, 3\) for a fitted texture of shape \(2, 4, 3\)"):
+        pf.fit(scene, target, free=["rho_d", "normal_map"], truth={"rho_d": np.ones((4, 4, 3))})
+    with pytest.raises(pf.FitError, match=r"^truth: unknown key 'albedo'"):
+        pf.fit(scene, target, free=["rho_d"], truth={"albedo": 1.0})
     with pytest.raises(pf.FitError, match=r"^free: a textured fit fits the rho_d texture: free needs rho_d"):
         pf.fit(scene, target, free=["normal_map"])
     assert _texnormal.split_free("rho_d, normal_map") == (["rho_d"], True)
+    from phongfit._cli import InputError, _free
+
+    assert _free("rho_d,normal_map") == ("rho_d", "normal_map")  # (phongfit fit --free)
+    with pytest.raises(InputError, match=r"^--free: unknown parameter 'bump'"):
+        _free("rho_d,normal_map,bump")
     assert _texnormal.split_free(("rho_d",)) == (("rho_d",), False)

@@ -324,7 +324,8 @@ def fit(
     - `mask`: `(H, W)` booleans, True where the pixel is fitted (a list for joint fits).
     - `dtype`: float32 or float64 (default: JAX's).
     - `truth`: a material dict (with an optional `"lights"` list) or a `Scene`: adds
-      `param_error` (max relative error over the free parameters) to the history.
+      `param_error` (max relative error over the free parameters) to the history
+      (a textured fit: to the result, and each texture's errors to `result.textures`).
     - `max_steps`, `rtol`, `atol`: the solver's limits (defaults depend on the dtype).
       A fit of `rho_s` / `shininess` textures stops when a step lowers the RSS by less
       than `rtol` of itself or `atol` of the targets' sum of squares (defaults 1e-3

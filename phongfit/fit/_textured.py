@@ -160,7 +160,7 @@ def check_tolerances(rtol, atol) -> None:
             raise FitError(f"{name}: expected a finite number >= 0, got {v!r}")
 
 
-def _check(scenes, free, solver, truth, progress, max_steps):
+def _check(scenes, free, solver, progress, max_steps):
     if not all(isinstance(s, Scene) for s in scenes):
         raise FitError("scene: expected a phongfit Scene (or a list of them)")
     first = scenes[0].material.rho_d
@@ -201,8 +201,6 @@ def _check(scenes, free, solver, truth, progress, max_steps):
         raise FitError(f"free: {gone}: the scenes' components leave its term out")
     if solver != "varpro":
         raise FitError(f"solver: a textured fit uses variable projection (solver='varpro'), got {solver!r}")
-    if truth is not None:
-        raise FitError("truth: not taken by a textured fit yet")
     if progress is not None and not callable(progress):
         raise FitError(f"progress: expected a callable, got {type(progress).__name__}")
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
@@ -819,7 +817,21 @@ def check_smoothness(value):
 
 def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_steps, rtol, atol, saturation, progress,
                  texture_smoothness=None):
-    """`fit` of scenes whose `rho_d` is a texture (see the module docstring)."""
+    """`fit` of scenes whose `rho_d` is a texture (see the module docstring); `truth`:
+    the result's errors against it (`_textruth`)."""
+    from . import _textruth
+
+    if not all(isinstance(s, Scene) for s in scenes):
+        raise FitError("scene: expected a phongfit Scene (or a list of them)")
+    known = _textruth.NAMES + ("normal_map",)
+    truth = _textruth.check(truth, scenes, known)
+    result = _fit_textured(scenes, targets, masks, free=free, solver=solver, dtype=dtype, max_steps=max_steps, rtol=rtol,
+                           atol=atol, saturation=saturation, progress=progress, texture_smoothness=texture_smoothness)
+    return _textruth.apply(result, truth)
+
+
+def _fit_textured(scenes, targets, masks, *, free, solver, dtype, max_steps, rtol, atol, saturation, progress,
+                  texture_smoothness=None):
     from scipy.optimize import minimize_scalar
 
     from .._prepare import check_dtype
@@ -833,7 +845,7 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
 
         if rest is not None and "rho_d" not in rest:
             raise FitError("free: a textured fit fits the rho_d texture: free needs rho_d (beside normal_map)")
-        _check(scenes, rest, solver, truth, progress, max_steps)
+        _check(scenes, rest, solver, progress, max_steps)
         check_tolerances(rtol, atol)
         try:
             dt = check_dtype(dtype)
@@ -843,13 +855,13 @@ def fit_textured(scenes, targets, masks, *, free, solver, dtype, truth, max_step
             raise FitError(f"target: {len(scenes)} scene(s) but {len(targets)} target(s)")
 
         def fit_material(views):
-            return fit_textured(views, targets, masks, free=rest, solver=solver, dtype=dt, truth=None, max_steps=max_steps,
+            return _fit_textured(views, targets, masks, free=rest, solver=solver, dtype=dt, max_steps=max_steps,
                                 rtol=rtol, atol=atol, saturation=saturation, progress=None,
                                 texture_smoothness=texture_smoothness)
 
         return fit_normal_map(scenes, targets, masks, fit_material=fit_material, dtype=dt, max_steps=max_steps,
                               rtol=rtol, atol=atol, saturation=saturation, history=History(progress))
-    names = _check(scenes, free, solver, truth, progress, max_steps)
+    names = _check(scenes, free, solver, progress, max_steps)
     check_tolerances(rtol, atol)
     try:
         dt = check_dtype(dtype)
