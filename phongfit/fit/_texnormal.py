@@ -33,8 +33,10 @@ its points).
 exactly as without one (`_textured.fit_textured`: varpro, the specular LM, the
 priors); (2) the map is fitted given the material, by up to `MAP_STEPS`
 Levenberg-Marquardt steps (the damped Gauss-Newton system, a 9-point stencil of
-2 x 2 blocks, factored by SuperLU; a step only when it lowers the RSS; each texel's
-$(a, b)$ moves at most `MAX_STEP`). Both lower the RSS, so the rounds do; they stop
+2 x 2 blocks, factored by SuperLU; a step only when it lowers the RSS, judged on the
+image before its Jacobian is assembled; each texel's $(a, b)$ moves
+at most `MAX_STEP`, and a texel on the tilt bound whose descent points out of it
+stays there for the step). Both lower the RSS, so the rounds do; they stop
 when a round lowers it by less than `rtol` (default `RTOL`) of itself, when it is
 below `RSS_FLOOR` of the targets' sum of squares, or after `max_steps` rounds.
 Alternation, not a joint solve: at 256^2 textures the joint system of the map and
@@ -198,6 +200,7 @@ def _terms(frame):
 _program = FrameProgram(_terms)
 
 
+
 class _View:
     """One scene's fitted pixels: which they are and their targets (fixed), and the
     model and its map Jacobian at a material and map (`evaluate`)."""
@@ -210,8 +213,15 @@ class _View:
         self.sel = None
 
     def evaluate(self, scene, dtype, jacobian=True):
-        """(pred (n, 3), y (n, 3), and with `jacobian` the COO triplets of the map's
-        (a, b) columns given `P` later: the per-pixel pieces)."""
+        """The model at the fitted pixels, pred (n, 3); with `jacobian`, also the map's
+        pieces `(taps (n,), G (n, 3, 3))` per point and tap (the pixel's channels in
+        the sampled map value, times the gather and tap weights) and the rho_d
+        columns `(taps (n, 4), weights (n, 4), D (n, 3))`. The first call also finds
+        the fitted pixels and their targets. (One program either way: a second one
+        for the image alone cost its compile and saved nothing measurable, 143 s
+        against 132 s at 8 x 3 x 128².)"""
+        H, W = self.H, self.W
+        flip = lambda a: a[::-1].reshape(H * W, *a.shape[2:])  # noqa: E731 -- raster order -> top first
         frame = _prepare.prepare(scene, dtype=dtype)
         programs = _program._cache_size()
         t0 = time.perf_counter()
@@ -219,8 +229,6 @@ class _View:
         if _program._cache_size() > programs:  # (a call that built its program)
             self.compile_seconds = getattr(self, "compile_seconds", 0.0) + time.perf_counter() - t0
         image, cov, D, S, dD, dS, ti, tw, idx, wts, rd, rs, di, dw = out
-        H, W = self.H, self.W
-        flip = lambda a: a[::-1].reshape(H * W, *a.shape[2:])  # noqa: E731 -- raster order -> top first
         if self.sel is None:
             cov_p = cov[::-1].reshape(H, W).astype(np.float64)
             used, self.counts = used_pixels(self.tgt, cov_p, self.mask, self.saturation, H, W)
@@ -404,8 +412,14 @@ def _map_steps(prob, theta, materials, steps, mu, rtol, atol):
     rss = rss + prob.penalty(theta)  # (the objective: the RSS and the pull)
     small = False
     for _ in range(steps):
-        # every touched unknown moves; the pull holds a weakly seen map texel near its start
-        idx = np.flatnonzero(H.diagonal() > 0)
+        # every touched unknown moves; the pull holds a weakly seen map texel near its
+        # start; a texel on the tilt bound whose descent points out of it is held there
+        # (the step's model would not hold for it once projected back)
+        movable = H.diagonal() > 0
+        r = np.linalg.norm(theta, axis=1)
+        out = (r >= MAX_TILT * (1 - 1e-9)) & (np.einsum("ti,ti->t", g[: 2 * prob.T].reshape(-1, 2), theta) < 0)
+        movable[: 2 * prob.T] &= np.repeat(~out, 2)
+        idx = np.flatnonzero(movable)
         if not len(idx):
             break
         Ha = H[idx][:, idx]
@@ -432,11 +446,13 @@ def _map_steps(prob, theta, materials, steps, mu, rtol, atol):
             cand = _bound(full[: 2 * prob.T].reshape(theta.shape))
             cand_x = np.maximum(full[2 * prob.T :], 0.0)  # (a reflectance: projected onto >= 0)
             cand_m = prob.with_albedo(materials, cand_x)
-            got = prob.gram(cand, prob.scenes_at(cand, cand_m))
-            new = got[2] + prob.penalty(cand)
+            at = prob.scenes_at(cand, cand_m)
+            new = prob.rss(at) + prob.penalty(cand)  # (the image only: a refused step costs no Jacobian)
             if np.isfinite(new) and new <= rss:
                 small = rss - new <= max(rtol * rss, atol * prob.yy) or new <= RSS_FLOOR * prob.yy
-                theta, x, materials, mu, (H, g, _), rss = cand, cand_x, cand_m, mu / 3, got, new
+                theta, x, materials, mu, rss = cand, cand_x, cand_m, mu / 3, new
+                if not small:
+                    H, g, _ = prob.gram(theta, at)
                 break
             mu = max(mu * 4, 1e-8)
             if mu > 1e10 or rss <= 1e4 * RSS_FLOOR * prob.yy:
