@@ -318,8 +318,9 @@ def fit(
       saturated (any channel >= `saturation`, when given) or that the model does not
       cover are left out and counted in `result.pixels`.
     - `free`: names among `rho_a`, `rho_d`, `rho_s`, `shininess`, `L_a`, `L_d`, `L_s`
-      (every light's) and `lights[i].L_a` etc.; `normal_map` (the mesh's, in a textured fit). Combinations that only enter as a
-      product are refused with `FitError`.
+      (every light's) and `lights[i].L_a` etc., and `normal_map` (the mesh's, in a
+      textured fit). Combinations that only enter as a product are refused with
+      `FitError`.
     - `solver`: `"varpro"` (default), `"lm"`, `"gauss_newton"`, `"dogleg"`, `"bfgs"`.
     - `mask`: `(H, W)` booleans, True where the pixel is fitted (a list for joint fits).
     - `dtype`: float32 or float64 (default: JAX's).

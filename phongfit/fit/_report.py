@@ -156,6 +156,9 @@ class FitResult:
       texels were clipped to 0. `material["rho_d"]` is then the fitted `(H, W, 3)`
       texels (linear, image order) and `standard_errors["rho_d"]` theirs (`inf` where
       not determined); `texture("rho_d")` gives it as a `phongfit.Texture`.
+    - `normal_map`: with `"normal_map"` free, the mesh's fitted map, `(H, W, 3)` unit
+      tangent-space normals in image order (`textures["normal_map"]`, its angular
+      standard errors in radians in `standard_errors`; `texture("normal_map")`).
     """
 
     material: dict
