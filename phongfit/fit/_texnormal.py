@@ -79,10 +79,15 @@ from .._texture import Texture, taps
 from ._model import check_target, used_pixels
 from ._params import FitError
 
-#: A round (or a step on the map) that lowers the RSS by less than RTOL of itself or ATOL
-#: times the targets' sum of squares ends the rounds (the steps); below RSS_FLOOR times
-#: that sum they end too (rtol=, atol= override RTOL, ATOL; ATOL: `_texshine.ATOL`).
-RTOL = 1e-6
+#: A round that lowers the RSS by less than RTOL of itself, or a step on the map that
+#: lowers it by less than STEP_RTOL, or either by less than ATOL times the targets' sum
+#: of squares, ends the rounds (the steps); below RSS_FLOOR times that sum they end too
+#: (rtol=, atol= override RTOL, ATOL; ATOL: `_texshine.ATOL`). RTOL = 1e-3 as
+#: `_texshine.RTOL`: where the albedo and the tilt trade off (3 cameras on one side of
+#: a sphere) later rounds lower the RSS by 0.1-0.4% each, 147 of them in 240 s at
+#: RTOL 1e-6; on the benchmark's rows the second round already changed it by < 1e-3.
+RTOL = 1e-3
+STEP_RTOL = 1e-6
 ATOL = 1e-10
 RSS_FLOOR = 1e-22
 #: Levenberg-Marquardt steps on the map (and the rho_d texels) per round, at most.
@@ -499,7 +504,7 @@ def fit_normal_map(scenes, targets, masks, *, fit_material, dtype, max_steps, rt
         if rss <= RSS_FLOOR * yy:
             converged, reason = True, "the solver met its tolerances"
             break
-        theta, stepped, _, mu = _map_steps(prob, theta, materials, MAP_STEPS, mu, rtol, atol)
+        theta, stepped, _, mu = _map_steps(prob, theta, materials, MAP_STEPS, mu, STEP_RTOL, atol)
         result = fit_material(prob.scenes_at(theta, stepped))
         materials = [result.fitted_material()] * len(scenes)
         rss_new = prob.rss(prob.scenes_at(theta, materials)) + prob.penalty(theta)
