@@ -8,7 +8,7 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_texture_fit import _texels
+from test_texture_fit import _lit_views, _texels
 
 import phongfit as pf
 from phongfit._texture import Texture
@@ -27,31 +27,11 @@ def _with_map(scene, normal):
 
 
 def _views(n, size, albedo, normal, shading="phong"):
-    """n cameras around a normal-mapped, textured uv sphere, each under 3 point lights
-    one at a time; every view on one mesh."""
-    mesh = None
-    out = []
-    for k in range(n):
-        a = 2 * np.pi * k / n
-        eye = np.array([3.2 * np.sin(a), 0.8 * np.cos(3 * a), 3.2 * np.cos(a)])
-        side = np.cross(eye, [0.0, 1.0, 0.0])
-        side /= np.linalg.norm(side)
-        for j in range(3):
-            pos = eye * 0.8 + [side * 3, np.array([0, 3.0, 0]), -side * 3 + [0, -1.5, 0]][j]
-            d = {
-                "mesh": {"builtin": "uv_sphere", "rings": 16, "segments": 32},
-                "camera": {"eye": eye.tolist(), "target": [0, 0, 0], "up": [0, 1, 0], "width": size, "height": size,
-                           "fov_y": 40},
-                "lights": [{"type": "point", "position": pos.tolist(), "L_a": [0.3, 0.3, 0.3], "L_d": [0.8, 0.7, 0.9],
-                            "L_s": [0.6, 0.6, 0.6]}],
-                "material": {"rho_a": 0.2, "rho_d": 0.5, "rho_s": 0.4, "shininess": 20.0},
-                "shading": shading,
-            }
-            sc = pf.Scene.from_dict(d)
-            if mesh is None:
-                mesh = _with_map(sc, normal).mesh
-            out.append(sc.replace(mesh=mesh, material={"rho_d": Texture(albedo)}))
-    return out
+    """`test_texture_fit._lit_views` (n cameras around a uv sphere, 3 point lights one
+    at a time each) with a normal map on one shared mesh, rho_a the value 0.2."""
+    out = _lit_views(n, size, albedo, np.full((1, 1, 1), 0.2))
+    mesh = _with_map(out[0], normal).mesh
+    return [s.replace(mesh=mesh, material={"rho_d": Texture(albedo), "rho_a": 0.2}, shading=shading) for s in out]
 
 
 def _starts(scenes, albedo_shape, normal_shape):

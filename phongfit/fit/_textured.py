@@ -836,32 +836,13 @@ def _fit_textured(scenes, targets, masks, *, free, solver, dtype, max_steps, rto
 
     from .._prepare import check_dtype
     from .._scene import SceneError
-
-    smoothness = check_smoothness(texture_smoothness)
     from ._texnormal import fit_normal_map, split_free
 
-    rest, wants_map = split_free(free)
-    if wants_map:  # the mesh's normal map too: rounds of the material and the map (`_texnormal`)
-
-        if rest is not None and "rho_d" not in rest:
-            raise FitError("free: a textured fit fits the rho_d texture: free needs rho_d (beside normal_map)")
-        _check(scenes, rest, solver, progress, max_steps)
-        check_tolerances(rtol, atol)
-        try:
-            dt = check_dtype(dtype)
-        except SceneError as err:
-            raise FitError(str(err)) from None
-        if len(targets) != len(scenes):
-            raise FitError(f"target: {len(scenes)} scene(s) but {len(targets)} target(s)")
-
-        def fit_material(views):
-            return _fit_textured(views, targets, masks, free=rest, solver=solver, dtype=dt, max_steps=max_steps,
-                                rtol=rtol, atol=atol, saturation=saturation, progress=None,
-                                texture_smoothness=texture_smoothness)
-
-        return fit_normal_map(scenes, targets, masks, fit_material=fit_material, dtype=dt, max_steps=max_steps,
-                              rtol=rtol, atol=atol, saturation=saturation, history=History(progress))
-    names = _check(scenes, free, solver, progress, max_steps)
+    smoothness = check_smoothness(texture_smoothness)
+    rest, wants_map = split_free(free)  # (the mesh's normal map too: `_texnormal`)
+    if wants_map and rest is not None and "rho_d" not in rest:
+        raise FitError("free: a textured fit fits the rho_d texture: free needs rho_d (beside normal_map)")
+    names = _check(scenes, rest if wants_map else free, solver, progress, max_steps)
     check_tolerances(rtol, atol)
     try:
         dt = check_dtype(dtype)
@@ -869,6 +850,15 @@ def _fit_textured(scenes, targets, masks, *, free, solver, dtype, max_steps, rto
         raise FitError(str(err)) from None
     if len(targets) != len(scenes):
         raise FitError(f"target: {len(scenes)} scene(s) but {len(targets)} target(s)")
+    if wants_map:  # rounds of the material (this function, the map held) and the map
+
+        def fit_material(views):
+            return _fit_textured(views, targets, masks, free=rest, solver=solver, dtype=dt, max_steps=max_steps,
+                                 rtol=rtol, atol=atol, saturation=saturation, progress=None,
+                                 texture_smoothness=texture_smoothness)
+
+        return fit_normal_map(scenes, targets, masks, fit_material=fit_material, dtype=dt, max_steps=max_steps,
+                              rtol=rtol, atol=atol, saturation=saturation, history=History(progress))
     if any(isinstance(getattr(s.material, k), Texture) for s in scenes for k in ("rho_s", "shininess")):
         from ._texshine import fit_specular_textures  # textured rho_s / shininess: a joint LM
 
