@@ -561,6 +561,40 @@ class _Loaded:
         return jax.tree_util.tree_unflatten(self._out_tree, out)
 
 
+#: XLA options of phongfit's compiles (read by the CPU compiler only). XLA's MLIR fusion emitters (on by
+#: default since jaxlib 0.5) take twice the compile time of its classic elemental
+#: emitters for code that runs as fast (docs/latency.md, "Compile options"): a cold
+#: README job compiled its 9 programs in 3.9 s with them off against 7.7 s with them
+#: on, with the same frame and fit times.
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+# Set to False when this JAX refuses an option (one line logged, then the defaults).
+_OPTIONS_OK = {"ok": True}
+
+
+def compiler_options() -> dict | None:
+    """The XLA options phongfit compiles its programs with (None: XLA's defaults).
+    `PHONGFIT_XLA_DEFAULTS=1` keeps XLA's defaults (for comparisons)."""
+    if not _OPTIONS_OK["ok"] or os.environ.get("PHONGFIT_XLA_DEFAULTS", "").strip() not in OFF:
+        return None
+    # CPU options only: other backends' compilers do not read them.
+    return dict(CPU_COMPILER_OPTIONS)
+
+
+def compile_lowered(lowered):
+    """`lowered.compile()` with phongfit's compiler options (`compiler_options()`)."""
+    options = compiler_options()
+    if options is None:
+        return lowered.compile()
+    try:
+        return lowered.compile(compiler_options=options)
+    except Exception as e:  # noqa: BLE001 -- a JAX that does not know an option
+        if "option" not in str(e).lower() and "flag" not in str(e).lower():
+            raise
+        _OPTIONS_OK["ok"] = False
+        LOG.info("XLA refused phongfit's compiler options %s (%s): compiling with its defaults", options, e)
+        return lowered.compile()
+
+
 def _compile_exported(exported, leaves, loaded: bool):
     """Compile an exported program: JAX's persistent cache supplies the code when an
     earlier process compiled the same module. For a `loaded` one (a cache hit
@@ -570,10 +604,10 @@ def _compile_exported(exported, leaves, loaded: bool):
     miss, and must not stop a job run with warnings as errors."""
     lowered = jax.jit(exported.call).lower(*leaves)
     if not loaded:
-        return lowered.compile()
+        return compile_lowered(lowered)
     with _LOCK, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=_JAX_CACHE_WARNINGS)
-        return lowered.compile()
+        return compile_lowered(lowered)
 
 
 def _export(flat, leaves):
@@ -603,7 +637,7 @@ def load_or_compile(key, fn, args=(), kwargs=None):
     text = repr((key, settings))
     path = None if settings is None else _program_file(text)
     if path is None:
-        return jax.jit(fn).lower(*args, **kwargs).compile()
+        return compile_lowered(jax.jit(fn).lower(*args, **kwargs))
     leaves, in_tree = jax.tree_util.tree_flatten((args, kwargs))
     if os.path.exists(path):
         try:
@@ -629,7 +663,7 @@ def load_or_compile(key, fn, args=(), kwargs=None):
     try:
         exported = _export(flat, leaves)
     except Exception:  # noqa: BLE001 -- not exportable (a host callback, a custom call): not stored
-        return jax.jit(fn).lower(*args, **kwargs).compile()
+        return compile_lowered(jax.jit(fn).lower(*args, **kwargs))
     try:
         out_data = _encode(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), box["example"]))
         if _structure(out_data, box["tree"].num_leaves) != box["tree"]:

@@ -11,6 +11,7 @@ import pytest
 import phongfit as pf
 import phongfit._sources as sources
 import phongfit._texturing as texturing
+from phongfit._cache import compile_lowered
 from phongfit._prepare import prepare
 from phongfit._raster import barycentrics
 from phongfit._render import image
@@ -81,7 +82,8 @@ def _mapped_sphere(size=(37, 29)):
 def _render(scene, dtype):
     """The image program traced afresh (a new function each call), so that the
     monkeypatched band height is the one it is traced with."""
-    return np.asarray(jax.jit(lambda f: image(f))(prepare(scene, dtype=dtype)))
+    frame = prepare(scene, dtype=dtype)
+    return np.asarray(compile_lowered(jax.jit(lambda f: image(f)).lower(frame))(frame))  # (phongfit's XLA options)
 
 
 @pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)

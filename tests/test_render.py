@@ -2,6 +2,7 @@
 conventions (top row first, background, alpha, dtype), and trace-time
 specialisation (no recompilation for new values)."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -317,3 +318,22 @@ def test_occlusion_nearest_surface_wins():
     centre = tri[14:18, 14:18]
     assert np.all((centre >= 0) & (centre < m.num_faces))  # the small, near sphere
     assert np.any(tri >= m.num_faces)  # the big one shows around it
+
+
+def test_programs_compile_with_phongfits_xla_options_and_render_the_same_image(monkeypatch):
+    """XLA's classic emitters (`CPU_COMPILER_OPTIONS`, half the compile time) and its
+    defaults (`PHONGFIT_XLA_DEFAULTS=1`) compile the same image to float rounding."""
+    from phongfit._cache import compile_lowered, compiler_options
+    from phongfit._prepare import prepare
+    from phongfit._render import image
+
+    monkeypatch.delenv("PHONGFIT_XLA_DEFAULTS", raising=False)
+    assert compiler_options() == {"xla_cpu_use_fusion_emitters": False}
+    scene = pf.default_scene(camera={**pf._scene_io.DEFAULT_SCENE["camera"], "width": 24, "height": 24})
+    frame = prepare(scene, dtype=np.float32)
+    ours = np.asarray(compile_lowered(jax.jit(lambda f: image(f)).lower(frame))(frame))
+    monkeypatch.setenv("PHONGFIT_XLA_DEFAULTS", "1")
+    assert compiler_options() is None
+    xla = np.asarray(compile_lowered(jax.jit(lambda f: image(f)).lower(frame))(frame))
+    assert ours[..., 3].mean() > 0.2
+    np.testing.assert_allclose(ours, xla, rtol=0, atol=2e-6)

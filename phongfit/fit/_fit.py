@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float, Float64
 
-from .._cache import load_or_compile
+from .._cache import compile_lowered, load_or_compile
 from .._prepare import check_dtype, to_device
 from .._scene import SceneError
 from .._scene_io import Scene
@@ -274,7 +274,7 @@ def compile_program(p: Prepared, live: bool = False, args=None, wrap=None, tag=(
         run = jax.jit(wrap(program(fs, p.solver, p.rtol, p.atol, p.max_steps, live)))
         stats = jax.jit(wrap(lambda v, b, d: statistics(fs, v, b, d)))
         if live:  # host callbacks: not kept between processes
-            return run.lower(*run_args).compile(), stats.lower(v0, base, data).compile()
+            return compile_lowered(run.lower(*run_args)), compile_lowered(stats.lower(v0, base, data))
         name = ("phongfit.fit.compile_program", p.key, tuple(tag))
         return load_or_compile(name + ("run",), run, run_args), load_or_compile(name + ("stats",), stats, (v0, base, data))
 

@@ -60,6 +60,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._cache import compile_lowered
 from .._numerics import normalize
 from .._shading import light_terms, lobe_value
 
@@ -651,7 +652,7 @@ def material(n, args, cfg: SolveConfig):
         n = jnp.asarray(np.asarray(n, Y.dtype))
         fitted = jnp.any(n != 0, axis=0)
         margs = (n, Y, usable, d, E, idx, fitted)
-        return _material_stage.lower(*margs, cfg=cfg).compile(), margs
+        return compile_lowered(_material_stage.lower(*margs, cfg=cfg)), margs
 
 
 def scan_subset(fitted: np.ndarray, limit: int = SCAN_PIXELS) -> np.ndarray:
@@ -690,5 +691,5 @@ def _solve_in(Y, usable, d, E, cfg, dtype):
     # rest inside the program; an undetermined pixel in the subset has zero weight).
     idx = jnp.asarray(scan_subset(np.asarray(jnp.sum(usable, axis=0) >= 3)))
     args = (Y, usable, d, E, idx)
-    compiled = _solve.lower(*args, cfg=cfg).compile()
+    compiled = compile_lowered(_solve.lower(*args, cfg=cfg))
     return compiled, args

@@ -47,6 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._cache import compile_lowered
 from ._solve import (
     LOG_S_RANGE,
     SolveConfig,
@@ -301,7 +302,7 @@ def _call(fn, *args):
     key = (fn, tuple((tuple(a.shape), str(a.dtype)) for a in args))
     prog = _COMPILED.get(key)
     if prog is None:
-        prog = _COMPILED[key] = fn.lower(*args).compile()
+        prog = _COMPILED[key] = compile_lowered(fn.lower(*args))
     return prog(*args)
 
 
@@ -333,7 +334,7 @@ def warm(Y, d, mode, clusters):
         for fn, args in progs:
             key = (fn, tuple((tuple(a.shape), str(a.dtype)) for a in args))
             if key not in _COMPILED:
-                _COMPILED[key] = fn.lower(*args).compile()
+                _COMPILED[key] = compile_lowered(fn.lower(*args))
 
 
 def _padded(clusters):
