@@ -30,6 +30,7 @@ Mitsuba bridge (`phongfit/mitsuba/_translate.py`) translate them with functions
 of their own, dispatched on the type, so a new backend edits nothing here.
 """
 
+import dataclasses
 import hashlib
 import json
 from typing import ClassVar
@@ -114,6 +115,17 @@ def _fingerprint(*arrays) -> str:
     return h.hexdigest()
 
 
+def _check_normal_map(normal_map, uv) -> None:
+    if normal_map is None:
+        return
+    if not isinstance(normal_map, Texture):
+        fail("mesh.normal_map", f"expected a Texture, got {type(normal_map).__name__}")
+    if uv is None:
+        fail("mesh.normal_map", "a texture needs texture coordinates: the mesh has no uv (OBJ vt, PLY u v)")
+    if normal_map.channels != 3:
+        fail("mesh.normal_map", f"a normal map has 3 channels (x, y, z), this texture has {normal_map.channels}")
+
+
 class Mesh(eqx.Module):
     """Triangles: vertex positions, faces and unit vertex normals, and optionally
     texture coordinates and a tangent-space normal map.
@@ -169,13 +181,7 @@ class Mesh(eqx.Module):
             if not np.all(np.isfinite(uv)):
                 fail("mesh.uv", "must be finite")
             uv = _readonly(uv)
-        if normal_map is not None:
-            if not isinstance(normal_map, Texture):
-                fail("mesh.normal_map", f"expected a Texture, got {type(normal_map).__name__}")
-            if uv is None:
-                fail("mesh.normal_map", "a texture needs texture coordinates: the mesh has no uv (OBJ vt, PLY u v)")
-            if normal_map.channels != 3:
-                fail("mesh.normal_map", f"a normal map has 3 channels (x, y, z), this texture has {normal_map.channels}")
+        _check_normal_map(normal_map, uv)
         self.positions = _readonly(positions)
         self.faces = _readonly(faces)
         self.normals = _readonly(normals)
@@ -183,6 +189,18 @@ class Mesh(eqx.Module):
         self.normal_map = normal_map
         self.origin = None if origin is None else json.dumps(origin, sort_keys=True)
         self.fingerprint = None if origin is None else _fingerprint(*self._arrays())
+
+    def with_normal_map(self, normal_map: "Texture | None") -> "Mesh":
+        """This mesh with another normal map (or none), sharing its arrays: renders and
+        fits of both share their device arrays, tangent frames and visibility passes
+        (a fit that changes only the map rasterizes each view once). The arrays are
+        not checked again; the map is, as `Mesh(...)` checks it."""
+        _check_normal_map(normal_map, self.uv)
+        mesh = object.__new__(type(self))
+        for field in dataclasses.fields(self):
+            object.__setattr__(mesh, field.name, getattr(self, field.name))
+        object.__setattr__(mesh, "normal_map", normal_map)
+        return mesh
 
     def _arrays(self) -> tuple:
         arrays = (self.positions, self.faces, self.normals)

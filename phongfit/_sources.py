@@ -31,7 +31,10 @@ there, with its raster and recipe in `_schemes`. The preparation stage
 (`_prepare`) is the one caller of `source_of` and `visibility`.
 """
 
+import collections
 import functools
+import threading
+import weakref
 
 import equinox as eqx
 import jax
@@ -52,6 +55,52 @@ from ._texture import Texture, quad_table
 #: The largest normal map (texels) whose quad table (`_texture.quad_table`: four times
 #: the texels, 48 MiB in float32 at this size) a mesh source keeps.
 QUAD_TEXELS = 1024 * 1024
+
+
+class _Reused:
+    """Values made from arrays, handed out again while those very array objects
+    live: keyed by their ids, checked through weak references (an id can be reused
+    after its array is gone), at most `limit_bytes` of values kept (the least
+    recently used go first). This is how a geometry is not rasterized twice: two
+    `Mesh` objects that share their arrays (`Mesh.with_normal_map`) share their
+    device arrays and tangent frames, and a source seen again through the same
+    model matrix, camera and resolution gets its visibility back."""
+
+    def __init__(self, limit_bytes: int):
+        self.limit = limit_bytes
+        self._items: collections.OrderedDict = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, arrays, extra, make):
+        key = (tuple(id(a) for a in arrays), extra)
+        with self._lock:
+            hit = self._items.get(key)
+            if hit is not None and all(r() is a for r, a in zip(hit[0], arrays)):
+                self._items.move_to_end(key)
+                return hit[1]
+        value = make()
+        leaves = jax.tree_util.tree_leaves(value)
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+            return value  # made inside a trace (`jax.device_put` there is traced too): not kept
+        size = sum(getattr(x, "nbytes", 0) for x in leaves)
+        with self._lock:
+            for k in [k for k, item in self._items.items() if any(r() is None for r in item[0])]:
+                del self._items[k]  # (their arrays are gone)
+            self._items[key] = (tuple(weakref.ref(a) for a in arrays), value, size)
+            total = sum(item[2] for item in self._items.values())
+            while total > self.limit and len(self._items) > 1:
+                _, (_, _, dropped) = self._items.popitem(last=False)
+                total -= dropped
+        return value
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+
+
+#: Device geometry (and tangent frames) of the meshes in use, and visibility passes.
+GEOMETRY = _Reused(512 * 2**20)
+VISIBILITY = _Reused(256 * 2**20)
 
 
 def _clip64(positions, model, camera):
@@ -120,7 +169,14 @@ class MeshSource(AbstractSource):
         given (traced or not, whatever the mode: `_raster.in_x64`), so traced and
         untraced renders, float32 and float64, decide the same pixels."""
         fn = functools.partial(_mesh_visibility, layout=layout, resolution=resolution)
-        return in_x64(fn, jax.ShapeDtypeStruct(resolution, jnp.int32), self.positions, self.faces, view)
+
+        def run():
+            return in_x64(fn, jax.ShapeDtypeStruct(resolution, jnp.int32), self.positions, self.faces, view)
+
+        if not isinstance(view, np.ndarray) or any(isinstance(a, jax.core.Tracer) for a in (self.positions, self.faces)):
+            return run()
+        # the same geometry seen again through the same view: its visibility again
+        return VISIBILITY.get((self.positions, self.faces), (view.dtype.str, view.tobytes(), layout, tuple(resolution)), run)
 
     def covered(self, vis):
         return vis >= 0
@@ -177,30 +233,48 @@ class NormalMapSource(AbstractSource):
         return PixelRaster(p, n, self.mask)
 
 
-def _mesh_source(mesh: Mesh, flt, put, xp, textured: bool = False) -> MeshSource:
-    faces = put(xp.asarray(mesh.faces).astype(np.int32))
-    if not textured or mesh.uv is None:
-        return MeshSource(flt(mesh.positions), flt(mesh.normals), faces)
-    tangents = normal_map = quads = None
-    if mesh.normal_map is not None:
-        arrays = (mesh.positions, mesh.normals, mesh.uv)
-        if any(isinstance(a, jax.core.Tracer) for a in arrays):  # the geometry traced: the frames in JAX
-            tangents = tangents_traced(*(flt(a) for a in arrays), faces)
-        else:
-            tangents = flt(mesh_tangents(mesh))
+def _mesh_source(mesh: Mesh, flt, put, xp, textured: bool = False, dtype=None) -> MeshSource:
+    with_uv = textured and mesh.uv is not None
+    with_frames = with_uv and mesh.normal_map is not None
+    arrays = (mesh.positions, mesh.normals, mesh.faces) + ((mesh.uv,) if with_uv else ())
+    traced = any(isinstance(a, jax.core.Tracer) for a in arrays)
+
+    def geometry():
+        faces = put(xp.asarray(mesh.faces).astype(np.int32))
+        out = (flt(mesh.positions), flt(mesh.normals), faces)
+        if not with_uv:
+            return out
+        tangents = None
+        if with_frames:
+            if traced:  # the geometry traced: the frames in JAX
+                tangents = tangents_traced(*(flt(a) for a in (mesh.positions, mesh.normals, mesh.uv)), faces)
+            else:
+                tangents = flt(mesh_tangents(mesh))
+        return (*out, flt(mesh.uv), tangents)
+
+    if traced or not all(isinstance(a, np.ndarray) and not a.flags.writeable for a in arrays):
+        parts = geometry()
+    else:  # meshes that share their arrays share their device arrays (and frames)
+        parts = GEOMETRY.get(arrays, (np.dtype(dtype).str, with_uv, with_frames), geometry)
+    if not with_uv:
+        return MeshSource(*parts)
+    normal_map = quads = None
+    if with_frames:
         normal_map = jax.tree_util.tree_map(flt, mesh.normal_map)
         h, w, _ = normal_map.shape
         if h * w <= QUAD_TEXELS:
             quads = quad_table(normal_map)
-    return MeshSource(flt(mesh.positions), flt(mesh.normals), faces, flt(mesh.uv), tangents, normal_map, quads)
+    return MeshSource(*parts, normal_map, quads)
 
 
-def _normal_map_source(nmap: NormalMap, flt, put, xp, textured: bool = False) -> NormalMapSource:
+def _normal_map_source(nmap: NormalMap, flt, put, xp, textured: bool = False, dtype=None) -> NormalMapSource:
     # Raster order: bottom row first.
     return NormalMapSource(flt(xp.asarray(nmap.normals)[::-1]), put(xp.asarray(nmap.mask)[::-1].astype(bool)))
 
 
-#: The source each type of geometry becomes (a new geometry: one more entry).
+#: The source each type of geometry becomes (a new geometry: one more entry), made by
+#: `maker(geometry, flt, put, xp, textured, dtype=)`: `flt` casts an array to `dtype`
+#: on the device, `put` moves one as it is, `xp` is numpy or jax.numpy.
 SOURCES = {Mesh: _mesh_source, NormalMap: _normal_map_source}
 
 
@@ -210,10 +284,10 @@ def _make_source(geometry, dtype, traced: bool, textured: bool = False) -> Abstr
         raise SceneError(f"mesh: expected a Mesh or a NormalMap, got {type(geometry).__name__}")
     if traced:
         flt = lambda a: jnp.asarray(a).astype(dtype)  # noqa: E731
-        return make(geometry, flt, jnp.asarray, jnp, textured)
+        return make(geometry, flt, jnp.asarray, jnp, textured, dtype=dtype)
     # Cast on the host, then one transfer (no eager JAX program per leaf).
     flt = lambda a: jax.device_put(np.asarray(a).astype(dtype))  # noqa: E731
-    return make(geometry, flt, jax.device_put, np, textured)
+    return make(geometry, flt, jax.device_put, np, textured, dtype=dtype)
 
 
 def source_of(geometry, dtype, textured: bool = False) -> AbstractSource:
@@ -229,7 +303,8 @@ def source_of(geometry, dtype, textured: bool = False) -> AbstractSource:
     cached = geometry.__dict__.get(key)
     if cached is None:
         cached = _make_source(geometry, dtype, traced=False, textured=textured)
-        if all(isinstance(a, np.ndarray) and not a.flags.writeable for a in leaves):
+        made_in_a_trace = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(cached))
+        if not made_in_a_trace and all(isinstance(a, np.ndarray) and not a.flags.writeable for a in leaves):
             object.__setattr__(geometry, key, cached)
     return cached
 

@@ -134,6 +134,35 @@ def test_a_flat_normal_map_changes_nothing(shading):
     np.testing.assert_allclose(b, a, atol=1e-14)
 
 
+def test_a_geometry_seen_again_is_not_rasterized_again(monkeypatch):
+    """Meshes that share their arrays (`with_normal_map`) share their device arrays
+    and visibility passes: a new map, material or light renders as a freshly built
+    mesh does, without a second visibility pass; a moved eye or a new mesh runs one."""
+    from phongfit import _sources
+
+    passes = []
+    inner = _sources._mesh_visibility
+    monkeypatch.setattr(_sources, "_mesh_visibility", lambda *a, **k: passes.append(1) or inner(*a, **k))
+    rng = np.random.default_rng(3)
+    tilt = np.concatenate([rng.normal(0, 0.3, (4, 4, 2)), np.ones((4, 4, 1))], -1)
+    tilt /= np.linalg.norm(tilt, axis=-1, keepdims=True)
+    scene = _with_mesh(_sphere(), normal_map=Texture(np.tile([0.0, 0.0, 1.0], (4, 4, 1))))
+    flat = np.asarray(pf.render(scene))
+    assert len(passes) == 1
+    moved = scene.replace(mesh=scene.mesh.with_normal_map(Texture(tilt)), material={"rho_d": 0.4})
+    assert moved.mesh.positions is scene.mesh.positions
+    got = np.asarray(pf.render(moved))
+    assert len(passes) == 1
+    np.testing.assert_array_equal(got, np.asarray(pf.render(_with_mesh(moved))))  # a new mesh: rasterized again
+    assert len(passes) == 2
+    assert np.abs(got - flat).max() > 0.05
+    pf.render(moved.replace(camera={"eye": [0.4, 0.6, 3.6]}))
+    assert len(passes) == 3
+    with pytest.raises(pf.SceneError, match="3 channels"):
+        scene.mesh.with_normal_map(Texture(np.ones((4, 4, 1))))
+    assert scene.mesh.with_normal_map(None).normal_map is None
+
+
 @pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
 @pytest.mark.parametrize("shading", ("gouraud", "phong", "flat"))
 def test_a_tilted_normal_map_tilts_the_normal_towards_the_tangent(shading, dtype):
@@ -270,6 +299,11 @@ def test_a_term_left_out_does_not_sample_its_texture_and_untextured_scenes_keep_
     b = np.asarray(pf.render(textured, components=("ambient", "diffuse")))
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-15)  # the products in another order
     def floors(components, texture=True):
+        from phongfit import _sources
+
+        _sources.GEOMETRY.clear()  # (the geometry made in the trace, as in each of the three)
+        _sources.VISIBILITY.clear()
+
         def f(t):
             rho_s = Texture(t) if texture else t[0, 0, 0]
             return pf.render(eqx.tree_at(lambda s: s.material.rho_s, scene, rho_s), components=components)

@@ -312,7 +312,7 @@ class _Map:
         for s, key, mat in zip(self.scenes, self.geometry, materials):
             m = s.mesh
             if key not in meshes:  # (views of one geometry share one mesh: one source, one tangent frame)
-                meshes[key] = type(m)(m.positions, m.faces, m.normals, uv=m.uv, normal_map=tex)
+                meshes[key] = m.with_normal_map(tex)  # (its arrays, device arrays and raster shared)
             if id(mat) not in made:  # (validated once: `replace` is the scene file's round trip)
                 made[id(mat)] = mat if isinstance(mat, Material) else s.replace(material=mat).material
             out.append(dataclasses.replace(s, mesh=meshes[key], material=made[id(mat)]))  # (the mesh as it is)
