@@ -561,11 +561,12 @@ class _Loaded:
         return jax.tree_util.tree_unflatten(self._out_tree, out)
 
 
-#: XLA options of phongfit's compiles (read by the CPU compiler only). XLA's MLIR fusion emitters (on by
-#: default since jaxlib 0.5) take twice the compile time of its classic elemental
-#: emitters for code that runs as fast (docs/latency.md, "Compile options"): a cold
-#: README job compiled its 9 programs in 3.9 s with them off against 7.7 s with them
-#: on, with the same frame and fit times.
+#: XLA options of phongfit's compiles (read by the CPU compiler only). XLA's MLIR
+#: fusion emitters (its default) take about twice the compile time of its classic
+#: elemental emitters (docs/latency.md, "Compile options"), and the code of the
+#: fit's programs runs as fast or faster with the classic ones; the visibility pass
+#: runs 10-40% slower with them, so it keeps XLA's defaults (`Program(...,
+#: xla_defaults=True)`).
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 # Set to False when this JAX refuses an option (one line logged, then the defaults).
 _OPTIONS_OK = {"ok": True}
@@ -580,9 +581,10 @@ def compiler_options() -> dict | None:
     return dict(CPU_COMPILER_OPTIONS)
 
 
-def compile_lowered(lowered):
-    """`lowered.compile()` with phongfit's compiler options (`compiler_options()`)."""
-    options = compiler_options()
+def compile_lowered(lowered, xla_defaults: bool = False):
+    """`lowered.compile()` with phongfit's compiler options (`compiler_options()`;
+    XLA's own with `xla_defaults`)."""
+    options = None if xla_defaults else compiler_options()
     if options is None:
         return lowered.compile()
     try:
@@ -595,7 +597,7 @@ def compile_lowered(lowered):
         return lowered.compile()
 
 
-def _compile_exported(exported, leaves, loaded: bool):
+def _compile_exported(exported, leaves, loaded: bool, xla_defaults: bool = False):
     """Compile an exported program: JAX's persistent cache supplies the code when an
     earlier process compiled the same module. For a `loaded` one (a cache hit
     expected), the warning JAX gives where it cannot read its entry (possible only
@@ -604,10 +606,10 @@ def _compile_exported(exported, leaves, loaded: bool):
     miss, and must not stop a job run with warnings as errors."""
     lowered = jax.jit(exported.call).lower(*leaves)
     if not loaded:
-        return compile_lowered(lowered)
+        return compile_lowered(lowered, xla_defaults)
     with _LOCK, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=_JAX_CACHE_WARNINGS)
-        return compile_lowered(lowered)
+        return compile_lowered(lowered, xla_defaults)
 
 
 def _export(flat, leaves):
@@ -622,7 +624,7 @@ def _export(flat, leaves):
             jax.config.update("jax_include_full_tracebacks_in_locations", previous)
 
 
-def load_or_compile(key, fn, args=(), kwargs=None):
+def load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False):
     """The compiled program of `fn` (a function JAX can trace, e.g. a `jax.jit`) on
     `args` and `kwargs` (pytrees of arrays), called as `compiled(*args, **kwargs)`.
     `key` is a tuple with a stable repr that says everything static about it.
@@ -631,13 +633,14 @@ def load_or_compile(key, fn, args=(), kwargs=None):
     when an earlier process stored it (checked: see the module docstring), else
     exported (`jax.export`), stored for the next process and compiled; JAX's
     persistent cache then keeps its compiled code. Without a cache (or for a key
-    without a stable repr), `jax.jit(fn).lower(...).compile()`."""
+    without a stable repr), `jax.jit(fn).lower(...).compile()`. Compiled with
+    phongfit's XLA options (`compiler_options`), or XLA's own with `xla_defaults`."""
     kwargs = {} if kwargs is None else kwargs
     settings = _settings()
     text = repr((key, settings))
     path = None if settings is None else _program_file(text)
     if path is None:
-        return compile_lowered(jax.jit(fn).lower(*args, **kwargs))
+        return compile_lowered(jax.jit(fn).lower(*args, **kwargs), xla_defaults)
     leaves, in_tree = jax.tree_util.tree_flatten((args, kwargs))
     if os.path.exists(path):
         try:
@@ -646,7 +649,7 @@ def load_or_compile(key, fn, args=(), kwargs=None):
                 raise ValueError("another environment")
             exported = jax.export.deserialize(bytearray(payload))
             out_tree = _structure(header["out"], len(exported.out_avals))
-            loaded = _Loaded(_compile_exported(exported, leaves, True), out_tree)
+            loaded = _Loaded(_compile_exported(exported, leaves, True, xla_defaults), out_tree)
             os.utime(os.path.dirname(path))  # this environment's folder is in use
             return loaded
         except Exception:  # noqa: BLE001 -- unreadable, tampered, another build: compiled again
@@ -663,14 +666,14 @@ def load_or_compile(key, fn, args=(), kwargs=None):
     try:
         exported = _export(flat, leaves)
     except Exception:  # noqa: BLE001 -- not exportable (a host callback, a custom call): not stored
-        return compile_lowered(jax.jit(fn).lower(*args, **kwargs))
+        return compile_lowered(jax.jit(fn).lower(*args, **kwargs), xla_defaults)
     try:
         out_data = _encode(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), box["example"]))
         if _structure(out_data, box["tree"].num_leaves) != box["tree"]:
             raise _Unstorable("the structure does not round-trip")
     except Exception:  # noqa: BLE001 -- outputs of another kind: this process only
         out_data = None
-    compiled = _Loaded(_compile_exported(exported, leaves, False), box["tree"])
+    compiled = _Loaded(_compile_exported(exported, leaves, False, xla_defaults), box["tree"])
     if out_data is not None:
         try:
             _entry_folder(path)
@@ -817,8 +820,9 @@ class Program:
     with traced arguments (inside the user's `jit`/`grad`), or with leaves that are
     not arrays, go through `jax.jit` as usual (or `jitted`, e.g. `eqx.filter_jit(fn)`)."""
 
-    def __init__(self, fn, static_argnames=(), jitted=None):
+    def __init__(self, fn, static_argnames=(), jitted=None, xla_defaults: bool = False):
         self.fn = fn
+        self.xla_defaults = xla_defaults
         self.name = f"{fn.__module__}.{fn.__qualname__}"
         self._jit = jax.jit(fn, static_argnames=static_argnames)
         self.jitted = self._jit if jitted is None else jitted
@@ -845,7 +849,7 @@ class Program:
         key = (tuple(sorted(statics.items())), treedef, avals, settings)
         fn = functools.partial(self.fn, **statics)
         name = (self.name, str(treedef), key[0], avals)
-        compiled, _ = self._items.get(key, lambda: load_or_compile(name, fn, args, kwargs))
+        compiled, _ = self._items.get(key, lambda: load_or_compile(name, fn, args, kwargs, self.xla_defaults))
         return compiled(*args, **kwargs)
 
     def lower(self, *args, **kwargs):
@@ -859,8 +863,8 @@ class Program:
         self.jitted.clear_cache()
 
 
-def program(fn=None, *, static_argnames=()):
+def program(fn=None, *, static_argnames=(), xla_defaults: bool = False):
     """`Program` as a decorator (`@program` or `@program(static_argnames=...)`)."""
     if fn is None:
-        return functools.partial(program, static_argnames=static_argnames)
-    return Program(fn, static_argnames)
+        return functools.partial(program, static_argnames=static_argnames, xla_defaults=xla_defaults)
+    return Program(fn, static_argnames, xla_defaults=xla_defaults)

@@ -328,7 +328,7 @@ def visibility64(pos_clip, faces, width: int, height: int, bands: int | None = N
     return ids.reshape(height, width), jnp.sum(count.astype(jnp.int64)), num_tiles
 
 
-@program(static_argnames=("resolution",))
+@program(static_argnames=("resolution",), xla_defaults=True)  # (its code runs 10-40% faster with XLA's default emitters)
 def _visibility_jit(pos_clip, faces, *, resolution):
     h, w = resolution
     return visibility64(pos_clip.astype(jnp.float64), faces, w, h)[0]
