@@ -1,7 +1,8 @@
 """phongfit's XLA compile options against XLA's defaults, in paired rounds.
 
 `phongfit._cache.CPU_COMPILER_OPTIONS` (XLA's classic elemental emitters instead
-of its MLIR fusion emitters) against XLA's defaults (`PHONGFIT_XLA_DEFAULTS=1`),
+of its MLIR fusion emitters, on every program but the visibility pass, which keeps
+XLA's defaults on both sides) against XLA's defaults (`PHONGFIT_XLA_DEFAULTS=1`),
 the same source, each workload in fresh processes with an empty
 `PHONGFIT_CACHE_DIR`, the two sides alternated round by round (A B A B ...).
 Per workload and side, what a user sees:
