@@ -564,9 +564,9 @@ class _Loaded:
 #: XLA options of phongfit's compiles (read by the CPU compiler only). XLA's MLIR
 #: fusion emitters (its default) take about twice the compile time of its classic
 #: elemental emitters (docs/latency.md, "Compile options"), and the code of the
-#: fit's programs runs as fast or faster with the classic ones; the visibility pass
-#: runs 10-40% slower with them, so it keeps XLA's defaults (`Program(...,
-#: xla_defaults=True)`).
+#: fit's programs runs as fast or faster with the classic ones; a frame's programs
+#: (the visibility pass, 10-40% slower with them, and the render's image, 1.47x
+#: slower at 81,920 triangles) keep XLA's defaults (`Program(..., xla_defaults=True)`).
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 # Set to False when this JAX refuses an option (one line logged, then the defaults).
 _OPTIONS_OK = {"ok": True}

@@ -297,13 +297,13 @@ class FrameProgram:
     one program serves every frame of one static shape. A traced frame (or traced
     `args`) is traced inline, as `Program` does."""
 
-    def __init__(self, fn):
+    def __init__(self, fn, xla_defaults: bool = False):
         def run(source, view, rest, vis, textures, args, *, spec, view_layout, layout):
             return fn(_frame(source, view, rest, vis, textures, spec, view_layout, layout), *args)
 
         run.__module__, run.__qualname__ = fn.__module__, fn.__qualname__
         self.fn = fn
-        self._program = Program(run, static_argnames=("spec", "view_layout", "layout"))
+        self._program = Program(run, static_argnames=("spec", "view_layout", "layout"), xla_defaults=xla_defaults)
 
     def __call__(self, frame: "Frame", *args):
         f = frame

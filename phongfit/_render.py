@@ -69,7 +69,9 @@ def compose(frame: Frame, rgba) -> Float[Array, "H W 4"]:
 
 #: `image` of a concrete frame: one compiled program per mesh size, resolution and
 #: set of options (the frame's static parts).
-render_program = FrameProgram(image)
+# XLA's default emitters: a frame of 81,920 triangles ran 1.47x slower with the
+# classic ones (docs/latency.md, "Compile options"); a fit's programs use those.
+render_program = FrameProgram(image, xla_defaults=True)
 
 
 def render(

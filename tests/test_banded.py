@@ -14,7 +14,7 @@ import phongfit._texturing as texturing
 from phongfit._cache import compile_lowered
 from phongfit._prepare import prepare
 from phongfit._raster import barycentrics
-from phongfit._render import image
+from phongfit._render import image, render_program
 from phongfit._texture import Texture, quad_table, sample_at, sample_quads
 
 DTYPES = (jnp.float32, jnp.float64)
@@ -83,7 +83,8 @@ def _render(scene, dtype):
     """The image program traced afresh (a new function each call), so that the
     monkeypatched band height is the one it is traced with."""
     frame = prepare(scene, dtype=dtype)
-    return np.asarray(compile_lowered(jax.jit(lambda f: image(f)).lower(frame))(frame))  # (phongfit's XLA options)
+    program = jax.jit(lambda f: image(f)).lower(frame)
+    return np.asarray(compile_lowered(program, xla_defaults=render_program._program.xla_defaults)(frame))  # (as pf.render compiles it)
 
 
 @pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)
