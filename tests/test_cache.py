@@ -428,9 +428,13 @@ def test_clear_caches_frees_the_maps_of_compiled_programs():
 
 
 def test_past_the_map_budget_the_least_recently_used_half_is_dropped(monkeypatch, caplog):
+    import weakref
+
     from phongfit import _cache
 
     a, b = _cache.ProgramCache(), _cache.ProgramCache()
+    # only these two: the programs earlier tests of this process compiled would be older
+    monkeypatch.setattr(_cache, "_ALL_CACHES", weakref.WeakSet([a, b]))
     for i in range(3):
         a.get(("a", i), lambda: object())
         b.get(("b", i), lambda: object())
