@@ -48,9 +48,9 @@ _lp_mon.register_event_duration_secs_listener(lambda ev, d, **kw: _lp_events.app
 import phongfit._cache as _lp_cache
 _lp_inner = _lp_cache.load_or_compile
 
-def _lp_timed(key, fn, args=(), kwargs=None):
+def _lp_timed(key, fn, args=(), kwargs=None, *rest, **kw):
     n0, t0 = len(_lp_events), _lp_time.perf_counter()
-    out = _lp_inner(key, fn, args, kwargs)
+    out = _lp_inner(key, fn, args, kwargs, *rest, **kw)
     evs = _lp_events[n0:]
     name = key[0] if isinstance(key, tuple) and key and isinstance(key[0], str) else repr(key)[:60]
     if name == "phongfit.fit.compile_program":
