@@ -50,8 +50,11 @@ configured: phongfit neither checks nor sweeps it.
 """
 
 import atexit
+import concurrent.futures
+import contextlib
 import dataclasses
 import functools
+import gc
 import hashlib
 import importlib
 import inspect
@@ -597,7 +600,42 @@ def compile_lowered(lowered, xla_defaults: bool = False):
         return lowered.compile()
 
 
-def _compile_exported(exported, leaves, loaded: bool, xla_defaults: bool = False):
+#: phongfit's compile thread (`load_or_compile(..., background=True)`), made on first use.
+_COMPILER: dict = {}
+
+
+def _in_background(job):
+    """`job()` (an XLA compile: it releases the GIL) on phongfit's compile thread, as
+    a callable that waits for it on its first call. One thread: a cold render's
+    image program compiles there while its visibility pass compiles on the caller's
+    (a machine of 2 cores compiles both at once); an error is raised by the call."""
+    with _LOCK:
+        pool = _COMPILER.get("pool")
+        if pool is None:
+            pool = _COMPILER["pool"] = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="phongfit-compile")
+
+    def compile_and_record():
+        compiled = job()
+        record_new_entries()
+        return compiled
+
+    return _Later(pool.submit(compile_and_record))
+
+
+class _Later:
+    """A program compiling on phongfit's compile thread: called, it waits for it."""
+
+    def __init__(self, future):
+        self._future = future
+        self._compiled = None
+
+    def __call__(self, *args, **kwargs):
+        if self._compiled is None:
+            self._compiled = self._future.result()
+        return self._compiled(*args, **kwargs)
+
+
+def _compile_exported(exported, leaves, loaded: bool, xla_defaults: bool = False, background: bool = False):
     """Compile an exported program: JAX's persistent cache supplies the code when an
     earlier process compiled the same module. For a `loaded` one (a cache hit
     expected), the warning JAX gives where it cannot read its entry (possible only
@@ -606,6 +644,8 @@ def _compile_exported(exported, leaves, loaded: bool, xla_defaults: bool = False
     miss, and must not stop a job run with warnings as errors."""
     lowered = jax.jit(exported.call).lower(*leaves)
     if not loaded:
+        if background:
+            return _in_background(lambda: compile_lowered(lowered, xla_defaults))
         return compile_lowered(lowered, xla_defaults)
     with _LOCK, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=_JAX_CACHE_WARNINGS)
@@ -624,7 +664,41 @@ def _export(flat, leaves):
             jax.config.update("jax_include_full_tracebacks_in_locations", previous)
 
 
-def load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False):
+_GC = {"depth": 0, "was_enabled": False}
+
+
+@contextlib.contextmanager
+def _collector_paused():
+    """Python's cyclic garbage collector off while a program is traced and lowered
+    (then on again, as it was): a trace makes hundreds of thousands of short-lived
+    objects, and each of the collections they set off walks every object of the
+    process (JAX's, SciPy's, the user's). The README's cold job spent 0.43 s in
+    them; what is cyclic garbage is collected by the next collection after."""
+    with _LOCK:
+        if _GC["depth"] == 0:
+            _GC["was_enabled"] = gc.isenabled()
+            gc.disable()
+        _GC["depth"] += 1
+    try:
+        yield
+    finally:
+        with _LOCK:
+            _GC["depth"] -= 1
+            if _GC["depth"] == 0 and _GC["was_enabled"]:
+                gc.enable()
+
+
+def load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False, background: bool = False):
+    """The compiled program of `fn` (a function JAX can trace, e.g. a `jax.jit`) on
+    `args` and `kwargs` (pytrees of arrays), called as `compiled(*args, **kwargs)`.
+    `key` is a tuple with a stable repr that says everything static about it (see
+    `_load_or_compile`, which this calls with the garbage collector paused:
+    `_collector_paused`)."""
+    with _collector_paused():
+        return _load_or_compile(key, fn, args, kwargs, xla_defaults, background)
+
+
+def _load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False, background: bool = False):
     """The compiled program of `fn` (a function JAX can trace, e.g. a `jax.jit`) on
     `args` and `kwargs` (pytrees of arrays), called as `compiled(*args, **kwargs)`.
     `key` is a tuple with a stable repr that says everything static about it.
@@ -634,13 +708,24 @@ def load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False):
     exported (`jax.export`), stored for the next process and compiled; JAX's
     persistent cache then keeps its compiled code. Without a cache (or for a key
     without a stable repr), `jax.jit(fn).lower(...).compile()`. Compiled with
-    phongfit's XLA options (`compiler_options`), or XLA's own with `xla_defaults`."""
+    phongfit's XLA options (`compiler_options`), or XLA's own with `xla_defaults`.
+
+    `args` may hold `jax.ShapeDtypeStruct`s (the program is called later with
+    arrays of those shapes). With `background`, a program that has to be compiled
+    is traced and lowered here and compiled on phongfit's compile thread, while
+    the caller goes on; its first call waits for it (`_in_background`)."""
     kwargs = {} if kwargs is None else kwargs
+
+    def compile_now(lowered):
+        if background:
+            return _in_background(lambda: compile_lowered(lowered, xla_defaults))
+        return compile_lowered(lowered, xla_defaults)
+
     settings = _settings()
     text = repr((key, settings))
     path = None if settings is None else _program_file(text)
     if path is None:
-        return compile_lowered(jax.jit(fn).lower(*args, **kwargs), xla_defaults)
+        return compile_now(jax.jit(fn).lower(*args, **kwargs))
     leaves, in_tree = jax.tree_util.tree_flatten((args, kwargs))
     if os.path.exists(path):
         try:
@@ -666,26 +751,29 @@ def load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False):
     try:
         exported = _export(flat, leaves)
     except Exception:  # noqa: BLE001 -- not exportable (a host callback, a custom call): not stored
-        return compile_lowered(jax.jit(fn).lower(*args, **kwargs), xla_defaults)
+        return compile_now(jax.jit(fn).lower(*args, **kwargs))
     try:
         out_data = _encode(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), box["example"]))
         if _structure(out_data, box["tree"].num_leaves) != box["tree"]:
             raise _Unstorable("the structure does not round-trip")
     except Exception:  # noqa: BLE001 -- outputs of another kind: this process only
         out_data = None
-    compiled = _Loaded(_compile_exported(exported, leaves, False, xla_defaults), box["tree"])
+    compiled = _Loaded(_compile_exported(exported, leaves, False, xla_defaults, background), box["tree"])
     if out_data is not None:
         try:
             _entry_folder(path)
             write_entry(path, "program", text, bytes(exported.serialize()), environment=_environment(), out=out_data)
         except Exception:  # noqa: BLE001 -- a full disk, no flatbuffers: compiled again next time
             pass
-    record_new_entries()
+    if not background:
+        record_new_entries()
     return compiled
 
 
-def _aval(x):
+def _aval(x, abstract: bool = False):
     shape, dtype = getattr(x, "shape", None), getattr(x, "dtype", None)
+    if abstract and isinstance(x, jax.ShapeDtypeStruct):
+        return (tuple(shape), str(dtype), bool(getattr(x, "weak_type", False)))
     if shape is None or dtype is None or not isinstance(x, (np.ndarray, jax.Array)) or isinstance(x, jax.core.Tracer):
         return None  # (a tracer is a jax.Array too)
     return (tuple(shape), str(dtype), bool(getattr(x, "weak_type", False)))
@@ -833,7 +921,8 @@ class Program:
         self._items = ProgramCache()
         functools.update_wrapper(self, fn)
 
-    def __call__(self, *args, **kwargs):
+    def _split(self, args, kwargs):
+        """`(statics, args, kwargs)` of a call: the static arguments by name."""
         statics = {k: kwargs.pop(k) for k in self.static_argnames if k in kwargs}
         if self._first_static is not None and len(args) > self._first_static:
             # Positional arguments from the first static one on, by name.
@@ -841,6 +930,10 @@ class Program:
             for name, value in zip(self._params[cut:], args[cut:]):
                 (statics if name in self.static_argnames else kwargs)[name] = value
             args = args[:cut]
+        return statics, args, kwargs
+
+    def __call__(self, *args, **kwargs):
+        statics, args, kwargs = self._split(args, kwargs)
         settings = _settings()
         leaves, treedef = jax.tree_util.tree_flatten((args, kwargs))
         avals = tuple(_aval(x) for x in leaves)
@@ -851,6 +944,23 @@ class Program:
         name = (self.name, str(treedef), key[0], avals)
         compiled, _ = self._items.get(key, lambda: load_or_compile(name, fn, args, kwargs, self.xla_defaults))
         return compiled(*args, **kwargs)
+
+    def ahead(self, *args, **kwargs) -> None:
+        """Start compiling the program of a later call on arguments of these shapes
+        (arrays or `jax.ShapeDtypeStruct`s, statics by name as `__call__` takes them):
+        traced and lowered now, compiled on phongfit's compile thread while the
+        caller goes on (`load_or_compile(..., background=True)`). Nothing happens
+        where the program is in memory already, or where the call would be traced."""
+        statics, args, kwargs = self._split(args, kwargs)
+        settings = _settings()
+        leaves, treedef = jax.tree_util.tree_flatten((args, kwargs))
+        avals = tuple(_aval(x, abstract=True) for x in leaves)
+        if settings is None or None in avals:
+            return
+        key = (tuple(sorted(statics.items())), treedef, avals, settings)
+        fn = functools.partial(self.fn, **statics)
+        name = (self.name, str(treedef), key[0], avals)
+        self._items.get(key, lambda: load_or_compile(name, fn, args, kwargs, self.xla_defaults, background=True))
 
     def lower(self, *args, **kwargs):
         return self.jitted.lower(*args, **kwargs)

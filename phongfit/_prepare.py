@@ -309,6 +309,12 @@ class FrameProgram:
         f = frame
         return self._program(f.source, f.view, f.rest, f.vis, f.textures, args, spec=f.spec, view_layout=f.view_layout, layout=f.layout)
 
+    def ahead(self, frame: "Frame", *args) -> None:
+        """Start compiling the program of `frame`'s static shape (`Program.ahead`:
+        its leaves may be `jax.ShapeDtypeStruct`s)."""
+        f = frame
+        self._program.ahead(f.source, f.view, f.rest, f.vis, f.textures, args, spec=f.spec, view_layout=f.view_layout, layout=f.layout)
+
     def _cache_size(self) -> int:
         return self._program._cache_size()
 
@@ -316,7 +322,7 @@ class FrameProgram:
         self._program.clear_cache()
 
 
-def prepare(scene: Scene, *, shading=None, components=None, dtype=None, lights=None) -> Frame:
+def prepare(scene: Scene, *, shading=None, components=None, dtype=None, lights=None, ahead=None) -> Frame:
     """The `Frame` of `scene` (see the module docstring).
 
     **Arguments:**
@@ -327,6 +333,9 @@ def prepare(scene: Scene, *, shading=None, components=None, dtype=None, lights=N
       it has some, else JAX's).
     - `lights`: other lights than the scene's (the fitter evaluates many scenes'
       lights at one scene's shading points).
+    - `ahead`: a `FrameProgram` the frame is for: where the visibility pass has to
+      run, the program starts compiling first (`FrameProgram.ahead`), on phongfit's
+      compile thread while the pass compiles and runs on this one.
     """
     if not isinstance(scene, Scene):
         raise SceneError(f"scene: expected a phongfit Scene, got {type(scene).__name__}")
@@ -341,7 +350,13 @@ def prepare(scene: Scene, *, shading=None, components=None, dtype=None, lights=N
     rest, layout = pack((group_lights(lights, xp), material, scene.background), dt, xp)
     k = spec.supersample
     source = source_of(scene.mesh, dt, textured=is_textured(scene))
-    vis = source.visibility(view, view_layout, (scene.camera.height * k, scene.camera.width * k))
+    before = None
+    if ahead is not None and xp is np:
+
+        def before(vis_aval):
+            ahead.ahead(_frame(source, view, rest, vis_aval, textures, spec, view_layout, layout))
+
+    vis = source.visibility(view, view_layout, (scene.camera.height * k, scene.camera.width * k), before=before)
     return _frame(source, view, rest, vis, textures, spec, view_layout, layout)
 
 

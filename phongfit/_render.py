@@ -101,7 +101,8 @@ def render(
     """
     if capacity is not None:
         warnings.warn("render: capacity is no longer needed and is ignored", DeprecationWarning, stacklevel=2)
-    frame = prepare(scene, shading=shading, components=components, dtype=dtype)
+    # (a first frame's image program compiles while its visibility pass does)
+    frame = prepare(scene, shading=shading, components=components, dtype=dtype, ahead=render_program)
     return image(frame) if is_traced(frame) else render_program(frame)
 
 

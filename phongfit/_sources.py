@@ -130,9 +130,11 @@ class AbstractSource(eqx.Module):
     def dtype(self):
         raise NotImplementedError
 
-    def visibility(self, view, layout, resolution: tuple[int, int]):
+    def visibility(self, view, layout, resolution: tuple[int, int], before=None):
         """What covers each of the `resolution` samples, bottom row first, seen through
-        the model matrix and camera that `view` packs (`layout.unpack(view)`)."""
+        the model matrix and camera that `view` packs (`layout.unpack(view)`).
+        `before(aval)`, if given, is called with the result's `jax.ShapeDtypeStruct`
+        just before a pass runs (not where it is cached)."""
         raise NotImplementedError
 
     def covered(self, vis):
@@ -164,14 +166,18 @@ class MeshSource(AbstractSource):
     def dtype(self):
         return jnp.result_type(self.positions)
 
-    def visibility(self, view, layout, resolution) -> Int[Array, "H W"]:
+    def visibility(self, view, layout, resolution, before=None) -> Int[Array, "H W"]:
         """The visible triangle of every sample, decided in float64 from the leaves as
         given (traced or not, whatever the mode: `_raster.in_x64`), so traced and
         untraced renders, float32 and float64, decide the same pixels."""
         fn = functools.partial(_mesh_visibility, layout=layout, resolution=resolution)
 
+        out = jax.ShapeDtypeStruct(resolution, jnp.int32)
+
         def run():
-            return in_x64(fn, jax.ShapeDtypeStruct(resolution, jnp.int32), self.positions, self.faces, view)
+            if before is not None:
+                before(out)
+            return in_x64(fn, out, self.positions, self.faces, view)
 
         if not isinstance(view, np.ndarray) or any(isinstance(a, jax.core.Tracer) for a in (self.positions, self.faces)):
             return run()
@@ -204,7 +210,7 @@ class NormalMapSource(AbstractSource):
     def dtype(self):
         return jnp.result_type(self.normals)
 
-    def visibility(self, view, layout, resolution) -> Bool[Array, "H W"]:
+    def visibility(self, view, layout, resolution, before=None) -> Bool[Array, "H W"]:
         return self.mask
 
     def covered(self, vis):

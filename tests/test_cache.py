@@ -13,6 +13,7 @@ import re
 import shutil
 import subprocess
 import sys
+import threading
 
 import pytest
 
@@ -452,3 +453,80 @@ def test_past_the_map_budget_the_least_recently_used_half_is_dropped(monkeypatch
     assert sorted(k for k, _ in b._uses()) == [("b", 2)]
     assert cleared == [True]  # still over the budget of one map: JAX's caches too
     assert "memory maps in use" in caplog.text
+
+
+# --- compiling ahead, on phongfit's compile thread ---
+
+
+def test_a_program_compiled_ahead_serves_the_call_and_is_compiled_once(tmp_path, monkeypatch):
+    """`Program.ahead` on `jax.ShapeDtypeStruct`s traces now and compiles on the
+    compile thread; the later call on arrays of those shapes runs that program (no
+    second trace), with the same result as a program compiled on the call."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from phongfit import _cache
+
+    monkeypatch.setenv("PHONGFIT_CACHE_DIR", str(tmp_path / "cache"))
+    traces = []
+
+    def f(x, *, k):
+        traces.append(threading.current_thread().name)
+        return jnp.cumsum(x * k) + 1
+
+    prog = _cache.Program(f, static_argnames=("k",))
+    x = np.arange(7.0, dtype=np.float32)
+    prog.ahead(jax.ShapeDtypeStruct(x.shape, x.dtype), k=3)
+    assert traces == [threading.current_thread().name]  # traced here, not on the compile thread
+    entry = next(iter(prog._items._items.values()))
+    later = entry._compiled if isinstance(entry, _cache._Loaded) else entry  # (stored, or not)
+    assert isinstance(later, _cache._Later)  # compiling (or compiled) there
+    out = prog(x, k=3)
+    assert len(traces) == 1  # the call used the program compiled ahead
+    np.testing.assert_array_equal(np.asarray(out), np.cumsum(x * 3) + 1)
+    prog.ahead(jax.ShapeDtypeStruct(x.shape, x.dtype), k=3)  # in memory: nothing to do
+    assert len(traces) == 1 and len(prog._items) == 1
+    other = _cache.Program(f, static_argnames=("k",))
+    np.testing.assert_array_equal(np.asarray(other(x, k=3)), np.asarray(out))
+
+
+def test_an_error_of_a_background_compile_is_raised_by_the_call(monkeypatch):
+    import jax.numpy as jnp
+
+    from phongfit import _cache
+
+    def failing(lowered, xla_defaults=False):
+        raise RuntimeError("compile failed on purpose")
+
+    monkeypatch.setattr(_cache, "compile_lowered", failing)
+    later = _cache.load_or_compile(("test", "failing", threading.get_ident()), lambda x: x + 1, (jnp.ones(3),), background=True)
+    with pytest.raises(RuntimeError, match="on purpose"):
+        later(jnp.ones(3))
+
+
+def test_the_garbage_collector_is_paused_while_tracing_and_restored_after():
+    import gc
+
+    import jax.numpy as jnp
+
+    from phongfit import _cache
+
+    seen = []
+
+    def f(x):
+        seen.append(gc.isenabled())
+        return x * 2
+
+    assert gc.isenabled()
+    _cache.load_or_compile(("test", "gc", id(seen)), f, (jnp.ones(5),))
+    assert seen == [False] and gc.isenabled()
+    gc.disable()  # a caller that keeps it off finds it off
+    try:
+        _cache.load_or_compile(("test", "gc", id(seen), 2), f, (jnp.ones(6),))
+        assert seen == [False, False] and not gc.isenabled()
+    finally:
+        gc.enable()
+    with pytest.raises(ZeroDivisionError):  # and on again after a failed trace
+        _cache.load_or_compile(("test", "gc", id(seen), 3), lambda x: 1 / 0, (jnp.ones(7),))
+    assert gc.isenabled()

@@ -337,3 +337,35 @@ def test_programs_compile_with_phongfits_xla_options_and_render_the_same_image(m
     xla = np.asarray(compile_lowered(jax.jit(lambda f: image(f)).lower(frame))(frame))
     assert ours[..., 3].mean() > 0.2
     np.testing.assert_allclose(ours, xla, rtol=0, atol=2e-6)
+
+
+def test_a_first_frame_compiles_its_image_program_ahead_of_its_visibility_pass(monkeypatch):
+    """A frame whose visibility pass has to run starts its image program compiling
+    first (`prepare(..., ahead=render_program)`), on `ShapeDtypeStruct`s of the
+    pass's result; the image is the one of a frame compiled on the call, and a
+    frame whose visibility is kept starts nothing."""
+    from phongfit import _prepare, _sources
+    from phongfit._render import image, render_program
+
+    events = []
+    real_ahead, real_vis = _prepare.FrameProgram.ahead, _sources._mesh_visibility
+
+    def ahead(self, frame, *args):
+        events.append(("ahead", type(frame.vis).__name__, tuple(frame.vis.shape)))
+        return real_ahead(self, frame, *args)
+
+    def vis(*args, **kwargs):
+        events.append(("visibility",))
+        return real_vis(*args, **kwargs)
+
+    monkeypatch.setattr(_prepare.FrameProgram, "ahead", ahead)
+    monkeypatch.setattr(_sources, "_mesh_visibility", vis)
+    # a resolution no other test renders
+    scene = pf.default_scene(camera={**pf._scene_io.DEFAULT_SCENE["camera"], "width": 31, "height": 19})
+    img = np.asarray(pf.render(scene))
+    assert events == [("ahead", "ShapeDtypeStruct", (19, 31)), ("visibility",)]
+    frame = _prepare.prepare(scene)
+    assert len(events) == 2  # the same view again: its visibility is kept, nothing ahead
+    np.testing.assert_array_equal(img, np.asarray(render_program(frame)))
+    np.testing.assert_allclose(img, np.asarray(jax.jit(image)(frame)), rtol=0, atol=2e-6)
+    assert img[..., 3].mean() > 0.2

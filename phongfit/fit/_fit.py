@@ -276,7 +276,9 @@ def compile_program(p: Prepared, live: bool = False, args=None, wrap=None, tag=(
         if live:  # host callbacks: not kept between processes
             return compile_lowered(run.lower(*run_args)), compile_lowered(stats.lower(v0, base, data))
         name = ("phongfit.fit.compile_program", p.key, tuple(tag))
-        return load_or_compile(name + ("run",), run, run_args), load_or_compile(name + ("stats",), stats, (v0, base, data))
+        # the statistics compile on phongfit's compile thread while the solve compiles here
+        stats_program = load_or_compile(name + ("stats",), stats, (v0, base, data), background=True)
+        return load_or_compile(name + ("run",), run, run_args), stats_program
 
     return PROGRAMS.get(p.key + (live,) + tuple(tag), build)
 
