@@ -801,10 +801,25 @@ def clear_caches() -> None:
     (`Failed to materialize symbols`, `SystemError`, a silent exit). phongfit
     drops its own least recently used programs by itself when the process's maps
     pass half that limit (`MAP_BUDGET`); call this to drop JAX's as well, e.g.
-    between unrelated batches of work in a long-running process."""
+    between unrelated batches of work in a long-running process.
+
+    It also drops the device geometry and the visibility passes kept for the
+    meshes in use (`_sources.GEOMETRY`, `_sources.VISIBILITY`: up to 512 and 256
+    MiB), which hold no memory maps."""
     for cache in list(_ALL_CACHES):
         cache.clear()
+    for clear in _CLEARED_WITH:
+        clear()
     jax.clear_caches()
+
+
+#: What else `clear_caches` empties (`register_clear`).
+_CLEARED_WITH: list = []
+
+
+def register_clear(fn) -> None:
+    """Have `clear_caches` call `fn()` too (a cache of another module)."""
+    _CLEARED_WITH.append(fn)
 
 
 def _map_limit() -> int | None:

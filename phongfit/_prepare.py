@@ -304,6 +304,7 @@ class FrameProgram:
         run.__module__, run.__qualname__ = fn.__module__, fn.__qualname__
         self.fn = fn
         self._program = Program(run, static_argnames=("spec", "view_layout", "layout"), xla_defaults=xla_defaults)
+        self._aheads: dict = {}  # (what `ahead` was asked for already)
 
     def __call__(self, frame: "Frame", *args):
         f = frame
@@ -311,8 +312,16 @@ class FrameProgram:
 
     def ahead(self, frame: "Frame", *args) -> None:
         """Start compiling the program of `frame`'s static shape (`Program.ahead`:
-        its leaves may be `jax.ShapeDtypeStruct`s)."""
+        its leaves may be `jax.ShapeDtypeStruct`s). Once per source object and static
+        shape: a frame of a new eye asks again, and finding its program in memory
+        costs 40-70 us, against 2 us for this check."""
         f = frame
+        mark = (id(f.source), f.spec, f.view_layout, f.layout, tuple(f.vis.shape), len(args))
+        if mark in self._aheads:
+            return
+        if len(self._aheads) >= 256:
+            self._aheads.clear()
+        self._aheads[mark] = None
         self._program.ahead(f.source, f.view, f.rest, f.vis, f.textures, args, spec=f.spec, view_layout=f.view_layout, layout=f.layout)
 
     def _cache_size(self) -> int:
@@ -320,6 +329,7 @@ class FrameProgram:
 
     def clear_cache(self) -> None:
         self._program.clear_cache()
+        self._aheads.clear()
 
 
 def prepare(scene: Scene, *, shading=None, components=None, dtype=None, lights=None, ahead=None) -> Frame:

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._cache import program
+from ._cache import program, register_clear
 from ._geometry import to_clip, transform_mesh, world_positions
 from ._numerics import normalize, unstack
 from ._raster import in_x64, visibility_of_clip
@@ -101,6 +101,8 @@ class _Reused:
 #: Device geometry (and tangent frames) of the meshes in use, and visibility passes.
 GEOMETRY = _Reused(512 * 2**20)
 VISIBILITY = _Reused(256 * 2**20)
+register_clear(GEOMETRY.clear)  # (`pf.clear_caches` empties them)
+register_clear(VISIBILITY.clear)
 
 
 def _clip64(positions, model, camera):

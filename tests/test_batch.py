@@ -554,3 +554,49 @@ def test_textured_jobs_are_fitted_one_at_a_time_beside_the_stacks(tmp_path, caps
     before = out.read_text()
     assert _cli.main(["fit-many", str(path), "--out", str(out), "--workers", "0"]) == 0
     assert out.read_text() == before  # every id done: nothing fitted or written again
+
+
+def test_a_normal_map_job_is_fitted_alone_as_pf_fit_fits_it(tmp_path):
+    """A job that frees its mesh's normal map (beside a rho_d texture) is fitted as
+    `pf.fit` fits it, its line holding the fitted map (image order); a job that
+    frees the map without a rho_d texture gets `pf.fit`'s own error line."""
+    import shutil
+
+    from phongfit._texture import Texture
+
+    sc = pf.default_scene(mesh={"builtin": "uv_sphere", "rings": 12, "segments": 24}, camera={"width": 32, "height": 32},
+                          material={"rho_a": 0.0, "rho_d": 0.6, "rho_s": 0.0, "shininess": 10.0})
+    rng = np.random.default_rng(1)
+    tilt = np.zeros((4, 4, 3))
+    tilt[..., 0] = 0.3 * rng.uniform(-1, 1, (4, 4))
+    tilt[..., 2] = 1
+    tilt /= np.linalg.norm(tilt, axis=-1, keepdims=True)
+    m = sc.mesh
+    mesh = pf.Mesh(m.positions, m.faces, m.normals, uv=m.uv, normal_map=Texture(tilt))
+    truth = sc.replace(mesh=mesh, material={"rho_d": Texture(np.full((4, 4, 3), 0.6))})
+    np.save(tmp_path / "t.npy", np.asarray(pf.render(truth)))
+    flat = Texture(np.tile([0.0, 0.0, 1.0], (4, 4, 1)))
+    pf.io.save_textured(truth.replace(mesh=mesh.with_normal_map(flat), material={"rho_d": Texture(np.full((4, 4, 3), 0.3))}),
+                        tmp_path / "nm")
+    shutil.copytree(tmp_path / "nm", tmp_path / "plain")
+    d = json.loads((tmp_path / "plain" / "scene.json").read_text())
+    d["material"] = {"rho_a": 0.0, "rho_d": 0.3, "rho_s": 0.0, "shininess": 10.0}
+    (tmp_path / "plain" / "scene.json").write_text(json.dumps(d))
+    jobs = [{"id": "nm", "scene": "nm/scene.json", "target": "t.npy", "free": ["rho_d", "normal_map"]},
+            {"id": "plain", "scene": "plain/scene.json", "target": "t.npy", "free": "rho_d,normal_map"}]
+    path, out = tmp_path / "jobs.jsonl", tmp_path / "results.jsonl"
+    path.write_text("".join(json.dumps(j) + "\n" for j in jobs))
+    assert _cli.main(["fit-many", str(path), "--out", str(out), "--workers", "0"]) == 0
+    by_id = {line["id"]: line for line in map(json.loads, out.read_text().splitlines())}
+    line = by_id["nm"]
+    assert line["batch"]["mode"] == "host" and line["converged"], line.get("reason")
+    ref = pf.fit(pf.load_scene(tmp_path / "nm" / "scene.json"), np.load(tmp_path / "t.npy"), free=["rho_d", "normal_map"])
+    fitted = np.asarray(line["normal_map"], np.float64)
+    assert fitted.shape == (4, 4, 3)
+    determined = np.isfinite(np.asarray(ref.standard_errors["normal_map"])[..., 0])
+    assert 4 <= determined.sum() < determined.size  # (the views see some texels only)
+    np.testing.assert_allclose(fitted[determined], np.asarray(ref.normal_map)[determined], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(fitted[determined], tilt[determined], rtol=0, atol=1e-3)
+    with pytest.raises(pf.PhongfitError) as err:
+        pf.fit(pf.load_scene(tmp_path / "plain" / "scene.json"), np.load(tmp_path / "t.npy"), free=["rho_d", "normal_map"])
+    assert by_id["plain"]["error"] == str(err.value)

@@ -158,6 +158,11 @@ def test_a_geometry_seen_again_is_not_rasterized_again(monkeypatch):
     assert np.abs(got - flat).max() > 0.05
     pf.render(moved.replace(camera={"eye": [0.4, 0.6, 3.6]}))
     assert len(passes) == 3
+    pf.render(moved)
+    assert len(passes) == 3  # kept ...
+    pf.clear_caches()  # ... until the caches are cleared
+    np.testing.assert_array_equal(np.asarray(pf.render(moved)), got)
+    assert len(passes) == 4
     with pytest.raises(pf.SceneError, match="3 channels"):
         scene.mesh.with_normal_map(Texture(np.ones((4, 4, 1))))
     assert scene.mesh.with_normal_map(None).normal_map is None
