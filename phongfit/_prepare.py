@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from ._cache import Program
+from ._cache import Program, register_clear
 from ._scene import SceneError, check_components, check_shading
 from ._scene_io import Scene
 from ._schemes import AbstractScheme, ShadingPoints
@@ -305,6 +305,7 @@ class FrameProgram:
         self.fn = fn
         self._program = Program(run, static_argnames=("spec", "view_layout", "layout"), xla_defaults=xla_defaults)
         self._aheads: dict = {}  # (what `ahead` was asked for already)
+        register_clear(self._aheads.clear)
 
     def __call__(self, frame: "Frame", *args):
         f = frame
