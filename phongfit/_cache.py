@@ -608,7 +608,10 @@ def _in_background(job):
     """`job()` (an XLA compile: it releases the GIL) on phongfit's compile thread, as
     a callable that waits for it on its first call. One thread: a cold render's
     image program compiles there while its visibility pass compiles on the caller's
-    (a machine of 2 cores compiles both at once); an error is raised by the call."""
+    (a machine of 2 cores compiles both at once); an error is raised by the call.
+    `PHONGFIT_COMPILE_THREAD=0` compiles on the caller's thread instead (A/B runs)."""
+    if os.environ.get("PHONGFIT_COMPILE_THREAD", "").strip().lower() in ("0", "off", "false", "no"):  # (A/B runs)
+        return job()
     with _LOCK:
         pool = _COMPILER.get("pool")
         if pool is None:

@@ -530,3 +530,28 @@ def test_the_garbage_collector_is_paused_while_tracing_and_restored_after():
     with pytest.raises(ZeroDivisionError):  # and on again after a failed trace
         _cache.load_or_compile(("test", "gc", id(seen), 3), lambda x: 1 / 0, (jnp.ones(7),))
     assert gc.isenabled()
+
+
+def test_compile_thread_off_compiles_on_the_callers_thread(monkeypatch):
+    """`PHONGFIT_COMPILE_THREAD=0` (for A/B runs): a background compile runs at
+    once, on the caller's thread."""
+    import jax.numpy as jnp
+
+    from phongfit import _cache
+
+    threads = []
+
+    def compile_here(lowered, xla_defaults=False):
+        threads.append(threading.current_thread().name)
+        return lowered.compile()
+
+    monkeypatch.setattr(_cache, "compile_lowered", compile_here)
+    monkeypatch.setenv("PHONGFIT_COMPILE_THREAD", "0")
+    key = ("test", "thread-off", threading.get_ident())
+    out = _cache.load_or_compile(key, lambda x: x * 3, (jnp.ones(4),), background=True)
+    assert threads == [threading.current_thread().name]
+    assert float(out(jnp.ones(4))[0]) == 3.0
+    monkeypatch.delenv("PHONGFIT_COMPILE_THREAD")
+    later = _cache.load_or_compile(key + (2,), lambda x: x * 4, (jnp.ones(5),), background=True)
+    assert float(later(jnp.ones(5))[0]) == 4.0
+    assert threads[1].startswith("phongfit-compile")
