@@ -27,6 +27,9 @@ any other `JAX_*CACHE*` variable are removed from the children's environment.
 Several checkouts can be timed in one run: give `--repo DIR` (and `--python PATH`,
 default `DIR/.venv/bin/python`) once per checkout. The children get
 `PYTHONPATH=DIR`, and the script checks that `import phongfit` resolves into DIR.
+`--env K=V[,K=V]` (once per `--repo`, `-` for none) sets variables for one side's
+processes: the same checkout twice, `--repo . --repo . --env - --env
+PHONGFIT_COMPILE_THREAD=0 --label thread --label no-thread`, times an option.
 Runs are interleaved: repetition, then workload, then checkout (A, B, A, B, ...),
 so that the machine's load falls on every checkout alike; before each timed run the
 script waits (at most `--idle-wait` s) until other processes use less than
@@ -217,10 +220,11 @@ def others_cpu(before, after, own_cpu_s: float, wall_s: float) -> dict:
 # -- running one process ------------------------------------------------------------
 
 
-def child_env(repo: Path, cache_dir: str | None) -> dict:
+def child_env(repo: Path, cache_dir: str | None, extra: dict | None = None) -> dict:
     env = {k: v for k, v in os.environ.items()
            if not (k.startswith("JAX_") and "CACHE" in k) and k != "PHONGFIT_CACHE_DIR"}
     env["PYTHONPATH"] = str(repo)
+    env.update(extra or {})
     if cache_dir is not None:
         env["PHONGFIT_CACHE_DIR"] = cache_dir
     return env
@@ -261,8 +265,9 @@ def files_in(folder) -> int:
 
 
 class Checkout:
-    def __init__(self, repo: str, python: str | None, label: str | None):
+    def __init__(self, repo: str, python: str | None, label: str | None, env: dict | None = None):
         self.repo = Path(repo).resolve()
+        self.env = dict(env or {})  # variables set for this side's processes (`--env`)
         venv = self.repo / ".venv" / "bin" / "python"
         # Not resolved: a venv's python is a link to the base interpreter, and only
         # the link's path makes it use the venv.
@@ -285,7 +290,7 @@ class Checkout:
         if not Path(info["phongfit"]).resolve().is_relative_to(self.repo):
             raise SystemExit(f"{self.label}: import phongfit gives {info['phongfit']}, not a file under {self.repo}")
         return {"label": self.label, "repo": str(self.repo), "commit": self.commit, "python_path": self.python,
-                "cli": self.cli, **info}
+                "cli": self.cli, "env": self.env, **info}
 
 
 def _git(repo, *args) -> str:
@@ -438,6 +443,9 @@ def main(argv=None):
     ap.add_argument("--python", action="append", metavar="PATH",
                     help="its interpreter (repeat, in the order of --repo; default: DIR/.venv/bin/python)")
     ap.add_argument("--label", action="append", help="its name in the table (repeat; default: folder@commit)")
+    ap.add_argument("--env", action="append", metavar="K=V[,K=V]",
+                    help="variables for its processes (repeat, in the order of --repo; '-' for none), e.g. the same "
+                         "checkout twice: --repo . --repo . --env - --env PHONGFIT_COMPILE_THREAD=0 --label a --label b")
     ap.add_argument("--runs", type=int, default=5, help="timed runs per workload and checkout (>= 5 to report)")
     ap.add_argument("--only", default="floor,import,readme,render,fit", help="comma-separated workloads")
     ap.add_argument("--caches", default="cold,warm", help="cache states for readme, render, fit")
@@ -456,7 +464,15 @@ def main(argv=None):
         ap.error("more --python than --repo")
     pythons += [None] * (len(repos) - len(pythons))
     labels = (a.label or []) + [None] * (len(repos) - len(a.label or []))
-    checkouts = [Checkout(r, p, lab) for r, p, lab in zip(repos, pythons, labels)]
+    envs = a.env or []
+    if len(envs) > len(repos):
+        ap.error("more --env than --repo")
+    envs += ["-"] * (len(repos) - len(envs))
+    try:
+        envs = [{} if e.strip() in ("-", "") else dict(kv.split("=", 1) for kv in e.split(",")) for e in envs]
+    except ValueError:
+        ap.error("--env: expected K=V[,K=V] or -")
+    checkouts = [Checkout(r, p, lab, e) for r, p, lab, e in zip(repos, pythons, labels, envs)]
     if len({c.label for c in checkouts}) < len(checkouts):
         ap.error("two checkouts with the same label: pass --label")
     if a.runs < 5:
@@ -518,7 +534,7 @@ def main(argv=None):
             cache = None
         before = files_in(cache)
         waited = wait_for_idle(a.idle_below, a.idle_wait) if timed else 0.0
-        r = run_process(argv_, child_env(c.repo, cache), work, a.timeout)
+        r = run_process(argv_, child_env(c.repo, cache, c.env), work, a.timeout)
         r["waited_for_idle_s"] = waited
         r["cache_files_before"], r["cache_files_after"] = before, files_in(cache)
         if cs == "cold":
@@ -552,7 +568,7 @@ def main(argv=None):
             for cs in caches:
                 cache = tempfile.mkdtemp(prefix="compiles_", dir=base) if cs == "cold" else warm_dirs[(c.label, f"readme/{cs}")]
                 os.makedirs(cache, exist_ok=True)
-                r = run_process([c.python, str(files["readme_compiles"])], child_env(c.repo, cache), work, a.timeout)
+                r = run_process([c.python, str(files["readme_compiles"])], child_env(c.repo, cache, c.env), work, a.timeout)
                 res["compiles_raw"][c.label][cs] = r
                 res["compiles"][c.label][cs] = compile_summary(r) if r["rc"] == 0 else [{"statement": "error", "error": r.get("error")}]
     res["load_after"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
