@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _dask_logs import without_shutdown_noise
 
 import phongfit as pf
 from phongfit._cli import main
@@ -720,7 +721,8 @@ def test_tiles_on_dask_at_the_top_level_of_a_plain_script(tmp_path):
     proc = subprocess.run([sys.executable, str(script), str(folder), str(tmp_path / "out.npz")], capture_output=True,
                           text=True, cwd=tmp_path, env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "Nanny" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    err = without_shutdown_noise(proc.stderr)  # (a worker's heartbeat cut off by the shutdown: dask's own noise)
+    assert "Nanny" not in err and "Traceback" not in err, proc.stderr[-3000:]
     out = np.load(tmp_path / "out.npz")
     assert int(out["workers"]) == 2
     assert out["inline_mask"].sum() > 150 and np.array_equal(out["inline_mask"], out["dask_mask"])
