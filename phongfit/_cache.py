@@ -694,19 +694,15 @@ def _collector_paused():
 def load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False, background: bool = False):
     """The compiled program of `fn` (a function JAX can trace, e.g. a `jax.jit`) on
     `args` and `kwargs` (pytrees of arrays), called as `compiled(*args, **kwargs)`.
-    `key` is a tuple with a stable repr that says everything static about it (see
-    `_load_or_compile`, which this calls with the garbage collector paused:
-    `_collector_paused`)."""
+    `key` is a tuple with a stable repr that says everything static about it. See
+    `_load_or_compile`, which this calls with the garbage collector paused
+    (`_collector_paused`)."""
     with _collector_paused():
         return _load_or_compile(key, fn, args, kwargs, xla_defaults, background)
 
 
 def _load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False, background: bool = False):
-    """The compiled program of `fn` (a function JAX can trace, e.g. a `jax.jit`) on
-    `args` and `kwargs` (pytrees of arrays), called as `compiled(*args, **kwargs)`.
-    `key` is a tuple with a stable repr that says everything static about it.
-
-    Where the cache is on, the program is loaded from `$PHONGFIT_CACHE_DIR/programs`
+    """`load_or_compile`'s work. Where the cache is on, the program is loaded from `$PHONGFIT_CACHE_DIR/programs`
     when an earlier process stored it (checked: see the module docstring), else
     exported (`jax.export`), stored for the next process and compiled; JAX's
     persistent cache then keeps its compiled code. Without a cache (or for a key
@@ -950,17 +946,26 @@ class Program:
             args = args[:cut]
         return statics, args, kwargs
 
-    def __call__(self, *args, **kwargs):
-        statics, args, kwargs = self._split(args, kwargs)
+    def _entry(self, statics, args, kwargs, abstract=False):
+        """`(key, build)` of a call's program, or None where the call is traced
+        (`build(background)` compiles it: `load_or_compile`)."""
         settings = _settings()
         leaves, treedef = jax.tree_util.tree_flatten((args, kwargs))
-        avals = tuple(_aval(x) for x in leaves)
+        avals = tuple(_aval(x, abstract) for x in leaves)
         if settings is None or None in avals:
-            return self.jitted(*args, **kwargs, **statics)
+            return None
         key = (tuple(sorted(statics.items())), treedef, avals, settings)
         fn = functools.partial(self.fn, **statics)
         name = (self.name, str(treedef), key[0], avals)
-        compiled, _ = self._items.get(key, lambda: load_or_compile(name, fn, args, kwargs, self.xla_defaults))
+        return key, lambda background=False: load_or_compile(name, fn, args, kwargs, self.xla_defaults, background)
+
+    def __call__(self, *args, **kwargs):
+        statics, args, kwargs = self._split(args, kwargs)
+        entry = self._entry(statics, args, kwargs)
+        if entry is None:
+            return self.jitted(*args, **kwargs, **statics)
+        key, build = entry
+        compiled, _ = self._items.get(key, build)
         return compiled(*args, **kwargs)
 
     def ahead(self, *args, **kwargs) -> None:
@@ -969,16 +974,10 @@ class Program:
         traced and lowered now, compiled on phongfit's compile thread while the
         caller goes on (`load_or_compile(..., background=True)`). Nothing happens
         where the program is in memory already, or where the call would be traced."""
-        statics, args, kwargs = self._split(args, kwargs)
-        settings = _settings()
-        leaves, treedef = jax.tree_util.tree_flatten((args, kwargs))
-        avals = tuple(_aval(x, abstract=True) for x in leaves)
-        if settings is None or None in avals:
-            return
-        key = (tuple(sorted(statics.items())), treedef, avals, settings)
-        fn = functools.partial(self.fn, **statics)
-        name = (self.name, str(treedef), key[0], avals)
-        self._items.get(key, lambda: load_or_compile(name, fn, args, kwargs, self.xla_defaults, background=True))
+        entry = self._entry(*self._split(args, kwargs), abstract=True)
+        if entry is not None:
+            key, build = entry
+            self._items.get(key, lambda: build(background=True))
 
     def lower(self, *args, **kwargs):
         return self.jitted.lower(*args, **kwargs)

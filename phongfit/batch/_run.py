@@ -4,10 +4,11 @@ The jobs are taken `batch_size` at a time (a chunk). A chunk's jobs are loaded, 
 scenes among them that differ only in their lights are rasterized together
 (`fit._batch.shared_factors`), each is set up as `fit` sets it up, and those with
 one static shape are solved as one stack (`fit._batch.launch_batch`). A job whose
-material has a texture, or whose free parameters name the mesh's normal map, is fitted alone, as `pf.fit` fits it (`fit._textured`: sparse
-solves on the host, no stack), in the process that runs its chunk; its result line
-holds the fitted textures inline (`FitResult.to_dict()`: nested lists, image
-order; a fitted normal map as `"normal_map"`) and `"batch": {"size": 1, "devices": 1, "mode": "host"}`. The solve of
+material has a texture, or whose free parameters name the mesh's normal map, is
+fitted alone, as `pf.fit` fits it (`fit._textured`: sparse solves on the host, no
+stack), in the process that runs its chunk; its result line holds the fitted
+textures inline (`FitResult.to_dict()`: nested lists, image order; a fitted normal
+map as `"normal_map"`) and `"batch": {"size": 1, "devices": 1, "mode": "host"}`. The solve of
 a chunk is dispatched before the results of the previous chunk are reported, so
 that the host's work (loading, preparing, reporting) overlaps the device's, and
 the next chunk's light factors are dispatched before the previous chunk is
@@ -69,9 +70,9 @@ def _alone(scene, kwargs) -> bool:
     """Whether a job is fitted alone (`textured_line`): a textured material, or a
     mesh's normal map among its free parameters (which `pf.fit` fits beside a rho_d
     texture, or refuses with its own line)."""
-    free = kwargs.get("free")
-    names = free.split(",") if isinstance(free, str) else list(free or ())
-    return bool(scene.material.textures) or any(isinstance(n, str) and n.strip() == "normal_map" for n in names)
+    from ..fit._texnormal import split_free
+
+    return bool(scene.material.textures) or split_free(kwargs.get("free"))[1]
 
 
 def _chunks(items, size: int):
@@ -144,8 +145,9 @@ def run_jobs(jobs, *, batch_size: int = 32, mode: str | None = None, devices=Non
                 loaded.append((job, *load_job(job, scenes)))
             except Exception as err:  # noqa: BLE001 -- one error line, the run goes on
                 yield error_line(job, err)
-        textured = [x for x in loaded if _alone(x[1], x[3])]
-        loaded = [x for x in loaded if not _alone(x[1], x[3])]
+        alone = [_alone(x[1], x[3]) for x in loaded]
+        textured = [x for x, a in zip(loaded, alone) if a]
+        loaded = [x for x, a in zip(loaded, alone) if not a]
         try:
             factors = dispatch_shared_factors([sc for _, sc, _, _ in loaded], float_dtype())
         except Exception:  # noqa: BLE001 -- each job then prepares alone and reports its own error
