@@ -36,7 +36,12 @@ What one frame is:
 **Compile time apart.** Each phongfit process starts with an empty
 `PHONGFIT_CACHE_DIR` (a new folder, removed after; `--cache-dir` names another):
 its first frame of each size (tracing, compiling, first dispatch) minus the
-median warm frame is reported as "compile s", and never enters a round.
+median warm frame is reported as "compile s", and never enters a round. A frame's
+programs compile in tiers (`phongfit._cache._Tiered`): quick code for the first
+calls, XLA's tuned code asked for at the third and compiled on phongfit's compile
+thread. After the warm-up frames the worker waits for it (`_cache.settle()`; the
+seconds waited are reported as "tuning wait s") and renders two more frames, so
+every round times the tuned code.
 
 **Stages.** After the rounds, the phongfit process times its frame's stages, each
 as a program of its own on the same frames (so their sum exceeds the fused
@@ -59,6 +64,7 @@ pixel, per covered pixel, per candidate fragment), written down there.
 """
 
 import argparse
+import importlib
 import json
 import os
 import platform
@@ -207,7 +213,7 @@ def worker(args):
     import phongfit as pf
 
     frame, info = (_phongfit_side if args.worker == "phongfit" else _gl_side)(args)
-    per_size = args.rounds * args.frames + args.warmup + 1 + (args.stage_frames + 1) * len(STAGES) + 2
+    per_size = args.rounds * args.frames + args.warmup + 6 + (args.stage_frames + 1) * len(STAGES) + 2
     sizes, first = {}, {}
     for k in args.sizes:
         scene = pf.load_scene(scene_file(k, args.size))
@@ -216,6 +222,18 @@ def worker(args):
         img = frame(fr.take(1)[0])
         first[k] = time.perf_counter() - t0
         warm = _timed(frame, fr.take(args.warmup))
+        if args.worker == "phongfit":
+            # A frame's programs compile in tiers (phongfit._cache._Tiered): the
+            # tuned code asked for at the third call compiles on phongfit's compile
+            # thread. Wait for it (its seconds reported apart), and swap it in.
+            cache = importlib.import_module("phongfit._cache")
+            settle, ask_at = getattr(cache, "settle", None), getattr(cache, "TUNE_AT_CALL", 0)
+            _timed(frame, fr.take(max(0, ask_at - 1 - args.warmup)))  # (the call that asks for it)
+            t0 = time.perf_counter()
+            if settle is not None:
+                settle()
+            info.setdefault("tuning_wait_s", {})[k] = time.perf_counter() - t0
+            _timed(frame, fr.take(2))
         info.setdefault("coverage", {})[k] = float(np.asarray(img)[..., 3].mean())
         info.setdefault("warmup_ms", {})[k] = [1e3 * t for t in warm]
         info.setdefault("dtype", str(np.asarray(img).dtype))
@@ -426,6 +444,7 @@ def run(args):
                 row[side.name] = _spread([rnd[side.name]["median_ms"] for rnd in row["rounds"]])
                 first = side.ready["first_call_s"][str(k)]
                 row[side.name]["compile_s"] = first - float(np.median(side.ready["warmup_ms"][str(k)] or [0])) / 1e3
+                row[side.name]["tuning_wait_s"] = side.ready.get("tuning_wait_s", {}).get(str(k))
             if "llvmpipe" in row:
                 for name in ("phongfit", "baseline"):
                     if name in row:
@@ -514,7 +533,7 @@ def table(res) -> str:
     """The Markdown tables of a run (also printed)."""
     base = any("baseline" in r for r in res["sizes"])
     head = ["subdiv", "triangles", "pf.render ms", "llvmpipe ms", "pf.render / llvmpipe: median (min-max; IQR)",
-            "compile s"]
+            "compile s", "tuning wait s"]
     if base:
         head += ["baseline ms", "baseline / llvmpipe", "pf.render / baseline", "baseline compile s"]
     head += ["others' load (busiest round)"]
@@ -522,7 +541,8 @@ def table(res) -> str:
     for r in res["sizes"]:
         pf_, gl, b = r.get("phongfit", {}), r.get("llvmpipe", {}), r.get("baseline", {})
         cells = [r["subdivisions"], r["triangles"], _fmt(pf_.get("median"), ".1f"), _fmt(gl.get("median"), ".1f"),
-                 _ratio_cell(r.get("phongfit/llvmpipe")), _fmt(pf_.get("compile_s"), ".1f")]
+                 _ratio_cell(r.get("phongfit/llvmpipe")), _fmt(pf_.get("compile_s"), ".1f"),
+                 _fmt(pf_.get("tuning_wait_s"), ".1f")]
         if base:
             cells += [_fmt(b.get("median"), ".1f"), _ratio_cell(r.get("baseline/llvmpipe")),
                       _ratio_cell(r.get("phongfit/baseline")), _fmt(b.get("compile_s"), ".1f")]
@@ -570,7 +590,9 @@ def write_docs(res):
         f"{res['frames']} frames (their median), the others idle. The ratio is the median over the",
         "rounds of the per-round ratio, with its min-max and interquartile range; the ms columns are",
         "the medians of the per-round medians. compile s: a fresh process's first frame of that size",
-        "(empty cache) minus a warm frame.",
+        "(empty cache) minus a warm frame: the quick tier of its programs. tuning wait s: how long the",
+        "worker then waited, after its warm-up frames, for the tuned tier compiling on phongfit's compile",
+        "thread (docs/latency.md, \"A frame's programs in two tiers\"); every round times the tuned code.",
         "",
         table(res),
         "- *pf.render*: `np.asarray(pf.render(scene))` on the moved numpy scene, as a user calls it.",

@@ -567,9 +567,10 @@ class _Loaded:
 #: XLA options of phongfit's compiles (read by the CPU compiler only). XLA's MLIR
 #: fusion emitters (its default) take about twice the compile time of its classic
 #: elemental emitters (docs/latency.md, "Compile options"), and the code of the
-#: fit's programs runs as fast or faster with the classic ones; a frame's programs
-#: (the visibility pass, 10-40% slower with them, and the render's image, 1.47x
-#: slower at 81,920 triangles) keep XLA's defaults (`Program(..., xla_defaults=True)`).
+#: fit's programs runs as fast or faster with the classic ones. A frame's programs
+#: (the visibility pass, 10-60% slower with them, and the render's image, 1.47x
+#: slower at 81,920 triangles) are compiled in tiers (`Program(..., xla_defaults=True)`,
+#: `_Tiered`): with these options for their first calls, with XLA's defaults after.
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 # Set to False when this JAX refuses an option (one line logged, then the defaults).
 _OPTIONS_OK = {"ok": True}
@@ -632,27 +633,102 @@ class _Later:
         self._future = future
         self._compiled = None
 
+    def done(self) -> bool:
+        """Whether the compile has ended (compiled or failed)."""
+        return self._future.done()
+
+    def failed(self) -> BaseException | None:
+        """The compile's error, once it has ended with one (else None)."""
+        return self._future.exception() if self._future.done() else None
+
     def __call__(self, *args, **kwargs):
         if self._compiled is None:
             self._compiled = self._future.result()
         return self._compiled(*args, **kwargs)
 
 
+def settle() -> None:
+    """Wait until every compile phongfit's compile thread was given so far has ended
+    (benchmarks call it before timing tuned frames: `_Tiered`)."""
+    pool = _COMPILER.get("pool")
+    if pool is not None:
+        pool.submit(lambda: None).result()  # (one thread: it runs after all of them)
+
+
+#: A tiered program (`_Tiered`) asks for its tuned code on this call.
+TUNE_AT_CALL = 3
+
+
+def _tiers_on() -> bool:
+    """`PHONGFIT_TIERS=0` compiles a tiered program's tuned code on its first call
+    (as phongfit did before tiers: for A/B runs)."""
+    return os.environ.get("PHONGFIT_TIERS", "").strip().lower() not in ("0", "off", "false", "no")
+
+
+class _Tiered:
+    """A frame's program (`Program(..., xla_defaults=True)`) in two tiers. Its first
+    calls run the quick code: compiled with phongfit's options, XLA's classic
+    emitters, in about half the time. At its `TUNE_AT_CALL`-th call, the same
+    lowered module is compiled with XLA's defaults (its fusion emitters) on
+    phongfit's compile thread; the calls go on with the quick code until that has
+    ended, then run the tuned one (10-60% faster on large meshes). A process that
+    calls a program once or twice, such as the README's job, never pays for the
+    second compile; JAX's persistent cache keeps both codes. A failed tuning
+    compile is logged and the quick code kept."""
+
+    def __init__(self, quick, lowered):
+        self._code = quick
+        self._lowered = lowered
+        self._calls = 0  # (None once the tuned code runs, or its compile failed)
+        self._tuned = None
+        self._lock = threading.Lock()
+
+    def _step(self) -> None:
+        with self._lock:
+            if self._calls is None:
+                return
+            if self._tuned is None:
+                self._calls += 1
+                if self._calls >= TUNE_AT_CALL:
+                    lowered, self._lowered = self._lowered, None
+                    self._tuned = _in_background(lambda: compile_lowered(lowered, True))
+            elif self._tuned.done():
+                error = self._tuned.failed()
+                if error is None:
+                    self._code = self._tuned
+                else:
+                    LOG.info("a frame program's tuned compile failed (%s): its quick code stays", error)
+                self._calls = None
+
+    def __call__(self, *args, **kwargs):
+        if self._calls is not None:
+            self._step()
+        return self._code(*args, **kwargs)
+
+
+def _compile(lowered, xla_defaults: bool, background: bool):
+    """`lowered` compiled: on the compile thread with `background`; a program whose
+    steady code needs XLA's defaults (`xla_defaults`) in tiers (`_Tiered`), unless
+    phongfit's options are XLA's defaults or `PHONGFIT_TIERS=0`."""
+    tiered = xla_defaults and _tiers_on() and compiler_options() is not None
+    options = False if tiered else xla_defaults
+    code = _in_background(lambda: compile_lowered(lowered, options)) if background else compile_lowered(lowered, options)
+    return _Tiered(code, lowered) if tiered else code
+
+
 def _compile_exported(exported, leaves, loaded: bool, xla_defaults: bool = False, background: bool = False):
-    """Compile an exported program: JAX's persistent cache supplies the code when an
-    earlier process compiled the same module. For a `loaded` one (a cache hit
-    expected), the warning JAX gives where it cannot read its entry (possible only
-    while another process writes it: the sweep removed any other) is silenced, under
-    the lock, as `warnings.catch_warnings` is not thread-safe: that case is a cache
-    miss, and must not stop a job run with warnings as errors."""
+    """Compile an exported program (`_compile`): JAX's persistent cache supplies the
+    code when an earlier process compiled the same module. For a `loaded` one (a
+    cache hit expected), the warning JAX gives where it cannot read its entry
+    (possible only while another process writes it: the sweep removed any other) is
+    silenced, under the lock, as `warnings.catch_warnings` is not thread-safe: that
+    case is a cache miss, and must not stop a job run with warnings as errors."""
     lowered = jax.jit(exported.call).lower(*leaves)
     if not loaded:
-        if background:
-            return _in_background(lambda: compile_lowered(lowered, xla_defaults))
-        return compile_lowered(lowered, xla_defaults)
+        return _compile(lowered, xla_defaults, background)
     with _LOCK, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=_JAX_CACHE_WARNINGS)
-        return compile_lowered(lowered, xla_defaults)
+        return _compile(lowered, xla_defaults, False)
 
 
 def _export(flat, leaves):
@@ -707,7 +783,8 @@ def _load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False, 
     exported (`jax.export`), stored for the next process and compiled; JAX's
     persistent cache then keeps its compiled code. Without a cache (or for a key
     without a stable repr), `jax.jit(fn).lower(...).compile()`. Compiled with
-    phongfit's XLA options (`compiler_options`), or XLA's own with `xla_defaults`.
+    phongfit's XLA options (`compiler_options`); with `xla_defaults`, in tiers:
+    those first, XLA's own from its `TUNE_AT_CALL`-th call (`_Tiered`).
 
     `args` may hold `jax.ShapeDtypeStruct`s (the program is called later with
     arrays of those shapes). With `background`, a program that has to be compiled
@@ -716,9 +793,7 @@ def _load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False, 
     kwargs = {} if kwargs is None else kwargs
 
     def compile_now(lowered):
-        if background:
-            return _in_background(lambda: compile_lowered(lowered, xla_defaults))
-        return compile_lowered(lowered, xla_defaults)
+        return _compile(lowered, xla_defaults, background)
 
     settings = _settings()
     text = repr((key, settings))

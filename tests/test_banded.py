@@ -11,6 +11,7 @@ import pytest
 import phongfit as pf
 import phongfit._sources as sources
 import phongfit._texturing as texturing
+from phongfit import _cache
 from phongfit._cache import compile_lowered
 from phongfit._prepare import prepare
 from phongfit._raster import barycentrics
@@ -84,7 +85,9 @@ def _render(scene, dtype):
     monkeypatched band height is the one it is traced with."""
     frame = prepare(scene, dtype=dtype)
     program = jax.jit(lambda f: image(f)).lower(frame)
-    return np.asarray(compile_lowered(program, xla_defaults=render_program._program.xla_defaults)(frame))  # (as pf.render compiles it)
+    # As pf.render's first calls compile it: in tiers, its quick code (`_cache._Tiered`).
+    first = render_program._program.xla_defaults and not _cache._tiers_on()
+    return np.asarray(compile_lowered(program, xla_defaults=first)(frame))
 
 
 @pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: d.__name__)

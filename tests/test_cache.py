@@ -555,3 +555,101 @@ def test_compile_thread_off_compiles_on_the_callers_thread(monkeypatch):
     later = _cache.load_or_compile(key + (2,), lambda x: x * 4, (jnp.ones(5),), background=True)
     assert float(later(jnp.ones(5))[0]) == 4.0
     assert threads[1].startswith("phongfit-compile")
+
+
+# --- a frame's programs in two tiers ---
+
+
+def _recorded_compiles(monkeypatch):
+    """`compile_lowered` recording `(thread name, xla_defaults)` of each compile."""
+    from phongfit import _cache
+
+    calls = []
+    real = _cache.compile_lowered
+
+    def recording(lowered, xla_defaults=False):
+        calls.append((threading.current_thread().name, bool(xla_defaults)))
+        return real(lowered, xla_defaults)
+
+    monkeypatch.setattr(_cache, "compile_lowered", recording)
+    return calls
+
+
+def test_a_tiered_program_runs_its_quick_code_first_and_its_tuned_code_once_compiled(monkeypatch):
+    """`Program(..., xla_defaults=True)`: the first call compiles with phongfit's
+    options on the caller's thread; the `TUNE_AT_CALL`-th starts XLA's defaults on
+    the compile thread; once that has ended, the next call swaps it in. Every call
+    gives the same result."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from phongfit import _cache
+
+    monkeypatch.delenv("PHONGFIT_TIERS", raising=False)
+    monkeypatch.delenv("PHONGFIT_XLA_DEFAULTS", raising=False)
+    calls = _recorded_compiles(monkeypatch)
+    prog = _cache.Program(lambda x: jnp.sin(x) * 2 + 1, xla_defaults=True)
+    x = np.linspace(0, 3, 11, dtype=np.float32)
+    want = np.sin(x) * 2 + 1
+    here = threading.current_thread().name
+    for _ in range(_cache.TUNE_AT_CALL - 1):
+        np.testing.assert_allclose(np.asarray(prog(x)), want, rtol=1e-6)
+    assert calls == [(here, False)]  # the quick code, compiled once
+    entry = next(iter(prog._items._items.values()))
+    tiered = entry._compiled if isinstance(entry, _cache._Loaded) else entry
+    assert isinstance(tiered, _cache._Tiered) and tiered._code is not tiered._tuned
+    np.testing.assert_allclose(np.asarray(prog(x)), want, rtol=1e-6)  # asks for the tuned code
+    _cache.settle()
+    assert calls[1][0].startswith("phongfit-compile") and calls[1][1] is True
+    np.testing.assert_allclose(np.asarray(prog(x)), want, rtol=1e-6)  # swaps it in
+    assert tiered._code is tiered._tuned and tiered._calls is None
+    for _ in range(3):
+        np.testing.assert_allclose(np.asarray(prog(x)), want, rtol=1e-6)
+    assert len(calls) == 2  # nothing compiled again
+
+
+def test_a_failed_tuning_compile_keeps_the_quick_code(monkeypatch, caplog):
+    import numpy as np
+
+    from phongfit import _cache
+
+    monkeypatch.delenv("PHONGFIT_TIERS", raising=False)
+    monkeypatch.delenv("PHONGFIT_XLA_DEFAULTS", raising=False)
+    real = _cache.compile_lowered
+
+    def refusing_defaults(lowered, xla_defaults=False):
+        if xla_defaults:
+            raise RuntimeError("tuning failed on purpose")
+        return real(lowered, xla_defaults)
+
+    monkeypatch.setattr(_cache, "compile_lowered", refusing_defaults)
+    prog = _cache.Program(lambda x: x * 5 - 1, xla_defaults=True)
+    x = np.arange(6.0, dtype=np.float32)
+    with caplog.at_level("INFO", logger="phongfit.cache"):
+        for i in range(_cache.TUNE_AT_CALL + 3):
+            if i == _cache.TUNE_AT_CALL:
+                _cache.settle()
+            np.testing.assert_array_equal(np.asarray(prog(x)), x * 5 - 1)
+    assert "tuning failed on purpose" in caplog.text and "quick code stays" in caplog.text
+
+
+def test_tiers_off_compile_the_tuned_code_at_once(monkeypatch):
+    """`PHONGFIT_TIERS=0` (for A/B runs): XLA's defaults on the first call, one
+    compile; a program without `xla_defaults` is never tiered."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from phongfit import _cache
+
+    monkeypatch.setenv("PHONGFIT_TIERS", "0")
+    calls = _recorded_compiles(monkeypatch)
+    prog = _cache.Program(lambda x: jnp.cos(x) + 3, xla_defaults=True)
+    x = np.arange(9.0, dtype=np.float32)
+    for _ in range(_cache.TUNE_AT_CALL + 2):
+        np.testing.assert_allclose(np.asarray(prog(x)), np.cos(x) + 3, rtol=1e-6)
+    assert [d for _, d in calls] == [True]
+    monkeypatch.delenv("PHONGFIT_TIERS")
+    plain = _cache.Program(lambda x: jnp.cos(x) + 4)
+    for _ in range(_cache.TUNE_AT_CALL + 2):
+        plain(x)
+    assert [d for _, d in calls] == [True, False]

@@ -339,6 +339,32 @@ def test_programs_compile_with_phongfits_xla_options_and_render_the_same_image(m
     np.testing.assert_allclose(ours, xla, rtol=0, atol=2e-6)
 
 
+def test_a_frames_tuned_tier_sees_the_same_triangles_and_renders_the_image_to_rounding(monkeypatch):
+    """`pf.render` in tiers (`_cache._Tiered`): the first frames run code compiled with
+    phongfit's options, later ones XLA's defaults. The visible triangle of every
+    pixel is the same, and the image the same to float rounding."""
+    from phongfit import _cache, _raster
+
+    monkeypatch.delenv("PHONGFIT_TIERS", raising=False)
+    monkeypatch.delenv("PHONGFIT_XLA_DEFAULTS", raising=False)
+    scene = pf.default_scene(mesh={"builtin": "icosphere", "subdivisions": 3},
+                             camera={**pf._scene_io.DEFAULT_SCENE["camera"], "width": 61, "height": 47})
+    mesh = scene.mesh
+    pf.clear_caches()
+    geom = pf.transform(pf.to_jax(scene))
+    vis = lambda: np.asarray(_raster.visibility(geom.pos_clip, mesh.faces, (47, 61)))  # noqa: E731
+    first, first_ids = np.asarray(pf.render(scene)), vis()
+    for _ in range(_cache.TUNE_AT_CALL):
+        pf.render(scene), vis()
+    _cache.settle()
+    pf.render(scene), vis()  # (swapped in)
+    tiered = [getattr(e, "_compiled", e) for e in _raster._visibility_jit._items._items.values()]  # (stored or not)
+    assert tiered and all(isinstance(t, _cache._Tiered) and t._code is t._tuned for t in tiered)
+    np.testing.assert_array_equal(vis(), first_ids)
+    assert np.mean(first_ids >= 0) > 0.2
+    np.testing.assert_allclose(np.asarray(pf.render(scene)), first, rtol=0, atol=2e-6)
+
+
 def test_a_first_frame_compiles_its_image_program_ahead_of_its_visibility_pass(monkeypatch):
     """A frame whose visibility pass has to run starts its image program compiling
     first (`prepare(..., ahead=render_program)`), on `ShapeDtypeStruct`s of the
