@@ -767,12 +767,46 @@ def _collector_paused():
                 gc.enable()
 
 
+_EXIT = {"hooked": False}
+
+
+def _exit_collection_off() -> bool:
+    """Whether `_at_exit` freezes the collector (`PHONGFIT_EXIT_GC=1` keeps the
+    interpreter's last collections)."""
+    return os.environ.get("PHONGFIT_EXIT_GC", "").strip().lower() in OFF
+
+
+def _at_exit() -> None:
+    """At interpreter exit, after the other exit handlers registered since phongfit's
+    first compile (`atexit` runs them last registered first): `gc.freeze()`, so that
+    the interpreter's last garbage collections skip the objects alive at that point.
+    A process that traced phongfit's programs holds millions of objects (JAX's
+    traces and caches); those collections took 0.4-0.5 s of the README job's 7 s,
+    after its last statement. What changes: objects in reference cycles that are
+    still alive at exit are freed with the process, their `__del__` not run, which
+    Python does not promise anyway ("It is not guaranteed that `__del__()` methods
+    are called for objects that still exist when the interpreter exits", the data
+    model). Exit handlers, `weakref.finalize` and objects freed by their reference
+    counts run as before. `PHONGFIT_EXIT_GC=1` turns it off."""
+    if _exit_collection_off():
+        gc.freeze()
+
+
+def _hook_exit() -> None:
+    with _LOCK:
+        if not _EXIT["hooked"]:
+            _EXIT["hooked"] = True
+            atexit.register(_at_exit)
+
+
 def load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False, background: bool = False):
     """The compiled program of `fn` (a function JAX can trace, e.g. a `jax.jit`) on
     `args` and `kwargs` (pytrees of arrays), called as `compiled(*args, **kwargs)`.
     `key` is a tuple with a stable repr that says everything static about it. See
     `_load_or_compile`, which this calls with the garbage collector paused
-    (`_collector_paused`)."""
+    (`_collector_paused`). The first call sets up `_at_exit`."""
+    if not _EXIT["hooked"]:
+        _hook_exit()
     with _collector_paused():
         return _load_or_compile(key, fn, args, kwargs, xla_defaults, background)
 

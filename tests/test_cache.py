@@ -653,3 +653,32 @@ def test_tiers_off_compile_the_tuned_code_at_once(monkeypatch):
     for _ in range(_cache.TUNE_AT_CALL + 2):
         plain(x)
     assert [d for _, d in calls] == [True, False]
+
+
+def test_the_exit_handler_freezes_the_collector_unless_told_not_to(monkeypatch):
+    """`_at_exit` (registered by the first compile): `gc.freeze()`, so that the
+    interpreter's last collections skip the objects alive at exit;
+    `PHONGFIT_EXIT_GC=1` leaves them to those collections."""
+    import gc
+    import types
+
+    import jax.numpy as jnp
+
+    from phongfit import _cache
+
+    registered = []
+    monkeypatch.setattr(_cache, "_EXIT", {"hooked": False})
+    monkeypatch.setattr(_cache, "atexit", types.SimpleNamespace(register=registered.append))  # (only phongfit's)
+    _cache.load_or_compile(("test", "exit-hook", threading.get_ident()), lambda x: x - 1, (jnp.ones(3),))
+    _cache.load_or_compile(("test", "exit-hook", threading.get_ident(), 2), lambda x: x - 2, (jnp.ones(4),))
+    assert [fn for fn in registered if fn is _cache._at_exit] == [_cache._at_exit]  # once
+    assert gc.get_freeze_count() == 0
+    try:
+        monkeypatch.setenv("PHONGFIT_EXIT_GC", "1")
+        _cache._at_exit()
+        assert gc.get_freeze_count() == 0
+        monkeypatch.delenv("PHONGFIT_EXIT_GC")
+        _cache._at_exit()
+        assert gc.get_freeze_count() > 0
+    finally:
+        gc.unfreeze()
