@@ -314,10 +314,12 @@ class FrameProgram:
     def ahead(self, frame: "Frame", *args) -> None:
         """Start compiling the program of `frame`'s static shape (`Program.ahead`:
         its leaves may be `jax.ShapeDtypeStruct`s). Once per source object and static
-        shape: a frame of a new eye asks again, and finding its program in memory
-        costs 40-70 us, against 2 us for this check."""
+        shape (its textures' shapes included): a frame of a new eye asks again, and
+        finding its program in memory costs 40-70 us, against 2 us for this check."""
         f = frame
         mark = (id(f.source), f.spec, f.view_layout, f.layout, tuple(f.vis.shape), len(args))
+        if f.textures:  # (textures of another size: another program)
+            mark += tuple((tuple(x.shape), str(x.dtype)) for x in jax.tree_util.tree_leaves(f.textures))
         if mark in self._aheads:
             return
         if len(self._aheads) >= 256:

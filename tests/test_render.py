@@ -365,6 +365,26 @@ def test_a_frames_tuned_tier_sees_the_same_triangles_and_renders_the_image_to_ro
     np.testing.assert_allclose(np.asarray(pf.render(scene)), first, rtol=0, atol=2e-6)
 
 
+def test_a_frame_asks_ahead_again_for_textures_of_another_size(monkeypatch):
+    """`FrameProgram.ahead` asks once per source and static shape, the textures'
+    shapes included: the same mesh with a larger texture is another program."""
+    from phongfit import _prepare
+    from phongfit._render import image
+    from phongfit._texture import Texture
+
+    base = pf.default_scene(mesh={"builtin": "uv_sphere", "rings": 6, "segments": 12},
+                            camera={**pf._scene_io.DEFAULT_SCENE["camera"], "width": 9, "height": 7})
+    frames = [_prepare.prepare(base.replace(material={"rho_d": Texture(np.full((n, n, 3), 0.5))}))
+              for n in (4, 4, 8)]
+    assert frames[0].source is frames[2].source  # one mesh, one source
+    fp = _prepare.FrameProgram(image)
+    asked = []
+    monkeypatch.setattr(fp._program, "ahead", lambda *a, **k: asked.append(a))
+    for f in frames:
+        fp.ahead(f)
+    assert len(asked) == 2  # 4 x 4 once, then 8 x 8
+
+
 def test_a_first_frame_compiles_its_image_program_ahead_of_its_visibility_pass(monkeypatch):
     """A frame whose visibility pass has to run starts its image program compiling
     first (`prepare(..., ahead=render_program)`), on `ShapeDtypeStruct`s of the
