@@ -38,8 +38,8 @@ What one frame is:
 its first frame of each size (tracing, compiling, first dispatch) minus the
 median warm frame is reported as "compile s", and never enters a round. A frame's
 programs compile in tiers (`phongfit._cache._Tiered`): quick code for the first
-calls, XLA's tuned code asked for at the third and compiled on phongfit's compile
-thread. After the warm-up frames the worker waits for it (`_cache.settle()`; the
+calls, XLA's tuned code asked for at the `TUNE_AT_CALL`-th (8) and compiled on
+phongfit's "tune" thread. After the warm-up frames the worker waits for it (`_cache.settle()`; the
 seconds waited are reported as "tuning wait s") and renders two more frames, so
 every round times the tuned code.
 
@@ -224,7 +224,7 @@ def worker(args):
         warm = _timed(frame, fr.take(args.warmup))
         if args.worker == "phongfit":
             # A frame's programs compile in tiers (phongfit._cache._Tiered): the
-            # tuned code asked for at the third call compiles on phongfit's compile
+            # tuned code asked for at the TUNE_AT_CALL-th call compiles on phongfit's "tune"
             # thread. Wait for it (its seconds reported apart), and swap it in.
             cache = importlib.import_module("phongfit._cache")
             settle, ask_at = getattr(cache, "settle", None), getattr(cache, "TUNE_AT_CALL", 0)

@@ -601,29 +601,55 @@ def compile_lowered(lowered, xla_defaults: bool = False):
         return lowered.compile()
 
 
-#: phongfit's compile thread (`load_or_compile(..., background=True)`), made on first use.
+#: phongfit's compile threads, made on first use: "compile" for the programs a call
+#: will wait for (`load_or_compile(..., background=True)`), "tune" for a tiered
+#: program's tuned code (`_Tiered`), which nobody waits for.
 _COMPILER: dict = {}
 
 
-def _in_background(job):
-    """`job()` (an XLA compile: it releases the GIL) on phongfit's compile thread, as
-    a callable that waits for it on its first call. One thread: a cold render's
-    image program compiles there while its visibility pass compiles on the caller's
-    (a machine of 2 cores compiles both at once); an error is raised by the call.
-    `PHONGFIT_COMPILE_THREAD=0` compiles on the caller's thread instead (A/B runs)."""
+def _pool(name: str):
+    with _LOCK:
+        pool = _COMPILER.get(name)
+        if pool is None:
+            pool = _COMPILER[name] = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"phongfit-{name}")
+        return pool
+
+
+def _in_background(job, pool: str = "compile"):
+    """`job()` (an XLA compile: it releases the GIL) on one of phongfit's compile
+    threads, as a callable that waits for it on its first call. The "compile"
+    thread: a cold render's image program compiles there while its visibility pass
+    compiles on the caller's (a machine of 2 cores compiles both at once); an error
+    is raised by the call. `PHONGFIT_COMPILE_THREAD=0` compiles on the caller's
+    thread instead (A/B runs)."""
     if os.environ.get("PHONGFIT_COMPILE_THREAD", "").strip().lower() in ("0", "off", "false", "no"):  # (A/B runs)
         return job()
-    with _LOCK:
-        pool = _COMPILER.get("pool")
-        if pool is None:
-            pool = _COMPILER["pool"] = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="phongfit-compile")
 
     def compile_and_record():
         compiled = job()
         record_new_entries()
         return compiled
 
-    return _Later(pool.submit(compile_and_record))
+    return _Later(_pool(pool).submit(compile_and_record))
+
+
+class _Exiting(Exception):
+    """A tuning compile not started because the interpreter is exiting."""
+
+
+def _tune(lowered):
+    """A tiered program's tuned code, compiled on the "tune" thread (`_Tiered`). A
+    compile still waiting there when the interpreter exits is dropped (the main
+    thread has ended: the interpreter then joins the threads before its exit
+    handlers), so that a process does not wait at exit for code it will not run;
+    one already compiling ends first."""
+
+    def job():
+        if not threading.main_thread().is_alive():
+            raise _Exiting("the interpreter is exiting")
+        return compile_lowered(lowered, True)
+
+    return _in_background(job, "tune")
 
 
 class _Later:
@@ -648,15 +674,19 @@ class _Later:
 
 
 def settle() -> None:
-    """Wait until every compile phongfit's compile thread was given so far has ended
-    (benchmarks call it before timing tuned frames: `_Tiered`)."""
-    pool = _COMPILER.get("pool")
-    if pool is not None:
-        pool.submit(lambda: None).result()  # (one thread: it runs after all of them)
+    """Wait until every compile phongfit's compile threads were given so far has
+    ended (benchmarks call it before timing tuned frames: `_Tiered`)."""
+    for name in ("compile", "tune"):
+        pool = _COMPILER.get(name)
+        if pool is not None:
+            pool.submit(lambda: None).result()  # (one thread each: it runs after all of them)
 
 
-#: A tiered program (`_Tiered`) asks for its tuned code on this call.
-TUNE_AT_CALL = 3
+#: A tiered program (`_Tiered`) asks for its tuned code on this call: the tuned
+#: code saves 3-15 ms a frame at 512² (1,280 to 81,920 triangles) and costs a
+#: compile of 1-2 s of CPU, so a program called a few times (a test, a fit's few
+#: views) keeps its quick code.
+TUNE_AT_CALL = 8
 
 
 def _tiers_on() -> bool:
@@ -670,11 +700,12 @@ class _Tiered:
     calls run the quick code: compiled with phongfit's options, XLA's classic
     emitters, in about half the time. At its `TUNE_AT_CALL`-th call, the same
     lowered module is compiled with XLA's defaults (its fusion emitters) on
-    phongfit's compile thread; the calls go on with the quick code until that has
-    ended, then run the tuned one (10-60% faster on large meshes). A process that
-    calls a program once or twice, such as the README's job, never pays for the
-    second compile; JAX's persistent cache keeps both codes. A failed tuning
-    compile is logged and the quick code kept."""
+    phongfit's "tune" thread (`_tune`: not the thread of the compiles that calls
+    wait for, so a first frame never waits behind a tuning); the calls go on with
+    the quick code until that has ended, then run the tuned one (10-60% faster on
+    large meshes). A process that calls a program a few times, such as the README's
+    job, never pays for the second compile; JAX's persistent cache keeps both
+    codes. A failed tuning compile is logged and the quick code kept."""
 
     def __init__(self, quick, lowered):
         self._code = quick
@@ -691,7 +722,7 @@ class _Tiered:
                 self._calls += 1
                 if self._calls >= TUNE_AT_CALL:
                     lowered, self._lowered = self._lowered, None
-                    self._tuned = _in_background(lambda: compile_lowered(lowered, True))
+                    self._tuned = _tune(lowered)
             elif self._tuned.done():
                 error = self._tuned.failed()
                 if error is None:

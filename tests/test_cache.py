@@ -600,7 +600,7 @@ def test_a_tiered_program_runs_its_quick_code_first_and_its_tuned_code_once_comp
     assert isinstance(tiered, _cache._Tiered) and tiered._code is not tiered._tuned
     np.testing.assert_allclose(np.asarray(prog(x)), want, rtol=1e-6)  # asks for the tuned code
     _cache.settle()
-    assert calls[1][0].startswith("phongfit-compile") and calls[1][1] is True
+    assert calls[1][0].startswith("phongfit-tune") and calls[1][1] is True
     np.testing.assert_allclose(np.asarray(prog(x)), want, rtol=1e-6)  # swaps it in
     assert tiered._code is tiered._tuned and tiered._calls is None
     for _ in range(3):
@@ -682,3 +682,30 @@ def test_the_exit_handler_freezes_the_collector_unless_told_not_to(monkeypatch):
         assert gc.get_freeze_count() > 0
     finally:
         gc.unfreeze()
+
+
+def test_a_tuning_compile_not_started_by_exit_is_dropped(monkeypatch):
+    """A tuned code still waiting on the "tune" thread once the main thread has ended
+    (the interpreter is exiting) is not compiled: the process does not wait at exit
+    for code it will not run."""
+    import types
+
+    import jax
+    import jax.numpy as jnp
+
+    from phongfit import _cache
+
+    compiled = []
+    monkeypatch.setattr(_cache, "compile_lowered", lambda lowered, xla_defaults=False: compiled.append(1))
+    lowered = jax.jit(lambda x: x + 1).lower(jnp.ones(3))
+    real = threading.main_thread
+    monkeypatch.setattr(_cache.threading, "main_thread", lambda: types.SimpleNamespace(is_alive=lambda: False))
+    try:
+        later = _cache._tune(lowered)
+        _cache.settle()
+    finally:
+        monkeypatch.setattr(_cache.threading, "main_thread", real)
+    assert isinstance(later.failed(), _cache._Exiting) and compiled == []
+    _cache._tune(lowered)
+    _cache.settle()
+    assert compiled == [1]  # the main thread alive: compiled
