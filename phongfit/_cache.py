@@ -801,7 +801,7 @@ def _collector_paused():
 _EXIT = {"hooked": False}
 
 
-def _exit_collection_off() -> bool:
+def _freeze_at_exit() -> bool:
     """Whether `_at_exit` freezes the collector (`PHONGFIT_EXIT_GC=1` keeps the
     interpreter's last collections)."""
     return os.environ.get("PHONGFIT_EXIT_GC", "").strip().lower() in OFF
@@ -812,14 +812,14 @@ def _at_exit() -> None:
     first compile (`atexit` runs them last registered first): `gc.freeze()`, so that
     the interpreter's last garbage collections skip the objects alive at that point.
     A process that traced phongfit's programs holds millions of objects (JAX's
-    traces and caches); those collections took 0.4-0.5 s of the README job's 7 s,
+    traces and caches); those collections took 0.4-0.6 s of the README job's 7 s,
     after its last statement. What changes: objects in reference cycles that are
     still alive at exit are freed with the process, their `__del__` not run, which
     Python does not promise anyway ("It is not guaranteed that `__del__()` methods
     are called for objects that still exist when the interpreter exits", the data
     model). Exit handlers, `weakref.finalize` and objects freed by their reference
     counts run as before. `PHONGFIT_EXIT_GC=1` turns it off."""
-    if _exit_collection_off():
+    if _freeze_at_exit():
         gc.freeze()
 
 
