@@ -682,10 +682,10 @@ def settle() -> None:
             pool.submit(lambda: None).result()  # (one thread each: it runs after all of them)
 
 
-#: A tiered program (`_Tiered`) asks for its tuned code on this call: the tuned
-#: code saves 3-15 ms a frame at 512² (1,280 to 81,920 triangles) and costs a
-#: compile of 1-2 s of CPU, so a program called a few times (a test, a fit's few
-#: views) keeps its quick code.
+#: A tiered program (`_Tiered`) asks for its tuned code on this call: the quick
+#: code's frames are 1.08-1.63x slower at 512² (1,280 to 81,920 triangles: 1-25 ms)
+#: and the tuned code costs a compile of 1-2 s of CPU, so a program called a few
+#: times (a test, a fit's few views) keeps its quick code.
 TUNE_AT_CALL = 8
 
 
