@@ -591,7 +591,7 @@ def write_docs(res):
         "rounds of the per-round ratio, with its min-max and interquartile range; the ms columns are",
         "the medians of the per-round medians. compile s: a fresh process's first frame of that size",
         "(empty cache) minus a warm frame: the quick tier of its programs. tuning wait s: how long the",
-        "worker then waited, after its warm-up frames, for the tuned tier compiling on phongfit's compile",
+        "worker then waited, after its warm-up frames, for the tuned tier compiling on phongfit's tune",
         "thread (docs/latency.md, \"A frame's programs in two tiers\"); every round times the tuned code.",
         "",
         table(res),
