@@ -576,10 +576,17 @@ CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 _OPTIONS_OK = {"ok": True}
 
 
+def _switch(name: str, default: bool = False) -> bool:
+    """An on/off environment variable of phongfit's (`off`, `0`, `false`, `no`: off;
+    any other value: on; unset or empty: `default`)."""
+    value = os.environ.get(name, "").strip().lower()
+    return default if not value else value not in OFF
+
+
 def compiler_options() -> dict | None:
     """The XLA options phongfit compiles its programs with (None: XLA's defaults).
     `PHONGFIT_XLA_DEFAULTS=1` keeps XLA's defaults (for comparisons)."""
-    if not _OPTIONS_OK["ok"] or os.environ.get("PHONGFIT_XLA_DEFAULTS", "").strip() not in OFF:
+    if not _OPTIONS_OK["ok"] or _switch("PHONGFIT_XLA_DEFAULTS"):
         return None
     # CPU options only: other backends' compilers do not read them.
     return dict(CPU_COMPILER_OPTIONS)
@@ -622,7 +629,7 @@ def _in_background(job, pool: str = "compile"):
     compiles on the caller's (a machine of 2 cores compiles both at once); an error
     is raised by the call. `PHONGFIT_COMPILE_THREAD=0` compiles on the caller's
     thread instead (A/B runs)."""
-    if os.environ.get("PHONGFIT_COMPILE_THREAD", "").strip().lower() in ("0", "off", "false", "no"):  # (A/B runs)
+    if not _switch("PHONGFIT_COMPILE_THREAD", True):  # (A/B runs)
         return job()
 
     def compile_and_record():
@@ -692,7 +699,7 @@ TUNE_AT_CALL = 8
 def _tiers_on() -> bool:
     """`PHONGFIT_TIERS=0` compiles a tiered program's tuned code on its first call
     (as phongfit did before tiers: for A/B runs)."""
-    return os.environ.get("PHONGFIT_TIERS", "").strip().lower() not in ("0", "off", "false", "no")
+    return _switch("PHONGFIT_TIERS", True)
 
 
 class _Tiered:
@@ -804,7 +811,7 @@ _EXIT = {"hooked": False}
 def _freeze_at_exit() -> bool:
     """Whether `_at_exit` freezes the collector (`PHONGFIT_EXIT_GC=1` keeps the
     interpreter's last collections)."""
-    return os.environ.get("PHONGFIT_EXIT_GC", "").strip().lower() in OFF
+    return not _switch("PHONGFIT_EXIT_GC")
 
 
 def _at_exit() -> None:
