@@ -674,10 +674,23 @@ class _Later:
         """The compile's error, once it has ended with one (else None)."""
         return self._future.exception() if self._future.done() else None
 
-    def __call__(self, *args, **kwargs):
+    def wait(self) -> None:
+        """Wait for the compile (its error is raised here)."""
         if self._compiled is None:
             self._compiled = self._future.result()
+
+    def __call__(self, *args, **kwargs):
+        self.wait()
         return self._compiled(*args, **kwargs)
+
+
+def wait_compiled(program) -> None:
+    """Wait until `program` (what `load_or_compile` returned) has compiled, when it
+    compiles on a compile thread (`background`): so that a caller can count the
+    wait as compile time rather than run time (`fit`)."""
+    inner = program._compiled if isinstance(program, _Loaded) else program
+    if isinstance(inner, _Later):
+        inner.wait()
 
 
 def settle() -> None:

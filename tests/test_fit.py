@@ -11,6 +11,7 @@ from _typecheck import annotations_unchecked
 
 import phongfit as pf
 from phongfit.fit import FitError, fit
+from phongfit.fit import _fit as fit_module  # (pf.fit shadows the module's name)
 from phongfit.fit._fit import setup
 from phongfit.fit._model import model_image, prepare
 from phongfit.fit._params import Params
@@ -211,6 +212,41 @@ def test_pixels_left_out_are_counted():
     assert res.param_error <= 1e-6
     rgb = fit(scene, img[..., :3], saturation=5.0)  # no alpha: coverage decides
     assert "alpha_below_1" not in rgb.pixels[0]
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_a_one_view_fit_compiles_its_solve_ahead_for_the_data_it_then_has(dtype, monkeypatch):
+    # the solve compiles from shapes known once the coverage is (`_fit._Ahead`), while
+    # the factors compile: its key must be the one the prepared fit then has, with
+    # pixels left out for every reason
+    keys = []
+    call = fit_module._Ahead.__call__
+
+    def spy(self, i, n):
+        call(self, i, n)
+        keys.append(self.key)
+
+    monkeypatch.setattr(fit_module._Ahead, "__call__", spy)
+    scene = small()
+    img = target_of(scene, TRUTH)
+    rows, cols = np.nonzero(img[..., 3] == 1)
+    img[rows[:5], cols[:5], 1] = np.nan
+    img[rows[5:12], cols[5:12], 0] = 9.0
+    img[rows[12:40], cols[12:40], 3] = 0.5
+    mask = np.ones((64, 64), bool)
+    mask[:20] = False
+    p = setup(scene, img, mask=mask, saturation=5.0, dtype=dtype)
+    assert keys == [p.key]
+    assert fit_module.compile_program(p)[1] == 0.0  # found, not compiled again
+    res = fit(scene, img, mask=mask, saturation=5.0, dtype=dtype, truth=TRUTH)
+    assert res.param_error <= (1e-4 if dtype == np.float32 else 1e-6)
+    assert res.compile_seconds >= 0 and res.raster_seconds >= 0
+    # not where the shapes wait for the factors, nor for a live or a joint fit
+    keys.clear()
+    setup(small("gouraud"), target_of(small("gouraud"), TRUTH), dtype=dtype)
+    setup(scene, img, dtype=dtype, progress=lambda _: None)
+    setup([scene, scene], [img, img], dtype=dtype)
+    assert keys == []
 
 
 @pytest.mark.parametrize("bad", [np.zeros((32, 64, 4)), np.zeros((64, 64, 2)), np.zeros((64, 64))])

@@ -15,12 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float, Float64
 
-from .._cache import compile_lowered, load_or_compile
+from .._cache import compile_lowered, load_or_compile, wait_compiled
 from .._prepare import check_dtype, to_device
 from .._scene import SceneError
 from .._scene_io import Scene
 from .._typing import AnyMask, AnyTarget, Leaf, Mask, Target
-from ._model import model_image, on_host, prepare, prepare_many, scene_item, stack_scenes
+from ._model import direct_data_spec, model_image, on_host, prepare, prepare_many, scene_item, stack_scenes
 from ._params import (
     COLOURS,
     FitError,
@@ -162,14 +162,56 @@ class Prepared:
     v0_np: Float64[np.ndarray, "P"]  # noqa: F821
     truth_v: Float[np.ndarray, "P"] | None  # noqa: F821
     raster_seconds: float
+    # seconds `setup` spent tracing the solve ahead (`_Ahead`): compile time
+    ahead_seconds: float = 0.0
 
     @property
     def key(self) -> tuple:
         key = self.__dict__.get("_key")
         if key is None:
-            key = (self.fs, self.solver, self.rtol, self.atol, self.max_steps, shape_key((self.data, self.base, self.v0)))
+            key = program_key(self.fs, self.solver, self.rtol, self.atol, self.max_steps, self.args)
             self.__dict__["_key"] = key
         return key
+
+    @property
+    def args(self) -> tuple:
+        return self.data, self.base, self.v0
+
+
+def program_key(fs: FreeSet, solver: str, rtol: float, atol: float, max_steps: int, args) -> tuple:
+    """Everything static about a solve's program (`Prepared.key`): `args` is
+    `(data, base, v0)`, arrays or their shapes."""
+    return (fs, solver, rtol, atol, max_steps, shape_key(args))
+
+
+@dataclasses.dataclass
+class _Ahead:
+    """A solve compiled ahead by `setup`, from its data's shapes (`direct_data_spec`)
+    once the coverage is known: it compiles on phongfit's compile thread while the
+    factors compile and run on the caller's (a cold fit of the README's job: about
+    0.6 s less). Its program is `compile_program`'s for the fit's `Prepared`, which
+    then finds it in `PROGRAMS`; one whose shapes turn out otherwise is not used."""
+
+    fs: FreeSet
+    solver: str
+    rtol: float
+    atol: float
+    max_steps: int
+    base: Params
+    v0: jax.Array
+    scene: Scene
+    dtype: np.dtype
+    seconds: float = 0.0
+
+    def __call__(self, i: int, n: int) -> None:
+        t0 = time.perf_counter()
+        self.data = (direct_data_spec(self.scene, n, self.dtype),)
+        compile_program(self, background=True)
+        self.seconds += time.perf_counter() - t0
+
+    @property
+    def key(self) -> tuple:
+        return program_key(self.fs, self.solver, self.rtol, self.atol, self.max_steps, self.args)
 
     @property
     def args(self) -> tuple:
@@ -219,10 +261,19 @@ def setup(
     d_rtol, d_atol = _default_tols(dtype)
     rtol = d_rtol if rtol is None else float(rtol)
     atol = d_atol if atol is None else float(atol)
+    start = Params.of_scene(scenes[0])
+    put = on_host if host else to_device
+    base = jax.tree.map(lambda x: put(x, dtype), start)
+    v0_np = np.asarray(fs.vector(start), np.float64)
+    # Log-space solvers cannot start at 0.
+    v0 = put(np.maximum(v0_np, 1e-3), dtype)
+    ahead = None
+    if factors is None and not host and progress is None and len(scenes) == 1:
+        ahead = _Ahead(fs, solver, rtol, atol, max_steps, base, v0, scenes[0], np.dtype(dtype))
     t0 = time.perf_counter()
     whats = ["target"] if len(scenes) == 1 else [f"target[{i}]" for i in range(len(scenes))]
     if factors is None and not host:
-        prepared = prepare_many(scenes, targets, masks, dtype=dtype, saturation=saturation, whats=whats)
+        prepared = prepare_many(scenes, targets, masks, dtype=dtype, saturation=saturation, whats=whats, ahead=ahead)
     else:
         factors = [None] * len(scenes) if factors is None else list(factors)
         prepared = [
@@ -241,26 +292,22 @@ def setup(
         data = tuple(data)
         jax.block_until_ready(data)
     del prepared
-    raster_seconds = time.perf_counter() - t0
+    ahead_seconds = 0.0 if ahead is None else ahead.seconds
+    raster_seconds = time.perf_counter() - t0 - ahead_seconds
     if sum(c["used"] for c in pixels) * 3 <= fs.size:
         raise FitError(f"target: {sum(c['used'] for c in pixels)} pixels are too few for {fs.size} unknowns")
-    start = Params.of_scene(scenes[0])
-    put = on_host if host else to_device
-    base = jax.tree.map(lambda x: put(x, dtype), start)
-    v0_np = np.asarray(fs.vector(start), np.float64)
-    # Log-space solvers cannot start at 0.
-    v0 = put(np.maximum(v0_np, 1e-3), dtype)
     truth_v = _truth_vector(fs, truth, scenes[0], start)
     return Prepared(fs, solver, dtype, rtol, atol, max_steps, scenes, data, where, pixels, used_maps,
-                    start, base, v0, v0_np, truth_v, raster_seconds)
+                    start, base, v0, v0_np, truth_v, raster_seconds, ahead_seconds)
 
 
-def compile_program(p: Prepared, live: bool = False, args=None, wrap=None, tag=()):
+def compile_program(p: Prepared | _Ahead, live: bool = False, args=None, wrap=None, tag=(), background: bool = False):
     """The compiled solve and statistics of `p`'s key, built on first use (cached).
 
     `wrap` (e.g. `jax.vmap`) transforms both functions before they are compiled for
     `args` (`(data, base, v0)`, default `p.args`); `tag` tells such programs apart
-    in the cache.
+    in the cache. `background`: the solve compiles on phongfit's compile thread
+    (its first call waits: `_cache.wait_compiled`), as the statistics always do.
 
     **Returns:** `((solve, stats), seconds spent compiling now)`.
     """
@@ -276,6 +323,9 @@ def compile_program(p: Prepared, live: bool = False, args=None, wrap=None, tag=(
         if live:  # host callbacks: not kept between processes
             return compile_lowered(run.lower(*run_args)), compile_lowered(stats.lower(v0, base, data))
         name = ("phongfit.fit.compile_program", p.key, tuple(tag))
+        if background:  # the solve first on the compile thread, then the statistics
+            run_program = load_or_compile(name + ("run",), run, run_args, background=True)
+            return run_program, load_or_compile(name + ("stats",), stats, (v0, base, data), background=True)
         # the statistics compile on phongfit's compile thread while the solve compiles here
         stats_program = load_or_compile(name + ("stats",), stats, (v0, base, data), background=True)
         return load_or_compile(name + ("run",), run, run_args), stats_program
@@ -370,6 +420,10 @@ def fit(
               rtol=rtol, atol=atol, saturation=saturation, progress=progress)
     live = progress is not None
     (compiled, stats), compile_seconds = compile_program(p, live)
+    # a solve compiled ahead (`_Ahead`) may still be compiling: its wait is compile time
+    t0 = time.perf_counter()
+    wait_compiled(compiled)
+    compile_seconds += p.ahead_seconds + time.perf_counter() - t0
 
     clock = _Clock(progress) if live else None
     token = REPORTERS.open(clock) if live else None

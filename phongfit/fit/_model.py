@@ -573,12 +573,16 @@ def prepare(scene, target, *, mask=None, dtype=np.float64, saturation=None, what
     return _scene_data(scene, tgt, (*factors, None), mask, np.dtype(dtype), saturation, host)
 
 
-def prepare_many(scenes, targets, masks=None, *, dtype=np.float64, saturation=None, whats=None):
+def prepare_many(scenes, targets, masks=None, *, dtype=np.float64, saturation=None, whats=None, ahead=None):
     """`prepare` for many scenes: those that share their geometry, camera and options
     (photographs of one object under different lights) are rasterized once
     (`_prepare.prepare_shared`), and the factors of all their lights are evaluated
     in one program, at the covered samples only where the scheme's points are the
     samples.
+
+    `ahead(i, n)`: called, for a scene `i` rasterized alone whose pixels are its
+    shading points, with its number of fitted pixels once the coverage is known and
+    before its factors are computed (`direct_data_spec` then gives its data's shapes).
 
     **Returns:** one `(SceneData, counts, used)` per scene, in order.
     """
@@ -589,20 +593,34 @@ def prepare_many(scenes, targets, masks=None, *, dtype=np.float64, saturation=No
     dt = np.dtype(dtype)
     out = [None] * n
     for members, frame in _prepare.prepare_shared(scenes, dt):
-        for i, f in zip(members, _group_factors(frame, [scenes[i] for i in members], dt)):
+        told = None
+        if ahead is not None and len(members) == 1:
+            i = members[0]
+
+            def told(covered, i=i):
+                H, W = covered.shape
+                _, counts = used_pixels(tgts[i], covered[::-1], masks[i], saturation, H, W)
+                if counts["used"]:
+                    ahead(i, counts["used"])
+
+        for i, f in zip(members, _group_factors(frame, [scenes[i] for i in members], dt, told)):
             out[i] = _scene_data(scenes[i], tgts[i], f, masks[i], dt, saturation)
     return out
 
 
-def _group_factors(frame: Frame, scenes, dt) -> list:
+def _group_factors(frame: Frame, scenes, dt, told=None) -> list:
     """The point factors of scenes that share their shading points (`frame`: under
     the lights of all of them, in order), in one call. Returns, per scene, `(cosd,
     sw, logx, idx, wts, covered, sel)` (`sel`: the raster-order samples the factors'
-    columns stand for, or None when they are the scheme's points)."""
+    columns stand for, or None when they are the scheme's points). `told(covered)`:
+    called with the coverage (raster order) before the factors, where the scheme's
+    points are the samples."""
     lights = tuple(light for sc in scenes for light in sc.lights)
     sel = sel_pad = None
     if frame.spec.shading == "phong" and frame.spec.supersample == 1:
         covered = frame.source.covered(np.asarray(frame.vis))
+        if told is not None:
+            told(covered)
         sel = np.flatnonzero(covered.ravel()).astype(np.int32)
         sel_pad = to_device(np.pad(sel, (0, bucket(len(sel)) - len(sel))), dt)
     cosd, sw, logx, idx, wts, smask = (np.asarray(a) for a in _point_factors(frame, sel_pad))
@@ -702,6 +720,22 @@ def _scene_data(scene, tgt, factors, mask, dt, saturation, host=False):
     treedef = _scene_data_def(*(c in scene.components for c in COMPONENTS), idx_j is None)
     sd = jax.tree_util.tree_unflatten(treedef, [x for x in leaves if x is not None])  # None: no leaf
     return sd, counts, used
+
+
+def direct_data_spec(scene, n: int, dt) -> "SceneData":
+    """The shapes (`jax.ShapeDtypeStruct`s) of the `SceneData` that `_scene_data`
+    builds for a scene whose pixels are its shading points (the per-pixel scheme at
+    one sample a pixel) with `n` fitted pixels: known once the coverage is, before
+    the factors are computed, so that the solve can compile meanwhile
+    (`fit._fit.setup`). `tests/test_fit.py` checks it against `_scene_data`."""
+    L = len(scene.lights)
+    N = bucket(n)  # the pixels, zero-padded; the shading points are the pixels
+    dt = np.dtype(dt)
+    s = lambda *shape: jax.ShapeDtypeStruct(shape, dt)  # noqa: E731
+    leaves = [s(N, 3), s(1 + L, N), s(N, 1 + L + 3), s(1 + L, 1 + L + 3), s(L, N), s(L, N),
+              s(L, 3), s(L, 3), s(L, 3), s()]
+    treedef = _scene_data_def(*(c in scene.components for c in COMPONENTS), True)
+    return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 COMPONENTS = ("ambient", "diffuse", "specular")
