@@ -674,23 +674,27 @@ class _Later:
         """The compile's error, once it has ended with one (else None)."""
         return self._future.exception() if self._future.done() else None
 
-    def wait(self) -> None:
-        """Wait for the compile (its error is raised here)."""
-        if self._compiled is None:
-            self._compiled = self._future.result()
+    def wait(self) -> float:
+        """Wait for the compile (its error is raised here); the seconds waited (0 once
+        it has been waited for)."""
+        if self._compiled is not None:
+            return 0.0
+        t0 = time.perf_counter()
+        self._compiled = self._future.result()
+        return time.perf_counter() - t0
 
     def __call__(self, *args, **kwargs):
         self.wait()
         return self._compiled(*args, **kwargs)
 
 
-def wait_compiled(program) -> None:
+def wait_compiled(program) -> float:
     """Wait until `program` (what `load_or_compile` returned) has compiled, when it
-    compiles on a compile thread (`background`): so that a caller can count the
-    wait as compile time rather than run time (`fit`)."""
+    compiles on a compile thread (`background`), so that a caller can count the
+    wait as compile time rather than run time (`fit`): the seconds waited, 0 when
+    it was compiled already or waited for before."""
     inner = program._compiled if isinstance(program, _Loaded) else program
-    if isinstance(inner, _Later):
-        inner.wait()
+    return inner.wait() if isinstance(inner, _Later) else 0.0
 
 
 def settle() -> None:

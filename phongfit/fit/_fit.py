@@ -204,10 +204,8 @@ class _Ahead:
     seconds: float = 0.0
 
     def __call__(self, i: int, n: int) -> None:
-        t0 = time.perf_counter()
         self.data = (direct_data_spec(self.scene, n, self.dtype),)
-        compile_program(self, background=True)
-        self.seconds += time.perf_counter() - t0
+        self.seconds += compile_program(self, background=True)[1]  # (0 when found in PROGRAMS)
 
     @property
     def key(self) -> tuple:
@@ -421,9 +419,7 @@ def fit(
     live = progress is not None
     (compiled, stats), compile_seconds = compile_program(p, live)
     # a solve compiled ahead (`_Ahead`) may still be compiling: its wait is compile time
-    t0 = time.perf_counter()
-    wait_compiled(compiled)
-    compile_seconds += p.ahead_seconds + time.perf_counter() - t0
+    compile_seconds += p.ahead_seconds + wait_compiled(compiled)
 
     clock = _Clock(progress) if live else None
     token = REPORTERS.open(clock) if live else None
