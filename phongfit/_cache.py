@@ -609,7 +609,8 @@ def compile_lowered(lowered, xla_defaults: bool = False):
 
 
 #: phongfit's compile threads, made on first use: "compile" for the programs a call
-#: will wait for (`load_or_compile(..., background=True)`), "tune" for a tiered
+#: will wait for (`load_or_compile(..., background=True)`; another name, e.g. "side",
+#: for one that should not queue behind them: `background="side"`), "tune" for a tiered
 #: program's tuned code (`_Tiered`), which nobody waits for.
 _COMPILER: dict = {}
 
@@ -700,7 +701,7 @@ def wait_compiled(program) -> float:
 def settle() -> None:
     """Wait until every compile phongfit's compile threads were given so far has
     ended (benchmarks call it before timing tuned frames: `_Tiered`)."""
-    for name in ("compile", "tune"):
+    for name in list(_COMPILER):
         pool = _COMPILER.get(name)
         if pool is not None:
             pool.submit(lambda: None).result()  # (one thread each: it runs after all of them)
@@ -761,17 +762,22 @@ class _Tiered:
         return self._code(*args, **kwargs)
 
 
-def _compile(lowered, xla_defaults: bool, background: bool):
-    """`lowered` compiled: on the compile thread with `background`; a program whose
+def _compile(lowered, xla_defaults: bool, background: bool | str):
+    """`lowered` compiled: on the compile thread with `background` (True: "compile",
+    or the named thread); a program whose
     steady code needs XLA's defaults (`xla_defaults`) in tiers (`_Tiered`), unless
     phongfit's options are XLA's defaults or `PHONGFIT_TIERS=0`."""
     tiered = xla_defaults and _tiers_on() and compiler_options() is not None
     options = False if tiered else xla_defaults
-    code = _in_background(lambda: compile_lowered(lowered, options)) if background else compile_lowered(lowered, options)
+    if background:
+        pool = background if isinstance(background, str) else "compile"
+        code = _in_background(lambda: compile_lowered(lowered, options), pool)
+    else:
+        code = compile_lowered(lowered, options)
     return _Tiered(code, lowered) if tiered else code
 
 
-def _compile_exported(exported, leaves, loaded: bool, xla_defaults: bool = False, background: bool = False):
+def _compile_exported(exported, leaves, loaded: bool, xla_defaults: bool = False, background: bool | str = False):
     """Compile an exported program (`_compile`): JAX's persistent cache supplies the
     code when an earlier process compiled the same module. For a `loaded` one (a
     cache hit expected), the warning JAX gives where it cannot read its entry
@@ -854,7 +860,7 @@ def _hook_exit() -> None:
             atexit.register(_at_exit)
 
 
-def load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False, background: bool = False):
+def load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False, background: bool | str = False):
     """The compiled program of `fn` (a function JAX can trace, e.g. a `jax.jit`) on
     `args` and `kwargs` (pytrees of arrays), called as `compiled(*args, **kwargs)`.
     `key` is a tuple with a stable repr that says everything static about it. See
@@ -866,7 +872,7 @@ def load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False, b
         return _load_or_compile(key, fn, args, kwargs, xla_defaults, background)
 
 
-def _load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False, background: bool = False):
+def _load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False, background: bool | str = False):
     """`load_or_compile`'s work. Where the cache is on, the program is loaded from `$PHONGFIT_CACHE_DIR/programs`
     when an earlier process stored it (checked: see the module docstring), else
     exported (`jax.export`), stored for the next process and compiled; JAX's
@@ -877,7 +883,8 @@ def _load_or_compile(key, fn, args=(), kwargs=None, xla_defaults: bool = False, 
 
     `args` may hold `jax.ShapeDtypeStruct`s (the program is called later with
     arrays of those shapes). With `background`, a program that has to be compiled
-    is traced and lowered here and compiled on phongfit's compile thread, while
+    is traced and lowered here and compiled on phongfit's compile thread (or the
+    thread `background` names), while
     the caller goes on; its first call waits for it (`_in_background`)."""
     kwargs = {} if kwargs is None else kwargs
 

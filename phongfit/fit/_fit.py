@@ -321,9 +321,9 @@ def compile_program(p: Prepared | _Ahead, live: bool = False, args=None, wrap=No
         if live:  # host callbacks: not kept between processes
             return compile_lowered(run.lower(*run_args)), compile_lowered(stats.lower(v0, base, data))
         name = ("phongfit.fit.compile_program", p.key, tuple(tag))
-        if background:  # the solve first on the compile thread, then the statistics
+        if background:  # the solve on the compile thread, the statistics beside it (not queued behind)
             run_program = load_or_compile(name + ("run",), run, run_args, background=True)
-            return run_program, load_or_compile(name + ("stats",), stats, (v0, base, data), background=True)
+            return run_program, load_or_compile(name + ("stats",), stats, (v0, base, data), background="side")
         # the statistics compile on phongfit's compile thread while the solve compiles here
         stats_program = load_or_compile(name + ("stats",), stats, (v0, base, data), background=True)
         return load_or_compile(name + ("run",), run, run_args), stats_program
