@@ -16,7 +16,10 @@ Variants (all with the same mesh object and camera path):
 Timing is paired and interleaved, for a loaded machine: each round times
 `--frames` frames of every variant, back to back in a rotating order (so none is
 always first), and the round's ratio is a variant's median frame over `plain`'s
-median frame of the same round. Reported: per variant, the median, min and max of
+median frame of the same round. Before the rounds, every variant is rendered up to
+its programs' tuning (`_cache.TUNE_AT_CALL` frames), the tuned code waited for
+(`_cache.settle()`) and two more frames rendered: the rounds time the code a long
+run renders with (docs/latency.md, "A frame's programs in two tiers"). Reported: per variant, the median, min and max of
 the rounds' ratios (and the medians' medians in ms, for scale only). Written to
 experiments/out/bench_textured/results.json.
 
@@ -91,12 +94,24 @@ def main(argv=None):
 
     variants = scenes(args.size, args.texture)
     names = list(variants)
-    for sc in variants.values():  # compile, and one warm frame each
-        for s in moved(sc, 2, 0):
+    import importlib
+
+    cache = importlib.import_module("phongfit._cache")
+    # Compile, then call each variant's programs up to their tuning (a frame's
+    # programs compile in tiers: `_cache.TUNE_AT_CALL`), wait for the tuned code,
+    # and render two more frames, so that every round times the tuned code.
+    t0 = time.perf_counter()
+    for sc in variants.values():
+        for s in moved(sc, cache.TUNE_AT_CALL, 0):
             np.asarray(pf.render(s))
+    cache.settle()
+    for sc in variants.values():
+        for s in moved(sc, 2, cache.TUNE_AT_CALL):
+            np.asarray(pf.render(s))
+    print(f"warm-up and tuning: {time.perf_counter() - t0:.1f} s", flush=True)
     frames = {name: [] for name in names}
     ratios = {name: [] for name in names if name != "plain"}
-    step = 2
+    step = cache.TUNE_AT_CALL + 2
     for r in range(args.rounds):
         order = names[r % len(names):] + names[: r % len(names)]
         med = {}
