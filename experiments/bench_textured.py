@@ -3,8 +3,11 @@
 The scene: a `uv_sphere` (64 rings x 128 segments, 16128 triangles) filling most of
 a 512x512 image, Phong shading, one attenuated point light, as a user renders it
 (`np.asarray(pf.render(scene))`: the visibility pass, the compiled shading program,
-the read-back). Every frame moves the eye by 0.01 rad about the target, so no frame
-reuses the previous one's result; the moved scenes are made before timing.
+the read-back). Every frame moves the eye by 0.01 rad about the target, and each
+variant's path is turned by 1e-4 rad from the previous variant's, so no frame reuses
+another's visibility pass (phongfit keeps those of a geometry seen again through
+the same view: before 2026-12-25 the variants shared one path, and all but the
+first of a round were handed its pass); the moved scenes are made before timing.
 
 Variants (all with the same mesh object and camera path):
 
@@ -67,11 +70,14 @@ def scenes(size: int, texture: int, seed: int = 0) -> dict:
     }
 
 
-def moved(scene, n: int, start: int):
+def moved(scene, n: int, start: int, lane: int = 0):
+    """`n` copies of `scene`, the eye turned by 0.01 rad a frame from frame `start`,
+    and by 1e-4 rad more per `lane`: variants on different lanes never share a view,
+    so none is handed another's visibility pass (`_sources.VISIBILITY`)."""
     eye = np.asarray(scene.camera.eye, np.float64)
     out = []
     for k in range(start, start + n):
-        a = 0.01 * k
+        a = 0.01 * k + 1e-4 * lane
         c, s = np.cos(a), np.sin(a)
         out.append(scene.replace(camera={"eye": [c * eye[0] + s * eye[2], eye[1], -s * eye[0] + c * eye[2]]}))
     return out
@@ -101,12 +107,12 @@ def main(argv=None):
     # programs compile in tiers: `_cache.TUNE_AT_CALL`), wait for the tuned code,
     # and render two more frames, so that every round times the tuned code.
     t0 = time.perf_counter()
-    for sc in variants.values():
-        for s in moved(sc, cache.TUNE_AT_CALL, 0):
+    for lane, sc in enumerate(variants.values()):
+        for s in moved(sc, cache.TUNE_AT_CALL, 0, lane):
             np.asarray(pf.render(s))
     cache.settle()
-    for sc in variants.values():
-        for s in moved(sc, 2, cache.TUNE_AT_CALL):
+    for lane, sc in enumerate(variants.values()):
+        for s in moved(sc, 2, cache.TUNE_AT_CALL, lane):
             np.asarray(pf.render(s))
     print(f"warm-up and tuning: {time.perf_counter() - t0:.1f} s", flush=True)
     frames = {name: [] for name in names}
@@ -116,7 +122,7 @@ def main(argv=None):
         order = names[r % len(names):] + names[: r % len(names)]
         med = {}
         for name in order:
-            todo = moved(variants[name], args.frames, step)
+            todo = moved(variants[name], args.frames, step, names.index(name))
             times = []
             for s in todo:
                 t0 = time.perf_counter()
