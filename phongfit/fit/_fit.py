@@ -188,8 +188,8 @@ def program_key(fs: FreeSet, solver: str, rtol: float, atol: float, max_steps: i
 class _Ahead:
     """A solve compiled ahead by `setup`, from its data's shapes (`direct_data_spec`)
     once the coverage is known: it compiles on phongfit's compile thread while the
-    factors compile and run on the caller's (a cold fit of the README's job: about
-    0.6 s less). Its program is `compile_program`'s for the fit's `Prepared`, which
+    factors compile and run on the caller's (the cold README job: 0.90x the time
+    before, paired; docs/latency.md). Its program is `compile_program`'s for the fit's `Prepared`, which
     then finds it in `PROGRAMS`; one whose shapes turn out otherwise is not used."""
 
     fs: FreeSet
