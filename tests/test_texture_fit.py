@@ -118,6 +118,37 @@ def test_one_view_sees_half_the_texture_and_reports_the_rest():
     assert r.material["shininess"] == 20.0 and r.material["rho_s"] == 0.4  # fixed: not free
 
 
+def test_a_textured_fit_asks_its_program_ahead_of_a_views_visibility_pass(monkeypatch):
+    """A view whose visibility pass has to run starts its texture program compiling
+    first (`prepare(..., ahead=_texture_program)`), as a render does; the fit is the
+    same fit."""
+    from phongfit import _prepare, _sources
+
+    truth = _texels(16, 32, seed=1)
+    target = np.asarray(pf.render(_views(1, 48, truth)[0], dtype=jnp.float64))
+    events = []
+    real_ahead, real_vis = _prepare.FrameProgram.ahead, _sources._mesh_visibility
+
+    def ahead(self, frame, *args):
+        events.append(("ahead", self is _textured._texture_program, type(frame.vis).__name__))
+        return real_ahead(self, frame, *args)
+
+    def vis(*args, **kwargs):
+        events.append(("visibility",))
+        return real_vis(*args, **kwargs)
+
+    monkeypatch.setattr(_prepare.FrameProgram, "ahead", ahead)
+    monkeypatch.setattr(_sources, "_mesh_visibility", vis)
+    scene = _views(1, 48, truth)[0]  # a mesh of its own: the target's visibility is not kept for it
+    r = pf.fit(scene.replace(material={"rho_d": Texture(np.full(truth.shape, 0.25))}), target, free=("rho_d",),
+               dtype=jnp.float64)
+    assert events[:2] == [("ahead", True, "ShapeDtypeStruct"), ("visibility",)]
+    undetermined = r.textures["rho_d"]["undetermined_map"]
+    assert not undetermined.all()
+    assert _relative_rms(np.asarray(r.material["rho_d"]), truth, ~undetermined) <= 0.01
+    assert r.compile_seconds >= 0
+
+
 def test_free_rho_a_and_rgb_rho_s_with_coloured_lights():
     """Channels whose factors differ (a coloured light) are factored apart; rho_a and
     an RGB rho_s are free beside the texels."""

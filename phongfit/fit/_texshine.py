@@ -189,8 +189,10 @@ class View:
 
     def __init__(self, scene, target, mask, dtype, saturation, what):
         tgt = check_target(scene, target, what)
-        frame = _prepare.prepare(scene, dtype=dtype)
+        # (counted before the frame: its program may be asked for ahead, to compile
+        # beside the visibility pass; the call then waits for what is left of it)
         programs = _program._cache_size()
+        frame = _prepare.prepare(scene, dtype=dtype, ahead=_program)
         t0 = time.perf_counter()
         out = [np.asarray(a) for a in _program(frame)]
         self.compile_seconds = time.perf_counter() - t0 if _program._cache_size() > programs else 0.0

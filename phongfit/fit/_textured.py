@@ -254,8 +254,10 @@ class _View:
 
     def __init__(self, scene, target, mask, dtype, saturation, what):
         tgt = check_target(scene, target, what)
-        frame = _prepare.prepare(scene, dtype=dtype)
+        # (counted before the frame: its program may be asked for ahead, to compile
+        # beside the visibility pass; the call then waits for what is left of it)
         programs = _texture_program._cache_size()
+        frame = _prepare.prepare(scene, dtype=dtype, ahead=_texture_program)
         t0 = time.perf_counter()
         out = [np.asarray(a) for a in _texture_program(frame)]
         # A call that built its program (compiled, or loaded from the persistent cache).
