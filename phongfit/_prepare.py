@@ -26,6 +26,8 @@ a function of a frame, one program per static shape; inside the program
 `jit` or `grad`) gives a traced frame, and the same lines run inline.
 """
 
+import threading
+import time
 from typing import NamedTuple
 
 import equinox as eqx
@@ -306,6 +308,7 @@ class FrameProgram:
         self._program = Program(run, static_argnames=("spec", "view_layout", "layout"), xla_defaults=xla_defaults)
         self._aheads: dict = {}  # (what `ahead` was asked for already)
         register_clear(self._aheads.clear)
+        self._spent = threading.local()  # (`ahead_seconds`, per thread)
 
     def __call__(self, frame: "Frame", *args):
         f = frame
@@ -325,7 +328,15 @@ class FrameProgram:
         if len(self._aheads) >= 256:
             self._aheads.clear()
         self._aheads[mark] = None
+        t0 = time.perf_counter()
         self._program.ahead(f.source, f.view, f.rest, f.vis, f.textures, args, spec=f.spec, view_layout=f.view_layout, layout=f.layout)
+        self._spent.seconds = self.ahead_seconds() + time.perf_counter() - t0
+
+    def ahead_seconds(self) -> float:
+        """The seconds this thread's `ahead` calls have spent so far (tracing and
+        lowering; the compile goes on in the background): a caller that reports
+        compile time takes the difference over its `prepare`."""
+        return getattr(self._spent, "seconds", 0.0)
 
     def _cache_size(self) -> int:
         return self._program._cache_size()

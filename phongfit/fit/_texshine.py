@@ -189,11 +189,12 @@ class View:
 
     def __init__(self, scene, target, mask, dtype, saturation, what):
         tgt = check_target(scene, target, what)
-        # (counted before the frame: its program may be asked for ahead, to compile
-        # beside the visibility pass; the call then waits for what is left of it)
-        programs = _program._cache_size()
+        # (counted before the frame: its program may be asked for ahead, traced there
+        # and compiled beside the visibility pass; the call waits for what is left)
+        programs, traced = _program._cache_size(), _program.ahead_seconds()
         frame = _prepare.prepare(scene, dtype=dtype, ahead=_program)
-        t0 = time.perf_counter()
+        traced = _program.ahead_seconds() - traced
+        t0 = time.perf_counter() - traced
         out = [np.asarray(a) for a in _program(frame)]
         self.compile_seconds = time.perf_counter() - t0 if _program._cache_size() > programs else 0.0
         cosd, sw, logx, idx, wts, cov = out[:6]

@@ -254,11 +254,12 @@ class _View:
 
     def __init__(self, scene, target, mask, dtype, saturation, what):
         tgt = check_target(scene, target, what)
-        # (counted before the frame: its program may be asked for ahead, to compile
-        # beside the visibility pass; the call then waits for what is left of it)
-        programs = _texture_program._cache_size()
+        # (counted before the frame: its program may be asked for ahead, traced there
+        # and compiled beside the visibility pass; the call waits for what is left)
+        programs, traced = _texture_program._cache_size(), _texture_program.ahead_seconds()
         frame = _prepare.prepare(scene, dtype=dtype, ahead=_texture_program)
-        t0 = time.perf_counter()
+        traced = _texture_program.ahead_seconds() - traced
+        t0 = time.perf_counter() - traced
         out = [np.asarray(a) for a in _texture_program(frame)]
         # A call that built its program (compiled, or loaded from the persistent cache).
         self.compile_seconds = time.perf_counter() - t0 if _texture_program._cache_size() > programs else 0.0
