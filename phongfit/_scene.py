@@ -554,11 +554,13 @@ class Material(eqx.Module):
         """The parameters that are textures: `{name: Texture}` (empty when none)."""
         return {k: v for k in MATERIAL_PARAMETERS if isinstance(v := getattr(self, k), Texture)}
 
-    def to_dict(self) -> dict:
+    def to_dict(self, *, texture_objects: bool = False) -> dict:
+        """The scene file's `material` dict; with `texture_objects`, a texture stays
+        the `Texture` object (which `Scene.replace` passes on instead of its texels)."""
         d = {}
         for k in MATERIAL_PARAMETERS:
             v = getattr(self, k)
-            d[k] = v.to_dict() if isinstance(v, Texture) else _tolist(v)
+            d[k] = (v if texture_objects else v.to_dict()) if isinstance(v, Texture) else _tolist(v)
         if self.bsdf_json is not None:
             d["bsdf"] = json.loads(self.bsdf_json)
         return d

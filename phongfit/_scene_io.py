@@ -656,12 +656,18 @@ class Scene(eqx.Module):
 
     def to_dict(self) -> dict:
         """The scene file's dict, derived from the leaves (`eqx.tree_at` edits included)."""
+        return {self.mesh.scene_key: self.mesh.to_dict(), **self._fields_dict()}
+
+    def _fields_dict(self, texture_objects: bool = False) -> dict:
+        """`to_dict` without the geometry (and with `texture_objects`, the material's
+        textures as their objects): what `replace` merges its changes into, so that
+        it does not write a mesh's vertices or a texture's texels out as lists only
+        to pass the objects on (26 ms a call for a 2k-vertex mesh)."""
         return {
-            self.mesh.scene_key: self.mesh.to_dict(),
             "model": _tolist(self.model),
             "camera": self.camera.to_dict(),
             "lights": [light.to_dict() for light in self.lights],
-            "material": self.material.to_dict(),
+            "material": self.material.to_dict(texture_objects=texture_objects),
             "shading": self.shading,
             "components": list(self.components),
             "background": _tolist(self.background),
@@ -733,9 +739,8 @@ def replace_scene(scene: Scene, changes: dict) -> Scene:
     geometry object is passed on unless `mesh` or `normal_map` changes (a `Mesh` or
     `NormalMap` object is taken as it is; a dict is loaded)."""
     geometry = scene.mesh
-    d = scene.to_dict()
-    d.pop(scene.mesh.scene_key)  # not loaded again: the object is passed on
-    d["material"].update(scene.material.textures)  # nor are the textures
+    # the geometry is not loaded again (the object is passed on), nor are the textures
+    d = scene._fields_dict(texture_objects=True)
     for key in ("mesh", "normal_map"):
         if key in changes:
             v = changes[key]

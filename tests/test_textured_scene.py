@@ -305,6 +305,26 @@ def test_inline_texels_and_texture_objects(tmp_path):
     assert scene.material.rho_s.shape == (2, 2, 1)
 
 
+def test_replace_writes_neither_the_mesh_nor_the_textures_out(monkeypatch):
+    """`replace` merges its changes into the scene's dict without the geometry and
+    with the texture objects (it passes both on): it does not turn a mesh's vertices
+    or a texture's texels into lists (76 ms a call for a 2k-vertex uv sphere and a
+    256² texture, 0.7 ms without), and the scene it makes is the one the whole
+    dict round trip makes."""
+    scene = pf.Scene.from_dict(_scene_dict(mesh={"builtin": "uv_sphere", "rings": 8, "segments": 16}))
+    scene = scene.replace(material={"rho_d": Texture(np.full((4, 4, 3), 0.4)), "shininess": Texture(np.full((4, 4), 9.0))})
+    via_dict = pf.Scene.from_dict({**scene.to_dict(), "material": {**scene.to_dict()["material"], "rho_s": 0.25}})
+    wrote = []
+    for cls in (type(scene.mesh), Texture):
+        real = cls.to_dict
+        monkeypatch.setattr(cls, "to_dict", lambda self, *a, real=real, **k: wrote.append(type(self).__name__) or real(self, *a, **k))
+    changed = scene.replace(material={"rho_s": 0.25})
+    assert wrote == []
+    assert changed.mesh is scene.mesh and changed.material.rho_d is scene.material.rho_d
+    monkeypatch.undo()
+    assert changed.to_dict() == via_dict.to_dict()
+
+
 def test_to_dict_and_replace_round_trip_a_textured_scene(tmp_path):
     _png(tmp_path / "albedo.png", np.full((2, 2, 3), 128, np.uint8))
     gloss = np.full((2, 2), 30.0, np.float32)
