@@ -735,7 +735,8 @@ def scene_from_dict(d, base_dir: str | None = None, *, mesh: Mesh | NormalMap | 
 
 
 def replace_scene(scene: Scene, changes: dict) -> Scene:
-    """`Scene.replace`: merge the changes into `scene.to_dict()` and validate. The
+    """`Scene.replace`: merge the changes into the scene's dict (`to_dict`'s, less the
+    geometry and with the texture objects: `Scene._fields_dict`) and validate. The
     geometry object is passed on unless `mesh` or `normal_map` changes (a `Mesh` or
     `NormalMap` object is taken as it is; a dict is loaded)."""
     geometry = scene.mesh
