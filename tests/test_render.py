@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _aheads import record_aheads
 
 import phongfit as pf
 from phongfit._render import render_program
@@ -390,26 +391,15 @@ def test_a_first_frame_compiles_its_image_program_ahead_of_its_visibility_pass(m
     first (`prepare(..., ahead=render_program)`), on `ShapeDtypeStruct`s of the
     pass's result; the image is the one of a frame compiled on the call, and a
     frame whose visibility is kept starts nothing."""
-    from phongfit import _prepare, _sources
+    from phongfit import _prepare
     from phongfit._render import image, render_program
 
-    events = []
-    real_ahead, real_vis = _prepare.FrameProgram.ahead, _sources._mesh_visibility
-
-    def ahead(self, frame, *args):
-        events.append(("ahead", type(frame.vis).__name__, tuple(frame.vis.shape)))
-        return real_ahead(self, frame, *args)
-
-    def vis(*args, **kwargs):
-        events.append(("visibility",))
-        return real_vis(*args, **kwargs)
-
-    monkeypatch.setattr(_prepare.FrameProgram, "ahead", ahead)
-    monkeypatch.setattr(_sources, "_mesh_visibility", vis)
+    events = record_aheads(monkeypatch)
     # a resolution no other test renders
     scene = pf.default_scene(camera={**pf._scene_io.DEFAULT_SCENE["camera"], "width": 31, "height": 19})
     img = np.asarray(pf.render(scene))
-    assert events == [("ahead", "ShapeDtypeStruct", (19, 31)), ("visibility",)]
+    assert [e[:3] for e in events] == [("ahead", "ShapeDtypeStruct", (19, 31)), ("visibility",)]
+    assert events[0][3] is render_program
     frame = _prepare.prepare(scene)
     assert len(events) == 2  # the same view again: its visibility is kept, nothing ahead
     np.testing.assert_array_equal(img, np.asarray(render_program(frame)))

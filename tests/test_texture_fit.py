@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _aheads import record_aheads
 
 import phongfit as pf
 from phongfit._texture import Texture
@@ -122,27 +123,14 @@ def test_a_textured_fit_asks_its_program_ahead_of_a_views_visibility_pass(monkey
     """A view whose visibility pass has to run starts its texture program compiling
     first (`prepare(..., ahead=_texture_program)`), as a render does; the fit is the
     same fit."""
-    from phongfit import _prepare, _sources
-
     truth = _texels(16, 32, seed=1)
     target = np.asarray(pf.render(_views(1, 48, truth)[0], dtype=jnp.float64))
-    events = []
-    real_ahead, real_vis = _prepare.FrameProgram.ahead, _sources._mesh_visibility
-
-    def ahead(self, frame, *args):
-        events.append(("ahead", self is _textured._texture_program, type(frame.vis).__name__))
-        return real_ahead(self, frame, *args)
-
-    def vis(*args, **kwargs):
-        events.append(("visibility",))
-        return real_vis(*args, **kwargs)
-
-    monkeypatch.setattr(_prepare.FrameProgram, "ahead", ahead)
-    monkeypatch.setattr(_sources, "_mesh_visibility", vis)
+    events = record_aheads(monkeypatch)
     scene = _views(1, 48, truth)[0]  # a mesh of its own: the target's visibility is not kept for it
     r = pf.fit(scene.replace(material={"rho_d": Texture(np.full(truth.shape, 0.25))}), target, free=("rho_d",),
                dtype=jnp.float64)
-    assert events[:2] == [("ahead", True, "ShapeDtypeStruct"), ("visibility",)]
+    assert [e[:2] for e in events[:2]] == [("ahead", "ShapeDtypeStruct"), ("visibility",)]
+    assert events[0][3] is _textured._texture_program
     undetermined = r.textures["rho_d"]["undetermined_map"]
     assert not undetermined.all()
     assert _relative_rms(np.asarray(r.material["rho_d"]), truth, ~undetermined) <= 0.01
