@@ -384,6 +384,20 @@ def prepare(scene: Scene, *, shading=None, components=None, dtype=None, lights=N
     return _frame(source, view, rest, vis, textures, spec, view_layout, layout)
 
 
+def run_on_scene(program: "FrameProgram", scene: Scene, dtype) -> tuple[list, float]:
+    """`program` on `scene`'s frame (prepared here, the program asked for ahead of a
+    visibility pass that has to run), its outputs as numpy arrays, and the seconds
+    this call spent compiling: the trace of the program asked ahead and the wait for
+    what is left of its compile, or the compile on the call; 0 when the program was
+    in memory. The fits' views call it (`fit._textured`, `_texshine`, `_texnormal`)."""
+    programs, traced = program._cache_size(), program.ahead_seconds()
+    frame = prepare(scene, dtype=dtype, ahead=program)
+    t0 = time.perf_counter() - (program.ahead_seconds() - traced)
+    out = [np.asarray(a) for a in program(frame)]
+    # (a call that built its program: compiled, or loaded from the persistent cache)
+    return out, (time.perf_counter() - t0 if program._cache_size() > programs else 0.0)
+
+
 def is_textured(scene: Scene) -> bool:
     """Whether rendering `scene` samples a texture: a textured material parameter or
     a mesh's normal map (`_texturing`)."""

@@ -227,15 +227,9 @@ class _View:
         against 132 s at 8 x 3 x 128².)"""
         H, W = self.H, self.W
         flip = lambda a: a[::-1].reshape(H * W, *a.shape[2:])  # noqa: E731 -- raster order -> top first
-        # (counted before the frame: its program may be asked for ahead, traced there
-        # and compiled beside the visibility pass; the call waits for what is left)
-        programs, traced = _program._cache_size(), _program.ahead_seconds()
-        frame = _prepare.prepare(scene, dtype=dtype, ahead=_program)
-        traced = _program.ahead_seconds() - traced
-        t0 = time.perf_counter() - traced
-        out = [np.asarray(a) for a in _program(frame)]
-        if _program._cache_size() > programs:  # (a call that built its program)
-            self.compile_seconds = getattr(self, "compile_seconds", 0.0) + time.perf_counter() - t0
+        out, seconds = _prepare.run_on_scene(_program, scene, dtype)
+        if seconds:
+            self.compile_seconds = getattr(self, "compile_seconds", 0.0) + seconds
         image, cov, D, S, dD, dS, ti, tw, idx, wts, rd, rs, di, dw = out
         if self.sel is None:
             cov_p = cov[::-1].reshape(H, W).astype(np.float64)

@@ -189,14 +189,7 @@ class View:
 
     def __init__(self, scene, target, mask, dtype, saturation, what):
         tgt = check_target(scene, target, what)
-        # (counted before the frame: its program may be asked for ahead, traced there
-        # and compiled beside the visibility pass; the call waits for what is left)
-        programs, traced = _program._cache_size(), _program.ahead_seconds()
-        frame = _prepare.prepare(scene, dtype=dtype, ahead=_program)
-        traced = _program.ahead_seconds() - traced
-        t0 = time.perf_counter() - traced
-        out = [np.asarray(a) for a in _program(frame)]
-        self.compile_seconds = time.perf_counter() - t0 if _program._cache_size() > programs else 0.0
+        out, self.compile_seconds = _prepare.run_on_scene(_program, scene, dtype)
         cosd, sw, logx, idx, wts, cov = out[:6]
         rest = out[6:]
         back = np.argsort(np.asarray(group_order(scene.lights)))

@@ -254,15 +254,7 @@ class _View:
 
     def __init__(self, scene, target, mask, dtype, saturation, what):
         tgt = check_target(scene, target, what)
-        # (counted before the frame: its program may be asked for ahead, traced there
-        # and compiled beside the visibility pass; the call waits for what is left)
-        programs, traced = _texture_program._cache_size(), _texture_program.ahead_seconds()
-        frame = _prepare.prepare(scene, dtype=dtype, ahead=_texture_program)
-        traced = _texture_program.ahead_seconds() - traced
-        t0 = time.perf_counter() - traced
-        out = [np.asarray(a) for a in _texture_program(frame)]
-        # A call that built its program (compiled, or loaded from the persistent cache).
-        self.compile_seconds = time.perf_counter() - t0 if _texture_program._cache_size() > programs else 0.0
+        out, self.compile_seconds = _prepare.run_on_scene(_texture_program, scene, dtype)
         cosd, sw, logx, idx, wts, cov, tidx, twt = out[:8]
         back = np.argsort(np.asarray(group_order(scene.lights)))
         cosd, sw, logx = cosd[back], sw[back], logx[back]
