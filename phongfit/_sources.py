@@ -270,8 +270,9 @@ def _mesh_source(mesh: Mesh, flt, put, xp, textured: bool = False, dtype=None) -
     if with_frames:
         normal_map = jax.tree_util.tree_map(flt, mesh.normal_map)
         h, w, _ = normal_map.shape
-        if h * w <= QUAD_TEXELS:
-            quads = quad_table(normal_map)
+        if h * w <= QUAD_TEXELS:  # (on the host when the map is there: `quad_table`)
+            host = xp is np and isinstance(mesh.normal_map.texels, np.ndarray)
+            quads = flt(quad_table(mesh.normal_map, np)) if host else quad_table(normal_map)
     return MeshSource(*parts, normal_map, quads)
 
 

@@ -228,29 +228,36 @@ def sample_at(texture: Texture, u, v) -> Array:
     return bottom + fy * (top - bottom)
 
 
-def _tap_keys(size: int, wrap: str):
+def _tap_keys(size: int, wrap: str, xp=jnp):
     """The two texel indices (counted from the bottom / the left) of each value of
     `sample_quads`' key along one axis: `floor(x)` wrapped (repeat, `size` keys) or
     clipped to `[-1, size - 1]` plus one (clamp, `size + 1` keys), as `_indices` takes them."""
     if wrap == "repeat":
-        k = jnp.arange(size, dtype=jnp.int32)
-        return k, jnp.mod(k + 1, size)
-    k = jnp.arange(size + 1, dtype=jnp.int32) - 1
-    return jnp.clip(k, 0, size - 1), jnp.clip(k + 1, 0, size - 1)
+        k = xp.arange(size, dtype=xp.int32)
+        return k, xp.mod(k + 1, size)
+    k = xp.arange(size + 1, dtype=xp.int32) - 1
+    return xp.clip(k, 0, size - 1), xp.clip(k + 1, 0, size - 1)
 
 
-def quad_table(texture: Texture) -> Array:
+def quad_table(texture: Texture, xp=jnp) -> "Array | np.ndarray":
     """The four bilinear taps of every cell of a texture side by side, `(keys_y *
     keys_x, 4 C)` (bottom-left, bottom-right, top-left, top-right): `sample_quads`
-    reads a sample's four taps with one gather of `4 C` contiguous values."""
+    reads a sample's four taps with one gather of `4 C` contiguous values. `xp=np`
+    makes it on the host from host texels (a source made per trial map of a fit:
+    eight eager JAX gathers cost 5-10 ms)."""
     h, w, c = texture.texels.shape
-    j0, j1 = _tap_keys(h, texture.wrap)
-    i0, i1 = _tap_keys(w, texture.wrap)
+    j0, j1 = _tap_keys(h, texture.wrap, xp)
+    i0, i1 = _tap_keys(w, texture.wrap, xp)
     r0, r1 = (h - 1) - j0, (h - 1) - j1
     t = texture.texels
-    quads = jnp.concatenate(
-        [t[r0][:, i0], t[r0][:, i1], t[r1][:, i0], t[r1][:, i1]], -1
-    )  # (keys_y, keys_x, 4 C)
+    if xp is np:  # (filled in place: a third less time than the concatenation)
+        quads = np.empty((len(r0), len(i0), 4, c), t.dtype)
+        bottom, top = t[r0], t[r1]
+        quads[:, :, 0], quads[:, :, 1], quads[:, :, 2], quads[:, :, 3] = bottom[:, i0], bottom[:, i1], top[:, i0], top[:, i1]
+    else:
+        quads = xp.concatenate(
+            [t[r0][:, i0], t[r0][:, i1], t[r1][:, i0], t[r1][:, i1]], -1
+        )  # (keys_y, keys_x, 4 C)
     return quads.reshape(-1, 4 * c)
 
 

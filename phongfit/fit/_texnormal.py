@@ -320,33 +320,33 @@ class _Map:
         return float(sum(np.sum((p - v.y) ** 2) for p, v in zip(preds, self.views)))
 
     def gram(self, theta, scenes):
-        """(J^T J, J^T r, rss) in (a, b), every texel."""
+        """(J^T J, J^T r, rss) in (a, b), every texel. J is built in CSR form, a row a
+        pixel's channel: the map's 4 taps at each of its K points, two unknowns each,
+        and its 4 rho_d texels (`8 K + 4` entries a row; duplicates, where taps
+        coincide, are summed by the product)."""
         import scipy.sparse as sp
 
         _, P = texels(theta)
-        rows, cols, vals, rs = [], [], [], []
-        off = 0
+        data, cols, rs = [], [], []
         rss = 0.0
         for v, s in zip(self.views, scenes):
             pred, pieces, (di, dw, Dpix) = v.evaluate(s, self.dtype)
             r = pred - v.y
             rss += float(np.sum(r * r))
             rs.append(r.ravel())
-            p = np.arange(v.n)
-            for j, G in pieces:
-                Jv = np.einsum("ncm,nmi->nci", G, P[j])  # (n, 3, 2)
-                for c in range(3):
-                    for i in range(2):
-                        rows.append(off + 3 * p + c)
-                        cols.append(2 * j + i)
-                        vals.append(Jv[:, c, i])
-            for c in range(3):
-                for a in range(4):
-                    rows.append(off + 3 * p + c)
-                    cols.append(2 * self.T + di[:, a] * self.C + (c if self.C == 3 else 0))
-                    vals.append(dw[:, a] * Dpix[:, c])
-            off += 3 * v.n
-        J = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(off, self.n))
+            jm = np.stack([j for j, _ in pieces], 1)  # (n, 4 K): the map texels
+            n, L = jm.shape
+            Jm = np.matmul(np.stack([G for _, G in pieces], 1), P[jm])  # (n, 4 K, 3, 2)
+            m_vals = np.swapaxes(Jm, 1, 2).reshape(n, 3, 2 * L)  # (pixel, channel, tap and unknown)
+            m_cols = np.broadcast_to((2 * jm[:, :, None] + np.arange(2)).reshape(n, 1, 2 * L), (n, 3, 2 * L))
+            a_vals = dw[:, None, :] * Dpix[:, :, None]  # (n, 3, 4)
+            a_cols = 2 * self.T + di[:, None, :] * self.C + (np.arange(3)[None, :, None] if self.C == 3 else 0)
+            data.append(np.concatenate([m_vals, a_vals], 2).reshape(3 * n, -1))
+            cols.append(np.concatenate([m_cols, np.broadcast_to(a_cols, (n, 3, 4))], 2).astype(np.int32).reshape(3 * n, -1))
+        data, cols = np.concatenate(data), np.concatenate(cols)
+        rows, width = data.shape
+        ptr = np.arange(0, rows * width + 1, width, dtype=np.int64 if rows * width >= 2**31 else np.int32)
+        J = sp.csr_matrix((data.ravel(), cols.ravel(), ptr), shape=(rows, self.n))
         r = np.concatenate(rs)
         return (J.T @ J).tocsc(), J.T @ r, rss
 
