@@ -8,12 +8,15 @@ camera), rho_a 0.2, rho_s 0.4 and shininess 20 fixed at their true values. The
 start: a flat map and a grey (0.3) albedo. Each configuration fits twice in one
 process; the second fit is the timed one (`fit_seconds`; the first pays the
 programs' compilation, `compile_seconds`). The rows: the normal's angular error on
-the determined texels (median, 90th percentile and the share above 1 degree),
-rho_d's relative RMS error on the texels determined in both, the rounds, the
-image RMSE and the seconds.
+the determined texels (median, 90th percentile and the share above 1 degree) and
+on the undetermined ones (median), rho_d's relative RMS error on the texels
+determined in both, the rounds, the image RMSE and the seconds. `--smoothness LAM`
+fits with `texture_smoothness=LAM` (the undetermined texels filled from their
+neighbours).
 
     python experiments/bench_normal_fit.py                          # 4x64x16, 8x128x64
     python experiments/bench_normal_fit.py --configs 8x128x64 --shading gouraud
+    python experiments/bench_normal_fit.py --configs 4x64x16 --smoothness 1e-3
 """
 
 import argparse
@@ -72,18 +75,20 @@ def views(cameras, size, rho_d, normal, shading):
     return out
 
 
-def run(cameras, size, tex, shading):
+def run(cameras, size, tex, shading, smoothness=None):
     rho_d, normal = albedo(tex, tex), bumps(tex, tex)
     scenes = views(cameras, size, rho_d, normal, shading)
     targets = [np.asarray(pf.render(s, dtype=jnp.float64)) for s in scenes]
     mesh = with_map(scenes[0], np.tile([0.0, 0.0, 1.0], (tex, tex, 1))).mesh
     starts = [s.replace(mesh=mesh, material={"rho_d": pf.Texture(np.full(rho_d.shape, 0.3))}) for s in scenes]
-    first = pf.fit(starts, targets, free=["rho_d", "normal_map"], dtype=jnp.float64)
+    kw = {"free": ["rho_d", "normal_map"], "dtype": jnp.float64, "texture_smoothness": smoothness}
+    first = pf.fit(starts, targets, **kw)
     t0 = time.perf_counter()
-    r = pf.fit(starts, targets, free=["rho_d", "normal_map"], dtype=jnp.float64)
+    r = pf.fit(starts, targets, **kw)
     wall = time.perf_counter() - t0
     det = ~r.textures["normal_map"]["undetermined_map"]
-    ang = np.degrees(np.arccos(np.clip(np.sum(r.normal_map * normal, -1), -1, 1)))[det]
+    every = np.degrees(np.arccos(np.clip(np.sum(r.normal_map * normal, -1), -1, 1)))
+    ang = every[det]
     both = det & ~r.textures["rho_d"]["undetermined_map"]
     fit_d = np.asarray(r.material["rho_d"])
     rel = float(np.sqrt(np.mean((fit_d[both] - rho_d[both]) ** 2) / np.mean(rho_d[both] ** 2)))
@@ -91,7 +96,9 @@ def run(cameras, size, tex, shading):
         "config": f"{cameras}x{size}x{tex}", "images": len(scenes), "compile_s": first.compile_seconds,
         "fit_s": r.fit_seconds, "wall_s": wall, "rounds": r.iterations, "determined": f"{int(det.sum())}/{det.size}",
         "angle_median_deg": float(np.median(ang)), "angle_p90_deg": float(np.percentile(ang, 90)),
-        "above_1deg": float(np.mean(ang > 1)), "rho_d_rel_rms": rel, "rmse": r.rmse,
+        "above_1deg": float(np.mean(ang > 1)),
+        "undetermined_angle_median_deg": float(np.median(every[~det])) if (~det).any() else float("nan"),
+        "rho_d_rel_rms": rel, "rmse": r.rmse,
         "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
     }
 
@@ -100,11 +107,12 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--configs", default="4x64x16,8x128x64", help="CAMERASxIMAGExTEXTURE,... (3 images per camera)")
     ap.add_argument("--shading", default="phong", choices=("phong", "gouraud", "flat"))
+    ap.add_argument("--smoothness", type=float, default=None, help="texture_smoothness (default: no prior)")
     args = ap.parse_args()
     keys = None
     for cfg in args.configs.split(","):
         c, s, t = (int(x) for x in cfg.split("x"))
-        row = run(c, s, t, args.shading)
+        row = run(c, s, t, args.shading, args.smoothness)
         if keys is None:
             keys = list(row)
             print("| " + " | ".join(keys) + " |")

@@ -145,6 +145,36 @@ def test_save_writes_the_fitted_normal_map_and_a_scene_that_renders_the_fit(fitt
         assert (tmp_path / "out" / name).exists()
 
 
+@pytest.mark.slow
+def test_the_smoothness_prior_fills_the_normals_no_view_determines_from_their_neighbours():
+    """A map of one tilt everywhere, a flat start, 2 cameras x 3 lights: without the
+    prior the texels no view determines stay near the flat start; with
+    `texture_smoothness` they are filled from their neighbours, towards the tilt, and
+    reported as filled, while the determined ones keep their accuracy."""
+    albedo = np.full((8, 16, 3), 0.5)
+    tilt = np.array([0.25, -0.15, 1.0]) / np.linalg.norm([0.25, -0.15, 1.0])
+    normal = np.tile(tilt, (8, 16, 1))
+    scenes = _views(2, 32, albedo, normal)
+    targets = [np.asarray(pf.render(s, dtype=jnp.float64)) for s in scenes]
+    starts = _starts(scenes, albedo.shape, normal.shape)
+    plain = pf.fit(starts, targets, free=["rho_d", "normal_map"], dtype=jnp.float64)
+    prior = pf.fit(starts, targets, free=["rho_d", "normal_map"], dtype=jnp.float64, texture_smoothness=1e-3)
+    info = prior.textures["normal_map"]
+    und = plain.textures["normal_map"]["undetermined_map"] & info["undetermined_map"]
+    # (the data decide which: each fit's verdict at its own state, the same but at the edge)
+    assert np.mean(plain.textures["normal_map"]["undetermined_map"] == info["undetermined_map"]) > 0.9
+    assert 0 < und.sum() < und.size
+    assert info["smoothness"] == 1e-3 and info["filled"] == info["undetermined"] == int(info["undetermined_map"].sum())
+    assert "smoothness" not in plain.textures["normal_map"]
+    assert any("normal_map" in w and "filled from their neighbours" in w for w in prior.warnings)
+    off_plain = np.degrees(_angles(plain.normal_map, normal))
+    off_prior = np.degrees(_angles(prior.normal_map, normal))
+    flat = np.degrees(np.arccos(tilt[2]))  # (the start's angle to the truth: 16.7 degrees)
+    assert np.median(off_plain[und]) > 0.5 * flat
+    assert np.median(off_prior[und]) < 0.1 and np.percentile(off_prior[und], 90) < 1.0  # (measured 4e-3, 7e-3)
+    assert np.median(off_prior[~und]) < 0.05 and np.median(off_plain[~und]) < 0.05
+
+
 def test_refusals_name_what_is_wrong():
     albedo = _texels(2, 4, seed=1)
     scene = _views(1, 8, albedo, _bumps(2, 4))[0]

@@ -63,6 +63,16 @@ texel's normal, $\sigma / \sqrt{\lambda_{\min}}$ radians with $\sigma^2 =
 \mathrm{RSS} / (n - p)$ and $\lambda_{\min}$ the verdict's (its own albedo free, its neighbours
 and the rest of the material known: a lower bound);
 `inf` for the undetermined.
+
+**The smoothness prior** (`texture_smoothness=lam`, as `_textured`'s on the rho_d
+texels): the map steps' objective adds $\lambda_m \sum_{(i,j)} \lVert \theta_i -
+\theta_j \rVert^2$ over the map's 4-neighbour texel edges (their $(a, b)$), and the
+rho_d texels' $\lambda_c \sum_{(i,j)} (x_{ic} - x_{jc})^2$ that the material fit
+adds; $\lambda_m$ is `lam` times the median touched diagonal of the map's $J^T J$,
+$\lambda_c$ that of each rho_d channel (`_Map.set_prior`, at the start of each
+round's steps). The texels no view determines are then filled from their
+neighbours (counted as `filled`); which they are is still decided from the data
+alone.
 """
 
 import dataclasses
@@ -264,8 +274,9 @@ class _View:
 class _Map:
     """The views and the map's (a, b) least squares given the material."""
 
-    def __init__(self, views, scenes, start, dtype):
+    def __init__(self, views, scenes, start, dtype, smoothness=None):
         self.views, self.dtype = views, dtype
+        self.smoothness = smoothness
         self.start = start
         self.shape = start.shape
         h, w = self.shape[:2]
@@ -282,10 +293,36 @@ class _Map:
         self.geometry = [digest(sc.mesh) for sc in scenes]
 
     pull = None
+    prior = None  # (the smoothness prior's matrix over every unknown, `set_prior`)
 
-    def penalty(self, theta):
-        """The pull towards the start map: PULL's term of the objective."""
-        return 0.0 if self.pull is None else float(self.pull * np.sum((theta - self.theta0) ** 2))
+    def penalty(self, theta, x):
+        """The objective's terms beside the RSS at the map `theta` and the rho_d texels
+        `x`: the pull towards the start map, and the smoothness prior's `u^T P u`."""
+        out = 0.0 if self.pull is None else float(self.pull * np.sum((theta - self.theta0) ** 2))
+        if self.prior is not None:
+            u = np.concatenate([theta.reshape(-1), x])
+            out += float(u @ (self.prior @ u))
+        return out
+
+    def set_prior(self, H):
+        """The smoothness prior (`texture_smoothness`; module docstring) scaled from
+        the data's J^T J `H`: `lam` times the median of its touched diagonal over the
+        map's (a, b), and over each channel of the rho_d texels, as `_textured`'s."""
+        import scipy.sparse as sp
+
+        from ._textured import _laplacian
+
+        if self.smoothness is None:
+            return
+        d = H.diagonal()
+        med = lambda v: float(np.median(v[v > 0])) if (v > 0).any() else 0.0  # noqa: E731
+        h, w = self.shape[:2]
+        lam_map = self.smoothness * med(d[: 2 * self.T])
+        lam_rho = [self.smoothness * med(d[2 * self.T + c :: self.C]) for c in range(self.C)]
+        L_map = sp.kron(_laplacian(h, w, self.start.wrap), sp.identity(2))  # (unknown 2 j + i)
+        hd, wd = self.albedo_shape[:2]
+        L_rho = sp.kron(_laplacian(hd, wd, self.albedo_wrap), sp.diags(lam_rho))  # (unknown j C + c)
+        self.prior = sp.block_diag([lam_map * L_map, L_rho]).tocsc()
 
     def x0(self, x):
         """The pull's centre over every unknown: the start map, and `x` itself for the
@@ -411,12 +448,17 @@ def _map_steps(prob, theta, materials, steps, mu, rtol, atol):
     if prob.pull is None:  # (set once, from the first Gauss-Newton matrix)
         d = H.diagonal()[: 2 * prob.T]
         prob.pull = PULL * (np.quantile(d[d > 0], QUANTILE) if (d > 0).any() else 0.0)
-    rss = rss + prob.penalty(theta)  # (the objective: the RSS and the pull)
+    prob.set_prior(H)  # (its scale from this call's first matrix: fixed over its steps)
+    rss = rss + prob.penalty(theta, x)  # (the objective: the RSS, the pull and the prior)
+    prior = prob.prior
     small = False
     for _ in range(steps):
         # every touched unknown moves; the pull holds a weakly seen map texel near its
         # start; a texel on the tilt bound whose descent points out of it is held there
         # (the step's model would not hold for it once projected back)
+        if prior is not None:  # (J^T J and J^T r of the objective: the prior's terms added)
+            H = H + prior
+            g = g + prior @ np.concatenate([theta.reshape(-1), x])
         movable = H.diagonal() > 0
         r = np.linalg.norm(theta, axis=1)
         out = (r >= MAX_TILT * (1 - 1e-9)) & (np.einsum("ti,ti->t", g[: 2 * prob.T].reshape(-1, 2), theta) < 0)
@@ -449,7 +491,7 @@ def _map_steps(prob, theta, materials, steps, mu, rtol, atol):
             cand_x = np.maximum(full[2 * prob.T :], 0.0)  # (a reflectance: projected onto >= 0)
             cand_m = prob.with_albedo(materials, cand_x)
             at = prob.scenes_at(cand, cand_m)
-            new = prob.rss(at) + prob.penalty(cand)  # (the image only: a refused step costs no Jacobian)
+            new = prob.rss(at) + prob.penalty(cand, cand_x)  # (the image only: a refused step costs no Jacobian)
             if np.isfinite(new) and new <= rss:
                 small = rss - new <= max(rtol * rss, atol * prob.yy) or new <= RSS_FLOOR * prob.yy
                 theta, x, materials, mu, rss = cand, cand_x, cand_m, mu / 3, new
@@ -471,15 +513,17 @@ def _bound(theta):
     return theta * np.minimum(1.0, MAX_TILT / np.maximum(r, 1e-300))
 
 
-def fit_normal_map(scenes, targets, masks, *, fit_material, dtype, max_steps, rtol, atol, saturation, history):
+def fit_normal_map(scenes, targets, masks, *, fit_material, dtype, max_steps, rtol, atol, saturation, history,
+                   smoothness=None):
     """`fit` with the mesh's normal map free (module docstring). `fit_material(scenes)`
-    fits the material of `scenes` (the map held) and returns its `FitResult`."""
+    fits the material of `scenes` (the map held) and returns its `FitResult`;
+    `smoothness`: the prior's `lam` (`texture_smoothness`) or None."""
     start = check(scenes)
     rtol = RTOL if rtol is None else rtol
     atol = ATOL if atol is None else atol
     whats = ["target"] if len(scenes) == 1 else [f"target[{i}]" for i in range(len(scenes))]
     views = [_View(sc, tg, mk, saturation, w) for sc, tg, mk, w in zip(scenes, targets, masks, whats)]
-    prob = _Map(views, scenes, start, dtype)
+    prob = _Map(views, scenes, start, dtype, smoothness)
     ts = time.perf_counter()
     prob.rss(prob.scenes_at(prob.theta0, [s.material for s in scenes]))  # (the views' pixels and targets)
     prob.yy = float(sum(np.sum(v.y**2) for v in views))
@@ -501,13 +545,17 @@ def fit_normal_map(scenes, targets, masks, *, fit_material, dtype, max_steps, rt
         if rss <= RSS_FLOOR * yy:
             converged, reason = True, "the solver met its tolerances"
             break
+        albedo = lambda ms: np.asarray(ms[0]["rho_d"].texels, np.float64).reshape(-1)  # noqa: E731
+        before = (theta, albedo(materials))
         theta, stepped, _, mu = _map_steps(prob, theta, materials, MAP_STEPS, mu, STEP_RTOL, atol)
         result = fit_material(prob.scenes_at(theta, stepped))
         materials = [result.fitted_material()] * len(scenes)
-        rss_new = prob.rss(prob.scenes_at(theta, materials)) + prob.penalty(theta)
+        rss_new = prob.rss(prob.scenes_at(theta, materials))
         history.append({"t": time.perf_counter() - ts, "rmse": math.sqrt(rss_new / n_values)})
-        small = rss - rss_new <= max(rtol * rss, atol * yy)
-        rss = min(rss, rss_new)
+        # the round's change of the objective (the pull and the prior at this round's scale)
+        old, new = rss + prob.penalty(*before), rss_new + prob.penalty(theta, albedo(materials))
+        small = old - new <= max(rtol * old, atol * yy)
+        rss = rss_new
         if small:
             converged, reason = True, "the solver met its tolerances"
             break
@@ -527,13 +575,16 @@ def fit_normal_map(scenes, targets, masks, *, fit_material, dtype, max_steps, rt
     und = ~det.reshape(h, w)
     warnings = list(result.warnings)
     if und.any():
+        what = ("filled from their neighbours by the smoothness prior" if smoothness is not None else
+                "those no view sees kept at their start, the weakly seen held near it")
         warnings.append(f"normal_map: {int(und.sum())} of {prob.T} texels are not determined by the views "
-                        "(those no view sees kept at their start, the weakly seen held near it; "
-                        "result.textures['normal_map']['undetermined_map'])")
+                        f"({what}; result.textures['normal_map']['undetermined_map'])")
     textures = dict(result.textures or {})
     textures["normal_map"] = {"shape": [h, w, 3], "wrap": start.wrap, "determined": int(det.sum()),
                               "undetermined": int(und.sum()), "undetermined_map": und, "threshold": DETERMINED,
                               "rounds": rounds}
+    if smoothness is not None:
+        textures["normal_map"].update(smoothness=smoothness, filled=int(und.sum()))
     errors = dict(result.standard_errors)
     errors["normal_map"] = se.reshape(h, w, 1)  # (radians: the angle of the normal)
     if with_albedo:  # a rho_d texel whose normal is not determined is not either (the same texel)

@@ -853,7 +853,8 @@ def _fit_textured(scenes, targets, masks, *, free, solver, dtype, max_steps, rto
                                  texture_smoothness=texture_smoothness)
 
         return fit_normal_map(scenes, targets, masks, fit_material=fit_material, dtype=dt, max_steps=max_steps,
-                              rtol=rtol, atol=atol, saturation=saturation, history=History(progress))
+                              rtol=rtol, atol=atol, saturation=saturation, history=History(progress),
+                              smoothness=smoothness)
     if any(isinstance(getattr(s.material, k), Texture) for s in scenes for k in ("rho_s", "shininess")):
         from ._texshine import fit_specular_textures  # textured rho_s / shininess: a joint LM
 
