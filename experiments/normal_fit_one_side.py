@@ -1,11 +1,13 @@
 """A normal map and a rho_d texture fitted from 3 cameras on one side of a sphere,
 3 point lights each (48², 8 x 16 textures): a weakly determined case, where the
 rounds crawl (docs/textures.md, "Fitting a normal map"). A plain script, at module
-level, as a user writes one:
+level, as a user writes one; an argument is `texture_smoothness` (default: no prior):
 
     python experiments/normal_fit_one_side.py
+    python experiments/normal_fit_one_side.py 1e-3
 """
 
+import sys
 import tempfile
 
 import jax
@@ -34,7 +36,9 @@ for eye in ([0.4, 0.5, 3.4], [-2.4, 0.2, 2.4], [2.4, -0.3, 2.4]):
 targets = [np.asarray(pf.render(s, dtype=jnp.float64)) for s in scenes]
 flat = pf.Mesh(m.positions, m.faces, m.normals, uv=m.uv, normal_map=pf.Texture(np.tile([0, 0, 1.0], (8, 16, 1))))
 starts = [s.replace(mesh=flat, material={"rho_d": pf.Texture(np.full((8, 16, 3), 0.3))}) for s in scenes]
-r = pf.fit(starts, targets, free=["rho_d", "normal_map"], truth={"rho_d": albedo, "normal_map": bump})
+lam = float(sys.argv[1]) if len(sys.argv) > 1 else None
+r = pf.fit(starts, targets, free=["rho_d", "normal_map"], truth={"rho_d": albedo, "normal_map": bump},
+           texture_smoothness=lam)
 print("converged", r.converged, "rounds", r.iterations, "fit s", round(r.fit_seconds, 2), "rmse", r.rmse)
 print("param_error", r.param_error, {k: v.get("truth_rel_rms") for k, v in r.textures.items()})
 paths = r.save(tempfile.mkdtemp())
