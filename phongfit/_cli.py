@@ -112,8 +112,8 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--plot", metavar="REPORT.png", help="also write a report figure (.png, .pdf or .svg)")
     f.add_argument("--max-steps", type=_positive_int, metavar="N", help="solver step limit")
     f.add_argument("--texture-smoothness", type=_positive_float, metavar="LAM", dest="texture_smoothness",
-                   help="a textured fit of rho_d (and rho_a): the smoothness prior's weight, which fills the texels "
-                   "no view determines from their neighbours (1e-5 to 1e-4 suggested; default: no prior)")
+                   help="a textured fit of rho_d (and rho_a, and a fitted normal map): the smoothness prior's weight, "
+                   "which fills the texels no view determines from their neighbours (1e-5 to 1e-4 suggested; default: no prior)")
     f.add_argument("--quiet", action="store_true", help="no live progress (none is shown off a terminal anyway)")
     f.set_defaults(func=_fit)
 

@@ -390,8 +390,9 @@ def fit(
     scenes sharing one texture), with the solver `"varpro"`; a textured `rho_a` beside
     it too. `texture_smoothness`: None (default: no prior; texels no view determines
     keep their start values) or a number > 0, the weight of a smoothness prior on the
-    `rho_d` / `rho_a` texels relative to the data (docs/textures.md, "The smoothness
-    prior"): texels no view determines are then filled from their neighbours.
+    `rho_d` / `rho_a` texels (and a fitted normal map's tilts) relative to the data
+    (docs/textures.md, "The smoothness prior"): texels no view determines are then
+    filled from their neighbours.
     A normal-mapped mesh is fitted with the map's normals; `"normal_map"` in `free`
     fits the map's texels too, beside a `rho_d` texture (docs/textures.md, "Fitting a
     normal map"; `result.normal_map`).

@@ -443,7 +443,7 @@ def _map_steps(prob, theta, materials, steps, mu, rtol, atol):
     import scipy.sparse as sp
     from scipy.sparse.linalg import splu
 
-    x = np.asarray(materials[0]["rho_d"].texels, np.float64).reshape(-1)
+    x = _albedo(materials)
     H, g, rss = prob.gram(theta, prob.scenes_at(theta, materials))
     if prob.pull is None:  # (set once, from the first Gauss-Newton matrix)
         d = H.diagonal()[: 2 * prob.T]
@@ -506,6 +506,11 @@ def _map_steps(prob, theta, materials, steps, mu, rtol, atol):
     return theta, materials, rss, mu
 
 
+def _albedo(materials):
+    """The rho_d texels of the (shared) fitted material, flat."""
+    return np.asarray(materials[0]["rho_d"].texels, np.float64).reshape(-1)
+
+
 def _bound(theta):
     """(a, b) inside the disc of radius MAX_TILT (the normal within atan(MAX_TILT) of
     the surface's)."""
@@ -545,15 +550,14 @@ def fit_normal_map(scenes, targets, masks, *, fit_material, dtype, max_steps, rt
         if rss <= RSS_FLOOR * yy:
             converged, reason = True, "the solver met its tolerances"
             break
-        albedo = lambda ms: np.asarray(ms[0]["rho_d"].texels, np.float64).reshape(-1)  # noqa: E731
-        before = (theta, albedo(materials))
+        before = (theta, _albedo(materials))
         theta, stepped, _, mu = _map_steps(prob, theta, materials, MAP_STEPS, mu, STEP_RTOL, atol)
         result = fit_material(prob.scenes_at(theta, stepped))
         materials = [result.fitted_material()] * len(scenes)
         rss_new = prob.rss(prob.scenes_at(theta, materials))
         history.append({"t": time.perf_counter() - ts, "rmse": math.sqrt(rss_new / n_values)})
         # the round's change of the objective (the pull and the prior at this round's scale)
-        old, new = rss + prob.penalty(*before), rss_new + prob.penalty(theta, albedo(materials))
+        old, new = rss + prob.penalty(*before), rss_new + prob.penalty(theta, _albedo(materials))
         small = old - new <= max(rtol * old, atol * yy)
         rss = rss_new
         if small:
