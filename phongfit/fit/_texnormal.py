@@ -226,6 +226,7 @@ class _View:
         self.H, self.W = scene.camera.height, scene.camera.width
         self.bg = np.asarray(scene.background, np.float64)
         self.sel = None
+        self.last = None  # (the last scene evaluated and the program's outputs there)
 
     def evaluate(self, scene, dtype, jacobian=True):
         """The model at the fitted pixels, pred (n, 3); with `jacobian`, also the map's
@@ -234,12 +235,18 @@ class _View:
         columns `(taps (n, 4), weights (n, 4), D (n, 3))`. The first call also finds
         the fitted pixels and their targets. (One program either way: a second one
         for the image alone cost its compile and saved nothing measurable, 143 s
-        against 132 s at 8 x 3 x 128².)"""
+        against 132 s at 8 x 3 x 128².) The same scene object as the last call's
+        reuses that call's outputs: a trial step judged on its image, once
+        accepted, has its Jacobian assembled without running the program again."""
         H, W = self.H, self.W
         flip = lambda a: a[::-1].reshape(H * W, *a.shape[2:])  # noqa: E731 -- raster order -> top first
-        out, seconds = _prepare.run_on_scene(_program, scene, dtype)
-        if seconds:
-            self.compile_seconds = getattr(self, "compile_seconds", 0.0) + seconds
+        if self.last is not None and self.last[0] is scene:  # (an accepted trial step's Jacobian)
+            out = self.last[1]
+        else:
+            out, seconds = _prepare.run_on_scene(_program, scene, dtype)
+            if seconds:
+                self.compile_seconds = getattr(self, "compile_seconds", 0.0) + seconds
+            self.last = (scene, out)  # (the scene itself, not its id: ids are reused)
         image, cov, D, S, dD, dS, ti, tw, idx, wts, rd, rs, di, dw = out
         if self.sel is None:
             cov_p = cov[::-1].reshape(H, W).astype(np.float64)
