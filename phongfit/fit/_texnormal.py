@@ -86,6 +86,7 @@ from .. import _prepare
 from .._prepare import FrameProgram
 from .._scene import Material
 from .._texture import Texture, taps
+from ._grid import laplacian
 from ._model import check_target, used_pixels
 from ._params import FitError
 
@@ -317,8 +318,6 @@ class _Map:
         map's (a, b), and over each channel of the rho_d texels, as `_textured`'s."""
         import scipy.sparse as sp
 
-        from ._textured import _laplacian
-
         if self.smoothness is None:
             return
         d = H.diagonal()
@@ -326,9 +325,9 @@ class _Map:
         h, w = self.shape[:2]
         lam_map = self.smoothness * med(d[: 2 * self.T])
         lam_rho = [self.smoothness * med(d[2 * self.T + c :: self.C]) for c in range(self.C)]
-        L_map = sp.kron(_laplacian(h, w, self.start.wrap), sp.identity(2))  # (unknown 2 j + i)
+        L_map = sp.kron(laplacian(h, w, self.start.wrap), sp.identity(2))  # (unknown 2 j + i)
         hd, wd = self.albedo_shape[:2]
-        L_rho = sp.kron(_laplacian(hd, wd, self.albedo_wrap), sp.diags(lam_rho))  # (unknown j C + c)
+        L_rho = sp.kron(laplacian(hd, wd, self.albedo_wrap), sp.diags(lam_rho))  # (unknown j C + c)
         self.prior = sp.block_diag([lam_map * L_map, L_rho]).tocsc()
 
     def x0(self, x):

@@ -90,6 +90,7 @@ from .._prepare import FrameProgram
 from .._scene_io import Scene
 from .._shading import group_order
 from .._texture import Texture, taps
+from ._grid import laplacian
 from ._model import check_target, factors_at_points, used_pixels
 from ._params import FitError, parse_free_names
 from ._report import FitResult, jsonable
@@ -543,27 +544,6 @@ class _Block:
         self.taps, self.weights, self.factor = taps_, weights, factor  # (N, 4), (N, 4), (N, 3)
 
 
-def _laplacian(h, w, wrap):
-    """The graph Laplacian of the texel grid's 4-neighbour edges (across the edges of
-    the image with `repeat`, not with `clamp`), sparse (h w, h w): `x^T L x` is the
-    sum over the edges of the squared differences."""
-    import scipy.sparse as sp
-
-    k = np.arange(h * w).reshape(h, w)
-    if wrap == "repeat":
-        pairs = [(k, np.roll(k, -1, 1)), (k, np.roll(k, -1, 0))]
-    else:
-        pairs = [(k[:, :-1], k[:, 1:]), (k[:-1], k[1:])]
-    a = np.concatenate([p[0].ravel() for p in pairs])
-    b = np.concatenate([p[1].ravel() for p in pairs])
-    a, b = a[a != b], b[a != b]  # (a 1-texel-wide repeat texture: no self edges)
-    # (a 2-texel-wide repeat texture has each edge twice, as its two wraps: both kept)
-    n = h * w
-    adj = sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
-    adj = (adj + adj.T).tocsr()
-    return (sp.diags(np.asarray(adj.sum(1)).ravel()) - adj).tocsc()
-
-
 class _Linear:
     """The joint exact linear solve of several textured parameters (`rho_d`, and a
     free textured `rho_a`), the free values by Schur complement, and an optional
@@ -673,7 +653,7 @@ class _Linear:
         else:
             # The prior: lam_b sum_edges (t_i - t_j)^2 per block and texel channel, lam_b
             # `smoothness` times that channel's median data diagonal; every texel solved.
-            P = sp.block_diag([sp.kron(sp.identity(b.C), _laplacian(b.h, b.w, b.wrap)) for b in blocks]).tocsr()
+            P = sp.block_diag([sp.kron(sp.identity(b.C), laplacian(b.h, b.w, b.wrap)) for b in blocks]).tocsr()
             P = sp.diags(smoothness * med) @ P  # (the row scale: per block and channel, so symmetric)
             self.prior = P
             # (a block or channel no pixel touches has med 0: its prior is 0, and the
