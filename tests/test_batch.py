@@ -561,7 +561,8 @@ def test_textured_jobs_are_fitted_one_at_a_time_beside_the_stacks(tmp_path, caps
 def test_a_normal_map_job_is_fitted_alone_as_pf_fit_fits_it(tmp_path):
     """A job that frees its mesh's normal map (beside a rho_d texture) is fitted as
     `pf.fit` fits it, its line holding the fitted map (image order); a job that
-    frees the map without a rho_d texture gets `pf.fit`'s own error line."""
+    frees the map without a rho_d texture gets `pf.fit`'s own error line; a job's
+    `texture_smoothness` is `pf.fit`'s (refused for an untextured job)."""
     import shutil
 
     from phongfit._texture import Texture
@@ -585,7 +586,10 @@ def test_a_normal_map_job_is_fitted_alone_as_pf_fit_fits_it(tmp_path):
     d["material"] = {"rho_a": 0.0, "rho_d": 0.3, "rho_s": 0.0, "shininess": 10.0}
     (tmp_path / "plain" / "scene.json").write_text(json.dumps(d))
     jobs = [{"id": "nm", "scene": "nm/scene.json", "target": "t.npy", "free": ["rho_d", "normal_map"]},
-            {"id": "plain", "scene": "plain/scene.json", "target": "t.npy", "free": "rho_d,normal_map"}]
+            {"id": "plain", "scene": "plain/scene.json", "target": "t.npy", "free": "rho_d,normal_map"},
+            {"id": "nm-prior", "scene": "nm/scene.json", "target": "t.npy", "free": ["rho_d", "normal_map"],
+             "texture_smoothness": 1e-3},
+            {"id": "plain-prior", "scene": "plain/scene.json", "target": "t.npy", "free": "rho_d", "texture_smoothness": 1e-3}]
     path, out = tmp_path / "jobs.jsonl", tmp_path / "results.jsonl"
     path.write_text("".join(json.dumps(j) + "\n" for j in jobs))
     assert _cli.main(["fit-many", str(path), "--out", str(out), "--workers", "0"]) == 0
@@ -602,3 +606,7 @@ def test_a_normal_map_job_is_fitted_alone_as_pf_fit_fits_it(tmp_path):
     with pytest.raises(pf.PhongfitError) as err:
         pf.fit(pf.load_scene(tmp_path / "plain" / "scene.json"), np.load(tmp_path / "t.npy"), free=["rho_d", "normal_map"])
     assert by_id["plain"]["error"] == str(err.value)
+    # texture_smoothness: pf.fit's prior on the map (its undetermined texels filled), or pf.fit's refusal
+    info = by_id["nm-prior"]["textures"]["normal_map"]
+    assert info["smoothness"] == 1e-3 and info["filled"] == info["undetermined"] > 0
+    assert by_id["plain-prior"]["error"].startswith("texture_smoothness: applies to a textured fit only")

@@ -17,7 +17,7 @@ from .._files import InputFileError, read_input
 
 #: The keys a job may have, besides "id".
 JOB_KEYS = ("scene", "target", "mask", "free", "solver", "max_steps", "rtol", "atol", "saturation",
-            "photometric_stereo", "images")
+            "texture_smoothness", "photometric_stereo", "images")
 IMAGE_IN = (".exr", ".png", ".jpg", ".jpeg", ".npy")
 
 
@@ -129,7 +129,8 @@ def load_job(job: dict, scenes: dict | None = None):
     for key in ("scene", "target"):
         if key not in job:
             raise JobError(f"the job has no {key!r}")
-    kwargs = {k: job[k] for k in ("free", "solver", "max_steps", "rtol", "atol", "saturation") if k in job}
+    kwargs = {k: job[k] for k in ("free", "solver", "max_steps", "rtol", "atol", "saturation", "texture_smoothness")
+              if k in job}
 
     scene = job["scene"]
     if not isinstance(scene, Scene):

@@ -67,12 +67,13 @@ def textured_line(job: dict, scene, target, kwargs) -> dict:
 
 
 def _alone(scene, kwargs) -> bool:
-    """Whether a job is fitted alone (`textured_line`): a textured material, or a
-    mesh's normal map among its free parameters (which `pf.fit` fits beside a rho_d
-    texture, or refuses with its own line)."""
+    """Whether a job is fitted alone (`textured_line`): a textured material, a mesh's
+    normal map among its free parameters (which `pf.fit` fits beside a rho_d
+    texture, or refuses with its own line), or `texture_smoothness` (`pf.fit`'s
+    line refuses it for an untextured fit)."""
     from ..fit._texnormal import split_free
 
-    return bool(scene.material.textures) or split_free(kwargs.get("free"))[1]
+    return bool(scene.material.textures) or split_free(kwargs.get("free"))[1] or "texture_smoothness" in kwargs
 
 
 def _chunks(items, size: int):
