@@ -612,6 +612,8 @@ def fit_normal_map(scenes, targets, masks, *, fit_material, dtype, max_steps, rt
                             "(the albedo and the tilt trade off there)")
     final = prob.scenes_at(theta, materials)
     preds = [v.evaluate(s, dtype, jacobian=False) for v, s in zip(views, final)]
+    for v in views:  # (the result's model images keep the views: not their last outputs)
+        v.last = None
 
     def model_fn(i):
         def image():
